@@ -1,0 +1,192 @@
+"""The ``volsurf`` command line: a thin layer over :mod:`pipeline.runner`.
+
+Library code raises typed exceptions; only this module prints them and
+picks exit codes (0 done, 1 problems found or --fail-fast stopped, 2 bad
+configuration or input).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from manifests.io import ManifestError
+from pipeline.config import ConfigError, load_domain
+from pipeline.progress import StageProgress
+from pipeline.registry import STAGES
+from pipeline.runner import FailFast, RunOptions, Runner
+from stages.sources import SourceError
+
+app = typer.Typer(
+    help="volsurf: build datasets of scale-normalized volume and surface area from 3D meshes.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+console = Console()
+err = Console(stderr=True)
+
+DEFAULT_DOMAIN = "primitives"
+
+# Options shared by every command, defined once.
+DomainOpt = Annotated[str, typer.Option("--domain", "-d", help="Domain preset name (see pipeline/domains/) or a path to a .toml preset.")]
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Dataset root; the domain writes to OUT/<domain>/.")]
+SourceOpt = Annotated[Optional[str], typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")]
+WorkersOpt = Annotated[Optional[int], typer.Option("--workers", "-w", help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count).")]
+LimitOpt = Annotated[Optional[int], typer.Option("--limit", help="Process at most this many assets (in id order).")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Re-run assets even when they are done.")]
+FailFastOpt = Annotated[bool, typer.Option("--fail-fast", help="Stop at the first failed asset (exit code 1).")]
+ShardOpt = Annotated[Optional[str], typer.Option("--shard", help="Run only shard I of N, written I/N with 0 <= I < N (assets split by id hash).")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stage.field=value (TOML value), runner.field=value, seed=N. Repeatable.")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar; print only the summary.")]
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ConfigError(f"--shard {text!r}: expected I/N, e.g. --shard 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ConfigError(f"--shard {text!r}: need 0 <= I < N")
+    return i, n
+
+
+def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, overrides, quiet) -> Runner:
+    cfg = load_domain(domain, STAGES, tuple(overrides or ()), source)
+    opts = RunOptions(workers=workers, limit=limit, force=force, fail_fast=fail_fast, shard=parse_shard(shard), quiet=quiet)
+    if workers is not None and workers < 0:
+        raise ConfigError("--workers must be >= 0")
+    return Runner(cfg, out, options=opts)
+
+
+def _fail(message: str, code: int) -> None:
+    err.print(f"[red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def _summary(runner: Runner) -> None:
+    table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
+    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "seconds"):
+        table.add_column(col)
+    for name, r in runner.results.items():
+        reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
+        table.add_row(name, str(r.inputs), str(r.skipped), str(r.counts["ok"]), str(r.counts["rejected"]),
+                      str(r.counts["failed"]), reasons, f"{r.seconds:.1f}")
+    console.print(table)
+    console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)
+
+
+def _execute(stage_names: list[str], **kw) -> None:
+    try:
+        runner = make_runner(**kw)
+        with StageProgress(quiet=kw["quiet"]) as progress:
+            runner.run(stage_names, progress)
+    except FailFast as exc:
+        _summary(runner)
+        _fail(str(exc), 1)
+    except (ConfigError, SourceError, ManifestError) as exc:
+        _fail(str(exc), 2)
+    _summary(runner)
+
+
+def _stage_command(stage_name: str):
+    def command(
+        domain: DomainOpt = DEFAULT_DOMAIN,
+        out: OutOpt = Path("data"),
+        source: SourceOpt = None,
+        workers: WorkersOpt = None,
+        limit: LimitOpt = None,
+        force: ForceOpt = False,
+        fail_fast: FailFastOpt = False,
+        shard: ShardOpt = None,
+        set_: SetOpt = None,
+        quiet: QuietOpt = False,
+    ):
+        _execute([stage_name], domain=domain, out=out, source=source, workers=workers, limit=limit, force=force,
+                 fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet)
+
+    return command
+
+
+for _st in STAGES:
+    app.command(name=_st.name, help=f"{_st.doc} (stage '{_st.name}', needs: {_st.needs or 'a source'})")(_stage_command(_st.name))
+
+
+@app.command("run")
+def run_all(
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    source: SourceOpt = None,
+    workers: WorkersOpt = None,
+    limit: LimitOpt = None,
+    force: ForceOpt = False,
+    fail_fast: FailFastOpt = False,
+    shard: ShardOpt = None,
+    set_: SetOpt = None,
+    quiet: QuietOpt = False,
+):
+    """Run every stage in order, each on what the one before it passed."""
+    _execute([s.name for s in STAGES], domain=domain, out=out, source=source, workers=workers, limit=limit,
+             force=force, fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet)
+
+
+@app.command("status")
+def status_cmd(
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    source: SourceOpt = None,
+    set_: SetOpt = None,
+):
+    """Per stage: ok / rejected / failed / pending counts and the top reasons."""
+    from pipeline.report import status
+
+    try:
+        runner = make_runner(domain, out, source, None, None, False, False, None, set_, True)
+        rows = status(runner)
+    except (ConfigError, SourceError, ManifestError) as exc:
+        _fail(str(exc), 2)
+    table = Table(title=f"{runner.domain.name} — {runner.root}", show_edge=False)
+    for col in ("stage", "ok", "rejected", "failed", "pending", "stale", "top reasons"):
+        table.add_column(col)
+    for s in rows:
+        reasons = ", ".join(f"{k} {v}" for k, v in s.reasons)
+        pending = "?" if s.pending is None else str(s.pending)
+        table.add_row(s.stage, str(s.ok), str(s.rejected), str(s.failed), pending, str(s.stale), reasons)
+    console.print(table)
+    for s in rows:
+        if s.note:
+            console.print(f"{s.stage}: pending unknown: {s.note}", highlight=False)
+
+
+@app.command("validate")
+def validate_cmd(
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    set_: SetOpt = None,
+):
+    """Check a domain folder: manifests readable, no duplicate rows, every artifact present."""
+    from pipeline.report import validate
+
+    try:
+        runner = make_runner(domain, out, None, None, None, False, False, None, set_, True)
+        problems = validate(runner)
+    except (ConfigError, SourceError) as exc:
+        _fail(str(exc), 2)
+    if problems:
+        for p in problems:
+            err.print(f"[red]invalid:[/] {p}", highlight=False)
+        raise typer.Exit(1)
+    console.print(f"{runner.root}: valid", highlight=False)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

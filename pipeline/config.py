@@ -1,0 +1,215 @@
+"""Domain configuration: defaults < domain preset (TOML) < ``--set``.
+
+A preset is ``pipeline/domains/<name>.toml`` (or any TOML path) with
+top-level ``source`` and ``seed``, a ``[runner]`` table and one table per
+stage. Every key must name a field of the matching config dataclass and
+have its type; anything else is a :class:`ConfigError` naming the file
+and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from stages.base import option
+
+DOMAINS_DIR = Path(__file__).with_name("domains")
+
+
+class ConfigError(Exception):
+    """A domain preset or a ``--set`` override is invalid."""
+
+
+def _default_workers() -> int:
+    return max(1, (os.cpu_count() or 1))
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """How assets are executed; none of it changes a result."""
+
+    workers: int = option(_default_workers(), "Worker processes (default: CPU count); 0 runs in this process, for debugging.", significant=False)
+    timeout_s: float = option(900.0, "Per-asset wall-clock limit in seconds (worker processes only).", significant=False)
+    memory_mb: int = option(8192, "Per-asset memory cap in MiB (worker processes only).", significant=False)
+    max_tasks_per_worker: int = option(200, "Recycle a worker process after this many assets.", significant=False)
+    flush_rows: int = option(64, "Write a manifest part after this many finished rows.", significant=False)
+    flush_seconds: float = option(30.0, "... or after this many seconds, whichever comes first.", significant=False)
+
+
+@dataclass
+class DomainConfig:
+    """A resolved domain: where assets come from and every stage's settings.
+
+    Attributes
+    ----------
+    name : str
+      Domain name; the output folder is ``<out>/<name>``.
+    source : str
+      ``generator:<name>`` or a folder of meshes.
+    seed : int
+      Domain seed; every per-asset seed derives from it.
+    runner : RunnerConfig
+    stages : dict of str to dataclass instance
+      Each stage's config, by stage name.
+    preset : str
+      Path of the preset file it was loaded from.
+    """
+
+    name: str
+    source: str
+    seed: int
+    runner: RunnerConfig
+    stages: dict = field(default_factory=dict)
+    preset: str = ""
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "source": self.source,
+            "seed": self.seed,
+            "preset": self.preset,
+            "runner": dataclasses.asdict(self.runner),
+            "stages": {k: dataclasses.asdict(v) for k, v in self.stages.items()},
+        }
+
+
+def _type_ok(value, annotation) -> bool:
+    """Whether a TOML value fits a dataclass field annotation."""
+    if isinstance(annotation, str):
+        annotation = eval(annotation, {"typing": typing})  # annotations are postponed strings
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, a) for a in typing.get_args(annotation))
+    if annotation is type(None):
+        return value is None
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if origin in (list, tuple):
+        args = [a for a in typing.get_args(annotation) if a is not Ellipsis]
+        return isinstance(value, (list, tuple)) and all(_type_ok(v, args[0]) for v in value) if args else isinstance(value, (list, tuple))
+    if annotation in (list, tuple):
+        return isinstance(value, (list, tuple))
+    return isinstance(value, annotation)
+
+
+def _coerce(value, annotation):
+    if isinstance(annotation, str):
+        annotation = eval(annotation, {"typing": typing})
+    if annotation is float and isinstance(value, int):
+        return float(value)
+    if typing.get_origin(annotation) is tuple or annotation is tuple:
+        return tuple(value)
+    return value
+
+
+def build_config(config_type: type, values: dict, where: str):
+    """Instantiate ``config_type`` from ``values``, checking keys and types.
+
+    Parameters
+    ----------
+    where : str
+      Where the values came from, e.g. ``"domains/x.toml [ingest]"``, used in
+      error messages.
+    """
+    fields = {f.name: f for f in dataclasses.fields(config_type)}
+    kwargs = {}
+    for key, value in values.items():
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown key {key!r}; known keys: {', '.join(sorted(fields))}")
+        f = fields[key]
+        if not _type_ok(value, f.type):
+            raise ConfigError(f"{where}: key {key!r} must be {f.type}, got {value!r} ({type(value).__name__})")
+        choices = f.metadata.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(f"{where}: key {key!r} must be one of {list(choices)}, got {value!r}")
+        kwargs[key] = _coerce(value, f.type)
+    return config_type(**kwargs)
+
+
+def preset_path(domain: str) -> Path:
+    """Path of a domain preset: a bundled name or a TOML file path."""
+    p = Path(domain)
+    if p.suffix == ".toml":
+        if not p.is_file():
+            raise ConfigError(f"domain preset not found: {p}")
+        return p
+    p = DOMAINS_DIR / f"{domain}.toml"
+    if not p.is_file():
+        known = sorted(x.stem for x in DOMAINS_DIR.glob("*.toml"))
+        raise ConfigError(f"unknown domain {domain!r}; known domains: {', '.join(known)} (or pass a path to a .toml preset)")
+    return p
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """Split ``stage.field=value`` into (["stage", "field"], value).
+
+    The value is read as a TOML value (``3``, ``0.5``, ``true``, ``[1, 2]``,
+    ``"text"``); anything that is not valid TOML is taken as a plain string.
+    """
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected stage.field=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), source: str | None = None) -> DomainConfig:
+    """Resolve a domain's config.
+
+    Parameters
+    ----------
+    domain : str
+      A bundled preset name (``primitives``, ``generic``…) or a TOML path.
+    stages : list of Stage
+      The stages whose tables the preset may hold.
+    overrides : tuple of str
+      ``--set`` values: ``stage.field=value``, ``runner.field=value``,
+      ``seed=N`` or ``source=PATH``.
+    source : str, optional
+      ``--source``: replaces the preset's source.
+    """
+    path = preset_path(domain)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML ({exc})") from exc
+    by_name = {s.name: s for s in stages}
+    tables: dict[str, dict] = {"runner": {}, **{n: {} for n in by_name}}
+    top = {"name": path.stem, "source": "", "seed": 42}
+    for key, value in data.items():
+        if key in ("name", "source", "seed"):
+            top[key] = value
+        elif key in tables and isinstance(value, dict):
+            tables[key] = dict(value)
+        else:
+            raise ConfigError(f"{path}: unknown key {key!r}; expected name, source, seed, [runner] or a stage table ({', '.join(by_name)})")
+    for text in overrides:
+        parts, value = parse_override(text)
+        if len(parts) == 1 and parts[0] in ("source", "seed"):
+            top[parts[0]] = value
+        elif len(parts) == 2 and parts[0] in tables:
+            tables[parts[0]][parts[1]] = value
+        else:
+            raise ConfigError(f"--set {text!r}: unknown key; use seed=, source=, runner.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}")
+    if source is not None:
+        top["source"] = str(source)
+    if not isinstance(top["seed"], int) or isinstance(top["seed"], bool):
+        raise ConfigError(f"{path}: key 'seed' must be an integer, got {top['seed']!r}")
+    if not isinstance(top["source"], str):
+        raise ConfigError(f"{path}: key 'source' must be a string, got {top['source']!r}")
+    runner = build_config(RunnerConfig, tables.pop("runner"), f"{path} [runner]")
+    if runner.workers < 0:
+        raise ConfigError(f"{path} [runner]: workers must be >= 0")
+    cfgs = {n: build_config(by_name[n].config, tables[n], f"{path} [{n}]") for n in by_name}
+    return DomainConfig(name=str(top["name"]), source=top["source"], seed=top["seed"], runner=runner, stages=cfgs, preset=str(path))

@@ -1,0 +1,312 @@
+"""Executors: where a stage function runs for each asset.
+
+The interface is one method, ``run(tasks) -> iterator of Outcome``, in
+completion order; ``close()`` stops everything. :class:`InProcess` runs tasks
+in this process (``--workers 0``, for debugging: no timeout or memory cap).
+:class:`ProcessPool` runs each task in a worker process and turns a crash,
+a hang (``runner.timeout_s``) or a blown memory cap (``runner.memory_mb``)
+into a failed outcome while the other tasks go on. A distributed engine
+implements the same ``run``; stages do not change.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing as mp
+import os
+import resource
+import shutil
+import signal
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+from pathlib import Path
+
+import numpy as np
+
+from stages.base import AssetInput, Rejected, StageFailure
+
+#: How often the pool looks at its workers' clocks and memory (seconds).
+POLL_S = 0.05
+#: Characters of a worker's stderr kept on a failed row.
+STDERR_TAIL = 2000
+
+
+@dataclass
+class Task:
+    """One asset for one stage; everything picklable."""
+
+    task_id: int
+    stage_ref: str
+    inp: AssetInput
+    cfg: object
+    seed: int
+    out_dir: str
+
+
+@dataclass
+class Outcome:
+    """What happened to a task."""
+
+    task_id: int
+    status: str
+    reason: str | None = None
+    error: str | None = None
+    columns: dict = field(default_factory=dict)
+    artifacts: list = field(default_factory=list)
+    duration_s: float = 0.0
+    peak_rss_mb: float | None = None
+
+
+def _reset_peak_rss() -> None:
+    # Writing 5 to clear_refs resets VmHWM (Linux >= 4.0) so the peak is per task.
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+def _peak_rss_mb() -> float | None:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    try:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except (OSError, ValueError):
+        return None
+
+
+def execute(task: Task) -> Outcome:
+    """Run one task here and now; never raises for a stage's own error."""
+    from pipeline.registry import resolve_ref
+
+    _reset_peak_rss()
+    t0 = time.perf_counter()
+    out = Outcome(task_id=task.task_id, status="ok")
+    try:
+        stage = resolve_ref(task.stage_ref)
+        result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
+        out_dir = Path(task.out_dir)
+        for name, writer in sorted(result.artifacts.items()):
+            path = out_dir / name
+            path.parent.mkdir(parents=True, exist_ok=True)
+            writer(path)
+            if not path.exists():
+                raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
+        out.columns = dict(result.columns)
+        out.artifacts = sorted(result.artifacts)
+    except Rejected as exc:
+        out.status, out.reason, out.error, out.columns = "rejected", exc.reason, exc.message or None, dict(exc.columns)
+    except StageFailure as exc:
+        out.status, out.reason, out.error = "failed", exc.reason, exc.message or None
+    except MemoryError as exc:
+        out.status, out.reason, out.error = "failed", "out_of_memory", f"MemoryError: {exc}"
+    except Exception as exc:  # any other bug or tool error becomes a failed row
+        tb = traceback.format_exc(limit=6)
+        out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
+    out.duration_s = time.perf_counter() - t0
+    out.peak_rss_mb = _peak_rss_mb()
+    return out
+
+
+class InProcess:
+    """Run tasks one after another in this process."""
+
+    def run(self, tasks):
+        for task in tasks:
+            yield execute(task)
+
+    def close(self):
+        pass
+
+
+def _die_with_parent() -> None:
+    # Linux: get SIGKILL when the parent dies, so a killed run leaves no workers.
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _worker_main(conn, memory_mb: int, stderr_path: str) -> None:
+    _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    fd = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    os.dup2(fd, 2)
+    if memory_mb > 0:
+        # RLIMIT_DATA bounds heap and anonymous mappings: a runaway allocation
+        # raises MemoryError inside the task instead of taking the machine.
+        cap = int(memory_mb) << 20
+        try:
+            resource.setrlimit(resource.RLIMIT_DATA, (cap, cap))
+        except (ValueError, OSError):
+            pass
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        try:
+            conn.send(execute(task))
+        except (BrokenPipeError, OSError):
+            return
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def _tail(path: Path, offset: int) -> str:
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(max(offset, os.path.getsize(path) - STDERR_TAIL))
+            return fh.read().decode("utf-8", "replace").strip()
+    except OSError:
+        return ""
+
+
+class _Worker:
+    def __init__(self, ctx, index: int, memory_mb: int, log_dir: Path):
+        self.stderr = log_dir / f"worker-{index}.stderr"
+        parent, child = ctx.Pipe()
+        self.conn = parent
+        self.proc = ctx.Process(target=_worker_main, args=(child, memory_mb, str(self.stderr)), daemon=True)
+        self.proc.start()
+        child.close()
+        self.task: Task | None = None
+        self.started = 0.0
+        self.done = 0
+        self.offset = 0
+
+    def assign(self, task: Task) -> None:
+        self.task, self.started = task, time.monotonic()
+        self.offset = self.stderr.stat().st_size if self.stderr.exists() else 0
+        self.conn.send(task)
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(5)
+        self.conn.close()
+
+
+class ProcessPool:
+    """Run tasks in ``workers`` processes, isolating each asset.
+
+    Parameters
+    ----------
+    workers : int
+      Number of worker processes (>= 1).
+    timeout_s : float
+      Wall-clock limit per task; the worker is killed past it.
+    memory_mb : int
+      Memory cap per task: an allocation past it fails inside the task, and a
+      worker whose resident memory still goes past it is killed.
+    max_tasks_per_worker : int
+      A worker is replaced after this many tasks (keeps memory flat).
+    """
+
+    def __init__(self, workers: int, timeout_s: float, memory_mb: int, max_tasks_per_worker: int = 200):
+        self.n = max(1, int(workers))
+        self.timeout_s = float(timeout_s)
+        self.memory_mb = int(memory_mb)
+        self.max_tasks = max(1, int(max_tasks_per_worker))
+        self.ctx = mp.get_context("spawn")
+        self.log_dir = Path(tempfile.mkdtemp(prefix="volsurf-workers-"))
+        self.workers: list[_Worker] = []
+        self._spawned = 0
+
+    def _spawn(self) -> _Worker:
+        w = _Worker(self.ctx, self._spawned, self.memory_mb, self.log_dir)
+        self._spawned += 1
+        return w
+
+    def _failed(self, w: _Worker, reason: str, error: str) -> Outcome:
+        tail = _tail(w.stderr, w.offset)
+        if tail:
+            error = f"{error}\nstderr tail:\n{tail}"
+        return Outcome(task_id=w.task.task_id, status="failed", reason=reason, error=error,
+                       duration_s=time.monotonic() - w.started)
+
+    def run(self, tasks):
+        pending = list(tasks)[::-1]
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            while pending or any(w.task is not None for w in self.workers):
+                while len(self.workers) < min(self.n, len(pending) + sum(w.task is not None for w in self.workers)):
+                    self.workers.append(self._spawn())
+                for w in self.workers:
+                    if w.task is None and pending:
+                        w.assign(pending.pop())
+                busy = [w for w in self.workers if w.task is not None]
+                ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=POLL_S)
+                now = time.monotonic()
+                for w in busy:
+                    outcome, replace = None, False
+                    if w.conn in ready or w.conn.poll():
+                        try:
+                            outcome = w.conn.recv()
+                        except (EOFError, OSError):
+                            outcome = None
+                        if outcome is not None:
+                            w.task, w.done = None, w.done + 1
+                            replace = w.done >= self.max_tasks
+                    if outcome is None and not w.proc.is_alive():
+                        code = w.proc.exitcode
+                        name = signal.Signals(-code).name if code is not None and code < 0 else f"exit code {code}"
+                        outcome = self._failed(w, "worker_crashed", f"worker process died ({name})")
+                        replace = True
+                    elif outcome is None and now - w.started > self.timeout_s:
+                        outcome = self._failed(w, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s")
+                        replace = True
+                    elif outcome is None and self.memory_mb > 0 and _rss_mb(w.proc.pid) > self.memory_mb:
+                        outcome = self._failed(w, "out_of_memory", f"resident memory above runner.memory_mb={self.memory_mb}")
+                        replace = True
+                    if replace:
+                        if w.task is not None:
+                            w.task = None
+                        w.kill()
+                        self.workers.remove(w)
+                    if outcome is not None:
+                        yield outcome
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for w in self.workers:
+            try:
+                if w.task is None and w.proc.is_alive():
+                    w.conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for w in self.workers:
+            w.proc.join(1)
+            w.kill()
+        self.workers = []
+        shutil.rmtree(self.log_dir, ignore_errors=True)
+
+
+def make_executor(workers: int, runner_cfg):
+    """InProcess for ``workers == 0``, else a ProcessPool from runner config."""
+    if workers == 0:
+        return InProcess()
+    return ProcessPool(workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker)
+
+

@@ -1,0 +1,112 @@
+"""``volsurf status`` and ``volsurf validate``: what a domain folder holds."""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+
+import pyarrow as pa
+
+from manifests import io as mio
+from manifests.schemas import COMMON_NAMES, DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
+from pipeline.config import ConfigError
+from stages.sources import SourceError
+
+
+@dataclass
+class StageStatus:
+    """Counts of one stage against the current config."""
+
+    stage: str
+    ok: int = 0
+    rejected: int = 0
+    failed: int = 0
+    pending: int | None = 0
+    stale: int = 0
+    reasons: list = field(default_factory=list)
+    note: str = ""
+
+
+def status(runner) -> list[StageStatus]:
+    """Per stage: ok / rejected / failed rows with the current key, pending
+    inputs (not done yet), stale rows (made under another config), top reasons.
+    """
+    out = []
+    for st in runner.stages:
+        s = StageStatus(st.name)
+        rows = runner.current_rows(st.name)
+        try:
+            items = runner.inputs(st.name)
+        except (ConfigError, SourceError) as exc:
+            items, s.pending, s.note = None, None, str(exc)
+        expected = {i.asset_id: i.key for i in items} if items is not None else {}
+        reasons = collections.Counter()
+        for asset_id, row in rows.items():
+            key = expected.get(asset_id) or runner.key_chain(asset_id, st.name)[st.name][0]
+            if row["key"] != key:
+                s.stale += 1
+                continue
+            if row["status"] == STATUS_FAILED or runner.row_done(st.name, row, key):
+                setattr(s, row["status"], getattr(s, row["status"]) + 1)
+                if row["reason"]:
+                    reasons[row["reason"]] += 1
+            else:
+                s.stale += 1
+        if items is not None:
+            s.pending = sum(1 for i in items if not runner.row_done(st.name, rows.get(i.asset_id), i.key))
+        s.reasons = reasons.most_common(3)
+        out.append(s)
+    return out
+
+
+def validate(runner) -> list[str]:
+    """Problems in a domain folder; an empty list means it is valid.
+
+    Checks every manifest part reads and carries its stage's columns, that no
+    asset has two rows on disk, that paths are relative and every listed
+    artifact exists, and that artifact folders hold the row's key.
+    """
+    problems: list[str] = []
+    found_any = False
+    for st in runner.stages:
+        mdir = runner.manifest_dir(st.name)
+        tables = []
+        for path in mio.part_paths(mdir):
+            found_any = True
+            try:
+                t = mio.read_part(path)
+            except mio.ManifestError as exc:
+                problems.append(str(exc))
+                continue
+            missing = [n for n in list(COMMON_NAMES) + [f.name for f in st.fields] if n not in t.column_names]
+            if missing:
+                problems.append(f"{path}: missing columns {missing}")
+                continue
+            tables.append(t.select(["asset_id", "status", "key", "artifacts"]))
+        if not tables:
+            continue
+        rows = pa.concat_tables(tables).to_pylist()
+        seen = collections.Counter(r["asset_id"] for r in rows)
+        for asset_id, n in sorted(seen.items()):
+            if n > 1:
+                problems.append(f"{st.name}: asset {asset_id} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)")
+        for r in rows:
+            if r["status"] not in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED):
+                problems.append(f"{st.name}: asset {r['asset_id']} has unknown status {r['status']!r}")
+            arts = r["artifacts"] or []
+            for a in arts:
+                if a.startswith("/") or ".." in a.split("/"):
+                    problems.append(f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}")
+                elif not (runner.root / a).exists():
+                    problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
+            if arts and r["status"] in DONE_STATUSES:
+                keyf = runner.asset_dir(st.name, r["asset_id"]) / ".key"
+                try:
+                    k = keyf.read_text().strip()
+                except OSError:
+                    k = None
+                if k != r["key"]:
+                    problems.append(f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's {r['key']!r}")
+    if not found_any:
+        problems.append(f"{runner.root}: no manifests found (run 'volsurf run --domain {runner.domain.name}' first)")
+    return problems

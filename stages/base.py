@@ -1,0 +1,187 @@
+"""The contract every stage implements, below the runner.
+
+A stage is a declaration (:class:`Stage`) plus a pure function::
+
+    run(inp: AssetInput, cfg: <its config dataclass>, rng: numpy.random.Generator)
+        -> StageResult
+
+The function reads its inputs through ``inp`` (upstream rows and artifact
+paths), never writes a path itself, and returns columns and artifact
+writers. It signals an expected rejection with :class:`Rejected` and a known
+failure with :class:`StageFailure`; anything else it raises becomes a failed
+row with reason ``exception``. Skipping, isolation, atomic writes, manifests
+and failure records are the runner's job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import pyarrow as pa
+
+from manifests.schemas import stage_schema
+
+
+def canonical_hash(obj) -> str:
+    """SHA-256 (hex) of the canonical JSON of ``obj``: sorted keys, no spaces."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def option(default, doc: str, *, significant: bool = True, choices: tuple | None = None):
+    """A config field with a one-line doc (shown by ``--help`` and the docs).
+
+    Parameters
+    ----------
+    default : any
+      Default value; lists are copied per instance.
+    doc : str
+      One line saying what the field does, with units.
+    significant : bool
+      Whether the field changes the stage's output. Only significant fields
+      enter the stage's identity key.
+    choices : tuple, optional
+      Allowed values, checked when the config is loaded.
+    """
+    meta = {"doc": doc, "significant": significant, "choices": choices}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class NoConfig:
+    """A stage with no settings."""
+
+
+class Rejected(Exception):
+    """An expected rejection of an asset, with a short reason code.
+
+    Parameters
+    ----------
+    reason : str
+      Short snake_case code such as ``no_faces`` or ``crosscheck_mismatch``.
+    message : str
+      Human-readable detail, stored in the row's ``error`` column.
+    columns : dict, optional
+      Stage columns worth keeping on the rejected row (the measurement that
+      led to the rejection, say).
+    """
+
+    def __init__(self, reason: str, message: str = "", columns: dict | None = None):
+        super().__init__(f"{reason}: {message}" if message else reason)
+        self.reason = reason
+        self.message = message
+        self.columns = columns or {}
+
+
+class StageFailure(Exception):
+    """A known failure (unreadable file, tool error), with a reason code."""
+
+    def __init__(self, reason: str, message: str = ""):
+        super().__init__(f"{reason}: {message}" if message else reason)
+        self.reason = reason
+        self.message = message
+
+
+#: Writes one artifact to the path it is given.
+ArtifactWriter = Callable[[Path], None]
+
+
+@dataclass
+class StageResult:
+    """What a stage returns for one asset.
+
+    Attributes
+    ----------
+    columns : dict
+      Values of the stage's declared columns (missing ones become null).
+    artifacts : dict of str to callable
+      File name (relative, may contain ``/``) to a function writing it.
+    """
+
+    columns: dict = field(default_factory=dict)
+    artifacts: dict[str, ArtifactWriter] = field(default_factory=dict)
+
+
+@dataclass
+class AssetInput:
+    """Everything a stage may read for one asset.
+
+    Attributes
+    ----------
+    asset_id : str
+    rows : dict of str to dict
+      The asset's ok rows of the upstream stages, by stage name.
+    artifact_dirs : dict of str to Path
+      Each upstream stage's artifact folder for this asset.
+    source : dict, optional
+      For the first stage: the source item (file paths or generator spec).
+    """
+
+    asset_id: str
+    rows: dict[str, dict] = field(default_factory=dict)
+    artifact_dirs: dict[str, Path] = field(default_factory=dict)
+    source: dict | None = None
+
+    def artifact(self, stage: str, name: str) -> Path:
+        """Path of an upstream artifact; raises FileNotFoundError if absent."""
+        path = Path(self.artifact_dirs[stage]) / name
+        if not path.exists():
+            raise FileNotFoundError(f"artifact {name!r} of stage {stage!r} missing: {path}")
+        return path
+
+
+@dataclass(frozen=True)
+class Stage:
+    """Declaration of a stage.
+
+    Attributes
+    ----------
+    name : str
+      Command and folder name.
+    version : int
+      Bump when the output changes for the same input and config.
+    needs : str or None
+      The stage whose ok rows are this stage's input (None for the first).
+    config : type
+      A frozen dataclass of the stage's settings, fields made with
+      :func:`option`.
+    fields : list of pyarrow.Field
+      The stage's own output columns.
+    run : callable
+      ``run(inp, cfg, rng) -> StageResult``.
+    doc : str
+      One line for ``--help``.
+    """
+
+    name: str
+    version: int
+    needs: str | None
+    config: type
+    fields: list
+    run: Callable[..., StageResult]
+    doc: str
+
+    @property
+    def schema(self) -> pa.Schema:
+        return stage_schema(self.fields)
+
+
+def config_fields(config_type: type) -> list[dataclasses.Field]:
+    """The dataclass fields of a stage config."""
+    return list(dataclasses.fields(config_type))
+
+
+def significant_config(cfg: Any) -> dict:
+    """The fields of ``cfg`` that enter the identity key."""
+    return {
+        f.name: getattr(cfg, f.name)
+        for f in dataclasses.fields(cfg)
+        if f.metadata.get("significant", True)
+    }

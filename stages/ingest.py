@@ -1,0 +1,205 @@
+"""Stage ``ingest``: read a source mesh, merge its scene, record what it is.
+
+Artifacts per asset:
+
+* ``mesh.npz`` — the merged geometry used for measurement: ``vertices``
+  (V, 3) float64 in source units with every scene-node transform applied,
+  ``faces`` (F, 3) int64; vertices are not merged or reordered.
+* ``source/…`` — the source file and its sidecars (hard links where the
+  file system allows, copies otherwise), kept for textured rendering.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import trimesh
+
+from manifests.schemas import vec3
+from stages.base import Rejected, Stage, StageFailure, StageResult, option
+from stages.generators import GENERATORS
+from stages.sources import generator_items, scan_folder
+
+MESH_ARTIFACT = "mesh.npz"
+SOURCE_DIR = "source"
+#: trimesh substitutes a texture of this size when an OBJ's image is missing.
+PLACEHOLDER_TEXTURE_SIZE = (2, 2)
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    count: int = option(24, "Number of assets a generator source makes.", significant=False)
+    max_faces: int = option(2_000_000, "Meshes with more faces are rejected as too_large.")
+
+
+FIELDS = [
+    pa.field("source_path", pa.string()),
+    pa.field("format", pa.string()),
+    pa.field("file_bytes", pa.int64()),
+    pa.field("duplicate_paths", pa.list_(pa.string())),
+    pa.field("generator", pa.string()),
+    pa.field("shape", pa.string()),
+    pa.field("params", pa.string()),
+    pa.field("analytic_volume", pa.float64()),
+    pa.field("analytic_area", pa.float64()),
+    pa.field("geometries", pa.int32()),
+    pa.field("vertices", pa.int64()),
+    pa.field("faces", pa.int64()),
+    pa.field("bodies", pa.int32()),
+    pa.field("bbox_min", vec3()),
+    pa.field("bbox_max", vec3()),
+    pa.field("texture", pa.string()),
+    pa.field("has_texture", pa.bool_()),
+]
+
+
+def enumerate_source(source: str, cfg: IngestConfig, seed: int):
+    """Source items for a domain's ``source`` setting.
+
+    ``generator:<name>`` makes ``cfg.count`` generated assets; anything
+    else is a folder of meshes.
+    """
+    if source.startswith("generator:"):
+        return generator_items(source.split(":", 1)[1], cfg.count, seed)
+    return scan_folder(Path(source))
+
+
+def _texture_kind(geometries) -> str:
+    """'image' when a real texture image is loaded, else 'vertex_color' or 'none'."""
+    kind = "none"
+    for g in geometries:
+        visual = getattr(g, "visual", None)
+        if visual is None:
+            continue
+        if visual.kind == "texture":
+            mat = visual.material
+            img = getattr(mat, "image", None)
+            if img is None:
+                img = getattr(mat, "baseColorTexture", None)
+            if img is not None and tuple(img.size) != PLACEHOLDER_TEXTURE_SIZE:
+                return "image"
+        elif visual.kind == "vertex" and kind == "none":
+            kind = "vertex_color"
+    return kind
+
+
+def _merged(scene: trimesh.Scene):
+    """Concatenate every triangle geometry of ``scene`` in world frame."""
+    meshes = [g for g in scene.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)]
+    if not meshes:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), []
+    verts, faces, offset = [], [], 0
+    for m in meshes:
+        verts.append(np.asarray(m.vertices, dtype=np.float64))
+        faces.append(np.asarray(m.faces, dtype=np.int64) + offset)
+        offset += len(m.vertices)
+    return np.concatenate(verts), np.concatenate(faces), meshes
+
+
+def count_bodies(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Connected components of the face graph after merging equal vertices."""
+    if len(faces) == 0:
+        return 0
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    mesh.merge_vertices()
+    return int(mesh.body_count)
+
+
+def _npz_writer(vertices: np.ndarray, faces: np.ndarray):
+    def write(path: Path) -> None:
+        buf = io.BytesIO()
+        np.savez(buf, vertices=vertices, faces=faces)
+        path.write_bytes(buf.getvalue())
+
+    return write
+
+
+def _link_writer(src: Path):
+    def write(path: Path) -> None:
+        try:
+            os.link(src, path)
+        except OSError:
+            shutil.copy2(src, path)
+
+    return write
+
+
+def load_mesh_npz(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read an ingest ``mesh.npz``: (vertices (V, 3) float64, faces (F, 3) int64)."""
+    with np.load(path) as data:
+        return data["vertices"], data["faces"]
+
+
+def run(inp, cfg: IngestConfig, rng) -> StageResult:
+    spec = inp.source
+    artifacts = {}
+    cols: dict = {}
+    if spec["kind"] == "generator":
+        gen = GENERATORS[spec["generator"]]
+        params = spec["params"]
+        mesh = gen.build(params)
+        vol, area = gen.analytic(params)
+        cols.update(
+            generator=spec["generator"],
+            shape=params.get("shape") or params.get("family"),
+            params=json.dumps(params, sort_keys=True),
+            analytic_volume=vol,
+            analytic_area=area,
+        )
+        geometries = [mesh]
+        vertices = np.asarray(mesh.vertices, np.float64)
+        faces = np.asarray(mesh.faces, np.int64)
+    else:
+        root = Path(spec["root"])
+        path = root / spec["path"]
+        try:
+            scene = trimesh.load(path, force="scene", process=False)
+        except Exception as exc:  # parsers raise anything; the row keeps it
+            raise StageFailure("unreadable", f"{type(exc).__name__}: {exc}") from exc
+        if len(scene.geometry) == 0:
+            raise Rejected("empty", "the file holds no geometry")
+        vertices, faces, geometries = _merged(scene)
+        if not geometries:
+            kinds = sorted({type(g).__name__ for g in scene.geometry.values()})
+            raise Rejected("no_faces", f"no triangle geometry (found {', '.join(kinds)})")
+        base = Path(spec["path"]).parent
+        for rel in [spec["path"], *spec["sidecars"]]:
+            artifacts[f"{SOURCE_DIR}/{Path(rel).relative_to(base).as_posix()}"] = _link_writer(root / rel)
+    cols["geometries"] = len(geometries)
+    cols["vertices"] = len(vertices)
+    cols["faces"] = len(faces)
+    if len(faces) == 0:
+        raise Rejected("empty", "no faces", cols)
+    if not np.isfinite(vertices).all():
+        raise Rejected("non_finite", f"{int((~np.isfinite(vertices)).any(axis=1).sum())} vertices are NaN or inf", cols)
+    used = vertices[np.unique(faces)]
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    cols["bbox_min"], cols["bbox_max"] = lo.tolist(), hi.tolist()
+    extent = hi - lo
+    if np.count_nonzero(extent > 0) < 2:
+        raise Rejected("degenerate", f"bounding box extents {extent.tolist()}: no area", cols)
+    if len(faces) > cfg.max_faces:
+        raise Rejected("too_large", f"{len(faces)} faces > ingest.max_faces={cfg.max_faces}", cols)
+    cols["bodies"] = count_bodies(vertices, faces)
+    cols["texture"] = _texture_kind(geometries)
+    cols["has_texture"] = cols["texture"] == "image"
+    artifacts[MESH_ARTIFACT] = _npz_writer(vertices, faces)
+    return StageResult(columns=cols, artifacts=artifacts)
+
+
+STAGE = Stage(
+    name="ingest",
+    version=1,
+    needs=None,
+    config=IngestConfig,
+    fields=FIELDS,
+    run=run,
+    doc="Read meshes from a folder or a generator, merge scenes, record provenance.",
+)
