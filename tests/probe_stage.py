@@ -1,0 +1,69 @@
+"""A real downstream stage for runner tests, whose behaviour per asset is set
+by config: it can hang, allocate without bound, crash its process or raise,
+so the runner's isolation is exercised in real worker processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from stages.base import Rejected, Stage, StageResult, option
+from stages.ingest import MESH_ARTIFACT, load_mesh_npz
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    factor: float = option(1.0, "Multiplies the vertex centroid norm.")
+    sleep_s: float = option(0.0, "Seconds to wait per asset.", significant=False)
+    hang: tuple = option((), "Ingest indices that hang.", significant=False)
+    hog: tuple = option((), "Ingest indices that allocate memory without bound.", significant=False)
+    crash: tuple = option((), "Ingest indices whose process dies.", significant=False)
+    raise_: tuple = option((), "Ingest indices that raise.", significant=False)
+    reject: tuple = option((), "Ingest indices that are rejected.", significant=False)
+
+
+def _index(inp) -> int:
+    return int(inp.rows["ingest"]["source_path"].split(":")[1])
+
+
+def run(inp, cfg: ProbeConfig, rng) -> StageResult:
+    i = _index(inp)
+    if cfg.sleep_s:
+        time.sleep(cfg.sleep_s)
+    if i in cfg.hang:
+        while True:
+            time.sleep(1)
+    if i in cfg.hog:
+        blocks = []
+        while True:
+            blocks.append(np.ones(64 << 20, np.uint8))
+    if i in cfg.crash:
+        os.abort()
+    if i in cfg.raise_:
+        raise ValueError("probe asked to raise")
+    if i in cfg.reject:
+        raise Rejected("probe_reject", "asked to reject")
+    v, _ = load_mesh_npz(inp.artifact("ingest", MESH_ARTIFACT))
+    value = float(np.linalg.norm(v.mean(axis=0)) * cfg.factor)
+    draw = float(rng.uniform())
+
+    def write(path):
+        path.write_text(json.dumps({"value": value, "draw": draw}))
+
+    return StageResult(columns={"value": value, "draw": draw}, artifacts={"value.json": write})
+
+
+STAGE = Stage(
+    name="probe",
+    version=1,
+    needs="ingest",
+    config=ProbeConfig,
+    fields=[pa.field("value", pa.float64()), pa.field("draw", pa.float64())],
+    run=run,
+    doc="Test stage.",
+)

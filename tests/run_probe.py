@@ -1,0 +1,17 @@
+"""Run ingest + probe on a preset, for subprocess tests (kill -9)."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from pipeline.config import load_domain  # noqa: E402
+from pipeline.runner import RunOptions, Runner  # noqa: E402
+from probe_stage import STAGE as PROBE  # noqa: E402
+from stages.ingest import STAGE as INGEST  # noqa: E402
+
+if __name__ == "__main__":
+    preset, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    stages = [INGEST, PROBE]
+    cfg = load_domain(preset, stages)
+    Runner(cfg, Path(out), stages, RunOptions(workers=workers, quiet=True)).run(["ingest", "probe"])
