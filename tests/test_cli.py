@@ -1,0 +1,89 @@
+"""The command line: help everywhere, the documented commands work, validate catches damage."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.cli import app
+
+REPO = Path(__file__).resolve().parent.parent
+cli = CliRunner()
+
+
+def commands():
+    import typer.main
+
+    group = typer.main.get_command(app)
+    return group, sorted(group.commands)
+
+
+def test_every_command_and_option_has_help():
+    group, names = commands()
+    assert {"ingest", "run", "status", "validate"} <= set(names)
+    for name in names:
+        cmd = group.commands[name]
+        assert cmd.help, f"{name} has no help"
+        for p in cmd.params:
+            assert getattr(p, "help", None), f"{name} {p.name} has no help"
+        res = cli.invoke(app, [name, "--help"])
+        assert res.exit_code == 0, res.output
+
+
+def test_every_command_is_in_the_readme():
+    readme = (REPO / "README.md").read_text()
+    _, names = commands()
+    for name in names:
+        assert re.search(rf"volsurf {name}\b", readme), f"README does not mention 'volsurf {name}'"
+
+
+def test_run_status_validate(tmp_path):
+    out = tmp_path / "data"
+    res = cli.invoke(app, ["run", "--out", str(out), "--quiet", "--workers", "0", "--set", "ingest.count=4"])
+    assert res.exit_code == 0, res.output
+    res = cli.invoke(app, ["status", "--out", str(out), "--set", "ingest.count=4"])
+    assert res.exit_code == 0 and re.search(r"ingest\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0", res.output), res.output
+    res = cli.invoke(app, ["validate", "--out", str(out)])
+    assert res.exit_code == 0 and "valid" in res.output
+    run_files = list((out / "primitives" / "runs").glob("*.json"))
+    assert run_files and (out / "primitives" / "config.json").exists()
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    out = tmp_path / "data"
+    res = cli.invoke(app, ["ingest", "--out", str(out), "-q", "-w", "0", "--set", "ingest.count=3"])
+    assert res.exit_code == 0, res.output
+    return out / "primitives"
+
+
+def test_validate_names_a_deleted_artifact(dataset, tmp_path):
+    victim = next((dataset / "artifacts" / "ingest").glob("*/mesh.npz"))
+    victim.unlink()
+    res = cli.invoke(app, ["validate", "--out", str(dataset.parent)])
+    assert res.exit_code == 1
+    assert "artifact missing" in res.output and victim.parent.name in res.output
+
+
+def test_validate_names_a_truncated_part(dataset):
+    part = next((dataset / "manifests" / "ingest").glob("part-*.parquet"))
+    part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
+    res = cli.invoke(app, ["validate", "--out", str(dataset.parent)])
+    assert res.exit_code == 1 and part.name in res.output and "unreadable" in res.output
+
+
+def test_validate_on_empty_folder_fails(tmp_path):
+    res = cli.invoke(app, ["validate", "--out", str(tmp_path)])
+    assert res.exit_code == 1 and "no manifests" in res.output
+
+
+def test_config_errors_exit_2_with_the_fix(tmp_path):
+    res = cli.invoke(app, ["ingest", "--domain", "generic", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "--source" in res.output
+    res = cli.invoke(app, ["ingest", "--out", str(tmp_path), "--set", "ingest.bogus=1"])
+    assert res.exit_code == 2 and "bogus" in res.output
+    res = cli.invoke(app, ["ingest", "--out", str(tmp_path), "--shard", "4/4"])
+    assert res.exit_code == 2 and "shard" in res.output

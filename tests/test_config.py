@@ -1,0 +1,74 @@
+"""Domain presets: validation, precedence, overrides."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.config import DOMAINS_DIR, ConfigError, load_domain, parse_override
+from pipeline.registry import STAGES
+
+
+def preset(tmp_path, text):
+    p = tmp_path / "d.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def test_bundled_presets_load():
+    names = sorted(p.stem for p in DOMAINS_DIR.glob("*.toml"))
+    assert {"primitives", "generic"} <= set(names)
+    for name in names:
+        cfg = load_domain(name, STAGES)
+        assert cfg.name == name and isinstance(cfg.seed, int)
+
+
+def test_unknown_key_names_file_and_key(tmp_path):
+    p = preset(tmp_path, 'source = "x"\n[ingest]\nmax_facez = 3\n')
+    with pytest.raises(ConfigError, match=r"d\.toml \[ingest\]: unknown key 'max_facez'"):
+        load_domain(p, STAGES)
+    with pytest.raises(ConfigError, match=r"d\.toml: unknown key 'colour'"):
+        load_domain(preset(tmp_path, 'colour = "red"\n'), STAGES)
+
+
+def test_wrong_type_names_file_and_key(tmp_path):
+    p = preset(tmp_path, '[ingest]\nmax_faces = "many"\n')
+    with pytest.raises(ConfigError, match=r"\[ingest\]: key 'max_faces' must be"):
+        load_domain(p, STAGES)
+    with pytest.raises(ConfigError, match="seed"):
+        load_domain(preset(tmp_path, 'seed = "x"\n'), STAGES)
+
+
+def test_precedence_defaults_preset_set(tmp_path):
+    p = preset(tmp_path, 'source = "generator:primitives"\n[ingest]\nmax_faces = 10\n[runner]\ntimeout_s = 5\n')
+    assert load_domain("primitives", STAGES).stages["ingest"].max_faces == 2_000_000  # default
+    cfg = load_domain(p, STAGES)
+    assert cfg.stages["ingest"].max_faces == 10 and cfg.runner.timeout_s == 5.0  # preset, int -> float
+    cfg = load_domain(p, STAGES, ("ingest.max_faces=20", "seed=9", "runner.workers=3"))
+    assert cfg.stages["ingest"].max_faces == 20 and cfg.seed == 9 and cfg.runner.workers == 3
+
+
+def test_bad_overrides():
+    with pytest.raises(ConfigError, match="stage.field=value"):
+        load_domain("primitives", STAGES, ("ingest.max_faces",))
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_domain("primitives", STAGES, ("nosuchstage.x=1",))
+    with pytest.raises(ConfigError, match="must be"):
+        load_domain("primitives", STAGES, ("ingest.max_faces=lots",))
+    with pytest.raises(ConfigError, match="unknown domain 'nope'"):
+        load_domain("nope", STAGES)
+
+
+def test_parse_override_values():
+    assert parse_override("a.b=3") == (["a", "b"], 3)
+    assert parse_override("a.b=[1, 2]") == (["a", "b"], [1, 2])
+    assert parse_override("a.b=true") == (["a", "b"], True)
+    assert parse_override("source=/some/path") == (["source"], "/some/path")
+
+
+def test_every_config_field_has_a_doc():
+    from pipeline.config import RunnerConfig
+    from stages.base import config_fields
+
+    for cls in [RunnerConfig] + [s.config for s in STAGES]:
+        for f in config_fields(cls):
+            assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
