@@ -112,7 +112,7 @@ def count_bodies(vertices: np.ndarray, faces: np.ndarray) -> int:
     return int(mesh.body_count)
 
 
-def _npz_writer(vertices: np.ndarray, faces: np.ndarray):
+def npz_writer(vertices: np.ndarray, faces: np.ndarray):
     def write(path: Path) -> None:
         buf = io.BytesIO()
         np.savez(buf, vertices=vertices, faces=faces)
@@ -190,7 +190,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
     cols["bodies"] = count_bodies(vertices, faces)
     cols["texture"] = _texture_kind(geometries)
     cols["has_texture"] = cols["texture"] == "image"
-    artifacts[MESH_ARTIFACT] = _npz_writer(vertices, faces)
+    artifacts[MESH_ARTIFACT] = npz_writer(vertices, faces)
     return StageResult(columns=cols, artifacts=artifacts)
 
 

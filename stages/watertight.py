@@ -1,0 +1,267 @@
+"""Stage ``watertight``: a verified closed mesh for ground-truth volume and area.
+
+Tiers, tried in ``watertight.tiers`` order; the first whose output verifies
+wins:
+
+``closed``
+    After merging coincident vertices, every body is watertight, consistently
+    wound and outward (inward-facing bodies inside a solid are cavities) and
+    manifold3d accepts it: used as is, volume unchanged to machine precision.
+``repair``
+    Per body: drop degenerate and duplicate faces, fix winding, fan-fill small
+    or planar holes, flip inverted bodies. Small open fragments (debris,
+    under ``debris_area_share`` of the area) are dropped; other open bodies
+    fail the tier.
+``remesh``
+    Signed-distance field and marching cubes of the bodies still open
+    (``stages.geometry.remesh``), united with the closed ones.
+``manifoldplus``
+    A user-installed ManifoldPlus binary (the paper's tool), under the
+    runner's per-asset timeout. Opt-in.
+
+Overlapping solids are united (manifold3d) so shared volume counts once.
+Cavities: ``keep`` (material volume, default) or ``fill`` (exterior only, as
+ManifoldPlus does). Every output is verified: watertight and winding
+consistent (trimesh), a valid manifold (manifold3d), positive volume.
+
+Artifact ``watertight.npz``: ``vertices`` (V, 3) float64 in source units,
+``faces`` (F, 3) int64, outward winding.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import trimesh
+
+from stages.base import Rejected, Stage, StageFailure, StageResult, option
+from stages.geometry import repair
+from stages.geometry.remesh import remesh
+from stages.ingest import MESH_ARTIFACT, npz_writer, load_mesh_npz
+
+ARTIFACT = "watertight.npz"
+TIERS = ("closed", "repair", "remesh", "manifoldplus")
+#: Mean thickness 2V/A below this share of the bounding-box diagonal: a
+#: zero-volume sheet, rejected ``flat``.
+FLAT_REL = 1e-4
+#: Surface points sampled each way for the two-sided input/output distance.
+DISTANCE_SAMPLES = 20_000
+
+
+@dataclass(frozen=True)
+class WatertightConfig:
+    tiers: tuple = option(("closed", "repair", "remesh"), "Tiers to try, in order (closed, repair, remesh, manifoldplus).")
+    cavities: str = option("keep", "Inner shells: 'keep' (material volume) or 'fill' (exterior volume, like ManifoldPlus).", choices=("keep", "fill"))
+    debris_area_share: float = option(0.01, "Open fragments with less than this share of the total area are dropped as debris.")
+    remesh_resolution: int = option(128, "Remesh grid cells along the longest side.")
+    remesh_max_resolution: int = option(320, "Finest remesh grid, for thin shapes.")
+    remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
+    manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
+    manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
+    ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
+
+
+FIELDS = [
+    pa.field("tier", pa.string()),
+    pa.field("tiers_tried", pa.list_(pa.string())),
+    pa.field("cavity_policy", pa.string()),
+    pa.field("bodies_in", pa.int32()),
+    pa.field("bodies_out", pa.int32()),
+    pa.field("cavities", pa.int32()),
+    pa.field("overlapping", pa.bool_()),
+    pa.field("debris_dropped", pa.int32()),
+    pa.field("holes_filled", pa.int32()),
+    pa.field("source_winding_consistent", pa.bool_()),
+    pa.field("volume_in", pa.float64()),
+    pa.field("area_in", pa.float64()),
+    pa.field("volume_out", pa.float64()),
+    pa.field("area_out", pa.float64()),
+    pa.field("faces_out", pa.int64()),
+    pa.field("surface_distance_src", pa.float64()),
+    pa.field("surface_distance_max_src", pa.float64()),
+    pa.field("remesh_resolution", pa.int32()),
+    pa.field("tier_seconds", pa.float64()),
+]
+
+
+class TierFailed(Exception):
+    """A tier could not produce a verified mesh; the next one is tried."""
+
+
+def verify(mesh: trimesh.Trimesh) -> str:
+    """Empty string when ``mesh`` is a valid closed solid, else why not."""
+    if len(mesh.faces) == 0:
+        return "no faces"
+    if not mesh.is_watertight:
+        return "not watertight"
+    if not mesh.is_winding_consistent:
+        return "winding not consistent"
+    if repair.to_manifold(mesh) is None:
+        return "not a valid manifold (manifold3d)"
+    if not mesh.volume > 0:
+        return "volume not positive"
+    return ""
+
+
+def _flat(mesh: trimesh.Trimesh) -> bool:
+    diag = float(np.linalg.norm(mesh.extents))
+    return 2.0 * abs(float(mesh.volume)) / max(float(mesh.area), 1e-300) < FLAT_REL * diag
+
+
+def _finish(asm: repair.Assembly, cfg, extra_solids=()) -> tuple[trimesh.Trimesh, dict]:
+    solids = [b.mesh for b in asm.solids] + list(extra_solids)
+    cavities = [b.mesh for b in asm.cavities] if cfg.cavities == "keep" else []
+    out, overlapping, err = repair.combine(solids, cavities)
+    if out is None:
+        raise TierFailed(err)
+    return out, {"overlapping": overlapping, "cavities": len(asm.cavities), "holes_filled": asm.holes_filled}
+
+
+def tier_closed(v, f, cfg, rng):
+    asm = repair.assemble(v, f, repair=False)
+    if asm.open or asm.duplicate_removed:
+        raise TierFailed(f"{len(asm.open)} open or inverted bodies, {asm.duplicate_removed} duplicate faces")
+    return _finish(asm, cfg)
+
+
+def tier_repair(v, f, cfg, rng):
+    asm = repair.assemble(v, f, repair=True, debris_area_share=cfg.debris_area_share)
+    if asm.open:
+        raise TierFailed(f"{len(asm.open)} bodies still open after light repair")
+    out, info = _finish(asm, cfg)
+    return out, {**info, "debris_dropped": asm.debris_dropped}
+
+
+def tier_remesh(v, f, cfg, rng):
+    asm = repair.assemble(v, f, repair=True, debris_area_share=cfg.debris_area_share)
+    extra, res = [], None
+    if asm.open:
+        soup = trimesh.util.concatenate([b.mesh for b in asm.open])
+        try:
+            m, rinfo = remesh(soup, cfg.remesh_resolution, cfg.remesh_max_resolution, cfg.remesh_min_cells_across,
+                              seed=int(rng.integers(1 << 31)), backend=cfg.ray_backend)
+        except ValueError as exc:
+            raise TierFailed(str(exc)) from exc
+        res = rinfo["resolution"]
+        parts = [p for p in repair.split_bodies(m) if p.is_watertight and p.volume > 0]
+        if not parts:
+            raise TierFailed("remesh produced no closed body")
+        keep = max(p.volume for p in parts) * 1e-4  # marching-cubes specks
+        extra = [p for p in parts if p.volume >= keep]
+    out, info = _finish(asm, cfg, extra)
+    return out, {**info, "debris_dropped": asm.debris_dropped, "remesh_resolution": res}
+
+
+def tier_manifoldplus(v, f, cfg, rng):
+    exe = shutil.which(cfg.manifoldplus_bin)
+    if exe is None:
+        raise StageFailure(
+            "manifoldplus_missing",
+            f"ManifoldPlus binary {cfg.manifoldplus_bin!r} not on PATH: build it from "
+            "https://github.com/hjwdzh/ManifoldPlus and set watertight.manifoldplus_bin, or drop 'manifoldplus' from watertight.tiers",
+        )
+    with tempfile.TemporaryDirectory(prefix="volsurf-mp-") as tmp:
+        src, dst = Path(tmp) / "in.obj", Path(tmp) / "out.obj"
+        trimesh.Trimesh(v, f, process=False).export(src)
+        proc = subprocess.run([exe, "--input", str(src), "--output", str(dst), "--depth", str(cfg.manifoldplus_depth)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0 or not dst.exists():
+            raise TierFailed(f"ManifoldPlus exit {proc.returncode}: {proc.stderr[-1500:]}")
+        out = trimesh.load(dst, force="mesh", process=True)
+    if out.volume < 0:
+        out.invert()
+    return out, {}
+
+
+TIER_FUNCS = {"closed": tier_closed, "repair": tier_repair, "remesh": tier_remesh, "manifoldplus": tier_manifoldplus}
+
+
+def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, n: int = DISTANCE_SAMPLES) -> tuple[float, float]:
+    """Two-sided sampled surface distance: (mean, max) over both directions."""
+    from scipy.spatial import cKDTree
+
+    seed = int(rng.integers(1 << 31))
+    pa_, _ = trimesh.sample.sample_surface(a, n, seed=seed)
+    pb, _ = trimesh.sample.sample_surface(b, n, seed=seed + 1)
+    da = cKDTree(np.concatenate([pb, b.vertices])).query(pa_)[0]
+    db = cKDTree(np.concatenate([pa_, a.vertices])).query(pb)[0]
+    d = np.concatenate([da, db])
+    return float(d.mean()), float(d.max())
+
+
+def run(inp, cfg: WatertightConfig, rng) -> StageResult:
+    v, f = load_mesh_npz(inp.artifact("ingest", MESH_ARTIFACT))
+    for t in cfg.tiers:
+        if t not in TIERS:
+            raise StageFailure("bad_config", f"unknown watertight tier {t!r}; known: {TIERS}")
+    src = trimesh.Trimesh(v, f, process=False)
+    cols = {
+        "cavity_policy": cfg.cavities,
+        "bodies_in": inp.rows["ingest"].get("bodies"),
+        "area_in": float(src.area),
+        "source_winding_consistent": None,
+    }
+    probe, _, _ = repair.cleaned(v, f)
+    cols["source_winding_consistent"] = bool(probe.is_winding_consistent)
+    if probe.is_watertight and probe.is_winding_consistent:
+        cols["volume_in"] = float(probe.volume)
+    tried, reasons = [], []
+    out = info = None
+    for name in cfg.tiers:
+        tried.append(name)
+        t0 = time.perf_counter()
+        try:
+            out, info = TIER_FUNCS[name](v, f, cfg, rng)
+        except TierFailed as exc:
+            reasons.append(f"{name}: {exc}")
+            continue
+        problem = verify(out)
+        if problem:
+            reasons.append(f"{name}: output {problem}")
+            out = None
+            continue
+        cols["tier_seconds"] = time.perf_counter() - t0
+        break
+    cols["tiers_tried"] = tried
+    if out is None:
+        if _flat(probe):
+            raise Rejected("flat", "zero-volume sheet: " + "; ".join(reasons), cols)
+        raise Rejected("watertight_failed", "; ".join(reasons), cols)
+    if _flat(out):
+        raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
+    mean_d, max_d = surface_distance(src, out, rng)
+    cols.update(
+        tier=tried[-1],
+        bodies_out=int(out.body_count),
+        cavities=info.get("cavities", 0),
+        overlapping=info.get("overlapping", False),
+        debris_dropped=info.get("debris_dropped", 0),
+        holes_filled=info.get("holes_filled", 0),
+        volume_out=float(out.volume),
+        area_out=float(out.area),
+        faces_out=len(out.faces),
+        surface_distance_src=mean_d,
+        surface_distance_max_src=max_d,
+        remesh_resolution=info.get("remesh_resolution"),
+    )
+    vo = np.asarray(out.vertices, np.float64)
+    fo = np.asarray(out.faces, np.int64)
+    return StageResult(columns=cols, artifacts={ARTIFACT: npz_writer(vo, fo)})
+
+
+STAGE = Stage(
+    name="watertight",
+    version=1,
+    needs="ingest",
+    config=WatertightConfig,
+    fields=FIELDS,
+    run=run,
+    doc="Make a verified closed mesh for ground truth (tiers: closed, repair, remesh; optional ManifoldPlus).",
+)
