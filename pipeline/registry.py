@@ -6,9 +6,9 @@ worker process by that module path.
 
 from __future__ import annotations
 
-from stages import ingest
+from stages import ingest, metrics, normalize, watertight
 
-STAGES = [ingest.STAGE]
+STAGES = [ingest.STAGE, watertight.STAGE, normalize.STAGE, metrics.STAGE]
 
 
 def stage_ref(stage) -> str:

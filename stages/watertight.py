@@ -61,8 +61,9 @@ class WatertightConfig:
     cavities: str = option("keep", "Inner shells: 'keep' (material volume) or 'fill' (exterior volume, like ManifoldPlus).", choices=("keep", "fill"))
     debris_area_share: float = option(0.01, "Open fragments with less than this share of the total area are dropped as debris.")
     remesh_resolution: int = option(128, "Remesh grid cells along the longest side.")
-    remesh_max_resolution: int = option(320, "Finest remesh grid, for thin shapes.")
+    remesh_max_resolution: int = option(256, "Finest remesh grid, for thin shapes.")
     remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
+    max_surface_distance: float = option(0.01, "A tier's output whose mean two-sided distance to the input exceeds this share of the diagonal fails.")
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
     ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
@@ -213,7 +214,8 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
     if probe.is_watertight and probe.is_winding_consistent:
         cols["volume_in"] = float(probe.volume)
     tried, reasons = [], []
-    out = info = None
+    out = info = dist = None
+    diag = float(np.linalg.norm(src.extents)) or 1.0
     for name in cfg.tiers:
         tried.append(name)
         t0 = time.perf_counter()
@@ -223,6 +225,10 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
             reasons.append(f"{name}: {exc}")
             continue
         problem = verify(out)
+        if not problem:
+            dist = surface_distance(src, out, rng)
+            if dist[0] > cfg.max_surface_distance * diag:
+                problem = f"strays from the input surface (mean distance {dist[0] / diag:.2%} of the diagonal)"
         if problem:
             reasons.append(f"{name}: output {problem}")
             out = None
@@ -236,7 +242,7 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
         raise Rejected("watertight_failed", "; ".join(reasons), cols)
     if _flat(out):
         raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
-    mean_d, max_d = surface_distance(src, out, rng)
+    mean_d, max_d = dist
     cols.update(
         tier=tried[-1],
         bodies_out=int(out.body_count),

@@ -84,6 +84,35 @@ def _fill_invalid(length: np.ndarray, invalid: np.ndarray) -> np.ndarray:
     return length[idx[0], idx[1]]
 
 
+def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float):
+    """All crossings of parallel rays ``origins + t d`` with the mesh.
+
+    Returns
+    -------
+    t : (h,) float
+      Distance along the ray, sorted within each ray.
+    r : (h,) int
+      Ray index, ascending.
+    s : (h,) float
+      +1 where the ray enters (face normal against ``d``), -1 where it leaves.
+
+    A crossing reported twice (the ray meets an edge, and both faces report
+    it with the same facing) is kept once.
+    """
+    dirs = np.broadcast_to(d, origins.shape)
+    tri, ray_idx, loc = ray.intersects_id(origins, np.ascontiguousarray(dirs), multiple_hits=True, return_locations=True)
+    if len(tri) == 0:
+        return np.zeros(0), np.zeros(0, np.int64), np.zeros(0)
+    t = np.einsum("ij,j->i", loc - origins[ray_idx], d)
+    facing = np.sign(mesh.face_normals[tri] @ d)  # +1 leaving, -1 entering
+    order = np.lexsort((t, ray_idx))
+    t, r, s = t[order], ray_idx[order], -facing[order]
+    tol = DUP_HIT_REL_TOL * max(span, 1e-300)
+    dup = np.zeros(len(t), bool)
+    dup[1:] = (r[1:] == r[:-1]) & (np.abs(t[1:] - t[:-1]) < tol) & (s[1:] == s[:-1])
+    return t[~dup], r[~dup], s[~dup]
+
+
 def axis_volume(mesh: trimesh.Trimesh, ray, direction: np.ndarray, n: int) -> AxisResult:
     """Ray-cast volume of ``mesh`` along ``direction`` with an n x n grid."""
     d = np.asarray(direction, dtype=np.float64)
@@ -103,23 +132,13 @@ def axis_volume(mesh: trimesh.Trimesh, ray, direction: np.ndarray, n: int) -> Ax
     span = pd.max() - pd.min()
     start = pd.min() - 0.01 * span - 1e-9
     origins = GU.reshape(-1, 1) * u + GW.reshape(-1, 1) * w + start * d
-    dirs = np.tile(d, (len(origins), 1))
-    tri, ray_idx, loc = ray.intersects_id(origins, dirs, multiple_hits=True, return_locations=True)
     nrays = n * n
     length_p = np.zeros(nrays)
     length_w = np.zeros(nrays)
     bad_p = np.zeros(nrays, bool)
     bad_w = np.zeros(nrays, bool)
-    if len(tri):
-        t = np.einsum("ij,j->i", loc - origins[ray_idx], d)
-        facing = np.sign(mesh.face_normals[tri] @ d)  # +1 leaving, -1 entering
-        order = np.lexsort((t, ray_idx))
-        t, r, s = t[order], ray_idx[order], -facing[order]
-        # drop duplicate crossings (an edge reported by both of its faces)
-        tol = DUP_HIT_REL_TOL * max(span, 1e-300)
-        dup = np.zeros(len(t), bool)
-        dup[1:] = (r[1:] == r[:-1]) & (np.abs(t[1:] - t[:-1]) < tol) & (s[1:] == s[:-1])
-        t, r, s = t[~dup], r[~dup], s[~dup]
+    t, r, s = sorted_hits(mesh, ray, origins, d, span)
+    if len(t):
         counts = np.bincount(r, minlength=nrays)
         first = np.concatenate([[0], np.cumsum(counts)[:-1]])
         rank = np.arange(len(t)) - first[r]

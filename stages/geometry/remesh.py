@@ -25,14 +25,19 @@ import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from stages.geometry.raycast import intersector
+from stages.geometry.raycast import intersector, sorted_hits
 
 #: Grid points per voxel edge of surface samples (sample spacing = h / this).
 SAMPLES_PER_VOXEL = 3
 #: Most surface samples drawn, whatever the resolution.
-MAX_SAMPLES = 3_000_000
+MAX_SAMPLES = 1_000_000
 #: Voxels of padding around the bounding box.
 PAD_VOXELS = 3
+#: Offset of the grid lattice, in voxels, per axis.
+LATTICE_JITTER = (0.1234567, 0.2345678, 0.3456789)
+#: An axis whose hit rays are mostly odd (through holes) does not define an
+#: inside; with fewer than two such axes defined the remesh gives up.
+MAX_INVALID_SHARE = 0.5
 #: Half-width of the band where distances are computed exactly, in voxels.
 BAND_VOXELS = 2
 
@@ -42,6 +47,7 @@ def _occupancy(mesh: trimesh.Trimesh, axes: list[np.ndarray], ray) -> np.ndarray
     shape = tuple(len(a) for a in axes)
     votes = np.zeros(shape, np.int16)
     valid = np.zeros(shape, np.int16)
+    invalid_share = []
     lo = mesh.bounds[0] - 1.0
     for k in range(3):
         i, j = [a for a in range(3) if a != k]
@@ -50,13 +56,14 @@ def _occupancy(mesh: trimesh.Trimesh, axes: list[np.ndarray], ray) -> np.ndarray
         origins[:, i], origins[:, j], origins[:, k] = A.ravel(), B.ravel(), lo[k]
         d = np.zeros(3)
         d[k] = 1.0
-        _, r, loc = ray.intersects_id(origins, np.tile(d, (len(origins), 1)), multiple_hits=True, return_locations=True)
+        span = float(axes[k][-1] - lo[k])
+        t, r, _ = sorted_hits(mesh, ray, origins, d, span)
+        t = t + lo[k]  # coordinate along axis k
         nr = len(origins)
-        t = loc[:, k]
-        order = np.lexsort((t, r))
-        t, r = t[order], r[order]
         counts = np.bincount(r, minlength=nr)
         ok = counts % 2 == 0
+        hit = counts > 0
+        invalid_share.append(float((~ok & hit).sum() / max(hit.sum(), 1)))
         # number of hits before each grid coordinate along its ray, by a
         # search in one sorted array of (ray, t) keys
         span = float(axes[k][-1] - lo[k]) + 2.0
@@ -68,6 +75,11 @@ def _occupancy(mesh: trimesh.Trimesh, axes: list[np.ndarray], ray) -> np.ndarray
         perm = np.argsort([i, j, k])
         votes += np.transpose(inside & good, perm).astype(np.int16)
         valid += np.transpose(good, perm).astype(np.int16)
+    if sum(x <= MAX_INVALID_SHARE for x in invalid_share) < 2:
+        raise ValueError(
+            "no well-defined inside: most rays cross an odd number of surfaces on "
+            f"{sum(x > MAX_INVALID_SHARE for x in invalid_share)} of 3 axes (an open sheet or a soup)"
+        )
     occ = 2 * votes > valid
     unknown = valid == 0
     if unknown.any() and not unknown.all():
@@ -94,7 +106,8 @@ def remesh(mesh: trimesh.Trimesh, resolution: int = 128, max_resolution: int = 2
     ext = float(mesh.extents.max())
     h = ext / resolution
     for attempt in range(2):
-        lo = mesh.bounds[0] - PAD_VOXELS * h
+        # lattice origin off the mesh's symmetry, so rays rarely meet edges
+        lo = mesh.bounds[0] - (PAD_VOXELS + np.array(LATTICE_JITTER)) * h
         n = np.ceil((mesh.bounds[1] + PAD_VOXELS * h - lo) / h).astype(int) + 1
         axes = [lo[k] + np.arange(n[k]) * h for k in range(3)]
         occ = _occupancy(mesh, axes, ray)
@@ -112,10 +125,14 @@ def remesh(mesh: trimesh.Trimesh, resolution: int = 128, max_resolution: int = 2
     samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
     samples = np.concatenate([samples, mesh.vertices])
     tree = cKDTree(samples)
-    dist = np.full(occ.shape, (BAND_VOXELS + 1) * h)
+    cap = (BAND_VOXELS + 1) * h
+    dist = np.full(occ.shape, cap)
     idx = np.argwhere(band)
     pts = np.stack([axes[k][idx[:, k]] for k in range(3)], axis=1)
-    dist[tuple(idx.T)] = tree.query(pts, workers=-1)[0]
+    # the bound keeps queries across a hole (far from any sample) cheap;
+    # capped values on both sides still put the zero level between them
+    d, _ = tree.query(pts, distance_upper_bound=cap, workers=-1)
+    dist[tuple(idx.T)] = np.minimum(d, cap)
     sdf = np.where(occ, dist, -dist)
     if not (sdf > 0).any():
         raise ValueError("remesh: no grid point is inside the mesh")
