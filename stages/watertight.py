@@ -51,6 +51,9 @@ TIERS = ("closed", "repair", "remesh", "manifoldplus")
 #: Mean thickness 2V/A below this share of the bounding-box diagonal: a
 #: zero-volume sheet, rejected ``flat``.
 FLAT_REL = 1e-4
+#: A tier's output fails when more than this share of the input surface is
+#: far from it and outside it.
+LOST_SHARE = 0.01
 #: Surface points sampled each way for the two-sided input/output distance.
 DISTANCE_SAMPLES = 20_000
 
@@ -63,7 +66,7 @@ class WatertightConfig:
     remesh_resolution: int = option(128, "Remesh grid cells along the longest side.")
     remesh_max_resolution: int = option(256, "Finest remesh grid, for thin shapes.")
     remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
-    max_surface_distance: float = option(0.01, "A tier's output whose mean two-sided distance to the input exceeds this share of the diagonal fails.")
+    max_surface_distance: float = option(0.01, "Distance (share of the diagonal) past which input surface outside the output counts as lost, and past which the output's median distance to the input fails it.")
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
     ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
@@ -184,8 +187,16 @@ def tier_manifoldplus(v, f, cfg, rng):
 TIER_FUNCS = {"closed": tier_closed, "repair": tier_repair, "remesh": tier_remesh, "manifoldplus": tier_manifoldplus}
 
 
-def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, n: int = DISTANCE_SAMPLES) -> tuple[float, float]:
-    """Two-sided sampled surface distance: (mean, max) over both directions."""
+def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, tol: float, n: int = DISTANCE_SAMPLES):
+    """Sampled distances between input ``a`` and output ``b``.
+
+    Returns (mean two-sided, max two-sided, lost share, median b-to-a).
+    ``lost share`` is the share of input samples farther than ``tol`` from
+    the output *and outside it*: input surface that the output dropped.
+    Input surface inside the output (the shared walls of united parts, a
+    filled cavity) is not lost. A filled hole is far from the input, so the
+    output-to-input side is judged by its median.
+    """
     from scipy.spatial import cKDTree
 
     seed = int(rng.integers(1 << 31))
@@ -193,8 +204,16 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, n: int = DISTA
     pb, _ = trimesh.sample.sample_surface(b, n, seed=seed + 1)
     da = cKDTree(np.concatenate([pb, b.vertices])).query(pa_)[0]
     db = cKDTree(np.concatenate([pa_, a.vertices])).query(pb)[0]
+    far = np.flatnonzero(da > tol)
+    lost = 0.0
+    if len(far):
+        # sample-to-sample distance overestimates; measure the candidates exactly
+        _, exact, _ = trimesh.proximity.closest_point(b, pa_[far])
+        far = far[exact > tol]
+        if len(far):
+            lost = float((~b.contains(pa_[far])).sum() / len(pa_))
     d = np.concatenate([da, db])
-    return float(d.mean()), float(d.max())
+    return float(d.mean()), float(d.max()), lost, float(np.median(db))
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:
@@ -226,9 +245,12 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
             continue
         problem = verify(out)
         if not problem:
-            dist = surface_distance(src, out, rng)
-            if dist[0] > cfg.max_surface_distance * diag:
-                problem = f"strays from the input surface (mean distance {dist[0] / diag:.2%} of the diagonal)"
+            dist = surface_distance(src, out, rng, cfg.max_surface_distance * diag)
+            lost, stray = dist[2], dist[3]
+            if lost > LOST_SHARE:
+                problem = f"misses {lost:.1%} of the input surface (farther than watertight.max_surface_distance, outside the output)"
+            elif stray > cfg.max_surface_distance * diag:
+                problem = f"strays from the input (median output-to-input distance {stray / diag:.2%} of the diagonal)"
         if problem:
             reasons.append(f"{name}: output {problem}")
             out = None
@@ -242,7 +264,7 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
         raise Rejected("watertight_failed", "; ".join(reasons), cols)
     if _flat(out):
         raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
-    mean_d, max_d = dist
+    mean_d, max_d = dist[0], dist[1]
     cols.update(
         tier=tried[-1],
         bodies_out=int(out.body_count),

@@ -21,7 +21,7 @@ import trimesh
 SMALL_HOLE_REL = 0.1
 #: A hole is "planar" when its loop deviates from its best-fit plane by less
 #: than this share of the loop's extent; planar holes are filled at any size.
-PLANAR_HOLE_REL = 0.05
+PLANAR_HOLE_REL = 0.01
 #: Hole-filling passes over the whole mesh.
 FILL_PASSES = 3
 #: A closed body whose mean thickness 2V/A is below this share of its
