@@ -281,3 +281,35 @@ def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
         return True
     finally:
         lock.unlink(missing_ok=True)
+
+
+def compact_table(table_dir: Path, schema: pa.Schema, keys: dict[str, str], tag: str) -> bool:
+    """Keep only the rows of an extra table whose (asset_id, key) is current.
+
+    ``keys`` maps asset id to the key of its current ok row in the stage's
+    main manifest; rows of other keys (superseded runs, a crash between the
+    two writes) are dropped. Same crash safety and lock as :func:`compact`.
+    """
+    table_dir = Path(table_dir)
+    parts = part_paths(table_dir)
+    if not parts:
+        return False
+    lock = table_dir / LOCK_NAME
+    if not _take_lock(lock):
+        return False
+    try:
+        parts = part_paths(table_dir)
+        merged = pa.concat_tables([conform(read_part(p), schema) for p in parts])
+        ids = merged.column("asset_id").to_pylist()
+        ks = merged.column("key").to_pylist()
+        keep = [i for i, (a, k) in enumerate(zip(ids, ks)) if keys.get(a) == k]
+        if len(parts) == 1 and len(keep) == merged.num_rows:
+            return False
+        new = write_part(table_dir, merged.take(pa.array(keep, pa.int64())), tag)
+        for p in parts:
+            if p != new:
+                p.unlink(missing_ok=True)
+        fsync_dir(table_dir)
+        return True
+    finally:
+        lock.unlink(missing_ok=True)

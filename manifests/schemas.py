@@ -61,3 +61,18 @@ def stage_schema(stage_fields: list[pa.Field]) -> pa.Schema:
 def vec3() -> pa.DataType:
     """Type of a 3-vector column: a fixed-size list of three float64."""
     return pa.list_(pa.float64(), 3)
+
+
+#: Columns every row of a stage's extra table starts with (several rows per asset).
+TABLE_FIELDS = [
+    pa.field("asset_id", pa.string(), nullable=False),
+    pa.field("key", pa.string(), nullable=False),
+    pa.field("run_id", pa.string(), nullable=False),
+    pa.field("finished_at", pa.timestamp("us", tz="UTC"), nullable=False),
+]
+TABLE_NAMES = tuple(f.name for f in TABLE_FIELDS)
+
+
+def table_schema(fields: list[pa.Field]) -> pa.Schema:
+    """Schema of an extra table: asset id and key, then its own columns."""
+    return pa.schema(TABLE_FIELDS + [f.with_nullable(True) for f in fields])

@@ -20,6 +20,7 @@ from pipeline.config import ConfigError, load_domain
 from pipeline.progress import StageProgress
 from pipeline.registry import STAGES
 from pipeline.runner import FailFast, RunOptions, Runner
+from stages.base import Unavailable
 from stages.sources import SourceError
 
 app = typer.Typer(
@@ -91,7 +92,7 @@ def _execute(stage_names: list[str], **kw) -> None:
     except FailFast as exc:
         _summary(runner)
         _fail(str(exc), 1)
-    except (ConfigError, SourceError, ManifestError) as exc:
+    except (ConfigError, SourceError, ManifestError, Unavailable) as exc:
         _fail(str(exc), 2)
     _summary(runner)
 

@@ -208,6 +208,12 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
         raise ConfigError(f"{path}: key 'seed' must be an integer, got {top['seed']!r}")
     if not isinstance(top["source"], str):
         raise ConfigError(f"{path}: key 'source' must be a string, got {top['source']!r}")
+    for n, st in by_name.items():
+        preset = tables[n].get("preset")
+        if st.presets and preset is not None:
+            if preset not in st.presets:
+                raise ConfigError(f"{path} [{n}]: unknown preset {preset!r}; known: {', '.join(st.presets)}")
+            tables[n] = {**st.presets[preset], **tables[n]}
     runner = build_config(RunnerConfig, tables.pop("runner"), f"{path} [runner]")
     if runner.workers < 0:
         raise ConfigError(f"{path} [runner]: workers must be >= 0")

@@ -56,6 +56,7 @@ class Outcome:
     error: str | None = None
     columns: dict = field(default_factory=dict)
     artifacts: list = field(default_factory=list)
+    tables: dict = field(default_factory=dict)
     duration_s: float = 0.0
     peak_rss_mb: float | None = None
 
@@ -102,6 +103,7 @@ def execute(task: Task) -> Outcome:
                 raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
         out.columns = dict(result.columns)
         out.artifacts = sorted(result.artifacts)
+        out.tables = dict(result.tables)
     except Rejected as exc:
         out.status, out.reason, out.error, out.columns = "rejected", exc.reason, exc.message or None, dict(exc.columns)
     except StageFailure as exc:

@@ -35,7 +35,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests import io as mio
-from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
+from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline import __version__
 from pipeline.config import ConfigError, DomainConfig
 from pipeline.executors import Outcome, Task, make_executor
@@ -157,10 +157,14 @@ class Runner:
         self.results: dict[str, StageCounts] = {}
         self.started_at = utcnow()
         self._log_handler: logging.Handler | None = None
+        self.extra_info: dict = {}
 
     # ----------------------------------------------------------------- paths
     def manifest_dir(self, stage: str) -> Path:
         return self.root / "manifests" / stage
+
+    def table_dir(self, table: str) -> Path:
+        return self.root / "manifests" / table
 
     def artifact_root(self, stage: str) -> Path:
         return self.root / "artifacts" / stage
@@ -187,6 +191,15 @@ class Runner:
         if table is None:
             return {}
         return {r["asset_id"]: r for r in table.to_pylist()}
+
+    def table_rows(self, stage: str, table: str) -> list[dict]:
+        """Rows of a stage's extra table that belong to each asset's current ok row."""
+        st = self.by_name[stage]
+        t = mio.read_raw(self.table_dir(table), table_schema(st.tables[table]))
+        if t is None:
+            return []
+        keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
+        return [r for r in t.drop_columns(["_part"]).to_pylist() if keys.get(r["asset_id"]) == r["key"]]
 
     def row_done(self, stage: str, row: dict | None, key: str) -> bool:
         """Whether ``row`` records ``key`` as done with its artifacts in place."""
@@ -276,7 +289,7 @@ class Runner:
             "config": self.domain.to_dict(),
             "stages": {k: v.to_dict() for k, v in self.results.items()},
         }
-        info.update(getattr(self, "extra_info", {}))
+        info.update(self.extra_info)
         mio.atomic_write_json(self.root / "runs" / f"{self.run_id}.json", info)
 
     def close(self, status: str = "finished") -> None:
@@ -334,13 +347,43 @@ class Runner:
                     "error": f"stage {stage} returned columns that do not fit its schema: {exc}"}
         return {**row, **cols}
 
-    def _flush(self, stage: str, rows: list[dict]) -> None:
+    def _flush(self, stage: str, rows: list[dict], extra: dict[str, list[dict]]) -> None:
+        """Write buffered rows: extra tables first, then the main manifest, so
+        a crash between the two leaves extra rows without a current key
+        (dropped at compaction), never a main row without its extra rows."""
+        st = self.by_name[stage]
+        for name, trows in extra.items():
+            if trows:
+                self._seq += 1
+                table = pa.Table.from_pylist(trows, schema=table_schema(st.tables[name]))
+                mio.write_part(self.table_dir(name), table, f"{self.run_id}-{self._seq:05d}")
+                trows.clear()
         if not rows:
             return
-        table = pa.Table.from_pylist(rows, schema=self.by_name[stage].schema)
+        table = pa.Table.from_pylist(rows, schema=st.schema)
         self._seq += 1
         mio.write_part(self.manifest_dir(stage), table, f"{self.run_id}-{self._seq:05d}")
         rows.clear()
+
+    def _table_rows(self, stage: str, item: _Item, outcome: Outcome, row: dict) -> dict[str, list[dict]]:
+        """Extra-table rows of an ok outcome, with paths made domain-relative."""
+        st = self.by_name[stage]
+        out: dict[str, list[dict]] = {}
+        if row["status"] != STATUS_OK:
+            return out
+        prefix = f"artifacts/{stage}/{item.asset_id}/"
+        for name, trows in (outcome.tables or {}).items():
+            if name not in st.tables:
+                continue
+            fixed = []
+            for r in trows:
+                r = {**r, "asset_id": item.asset_id, "key": item.key, "run_id": self.run_id, "finished_at": row["finished_at"]}
+                for c in st.path_columns:
+                    if r.get(c):
+                        r[c] = prefix + r[c]
+                fixed.append(r)
+            out[name] = fixed
+        return out
 
     def run_stage(self, stage: str, progress=None) -> StageCounts:
         """Run ``stage`` on every input that is not done; returns its counts."""
@@ -367,7 +410,10 @@ class Runner:
         workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
         executor = make_executor(workers if len(todo) > 0 else 0, self.domain.runner)
         buffer: list[dict] = []
+        extra: dict[str, list[dict]] = {name: [] for name in st.tables}
         last_flush = time.monotonic()
+        if todo and st.preflight is not None:
+            self.extra_info.setdefault("preflight", {})[stage] = st.preflight(self.cfg(stage))
         bar = progress.start(stage, len(todo), res.skipped) if progress is not None else None
         try:
             for outcome in executor.run(tasks):
@@ -378,6 +424,8 @@ class Runner:
                     outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
                     shutil.rmtree(tmp, ignore_errors=True)
                 row = self._row(stage, item, outcome)
+                for name, trows in self._table_rows(stage, item, outcome, row).items():
+                    extra[name].extend(trows)
                 buffer.append(row)
                 res.counts[row["status"]] += 1
                 if row["reason"]:
@@ -387,13 +435,13 @@ class Runner:
                 if bar is not None:
                     progress.advance(bar, row["status"])
                 if len(buffer) >= self.domain.runner.flush_rows or time.monotonic() - last_flush > self.domain.runner.flush_seconds:
-                    self._flush(stage, buffer)
+                    self._flush(stage, buffer, extra)
                     last_flush = time.monotonic()
                 if self.opts.fail_fast and row["status"] == STATUS_FAILED:
                     raise FailFast(f"{stage} failed on {item.asset_id}: {row['reason']}: {row['error']}")
         finally:
             executor.close()
-            self._flush(stage, buffer)
+            self._flush(stage, buffer, extra)
             for tmp in tmps:
                 if tmp.exists():
                     shutil.rmtree(tmp, ignore_errors=True)
@@ -402,6 +450,11 @@ class Runner:
                 progress.stop(bar)
         mio.compact(self.manifest_dir(stage), st.schema, f"{self.run_id}-{self._seq + 1:05d}c")
         self._seq += 1
+        if st.tables:
+            keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
+            for name, fields in st.tables.items():
+                self._seq += 1
+                mio.compact_table(self.table_dir(name), table_schema(fields), keys, f"{self.run_id}-{self._seq:05d}c")
         log.info("stage %s done: %s", stage, res.to_dict())
         return res
 

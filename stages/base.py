@@ -80,6 +80,10 @@ class Rejected(Exception):
         self.columns = columns or {}
 
 
+class Unavailable(Exception):
+    """A stage cannot run in this environment; the message says what to install."""
+
+
 class StageFailure(Exception):
     """A known failure (unreadable file, tool error), with a reason code."""
 
@@ -103,10 +107,15 @@ class StageResult:
       Values of the stage's declared columns (missing ones become null).
     artifacts : dict of str to callable
       File name (relative, may contain ``/``) to a function writing it.
+    tables : dict of str to list of dict
+      Rows of the stage's extra tables (``Stage.tables``), several per asset
+      (one per view, say). Paths in them are relative to the asset's artifact
+      folder; the runner makes them relative to the domain folder.
     """
 
     columns: dict = field(default_factory=dict)
     artifacts: dict[str, ArtifactWriter] = field(default_factory=dict)
+    tables: dict[str, list[dict]] = field(default_factory=dict)
 
 
 @dataclass
@@ -158,6 +167,19 @@ class Stage:
       ``run(inp, cfg, rng) -> StageResult``.
     doc : str
       One line for ``--help``.
+    tables : dict of str to list of pyarrow.Field
+      Extra manifests with several rows per asset (``manifests/<name>/``),
+      e.g. one row per rendered view. Columns holding paths are listed in
+      ``path_columns``.
+    path_columns : tuple of str
+      Columns of the extra tables that hold artifact paths.
+    presets : dict of str to dict
+      Named sets of config values, chosen with ``preset = "<name>"`` in the
+      stage's table (defaults < preset < explicit keys < ``--set``).
+    preflight : callable, optional
+      ``preflight(cfg) -> dict`` run once in the main process before any asset:
+      checks the environment (a rendering backend, a model) and returns facts
+      for the run record; raises :class:`Unavailable` with the fix.
     """
 
     name: str
@@ -167,6 +189,10 @@ class Stage:
     fields: list
     run: Callable[..., StageResult]
     doc: str
+    tables: dict = field(default_factory=dict)
+    path_columns: tuple = ()
+    presets: dict = field(default_factory=dict)
+    preflight: Callable | None = None
 
     @property
     def schema(self) -> pa.Schema:

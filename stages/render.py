@@ -1,0 +1,459 @@
+"""Stage ``render``: off-screen multi-view images with exact cameras, masks and depth.
+
+The textured source of every asset that passed ``metrics`` is placed in the
+normalized frame (x' = (x - center) * scale: min-sphere center at the
+origin, diameter 1 — the "extent" camera distances multiply) and rendered
+with PyVista/VTK off-screen on a black background. One render per view; the
+colour buffer and the z-buffer are read from that same frame (VTK's
+``vtkWindowToImageFilter`` with re-rendering off, and the window's z-buffer):
+the mask comes from the z-buffer (dark texels are not background) and depth
+is the distance along the optical axis in normalized units (0 = background).
+
+Cameras and conventions: ``stages.geometry.cameras`` (OpenCV, c2w). Per view
+a row in the ``views`` manifest; per asset a ``render`` row with the lights,
+shading and quality counts.
+
+Artifacts per asset: ``images/NNN.png`` (RGB), ``masks/NNN.png`` (255 =
+object), ``depth/NNN.npy`` (float32, H x W, normalized units, 0 off-object).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from stages.base import Rejected, Stage, StageResult, Unavailable, option
+from stages.geometry import cameras
+from stages.ingest import MESH_ARTIFACT, SOURCE_DIR, load_mesh_npz
+
+INSTALL_HINT = (
+    "no working off-screen OpenGL for VTK. Install Mesa's EGL and software driver "
+    "(Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri; Fedora: dnf install mesa-libEGL mesa-dri-drivers), "
+    "or an NVIDIA driver with EGL on a GPU box, or the OSMesa build of VTK (pip install vtk-osmesa)"
+)
+NEUTRAL_COLOR = (0.7, 0.7, 0.7)
+#: Views whose mask covers less than this share of the image are "empty".
+DEFAULT_MIN_COVERAGE = 0.002
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    preset: str = option("generic", "Protocol preset the values below came from: generic, corals or human.", choices=("generic", "corals", "human"))
+    width: int = option(682, "Image width, pixels.")
+    height: int = option(512, "Image height, pixels.")
+    views: int = option(40, "Views per object.")
+    azimuth_range: tuple = option((0.0, 360.0), "Camera azimuth range, degrees (uniform).")
+    max_elevation_deg: float = option(84.0, "Cameras stay below this |elevation| (area-uniform on the band).")
+    min_elevation_deg: float = option(-84.0, "Lowest camera elevation, degrees.")
+    distance_range: tuple = option((3.0, 3.7), "Camera distance to the focal point, multiples of the extent (diameter 1).")
+    distance_bias: float = option(1.5, "Distance = lo + (hi - lo) * u**bias, u uniform: > 1 favours closer views.")
+    focal_jitter: float = option(0.03, "Focal point offset, uniform per axis in +-this, multiples of the extent.")
+    fov_range: tuple = option((24.0, 28.0), "Vertical field of view range, degrees (uniform).")
+    up: tuple = option((0.0, 0.0, 1.0), "Camera up vector.")
+    image_shift: float = option(0.0, "Random image translation, up to this share of width/height, black-padded (corals).")
+    lights_range: tuple = option((25, 35), "Number of scene lights (inclusive range), at evenly spaced azimuths.")
+    light_elevation_range: tuple = option((-80.0, 80.0), "Light elevations, degrees (uniform).")
+    light_intensity_range: tuple = option((0.13, 0.16), "Light intensity range.")
+    ambient_range: tuple = option((0.15, 0.30), "Ambient coefficient range.")
+    diffuse_range: tuple = option((0.5, 0.7), "Diffuse coefficient range.")
+    specular_range: tuple = option((0.15, 0.3), "Specular coefficient range.")
+    specular_power_range: tuple = option((5.0, 10.0), "Specular power range.")
+    opacity: float = option(1.0, "Surface opacity.")
+    min_coverage: float = option(DEFAULT_MIN_COVERAGE, "A view whose mask covers less than this share of the image is empty.")
+    max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
+    png_compression: int = option(1, "PNG compression level 0-9 (1: fast).", significant=False)
+
+
+PRESETS = {
+    "generic": {},
+    "human": {
+        "preset": "human",
+        "ambient_range": [0.22, 0.33],
+        "diffuse_range": [0.5, 0.7],
+        "specular_range": [0.16, 0.3],
+        "specular_power_range": [5.0, 10.0],
+    },
+    "corals": {
+        "preset": "corals",
+        "width": 1024,
+        "height": 768,
+        "fov_range": [22.0, 40.0],
+        "image_shift": 0.03,
+        "lights_range": [32, 32],
+        "light_elevation_range": [10.0, 80.0],
+        "light_intensity_range": [0.18, 0.18],
+        "ambient_range": [0.2, 0.2],
+        "diffuse_range": [0.9, 0.9],
+        "specular_range": [0.4, 0.4],
+        "specular_power_range": [5.0, 10.0],
+        "opacity": 1.0,
+    },
+}
+
+FIELDS = [
+    pa.field("preset", pa.string()),
+    pa.field("views", pa.int32()),
+    pa.field("views_bad", pa.int32()),
+    pa.field("views_empty", pa.int32()),
+    pa.field("views_clipped", pa.int32()),
+    pa.field("views_black", pa.int32()),
+    pa.field("width", pa.int32()),
+    pa.field("height", pa.int32()),
+    pa.field("material", pa.string()),
+    pa.field("lights", pa.int32()),
+    pa.field("light_azimuth_deg", pa.list_(pa.float64())),
+    pa.field("light_elevation_deg", pa.list_(pa.float64())),
+    pa.field("light_intensity", pa.list_(pa.float64())),
+    pa.field("ambient", pa.float64()),
+    pa.field("diffuse", pa.float64()),
+    pa.field("specular", pa.float64()),
+    pa.field("specular_power", pa.float64()),
+    pa.field("opacity", pa.float64()),
+    pa.field("backend", pa.string()),
+    pa.field("seconds_per_view", pa.float64()),
+]
+
+VIEW_FIELDS = [
+    pa.field("view", pa.int32()),
+    pa.field("image", pa.string()),
+    pa.field("mask", pa.string()),
+    pa.field("depth", pa.string()),
+    pa.field("K", pa.list_(pa.float64(), 9)),
+    pa.field("c2w", pa.list_(pa.float64(), 16)),
+    pa.field("position", pa.list_(pa.float64(), 3)),
+    pa.field("quaternion", pa.list_(pa.float64(), 4)),
+    pa.field("distance", pa.float64()),
+    pa.field("azimuth_deg", pa.float64()),
+    pa.field("elevation_deg", pa.float64()),
+    pa.field("jitter", pa.list_(pa.float64(), 3)),
+    pa.field("fov_deg", pa.float64()),
+    pa.field("width", pa.int32()),
+    pa.field("height", pa.int32()),
+    pa.field("shift_px", pa.list_(pa.int32(), 2)),
+    pa.field("coverage", pa.float64()),
+    pa.field("empty", pa.bool_()),
+    pa.field("clipped", pa.bool_()),
+    pa.field("black", pa.bool_()),
+]
+
+
+# ------------------------------------------------------------------ sampling
+def sample_cameras(cfg: RenderConfig, rng) -> list[dict]:
+    """Every view's camera, from the asset's rng (deterministic per seed)."""
+    az, el = cameras.sample_directions(cfg.views, cfg.max_elevation_deg, rng, cfg.min_elevation_deg)
+    lo, hi = cfg.azimuth_range
+    az = lo + (az / 360.0) * (hi - lo)
+    u = rng.uniform(size=cfg.views)
+    dist = cfg.distance_range[0] + (cfg.distance_range[1] - cfg.distance_range[0]) * u**cfg.distance_bias
+    jit = rng.uniform(-cfg.focal_jitter, cfg.focal_jitter, size=(cfg.views, 3))
+    fov = rng.uniform(cfg.fov_range[0], cfg.fov_range[1], size=cfg.views)
+    sx = np.round(rng.uniform(-cfg.image_shift, cfg.image_shift, size=cfg.views) * cfg.width).astype(int)
+    sy = np.round(rng.uniform(-cfg.image_shift, cfg.image_shift, size=cfg.views) * cfg.height).astype(int)
+    out = []
+    up = np.asarray(cfg.up, float)
+    for i in range(cfg.views):
+        focal = jit[i]
+        pos = focal + dist[i] * cameras.direction(az[i], el[i])
+        c2w = cameras.look_at(pos, focal, up)
+        K = cameras.intrinsics(cfg.width, cfg.height, fov[i], (int(sx[i]), int(sy[i])))
+        out.append(dict(view=i, position=pos, focal=focal, c2w=c2w, K=K, distance=float(dist[i]), azimuth_deg=float(az[i]),
+                        elevation_deg=float(el[i]), jitter=focal, fov_deg=float(fov[i]), shift=(int(sx[i]), int(sy[i]))))
+    return out
+
+
+def sample_lighting(cfg: RenderConfig, rng) -> dict:
+    """The asset's lights (evenly spaced azimuths, random elevations) and shading."""
+    n = int(rng.integers(cfg.lights_range[0], cfg.lights_range[1] + 1))
+    offset = rng.uniform(0, 360.0 / n)
+    u = lambda r: float(rng.uniform(r[0], r[1]))  # noqa: E731
+    return {
+        "azimuth": [offset + k * 360.0 / n for k in range(n)],
+        "elevation": rng.uniform(*cfg.light_elevation_range, size=n).tolist(),
+        "intensity": rng.uniform(*cfg.light_intensity_range, size=n).tolist(),
+        "ambient": u(cfg.ambient_range),
+        "diffuse": u(cfg.diffuse_range),
+        "specular": u(cfg.specular_range),
+        "specular_power": u(cfg.specular_power_range),
+    }
+
+
+# ------------------------------------------------------------------ geometry
+def _pieces_from_source(path: Path):
+    """(vertices, faces, material dict) per textured geometry of a source file."""
+    import trimesh
+
+    scene = trimesh.load(path, force="scene", process=False)
+    out = []
+    for g in scene.dump(concatenate=False):
+        if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
+            continue
+        mat = {"kind": "neutral"}
+        vis = g.visual
+        if vis.kind == "texture" and vis.uv is not None and len(vis.uv) == len(g.vertices):
+            m = vis.material
+            img = getattr(m, "baseColorTexture", None) or getattr(m, "image", None)
+            if img is not None and tuple(img.size) != (2, 2):
+                mat = {"kind": "image", "uv": np.asarray(vis.uv, float), "image": np.asarray(img.convert("RGB"))}
+            else:
+                color = getattr(m, "baseColorFactor", None)
+                if color is None:
+                    color = getattr(m, "diffuse", None)
+                if color is not None:
+                    c = np.asarray(color, float)[:3]
+                    mat = {"kind": "color", "color": tuple((c / 255.0 if c.max() > 1 else c).tolist())}
+        elif vis.kind == "vertex":
+            mat = {"kind": "vertex_color", "colors": np.asarray(vis.vertex_colors)[:, :3]}
+        elif vis.kind == "face":
+            fc = np.asarray(vis.face_colors)[:, :3]
+            if len(np.unique(fc, axis=0)) > 1:
+                mat = {"kind": "face_color", "colors": fc}
+        out.append((np.asarray(g.vertices, float), np.asarray(g.faces), mat, np.asarray(g.vertex_normals)))
+    return out
+
+
+def load_pieces(inp) -> list:
+    """The asset's renderable pieces: the textured source, else the ingest mesh."""
+    ing = inp.rows["ingest"]
+    src_dir = Path(inp.artifact_dirs["ingest"]) / SOURCE_DIR
+    if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
+        main = src_dir / Path(ing["source_path"]).name
+        return _pieces_from_source(main)
+    import trimesh
+
+    v, f = load_mesh_npz(inp.artifact("ingest", MESH_ARTIFACT))
+    colors = None
+    with np.load(inp.artifact("ingest", MESH_ARTIFACT)) as data:
+        if "colors" in data:
+            colors = data["colors"][:, :3]
+    mat = {"kind": "vertex_color", "colors": colors} if colors is not None else {"kind": "neutral"}
+    return [(v, f, mat, np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals))]
+
+
+# ------------------------------------------------------------------ rendering
+class Renderer:
+    """One off-screen window reused for every view of an asset.
+
+    Parameters
+    ----------
+    pieces : list
+      (vertices (n, 3) in the normalized frame, faces, material, normals).
+    lighting : dict
+      From :func:`sample_lighting`.
+    """
+
+    def __init__(self, pieces, lighting: dict, width: int, height: int, opacity: float = 1.0):
+        import pyvista as pv
+
+        self.w, self.h = width, height
+        self.pl = pv.Plotter(off_screen=True, window_size=(width, height), lighting="none")
+        self.pl.set_background("black")
+        self.kinds = set()
+        for v, f, mat, normals in pieces:
+            faces = np.hstack([np.full((len(f), 1), 3), f]).astype(np.int64).ravel()
+            poly = pv.PolyData(np.ascontiguousarray(v), faces)
+            poly.point_data["Normals"] = normals
+            poly.point_data.active_normals = normals
+            kw = dict(ambient=lighting["ambient"], diffuse=lighting["diffuse"], specular=lighting["specular"],
+                      specular_power=lighting["specular_power"], opacity=opacity, lighting=True)
+            kind = mat["kind"]
+            if kind == "image":
+                poly.active_texture_coordinates = mat["uv"]
+                self.pl.add_mesh(poly, texture=pv.Texture(mat["image"]), **kw)
+            elif kind in ("vertex_color", "face_color"):
+                cols = np.asarray(mat["colors"], np.uint8)
+                if kind == "vertex_color":
+                    poly.point_data["rgb"] = cols
+                else:
+                    poly.cell_data["rgb"] = cols
+                self.pl.add_mesh(poly, scalars="rgb", rgb=True, **kw)
+            else:
+                self.pl.add_mesh(poly, color=mat.get("color", NEUTRAL_COLOR), **kw)
+            self.kinds.add(kind)
+        for az, el, inten in zip(lighting["azimuth"], lighting["elevation"], lighting["intensity"]):
+            d = cameras.direction(az, el)
+            self.pl.add_light(pv.Light(position=tuple(d * 10.0), focal_point=(0, 0, 0), intensity=inten, light_type="scene light"))
+        self.pl.render()
+        self.backend = type(self.pl.ren_win).__name__
+        import vtk
+
+        self._w2i = vtk.vtkWindowToImageFilter()
+        self._w2i.SetInput(self.pl.ren_win)
+        self._w2i.SetInputBufferTypeToRGB()
+        self._w2i.ReadFrontBufferOff()
+        self._w2i.ShouldRerenderOff()
+        self._z = vtk.vtkFloatArray()
+
+    @property
+    def material(self) -> str:
+        for k in ("image", "vertex_color", "face_color", "color"):
+            if k in self.kinds:
+                return k
+        return "neutral"
+
+    def render(self, cam: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32) of one view."""
+        from vtk.util.numpy_support import vtk_to_numpy
+
+        c = self.pl.camera
+        c.position = tuple(cam["position"])
+        c.focal_point = tuple(cam["focal"])
+        c.up = tuple(-cam["c2w"][:3, 1])  # OpenCV y is down
+        c.view_angle = cam["fov_deg"]
+        near = max(cam["distance"] - 1.0, 1e-3)
+        far = cam["distance"] + 1.0
+        c.clipping_range = (near, far)
+        self.pl.ren_win.Render()
+        self._w2i.Modified()
+        self._w2i.Update()
+        rgb = vtk_to_numpy(self._w2i.GetOutput().GetPointData().GetScalars()).reshape(self.h, self.w, -1)[::-1, :, :3]
+        self.pl.ren_win.GetZbufferData(0, 0, self.w - 1, self.h - 1, self._z)
+        zb = vtk_to_numpy(self._z).reshape(self.h, self.w)[::-1]
+        n, f = c.clipping_range
+        mask = zb < 1.0
+        zn = 2.0 * zb.astype(np.float64) - 1.0
+        depth = np.where(mask, 2.0 * n * f / ((f + n) - zn * (f - n)), 0.0).astype(np.float32)
+        rgb = np.ascontiguousarray(rgb)
+        sx, sy = cam["shift"]
+        if sx or sy:
+            rgb, mask, depth = (_shift(a, sx, sy) for a in (rgb, mask, depth))
+        return rgb, mask, depth
+
+    def close(self) -> None:
+        self.pl.close()
+
+
+def _shift(a: np.ndarray, sx: int, sy: int) -> np.ndarray:
+    """Translate an image by (sx right, sy down) pixels, padding with zeros."""
+    out = np.zeros_like(a)
+    h, w = a.shape[:2]
+    ys, yd = (slice(0, h - sy), slice(sy, h)) if sy >= 0 else (slice(-sy, h), slice(0, h + sy))
+    xs, xd = (slice(0, w - sx), slice(sx, w)) if sx >= 0 else (slice(-sx, w), slice(0, w + sx))
+    out[yd, xd] = a[ys, xs]
+    return out
+
+
+def _png(array: np.ndarray, level: int) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="PNG", compress_level=level)
+    return buf.getvalue()
+
+
+def _bytes_writer(data: bytes):
+    def write(path: Path) -> None:
+        path.write_bytes(data)
+
+    return write
+
+
+def _npy_writer(array: np.ndarray):
+    def write(path: Path) -> None:
+        with open(path, "wb") as fh:
+            np.save(fh, array)
+
+    return write
+
+
+def view_flags(rgb: np.ndarray, mask: np.ndarray, min_coverage: float) -> dict:
+    """Quality flags of one view."""
+    cov = float(mask.mean())
+    border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+    return {"coverage": cov, "empty": cov < min_coverage, "clipped": border, "black": bool(rgb.max() == 0)}
+
+
+def normalized_pieces(inp) -> list:
+    norm = inp.rows["normalize"]
+    c, s = np.asarray(norm["center"], float), float(norm["scale"])
+    return [((v - c) * s, f, mat, nrm) for v, f, mat, nrm in load_pieces(inp)]
+
+
+def run(inp, cfg: RenderConfig, rng) -> StageResult:
+    cams = sample_cameras(cfg, rng)
+    light = sample_lighting(cfg, rng)
+    pieces = normalized_pieces(inp)
+    if not pieces:
+        raise Rejected("no_faces", "nothing to render")
+    r = Renderer(pieces, light, cfg.width, cfg.height, cfg.opacity)
+    artifacts, rows = {}, []
+    counts = {"empty": 0, "clipped": 0, "black": 0}
+    bad = 0
+    t0 = time.perf_counter()
+    try:
+        for cam in cams:
+            rgb, mask, depth = r.render(cam)
+            flags = view_flags(rgb, mask, cfg.min_coverage)
+            for k in counts:
+                counts[k] += flags[k]
+            bad += flags["empty"] or flags["clipped"] or flags["black"]
+            name = f"{cam['view']:03d}"
+            artifacts[f"images/{name}.png"] = _bytes_writer(_png(rgb, cfg.png_compression))
+            artifacts[f"masks/{name}.png"] = _bytes_writer(_png(mask.astype(np.uint8) * 255, cfg.png_compression))
+            artifacts[f"depth/{name}.npy"] = _npy_writer(depth)
+            rows.append({
+                "view": cam["view"], "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": f"depth/{name}.npy",
+                "K": cam["K"].ravel().tolist(), "c2w": cam["c2w"].ravel().tolist(), "position": list(map(float, cam["position"])),
+                "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(), "distance": cam["distance"],
+                "azimuth_deg": cam["azimuth_deg"], "elevation_deg": cam["elevation_deg"], "jitter": list(map(float, cam["jitter"])),
+                "fov_deg": cam["fov_deg"], "width": cfg.width, "height": cfg.height, "shift_px": list(cam["shift"]), **flags,
+            })
+    finally:
+        material, backend = r.material, r.backend
+        r.close()
+    cols = {
+        "preset": cfg.preset, "views": len(cams), "views_bad": bad, "views_empty": counts["empty"],
+        "views_clipped": counts["clipped"], "views_black": counts["black"], "width": cfg.width, "height": cfg.height,
+        "material": material, "lights": len(light["azimuth"]), "light_azimuth_deg": light["azimuth"],
+        "light_elevation_deg": light["elevation"], "light_intensity": light["intensity"], "ambient": light["ambient"],
+        "diffuse": light["diffuse"], "specular": light["specular"], "specular_power": light["specular_power"],
+        "opacity": cfg.opacity, "backend": backend, "seconds_per_view": (time.perf_counter() - t0) / max(len(cams), 1),
+    }
+    if bad > cfg.max_bad_view_share * len(cams):
+        raise Rejected("bad_views", f"{bad} of {len(cams)} views empty, clipped or black ({json.dumps(counts)})", cols)
+    return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
+
+
+def preflight(cfg: RenderConfig) -> dict:
+    """Render a tiny scene; fail with what to install when no backend works."""
+    try:
+        import pyvista as pv
+        import vtk  # noqa: F401
+    except ImportError as exc:
+        raise Unavailable(f"render stage needs PyVista and VTK: pip install pyvista vtk ({exc})") from exc
+    try:
+        sphere = pv.Sphere(radius=0.5)
+        r = Renderer([(np.asarray(sphere.points, float), sphere.faces.reshape(-1, 4)[:, 1:], {"kind": "neutral"},
+                       np.asarray(sphere.point_normals))],
+                     {"azimuth": [0.0], "elevation": [45.0], "intensity": [1.0], "ambient": 0.2, "diffuse": 0.8,
+                      "specular": 0.0, "specular_power": 1.0}, 32, 24)
+        cam = dict(position=np.array([3.0, 0, 0]), focal=np.zeros(3), c2w=cameras.look_at(np.array([3.0, 0, 0]), np.zeros(3), np.array([0, 0, 1.0])),
+                   fov_deg=30.0, distance=3.0, shift=(0, 0))
+        rgb, mask, _ = r.render(cam)
+        backend = r.backend
+        r.close()
+    except Exception as exc:  # any VTK/GL failure means the same thing to a user
+        raise Unavailable(f"render self-test failed ({type(exc).__name__}: {exc}): {INSTALL_HINT}") from exc
+    if not mask.any() or rgb.max() == 0:
+        raise Unavailable(f"render self-test drew nothing with {backend}: {INSTALL_HINT}")
+    return {"backend": backend, "vtk": __import__("vtk").vtkVersion.GetVTKVersion()}
+
+
+STAGE = Stage(
+    name="render",
+    version=1,
+    needs="metrics",
+    config=RenderConfig,
+    fields=FIELDS,
+    run=run,
+    doc="Off-screen multi-view renders (RGB, mask, depth) with exact OpenCV cameras.",
+    tables={"views": VIEW_FIELDS},
+    path_columns=("image", "mask", "depth"),
+    presets=PRESETS,
+    preflight=preflight,
+)
