@@ -123,10 +123,13 @@ def npz_writer(vertices: np.ndarray, faces: np.ndarray):
 
 def _link_writer(src: Path):
     def write(path: Path) -> None:
+        # link the real file, not a symlink to it: the dataset must not depend
+        # on links that point outside it
+        real = os.path.realpath(src)
         try:
-            os.link(src, path)
+            os.link(real, path)
         except OSError:
-            shutil.copy2(src, path)
+            shutil.copy2(real, path)
 
     return write
 

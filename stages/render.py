@@ -33,9 +33,9 @@ from stages.geometry import cameras
 from stages.ingest import MESH_ARTIFACT, SOURCE_DIR, load_mesh_npz
 
 INSTALL_HINT = (
-    "no working off-screen OpenGL for VTK. Install Mesa's EGL and software driver "
-    "(Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri; Fedora: dnf install mesa-libEGL mesa-dri-drivers), "
-    "or an NVIDIA driver with EGL on a GPU box, or the OSMesa build of VTK (pip install vtk-osmesa)"
+    "no working off-screen OpenGL for VTK. VTK's wheels render through EGL or OSMesa: install Mesa's EGL and "
+    "software driver (Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri; Fedora: dnf install mesa-libEGL "
+    "mesa-dri-drivers) or OSMesa (apt-get install libosmesa6), or on a GPU box the NVIDIA driver with its EGL library"
 )
 NEUTRAL_COLOR = (0.7, 0.7, 0.7)
 #: Views whose mask covers less than this share of the image are "empty".
@@ -252,6 +252,9 @@ class Renderer:
 
         self.w, self.h = width, height
         self.pl = pv.Plotter(off_screen=True, window_size=(width, height), lighting="none")
+        # no multisampling: a resolved multisample z-buffer takes its depth from a
+        # sample off the pixel centre, which shifted masks by ~0.3 px against K
+        self.pl.ren_win.SetMultiSamples(0)
         self.pl.set_background("black")
         self.kinds = set()
         for v, f, mat, normals in pieces:
@@ -419,29 +422,48 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
     return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
 
 
-def preflight(cfg: RenderConfig) -> dict:
-    """Render a tiny scene; fail with what to install when no backend works."""
-    try:
-        import pyvista as pv
-        import vtk  # noqa: F401
-    except ImportError as exc:
-        raise Unavailable(f"render stage needs PyVista and VTK: pip install pyvista vtk ({exc})") from exc
-    try:
-        sphere = pv.Sphere(radius=0.5)
-        r = Renderer([(np.asarray(sphere.points, float), sphere.faces.reshape(-1, 4)[:, 1:], {"kind": "neutral"},
-                       np.asarray(sphere.point_normals))],
-                     {"azimuth": [0.0], "elevation": [45.0], "intensity": [1.0], "ambient": 0.2, "diffuse": 0.8,
-                      "specular": 0.0, "specular_power": 1.0}, 32, 24)
-        cam = dict(position=np.array([3.0, 0, 0]), focal=np.zeros(3), c2w=cameras.look_at(np.array([3.0, 0, 0]), np.zeros(3), np.array([0, 0, 1.0])),
-                   fov_deg=30.0, distance=3.0, shift=(0, 0))
-        rgb, mask, _ = r.render(cam)
-        backend = r.backend
-        r.close()
-    except Exception as exc:  # any VTK/GL failure means the same thing to a user
-        raise Unavailable(f"render self-test failed ({type(exc).__name__}: {exc}): {INSTALL_HINT}") from exc
+def _selftest() -> dict:
+    """Render a tiny sphere here; returns the backend, raises when nothing is drawn."""
+    import pyvista as pv
+    import vtk
+
+    sphere = pv.Sphere(radius=0.5)
+    r = Renderer([(np.asarray(sphere.points, float), sphere.faces.reshape(-1, 4)[:, 1:], {"kind": "neutral"},
+                   np.asarray(sphere.point_normals))],
+                 {"azimuth": [0.0], "elevation": [45.0], "intensity": [1.0], "ambient": 0.2, "diffuse": 0.8,
+                  "specular": 0.0, "specular_power": 1.0}, 32, 24)
+    pos = np.array([3.0, 0.0, 0.0])
+    cam = dict(position=pos, focal=np.zeros(3), c2w=cameras.look_at(pos, np.zeros(3), np.array([0, 0, 1.0])),
+               fov_deg=30.0, distance=3.0, shift=(0, 0))
+    rgb, mask, _ = r.render(cam)
+    backend = r.backend
+    r.close()
     if not mask.any() or rgb.max() == 0:
-        raise Unavailable(f"render self-test drew nothing with {backend}: {INSTALL_HINT}")
-    return {"backend": backend, "vtk": __import__("vtk").vtkVersion.GetVTKVersion()}
+        raise RuntimeError(f"the self-test scene rendered empty with {backend}")
+    return {"backend": backend, "vtk": vtk.vtkVersion.GetVTKVersion()}
+
+
+#: Seconds the start-up self-test may take.
+SELFTEST_TIMEOUT_S = 120
+
+
+def preflight(cfg: RenderConfig) -> dict:
+    """Start-up self-test in a child process (a missing GL backend can crash
+    VTK outright); fails with what to install when no backend works."""
+    import subprocess
+    import sys
+
+    code = "import json; from stages.render import _selftest; print('VOLSURF_SELFTEST ' + json.dumps(_selftest()))"
+    root = str(Path(__file__).resolve().parent.parent)
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S, cwd=root)
+    except subprocess.TimeoutExpired as exc:
+        raise Unavailable(f"render self-test hung for {SELFTEST_TIMEOUT_S} s: {INSTALL_HINT}") from exc
+    for line in proc.stdout.splitlines():
+        if line.startswith("VOLSURF_SELFTEST "):
+            return json.loads(line.split(" ", 1)[1])
+    tail = "\n".join((proc.stderr or "").strip().splitlines()[-5:])
+    raise Unavailable(f"render self-test failed (exit code {proc.returncode}): {INSTALL_HINT}\n{tail}")
 
 
 STAGE = Stage(

@@ -1,0 +1,203 @@
+"""Render: cameras proven against the mask and depth, textures, presets, determinism, flags."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image, ImageDraw
+
+from pipeline.config import load_domain
+from pipeline.registry import STAGES
+from pipeline.runner import RunOptions, Runner
+from stages import render
+from stages.geometry import cameras
+
+#: Acceptance numbers of the render issue.
+MASK_IOU_MIN = 0.98
+DEPTH_MEDIAN_MAX = 0.002  # normalized units
+VIEWS = 4
+
+
+def run_domain(tmp_path, source=None, overrides=(), domain="generic", stages_upto="render"):
+    names = [s.name for s in STAGES]
+    cfg = load_domain(domain, STAGES, tuple(overrides), None if source is None else str(source))
+    r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True))
+    r.run(names[: names.index(stages_upto) + 1])
+    return r
+
+
+def views_by_asset(r: Runner) -> dict:
+    out = {}
+    for v in r.table_rows("render", "views"):
+        out.setdefault(v["asset_id"], []).append(v)
+    return out
+
+
+def normalized_mesh(r: Runner, asset_id: str) -> trimesh.Trimesh:
+    """The ingest mesh in the normalized frame (what the render shows)."""
+    from stages.ingest import load_mesh_npz
+
+    norm = r.current_rows("normalize")[asset_id]
+    v, f = load_mesh_npz(r.root / f"artifacts/ingest/{asset_id}/mesh.npz")
+    return trimesh.Trimesh((v - np.asarray(norm["center"])) * norm["scale"], f, process=False)
+
+
+#: Supersampling of the reference rasterizer: PIL fills every pixel a polygon
+#: touches, a dilation of up to a pixel that shrinks to 1/SS at SS x SS.
+SS = 8
+
+
+def raster_mask(mesh: trimesh.Trimesh, K, c2w, w, h) -> np.ndarray:
+    """Independent mask: project the vertices with K and c2w, fill the triangles.
+
+    Pixel centers sit at integer coordinates (OpenCV); a pixel is in the
+    mask when most of its SS x SS sub-pixels are covered.
+    """
+    uv, _ = cameras.project(mesh.vertices, K, c2w)
+    img = Image.new("L", (w * SS, h * SS), 0)
+    draw = ImageDraw.Draw(img)
+    for tri in (uv[mesh.faces] + 0.5) * SS - 0.5:
+        draw.polygon([tuple(p) for p in tri], fill=255)
+    sub = np.asarray(img, np.float32).reshape(h, SS, w, SS).mean(axis=(1, 3))
+    return sub >= 127.5
+
+
+def check_cameras(r: Runner, tmp_path) -> list[float]:
+    ious = []
+    for asset_id, views in views_by_asset(r).items():
+        mesh = normalized_mesh(r, asset_id)
+        for v in views:
+            K, c2w = np.array(v["K"]).reshape(3, 3), np.array(v["c2w"]).reshape(4, 4)
+            mask = np.asarray(Image.open(r.root / v["mask"])) > 0
+            ref = raster_mask(mesh, K, c2w, v["width"], v["height"])
+            iou = (mask & ref).sum() / (mask | ref).sum()
+            ious.append(iou)
+            assert iou >= MASK_IOU_MIN, (asset_id, v["view"], iou)
+            depth = np.load(r.root / v["depth"])
+            assert ((depth > 0) == mask).all()
+            pts = cameras.backproject(depth, K, c2w)
+            _, dist, _ = trimesh.proximity.closest_point(mesh, pts[:: max(1, len(pts) // 3000)])
+            assert np.median(dist) <= DEPTH_MEDIAN_MAX, (asset_id, v["view"], np.median(dist))
+            R = c2w[:3, :3]
+            assert np.allclose(R.T @ R, np.eye(3), atol=1e-9)
+            assert np.allclose(trimesh.transformations.quaternion_matrix(v["quaternion"])[:3, :3], R, atol=1e-9)
+    return ious
+
+
+def test_cameras_match_mask_and_depth_on_primitives(tmp_path):
+    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=7", f"render.views={VIEWS}"))
+    assert r.results["render"].counts["ok"] == 7
+    assert len(check_cameras(r, tmp_path)) == 7 * VIEWS
+
+
+def test_cameras_match_mask_and_depth_on_shared_meshes(shared_meshes, tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for rel in ("generic/ods_penguin.obj", "generic/tri_Duck.glb", "human/ods_human_man_smpl.obj", "coral/rc_coral.stl"):
+        (src / Path(rel).name).symlink_to(shared_meshes / rel)
+    r = run_domain(tmp_path, src, (f"render.views={VIEWS}",))
+    assert r.results["render"].counts["ok"] == 4
+    check_cameras(r, tmp_path)
+
+
+def test_textures_and_materials(shared_meshes, tmp_path):
+    src = tmp_path / "src"
+    (src / "banana").mkdir(parents=True)
+    for f in (shared_meshes / "food" / "ycb_banana").iterdir():
+        (src / "banana" / f.name).symlink_to(f)
+    (src / "Duck.glb").symlink_to(shared_meshes / "generic" / "tri_Duck.glb")
+    (src / "penguin.obj").symlink_to(shared_meshes / "generic" / "ods_penguin.obj")
+    sphere = trimesh.creation.icosphere(3)
+    sphere.visual.vertex_colors = np.tile([200, 30, 30, 255], (len(sphere.vertices), 1))
+    sphere.export(src / "red.ply")
+    r = run_domain(tmp_path, src, ("render.views=2",))
+    ing = {a: row["source_path"] for a, row in r.current_rows("ingest").items()}
+    rows = {ing[a]: row for a, row in r.current_rows("render").items()}
+    assert rows["Duck.glb"]["material"] == "image"
+    assert rows["banana/textured_simple_reoriented.obj"]["material"] == "image"
+    assert rows["red.ply"]["material"] == "vertex_color"
+    assert rows["penguin.obj"]["material"] == "neutral"
+    views = views_by_asset(r)
+
+    def mean_rgb(name):
+        a = next(k for k, v in ing.items() if v == name)
+        v = views[a][0]
+        rgb = np.asarray(Image.open(r.root / v["image"])).astype(float)
+        return rgb[np.asarray(Image.open(r.root / v["mask"])) > 0].mean(axis=0)
+
+    red, duck, banana, grey = (mean_rgb(n) for n in ("red.ply", "Duck.glb", "banana/textured_simple_reoriented.obj", "penguin.obj"))
+    assert red[0] > 2 * red[1] and red[0] > 2 * red[2]  # vertex colours reach the image
+    assert duck[2] < 0.6 * duck[0] and banana[2] < 0.6 * banana[0]  # yellow textures, not grey
+    assert abs(grey[0] - grey[2]) < 10  # neutral material is grey
+
+
+def test_presets_set_resolution_and_views(tmp_path):
+    gen = load_domain("generic", STAGES).stages["render"]
+    assert (gen.width, gen.height, gen.views, gen.fov_range) == (682, 512, 40, (24.0, 28.0))
+    cor = load_domain("generic", STAGES, ("render.preset=corals",)).stages["render"]
+    assert (cor.width, cor.height, cor.fov_range, cor.lights_range) == (1024, 768, (22.0, 40.0), (32, 32))
+    hum = load_domain("generic", STAGES, ("render.preset=human",)).stages["render"]
+    assert hum.ambient_range == (0.22, 0.33)
+    # explicit keys win over the preset
+    mixed = load_domain("generic", STAGES, ("render.preset=corals", "render.width=100")).stages["render"]
+    assert (mixed.width, mixed.height) == (100, 768)
+    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=1", "render.preset=corals", "render.views=3"))
+    views = r.table_rows("render", "views")
+    assert len(views) == 3 and {(v["width"], v["height"]) for v in views} == {(1024, 768)}
+    img = Image.open(r.root / views[0]["image"])
+    assert img.size == (1024, 768)
+    assert any(v["shift_px"] != [0, 0] for v in views)
+    check_cameras(r, tmp_path)  # the image shift is in K
+
+
+def test_camera_sampling_is_area_uniform_and_in_range():
+    cfg = render.RenderConfig(views=20000)
+    cams = render.sample_cameras(cfg, np.random.default_rng(0))
+    el = np.array([c["elevation_deg"] for c in cams])
+    d = np.array([c["distance"] for c in cams])
+    assert np.abs(el).max() < 84.0
+    # area-uniform: sin(elevation) is uniform, so |el| > 30 deg holds ~ 1 - sin(30)/sin(84) of views
+    share = (np.abs(el) > 30).mean()
+    assert share == pytest.approx(1 - 0.5 / np.sin(np.radians(84)), abs=0.02)
+    assert d.min() >= 3.0 and d.max() <= 3.7 and np.median(d) < 3.35  # biased toward closer views
+    assert all(np.abs(c["jitter"]).max() <= 0.03 for c in cams)
+
+
+def test_renders_are_reproducible(tmp_path):
+    a = run_domain(tmp_path / "a", domain="primitives", overrides=("ingest.count=2", "render.views=3"))
+    b = run_domain(tmp_path / "b", domain="primitives", overrides=("ingest.count=2", "render.views=3"))
+    va = sorted(a.table_rows("render", "views"), key=lambda v: (v["asset_id"], v["view"]))
+    vb = sorted(b.table_rows("render", "views"), key=lambda v: (v["asset_id"], v["view"]))
+    assert [v["c2w"] for v in va] == [v["c2w"] for v in vb]
+    for x, y in zip(va, vb):
+        assert np.array_equal(np.asarray(Image.open(a.root / x["image"])), np.asarray(Image.open(b.root / y["image"])))
+    # a changed render setting re-keys the stage
+    c = run_domain(tmp_path / "a", domain="primitives", overrides=("ingest.count=2", "render.views=3", "render.fov_range=[30.0, 31.0]"))
+    assert c.results["render"].counts["ok"] == 2 and c.results["metrics"].skipped == 2
+
+
+def test_clipped_views_are_flagged_and_rejected(tmp_path):
+    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=1", "render.views=3", "render.distance_range=[0.9, 0.9]"))
+    row = next(iter(r.current_rows("render").values()))
+    assert (row["status"], row["reason"]) == ("rejected", "bad_views")
+    assert row["views_clipped"] == 3
+    flags = render.view_flags(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), bool), 0.01)
+    assert flags["empty"] and flags["black"] and not flags["clipped"]
+
+
+def test_preflight_reports_a_missing_backend():
+    env = {**os.environ, "VTK_DEFAULT_OPENGL_WINDOW": "vtkXOpenGLRenderWindow"}
+    env.pop("DISPLAY", None)
+    code = ("from stages.render import preflight, RenderConfig\n"
+            "from stages.base import Unavailable\n"
+            "try:\n    preflight(RenderConfig())\nexcept Unavailable as e:\n    print('UNAVAILABLE', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300,
+                         cwd=Path(__file__).resolve().parent.parent)
+    assert "UNAVAILABLE" in out.stdout and "apt-get install" in out.stdout, out.stdout + out.stderr
+    assert render.preflight(render.RenderConfig())["backend"].startswith("vtk")
