@@ -33,9 +33,14 @@ def documented_columns() -> dict[str, set[str]]:
 def test_every_manifest_column_is_documented():
     docs = documented_columns()
     assert set(COMMON_NAMES) <= docs.get("Common columns", set())
+    from manifests.schemas import TABLE_NAMES
+
     for st in STAGES:
         missing = {f.name for f in st.fields} - docs.get(st.name, set())
         assert not missing, f"manifests/README.md section '{st.name}' lacks {sorted(missing)}"
+        for table, fields in st.tables.items():
+            missing = ({f.name for f in fields} | set(TABLE_NAMES)) - docs.get(table, set())
+            assert not missing, f"manifests/README.md section '{table}' lacks {sorted(missing)}"
 
 
 def _table(ids, t0=0):
