@@ -81,6 +81,8 @@ def _summary(runner: Runner) -> None:
         table.add_row(name, str(r.inputs), str(r.skipped), str(r.counts["ok"]), str(r.counts["rejected"]),
                       str(r.counts["failed"]), reasons, f"{r.seconds:.1f}")
     console.print(table)
+    for name, why in runner.skipped.items():
+        console.print(f"[yellow]skipped {name}:[/] {why}", highlight=False)
     console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)
 
 

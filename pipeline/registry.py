@@ -6,9 +6,9 @@ worker process by that module path.
 
 from __future__ import annotations
 
-from stages import ingest, metrics, normalize, render, watertight
+from stages import features, ingest, metrics, normalize, reconstruct, render, watertight
 
-STAGES = [ingest.STAGE, watertight.STAGE, normalize.STAGE, metrics.STAGE, render.STAGE]
+STAGES = [ingest.STAGE, watertight.STAGE, normalize.STAGE, metrics.STAGE, render.STAGE, reconstruct.STAGE, features.STAGE]
 
 
 def stage_ref(stage) -> str:

@@ -41,7 +41,7 @@ from pipeline.config import ConfigError, DomainConfig
 from pipeline.executors import Outcome, Task, make_executor
 from pipeline.keys import asset_seed, config_hash, stage_key
 from pipeline.registry import STAGES, chain, stage_ref
-from stages.base import AssetInput
+from stages.base import AssetInput, Unavailable
 
 log = logging.getLogger("volsurf")
 KEY_FILE = ".key"
@@ -158,6 +158,7 @@ class Runner:
         self.started_at = utcnow()
         self._log_handler: logging.Handler | None = None
         self.extra_info: dict = {}
+        self.skipped: dict[str, str] = {}
 
     # ----------------------------------------------------------------- paths
     def manifest_dir(self, stage: str) -> Path:
@@ -240,6 +241,13 @@ class Runner:
         else:
             ups = [s.name for s in chain(self.stages, stage)[:-1]]
             rows = {u: self.current_rows(u) for u in ups}
+            tables: dict[str, dict[str, list]] = {}
+            for u in ups:
+                for name in self.by_name[u].tables:
+                    grouped: dict[str, list] = {}
+                    for r in self.table_rows(u, name):
+                        grouped.setdefault(r["asset_id"], []).append(r)
+                    tables[name] = grouped
             for asset_id in sorted(rows[ups[0]]):
                 keys = self.key_chain(asset_id, stage)
                 upstream = {}
@@ -249,6 +257,8 @@ class Runner:
                         break
                     upstream[u] = r
                 else:
+                    for name, grouped in tables.items():
+                        upstream[name] = grouped.get(asset_id, [])
                     key, seed = keys[stage]
                     inp = AssetInput(
                         asset_id=asset_id,
@@ -288,6 +298,7 @@ class Runner:
             "options": dataclasses.asdict(self.opts),
             "config": self.domain.to_dict(),
             "stages": {k: v.to_dict() for k, v in self.results.items()},
+            "skipped_stages": dict(self.skipped),
         }
         info.update(self.extra_info)
         mio.atomic_write_json(self.root / "runs" / f"{self.run_id}.json", info)
@@ -464,7 +475,14 @@ class Runner:
         status = "failed"
         try:
             for name in [s.name for s in self.stages if s.name in stage_names]:
-                self.run_stage(name, progress)
+                try:
+                    self.run_stage(name, progress)
+                except Unavailable as exc:
+                    if not (self.by_name[name].optional and len(stage_names) > 1):
+                        raise
+                    self.results.pop(name, None)
+                    self.skipped[name] = str(exc)
+                    log.warning("stage %s skipped: %s", name, exc)
             status = "finished"
         except KeyboardInterrupt:
             status = "interrupted"

@@ -126,7 +126,8 @@ class AssetInput:
     ----------
     asset_id : str
     rows : dict of str to dict
-      The asset's ok rows of the upstream stages, by stage name.
+      The asset's ok rows of the upstream stages, by stage name, and the
+      rows of their extra tables by table name (a list each, e.g. ``views``).
     artifact_dirs : dict of str to Path
       Each upstream stage's artifact folder for this asset.
     source : dict, optional
@@ -180,6 +181,9 @@ class Stage:
       ``preflight(cfg) -> dict`` run once in the main process before any asset:
       checks the environment (a rendering backend, a model) and returns facts
       for the run record; raises :class:`Unavailable` with the fix.
+    optional : bool
+      ``volsurf run`` skips the stage, with its message, when it is
+      :class:`Unavailable` (its assets stay pending) instead of stopping.
     """
 
     name: str
@@ -193,6 +197,7 @@ class Stage:
     path_columns: tuple = ()
     presets: dict = field(default_factory=dict)
     preflight: Callable | None = None
+    optional: bool = False
 
     @property
     def schema(self) -> pa.Schema:

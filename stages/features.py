@@ -1,0 +1,173 @@
+"""Stage ``features``: one frozen DINOv3 descriptor per masked view.
+
+DINOv3 ViT-S/16 through Hugging Face transformers (``DINOv3ViTModel``,
+transformers >= 4.56), weights from a local folder or a hub id
+(``features.model``); nothing is downloaded by tests or CI. Preprocessing
+is ours (no torchvision): the view composited on black, resized to
+``image_size`` (a multiple of the patch size), scaled to [0, 1] and
+normalized with the ImageNet mean and std. Descriptors are the pooler
+(CLS) output, or the mean of the patch tokens under the mask
+(``pooling = "mask_mean"``); stored as float16 (V, D) in ``features.npy``.
+
+With no model configured the stage cannot run: ``volsurf features`` says how
+to provide one, and ``volsurf run`` skips it with that message, leaving the
+assets pending (not failed, not faked).
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from stages.base import Rejected, Stage, StageResult, Unavailable, option
+
+ARTIFACT = "features.npy"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+HOW_TO = (
+    "set features.model to a local DINOv3 folder (saved with save_pretrained, e.g. a snapshot of "
+    "facebook/dinov3-vits16-pretrain-lvd1689m) or a hub id on a machine that can reach the hub: "
+    "--set features.model=/path/to/dinov3-vits16; it needs pip install torch 'transformers>=4.56'"
+)
+_MODELS: dict = {}  # (model, device) -> (model, processor facts), one load per worker process
+
+
+@dataclass(frozen=True)
+class FeaturesConfig:
+    model: str = option("", "Local DINOv3 folder or hub id (empty: the stage waits, assets stay pending).")
+    pooling: str = option("cls", "Descriptor: cls (pooler output) or mask_mean (mean of patch tokens under the mask).", choices=("cls", "mask_mean"))
+    image_size: int = option(224, "Square input size in pixels (a multiple of the patch size).")
+    batch_size: int = option(16, "Views per forward pass.", significant=False)
+    device: str = option("auto", "auto (GPU when present), cpu or cuda.", significant=False)
+
+
+FIELDS = [
+    pa.field("model", pa.string()),
+    pa.field("model_revision", pa.string()),
+    pa.field("pooling", pa.string()),
+    pa.field("num_views", pa.int32()),
+    pa.field("dim", pa.int32()),
+    pa.field("dtype", pa.string()),
+    pa.field("device", pa.string()),
+]
+
+
+def _require():
+    try:
+        import torch
+        from transformers import DINOv3ViTModel
+    except ImportError as exc:
+        raise Unavailable(f"features stage needs torch and transformers>=4.56 ({exc}): pip install torch 'transformers>=4.56'") from exc
+    return torch, DINOv3ViTModel
+
+
+def load(model: str, device: str = "auto"):
+    """The DINOv3 model (cached per process) and the device it is on."""
+    if not model:
+        raise Unavailable(f"features: no model configured; {HOW_TO}")
+    torch, cls = _require()
+    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    key = (model, dev)
+    if key not in _MODELS:
+        kwargs = {"local_files_only": True} if Path(model).exists() else {}
+        m = cls.from_pretrained(model, **kwargs).to(dev).eval()
+        _MODELS[key] = m
+    return _MODELS[key], dev
+
+
+def preprocess(images: list[np.ndarray], masks: list[np.ndarray], size: int) -> np.ndarray:
+    """(V, 3, size, size) float32: masked views on black, resized, ImageNet-normalized."""
+    from PIL import Image
+
+    out = np.empty((len(images), 3, size, size), np.float32)
+    mean, std = np.array(IMAGENET_MEAN, np.float32), np.array(IMAGENET_STD, np.float32)
+    for i, (img, m) in enumerate(zip(images, masks)):
+        rgb = np.where(m[..., None], img, 0).astype(np.uint8)
+        x = np.asarray(Image.fromarray(rgb).resize((size, size), Image.BILINEAR), np.float32) / 255.0
+        out[i] = ((x - mean) / std).transpose(2, 0, 1)
+    return out
+
+
+def patch_masks(masks: list[np.ndarray], size: int, patch: int) -> np.ndarray:
+    """(V, P) bool: patches whose resized mask is mostly object."""
+    from PIL import Image
+
+    g = size // patch
+    out = []
+    for m in masks:
+        small = np.asarray(Image.fromarray(m.astype(np.uint8) * 255).resize((g, g), Image.BOX), np.float32) / 255.0
+        out.append((small >= 0.5).ravel())
+    return np.array(out)
+
+
+def embed(model, dev: str, batch: np.ndarray, masks: list[np.ndarray], cfg: FeaturesConfig) -> np.ndarray:
+    """(V, D) float32 descriptors of preprocessed views."""
+    import torch
+
+    feats = []
+    patch = int(model.config.patch_size)
+    pm = patch_masks(masks, cfg.image_size, patch) if cfg.pooling == "mask_mean" else None
+    with torch.inference_mode():
+        for s in range(0, len(batch), cfg.batch_size):
+            x = torch.from_numpy(batch[s : s + cfg.batch_size]).to(dev)
+            out = model(pixel_values=x)
+            if cfg.pooling == "cls":
+                f = out.pooler_output
+            else:
+                tokens = out.last_hidden_state[:, 1 + int(getattr(model.config, "num_register_tokens", 0)) :]
+                w = torch.from_numpy(pm[s : s + cfg.batch_size].astype(np.float32)).to(dev)
+                w = torch.where(w.sum(1, keepdim=True) > 0, w, torch.ones_like(w))  # empty mask: plain mean
+                f = (tokens * w[..., None]).sum(1) / w.sum(1, keepdim=True)
+            feats.append(f.float().cpu().numpy())
+    return np.concatenate(feats)
+
+
+def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
+    from PIL import Image
+
+    if cfg.image_size <= 0:
+        raise Rejected("bad_config", "features.image_size must be positive")
+    model, dev = load(cfg.model, cfg.device)
+    patch = int(model.config.patch_size)
+    if cfg.image_size % patch:
+        raise Rejected("bad_config", f"features.image_size={cfg.image_size} is not a multiple of the patch size {patch}")
+    root = Path(inp.artifact_dirs["render"]).parent.parent.parent
+    views = sorted(inp.rows["views"], key=lambda r: r["view"])
+    images = [np.asarray(Image.open(root / v["image"]).convert("RGB")) for v in views]
+    masks = [np.asarray(Image.open(root / v["mask"])) > 0 for v in views]
+    feats = embed(model, dev, preprocess(images, masks, cfg.image_size), masks, cfg).astype(np.float16)
+    buf = io.BytesIO()
+    np.save(buf, feats)
+    data = buf.getvalue()
+    cols = {
+        "model": cfg.model,
+        "model_revision": str(getattr(model.config, "_commit_hash", "") or "") or None,
+        "pooling": cfg.pooling,
+        "num_views": len(views),
+        "dim": int(feats.shape[1]),
+        "dtype": "float16",
+        "device": dev,
+    }
+    return StageResult(columns=cols, artifacts={ARTIFACT: lambda path: path.write_bytes(data)})
+
+
+def preflight(cfg: FeaturesConfig) -> dict:
+    _, dev = load(cfg.model, cfg.device)
+    return {"model": cfg.model, "device": dev}
+
+
+STAGE = Stage(
+    name="features",
+    version=1,
+    needs="reconstruct",
+    config=FeaturesConfig,
+    fields=FIELDS,
+    run=run,
+    doc="One frozen DINOv3 ViT-S/16 descriptor per masked view (float16, V x 384).",
+    preflight=preflight,
+    optional=True,
+)
