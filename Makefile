@@ -7,6 +7,9 @@ DOMAIN ?= primitives
 OUT    ?= data
 ARGS   ?=
 FIXTURES ?= build/fixtures
+# torch for the features stage and its tests; a CPU build is enough (below 2.14
+# this machine's CPU wheel is picked; on a GPU box set TORCH_SPEC=torch)
+TORCH_SPEC ?= torch>=2.4,<2.14
 BIN    := $(VENV)/bin
 
 .PHONY: setup dataset test fixtures bench clean
@@ -14,7 +17,8 @@ BIN    := $(VENV)/bin
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e '.[test,features]'
 	touch $@
 
 setup: $(BIN)/.installed

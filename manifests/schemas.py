@@ -24,6 +24,7 @@ COMMON_FIELDS = [
     pa.field("reason", pa.string()),
     pa.field("error", pa.string()),
     pa.field("key", pa.string(), nullable=False),
+    pa.field("parent_key", pa.string()),
     pa.field("stage_version", pa.int32(), nullable=False),
     pa.field("config_hash", pa.string(), nullable=False),
     pa.field("seed", pa.int64(), nullable=False),

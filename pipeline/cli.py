@@ -140,6 +140,30 @@ def run_all(
              force=force, fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet)
 
 
+@app.command("export")
+def export_cmd(
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    set_: SetOpt = None,
+    require: Annotated[Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")] = None,
+):
+    """Write the trainer table dataset.parquet: one row per asset with ground truth, views, points, features, split."""
+    from pipeline.export import export
+
+    bad = [r for r in (require or []) if r != "features"]
+    try:
+        if bad:
+            raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
+        runner = make_runner(domain, out, None, None, None, False, False, None, set_, True)
+        table, path = export(runner, runner.domain.export, require_features="features" in (require or []))
+    except (ConfigError, SourceError, ManifestError) as exc:
+        _fail(str(exc), 2)
+    splits = table.column("split").to_pylist()
+    feats = sum(table.column("has_features").to_pylist())
+    console.print(f"wrote {path}: {table.num_rows} assets (train {splits.count('train')}, val {splits.count('val')}; "
+                  f"{feats} with features)", highlight=False)
+
+
 @app.command("status")
 def status_cmd(
     domain: DomainOpt = DEFAULT_DOMAIN,

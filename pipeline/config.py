@@ -67,6 +67,7 @@ class DomainConfig:
     runner: RunnerConfig
     stages: dict = field(default_factory=dict)
     preset: str = ""
+    export: object = None
 
     def to_dict(self) -> dict:
         return {
@@ -75,6 +76,7 @@ class DomainConfig:
             "seed": self.seed,
             "preset": self.preset,
             "runner": dataclasses.asdict(self.runner),
+            "export": dataclasses.asdict(self.export) if self.export is not None else None,
             "stages": {k: dataclasses.asdict(v) for k, v in self.stages.items()},
         }
 
@@ -185,7 +187,7 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc})") from exc
     by_name = {s.name: s for s in stages}
-    tables: dict[str, dict] = {"runner": {}, **{n: {} for n in by_name}}
+    tables: dict[str, dict] = {"runner": {}, "export": {}, **{n: {} for n in by_name}}
     top = {"name": path.stem, "source": "", "seed": 42}
     for key, value in data.items():
         if key in ("name", "source", "seed"):
@@ -193,7 +195,7 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
         elif key in tables and isinstance(value, dict):
             tables[key] = dict(value)
         else:
-            raise ConfigError(f"{path}: unknown key {key!r}; expected name, source, seed, [runner] or a stage table ({', '.join(by_name)})")
+            raise ConfigError(f"{path}: unknown key {key!r}; expected name, source, seed, [runner], [export] or a stage table ({', '.join(by_name)})")
     for text in overrides:
         parts, value = parse_override(text)
         if len(parts) == 1 and parts[0] in ("source", "seed"):
@@ -201,7 +203,7 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
         elif len(parts) == 2 and parts[0] in tables:
             tables[parts[0]][parts[1]] = value
         else:
-            raise ConfigError(f"--set {text!r}: unknown key; use seed=, source=, runner.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}")
+            raise ConfigError(f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}")
     if source is not None:
         top["source"] = str(source)
     if not isinstance(top["seed"], int) or isinstance(top["seed"], bool):
@@ -214,8 +216,12 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
             if preset not in st.presets:
                 raise ConfigError(f"{path} [{n}]: unknown preset {preset!r}; known: {', '.join(st.presets)}")
             tables[n] = {**st.presets[preset], **tables[n]}
+    from pipeline.export import ExportConfig
+
     runner = build_config(RunnerConfig, tables.pop("runner"), f"{path} [runner]")
+    export = build_config(ExportConfig, tables.pop("export"), f"{path} [export]")
     if runner.workers < 0:
         raise ConfigError(f"{path} [runner]: workers must be >= 0")
     cfgs = {n: build_config(by_name[n].config, tables[n], f"{path} [{n}]") for n in by_name}
-    return DomainConfig(name=str(top["name"]), source=top["source"], seed=top["seed"], runner=runner, stages=cfgs, preset=str(path))
+    return DomainConfig(name=str(top["name"]), source=top["source"], seed=top["seed"], runner=runner, stages=cfgs,
+                        preset=str(path), export=export)

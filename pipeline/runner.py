@@ -94,6 +94,7 @@ class _Item:
     seed: int
     inp: AssetInput
     base: dict
+    parent_key: str = ""
 
 
 def utcnow() -> dt.datetime:
@@ -237,7 +238,7 @@ class Runner:
             for src in self.source_items():
                 key, seed = self.key_chain(src.asset_id, stage)[stage]
                 inp = AssetInput(asset_id=src.asset_id, source=src.spec)
-                items.append(_Item(src.asset_id, key, seed, inp, dict(src.columns)))
+                items.append(_Item(src.asset_id, key, seed, inp, dict(src.columns), src.asset_id))
         else:
             ups = [s.name for s in chain(self.stages, stage)[:-1]]
             rows = {u: self.current_rows(u) for u in ups}
@@ -265,7 +266,7 @@ class Runner:
                         rows=upstream,
                         artifact_dirs={u: self.asset_dir(u, asset_id) for u in ups},
                     )
-                    items.append(_Item(asset_id, key, seed, inp, {}))
+                    items.append(_Item(asset_id, key, seed, inp, {}, keys[st.needs][0]))
         items = [i for i in items if in_shard(i.asset_id, self.opts.shard)]
         if self.opts.limit is not None:
             items = items[: self.opts.limit]
@@ -339,6 +340,7 @@ class Runner:
             "reason": outcome.reason,
             "error": outcome.error,
             "key": item.key,
+            "parent_key": item.parent_key,
             "stage_version": st.version,
             "config_hash": config_hash(self.cfg(stage)),
             "seed": item.seed,

@@ -282,8 +282,13 @@ def load_model(backend: str, model: str, device: str):
     return cls.from_pretrained(model).to(dev).eval(), dev
 
 
-def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu") -> Prediction:
-    """Run a loaded model (or any object with the same interface) on the views."""
+def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu", load_images=None) -> Prediction:
+    """Run a loaded model (or any object with the same interface) on the views.
+
+    ``load_images(paths)`` is the package's own image loader
+    (``mapanything.utils.image.load_images`` or
+    ``vggt.utils.load_fn.load_and_preprocess_images``) unless given.
+    """
     import tempfile
 
     from PIL import Image
@@ -296,15 +301,16 @@ def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu
             Image.fromarray(np.where(v.mask[..., None], v.image, 0).astype(np.uint8)).save(p)
             paths.append(str(p))
         if backend == "mapanything":
-            from mapanything.utils.image import load_images
-
+            if load_images is None:
+                from mapanything.utils.image import load_images
             out = model_obj.infer(load_images(paths), apply_mask=True, mask_edges=True, apply_confidence_mask=False)
             return mapanything_prediction(out, views)
         import torch
-        from vggt.utils.load_fn import load_and_preprocess_images
 
+        if load_images is None:
+            from vggt.utils.load_fn import load_and_preprocess_images as load_images
         with torch.no_grad():
-            pred = model_obj(load_and_preprocess_images(paths).to(device))
+            pred = model_obj(load_images(paths).to(device))
         return vggt_prediction(pred, views)
 
 
