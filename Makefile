@@ -1,9 +1,9 @@
 # volsurf — one command sets up and builds a dataset, one runs the tests.
-#   make dataset [DOMAIN=primitives] [OUT=data] [ARGS="--set ingest.count=50"]
+#   make dataset [DOMAIN=corals] [OUT=data] [ARGS="--set ingest.count=100"]
 #   make test
 PYTHON ?= python3
 VENV   ?= .venv
-DOMAIN ?= primitives
+DOMAIN ?= corals
 OUT    ?= data
 ARGS   ?=
 FIXTURES ?= build/fixtures
@@ -25,6 +25,8 @@ setup: $(BIN)/.installed
 
 dataset: setup
 	$(BIN)/volsurf run --domain $(DOMAIN) --out $(OUT) $(ARGS)
+	$(BIN)/volsurf export --domain $(DOMAIN) --out $(OUT) $(ARGS)
+	$(BIN)/volsurf card --domain $(DOMAIN) --out $(OUT) $(ARGS)
 	$(BIN)/volsurf status --domain $(DOMAIN) --out $(OUT) $(ARGS)
 
 test: setup

@@ -32,7 +32,7 @@ app = typer.Typer(
 console = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 160)
 err = Console(stderr=True, soft_wrap=True)
 
-DEFAULT_DOMAIN = "primitives"
+DEFAULT_DOMAIN = "corals"
 
 # Options shared by every command, defined once.
 DomainOpt = Annotated[str, typer.Option("--domain", "-d", help="Domain preset name (see pipeline/domains/) or a path to a .toml preset.")]
@@ -144,6 +144,7 @@ def run_all(
 def export_cmd(
     domain: DomainOpt = DEFAULT_DOMAIN,
     out: OutOpt = Path("data"),
+    source: SourceOpt = None,
     set_: SetOpt = None,
     require: Annotated[Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")] = None,
 ):
@@ -154,7 +155,7 @@ def export_cmd(
     try:
         if bad:
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
-        runner = make_runner(domain, out, None, None, None, False, False, None, set_, True)
+        runner = make_runner(domain, out, source, None, None, False, False, None, set_, True)
         table, path = export(runner, runner.domain.export, require_features="features" in (require or []))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
@@ -162,6 +163,25 @@ def export_cmd(
     feats = sum(table.column("has_features").to_pylist())
     console.print(f"wrote {path}: {table.num_rows} assets (train {splits.count('train')}, val {splits.count('val')}; "
                   f"{feats} with features)", highlight=False)
+
+
+@app.command("card")
+def card_cmd(
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    source: SourceOpt = None,
+    set_: SetOpt = None,
+):
+    """Write the dataset card (counts, label histograms, contact sheet) to OUT/<domain>/card/."""
+    from pipeline.card import write_card
+    from pipeline.report import status
+
+    try:
+        runner = make_runner(domain, out, source, None, None, False, False, None, set_, True)
+        folder = write_card(runner, status(runner))
+    except (ConfigError, SourceError, ManifestError) as exc:
+        _fail(str(exc), 2)
+    console.print(f"wrote {folder}/card.md, histograms.png, contact_sheet.png", highlight=False)
 
 
 @app.command("status")

@@ -4,7 +4,8 @@ Artifacts per asset:
 
 * ``mesh.npz`` — the merged geometry used for measurement: ``vertices``
   (V, 3) float64 in source units with every scene-node transform applied,
-  ``faces`` (F, 3) int64; vertices are not merged or reordered.
+  ``faces`` (F, 3) int64; vertices are not merged or reordered. Generated
+  assets with vertex colours add ``colors`` (V, 4) uint8.
 * ``source/…`` — the source file and its sidecars (hard links where the
   file system allows, copies otherwise), kept for textured rendering.
 """
@@ -36,6 +37,7 @@ PLACEHOLDER_TEXTURE_SIZE = (2, 2)
 @dataclass(frozen=True)
 class IngestConfig:
     count: int = option(24, "Number of assets a generator source makes.", significant=False)
+    families: dict = option({}, "Family mixing weights of a generator with families (corals); empty: its defaults.", significant=False)
     max_faces: int = option(2_000_000, "Meshes with more faces are rejected as too_large.")
 
 
@@ -46,6 +48,7 @@ FIELDS = [
     pa.field("duplicate_paths", pa.list_(pa.string())),
     pa.field("generator", pa.string()),
     pa.field("shape", pa.string()),
+    pa.field("family", pa.string()),
     pa.field("params", pa.string()),
     pa.field("analytic_volume", pa.float64()),
     pa.field("analytic_area", pa.float64()),
@@ -67,7 +70,7 @@ def enumerate_source(source: str, cfg: IngestConfig, seed: int):
     else is a folder of meshes.
     """
     if source.startswith("generator:"):
-        return generator_items(source.split(":", 1)[1], cfg.count, seed)
+        return generator_items(source.split(":", 1)[1], cfg.count, seed, dict(cfg.families))
     return scan_folder(Path(source))
 
 
@@ -112,10 +115,13 @@ def count_bodies(vertices: np.ndarray, faces: np.ndarray) -> int:
     return int(mesh.body_count)
 
 
-def npz_writer(vertices: np.ndarray, faces: np.ndarray):
+def npz_writer(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None):
     def write(path: Path) -> None:
         buf = io.BytesIO()
-        np.savez(buf, vertices=vertices, faces=faces)
+        arrays = {"vertices": vertices, "faces": faces}
+        if colors is not None:
+            arrays["colors"] = colors
+        np.savez(buf, **arrays)
         path.write_bytes(buf.getvalue())
 
     return write
@@ -144,6 +150,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
     spec = inp.source
     artifacts = {}
     cols: dict = {}
+    colors = None
     if spec["kind"] == "generator":
         gen = GENERATORS[spec["generator"]]
         params = spec["params"]
@@ -152,6 +159,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         cols.update(
             generator=spec["generator"],
             shape=params.get("shape") or params.get("family"),
+            family=params.get("family"),
             params=json.dumps(params, sort_keys=True),
             analytic_volume=vol,
             analytic_area=area,
@@ -159,6 +167,8 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         geometries = [mesh]
         vertices = np.asarray(mesh.vertices, np.float64)
         faces = np.asarray(mesh.faces, np.int64)
+        if mesh.visual.kind == "vertex":
+            colors = np.asarray(mesh.visual.vertex_colors, np.uint8)
     else:
         root = Path(spec["root"])
         path = root / spec["path"]
@@ -193,7 +203,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
     cols["bodies"] = count_bodies(vertices, faces)
     cols["texture"] = _texture_kind(geometries)
     cols["has_texture"] = cols["texture"] == "image"
-    artifacts[MESH_ARTIFACT] = npz_writer(vertices, faces)
+    artifacts[MESH_ARTIFACT] = npz_writer(vertices, faces, colors)
     return StageResult(columns=cols, artifacts=artifacts)
 
 

@@ -157,7 +157,7 @@ def scan_folder(root: Path) -> list[SourceItem]:
     return list(items.values())
 
 
-def generator_items(name: str, count: int, seed: int) -> list[SourceItem]:
+def generator_items(name: str, count: int, seed: int, weights: dict | None = None) -> list[SourceItem]:
     """``count`` assets of generator ``name`` under domain ``seed``."""
     from stages.generators import GENERATORS
 
@@ -166,7 +166,7 @@ def generator_items(name: str, count: int, seed: int) -> list[SourceItem]:
     gen = GENERATORS[name]
     items = []
     for i in range(count):
-        params = gen.draw_params(seed, i)
+        params = gen.draw_params(seed, i, weights or None)
         ident = {"generator": name, "version": gen.GENERATOR_VERSION, "params": params, "seed": seed, "index": i}
         asset_id = canonical_hash(ident)[:ID_HEX]
         items.append(

@@ -1,10 +1,12 @@
 """Procedural asset generators, by name.
 
 A generator module provides ``GENERATOR_VERSION``, ``draw_params(seed,
-index) -> dict`` (JSON-ready), ``build(params) -> trimesh.Trimesh`` and
-``analytic(params) -> (volume, area)`` (NaN where no closed form exists).
+index, weights=None) -> dict`` (JSON-ready; ``weights`` are family mixing
+weights where the generator has families), ``build(params) ->
+trimesh.Trimesh`` (vertex colours optional) and ``analytic(params) ->
+(volume, area)`` (NaN where no closed form exists).
 """
 
-from stages.generators import primitives
+from stages.generators import corals, primitives
 
-GENERATORS = {"primitives": primitives}
+GENERATORS = {"primitives": primitives, "corals": corals}

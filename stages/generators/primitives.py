@@ -25,8 +25,9 @@ SECTIONS = 256
 TORUS_SECTIONS = (192, 96)
 
 
-def draw_params(seed: int, index: int) -> dict:
-    """Shape, sizes and pose of primitive ``index`` under domain ``seed``.
+def draw_params(seed: int, index: int, weights: dict | None = None) -> dict:
+    """Shape, sizes and pose of primitive ``index`` under domain ``seed``
+    (shapes cycle; ``weights`` is unused).
 
     Returns a JSON-ready dict: ``shape``, ``size`` (shape-specific floats),
     ``rotation`` (unit quaternion w, x, y, z) and ``translation`` (3,).
