@@ -32,10 +32,11 @@ dataset: setup
 test: setup
 	$(BIN)/python -m pytest
 
+# regenerate the tiny fixture dataset, validate it, compare with tests/golden/
+# (make fixtures UPDATE=1 rewrites the goldens: review them as a diff)
 fixtures: setup
 	rm -rf $(FIXTURES)
-	$(BIN)/volsurf run --domain primitives --out $(FIXTURES) --quiet --set ingest.count=7
-	$(BIN)/volsurf validate --domain primitives --out $(FIXTURES)
+	$(BIN)/python -m pipeline.fixtures --out $(FIXTURES) $(if $(UPDATE),--update,)
 
 bench: setup
 	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -42,11 +42,17 @@ def test_every_command_is_in_the_readme():
 
 def test_run_status_validate(tmp_path):
     out = tmp_path / "data"
-    res = cli.invoke(app, ["run", "--out", str(out), "--quiet", "--workers", "0", "--set", "ingest.count=4"])
+    args = ["--domain", "primitives", "--out", str(out), "--set", "ingest.count=4", "--set", "render.views=2"]
+    res = cli.invoke(app, ["run", "--quiet", "--workers", "0", *args])
     assert res.exit_code == 0, res.output
-    res = cli.invoke(app, ["status", "--out", str(out), "--set", "ingest.count=4"])
+    res = cli.invoke(app, ["status", *args])
     assert res.exit_code == 0 and re.search(r"ingest\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0", res.output), res.output
-    res = cli.invoke(app, ["validate", "--out", str(out)])
+    assert re.search(r"reconstruct\s+│\s+4\s+│", res.output), res.output
+    res = cli.invoke(app, ["export", *args])
+    assert res.exit_code == 0 and "4 assets" in res.output, res.output
+    res = cli.invoke(app, ["card", *args])
+    assert res.exit_code == 0 and (out / "primitives" / "card" / "contact_sheet.png").exists()
+    res = cli.invoke(app, ["validate", "--domain", "primitives", "--out", str(out)])
     assert res.exit_code == 0 and "valid" in res.output
     run_files = list((out / "primitives" / "runs").glob("*.json"))
     assert run_files and (out / "primitives" / "config.json").exists()
@@ -55,7 +61,7 @@ def test_run_status_validate(tmp_path):
 @pytest.fixture
 def dataset(tmp_path):
     out = tmp_path / "data"
-    res = cli.invoke(app, ["ingest", "--out", str(out), "-q", "-w", "0", "--set", "ingest.count=3"])
+    res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", str(out), "-q", "-w", "0", "--set", "ingest.count=3"])
     assert res.exit_code == 0, res.output
     return out / "primitives"
 
@@ -63,7 +69,7 @@ def dataset(tmp_path):
 def test_validate_names_a_deleted_artifact(dataset, tmp_path):
     victim = next((dataset / "artifacts" / "ingest").glob("*/mesh.npz"))
     victim.unlink()
-    res = cli.invoke(app, ["validate", "--out", str(dataset.parent)])
+    res = cli.invoke(app, ["validate", "--domain", "primitives", "--out", str(dataset.parent)])
     assert res.exit_code == 1
     assert "artifact missing" in res.output and victim.parent.name in res.output
 
@@ -71,7 +77,7 @@ def test_validate_names_a_deleted_artifact(dataset, tmp_path):
 def test_validate_names_a_truncated_part(dataset):
     part = next((dataset / "manifests" / "ingest").glob("part-*.parquet"))
     part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
-    res = cli.invoke(app, ["validate", "--out", str(dataset.parent)])
+    res = cli.invoke(app, ["validate", "--domain", "primitives", "--out", str(dataset.parent)])
     assert res.exit_code == 1 and part.name in res.output and "unreadable" in res.output
 
 
@@ -83,7 +89,7 @@ def test_validate_on_empty_folder_fails(tmp_path):
 def test_config_errors_exit_2_with_the_fix(tmp_path):
     res = cli.invoke(app, ["ingest", "--domain", "generic", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "--source" in res.output
-    res = cli.invoke(app, ["ingest", "--out", str(tmp_path), "--set", "ingest.bogus=1"])
+    res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", str(tmp_path), "--set", "ingest.bogus=1"])
     assert res.exit_code == 2 and "bogus" in res.output
     res = cli.invoke(app, ["ingest", "--out", str(tmp_path), "--shard", "4/4"])
     assert res.exit_code == 2 and "shard" in res.output

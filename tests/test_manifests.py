@@ -105,7 +105,7 @@ def test_outside_readers_read_the_manifest_by_glob(tmp_path, reader):
 
     from pipeline.cli import app
 
-    res = CliRunner().invoke(app, ["ingest", "--out", str(tmp_path), "-q", "-w", "0", "--set", "ingest.count=3"])
+    res = CliRunner().invoke(app, ["ingest", "--domain", "primitives", "--out", str(tmp_path), "-q", "-w", "0", "--set", "ingest.count=3"])
     assert res.exit_code == 0, res.output
     glob = str(tmp_path / "primitives" / "manifests" / "ingest" / "part-*.parquet")
     if reader == "pyarrow":
