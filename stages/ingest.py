@@ -60,6 +60,7 @@ FIELDS = [
     pa.field("bbox_max", vec3()),
     pa.field("texture", pa.string()),
     pa.field("has_texture", pa.bool_()),
+    pa.field("photos", pa.int32()),
 ]
 
 
@@ -172,6 +173,12 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
     else:
         root = Path(spec["root"])
         path = root / spec["path"]
+        if spec["kind"] == "photos":
+            cols["photos"] = len(spec["photos"])
+            if not spec["photos"]:
+                raise Rejected("no_photos", "images/ and masks/ hold no pair with the same stem", cols)
+            if not spec["has_mesh"]:
+                raise Rejected("no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols)
         try:
             scene = trimesh.load(path, force="scene", process=False)
         except Exception as exc:  # parsers raise anything; the row keeps it

@@ -353,7 +353,9 @@ def load_views(inp) -> list[View]:
         img = np.asarray(Image.open(root / v["image"]).convert("RGB"))
         mask = np.asarray(Image.open(root / v["mask"])) > 0
         depth = np.load(root / v["depth"]) if v.get("depth") else None
-        views.append(View(img, mask, depth, np.array(v["K"]).reshape(3, 3), np.array(v["c2w"]).reshape(4, 4)))
+        K = np.array(v["K"]).reshape(3, 3) if v.get("K") is not None else None
+        c2w = np.array(v["c2w"]).reshape(4, 4) if v.get("c2w") is not None else None
+        views.append(View(img, mask, depth, K, c2w))
     return views
 
 
@@ -368,6 +370,10 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
     if not views:
         raise Rejected("no_views", "the asset has no rendered views")
     revision = ""
+    if cfg.backend in ("hull", "depth") and any(v.K is None or v.c2w is None for v in views):
+        raise Rejected("no_cameras", f"the {cfg.backend} backend needs every view's camera (photos without cameras.json: use mapanything or vggt)")
+    if cfg.backend == "depth" and any(v.depth is None for v in views):
+        raise Rejected("no_depth", "the depth backend needs rendered depth maps (real photos have none: use hull or a model)")
     if cfg.backend == "depth":
         pred = predict_depth(views, cfg.depth_noise, rng)
     elif cfg.backend == "hull":

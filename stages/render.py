@@ -377,7 +377,68 @@ def normalized_pieces(inp) -> list:
     return [((v - c) * s, f, mat, nrm) for v, f, mat, nrm in load_pieces(inp)]
 
 
+def _link(src: Path):
+    import os
+    import shutil
+
+    def write(path: Path) -> None:
+        try:
+            os.link(src, path)
+        except OSError:
+            shutil.copy2(src, path)
+
+    return write
+
+
+def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
+    """Real photos (the food domain) are not rendered: their images and masks
+    become the views, with cameras from ``cameras.json`` when given, moved
+    into the normalized frame (position (p - center) * scale; K unchanged)."""
+    from PIL import Image
+
+    src = Path(inp.artifact_dirs["ingest"]) / SOURCE_DIR
+    norm = inp.rows["normalize"]
+    c, s = np.asarray(norm["center"], float), float(norm["scale"])
+    cams = {}
+    if (src / "cameras.json").is_file():
+        cams = json.loads((src / "cameras.json").read_text())
+    spec_pairs = sorted((p.relative_to(src).as_posix(), (src / "masks").glob(p.stem + ".*")) for p in (src / "images").iterdir())
+    artifacts, rows, bad = {}, [], 0
+    for i, (img_rel, mask_glob) in enumerate(spec_pairs):
+        masks = sorted(mask_glob)
+        if not masks:
+            continue
+        img = np.asarray(Image.open(src / img_rel).convert("RGB"))
+        mask = np.asarray(Image.open(masks[0]).convert("L")) > 0
+        name = f"{i:03d}"
+        artifacts[f"images/{name}.png"] = _bytes_writer(_png(img, cfg.png_compression))
+        artifacts[f"masks/{name}.png"] = _bytes_writer(_png(mask.astype(np.uint8) * 255, cfg.png_compression))
+        cam = cams.get(Path(img_rel).name)
+        K = c2w = pos = quat = None
+        if cam is not None:
+            M = np.array(cam["c2w"], float).reshape(4, 4)
+            M[:3, 3] = (M[:3, 3] - c) * s
+            K, c2w, pos = list(map(float, cam["K"])), M.ravel().tolist(), M[:3, 3].tolist()
+            quat = cameras.quaternion(M[:3, :3]).tolist()
+        flags = view_flags(img, mask, cfg.min_coverage)
+        bad += flags["empty"] or flags["black"]
+        rows.append({"view": i, "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": None, "K": K,
+                     "c2w": c2w, "position": pos, "quaternion": quat, "width": img.shape[1], "height": img.shape[0],
+                     "shift_px": [0, 0], **flags})
+    cols = {"preset": "photos", "views": len(rows), "views_bad": bad, "views_empty": sum(r["empty"] for r in rows),
+            "views_clipped": sum(r["clipped"] for r in rows), "views_black": sum(r["black"] for r in rows),
+            "width": rows[0]["width"] if rows else None, "height": rows[0]["height"] if rows else None,
+            "material": "photo", "backend": "photos"}
+    if not rows:
+        raise Rejected("no_photos", "no image has a mask", cols)
+    if bad > cfg.max_bad_view_share * len(rows):
+        raise Rejected("bad_views", f"{bad} of {len(rows)} photos have an empty mask or are black", cols)
+    return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
+
+
 def run(inp, cfg: RenderConfig, rng) -> StageResult:
+    if inp.rows["ingest"].get("format") == "photos":
+        return adopt_photos(inp, cfg)
     cams = sample_cameras(cfg, rng)
     light = sample_lighting(cfg, rng)
     pieces = normalized_pieces(inp)

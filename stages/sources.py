@@ -129,7 +129,13 @@ def scan_folder(root: Path) -> list[SourceItem]:
     if not root.is_dir():
         raise SourceError(f"source folder not found: {root} (pass --source PATH to a folder of meshes)")
     items: dict[str, SourceItem] = {}
-    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES):
+    scenes = photo_scenes(root)
+    for scene in scenes:
+        item = photo_item(root, scene)
+        if item is not None:
+            items.setdefault(item.asset_id, item)
+    in_scene = lambda p: any(scene in p.parents for scene in scenes)  # noqa: E731
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES and not in_scene(p)):
         rel = path.relative_to(root).as_posix()
         extra = sidecars(path)
         try:
@@ -155,6 +161,53 @@ def scan_folder(root: Path) -> list[SourceItem]:
     for item in items.values():
         item.columns["duplicate_paths"] = list(item.duplicates)
     return list(items.values())
+
+
+PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg")
+CAMERAS_FILE = "cameras.json"
+
+
+def photo_scenes(root: Path) -> list[Path]:
+    """Folders holding real photos: an ``images/`` and a ``masks/`` subfolder."""
+    return sorted(p.parent for p in root.rglob("images") if p.is_dir() and (p.parent / "masks").is_dir())
+
+
+def photo_item(root: Path, scene: Path) -> SourceItem | None:
+    """One asset of real multi-view photos (the food domain).
+
+    A scene folder holds ``images/*`` and ``masks/*`` (same file stems; mask
+    nonzero = object), optionally ``cameras.json`` (per image file name: ``K``
+    9 floats and ``c2w`` 16 floats, OpenCV, the mesh's units) and the ground
+    truth as ``mesh.<obj|ply|stl|off|glb|gltf>``.
+    """
+    images = sorted(p for p in (scene / "images").iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
+    masks = {p.stem: p for p in (scene / "masks").iterdir() if p.suffix.lower() in PHOTO_SUFFIXES}
+    pairs = [(i, masks[i.stem]) for i in images if i.stem in masks]
+    meshes = sorted(p for p in scene.iterdir() if p.is_file() and p.stem == "mesh" and p.suffix.lower() in MESH_SUFFIXES)
+    main = meshes[0] if meshes else scene / "mesh.obj"
+    files = [x for pair in pairs for x in pair]
+    if (scene / CAMERAS_FILE).is_file():
+        files.append(scene / CAMERAS_FILE)
+    if meshes:
+        files += sidecars(main)
+    h = hashlib.sha256()
+    for f in ([main] if meshes else []) + files:
+        h.update(os.path.relpath(f, scene).encode() + b"\0")
+        _hash_file(h, f)
+    rel = scene.relative_to(root).as_posix()
+    return SourceItem(
+        asset_id=h.hexdigest()[:ID_HEX],
+        spec={
+            "kind": "photos",
+            "root": str(root.resolve()),
+            "path": main.relative_to(root).as_posix(),
+            "has_mesh": bool(meshes),
+            "sidecars": [f.relative_to(root).as_posix() for f in files],
+            "photos": [[i.relative_to(scene).as_posix(), m.relative_to(scene).as_posix()] for i, m in pairs],
+        },
+        columns={"source_path": rel, "format": "photos", "file_bytes": sum(f.stat().st_size for f in files),
+                 "duplicate_paths": []},
+    )
 
 
 def generator_items(name: str, count: int, seed: int, weights: dict | None = None) -> list[SourceItem]:

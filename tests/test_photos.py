@@ -1,0 +1,110 @@
+"""Real-photo scenes (the food domain): photos become views, no render stage."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from pipeline.config import load_domain
+from pipeline.registry import STAGES
+from pipeline.runner import RunOptions, Runner
+from stages import render
+from stages.geometry import cameras
+
+VIEWS = 12
+
+
+def make_scene(folder, with_cameras=True):
+    """A 'photographed' ellipsoid: our renderer plays the camera, in the mesh's own units."""
+    mesh = trimesh.creation.icosphere(4, radius=1.0)
+    mesh.apply_transform(np.diag([6.0, 4.0, 3.0, 1.0]))  # centimetres, say
+    mesh.apply_translation([10.0, -5.0, 2.0])
+    (folder / "images").mkdir(parents=True)
+    (folder / "masks").mkdir()
+    mesh.export(folder / "mesh.obj")
+    light = render.sample_lighting(render.RenderConfig(), np.random.default_rng(0))
+    r = render.Renderer([(mesh.vertices, mesh.faces, {"kind": "color", "color": (0.9, 0.6, 0.3)}, mesh.vertex_normals)], light, 320, 240)
+    cams = {}
+    rng = np.random.default_rng(1)
+    az, el = cameras.sample_directions(VIEWS, 70.0, rng)
+    center, diameter = mesh.bounds.mean(axis=0), 12.0
+    for i in range(VIEWS):
+        pos = center + 3.4 * diameter * cameras.direction(az[i], el[i])
+        c2w = cameras.look_at(pos, center, np.array([0, 0, 1.0]))
+        cam = dict(position=pos, focal=center, c2w=c2w, fov_deg=26.0, distance=3.4 * diameter, shift=(0, 0))
+        # photos are not in the unit frame: widen the clipping range for this test camera
+        rgb, mask, _ = _render(r, cam, diameter)
+        Image.fromarray(rgb).save(folder / "images" / f"IMG_{i:02d}.jpg", quality=95)
+        Image.fromarray(mask.astype(np.uint8) * 255).save(folder / "masks" / f"IMG_{i:02d}.png")
+        cams[f"IMG_{i:02d}.jpg"] = {"K": cameras.intrinsics(320, 240, 26.0).ravel().tolist(), "c2w": c2w.ravel().tolist()}
+    r.close()
+    if with_cameras:
+        (folder / "cameras.json").write_text(json.dumps(cams))
+    return mesh
+
+
+def _render(r, cam, extent):
+    c = r.pl.camera
+    c.position, c.focal_point = tuple(cam["position"]), tuple(cam["focal"])
+    c.up, c.view_angle = tuple(-cam["c2w"][:3, 1]), cam["fov_deg"]
+    c.clipping_range = (cam["distance"] - extent, cam["distance"] + extent)
+    r.pl.ren_win.Render()
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    r._w2i.Modified()
+    r._w2i.Update()
+    rgb = vtk_to_numpy(r._w2i.GetOutput().GetPointData().GetScalars()).reshape(r.h, r.w, -1)[::-1, :, :3]
+    r.pl.ren_win.GetZbufferData(0, 0, r.w - 1, r.h - 1, r._z)
+    zb = vtk_to_numpy(r._z).reshape(r.h, r.w)[::-1]
+    return np.ascontiguousarray(rgb), zb < 1.0, None
+
+
+def run(source, out, *overrides):
+    cfg = load_domain("food", STAGES, overrides, str(source))
+    r = Runner(cfg, out, options=RunOptions(workers=0, quiet=True))
+    r.run([s.name for s in STAGES])
+    return r
+
+
+def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
+    mesh = make_scene(tmp_path / "src" / "pasta")
+    r = run(tmp_path / "src", tmp_path / "out", "reconstruct.n_min=5000")
+    ing = next(iter(r.current_rows("ingest").values()))
+    assert (ing["status"], ing["format"], ing["photos"]) == ("ok", "photos", VIEWS)
+    m = next(iter(r.current_rows("metrics").values()))
+    assert m["volume_raw"] == pytest.approx(mesh.volume, rel=1e-9)
+    row = next(iter(r.current_rows("render").values()))
+    assert (row["status"], row["backend"], row["views"]) == ("ok", "photos", VIEWS)
+    views = r.table_rows("render", "views")
+    assert len(views) == VIEWS and all(v["depth"] is None and v["K"] is not None for v in views)
+    assert all((r.root / v["image"]).exists() and (r.root / v["mask"]).exists() for v in views)
+    rc = next(iter(r.current_rows("reconstruct").values()))
+    assert rc["status"] == "ok", rc
+    pts = np.load(r.root / rc["artifacts"][0])
+    norm = next(iter(r.current_rows("normalize").values()))
+    unit = trimesh.Trimesh((mesh.vertices - np.asarray(norm["center"])) * norm["scale"], mesh.faces)
+    _, d, _ = trimesh.proximity.closest_point(unit, pts[::20, :3] + np.asarray(rc["centroid"]))
+    assert np.median(d) < 0.03  # cameras moved into the normalized frame correctly
+
+
+def test_photos_without_cameras_need_a_model(tmp_path):
+    make_scene(tmp_path / "src" / "soup", with_cameras=False)
+    r = run(tmp_path / "src", tmp_path / "out", "reconstruct.n_min=5000")
+    assert next(iter(r.current_rows("render").values()))["status"] == "ok"
+    rc = next(iter(r.current_rows("reconstruct").values()))
+    assert (rc["status"], rc["reason"]) == ("rejected", "no_cameras")
+
+
+def test_photo_scene_without_ground_truth_is_rejected(tmp_path):
+    scene = tmp_path / "src" / "bread"
+    make_scene(scene)
+    (scene / "mesh.obj").unlink()
+    cfg = load_domain("food", STAGES, (), str(tmp_path / "src"))
+    r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True))
+    r.run(["ingest"])
+    row = next(iter(r.current_rows("ingest").values()))
+    assert (row["status"], row["reason"]) == ("rejected", "no_ground_truth_mesh")
