@@ -252,35 +252,49 @@ def _take_lock(lock: Path) -> bool:
     return False
 
 
-def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
-    """Fold all parts into one holding the latest row per asset.
+def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
+    """Under the folder's lock, replace all parts by ``select(merged table)``.
 
-    Skipped (returns False) when another process holds the lock or there is
-    nothing to fold. Safe against a crash at any point: the merged part is
-    committed before any part it replaces is deleted.
+    The new part is committed before any part it replaces is deleted, so a
+    crash at any point leaves either the old parts or the new one (plus,
+    at worst, superseded parts that readers hide and the next run removes).
+    Returns False when the lock is held, there is nothing to read, or
+    ``select`` returns None (nothing to change).
     """
-    stage_dir = Path(stage_dir)
-    parts = part_paths(stage_dir)
-    if len(parts) <= 1:
+    folder = Path(folder)
+    if not part_paths(folder):
         return False
-    lock = stage_dir / LOCK_NAME
+    lock = folder / LOCK_NAME
     if not _take_lock(lock):
         return False
     try:
-        parts = part_paths(stage_dir)
+        parts = part_paths(folder)
         tables = [conform(read_part(p), schema) for p in parts]
         merged = pa.concat_tables(
             [t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())) for i, t in enumerate(tables)]
         )
-        merged = latest_per_asset(merged).drop_columns(["_part"])
-        new = write_part(stage_dir, merged, tag)
+        out = select(merged, len(parts))
+        if out is None:
+            return False
+        new = write_part(folder, out.drop_columns(["_part"]), tag)
         for p in parts:
             if p != new:
                 p.unlink(missing_ok=True)
-        fsync_dir(stage_dir)
+        fsync_dir(folder)
         return True
     finally:
         lock.unlink(missing_ok=True)
+
+
+def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
+    """Fold all parts into one holding the latest row per asset.
+
+    Skipped (returns False) when another process holds the lock or there is
+    nothing to fold.
+    """
+    if len(part_paths(stage_dir)) <= 1:
+        return False
+    return _rewrite(stage_dir, schema, tag, lambda merged, nparts: latest_per_asset(merged))
 
 
 def compact_table(table_dir: Path, schema: pa.Schema, keys: dict[str, str], tag: str) -> bool:
@@ -290,26 +304,13 @@ def compact_table(table_dir: Path, schema: pa.Schema, keys: dict[str, str], tag:
     main manifest; rows of other keys (superseded runs, a crash between the
     two writes) are dropped. Same crash safety and lock as :func:`compact`.
     """
-    table_dir = Path(table_dir)
-    parts = part_paths(table_dir)
-    if not parts:
-        return False
-    lock = table_dir / LOCK_NAME
-    if not _take_lock(lock):
-        return False
-    try:
-        parts = part_paths(table_dir)
-        merged = pa.concat_tables([conform(read_part(p), schema) for p in parts])
+
+    def select(merged, nparts):
         ids = merged.column("asset_id").to_pylist()
         ks = merged.column("key").to_pylist()
         keep = [i for i, (a, k) in enumerate(zip(ids, ks)) if keys.get(a) == k]
-        if len(parts) == 1 and len(keep) == merged.num_rows:
-            return False
-        new = write_part(table_dir, merged.take(pa.array(keep, pa.int64())), tag)
-        for p in parts:
-            if p != new:
-                p.unlink(missing_ok=True)
-        fsync_dir(table_dir)
-        return True
-    finally:
-        lock.unlink(missing_ok=True)
+        if nparts == 1 and len(keep) == merged.num_rows:
+            return None
+        return merged.take(pa.array(keep, pa.int64()))
+
+    return _rewrite(table_dir, schema, tag, select)

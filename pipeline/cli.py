@@ -99,7 +99,9 @@ def _execute(stage_names: list[str], **kw) -> None:
     _summary(runner)
 
 
-def _stage_command(stage_name: str):
+def _run_command(stage_names: list[str]):
+    """A command running ``stage_names`` with the shared options."""
+
     def command(
         domain: DomainOpt = DEFAULT_DOMAIN,
         out: OutOpt = Path("data"),
@@ -112,32 +114,15 @@ def _stage_command(stage_name: str):
         set_: SetOpt = None,
         quiet: QuietOpt = False,
     ):
-        _execute([stage_name], domain=domain, out=out, source=source, workers=workers, limit=limit, force=force,
+        _execute(stage_names, domain=domain, out=out, source=source, workers=workers, limit=limit, force=force,
                  fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet)
 
     return command
 
 
 for _st in STAGES:
-    app.command(name=_st.name, help=f"{_st.doc} (stage '{_st.name}', needs: {_st.needs or 'a source'})")(_stage_command(_st.name))
-
-
-@app.command("run")
-def run_all(
-    domain: DomainOpt = DEFAULT_DOMAIN,
-    out: OutOpt = Path("data"),
-    source: SourceOpt = None,
-    workers: WorkersOpt = None,
-    limit: LimitOpt = None,
-    force: ForceOpt = False,
-    fail_fast: FailFastOpt = False,
-    shard: ShardOpt = None,
-    set_: SetOpt = None,
-    quiet: QuietOpt = False,
-):
-    """Run every stage in order, each on what the one before it passed."""
-    _execute([s.name for s in STAGES], domain=domain, out=out, source=source, workers=workers, limit=limit,
-             force=force, fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet)
+    app.command(name=_st.name, help=f"{_st.doc} (stage '{_st.name}', needs: {_st.needs or 'a source'})")(_run_command([_st.name]))
+app.command(name="run", help="Run every stage in order, each on what the one before it passed.")(_run_command([s.name for s in STAGES]))
 
 
 @app.command("export")

@@ -299,8 +299,12 @@ class Renderer:
                 return k
         return "neutral"
 
-    def render(self, cam: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rgb (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32) of one view."""
+    def render(self, cam: dict, extent: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32) of one view.
+
+        ``extent``: the scene fits in a ball of this diameter around the focal
+        point (1 in the normalized frame); it sets the clipping range.
+        """
         from vtk.util.numpy_support import vtk_to_numpy
 
         c = self.pl.camera
@@ -308,8 +312,8 @@ class Renderer:
         c.focal_point = tuple(cam["focal"])
         c.up = tuple(-cam["c2w"][:3, 1])  # OpenCV y is down
         c.view_angle = cam["fov_deg"]
-        near = max(cam["distance"] - 1.0, 1e-3)
-        far = cam["distance"] + 1.0
+        near = max(cam["distance"] - extent, 1e-3 * extent)
+        far = cam["distance"] + extent
         c.clipping_range = (near, far)
         self.pl.ren_win.Render()
         self._w2i.Modified()

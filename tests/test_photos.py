@@ -36,8 +36,7 @@ def make_scene(folder, with_cameras=True):
         pos = center + 3.4 * diameter * cameras.direction(az[i], el[i])
         c2w = cameras.look_at(pos, center, np.array([0, 0, 1.0]))
         cam = dict(position=pos, focal=center, c2w=c2w, fov_deg=26.0, distance=3.4 * diameter, shift=(0, 0))
-        # photos are not in the unit frame: widen the clipping range for this test camera
-        rgb, mask, _ = _render(r, cam, diameter)
+        rgb, mask, _ = r.render(cam, extent=diameter)  # photos are not in the unit frame
         Image.fromarray(rgb).save(folder / "images" / f"IMG_{i:02d}.jpg", quality=95)
         Image.fromarray(mask.astype(np.uint8) * 255).save(folder / "masks" / f"IMG_{i:02d}.png")
         cams[f"IMG_{i:02d}.jpg"] = {"K": cameras.intrinsics(320, 240, 26.0).ravel().tolist(), "c2w": c2w.ravel().tolist()}
@@ -45,22 +44,6 @@ def make_scene(folder, with_cameras=True):
     if with_cameras:
         (folder / "cameras.json").write_text(json.dumps(cams))
     return mesh
-
-
-def _render(r, cam, extent):
-    c = r.pl.camera
-    c.position, c.focal_point = tuple(cam["position"]), tuple(cam["focal"])
-    c.up, c.view_angle = tuple(-cam["c2w"][:3, 1]), cam["fov_deg"]
-    c.clipping_range = (cam["distance"] - extent, cam["distance"] + extent)
-    r.pl.ren_win.Render()
-    from vtk.util.numpy_support import vtk_to_numpy
-
-    r._w2i.Modified()
-    r._w2i.Update()
-    rgb = vtk_to_numpy(r._w2i.GetOutput().GetPointData().GetScalars()).reshape(r.h, r.w, -1)[::-1, :, :3]
-    r.pl.ren_win.GetZbufferData(0, 0, r.w - 1, r.h - 1, r._z)
-    zb = vtk_to_numpy(r._z).reshape(r.h, r.w)[::-1]
-    return np.ascontiguousarray(rgb), zb < 1.0, None
 
 
 def run(source, out, *overrides):
