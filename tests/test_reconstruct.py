@@ -219,7 +219,7 @@ def test_features_without_a_model_stay_pending(rendered, tmp_path):
     from pipeline.cli import app
 
     cli = CliRunner()
-    args = ["--out", str(rendered), "--set", "ingest.count=7", "--set", f"render.views={VIEWS}", "--set", "reconstruct.backend=depth"]
+    args = ["--domain", "primitives", "--out", str(rendered), "--set", "ingest.count=7", "--set", f"render.views={VIEWS}", "--set", "reconstruct.backend=depth"]
     res = cli.invoke(app, ["features", "-q", "-w", "0", *args])
     assert res.exit_code == 2 and "features.model" in res.output
     res = cli.invoke(app, ["run", "-q", "-w", "0", *args])
