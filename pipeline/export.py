@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 from manifests import io as mio
 from manifests.schemas import STATUS_OK, vec3
 from stages.base import option
+from stages.render import VIEW_FIELDS
 
 EXPORT_FILE = "dataset.parquet"
 
@@ -29,16 +30,9 @@ class ExportConfig:
     train_share: float = option(0.8, "Share of assets in the train split (the paper's 80/20).")
 
 
-VIEW_TYPE = pa.struct([
-    pa.field("view", pa.int32()),
-    pa.field("image", pa.string()),
-    pa.field("mask", pa.string()),
-    pa.field("depth", pa.string()),
-    pa.field("K", pa.list_(pa.float64(), 9)),
-    pa.field("c2w", pa.list_(pa.float64(), 16)),
-    pa.field("width", pa.int32()),
-    pa.field("height", pa.int32()),
-])
+#: The per-view columns the trainer needs, typed as in the ``views`` manifest.
+VIEW_KEYS = ("view", "image", "mask", "depth", "K", "c2w", "width", "height")
+VIEW_TYPE = pa.struct([f for f in VIEW_FIELDS if f.name in VIEW_KEYS])
 
 SCHEMA = pa.schema([
     pa.field("asset_id", pa.string()),
