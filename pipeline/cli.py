@@ -67,6 +67,11 @@ def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, ov
     return Runner(cfg, out, options=opts)
 
 
+def reader(domain, out, source, overrides) -> Runner:
+    """A runner for the commands that only read a domain folder (status, validate, export, card)."""
+    return make_runner(domain, out, source, None, None, False, False, None, overrides, True)
+
+
 def _fail(message: str, code: int) -> None:
     err.print(f"[red]error:[/] {message}", highlight=False)
     raise typer.Exit(code)
@@ -140,7 +145,7 @@ def export_cmd(
     try:
         if bad:
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
-        runner = make_runner(domain, out, source, None, None, False, False, None, set_, True)
+        runner = reader(domain, out, source, set_)
         table, path = export(runner, runner.domain.export, require_features="features" in (require or []))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
@@ -162,7 +167,7 @@ def card_cmd(
     from pipeline.report import status
 
     try:
-        runner = make_runner(domain, out, source, None, None, False, False, None, set_, True)
+        runner = reader(domain, out, source, set_)
         folder = write_card(runner, status(runner))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
@@ -180,7 +185,7 @@ def status_cmd(
     from pipeline.report import status
 
     try:
-        runner = make_runner(domain, out, source, None, None, False, False, None, set_, True)
+        runner = reader(domain, out, source, set_)
         rows = status(runner)
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
@@ -207,7 +212,7 @@ def validate_cmd(
     from pipeline.report import validate
 
     try:
-        runner = make_runner(domain, out, None, None, None, False, False, None, set_, True)
+        runner = reader(domain, out, None, set_)
         problems = validate(runner)
     except (ConfigError, SourceError) as exc:
         _fail(str(exc), 2)
