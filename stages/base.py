@@ -54,11 +54,6 @@ def option(default, doc: str, *, significant: bool = True, choices: tuple | None
     return field(default=default, metadata=meta)
 
 
-@dataclass(frozen=True)
-class NoConfig:
-    """A stage with no settings."""
-
-
 class Rejected(Exception):
     """An expected rejection of an asset, with a short reason code.
 

@@ -75,6 +75,20 @@ def enumerate_source(source: str, cfg: IngestConfig, seed: int):
     return scan_folder(Path(source))
 
 
+def texture_image(material):
+    """The material's real base-colour image (PIL), or None.
+
+    trimesh puts a 2x2 placeholder in when an OBJ's texture file is missing;
+    that is not a texture.
+    """
+    img = getattr(material, "baseColorTexture", None)
+    if img is None:
+        img = getattr(material, "image", None)
+    if img is None or tuple(img.size) == PLACEHOLDER_TEXTURE_SIZE:
+        return None
+    return img
+
+
 def _texture_kind(geometries) -> str:
     """'image' when a real texture image is loaded, else 'vertex_color' or 'none'."""
     kind = "none"
@@ -83,11 +97,7 @@ def _texture_kind(geometries) -> str:
         if visual is None:
             continue
         if visual.kind == "texture":
-            mat = visual.material
-            img = getattr(mat, "image", None)
-            if img is None:
-                img = getattr(mat, "baseColorTexture", None)
-            if img is not None and tuple(img.size) != PLACEHOLDER_TEXTURE_SIZE:
+            if texture_image(visual.material) is not None:
                 return "image"
         elif visual.kind == "vertex" and kind == "none":
             kind = "vertex_color"

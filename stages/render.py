@@ -30,7 +30,7 @@ import pyarrow as pa
 
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 from stages.geometry import cameras
-from stages.ingest import MESH_ARTIFACT, SOURCE_DIR, load_mesh_npz
+from stages.ingest import MESH_ARTIFACT, SOURCE_DIR, load_mesh_npz, texture_image
 
 INSTALL_HINT = (
     "no working off-screen OpenGL for VTK. VTK's wheels render through EGL or OSMesa: install Mesa's EGL and "
@@ -197,8 +197,8 @@ def _pieces_from_source(path: Path):
         vis = g.visual
         if vis.kind == "texture" and vis.uv is not None and len(vis.uv) == len(g.vertices):
             m = vis.material
-            img = getattr(m, "baseColorTexture", None) or getattr(m, "image", None)
-            if img is not None and tuple(img.size) != (2, 2):
+            img = texture_image(m)
+            if img is not None:
                 mat = {"kind": "image", "uv": np.asarray(vis.uv, float), "image": np.asarray(img.convert("RGB"))}
             else:
                 color = getattr(m, "baseColorFactor", None)

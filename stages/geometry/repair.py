@@ -37,8 +37,6 @@ class Body:
 
     mesh: trimesh.Trimesh
     closed: bool
-    cavity: bool = False
-    holes_filled: int = 0
 
 
 @dataclass
@@ -254,7 +252,6 @@ def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_
         # inward-facing: a cavity when inside a solid, else an inverted solid
         others = [p for p in positive if p is not x.mesh]
         if others and _inside(x.mesh.vertices[0], others):
-            x.cavity = True
             asm.cavities.append(x)
         elif repair:
             x.mesh.invert()
