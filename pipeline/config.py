@@ -17,6 +17,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.executors import EXECUTORS
 from stages.base import option
 
 DOMAINS_DIR = Path(__file__).with_name("domains")
@@ -35,6 +36,9 @@ class RunnerConfig:
     """How assets are executed; none of it changes a result."""
 
     workers: int = option(_default_workers(), "Worker processes (default: CPU count); 0 runs in this process, for debugging.", significant=False)
+    executor: str = option("process", "Where assets run: process (isolated worker processes) or inprocess; "
+                           "--workers 0 always runs in-process. Other executors plug in by registration.",
+                           significant=False, choices=EXECUTORS)
     timeout_s: float = option(900.0, "Per-asset wall-clock limit in seconds (worker processes only).", significant=False)
     memory_mb: int = option(8192, "Per-asset memory cap in MiB (worker processes only).", significant=False)
     max_tasks_per_worker: int = option(200, "Recycle a worker process after this many assets.", significant=False)

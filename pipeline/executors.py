@@ -5,8 +5,10 @@ completion order; ``close()`` stops everything. :class:`InProcess` runs tasks
 in this process (``--workers 0``, for debugging: no timeout or memory cap).
 :class:`ProcessPool` runs each task in a worker process and turns a crash,
 a hang (``runner.timeout_s``) or a blown memory cap (``runner.memory_mb``)
-into a failed outcome while the other tasks go on. A distributed engine
-implements the same ``run``; stages do not change.
+into a failed outcome while the other tasks go on. Executors are a registry
+(:data:`EXECUTORS`, name → factory) chosen by ``runner.executor``: a
+distributed engine implements the same ``run`` and calls
+:func:`register_executor`; neither the runner nor the stages change.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import traceback
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -305,10 +308,26 @@ class ProcessPool:
         shutil.rmtree(self.log_dir, ignore_errors=True)
 
 
-def make_executor(workers: int, runner_cfg):
-    """InProcess for ``workers == 0``, else a ProcessPool from runner config."""
+#: name → ``factory(workers, runner_cfg) -> executor``; the choices of ``runner.executor``.
+EXECUTORS: dict[str, Callable] = {}
+
+
+def register_executor(name: str, factory: Callable) -> Callable:
+    """Add (or replace) an executor: ``factory(workers: int, runner_cfg)`` returns an
+    object with ``run(tasks) -> iterator of Outcome`` (completion order) and ``close()``."""
+    EXECUTORS[name] = factory
+    return factory
+
+
+register_executor("inprocess", lambda workers, runner_cfg: InProcess())
+register_executor("process", lambda workers, runner_cfg: ProcessPool(
+    workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker))
+
+
+def make_executor(name: str, workers: int, runner_cfg):
+    """The executor registered as ``name``; ``workers == 0`` always means in-process."""
     if workers == 0:
-        return InProcess()
-    return ProcessPool(workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker)
-
-
+        name = "inprocess"
+    if name not in EXECUTORS:
+        raise KeyError(f"unknown executor {name!r}; registered: {', '.join(EXECUTORS)}")
+    return EXECUTORS[name](workers, runner_cfg)

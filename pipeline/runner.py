@@ -203,6 +203,19 @@ class Runner:
         keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
         return [r for r in t.drop_columns(["_part"]).to_pylist() if keys.get(r["asset_id"]) == r["key"]]
 
+    def input_table(self, stage: str, table: str) -> dict[str, list[dict]]:
+        """A stage's extra-table rows by asset, as a downstream stage reads them:
+        path columns relative to the producing stage's asset folder."""
+        cols = self.by_name[stage].path_columns
+        grouped: dict[str, list] = {}
+        for r in self.table_rows(stage, table):
+            prefix = f"artifacts/{stage}/{r['asset_id']}/"
+            for c in cols:
+                if isinstance(r.get(c), str) and r[c].startswith(prefix):
+                    r[c] = r[c][len(prefix):]
+            grouped.setdefault(r["asset_id"], []).append(r)
+        return grouped
+
     def row_done(self, stage: str, row: dict | None, key: str) -> bool:
         """Whether ``row`` records ``key`` as done with its artifacts in place."""
         if row is None or row["key"] != key or row["status"] not in DONE_STATUSES:
@@ -242,13 +255,7 @@ class Runner:
         else:
             ups = [s.name for s in chain(self.stages, stage)[:-1]]
             rows = {u: self.current_rows(u) for u in ups}
-            tables: dict[str, dict[str, list]] = {}
-            for u in ups:
-                for name in self.by_name[u].tables:
-                    grouped: dict[str, list] = {}
-                    for r in self.table_rows(u, name):
-                        grouped.setdefault(r["asset_id"], []).append(r)
-                    tables[name] = grouped
+            tables = {name: self.input_table(u, name) for u in ups for name in self.by_name[u].tables}
             for asset_id in sorted(rows[ups[0]]):
                 keys = self.key_chain(asset_id, stage)
                 upstream = {}
@@ -258,13 +265,12 @@ class Runner:
                         break
                     upstream[u] = r
                 else:
-                    for name, grouped in tables.items():
-                        upstream[name] = grouped.get(asset_id, [])
                     key, seed = keys[stage]
                     inp = AssetInput(
                         asset_id=asset_id,
                         rows=upstream,
                         artifact_dirs={u: self.asset_dir(u, asset_id) for u in ups},
+                        tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
                     )
                     items.append(_Item(asset_id, key, seed, inp, {}, keys[st.needs][0]))
         items = [i for i in items if in_shard(i.asset_id, self.opts.shard)]
@@ -421,7 +427,7 @@ class Runner:
             tmps.append(tmp)
             tasks.append(Task(n, ref, item.inp, self.cfg(stage), item.seed, str(tmp)))
         workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
-        executor = make_executor(workers if len(todo) > 0 else 0, self.domain.runner)
+        executor = make_executor(self.domain.runner.executor, workers if len(todo) > 0 else 0, self.domain.runner)
         buffer: list[dict] = []
         extra: dict[str, list[dict]] = {name: [] for name in st.tables}
         last_flush = time.monotonic()

@@ -5,8 +5,9 @@ A stage is a declaration (:class:`Stage`) plus a pure function::
     run(inp: AssetInput, cfg: <its config dataclass>, rng: numpy.random.Generator)
         -> StageResult
 
-The function reads its inputs through ``inp`` (upstream rows and artifact
-paths), never writes a path itself, and returns columns and artifact
+The function reads its inputs through ``inp`` (upstream rows, extra-table
+rows and artifact paths by stage name), never computes a path from another
+stage's folder nor writes a path itself, and returns columns and artifact
 writers. It signals an expected rejection with :class:`Rejected` and a known
 failure with :class:`StageFailure`; anything else it raises becomes a failed
 row with reason ``exception``. Skipping, isolation, atomic writes, manifests
@@ -115,28 +116,41 @@ class StageResult:
 
 @dataclass
 class AssetInput:
-    """Everything a stage may read for one asset.
+    """Everything a stage may read for one asset, by name: a stage never
+    computes a path from another stage's folder.
 
     Attributes
     ----------
     asset_id : str
     rows : dict of str to dict
-      The asset's ok rows of the upstream stages, by stage name, and the
-      rows of their extra tables by table name (a list each, e.g. ``views``).
+      The asset's ok rows of the upstream stages, by stage name (stage rows only).
     artifact_dirs : dict of str to Path
-      Each upstream stage's artifact folder for this asset.
+      Each upstream stage's artifact folder for this asset; read through
+      :meth:`path` and :meth:`artifact`.
     source : dict, optional
       For the first stage: the source item (file paths or generator spec).
+    tables : dict of str to list of dict
+      The asset's rows of the upstream stages' extra tables, by table name
+      (e.g. ``views``), a namespace apart from ``rows``. Path columns are
+      relative to the producing stage's artifact folder, as that stage wrote
+      them: open them with ``inp.path(stage, row[column])``.
     """
 
     asset_id: str
     rows: dict[str, dict] = field(default_factory=dict)
     artifact_dirs: dict[str, Path] = field(default_factory=dict)
     source: dict | None = None
+    tables: dict[str, list[dict]] = field(default_factory=dict)
+
+    def path(self, stage: str, rel: str = "") -> Path:
+        """Path of ``rel`` inside an upstream stage's artifact folder for this asset (may not exist)."""
+        if stage not in self.artifact_dirs:
+            raise KeyError(f"stage {stage!r} is not upstream of this one; upstream: {', '.join(self.artifact_dirs)}")
+        return Path(self.artifact_dirs[stage]) / rel if rel else Path(self.artifact_dirs[stage])
 
     def artifact(self, stage: str, name: str) -> Path:
         """Path of an upstream artifact; raises FileNotFoundError if absent."""
-        path = Path(self.artifact_dirs[stage]) / name
+        path = self.path(stage, name)
         if not path.exists():
             raise FileNotFoundError(f"artifact {name!r} of stage {stage!r} missing: {path}")
         return path

@@ -135,10 +135,9 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
     patch = int(model.config.patch_size)
     if cfg.image_size % patch:
         raise Rejected("bad_config", f"features.image_size={cfg.image_size} is not a multiple of the patch size {patch}")
-    root = Path(inp.artifact_dirs["render"]).parent.parent.parent
-    views = sorted(inp.rows["views"], key=lambda r: r["view"])
-    images = [np.asarray(Image.open(root / v["image"]).convert("RGB")) for v in views]
-    masks = [np.asarray(Image.open(root / v["mask"])) > 0 for v in views]
+    views = sorted(inp.tables["views"], key=lambda r: r["view"])
+    images = [np.asarray(Image.open(inp.path("render", v["image"])).convert("RGB")) for v in views]
+    masks = [np.asarray(Image.open(inp.path("render", v["mask"]))) > 0 for v in views]
     feats = embed(model, dev, preprocess(images, masks, cfg.image_size), masks, cfg).astype(np.float16)
     buf = io.BytesIO()
     np.save(buf, feats)

@@ -220,7 +220,7 @@ def _pieces_from_source(path: Path):
 def load_pieces(inp) -> list:
     """The asset's renderable pieces: the textured source, else the ingest mesh."""
     ing = inp.rows["ingest"]
-    src_dir = Path(inp.artifact_dirs["ingest"]) / SOURCE_DIR
+    src_dir = inp.path("ingest", SOURCE_DIR)
     if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
         main = src_dir / Path(ing["source_path"]).name
         return _pieces_from_source(main)
@@ -400,7 +400,7 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
     into the normalized frame (position (p - center) * scale; K unchanged)."""
     from PIL import Image
 
-    src = Path(inp.artifact_dirs["ingest"]) / SOURCE_DIR
+    src = inp.path("ingest", SOURCE_DIR)
     norm = inp.rows["normalize"]
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
     cams = {}
@@ -523,7 +523,7 @@ def preflight(cfg: RenderConfig) -> dict:
     if missing:
         raise Unavailable(f"render stage needs {' and '.join(missing)}: pip install pyvista vtk")
     code = "import json; from stages.render import _selftest; print('VOLSURF_SELFTEST ' + json.dumps(_selftest()))"
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parents[1])  # the checkout, for the child process
     try:
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S, cwd=root)
     except subprocess.TimeoutExpired as exc:

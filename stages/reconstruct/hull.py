@@ -1,0 +1,93 @@
+"""Backend ``hull``: a weight-free visual hull carved from the masks and cameras, coarse to fine.
+
+Voxels inside every view's mask are kept, the surface layer is split into 8
+and tested again, until the surface holds ``n_min`` points (or
+``hull_max_level``). Points are surface voxel centers; confidence is the
+share of the views that see the point and agree it is inside.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.geometry import cameras
+from stages.reconstruct.backend import Backend, Prediction, View, register_backend
+
+#: Half-width of the hull's root box, normalized units (the object lies in
+#: the unit-diameter sphere; a little slack for outlier-dropped vertices).
+HULL_HALF_WIDTH = 0.55
+
+
+def _votes(points: np.ndarray, views: list[View]) -> tuple[np.ndarray, np.ndarray]:
+    """Per point: views whose image it falls in, and of those, whose mask holds it."""
+    seen = np.zeros(len(points), np.int32)
+    inside = np.zeros(len(points), np.int32)
+    for v in views:
+        uv, z = cameras.project(points, v.K, v.c2w)
+        u, w = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        h, wd = v.mask.shape
+        ok = (z > 0) & (u >= 0) & (u < wd) & (w >= 0) & (w < h)
+        seen += ok
+        hit = np.zeros(len(points), bool)
+        hit[ok] = v.mask[w[ok], u[ok]]
+        inside += hit
+    return seen, inside
+
+
+def _member(keys_sorted: np.ndarray, q: np.ndarray) -> np.ndarray:
+    if len(keys_sorted) == 0:
+        return np.zeros(len(q), bool)
+    pos = np.clip(np.searchsorted(keys_sorted, q), 0, len(keys_sorted) - 1)
+    return keys_sorted[pos] == q
+
+
+def predict_hull(views: list[View], cfg) -> Prediction:
+    level = cfg.hull_start_level
+    n = 2**level
+    h = 2 * HULL_HALF_WIDTH / n
+    idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    interior: list[tuple[int, np.ndarray]] = []  # (level, sorted keys of inside cells not refined)
+
+    def lin(a, size):
+        return (a[:, 0].astype(np.int64) * size + a[:, 1]) * size + a[:, 2]
+
+    while True:
+        centers = -HULL_HALF_WIDTH + (idx + 0.5) * h
+        seen, inside = _votes(centers, views)
+        agree = np.where(seen > 0, inside / np.maximum(seen, 1), 0.0)
+        occ_idx = idx[(seen > 0) & (agree >= cfg.hull_min_agreement - 1e-12)]
+        keys = np.sort(lin(occ_idx, n))
+        # surface: an occupied cell with a face neighbour that is neither
+        # occupied at this level nor inside a coarser cell left unrefined
+        surf = np.zeros(len(occ_idx), bool)
+        for dx in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+            nb = occ_idx + np.array(dx)
+            inb = ((nb >= 0) & (nb < n)).all(axis=1)
+            filled = np.zeros(len(nb), bool)
+            filled[inb] = _member(keys, lin(nb[inb], n))
+            for lev, ikeys in interior:
+                shift = level - lev
+                anc = nb[inb] >> shift
+                filled[inb] |= _member(ikeys, lin(anc, 2**lev))
+            surf |= ~filled
+        surf_idx = occ_idx[surf]
+        if len(surf_idx) >= cfg.n_min or level >= cfg.hull_max_level or len(surf_idx) == 0:
+            pts = -HULL_HALF_WIDTH + (surf_idx + 0.5) * h
+            s, i = _votes(pts, views)
+            conf = np.where(s > 0, i / np.maximum(s, 1), 0.0)
+            m = len(pts)
+            return Prediction(pts, conf, np.ones(m, bool), np.zeros(m, bool), np.full(m, -1), level=level)
+        interior.append((level, np.sort(lin(occ_idx[~surf], n))))
+        # refine the surface layer only: the hull's inside needs no points
+        child = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+        idx = (surf_idx[:, None, :] * 2 + child[None]).reshape(-1, 3)
+        level += 1
+        n *= 2
+        h /= 2
+
+
+BACKEND = register_backend(Backend(
+    name="hull",
+    predict=lambda views, cfg, rng: predict_hull(views, cfg),
+    needs_cameras=True,
+))
