@@ -16,6 +16,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from manifests import io as mio
+from pipeline.dataset import Dataset
 
 HIST_W, HIST_H, BINS = 360, 240, 24
 
@@ -45,9 +46,9 @@ def _histogram(values: list[float], title: str) -> Image.Image:
     return img
 
 
-def _contact_sheet(runner, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)) -> Image.Image:
+def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)) -> Image.Image:
     views = collections.defaultdict(list)
-    for v in runner.table_rows("render", "views"):
+    for v in ds.table_rows("render", "views"):
         views[v["asset_id"]].append(v)
     rows = [a for a in assets if views.get(a)]
     sheet = Image.new("RGB", (thumb[0] * views_per, max(1, len(rows)) * thumb[1]), (0, 0, 0))
@@ -56,18 +57,18 @@ def _contact_sheet(runner, assets: list[str], labels: dict, views_per: int = 4, 
         vs = sorted(views[a], key=lambda v: v["view"])
         step = max(1, len(vs) // views_per)
         for c, v in enumerate(vs[::step][:views_per]):
-            im = Image.open(runner.root / v["image"]).convert("RGB").resize(thumb)
+            im = Image.open(ds.root / v["image"]).convert("RGB").resize(thumb)
             sheet.paste(im, (c * thumb[0], r * thumb[1]))
         d.text((4, r * thumb[1] + 4), labels.get(a, a[:8]), fill=(255, 255, 255))
     return sheet
 
 
-def write_card(runner, status_rows, max_assets: int = 10) -> Path:
-    """Write the card of ``runner``'s domain folder; returns its folder."""
-    folder = runner.root / "card"
+def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
+    """Write the card of a dataset's domain folder; returns its folder."""
+    folder = ds.root / "card"
     folder.mkdir(parents=True, exist_ok=True)
-    metrics = [r for r in runner.current_rows("metrics").values() if r["status"] == "ok"] if "metrics" in runner.by_name else []
-    ingest = runner.current_rows("ingest")
+    metrics = [r for r in ds.current_rows("metrics").values() if r["status"] == "ok"] if "metrics" in ds.by_name else []
+    ingest = ds.current_rows("ingest")
     label = {a: (r.get("family") or r.get("shape") or r.get("source_path") or a[:8]) for a, r in ingest.items()}
     hist = Image.new("RGB", (HIST_W * 3, HIST_H), (255, 255, 255))
     for i, (key, title) in enumerate((("volume", "normalized volume"), ("area", "normalized area"),
@@ -75,14 +76,14 @@ def write_card(runner, status_rows, max_assets: int = 10) -> Path:
         hist.paste(_histogram([m[key] for m in metrics], title), (i * HIST_W, 0))
     _save(hist, folder / "histograms.png")
     # one asset per label first (families), then the rest
-    rendered = [a for a, r in runner.current_rows("render").items() if r["status"] == "ok"] if "render" in runner.by_name else []
+    rendered = [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
     seen, first, rest = set(), [], []
     for a in sorted(rendered, key=lambda a: (label.get(a, ""), a)):
         (rest if label.get(a) in seen else first).append(a)
         seen.add(label.get(a))
     picked = (first + rest)[:max_assets]
-    _save(_contact_sheet(runner, picked, label), folder / "contact_sheet.png")
-    lines = [f"# Dataset card: {runner.domain.name}", "", f"Folder: `{runner.root}`", "",
+    _save(_contact_sheet(ds, picked, label), folder / "contact_sheet.png")
+    lines = [f"# Dataset card: {ds.domain.name}", "", f"Folder: `{ds.root}`", "",
              "| stage | ok | rejected | failed | pending | stale | top reasons |", "|---|---|---|---|---|---|---|"]
     for s in status_rows:
         reasons = ", ".join(f"{k} {v}" for k, v in s.reasons) or ""

@@ -1,4 +1,5 @@
-"""The ``volsurf`` command line: a thin layer over :mod:`pipeline.runner`.
+"""The ``volsurf`` command line: a thin layer over :mod:`pipeline.runner` and, for
+the read-only commands, :mod:`pipeline.dataset`.
 
 Library code raises typed exceptions; only this module prints them and
 picks exit codes (0 done, 1 problems found or --fail-fast stopped, 2 bad
@@ -17,6 +18,7 @@ from rich.table import Table
 
 from manifests.io import ManifestError
 from pipeline.config import ConfigError, load_domain
+from pipeline.dataset import Dataset
 from pipeline.progress import StageProgress
 from pipeline.registry import STAGES
 from pipeline.runner import FailFast, RunOptions, Runner
@@ -67,9 +69,10 @@ def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, ov
     return Runner(cfg, out, options=opts)
 
 
-def reader(domain, out, source, overrides) -> Runner:
-    """A runner for the commands that only read a domain folder (status, validate, export, card)."""
-    return make_runner(domain, out, source, None, None, False, False, None, overrides, True)
+def reader(domain, out, source, overrides) -> Dataset:
+    """The domain folder, for the commands that only read it (status, validate, export, card):
+    no run id, no run log."""
+    return Dataset(load_domain(domain, STAGES, tuple(overrides or ()), source), out)
 
 
 def _fail(message: str, code: int) -> None:
@@ -145,8 +148,8 @@ def export_cmd(
     try:
         if bad:
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
-        runner = reader(domain, out, source, set_)
-        table, path = export(runner, runner.domain.export, require_features="features" in (require or []))
+        ds = reader(domain, out, source, set_)
+        table, path = export(ds, ds.domain.export, require_features="features" in (require or []))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
     splits = table.column("split").to_pylist()
@@ -167,8 +170,8 @@ def card_cmd(
     from pipeline.report import status
 
     try:
-        runner = reader(domain, out, source, set_)
-        folder = write_card(runner, status(runner))
+        ds = reader(domain, out, source, set_)
+        folder = write_card(ds, status(ds))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
     console.print(f"wrote {folder}/card.md, histograms.png, contact_sheet.png", highlight=False)
@@ -185,11 +188,11 @@ def status_cmd(
     from pipeline.report import status
 
     try:
-        runner = reader(domain, out, source, set_)
-        rows = status(runner)
+        ds = reader(domain, out, source, set_)
+        rows = status(ds)
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
-    table = Table(title=f"{runner.domain.name} — {runner.root}", show_edge=False)
+    table = Table(title=f"{ds.domain.name} — {ds.root}", show_edge=False)
     for col in ("stage", "ok", "rejected", "failed", "pending", "stale", "top reasons"):
         table.add_column(col)
     for s in rows:
@@ -212,15 +215,15 @@ def validate_cmd(
     from pipeline.report import validate
 
     try:
-        runner = reader(domain, out, None, set_)
-        problems = validate(runner)
+        ds = reader(domain, out, None, set_)
+        problems = validate(ds)
     except (ConfigError, SourceError) as exc:
         _fail(str(exc), 2)
     if problems:
         for p in problems:
             err.print(f"[red]invalid:[/] {p}", highlight=False)
         raise typer.Exit(1)
-    console.print(f"{runner.root}: valid", highlight=False)
+    console.print(f"{ds.root}: valid", highlight=False)
 
 
 def main() -> None:

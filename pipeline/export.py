@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from manifests import io as mio
 from manifests.schemas import STATUS_OK, vec3
+from pipeline.dataset import Dataset
 from stages.base import option
 from stages.render import VIEW_FIELDS
 
@@ -76,24 +77,24 @@ def split_of(asset_id: str, seed: int, train_share: float) -> str:
     return "train" if u < train_share else "val"
 
 
-def build(runner, cfg: ExportConfig, require_features: bool = False) -> pa.Table:
-    """The trainer table from a runner's current manifests."""
+def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.Table:
+    """The trainer table from a dataset's current manifests."""
     # the latest ok row of each stage, artifacts in place, whose parent_key is
     # the key of the latest ok row upstream: a chain made in one piece, whatever
     # --set flags made it (a stage re-run upstream without its downstream breaks
     # the chain, and the asset is left out until the downstream is re-run)
     cur: dict[str, dict] = {}
     parent = None
-    for st in runner.stages:
-        rows = {a: r for a, r in runner.current_rows(st.name).items()
-                if r["status"] == STATUS_OK and runner.row_done(st.name, r, r["key"])}
+    for st in ds.stages:
+        rows = {a: r for a, r in ds.current_rows(st.name).items()
+                if r["status"] == STATUS_OK and ds.row_done(st.name, r, r["key"])}
         if parent is not None:
             up = cur[parent]
             rows = {a: r for a, r in rows.items() if a in up and r.get("parent_key") == up[a]["key"]}
         cur[st.name] = rows
         parent = st.name
     views: dict[str, list] = {}
-    for v in runner.table_rows("render", "views"):
+    for v in ds.table_rows("render", "views"):
         views.setdefault(v["asset_id"], []).append({k: v[k] for k in VIEW_TYPE.names})
     out = []
     for asset_id in sorted(cur["reconstruct"]):
@@ -106,7 +107,7 @@ def build(runner, cfg: ExportConfig, require_features: bool = False) -> pa.Table
             continue
         vs = sorted(views.get(asset_id, []), key=lambda x: x["view"])
         out.append({
-            "asset_id": asset_id, "domain": runner.domain.name, "source_path": i.get("source_path"), "format": i.get("format"),
+            "asset_id": asset_id, "domain": ds.domain.name, "source_path": i.get("source_path"), "format": i.get("format"),
             "generator": i.get("generator"), "shape": i.get("shape"),
             "volume": m["volume"], "area": m["area"], "volume_raw": m["volume_raw"], "area_raw": m["area_raw"],
             "scale": n["scale"], "center": n["center"], "volume_ray": m["volume_ray"], "volume_rel_diff": m["volume_rel_diff"],
@@ -122,10 +123,10 @@ def build(runner, cfg: ExportConfig, require_features: bool = False) -> pa.Table
     return pa.Table.from_pylist(out, schema=SCHEMA)
 
 
-def export(runner, cfg: ExportConfig, require_features: bool = False) -> tuple[pa.Table, str]:
+def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> tuple[pa.Table, str]:
     """Write ``dataset.parquet`` atomically; returns the table and its path."""
-    table = build(runner, cfg, require_features)
-    path = runner.root / EXPORT_FILE
+    table = build(ds, cfg, require_features)
+    path = ds.root / EXPORT_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / mio.tmp_name(path.name)
     pq.write_table(table, tmp)

@@ -1,4 +1,5 @@
-"""``volsurf status`` and ``volsurf validate``: what a domain folder holds."""
+"""``volsurf status`` and ``volsurf validate``: what a domain folder holds (reads a
+:class:`~pipeline.dataset.Dataset` only; a :class:`~pipeline.runner.Runner` is one too)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import pyarrow as pa
 from manifests import io as mio
 from manifests.schemas import COMMON_NAMES, DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
 from pipeline.config import ConfigError
+from pipeline.dataset import KEY_FILE, Dataset
 from stages.sources import SourceError
 
 
@@ -27,39 +29,39 @@ class StageStatus:
     note: str = ""
 
 
-def status(runner) -> list[StageStatus]:
+def status(ds: Dataset) -> list[StageStatus]:
     """Per stage: ok / rejected / failed rows with the current key, pending
     inputs (not done yet), stale rows (made under another config), top reasons.
     """
     out = []
-    for st in runner.stages:
+    for st in ds.stages:
         s = StageStatus(st.name)
-        rows = runner.current_rows(st.name)
+        rows = ds.current_rows(st.name)
         try:
-            items = runner.inputs(st.name)
+            items = ds.inputs(st.name)
         except (ConfigError, SourceError) as exc:
             items, s.pending, s.note = None, None, str(exc)
         expected = {i.asset_id: i.key for i in items} if items is not None else {}
         reasons = collections.Counter()
         for asset_id, row in rows.items():
-            key = expected.get(asset_id) or runner.key_chain(asset_id, st.name)[st.name][0]
+            key = expected.get(asset_id) or ds.key_chain(asset_id, st.name)[st.name][0]
             if row["key"] != key:
                 s.stale += 1
                 continue
-            if row["status"] == STATUS_FAILED or runner.row_done(st.name, row, key):
+            if row["status"] == STATUS_FAILED or ds.row_done(st.name, row, key):
                 setattr(s, row["status"], getattr(s, row["status"]) + 1)
                 if row["reason"]:
                     reasons[row["reason"]] += 1
             else:
                 s.stale += 1
         if items is not None:
-            s.pending = sum(1 for i in items if not runner.row_done(st.name, rows.get(i.asset_id), i.key))
+            s.pending = sum(1 for i in items if not ds.row_done(st.name, rows.get(i.asset_id), i.key))
         s.reasons = reasons.most_common(3)
         out.append(s)
     return out
 
 
-def validate(runner) -> list[str]:
+def validate(ds: Dataset) -> list[str]:
     """Problems in a domain folder; an empty list means it is valid.
 
     Checks every manifest part reads and carries its stage's columns, that no
@@ -68,8 +70,8 @@ def validate(runner) -> list[str]:
     """
     problems: list[str] = []
     found_any = False
-    for st in runner.stages:
-        mdir = runner.manifest_dir(st.name)
+    for st in ds.stages:
+        mdir = ds.manifest_dir(st.name)
         tables = []
         for path in mio.part_paths(mdir):
             found_any = True
@@ -97,10 +99,10 @@ def validate(runner) -> list[str]:
             for a in arts:
                 if a.startswith("/") or ".." in a.split("/"):
                     problems.append(f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}")
-                elif not (runner.root / a).exists():
+                elif not (ds.root / a).exists():
                     problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
             if arts and r["status"] in DONE_STATUSES:
-                keyf = runner.asset_dir(st.name, r["asset_id"]) / ".key"
+                keyf = ds.asset_dir(st.name, r["asset_id"]) / KEY_FILE
                 try:
                     k = keyf.read_text().strip()
                 except OSError:
@@ -108,5 +110,5 @@ def validate(runner) -> list[str]:
                 if k != r["key"]:
                     problems.append(f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's {r['key']!r}")
     if not found_any:
-        problems.append(f"{runner.root}: no manifests found (run 'volsurf run --domain {runner.domain.name}' first)")
+        problems.append(f"{ds.root}: no manifests found (run 'volsurf run --domain {ds.domain.name}' first)")
     return problems

@@ -1,18 +1,14 @@
-"""The runner: decides what is done, runs the rest, records every asset.
+"""The runner: schedules stages on a :class:`pipeline.dataset.Dataset` and records every asset.
 
-Layout of a domain folder (``<out>/<domain>/``)::
-
-    config.json                      resolved config of the latest run
-    manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
-    artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key``
-    runs/<run_id>.json, .log         what ran, with versions and counts
-
-A row is done when its key is the expected one, its status is ``ok`` or
-``rejected``, and its artifact folder exists holding every listed file and
-a ``.key`` file with that key. Artifacts are written by the worker into a
-hidden temporary folder and renamed into place by the runner; the row is
-written afterwards, in a manifest part committed by rename. A crash at any
-point therefore loses only work in flight.
+A stage run is four named steps: :meth:`Runner.plan` (sweep leftovers of a
+crashed run, pick the inputs that are not done), :meth:`Runner.preflight`
+(check the environment once, before any asset), :meth:`Runner.execute`
+(run the tasks on the executor ``runner.executor`` names, place artifacts,
+write rows) and :meth:`Runner.commit` (compact the manifests). Artifacts
+are written by the worker into a hidden temporary folder and renamed into
+place by the runner; the row is written afterwards, in a manifest part
+committed by rename. A crash at any point therefore loses only work in
+flight. The folder layout and what "done" means are the dataset's.
 """
 
 from __future__ import annotations
@@ -35,16 +31,16 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests import io as mio
-from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
+from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline import __version__
 from pipeline.config import ConfigError, DomainConfig
-from pipeline.executors import Outcome, Task, make_executor
-from pipeline.keys import asset_seed, config_hash, stage_key
-from pipeline.registry import STAGES, chain, stage_ref
-from stages.base import AssetInput, Unavailable
+from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
+from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
+from pipeline.keys import config_hash
+from pipeline.registry import stage_ref
+from stages.base import Unavailable
 
 log = logging.getLogger("volsurf")
-KEY_FILE = ".key"
 #: Packages whose versions are recorded in every run's metadata.
 RECORDED_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "pyvista", "vtk", "pymeshlab", "pyarrow", "typer", "embreex")
 
@@ -88,13 +84,15 @@ class StageCounts:
 
 
 @dataclass
-class _Item:
-    asset_id: str
-    key: str
-    seed: int
-    inp: AssetInput
-    base: dict
-    parent_key: str = ""
+class Plan:
+    """What a stage run will do: the inputs it saw and, of those, the items to run
+    with their tasks and temporary artifact folders (index-aligned)."""
+
+    stage: str
+    inputs: int
+    todo: list
+    tasks: list
+    tmps: list
 
 
 def utcnow() -> dt.datetime:
@@ -126,15 +124,7 @@ def package_versions() -> dict:
     return out
 
 
-def in_shard(asset_id: str, shard: tuple[int, int] | None) -> bool:
-    """Whether an asset belongs to shard ``(i, n)`` (0 <= i < n)."""
-    if shard is None:
-        return True
-    i, n = shard
-    return int(asset_id[:12], 16) % n == i
-
-
-class Runner:
+class Runner(Dataset):
     """Runs stages of one domain into ``<out>/<domain>``.
 
     Parameters
@@ -148,11 +138,8 @@ class Runner:
     """
 
     def __init__(self, domain: DomainConfig, out: Path, stages: list | None = None, options: RunOptions | None = None):
-        self.domain = domain
-        self.stages = list(stages or STAGES)
-        self.by_name = {s.name: s for s in self.stages}
+        super().__init__(domain, out, stages)
         self.opts = options or RunOptions()
-        self.root = Path(out) / domain.name
         self.run_id = f"{utcnow():%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex[:6]}"
         self._seq = 0
         self.results: dict[str, StageCounts] = {}
@@ -161,122 +148,9 @@ class Runner:
         self.extra_info: dict = {}
         self.skipped: dict[str, str] = {}
 
-    # ----------------------------------------------------------------- paths
-    def manifest_dir(self, stage: str) -> Path:
-        return self.root / "manifests" / stage
-
-    def table_dir(self, table: str) -> Path:
-        return self.root / "manifests" / table
-
-    def artifact_root(self, stage: str) -> Path:
-        return self.root / "artifacts" / stage
-
-    def asset_dir(self, stage: str, asset_id: str) -> Path:
-        return self.artifact_root(stage) / asset_id
-
-    # ------------------------------------------------------------- identity
-    def cfg(self, stage: str):
-        return self.domain.stages[stage]
-
-    def key_chain(self, asset_id: str, upto: str) -> dict[str, tuple[str, int]]:
-        """Expected (key, seed) of every stage down to ``upto`` for an asset."""
-        out, parent = {}, asset_id
-        for st in chain(self.stages, upto):
-            seed = asset_seed(self.domain.seed, asset_id, st.name)
-            parent = stage_key(st, self.cfg(st.name), seed, parent)
-            out[st.name] = (parent, seed)
-        return out
-
-    def current_rows(self, stage: str) -> dict[str, dict]:
-        """The latest manifest row of every asset of ``stage``."""
-        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema)
-        if table is None:
-            return {}
-        return {r["asset_id"]: r for r in table.to_pylist()}
-
-    def table_rows(self, stage: str, table: str) -> list[dict]:
-        """Rows of a stage's extra table that belong to each asset's current ok row."""
-        st = self.by_name[stage]
-        t = mio.read_raw(self.table_dir(table), table_schema(st.tables[table]))
-        if t is None:
-            return []
-        keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
-        return [r for r in t.drop_columns(["_part"]).to_pylist() if keys.get(r["asset_id"]) == r["key"]]
-
-    def input_table(self, stage: str, table: str) -> dict[str, list[dict]]:
-        """A stage's extra-table rows by asset, as a downstream stage reads them:
-        path columns relative to the producing stage's asset folder."""
-        cols = self.by_name[stage].path_columns
-        grouped: dict[str, list] = {}
-        for r in self.table_rows(stage, table):
-            prefix = f"artifacts/{stage}/{r['asset_id']}/"
-            for c in cols:
-                if isinstance(r.get(c), str) and r[c].startswith(prefix):
-                    r[c] = r[c][len(prefix):]
-            grouped.setdefault(r["asset_id"], []).append(r)
-        return grouped
-
-    def row_done(self, stage: str, row: dict | None, key: str) -> bool:
-        """Whether ``row`` records ``key`` as done with its artifacts in place."""
-        if row is None or row["key"] != key or row["status"] not in DONE_STATUSES:
-            return False
-        arts = row.get("artifacts") or []
-        if not arts:
-            return True
-        folder = self.asset_dir(stage, row["asset_id"])
-        try:
-            if (folder / KEY_FILE).read_text().strip() != key:
-                return False
-        except OSError:
-            return False
-        return all((self.root / a).exists() for a in arts)
-
-    # ---------------------------------------------------------------- inputs
-    def source_items(self):
-        from stages.ingest import enumerate_source
-
-        if not self.domain.source:
-            raise ConfigError(
-                f"domain {self.domain.name!r} has no source: pass --source PATH (a folder of meshes) "
-                f"or set source in {self.domain.preset}"
-            )
-        return enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed)
-
-    def inputs(self, stage: str) -> list[_Item]:
-        """Assets ``stage`` can run on: for the first stage, the source items;
-        for the others, assets whose every upstream row is current and ok."""
-        st = self.by_name[stage]
-        items: list[_Item] = []
-        if st.needs is None:
-            for src in self.source_items():
-                key, seed = self.key_chain(src.asset_id, stage)[stage]
-                inp = AssetInput(asset_id=src.asset_id, source=src.spec)
-                items.append(_Item(src.asset_id, key, seed, inp, dict(src.columns), src.asset_id))
-        else:
-            ups = [s.name for s in chain(self.stages, stage)[:-1]]
-            rows = {u: self.current_rows(u) for u in ups}
-            tables = {name: self.input_table(u, name) for u in ups for name in self.by_name[u].tables}
-            for asset_id in sorted(rows[ups[0]]):
-                keys = self.key_chain(asset_id, stage)
-                upstream = {}
-                for u in ups:
-                    r = rows[u].get(asset_id)
-                    if r is None or r["status"] != STATUS_OK or not self.row_done(u, r, keys[u][0]):
-                        break
-                    upstream[u] = r
-                else:
-                    key, seed = keys[stage]
-                    inp = AssetInput(
-                        asset_id=asset_id,
-                        rows=upstream,
-                        artifact_dirs={u: self.asset_dir(u, asset_id) for u in ups},
-                        tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
-                    )
-                    items.append(_Item(asset_id, key, seed, inp, {}, keys[st.needs][0]))
-        items = [i for i in items if in_shard(i.asset_id, self.opts.shard)]
-        if self.opts.limit is not None:
-            items = items[: self.opts.limit]
-        return items
+    def inputs(self, stage: str) -> list[Item]:
+        """The dataset's inputs of ``stage``, restricted by ``--shard`` and ``--limit``."""
+        return super().inputs(stage, self.opts.shard, self.opts.limit)
 
     # -------------------------------------------------------------- running
     def _open_run(self) -> None:
@@ -317,7 +191,7 @@ class Runner:
             self._log_handler.close()
             self._log_handler = None
 
-    def _place(self, stage: str, item: _Item, tmp: Path, outcome: Outcome) -> None:
+    def _place(self, stage: str, item: Item, tmp: Path, outcome: Outcome) -> None:
         """Move a finished asset's artifacts into place (or clear stale ones)."""
         final = self.asset_dir(stage, item.asset_id)
         if outcome.status == STATUS_OK and outcome.artifacts:
@@ -335,7 +209,7 @@ class Runner:
             if final.exists():
                 shutil.rmtree(final, ignore_errors=True)
 
-    def _row(self, stage, item: _Item, outcome: Outcome) -> dict:
+    def _row(self, stage, item: Item, outcome: Outcome) -> dict:
         st = self.by_name[stage]
         names = {f.name for f in st.fields}
         cols = {**item.base, **outcome.columns}
@@ -384,7 +258,7 @@ class Runner:
         mio.write_part(self.manifest_dir(stage), table, f"{self.run_id}-{self._seq:05d}")
         rows.clear()
 
-    def _table_rows(self, stage: str, item: _Item, outcome: Outcome, row: dict) -> dict[str, list[dict]]:
+    def _table_rows(self, stage: str, item: Item, outcome: Outcome, row: dict) -> dict[str, list[dict]]:
         """Extra-table rows of an ok outcome, with paths made domain-relative."""
         st = self.by_name[stage]
         out: dict[str, list[dict]] = {}
@@ -404,39 +278,50 @@ class Runner:
             out[name] = fixed
         return out
 
-    def run_stage(self, stage: str, progress=None) -> StageCounts:
-        """Run ``stage`` on every input that is not done; returns its counts."""
-        st = self.by_name[stage]
-        res = StageCounts(stage)
-        self.results[stage] = res
-        t0 = time.monotonic()
+    # ------------------------------------------------------------ a stage
+    def plan(self, stage: str) -> Plan:
+        """Sweep what a crashed run left behind and pick the inputs that are not done."""
         art_root = self.artifact_root(stage)
         art_root.mkdir(parents=True, exist_ok=True)
         for removed in mio.sweep_orphans(art_root) + mio.sweep_orphans(self.manifest_dir(stage)):
             log.info("removed leftover of a crashed run: %s", removed)
         items = self.inputs(stage)
-        res.inputs = len(items)
         current = self.current_rows(stage)
         todo = [i for i in items if self.opts.force or not self.row_done(stage, current.get(i.asset_id), i.key)]
-        res.skipped = len(items) - len(todo)
-        log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), res.skipped, len(todo))
-        ref = stage_ref(st)
-        tasks, tmps = [], []
-        for n, item in enumerate(todo):
-            tmp = art_root / mio.tmp_name(item.asset_id)
-            tmps.append(tmp)
-            tasks.append(Task(n, ref, item.inp, self.cfg(stage), item.seed, str(tmp)))
+        ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
+        tmps = [art_root / mio.tmp_name(item.asset_id) for item in todo]
+        tasks = [Task(n, ref, item.inp, cfg, item.seed, str(tmp)) for n, (item, tmp) in enumerate(zip(todo, tmps))]
+        log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
+        return Plan(stage, len(items), todo, tasks, tmps)
+
+    def preflight(self, stage: str, plan: Plan) -> None:
+        """Check the environment once, before any asset (only when there is work);
+        raises :class:`Unavailable` with the fix."""
+        st = self.by_name[stage]
+        if plan.todo and st.preflight is not None:
+            self.extra_info.setdefault("preflight", {})[stage] = st.preflight(self.cfg(stage))
+
+    def executor_for(self, plan: Plan):
+        """The executor ``runner.executor`` names (in-process for ``--workers 0`` or no work)."""
         workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
-        executor = make_executor(self.domain.runner.executor, workers if len(todo) > 0 else 0, self.domain.runner)
+        name = self.domain.runner.executor
+        if name not in EXECUTORS:
+            raise ConfigError(f"runner.executor={name!r} is not registered; registered: {', '.join(EXECUTORS)}")
+        return make_executor(name, workers if plan.todo else 0, self.domain.runner)
+
+    def execute(self, plan: Plan, res: StageCounts, progress=None) -> None:
+        """Run the plan's tasks, place each asset's artifacts and buffer its rows,
+        flushing manifest parts as it goes."""
+        stage = plan.stage
+        st = self.by_name[stage]
+        executor = self.executor_for(plan)
         buffer: list[dict] = []
         extra: dict[str, list[dict]] = {name: [] for name in st.tables}
         last_flush = time.monotonic()
-        if todo and st.preflight is not None:
-            self.extra_info.setdefault("preflight", {})[stage] = st.preflight(self.cfg(stage))
-        bar = progress.start(stage, len(todo), res.skipped) if progress is not None else None
+        bar = progress.start(stage, len(plan.todo), res.skipped) if progress is not None else None
         try:
-            for outcome in executor.run(tasks):
-                item, tmp = todo[outcome.task_id], tmps[outcome.task_id]
+            for outcome in executor.run(plan.tasks):
+                item, tmp = plan.todo[outcome.task_id], plan.tmps[outcome.task_id]
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
@@ -453,7 +338,8 @@ class Runner:
                     log.warning("%s %s %s: %s", stage, item.asset_id, row["status"], row["reason"])
                 if bar is not None:
                     progress.advance(bar, row["status"])
-                if len(buffer) >= self.domain.runner.flush_rows or time.monotonic() - last_flush > self.domain.runner.flush_seconds:
+                if (len(buffer) >= self.domain.runner.flush_rows
+                        or time.monotonic() - last_flush > self.domain.runner.flush_seconds):
                     self._flush(stage, buffer, extra)
                     last_flush = time.monotonic()
                 if self.opts.fail_fast and row["status"] == STATUS_FAILED:
@@ -461,12 +347,15 @@ class Runner:
         finally:
             executor.close()
             self._flush(stage, buffer, extra)
-            for tmp in tmps:
+            for tmp in plan.tmps:
                 if tmp.exists():
                     shutil.rmtree(tmp, ignore_errors=True)
-            res.seconds = time.monotonic() - t0
             if bar is not None:
                 progress.stop(bar)
+
+    def commit(self, stage: str) -> None:
+        """Compact the stage's manifest and extra tables to one current row per asset."""
+        st = self.by_name[stage]
         mio.compact(self.manifest_dir(stage), st.schema, f"{self.run_id}-{self._seq + 1:05d}c")
         self._seq += 1
         if st.tables:
@@ -474,6 +363,20 @@ class Runner:
             for name, fields in st.tables.items():
                 self._seq += 1
                 mio.compact_table(self.table_dir(name), table_schema(fields), keys, f"{self.run_id}-{self._seq:05d}c")
+
+    def run_stage(self, stage: str, progress=None) -> StageCounts:
+        """Run ``stage`` on every input that is not done: plan, preflight, execute, commit."""
+        res = StageCounts(stage)
+        self.results[stage] = res
+        t0 = time.monotonic()
+        plan = self.plan(stage)
+        res.inputs, res.skipped = plan.inputs, plan.inputs - len(plan.todo)
+        try:
+            self.preflight(stage, plan)
+            self.execute(plan, res, progress)
+        finally:
+            res.seconds = time.monotonic() - t0
+        self.commit(stage)
         log.info("stage %s done: %s", stage, res.to_dict())
         return res
 

@@ -45,6 +45,7 @@ def test_run_status_validate(tmp_path):
     args = ["--domain", "primitives", "--out", str(out), "--set", "ingest.count=4", "--set", "render.views=2"]
     res = cli.invoke(app, ["run", "--quiet", "--workers", "0", *args])
     assert res.exit_code == 0, res.output
+    before = snapshot(out / "primitives")
     res = cli.invoke(app, ["status", *args])
     assert res.exit_code == 0 and re.search(r"ingest\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0", res.output), res.output
     assert re.search(r"reconstruct\s+│\s+4\s+│", res.output), res.output
@@ -56,6 +57,21 @@ def test_run_status_validate(tmp_path):
     assert res.exit_code == 0 and "valid" in res.output
     run_files = list((out / "primitives" / "runs").glob("*.json"))
     assert run_files and (out / "primitives" / "config.json").exists()
+    # the read-only commands made no run id, no run log, and touched nothing but their own outputs
+    after = snapshot(out / "primitives")
+    assert [p for p in after if p.startswith("runs/")] == [p for p in before if p.startswith("runs/")]
+    assert {p: v for p, v in after.items() if p != "dataset.parquet" and not p.startswith("card/")} == before
+    from pipeline.cli import reader
+    from pipeline.dataset import Dataset
+
+    ds = reader("primitives", out, None, ["ingest.count=4"])
+    assert type(ds) is Dataset and not hasattr(ds, "run_id")
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file under ``folder``: relative path → (size, mtime)."""
+    return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture

@@ -1,0 +1,193 @@
+"""A domain folder as data: its layout, tables, keys, done-ness and reads.
+
+Layout of a domain folder (``<out>/<domain>/``)::
+
+    config.json                      resolved config of the latest run
+    manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
+    manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
+    artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key``
+    runs/<run_id>.json, .log         what ran, with versions and counts
+
+A row is done when its key is the expected one, its status is ``ok`` or
+``rejected``, and its artifact folder exists holding every listed file and
+a ``.key`` file with that key.
+
+:class:`Dataset` only reads: the read-only commands (``status``,
+``validate``, ``export``, ``card``) use it alone and never create a run id
+or a run log. :class:`pipeline.runner.Runner` schedules and writes on top
+of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from manifests import io as mio
+from manifests.schemas import DONE_STATUSES, STATUS_OK, table_schema
+from pipeline.config import ConfigError, DomainConfig
+from pipeline.keys import asset_seed, stage_key
+from pipeline.registry import STAGES, chain
+from stages.base import AssetInput
+
+#: File in each artifact folder holding the key of the row that made it.
+KEY_FILE = ".key"
+
+
+@dataclass
+class Item:
+    """One asset a stage can run on: its expected key and seed, its input, and
+    the columns the source gave it (first stage only)."""
+
+    asset_id: str
+    key: str
+    seed: int
+    inp: AssetInput
+    base: dict
+    parent_key: str = ""
+
+
+def in_shard(asset_id: str, shard: tuple[int, int] | None) -> bool:
+    """Whether an asset belongs to shard ``(i, n)`` (0 <= i < n)."""
+    if shard is None:
+        return True
+    i, n = shard
+    return int(asset_id[:12], 16) % n == i
+
+
+class Dataset:
+    """The domain folder ``<out>/<domain.name>`` of a resolved config.
+
+    Parameters
+    ----------
+    domain : DomainConfig
+    out : Path
+      Dataset root; the domain folder is ``out / domain.name``.
+    stages : list of Stage, optional
+      Pipeline order (default: the registry's).
+    """
+
+    def __init__(self, domain: DomainConfig, out: Path, stages: list | None = None):
+        self.domain = domain
+        self.stages = list(stages or STAGES)
+        self.by_name = {s.name: s for s in self.stages}
+        self.root = Path(out) / domain.name
+
+    # ----------------------------------------------------------------- paths
+    def manifest_dir(self, stage: str) -> Path:
+        return self.root / "manifests" / stage
+
+    def table_dir(self, table: str) -> Path:
+        return self.root / "manifests" / table
+
+    def artifact_root(self, stage: str) -> Path:
+        return self.root / "artifacts" / stage
+
+    def asset_dir(self, stage: str, asset_id: str) -> Path:
+        return self.artifact_root(stage) / asset_id
+
+    # ------------------------------------------------------------- identity
+    def cfg(self, stage: str):
+        return self.domain.stages[stage]
+
+    def key_chain(self, asset_id: str, upto: str) -> dict[str, tuple[str, int]]:
+        """Expected (key, seed) of every stage down to ``upto`` for an asset."""
+        out, parent = {}, asset_id
+        for st in chain(self.stages, upto):
+            seed = asset_seed(self.domain.seed, asset_id, st.name)
+            parent = stage_key(st, self.cfg(st.name), seed, parent)
+            out[st.name] = (parent, seed)
+        return out
+
+    # ----------------------------------------------------------------- reads
+    def current_rows(self, stage: str) -> dict[str, dict]:
+        """The latest manifest row of every asset of ``stage``."""
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema)
+        if table is None:
+            return {}
+        return {r["asset_id"]: r for r in table.to_pylist()}
+
+    def table_rows(self, stage: str, table: str) -> list[dict]:
+        """Rows of a stage's extra table that belong to each asset's current ok row
+        (paths relative to the domain folder)."""
+        st = self.by_name[stage]
+        t = mio.read_raw(self.table_dir(table), table_schema(st.tables[table]))
+        if t is None:
+            return []
+        keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
+        return [r for r in t.drop_columns(["_part"]).to_pylist() if keys.get(r["asset_id"]) == r["key"]]
+
+    def input_table(self, stage: str, table: str) -> dict[str, list[dict]]:
+        """A stage's extra-table rows by asset, as a downstream stage reads them:
+        path columns relative to the producing stage's asset folder."""
+        cols = self.by_name[stage].path_columns
+        grouped: dict[str, list] = {}
+        for r in self.table_rows(stage, table):
+            prefix = f"artifacts/{stage}/{r['asset_id']}/"
+            for c in cols:
+                if isinstance(r.get(c), str) and r[c].startswith(prefix):
+                    r[c] = r[c][len(prefix):]
+            grouped.setdefault(r["asset_id"], []).append(r)
+        return grouped
+
+    def row_done(self, stage: str, row: dict | None, key: str) -> bool:
+        """Whether ``row`` records ``key`` as done with its artifacts in place."""
+        if row is None or row["key"] != key or row["status"] not in DONE_STATUSES:
+            return False
+        arts = row.get("artifacts") or []
+        if not arts:
+            return True
+        folder = self.asset_dir(stage, row["asset_id"])
+        try:
+            if (folder / KEY_FILE).read_text().strip() != key:
+                return False
+        except OSError:
+            return False
+        return all((self.root / a).exists() for a in arts)
+
+    # ---------------------------------------------------------------- inputs
+    def source_items(self):
+        from stages.ingest import enumerate_source
+
+        if not self.domain.source:
+            raise ConfigError(
+                f"domain {self.domain.name!r} has no source: pass --source PATH (a folder of meshes) "
+                f"or set source in {self.domain.preset}"
+            )
+        return enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed)
+
+    def inputs(self, stage: str, shard: tuple[int, int] | None = None, limit: int | None = None) -> list[Item]:
+        """Assets ``stage`` can run on: for the first stage, the source items;
+        for the others, assets whose every upstream row is current and ok."""
+        st = self.by_name[stage]
+        items: list[Item] = []
+        if st.needs is None:
+            for src in self.source_items():
+                key, seed = self.key_chain(src.asset_id, stage)[stage]
+                inp = AssetInput(asset_id=src.asset_id, source=src.spec)
+                items.append(Item(src.asset_id, key, seed, inp, dict(src.columns), src.asset_id))
+        else:
+            ups = [s.name for s in chain(self.stages, stage)[:-1]]
+            rows = {u: self.current_rows(u) for u in ups}
+            tables = {name: self.input_table(u, name) for u in ups for name in self.by_name[u].tables}
+            for asset_id in sorted(rows[ups[0]]):
+                keys = self.key_chain(asset_id, stage)
+                upstream = {}
+                for u in ups:
+                    r = rows[u].get(asset_id)
+                    if r is None or r["status"] != STATUS_OK or not self.row_done(u, r, keys[u][0]):
+                        break
+                    upstream[u] = r
+                else:
+                    key, seed = keys[stage]
+                    inp = AssetInput(
+                        asset_id=asset_id,
+                        rows=upstream,
+                        artifact_dirs={u: self.asset_dir(u, asset_id) for u in ups},
+                        tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
+                    )
+                    items.append(Item(asset_id, key, seed, inp, {}, keys[st.needs][0]))
+        items = [i for i in items if in_shard(i.asset_id, shard)]
+        if limit is not None:
+            items = items[:limit]
+        return items
