@@ -32,7 +32,8 @@ sys.path.insert(0, str(ROOT))
 from stages import metrics, normalize, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
 from stages.geometry.raycast import has_embree, ray_volume  # noqa: E402
-from stages.ingest import MESH_ARTIFACT, npz_writer  # noqa: E402
+from stages import artifacts as art  # noqa: E402
+from stages.ingest import MESH_ARTIFACT  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "meshes"
 SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
@@ -56,7 +57,7 @@ def chain(mesh: trimesh.Trimesh, tmp: Path) -> dict:
     rng = np.random.default_rng(0)
     d = {"ingest": tmp / "ingest"}
     d["ingest"].mkdir(parents=True)
-    npz_writer(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))(d["ingest"] / MESH_ARTIFACT)
+    art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows, out = {"ingest": {"bodies": None}}, {"faces": len(mesh.faces)}
     for name, mod, cfg in (("watertight", watertight, watertight.WatertightConfig()),
                            ("normalize", normalize, normalize.NormalizeConfig()),
@@ -72,8 +73,8 @@ def chain(mesh: trimesh.Trimesh, tmp: Path) -> dict:
         out[name] = time.perf_counter() - t0
         d[name] = tmp / name
         d[name].mkdir()
-        for art, writer in res.artifacts.items():
-            writer(d[name] / art)
+        for fname, writer in res.artifacts.items():
+            writer(d[name] / fname)
         rows[name] = res.columns
         out[f"{name}_cols"] = res.columns
     out["outcome"] = "ok"

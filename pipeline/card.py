@@ -17,6 +17,7 @@ from PIL import Image, ImageDraw
 
 from manifests import io as mio
 from pipeline.dataset import Dataset
+from stages import artifacts as art
 
 HIST_W, HIST_H, BINS = 360, 240, 24
 
@@ -57,7 +58,7 @@ def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thum
         vs = sorted(views[a], key=lambda v: v["view"])
         step = max(1, len(vs) // views_per)
         for c, v in enumerate(vs[::step][:views_per]):
-            im = Image.open(ds.root / v["image"]).convert("RGB").resize(thumb)
+            im = Image.fromarray(art.read_image(ds.root / v["image"])).resize(thumb)
             sheet.paste(im, (c * thumb[0], r * thumb[1]))
         d.text((4, r * thumb[1] + 4), labels.get(a, a[:8]), fill=(255, 255, 255))
     return sheet

@@ -10,15 +10,15 @@ Written atomically into the domain folder; paths stay relative to it.
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from manifests import io as mio
-from manifests.schemas import STATUS_OK, vec3
+from manifests.schemas import STATUS_OK
 from pipeline.dataset import Dataset
+from pipeline.registry import STAGES
+from stages import artifacts as art
 from stages.base import option
 from stages.render import VIEW_FIELDS
 
@@ -35,40 +35,45 @@ class ExportConfig:
 VIEW_KEYS = ("view", "image", "mask", "depth", "K", "c2w", "width", "height")
 VIEW_TYPE = pa.struct([f for f in VIEW_FIELDS if f.name in VIEW_KEYS])
 
-SCHEMA = pa.schema([
-    pa.field("asset_id", pa.string()),
-    pa.field("domain", pa.string()),
-    pa.field("source_path", pa.string()),
-    pa.field("format", pa.string()),
-    pa.field("generator", pa.string()),
-    pa.field("shape", pa.string()),
-    pa.field("volume", pa.float64()),
-    pa.field("area", pa.float64()),
-    pa.field("volume_raw", pa.float64()),
-    pa.field("area_raw", pa.float64()),
-    pa.field("scale", pa.float64()),
-    pa.field("center", vec3()),
-    pa.field("volume_ray", pa.float64()),
-    pa.field("volume_rel_diff", pa.float64()),
-    pa.field("ray_method", pa.string()),
-    pa.field("watertight_tier", pa.string()),
-    pa.field("bodies", pa.int32()),
-    pa.field("overlapping", pa.bool_()),
-    pa.field("thin_shell", pa.bool_()),
-    pa.field("source_winding_consistent", pa.bool_()),
-    pa.field("sphericity", pa.float64()),
-    pa.field("camera_convention", pa.string()),
-    pa.field("views", pa.list_(VIEW_TYPE)),
-    pa.field("num_views", pa.int32()),
-    pa.field("points", pa.string()),
-    pa.field("num_points", pa.int64()),
-    pa.field("points_backend", pa.string()),
-    pa.field("features", pa.string()),
-    pa.field("features_shape", pa.list_(pa.int32())),
-    pa.field("features_pooling", pa.string()),
-    pa.field("has_features", pa.bool_()),
-    pa.field("split", pa.string()),
-])
+#: Columns taken from a stage's row, typed as that stage's schema declares them:
+#: (stage, column in the stage's row, column in the trainer table).
+FROM_STAGES = (
+    ("ingest", "source_path", "source_path"), ("ingest", "format", "format"), ("ingest", "generator", "generator"),
+    ("ingest", "shape", "shape"),
+    ("metrics", "volume", "volume"), ("metrics", "area", "area"), ("metrics", "volume_raw", "volume_raw"),
+    ("metrics", "area_raw", "area_raw"),
+    ("normalize", "scale", "scale"), ("normalize", "center", "center"),
+    ("metrics", "volume_ray", "volume_ray"), ("metrics", "volume_rel_diff", "volume_rel_diff"),
+    ("metrics", "ray_method", "ray_method"), ("metrics", "watertight_tier", "watertight_tier"),
+    ("metrics", "bodies", "bodies"), ("metrics", "overlapping", "overlapping"), ("metrics", "thin_shell", "thin_shell"),
+    ("metrics", "source_winding_consistent", "source_winding_consistent"), ("metrics", "sphericity", "sphericity"),
+)
+_FIELDS = {st.name: {f.name: f for f in st.fields} for st in STAGES}
+
+
+def _from(stage: str, column: str, name: str | None = None) -> pa.Field:
+    return _FIELDS[stage][column].with_name(name or column)
+
+
+SCHEMA = pa.schema(
+    [pa.field("asset_id", pa.string()), pa.field("domain", pa.string())]
+    + [_from(stage, col, name) for stage, col, name in FROM_STAGES]
+    + [
+        pa.field("camera_convention", pa.string()),
+        pa.field("views", pa.list_(VIEW_TYPE)),
+        pa.field("num_views", pa.int32()),
+        pa.field("points", pa.string()),
+        _from("reconstruct", "num_points"),
+        _from("reconstruct", "backend", "points_backend"),
+        pa.field("features", pa.string()),
+        pa.field("features_shape", pa.list_(pa.int32())),
+        _from("features", "pooling", "features_pooling"),
+        pa.field("has_features", pa.bool_()),
+        pa.field("split", pa.string()),
+    ]
+)
+_STAGE_OF = {name: stage for stage, _, name in FROM_STAGES}
+_COLUMN_OF = {name: col for _, col, name in FROM_STAGES}
 
 
 def split_of(asset_id: str, seed: int, train_share: float) -> str:
@@ -106,14 +111,10 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
         if require_features and f is None:
             continue
         vs = sorted(views.get(asset_id, []), key=lambda x: x["view"])
+        rows = {"ingest": i, "metrics": m, "normalize": n}
         out.append({
-            "asset_id": asset_id, "domain": ds.domain.name, "source_path": i.get("source_path"), "format": i.get("format"),
-            "generator": i.get("generator"), "shape": i.get("shape"),
-            "volume": m["volume"], "area": m["area"], "volume_raw": m["volume_raw"], "area_raw": m["area_raw"],
-            "scale": n["scale"], "center": n["center"], "volume_ray": m["volume_ray"], "volume_rel_diff": m["volume_rel_diff"],
-            "ray_method": m["ray_method"], "watertight_tier": m["watertight_tier"], "bodies": m["bodies"],
-            "overlapping": m["overlapping"], "thin_shell": m["thin_shell"],
-            "source_winding_consistent": m["source_winding_consistent"], "sphericity": m["sphericity"],
+            "asset_id": asset_id, "domain": ds.domain.name,
+            **{name: rows[_STAGE_OF[name]].get(_COLUMN_OF[name]) for name in _STAGE_OF},
             "camera_convention": "opencv_c2w", "views": vs, "num_views": len(vs),
             "points": rc["artifacts"][0], "num_points": rc["num_points"], "points_backend": rc["backend"],
             "features": f["artifacts"][0] if f else None, "features_shape": [f["num_views"], f["dim"]] if f else None,
@@ -127,9 +128,7 @@ def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> tu
     """Write ``dataset.parquet`` atomically; returns the table and its path."""
     table = build(ds, cfg, require_features)
     path = ds.root / EXPORT_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / mio.tmp_name(path.name)
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
-    mio.fsync_dir(path.parent)
+    buf = pa.BufferOutputStream()
+    pq.write_table(table, buf)
+    art.write_bytes(path, buf.getvalue().to_pybytes())
     return table, str(path)

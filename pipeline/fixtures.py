@@ -30,6 +30,7 @@ from pipeline.config import load_domain
 from pipeline.registry import STAGES
 from pipeline.report import validate
 from pipeline.runner import RunOptions, Runner
+from stages import artifacts as art
 
 GOLDEN = Path(__file__).resolve().parent.parent / "tests" / "golden"
 VALUE_REL_TOL = 1e-6
@@ -52,7 +53,7 @@ def generate(out: Path, workers: int = 0) -> list[Runner]:
 
 
 def _thumb(r: Runner, view: dict) -> np.ndarray:
-    return np.asarray(Image.open(r.root / view["image"]).convert("RGB").resize(THUMB, Image.BILINEAR))
+    return np.asarray(Image.fromarray(art.read_image(r.root / view["image"])).resize(THUMB, Image.BILINEAR))
 
 
 def measure(runners: list[Runner]) -> tuple[dict, dict]:

@@ -38,6 +38,7 @@ from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (i
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
 from pipeline.keys import config_hash
 from pipeline.registry import stage_ref
+from stages import artifacts as art
 from stages.base import Unavailable
 
 log = logging.getLogger("volsurf")
@@ -195,7 +196,7 @@ class Runner(Dataset):
         """Move a finished asset's artifacts into place (or clear stale ones)."""
         final = self.asset_dir(stage, item.asset_id)
         if outcome.status == STATUS_OK and outcome.artifacts:
-            (tmp / KEY_FILE).write_text(item.key + "\n")
+            art.write_bytes(tmp / KEY_FILE, (item.key + "\n").encode())
             old = None
             if final.exists():
                 old = final.parent / mio.tmp_name(f"old-{item.asset_id}")

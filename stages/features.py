@@ -16,13 +16,13 @@ assets pending (not failed, not faked).
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 
 ARTIFACT = "features.npy"
@@ -127,8 +127,6 @@ def embed(model, dev: str, batch: np.ndarray, masks: list[np.ndarray], cfg: Feat
 
 
 def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
-    from PIL import Image
-
     if cfg.image_size <= 0:
         raise Rejected("bad_config", "features.image_size must be positive")
     model, dev = load(cfg.model, cfg.device)
@@ -136,12 +134,9 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
     if cfg.image_size % patch:
         raise Rejected("bad_config", f"features.image_size={cfg.image_size} is not a multiple of the patch size {patch}")
     views = sorted(inp.tables["views"], key=lambda r: r["view"])
-    images = [np.asarray(Image.open(inp.path("render", v["image"])).convert("RGB")) for v in views]
-    masks = [np.asarray(Image.open(inp.path("render", v["mask"]))) > 0 for v in views]
+    images = [art.read_image(inp.path("render", v["image"])) for v in views]
+    masks = [art.read_mask(inp.path("render", v["mask"])) for v in views]
     feats = embed(model, dev, preprocess(images, masks, cfg.image_size), masks, cfg).astype(np.float16)
-    buf = io.BytesIO()
-    np.save(buf, feats)
-    data = buf.getvalue()
     cols = {
         "model": cfg.model,
         "model_revision": str(getattr(model.config, "_commit_hash", "") or "") or None,
@@ -151,7 +146,7 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
         "dtype": "float16",
         "device": dev,
     }
-    return StageResult(columns=cols, artifacts={ARTIFACT: lambda path: path.write_bytes(data)})
+    return StageResult(columns=cols, artifacts={ARTIFACT: art.writer(art.write_npy, feats)})
 
 
 def preflight(cfg: FeaturesConfig) -> dict:

@@ -12,10 +12,7 @@ Artifacts per asset:
 
 from __future__ import annotations
 
-import io
 import json
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,14 +21,13 @@ import pyarrow as pa
 import trimesh
 
 from manifests.schemas import vec3
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageFailure, StageResult, option
 from stages.generators import GENERATORS
-from stages.sources import generator_items, scan_folder
+from stages.sources import PLACEHOLDER_TEXTURE_SIZE, generator_items, scan_folder, texture_image  # noqa: F401
 
 MESH_ARTIFACT = "mesh.npz"
 SOURCE_DIR = "source"
-#: trimesh substitutes a texture of this size when an OBJ's image is missing.
-PLACEHOLDER_TEXTURE_SIZE = (2, 2)
 
 
 @dataclass(frozen=True)
@@ -75,20 +71,6 @@ def enumerate_source(source: str, cfg: IngestConfig, seed: int):
     return scan_folder(Path(source))
 
 
-def texture_image(material):
-    """The material's real base-colour image (PIL), or None.
-
-    trimesh puts a 2x2 placeholder in when an OBJ's texture file is missing;
-    that is not a texture.
-    """
-    img = getattr(material, "baseColorTexture", None)
-    if img is None:
-        img = getattr(material, "image", None)
-    if img is None or tuple(img.size) == PLACEHOLDER_TEXTURE_SIZE:
-        return None
-    return img
-
-
 def _texture_kind(geometries) -> str:
     """'image' when a real texture image is loaded, else 'vertex_color' or 'none'."""
     kind = "none"
@@ -127,34 +109,12 @@ def count_bodies(vertices: np.ndarray, faces: np.ndarray) -> int:
 
 
 def npz_writer(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None):
-    def write(path: Path) -> None:
-        buf = io.BytesIO()
-        arrays = {"vertices": vertices, "faces": faces}
-        if colors is not None:
-            arrays["colors"] = colors
-        np.savez(buf, **arrays)
-        path.write_bytes(buf.getvalue())
-
-    return write
+    """A writer of a ``mesh.npz`` (kept for callers; it is :func:`stages.artifacts.write_mesh`)."""
+    return art.writer(art.write_mesh, vertices, faces, colors)
 
 
-def _link_writer(src: Path):
-    def write(path: Path) -> None:
-        # link the real file, not a symlink to it: the dataset must not depend
-        # on links that point outside it
-        real = os.path.realpath(src)
-        try:
-            os.link(real, path)
-        except OSError:
-            shutil.copy2(real, path)
-
-    return write
-
-
-def load_mesh_npz(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read an ingest ``mesh.npz``: (vertices (V, 3) float64, faces (F, 3) int64)."""
-    with np.load(path) as data:
-        return data["vertices"], data["faces"]
+#: Reads a ``mesh.npz`` (kept for callers; it is :func:`stages.artifacts.read_mesh`).
+load_mesh_npz = art.read_mesh
 
 
 def run(inp, cfg: IngestConfig, rng) -> StageResult:
@@ -201,7 +161,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             raise Rejected("no_faces", f"no triangle geometry (found {', '.join(kinds)})")
         base = Path(spec["path"]).parent
         for rel in [spec["path"], *spec["sidecars"]]:
-            artifacts[f"{SOURCE_DIR}/{Path(rel).relative_to(base).as_posix()}"] = _link_writer(root / rel)
+            artifacts[f"{SOURCE_DIR}/{Path(rel).relative_to(base).as_posix()}"] = art.writer(art.write_link, root / rel)
     cols["geometries"] = len(geometries)
     cols["vertices"] = len(vertices)
     cols["faces"] = len(faces)

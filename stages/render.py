@@ -14,12 +14,12 @@ a row in the ``views`` manifest; per asset a ``render`` row with the lights,
 shading and quality counts.
 
 Artifacts per asset: ``images/NNN.png`` (RGB), ``masks/NNN.png`` (255 =
-object), ``depth/NNN.npy`` (float32, H x W, normalized units, 0 off-object).
+object), ``depth/NNN.npy`` (float32, H x W, normalized units, 0 off-object),
+all written and read through :mod:`stages.artifacts`.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from dataclasses import dataclass
@@ -28,9 +28,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 from stages.geometry import cameras
-from stages.ingest import MESH_ARTIFACT, SOURCE_DIR, load_mesh_npz, texture_image
+from stages.ingest import MESH_ARTIFACT, SOURCE_DIR  # artifact-name constants only
+from stages.sources import texture_image
 
 INSTALL_HINT = (
     "no working off-screen OpenGL for VTK. VTK's wheels render through EGL or OSMesa: install Mesa's EGL and "
@@ -226,11 +228,9 @@ def load_pieces(inp) -> list:
         return _pieces_from_source(main)
     import trimesh
 
-    v, f = load_mesh_npz(inp.artifact("ingest", MESH_ARTIFACT))
-    colors = None
-    with np.load(inp.artifact("ingest", MESH_ARTIFACT)) as data:
-        if "colors" in data:
-            colors = data["colors"][:, :3]
+    v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
+    colors = art.read_mesh_colors(inp.artifact("ingest", MESH_ARTIFACT))
+    colors = colors[:, :3] if colors is not None else None
     mat = {"kind": "vertex_color", "colors": colors} if colors is not None else {"kind": "neutral"}
     return [(v, f, mat, np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals))]
 
@@ -345,29 +345,6 @@ def _shift(a: np.ndarray, sx: int, sy: int) -> np.ndarray:
     return out
 
 
-def _png(array: np.ndarray, level: int) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(array).save(buf, format="PNG", compress_level=level)
-    return buf.getvalue()
-
-
-def _bytes_writer(data: bytes):
-    def write(path: Path) -> None:
-        path.write_bytes(data)
-
-    return write
-
-
-def _npy_writer(array: np.ndarray):
-    def write(path: Path) -> None:
-        with open(path, "wb") as fh:
-            np.save(fh, array)
-
-    return write
-
-
 def view_flags(rgb: np.ndarray, mask: np.ndarray, min_coverage: float) -> dict:
     """Quality flags of one view."""
     cov = float(mask.mean())
@@ -381,42 +358,27 @@ def normalized_pieces(inp) -> list:
     return [((v - c) * s, f, mat, nrm) for v, f, mat, nrm in load_pieces(inp)]
 
 
-def _link(src: Path):
-    import os
-    import shutil
-
-    def write(path: Path) -> None:
-        try:
-            os.link(src, path)
-        except OSError:
-            shutil.copy2(src, path)
-
-    return write
-
-
 def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
     """Real photos (the food domain) are not rendered: their images and masks
     become the views, with cameras from ``cameras.json`` when given, moved
     into the normalized frame (position (p - center) * scale; K unchanged)."""
-    from PIL import Image
-
     src = inp.path("ingest", SOURCE_DIR)
     norm = inp.rows["normalize"]
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
     cams = {}
     if (src / "cameras.json").is_file():
-        cams = json.loads((src / "cameras.json").read_text())
+        cams = art.read_json(src / "cameras.json")
     spec_pairs = sorted((p.relative_to(src).as_posix(), (src / "masks").glob(p.stem + ".*")) for p in (src / "images").iterdir())
     artifacts, rows, bad = {}, [], 0
     for i, (img_rel, mask_glob) in enumerate(spec_pairs):
         masks = sorted(mask_glob)
         if not masks:
             continue
-        img = np.asarray(Image.open(src / img_rel).convert("RGB"))
-        mask = np.asarray(Image.open(masks[0]).convert("L")) > 0
+        img = art.read_image(src / img_rel)
+        mask = art.read_mask(masks[0])
         name = f"{i:03d}"
-        artifacts[f"images/{name}.png"] = _bytes_writer(_png(img, cfg.png_compression))
-        artifacts[f"masks/{name}.png"] = _bytes_writer(_png(mask.astype(np.uint8) * 255, cfg.png_compression))
+        artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(img, cfg.png_compression))
+        artifacts[f"masks/{name}.png"] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
         cam = cams.get(Path(img_rel).name)
         K = c2w = pos = quat = None
         if cam is not None:
@@ -461,11 +423,11 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
                 counts[k] += flags[k]
             bad += flags["empty"] or flags["clipped"] or flags["black"]
             name = f"{cam['view']:03d}"
-            artifacts[f"images/{name}.png"] = _bytes_writer(_png(rgb, cfg.png_compression))
-            artifacts[f"masks/{name}.png"] = _bytes_writer(_png(mask.astype(np.uint8) * 255, cfg.png_compression))
-            artifacts[f"depth/{name}.npy"] = _npy_writer(depth)
+            artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(rgb, cfg.png_compression))
+            artifacts[f"masks/{name}.png"] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
+            artifacts[f"depth/{name}{art.DEPTH_SUFFIX}"] = art.writer(art.write_depth, depth)
             rows.append({
-                "view": cam["view"], "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": f"depth/{name}.npy",
+                "view": cam["view"], "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": f"depth/{name}{art.DEPTH_SUFFIX}",
                 "K": cam["K"].ravel().tolist(), "c2w": cam["c2w"].ravel().tolist(), "position": list(map(float, cam["position"])),
                 "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(), "distance": cam["distance"],
                 "azimuth_deg": cam["azimuth_deg"], "elevation_deg": cam["elevation_deg"], "jitter": list(map(float, cam["jitter"])),

@@ -53,6 +53,24 @@ class SourceItem:
     duplicates: list = field(default_factory=list)
 
 
+#: trimesh substitutes a texture of this size when an OBJ's image is missing.
+PLACEHOLDER_TEXTURE_SIZE = (2, 2)
+
+
+def texture_image(material):
+    """The material's real base-colour image (PIL), or None.
+
+    trimesh puts a 2x2 placeholder in when an OBJ's texture file is missing;
+    that is not a texture.
+    """
+    img = getattr(material, "baseColorTexture", None)
+    if img is None:
+        img = getattr(material, "image", None)
+    if img is None or tuple(img.size) == PLACEHOLDER_TEXTURE_SIZE:
+        return None
+    return img
+
+
 def _hash_file(h, path: Path) -> None:
     with open(path, "rb") as fh:
         while chunk := fh.read(_CHUNK):

@@ -41,10 +41,11 @@ import numpy as np
 import pyarrow as pa
 import trimesh
 
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageFailure, StageResult, option
 from stages.geometry import repair
 from stages.geometry.remesh import remesh
-from stages.ingest import MESH_ARTIFACT, npz_writer, load_mesh_npz
+from stages.ingest import MESH_ARTIFACT  # the artifact-name constant only
 
 ARTIFACT = "watertight.npz"
 TIERS = ("closed", "repair", "remesh", "manifoldplus")
@@ -217,7 +218,7 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, tol: float, n:
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:
-    v, f = load_mesh_npz(inp.artifact("ingest", MESH_ARTIFACT))
+    v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
     for t in cfg.tiers:
         if t not in TIERS:
             raise StageFailure("bad_config", f"unknown watertight tier {t!r}; known: {TIERS}")
@@ -281,7 +282,7 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
     )
     vo = np.asarray(out.vertices, np.float64)
     fo = np.asarray(out.faces, np.int64)
-    return StageResult(columns=cols, artifacts={ARTIFACT: npz_writer(vo, fo)})
+    return StageResult(columns=cols, artifacts={ARTIFACT: art.writer(art.write_mesh, vo, fo)})
 
 
 STAGE = Stage(

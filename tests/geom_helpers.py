@@ -9,7 +9,8 @@ import trimesh
 
 from stages import metrics, normalize, watertight
 from stages.base import AssetInput, StageResult
-from stages.ingest import MESH_ARTIFACT, npz_writer
+from stages import artifacts as art
+from stages.ingest import MESH_ARTIFACT
 
 
 def _write(result: StageResult, folder: Path) -> None:
@@ -27,7 +28,7 @@ def run_chain(mesh: trimesh.Trimesh, tmp: Path, upto: str = "metrics", seed: int
     rng = np.random.default_rng(seed)
     dirs = {"ingest": tmp / "ingest"}
     dirs["ingest"].mkdir(parents=True, exist_ok=True)
-    npz_writer(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))(dirs["ingest"] / MESH_ARTIFACT)
+    art.write_mesh(dirs["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows = {"ingest": {"bodies": None}}
     out = {}
     for st, default in (("watertight", watertight.WatertightConfig()), ("normalize", normalize.NormalizeConfig()),

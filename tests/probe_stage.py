@@ -13,7 +13,8 @@ import numpy as np
 import pyarrow as pa
 
 from stages.base import Rejected, Stage, StageResult, option
-from stages.ingest import MESH_ARTIFACT, load_mesh_npz
+from stages import artifacts as art
+from stages.ingest import MESH_ARTIFACT
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ def run(inp, cfg: ProbeConfig, rng) -> StageResult:
         raise ValueError("probe asked to raise")
     if i in cfg.reject:
         raise Rejected("probe_reject", "asked to reject")
-    v, _ = load_mesh_npz(inp.artifact("ingest", MESH_ARTIFACT))
+    v, _ = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
     value = float(np.linalg.norm(v.mean(axis=0)) * cfg.factor)
     draw = float(rng.uniform())
 

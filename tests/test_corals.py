@@ -7,6 +7,7 @@ import collections
 import numpy as np
 import pytest
 
+from stages import artifacts as art
 from stages.generators import corals
 from stages.geometry.raycast import ray_volume
 
@@ -61,6 +62,5 @@ def test_corals_domain_ingests_families(tmp_path):
     r.run(["ingest", "watertight", "normalize", "metrics"])
     rows = r.current_rows("ingest").values()
     assert all(x["status"] == "ok" and x["family"] in corals.FAMILIES and x["generator"] == "corals" for x in rows)
-    with np.load(r.root / next(iter(rows))["artifacts"][0]) as data:
-        assert data["colors"].shape[1] == 4
+    assert art.read_mesh_colors(r.root / next(iter(rows))["artifacts"][0]).shape[1] == 4
     assert all(m["status"] == "ok" and m["watertight_tier"] == "closed" for m in r.current_rows("metrics").values())

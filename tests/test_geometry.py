@@ -303,7 +303,7 @@ def test_primitives_through_the_runner(tmp_path):
     from pipeline.config import load_domain
     from pipeline.registry import STAGES
     from pipeline.runner import RunOptions, Runner
-    from stages.ingest import load_mesh_npz
+    from stages import artifacts as art
 
     cfg = load_domain("primitives", STAGES, ("ingest.count=7",))
     r = Runner(cfg, tmp_path, options=RunOptions(workers=0, quiet=True))
@@ -319,7 +319,7 @@ def test_primitives_through_the_runner(tmp_path):
         assert n["max_kept_norm"] <= 0.5 * (1 + DIAMETER_TOL)
         assert m["volume"] == pytest.approx(i["analytic_volume"] * s**3, rel=PRIMITIVE_REL_TOL)
         assert m["area"] == pytest.approx(i["analytic_area"] * s**2, rel=PRIMITIVE_REL_TOL)
-        v, f = load_mesh_npz(r.root / f"artifacts/ingest/{m['asset_id']}/mesh.npz")
+        v, f = art.read_mesh(r.root / f"artifacts/ingest/{m['asset_id']}/mesh.npz")
         mesh = trimesh.Trimesh(v, f, process=False)
         assert m["volume_raw"] == pytest.approx(mesh.volume, rel=1e-9)
         assert m["area_raw"] == pytest.approx(mesh.area, rel=1e-9)

@@ -10,7 +10,7 @@ import trimesh
 
 from helpers import glob_rows, runner
 from stages.generators import primitives
-from stages.ingest import load_mesh_npz
+from stages import artifacts as art
 from stages.sources import scan_folder
 
 #: Tessellated primitives must match the analytic volume and area this well.
@@ -59,7 +59,7 @@ def test_primitives_domain_records_analytic_values(probe_preset, tmp_path):
     rows = glob_rows(r.manifest_dir("ingest"))
     assert sorted(row["shape"] for row in rows) == sorted(primitives.SHAPES)
     for row in rows:
-        v, f = load_mesh_npz(r.root / row["artifacts"][0])
+        v, f = art.read_mesh(r.root / row["artifacts"][0])
         mesh = trimesh.Trimesh(v, f, process=False)
         assert row["status"] == "ok" and row["bodies"] == 1 and row["faces"] == len(f)
         assert mesh.volume == pytest.approx(row["analytic_volume"], rel=TESSELLATION_REL_TOL)
@@ -95,7 +95,7 @@ def test_shared_meshes_one_row_per_file(shared_meshes, tmp_path):
                      "source/textured_simple_reoriented.obj"]
     assert banana["file_bytes"] > 4_000_000
     # the merged geometry keeps the source's area
-    v, f = load_mesh_npz(r.root / [a for a in banana["artifacts"] if a.endswith("mesh.npz")][0])
+    v, f = art.read_mesh(r.root / [a for a in banana["artifacts"] if a.endswith("mesh.npz")][0])
     assert trimesh.Trimesh(v, f, process=False).area == pytest.approx(0.0216482, rel=1e-4)
 
 

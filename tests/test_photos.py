@@ -13,6 +13,7 @@ from pipeline.config import load_domain
 from pipeline.registry import STAGES
 from pipeline.runner import RunOptions, Runner
 from stages import render
+from stages import artifacts as art
 from stages.geometry import cameras
 
 VIEWS = 12
@@ -67,7 +68,7 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
     assert all((r.root / v["image"]).exists() and (r.root / v["mask"]).exists() for v in views)
     rc = next(iter(r.current_rows("reconstruct").values()))
     assert rc["status"] == "ok", rc
-    pts = np.load(r.root / rc["artifacts"][0])
+    pts = art.read_npy(r.root / rc["artifacts"][0])
     norm = next(iter(r.current_rows("normalize").values()))
     unit = trimesh.Trimesh((mesh.vertices - np.asarray(norm["center"])) * norm["scale"], mesh.faces)
     _, d, _ = trimesh.proximity.closest_point(unit, pts[::20, :3] + np.asarray(rc["centroid"]))

@@ -15,6 +15,7 @@ from pipeline import executors
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
 from pipeline.runner import RunOptions, Runner
+from stages import artifacts as art
 from stages.reconstruct import BACKENDS, Backend, Prediction, register_backend
 
 TOY_POINTS = 1000
@@ -50,7 +51,7 @@ def test_a_toy_reconstruct_backend_plugs_in_by_registration(tmp_path, monkeypatc
     for row in rows.values():
         assert row["status"] == "ok", row
         assert (row["backend"], row["model_revision"], row["num_points"]) == ("toy", "toy-1", TOY_POINTS)
-        pts = np.load(r.root / row["artifacts"][0])
+        pts = art.read_npy(r.root / row["artifacts"][0])
         assert np.allclose(pts[:, :3], _fibonacci_sphere(TOY_POINTS, 0.5), atol=1e-5)
         assert np.allclose(pts[:, 3], np.linspace(0.5, 1.0, TOY_POINTS), atol=1e-6)
     # an unregistered name is a config error naming the registered ones

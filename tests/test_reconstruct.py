@@ -16,7 +16,7 @@ from pipeline.registry import STAGES
 from pipeline.runner import RunOptions, Runner
 from stages import reconstruct
 from stages.base import Unavailable
-from stages.ingest import load_mesh_npz
+from stages import artifacts as art
 
 #: The issue's accuracy bounds, as shares of the unit diameter.
 DEPTH_SURFACE_TOL = 0.01
@@ -44,7 +44,7 @@ def rendered(tmp_path_factory):
 
 def surface_distance(r: Runner, asset_id: str, points: np.ndarray, centroid) -> np.ndarray:
     norm = r.current_rows("normalize")[asset_id]
-    v, f = load_mesh_npz(r.root / f"artifacts/ingest/{asset_id}/mesh.npz")
+    v, f = art.read_mesh(r.root / f"artifacts/ingest/{asset_id}/mesh.npz")
     mesh = trimesh.Trimesh((v - np.asarray(norm["center"])) * norm["scale"], f, process=False)
     _, d, _ = trimesh.proximity.closest_point(mesh, points[:, :3][::20] + np.asarray(centroid))
     return d
@@ -59,7 +59,7 @@ def test_weight_free_backends_lie_on_the_surface(rendered, backend, tol):
     assert len(rows) == 7
     for a, row in rows.items():
         assert row["status"] == "ok", row
-        pts = np.load(r.root / row["artifacts"][0])
+        pts = art.read_npy(r.root / row["artifacts"][0])
         assert pts.dtype == np.float32 and pts.shape[1] == 4
         assert 20_000 <= len(pts) <= 50_000 and row["num_points"] == len(pts)
         assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
@@ -187,18 +187,16 @@ def test_features_with_a_tiny_dinov3(rendered, tiny_dinov3):
     rows = r.current_rows("features")
     assert len(rows) == 7 and all(x["status"] == "ok" for x in rows.values())
     row = next(iter(rows.values()))
-    f = np.load(r.root / row["artifacts"][0])
+    f = art.read_npy(r.root / row["artifacts"][0])
     assert f.dtype == np.float16 and f.shape == (VIEWS, 48) and (row["num_views"], row["dim"]) == (VIEWS, 48)
     assert np.isfinite(f).all() and np.abs(f).sum() > 0
     # the same path gives the same numbers: preprocess + model by hand
-    from PIL import Image
-
     from stages import features
 
     model, dev = features.load(str(tiny_dinov3), "cpu")
     views = sorted([v for v in r.table_rows("render", "views") if v["asset_id"] == row["asset_id"]], key=lambda v: v["view"])
-    imgs = [np.asarray(Image.open(r.root / v["image"]).convert("RGB")) for v in views]
-    masks = [np.asarray(Image.open(r.root / v["mask"])) > 0 for v in views]
+    imgs = [art.read_image(r.root / v["image"]) for v in views]
+    masks = [art.read_mask(r.root / v["mask"]) for v in views]
     cfg = r.cfg("features")
     ref = features.embed(model, dev, features.preprocess(imgs, masks, 64), masks, cfg).astype(np.float16)
     assert np.array_equal(ref, f)
@@ -209,7 +207,7 @@ def test_features_with_a_tiny_dinov3(rendered, tiny_dinov3):
     # mask-mean pooling is a different descriptor of the same shape
     r3 = runner(rendered, *args, "features.pooling=mask_mean")
     r3.run(["features"])
-    g = np.load(r3.root / r3.current_rows("features")[row["asset_id"]]["artifacts"][0])
+    g = art.read_npy(r3.root / r3.current_rows("features")[row["asset_id"]]["artifacts"][0])
     assert g.shape == f.shape and not np.array_equal(g, f)
 
 

@@ -16,6 +16,7 @@ from pipeline.config import load_domain
 from pipeline.registry import STAGES
 from pipeline.runner import RunOptions, Runner
 from stages import render
+from stages import artifacts as art
 from stages.geometry import cameras
 
 #: Acceptance numbers of the render issue.
@@ -41,10 +42,9 @@ def views_by_asset(r: Runner) -> dict:
 
 def normalized_mesh(r: Runner, asset_id: str) -> trimesh.Trimesh:
     """The ingest mesh in the normalized frame (what the render shows)."""
-    from stages.ingest import load_mesh_npz
 
     norm = r.current_rows("normalize")[asset_id]
-    v, f = load_mesh_npz(r.root / f"artifacts/ingest/{asset_id}/mesh.npz")
+    v, f = art.read_mesh(r.root / f"artifacts/ingest/{asset_id}/mesh.npz")
     return trimesh.Trimesh((v - np.asarray(norm["center"])) * norm["scale"], f, process=False)
 
 
@@ -74,12 +74,12 @@ def check_cameras(r: Runner, tmp_path) -> list[float]:
         mesh = normalized_mesh(r, asset_id)
         for v in views:
             K, c2w = np.array(v["K"]).reshape(3, 3), np.array(v["c2w"]).reshape(4, 4)
-            mask = np.asarray(Image.open(r.root / v["mask"])) > 0
+            mask = art.read_mask(r.root / v["mask"])
             ref = raster_mask(mesh, K, c2w, v["width"], v["height"])
             iou = (mask & ref).sum() / (mask | ref).sum()
             ious.append(iou)
             assert iou >= MASK_IOU_MIN, (asset_id, v["view"], iou)
-            depth = np.load(r.root / v["depth"])
+            depth = art.read_depth(r.root / v["depth"])
             assert ((depth > 0) == mask).all()
             pts = cameras.backproject(depth, K, c2w)
             _, dist, _ = trimesh.proximity.closest_point(mesh, pts[:: max(1, len(pts) // 3000)])
@@ -128,8 +128,8 @@ def test_textures_and_materials(shared_meshes, tmp_path):
     def mean_rgb(name):
         a = next(k for k, v in ing.items() if v == name)
         v = views[a][0]
-        rgb = np.asarray(Image.open(r.root / v["image"])).astype(float)
-        return rgb[np.asarray(Image.open(r.root / v["mask"])) > 0].mean(axis=0)
+        rgb = art.read_image(r.root / v["image"]).astype(float)
+        return rgb[art.read_mask(r.root / v["mask"])].mean(axis=0)
 
     red, duck, banana, grey = (mean_rgb(n) for n in ("red.ply", "Duck.glb", "banana/textured_simple_reoriented.obj", "penguin.obj"))
     assert red[0] > 2 * red[1] and red[0] > 2 * red[2]  # vertex colours reach the image
@@ -176,7 +176,7 @@ def test_renders_are_reproducible(tmp_path):
     vb = sorted(b.table_rows("render", "views"), key=lambda v: (v["asset_id"], v["view"]))
     assert [v["c2w"] for v in va] == [v["c2w"] for v in vb]
     for x, y in zip(va, vb):
-        assert np.array_equal(np.asarray(Image.open(a.root / x["image"])), np.asarray(Image.open(b.root / y["image"])))
+        assert np.array_equal(art.read_image(a.root / x["image"]), art.read_image(b.root / y["image"]))
     # a changed render setting re-keys the stage
     c = run_domain(tmp_path / "a", domain="primitives", overrides=("ingest.count=2", "render.views=3", "render.fov_range=[30.0, 31.0]"))
     assert c.results["render"].counts["ok"] == 2 and c.results["metrics"].skipped == 2

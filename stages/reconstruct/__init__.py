@@ -23,13 +23,13 @@ float32 (x, y, z, conf).
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 
 from manifests.schemas import vec3
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, option
 from stages.reconstruct.backend import BACKENDS, Backend, Prediction, View, register_backend
 from stages.reconstruct import depth, hull, mapanything, vggt  # noqa: F401  (they register themselves)
@@ -95,23 +95,15 @@ def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu
 
 def load_views(inp) -> list[View]:
     """The asset's rendered views, in view order, from the ``views`` table."""
-    from PIL import Image
-
     views = []
     for v in sorted(inp.tables["views"], key=lambda r: r["view"]):
-        img = np.asarray(Image.open(inp.path("render", v["image"])).convert("RGB"))
-        mask = np.asarray(Image.open(inp.path("render", v["mask"]))) > 0
-        depth_map = np.load(inp.path("render", v["depth"])) if v.get("depth") else None
+        img = art.read_image(inp.path("render", v["image"]))
+        mask = art.read_mask(inp.path("render", v["mask"]))
+        depth_map = art.read_depth(inp.path("render", v["depth"])) if v.get("depth") else None
         K = np.array(v["K"]).reshape(3, 3) if v.get("K") is not None else None
         c2w = np.array(v["c2w"]).reshape(4, 4) if v.get("c2w") is not None else None
         views.append(View(img, mask, depth_map, K, c2w))
     return views
-
-
-def _npy_bytes(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, a)
-    return buf.getvalue()
 
 
 def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
@@ -131,8 +123,7 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
             "num_points": len(pts), "views_used": len(views), "hull_level": pred.level, **counts}
     if len(pts) < cfg.n_min:
         raise Rejected("too_few_points", f"{len(pts)} points < reconstruct.n_min={cfg.n_min}", cols)
-    data = _npy_bytes(pts)
-    return StageResult(columns=cols, artifacts={ARTIFACT: lambda path: path.write_bytes(data)})
+    return StageResult(columns=cols, artifacts={ARTIFACT: art.writer(art.write_npy, pts)})
 
 
 def preflight(cfg: ReconstructConfig) -> dict:

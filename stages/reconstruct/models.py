@@ -33,7 +33,8 @@ def load_pretrained(backend: str, model: str, device: str, import_class, install
     Raises :class:`Unavailable` naming the fix when no model is configured or the
     package is not installed."""
     if not model:
-        raise Unavailable(f"reconstruct.backend={backend} needs reconstruct.model: a local checkpoint folder or a hub id")
+        raise Unavailable(f"reconstruct.backend={backend} needs reconstruct.model: "
+                          "a local checkpoint folder or a hub id")
     if Path(model).exists():
         # a local checkpoint: never reach for the network (MapAnything otherwise
         # fetches DINOv2 code through torch hub and stalls offline)

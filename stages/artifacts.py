@@ -1,0 +1,176 @@
+"""Artifact I/O: the one place artifact files are encoded, written and read.
+
+Every stage writes its artifacts with these functions (through
+:func:`writer`, which defers a write until the executor hands over the
+path), and export and the tests read them back with the matching readers.
+Every write is atomic and durable: a temporary file in the same folder,
+flushed and fsynced, renamed into place, the folder entry fsynced.
+
+Formats:
+
+* images: RGB PNG, (H, W, 3) uint8 — :func:`write_image` / :func:`read_image`
+* masks: 8-bit PNG, 255 = object — :func:`write_mask` / :func:`read_mask` (bool)
+* depth: :data:`DEPTH_SUFFIX` files, (H, W) float32 in normalized units, 0 off
+  the object — :func:`write_depth` / :func:`read_depth` (the one pair to change
+  for another depth encoding)
+* arrays: ``.npy`` — :func:`write_npy` / :func:`read_npy`; ``.npz`` —
+  :func:`write_npz` / :func:`read_npz`
+* meshes: ``.npz`` with ``vertices`` (V, 3) float64, ``faces`` (F, 3) int64 and
+  optional ``colors`` — :func:`write_mesh` / :func:`read_mesh`
+* JSON — :func:`write_json` / :func:`read_json`
+* a source file kept as is — :func:`write_link` (a hard link, else a copy)
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
+
+#: File suffix of a depth map written by :func:`write_depth`.
+DEPTH_SUFFIX = ".npy"
+
+
+# ------------------------------------------------------------------ writing
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically and durably (temp file, fsync, rename, fsync of the folder)."""
+    atomic_write_bytes(path, data)
+
+
+def encoded(data: bytes) -> Callable[[Path], None]:
+    """An artifact writer of bytes already encoded (a PNG made while rendering, say)."""
+    return writer(write_bytes, data)
+
+
+def writer(write: Callable, *args, **kwargs) -> Callable[[Path], None]:
+    """An artifact writer for :class:`stages.base.StageResult`: ``write(path, *args, **kwargs)`` later."""
+
+    def deferred(path: Path) -> None:
+        write(path, *args, **kwargs)
+
+    return deferred
+
+
+def encode_png(array: np.ndarray, level: int = 1) -> bytes:
+    """PNG bytes of an (H, W, 3) or (H, W) uint8 array; ``level`` is zlib's 0-9 (1: fast)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(array)).save(buf, format="PNG", compress_level=level)
+    return buf.getvalue()
+
+
+def mask_array(mask: np.ndarray) -> np.ndarray:
+    """A boolean mask as the stored 8-bit image (255 = object)."""
+    return np.asarray(mask, bool).astype(np.uint8) * 255
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
+
+
+def write_image(path: Path, rgb: np.ndarray, level: int = 1) -> None:
+    write_bytes(path, encode_png(rgb, level))
+
+
+def write_mask(path: Path, mask: np.ndarray, level: int = 1) -> None:
+    write_bytes(path, encode_png(mask_array(mask), level))
+
+
+def write_depth(path: Path, depth: np.ndarray) -> None:
+    write_bytes(path, npy_bytes(np.asarray(depth, np.float32)))
+
+
+def write_npy(path: Path, array: np.ndarray) -> None:
+    write_bytes(path, npy_bytes(array))
+
+
+def write_npz(path: Path, **arrays) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes(path, buf.getvalue())
+
+
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
+    arrays = {"vertices": vertices, "faces": faces}
+    if colors is not None:
+        arrays["colors"] = colors
+    write_npz(path, **arrays)
+
+
+def write_json(path: Path, obj) -> None:
+    write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode("utf-8"))
+
+
+def write_link(path: Path, src: Path) -> None:
+    """Keep ``src`` as ``path``: a hard link to the real file (never a symlink
+    out of the dataset), or a durable copy where links are not possible."""
+    real = os.path.realpath(src)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(real, path)
+    except OSError:
+        tmp = path.parent / tmp_name(path.name)
+        shutil.copy2(real, tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+# ------------------------------------------------------------------ reading
+def read_image(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of any image file Pillow reads."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """(H, W) bool: pixels above 0 in a (grey-converted) mask image."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        a = np.asarray(im if im.mode in ("L", "1", "I", "I;16") else im.convert("L"))
+    return a > 0
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """(H, W) float32 depth written by :func:`write_depth`."""
+    return np.load(path)
+
+
+def read_npy(path: Path) -> np.ndarray:
+    return np.load(path)
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float64, faces (F, 3) int64) of a mesh written by :func:`write_mesh`."""
+    with np.load(path) as data:
+        return data["vertices"], data["faces"]
+
+
+def read_mesh_colors(path: Path) -> np.ndarray | None:
+    """The per-vertex colours of a mesh file, or None."""
+    with np.load(path) as data:
+        return data["colors"] if "colors" in data else None
+
+
+def read_json(path: Path):
+    return json.loads(Path(path).read_text())
