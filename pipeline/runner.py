@@ -39,7 +39,7 @@ from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
 from pipeline.keys import config_hash
 from pipeline.registry import stage_ref
 from stages import artifacts as art
-from stages.base import Unavailable
+from stages.base import Unavailable, require
 
 log = logging.getLogger("volsurf")
 #: Packages whose versions are recorded in every run's metadata.
@@ -296,10 +296,15 @@ class Runner(Dataset):
         return Plan(stage, len(items), todo, tasks, tmps)
 
     def preflight(self, stage: str, plan: Plan) -> None:
-        """Check the environment once, before any asset (only when there is work);
-        raises :class:`Unavailable` with the fix."""
+        """Check the environment once, before any asset (only when there is work): the
+        modules the stage and its plugins declare, then the stage's own check.
+        Raises :class:`Unavailable` with the fix."""
         st = self.by_name[stage]
-        if plan.todo and st.preflight is not None:
+        if not plan.todo:
+            return
+        for what, modules, install in st.dependencies(self.cfg(stage)):
+            require(what, modules, install)
+        if st.preflight is not None:
             self.extra_info.setdefault("preflight", {})[stage] = st.preflight(self.cfg(stage))
 
     def executor_for(self, plan: Plan):

@@ -80,6 +80,28 @@ class Unavailable(Exception):
     """A stage cannot run in this environment; the message says what to install."""
 
 
+def missing_modules(requires) -> list[str]:
+    """The modules of ``requires`` that cannot be imported here (found without importing them)."""
+    import importlib.util
+
+    out = []
+    for name in requires:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            out.append(name)
+    return out
+
+
+def require(what: str, requires, install: str) -> None:
+    """Raise :class:`Unavailable` naming the missing modules of ``requires`` and how to install them."""
+    missing = missing_modules(requires)
+    if missing:
+        raise Unavailable(f"{what} needs {' and '.join(missing)}: {install}")
+
+
 class StageFailure(Exception):
     """A known failure (unreadable file, tool error), with a reason code."""
 
@@ -193,6 +215,14 @@ class Stage:
     optional : bool
       ``volsurf run`` skips the stage, with its message, when it is
       :class:`Unavailable` (its assets stay pending) instead of stopping.
+    requires : tuple of str
+      Modules the stage imports beyond the core dependencies, checked by the
+      runner's generic preflight before the first asset (``install`` says how).
+    install : str
+      How to install ``requires`` (a pip command line).
+    extra_requires : callable, optional
+      ``extra_requires(cfg) -> [(what, requires, install), ...]``: what the
+      configured plugins need (the chosen reconstruct backend, say).
     """
 
     name: str
@@ -207,6 +237,16 @@ class Stage:
     presets: dict = field(default_factory=dict)
     preflight: Callable | None = None
     optional: bool = False
+    requires: tuple = ()
+    install: str = ""
+    extra_requires: Callable | None = None
+
+    def dependencies(self, cfg) -> list[tuple[str, tuple, str]]:
+        """(what, modules, install hint) of the stage and of its configured plugins."""
+        out = [(f"{self.name} stage", tuple(self.requires), self.install)] if self.requires else []
+        if self.extra_requires is not None:
+            out += list(self.extra_requires(cfg))
+        return out
 
     @property
     def schema(self) -> pa.Schema:

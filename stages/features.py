@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageResult, Unavailable, option
+from stages.base import Rejected, Stage, StageResult, Unavailable, option, require
 
 ARTIFACT = "features.npy"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -33,6 +33,9 @@ HOW_TO = (
     "facebook/dinov3-vits16-pretrain-lvd1689m) or a hub id on a machine that can reach the hub: "
     "--set features.model=/path/to/dinov3-vits16; it needs pip install torch 'transformers>=4.56'"
 )
+#: What the stage imports beyond the core dependencies, and how to install it.
+REQUIRES = ("torch", "transformers")
+INSTALL = "pip install torch 'transformers>=4.56'"
 _MODELS: dict = {}  # (model, device) -> (model, processor facts), one load per worker process
 
 
@@ -57,11 +60,13 @@ FIELDS = [
 
 
 def _require():
+    require("features stage", REQUIRES, INSTALL)
+    import torch
+
     try:
-        import torch
         from transformers import DINOv3ViTModel
     except ImportError as exc:
-        raise Unavailable(f"features stage needs torch and transformers>=4.56 ({exc}): pip install torch 'transformers>=4.56'") from exc
+        raise Unavailable(f"features stage needs transformers>=4.56 ({exc}): {INSTALL}") from exc
     return torch, DINOv3ViTModel
 
 
@@ -164,4 +169,6 @@ STAGE = Stage(
     doc="One frozen DINOv3 ViT-S/16 descriptor per masked view (float16, V x 384).",
     preflight=preflight,
     optional=True,
+    requires=REQUIRES,
+    install=INSTALL,
 )

@@ -477,13 +477,9 @@ SELFTEST_TIMEOUT_S = 120
 def preflight(cfg: RenderConfig) -> dict:
     """Start-up self-test in a child process (a missing GL backend can crash
     VTK outright); fails with what to install when no backend works."""
-    import importlib.util
     import subprocess
     import sys
 
-    missing = [m for m in ("pyvista", "vtk") if importlib.util.find_spec(m) is None]
-    if missing:
-        raise Unavailable(f"render stage needs {' and '.join(missing)}: pip install pyvista vtk")
     code = "import json; from stages.render import _selftest; print('VOLSURF_SELFTEST ' + json.dumps(_selftest()))"
     root = str(Path(__file__).resolve().parents[1])  # the checkout, for the child process
     try:
@@ -509,4 +505,6 @@ STAGE = Stage(
     path_columns=("image", "mask", "depth"),
     presets=PRESETS,
     preflight=preflight,
+    requires=("pyvista", "vtk"),
+    install="pip install pyvista vtk",
 )

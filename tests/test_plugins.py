@@ -101,3 +101,39 @@ def test_a_toy_executor_plugs_in_by_registration(probe_preset, tmp_path, monkeyp
     r2 = runner(preset, tmp_path / "out", ["runner.executor=toy_threads"], workers=0, force=True)
     r2.run(["probe"])
     assert r2.results["probe"].counts["ok"] == 4 and ToyThreads.instances == []
+
+
+def test_declared_requirements_are_checked_before_any_asset(probe_preset, tmp_path):
+    import dataclasses
+
+    from probe_stage import STAGE as PROBE
+    from stages.base import Unavailable
+    from stages.ingest import STAGE as INGEST
+
+    needy = dataclasses.replace(PROBE, requires=("volsurf_no_such_module",), install="pip install volsurf-no-such",
+                                optional=True)
+    cfg = load_domain(str(probe_preset(count=2)), [INGEST, needy], ())
+    r = Runner(cfg, tmp_path / "out", [INGEST, needy], RunOptions(workers=0, quiet=True))
+    r.run(["ingest", "probe"])  # several stages: the optional one is skipped with the fix, its assets pending
+    assert r.results["ingest"].counts["ok"] == 2 and "probe" not in r.results
+    assert r.skipped["probe"] == "probe stage needs volsurf_no_such_module: pip install volsurf-no-such"
+    assert r.current_rows("probe") == {}
+    with pytest.raises(Unavailable, match="volsurf_no_such_module: pip install volsurf-no-such"):
+        Runner(cfg, tmp_path / "out", [INGEST, needy], RunOptions(workers=0, quiet=True)).run(["probe"])
+
+
+def test_a_backend_declares_what_it_imports(monkeypatch):
+    from stages import reconstruct
+    from stages.base import Unavailable, require
+
+    monkeypatch.setitem(BACKENDS, "toy_needy", None)
+    register_backend(Backend(name="toy_needy", predict=_toy_predict, requires=("numpy", "volsurf_no_such_module"),
+                             install="pip install volsurf-no-such"))
+    cfg = reconstruct.ReconstructConfig(backend="toy_needy")
+    deps = reconstruct.STAGE.dependencies(cfg)
+    assert deps == [("reconstruct backend 'toy_needy'", ("numpy", "volsurf_no_such_module"), "pip install volsurf-no-such")]
+    with pytest.raises(Unavailable, match="needs volsurf_no_such_module: pip install volsurf-no-such"):
+        for what, modules, install in deps:
+            require(what, modules, install)
+    assert reconstruct.STAGE.dependencies(reconstruct.ReconstructConfig(backend="hull")) == [
+        ("reconstruct backend 'hull'", (), "")]

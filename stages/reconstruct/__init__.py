@@ -143,4 +143,6 @@ STAGE = Stage(
     run=run,
     doc="Point cloud (x, y, z, conf) from the masked views: visual hull, depth, MapAnything or VGGT.",
     preflight=preflight,
+    extra_requires=lambda cfg: [(f"reconstruct backend {cfg.backend!r}", BACKENDS[cfg.backend].requires,
+                                 BACKENDS[cfg.backend].install)],
 )
