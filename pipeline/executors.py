@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from stages import artifacts
 from stages.base import AssetInput, Rejected, StageFailure
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
@@ -98,12 +99,13 @@ def execute(task: Task) -> Outcome:
         stage = resolve_ref(task.stage_ref)
         result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
         out_dir = Path(task.out_dir)
-        for name, writer in sorted(result.artifacts.items()):
-            path = out_dir / name
-            path.parent.mkdir(parents=True, exist_ok=True)
-            writer(path)
-            if not path.exists():
-                raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
+        with artifacts.batch_sync():  # durable before the runner renames the folder into place
+            for name, writer in sorted(result.artifacts.items()):
+                path = out_dir / name
+                path.parent.mkdir(parents=True, exist_ok=True)
+                writer(path)
+                if not path.exists():
+                    raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
         out.columns = dict(result.columns)
         out.artifacts = sorted(result.artifacts)
         out.tables = dict(result.tables)

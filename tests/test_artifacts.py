@@ -3,6 +3,7 @@ failed write leaves the old file), and the stages write through it."""
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -67,3 +68,21 @@ def test_stages_write_artifacts_through_the_module():
     hits = [f"{p.relative_to(REPO)}:{n}: {line.strip()}" for p in files
             for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert hits == [], hits
+
+
+def test_batch_sync_defers_and_makes_every_file_durable(tmp_path, monkeypatch):
+    synced = []
+    real_fsync = art.os.fsync
+    monkeypatch.setattr(art.os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")), real_fsync(fd)))
+    with art.batch_sync():
+        art.write_npy(tmp_path / "a/x.npy", np.arange(3))
+        art.write_image(tmp_path / "a/y.png", np.zeros((2, 2, 3), np.uint8))
+        assert synced == []  # nothing yet: one pass at the end
+    assert sorted(Path(p).name for p in synced) == ["a", "x.npy", "y.png"]  # the files, then their folder
+    synced.clear()
+    with pytest.raises(RuntimeError), art.batch_sync():
+        art.write_npy(tmp_path / "b/x.npy", np.arange(3))
+        raise RuntimeError("the task failed")
+    assert synced == []  # a failed task's files are discarded, not synced
+    art.write_npy(tmp_path / "c.npy", np.arange(3))  # outside a batch: fsynced at once
+    assert synced and synced[0].endswith("c.npy")
