@@ -427,7 +427,8 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
             artifacts[f"masks/{name}.png"] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
             artifacts[f"depth/{name}{art.DEPTH_SUFFIX}"] = art.writer(art.write_depth, depth)
             rows.append({
-                "view": cam["view"], "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": f"depth/{name}{art.DEPTH_SUFFIX}",
+                "view": cam["view"], "image": f"images/{name}.png", "mask": f"masks/{name}.png",
+                "depth": f"depth/{name}{art.DEPTH_SUFFIX}",
                 "K": cam["K"].ravel().tolist(), "c2w": cam["c2w"].ravel().tolist(), "position": list(map(float, cam["position"])),
                 "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(), "distance": cam["distance"],
                 "azimuth_deg": cam["azimuth_deg"], "elevation_deg": cam["elevation_deg"], "jitter": list(map(float, cam["jitter"])),

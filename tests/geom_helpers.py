@@ -28,7 +28,8 @@ def run_chain(mesh: trimesh.Trimesh, tmp: Path, upto: str = "metrics", seed: int
     rng = np.random.default_rng(seed)
     dirs = {"ingest": tmp / "ingest"}
     dirs["ingest"].mkdir(parents=True, exist_ok=True)
-    art.write_mesh(dirs["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    art.write_mesh(dirs["ingest"] / MESH_ARTIFACT, v, f)
     rows = {"ingest": {"bodies": None}}
     out = {}
     for st, default in (("watertight", watertight.WatertightConfig()), ("normalize", normalize.NormalizeConfig()),

@@ -64,7 +64,8 @@ def test_a_failed_write_leaves_the_old_file(tmp_path):
 def test_stages_write_artifacts_through_the_module():
     """No stage or export encodes or writes an artifact file by itself."""
     pattern = re.compile(r"np\.save|(?<!art)\.write_bytes\(|\.write_text\(|os\.replace|Image\.open|np\.load")
-    files = [p for p in sorted((REPO / "stages").rglob("*.py")) if p.name != "artifacts.py"] + [REPO / "pipeline/export.py"]
+    files = [p for p in sorted((REPO / "stages").rglob("*.py")) if p.name != "artifacts.py"]
+    files.append(REPO / "pipeline" / "export.py")
     hits = [f"{p.relative_to(REPO)}:{n}: {line.strip()}" for p in files
             for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert hits == [], hits

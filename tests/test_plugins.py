@@ -131,7 +131,8 @@ def test_a_backend_declares_what_it_imports(monkeypatch):
                              install="pip install volsurf-no-such"))
     cfg = reconstruct.ReconstructConfig(backend="toy_needy")
     deps = reconstruct.STAGE.dependencies(cfg)
-    assert deps == [("reconstruct backend 'toy_needy'", ("numpy", "volsurf_no_such_module"), "pip install volsurf-no-such")]
+    want = ("reconstruct backend 'toy_needy'", ("numpy", "volsurf_no_such_module"), "pip install volsurf-no-such")
+    assert deps == [want]
     with pytest.raises(Unavailable, match="needs volsurf_no_such_module: pip install volsurf-no-such"):
         for what, modules, install in deps:
             require(what, modules, install)
