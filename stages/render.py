@@ -42,6 +42,9 @@ INSTALL_HINT = (
 NEUTRAL_COLOR = (0.7, 0.7, 0.7)
 #: Views whose mask covers less than this share of the image are "empty".
 DEFAULT_MIN_COVERAGE = 0.002
+#: A view is "saturated" when more than this share of its mask's pixels is
+#: white (255 in all channels): flagged and counted, never fixed or rejected.
+SATURATED_VIEW_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,8 @@ class RenderConfig:
     specular_power_range: tuple = option((5.0, 10.0), "Specular power range.")
     opacity: float = option(1.0, "Surface opacity.")
     min_coverage: float = option(DEFAULT_MIN_COVERAGE, "A view whose mask covers less than this share of the image is empty.")
+    saturated_flag_share: float = option(SATURATED_VIEW_SHARE, "A view with more than this share of its mask's pixels at 255 in "
+                                         "all channels counts as saturated (views_saturated; flagged, not rejected).")
     max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
     png_compression: int = option(1, "PNG compression level 0-9 (1: fast).", significant=False)
 
@@ -105,6 +110,7 @@ FIELDS = [
     pa.field("views_empty", pa.int32()),
     pa.field("views_clipped", pa.int32()),
     pa.field("views_black", pa.int32()),
+    pa.field("views_saturated", pa.int32()),
     pa.field("width", pa.int32()),
     pa.field("height", pa.int32()),
     pa.field("material", pa.string()),
@@ -142,6 +148,9 @@ VIEW_FIELDS = [
     pa.field("empty", pa.bool_()),
     pa.field("clipped", pa.bool_()),
     pa.field("black", pa.bool_()),
+    pa.field("saturated_share", pa.float64()),
+    pa.field("black_share", pa.float64()),
+    pa.field("saturated", pa.bool_()),
 ]
 
 
@@ -345,11 +354,22 @@ def _shift(a: np.ndarray, sx: int, sy: int) -> np.ndarray:
     return out
 
 
-def view_flags(rgb: np.ndarray, mask: np.ndarray, min_coverage: float) -> dict:
-    """Quality flags of one view."""
+def view_flags(rgb: np.ndarray, mask: np.ndarray, min_coverage: float,
+               saturated_flag_share: float = SATURATED_VIEW_SHARE) -> dict:
+    """Quality flags of one view: rgb (H, W, 3) uint8, mask (H, W) bool.
+
+    ``saturated_share`` / ``black_share``: share of the mask's pixels at 255
+    (resp. 0) in all channels (0 for an empty mask); ``saturated`` when the
+    first is above ``saturated_flag_share``.
+    """
     cov = float(mask.mean())
     border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
-    return {"coverage": cov, "empty": cov < min_coverage, "clipped": border, "black": bool(rgb.max() == 0)}
+    n = int(mask.sum())
+    inside = rgb[mask]
+    sat = float((inside == 255).all(axis=1).sum() / n) if n else 0.0
+    blk = float((inside == 0).all(axis=1).sum() / n) if n else 0.0
+    return {"coverage": cov, "empty": cov < min_coverage, "clipped": border, "black": bool(rgb.max() == 0),
+            "saturated_share": sat, "black_share": blk, "saturated": sat > saturated_flag_share}
 
 
 def normalized_pieces(inp) -> list:
@@ -386,13 +406,14 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
             M[:3, 3] = (M[:3, 3] - c) * s
             K, c2w, pos = list(map(float, cam["K"])), M.ravel().tolist(), M[:3, 3].tolist()
             quat = cameras.quaternion(M[:3, :3]).tolist()
-        flags = view_flags(img, mask, cfg.min_coverage)
+        flags = view_flags(img, mask, cfg.min_coverage, cfg.saturated_flag_share)
         bad += flags["empty"] or flags["black"]
         rows.append({"view": i, "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": None, "K": K,
                      "c2w": c2w, "position": pos, "quaternion": quat, "width": img.shape[1], "height": img.shape[0],
                      "shift_px": [0, 0], **flags})
     cols = {"preset": "photos", "views": len(rows), "views_bad": bad, "views_empty": sum(r["empty"] for r in rows),
             "views_clipped": sum(r["clipped"] for r in rows), "views_black": sum(r["black"] for r in rows),
+            "views_saturated": sum(r["saturated"] for r in rows),
             "width": rows[0]["width"] if rows else None, "height": rows[0]["height"] if rows else None,
             "material": "photo", "backend": "photos"}
     if not rows:
@@ -413,14 +434,16 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
     r = Renderer(pieces, light, cfg.width, cfg.height, cfg.opacity)
     artifacts, rows = {}, []
     counts = {"empty": 0, "clipped": 0, "black": 0}
+    saturated = 0
     bad = 0
     t0 = time.perf_counter()
     try:
         for cam in cams:
             rgb, mask, depth = r.render(cam)
-            flags = view_flags(rgb, mask, cfg.min_coverage)
+            flags = view_flags(rgb, mask, cfg.min_coverage, cfg.saturated_flag_share)
             for k in counts:
                 counts[k] += flags[k]
+            saturated += flags["saturated"]
             bad += flags["empty"] or flags["clipped"] or flags["black"]
             name = f"{cam['view']:03d}"
             artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(rgb, cfg.png_compression))
@@ -439,7 +462,8 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
         r.close()
     cols = {
         "preset": cfg.preset, "views": len(cams), "views_bad": bad, "views_empty": counts["empty"],
-        "views_clipped": counts["clipped"], "views_black": counts["black"], "width": cfg.width, "height": cfg.height,
+        "views_clipped": counts["clipped"], "views_black": counts["black"], "views_saturated": saturated,
+        "width": cfg.width, "height": cfg.height,
         "material": material, "lights": len(light["azimuth"]), "light_azimuth_deg": light["azimuth"],
         "light_elevation_deg": light["elevation"], "light_intensity": light["intensity"], "ambient": light["ambient"],
         "diffuse": light["diffuse"], "specular": light["specular"], "specular_power": light["specular_power"],
