@@ -1,10 +1,14 @@
 """``volsurf card``: a dataset card in ``<domain>/card/`` so a user sees the data.
 
-* ``card.md`` — counts per stage and reason, ranges of the labels.
-* ``histograms.png`` — normalized volume, normalized area, cross-check error.
+* ``index.html`` — the dataset browser (:mod:`pipeline.browser`): summary,
+  a paged, filterable grid, one page per asset, QA marks saved as ``qa.json``.
+* ``card.md`` — counts per stage and reason, ranges of the labels, QA marks
+  when ``card/qa.json`` exists.
+* ``histograms.png``, ``volume_area.png``, ``reasons.png`` — matplotlib
+  figures (:mod:`pipeline.plots`), on the page too.
 * ``contact_sheet.png`` — a few views of a few assets (one per family first).
-
-Drawn with Pillow (already a dependency) rather than matplotlib.
+* ``rejected.png`` — one picture per rejected or failed asset (the source
+  mesh where the render stage never ran), labelled with its reason.
 """
 
 from __future__ import annotations
@@ -18,34 +22,6 @@ from PIL import Image, ImageDraw
 from manifests import io as mio
 from pipeline.dataset import Dataset
 from stages import artifacts as art
-
-HIST_W, HIST_H, BINS = 360, 240, 24
-
-
-def _histogram(values: list[float], title: str) -> Image.Image:
-    img = Image.new("RGB", (HIST_W, HIST_H), (255, 255, 255))
-    d = ImageDraw.Draw(img)
-    d.text((8, 6), f"{title} (n={len(values)})", fill=(0, 0, 0))
-    vals = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
-    if len(vals) == 0:
-        d.text((8, 30), "no data", fill=(120, 0, 0))
-        return img
-    lo, hi = float(vals.min()), float(vals.max())
-    if hi <= lo:
-        hi = lo + 1e-9
-    counts, edges = np.histogram(vals, bins=BINS, range=(lo, hi))
-    x0, y0, x1, y1 = 30, 26, HIST_W - 10, HIST_H - 30
-    bw = (x1 - x0) / BINS
-    top = max(counts.max(), 1)
-    for i, c in enumerate(counts):
-        h = (y1 - y0) * c / top
-        d.rectangle([x0 + i * bw + 1, y1 - h, x0 + (i + 1) * bw - 1, y1], fill=(70, 120, 180))
-    d.line([x0, y1, x1, y1], fill=(0, 0, 0))
-    d.text((x0, y1 + 6), f"{lo:.4g}", fill=(0, 0, 0))
-    d.text((x1 - 60, y1 + 6), f"{hi:.4g}", fill=(0, 0, 0))
-    d.text((4, y0), str(int(top)), fill=(0, 0, 0))
-    return img
-
 
 def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)) -> Image.Image:
     views = collections.defaultdict(list)
@@ -64,18 +40,50 @@ def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thum
     return sheet
 
 
+#: Pictures in the rejected-assets sheet of card.md (the page shows them all).
+REJECTED_SHEET_MAX = 24
+REJECTED_THUMB = (192, 144)
+
+
+def _rejected_sheet(folder: Path, grid: list[dict], gallery: list, cols: int = 6) -> Image.Image | None:
+    """Pictures of rejected assets ([asset id, card-relative picture]) with their reasons."""
+    by = {g["id"]: g for g in grid}
+    ids = gallery[:REJECTED_SHEET_MAX]
+    if not ids:
+        return None
+    w, h = REJECTED_THUMB
+    rows = (len(ids) + cols - 1) // cols
+    sheet = Image.new("RGB", (w * min(cols, len(ids)), rows * (h + 16)), (255, 255, 255))
+    d = ImageDraw.Draw(sheet)
+    for i, (a, rel) in enumerate(ids):
+        x, y = (i % cols) * w, (i // cols) * (h + 16)
+        im = Image.open(folder / rel).convert("RGB")
+        im.thumbnail(REJECTED_THUMB)
+        sheet.paste(im, (x, y))
+        g = by[a]
+        d.text((x + 3, y + h + 2), f"{g['label']}: {g['reason'] or g['status']}"[:34], fill=(0, 0, 0))
+    return sheet
+
+
 def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     """Write the card of a dataset's domain folder; returns its folder."""
+    from pipeline import plots
+    from pipeline.browser import write_browser
+    from pipeline.qa import QA_FILE, load_qa
+
     folder = ds.root / "card"
     folder.mkdir(parents=True, exist_ok=True)
+    qa = load_qa(folder / QA_FILE, ds.domain.name) if (folder / QA_FILE).exists() else None
+    page = write_browser(ds, folder, status_rows, qa, list(plots.PLOT_FILES))
+    grid = page["grid"]
     metrics = [r for r in ds.current_rows("metrics").values() if r["status"] == "ok"] if "metrics" in ds.by_name else []
     ingest = ds.current_rows("ingest")
     label = {a: (r.get("family") or r.get("shape") or r.get("source_path") or a[:8]) for a, r in ingest.items()}
-    hist = Image.new("RGB", (HIST_W * 3, HIST_H), (255, 255, 255))
-    for i, (key, title) in enumerate((("volume", "normalized volume"), ("area", "normalized area"),
-                                      ("volume_rel_diff", "cross-check |V_ray - V| / V"))):
-        hist.paste(_histogram([m[key] for m in metrics], title), (i * HIST_W, 0))
-    _save(hist, folder / "histograms.png")
+    fam = {g["id"]: g["family"] or ds.domain.name for g in grid}  # per family, else per domain
+    plots.histograms([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "histograms.png")
+    plots.volume_area([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "volume_area.png")
+    reasons = collections.Counter((g["stage"], g["reason"] or g["status"]) for g in grid if g["status"] in ("rejected", "failed"))
+    plots.reasons([(s, r, n) for (s, r), n in reasons.items()], folder / "reasons.png")
     # one asset per label first (families), then the rest
     rendered = [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
     seen, first, rest = set(), [], []
@@ -98,7 +106,26 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]
-    lines += ["", "![histograms](histograms.png)", "", "![contact sheet](contact_sheet.png)", ""]
+    lines += ["", "Browse every asset: open `index.html` in this folder (a static page, no server).", "",
+              "![histograms](histograms.png)", "", "![volume against area](volume_area.png)", "",
+              "![reject reasons](reasons.png)", "", "![contact sheet](contact_sheet.png)", ""]
+    sheet = _rejected_sheet(folder, grid, page["gallery"])
+    if sheet is not None:
+        _save(sheet, folder / "rejected.png")
+        lines += ["## Rejected and failed assets", "",
+                  f"{len(page['gallery'])} with a picture (the source mesh where the render stage never ran)"
+                  + (f"; the first {REJECTED_SHEET_MAX} here, all on the page" if len(page["gallery"]) > REJECTED_SHEET_MAX else "")
+                  + ":", "", "![rejected assets](rejected.png)", ""]
+    else:
+        (folder / "rejected.png").unlink(missing_ok=True)
+    if qa is not None:
+        ex = qa.excluded()
+        lines += ["## QA marks", "", f"`qa.json`: {len(ex)} excluded of {len(qa.marks)} marked "
+                  f"(`volsurf export --qa {folder / 'qa.json'}` drops them).", ""]
+        if ex:
+            lines += ["| asset | name | note |", "|---|---|---|"]
+            lines += [f"| {a} | {label.get(a, '')} | {n.replace('|', '/')} |" for a, n in ex.items()]
+            lines.append("")
     mio.atomic_write_text(folder / "card.md", "\n".join(lines))
     return folder
 

@@ -165,7 +165,7 @@ def card_cmd(
     source: SourceOpt = None,
     set_: SetOpt = None,
 ):
-    """Write the dataset card (counts, label histograms, contact sheet) to OUT/<domain>/card/."""
+    """Write the dataset card to OUT/<domain>/card/: index.html (browser with QA marks), card.md, plots, contact sheet."""
     from pipeline.card import write_card
     from pipeline.report import status
 
@@ -174,7 +174,8 @@ def card_cmd(
         folder = write_card(ds, status(ds))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
-    console.print(f"wrote {folder}/card.md, histograms.png, contact_sheet.png", highlight=False)
+    console.print(f"wrote {folder}/index.html (open it in a browser), card.md, histograms.png, volume_area.png, "
+                  f"reasons.png, contact_sheet.png", highlight=False)
 
 
 @app.command("status")

@@ -1,0 +1,425 @@
+"""``card/index.html``: a static dataset browser written by ``volsurf card``.
+
+No server and no network: the page opens from the file system (``file://``).
+Browsers refuse ``fetch()`` of local files there, so every data file is a
+script that hands its payload to the page (``VOLSURF_DATA(kind, key, data)``),
+loaded on demand by inserting a ``<script>`` tag:
+
+::
+
+    card/index.html                 the page (plain JS and CSS from pipeline/browser_assets/)
+    card/assets/app.js, style.css
+    card/data/summary.js            counts per stage and reason, plots, columns, facets, QA marks
+    card/data/rows-NNNN.js          the grid's rows, CHUNK_ROWS per file, in id order
+    card/data/asset/<id>.js         one asset: every stage row, views with cameras, pictures
+    card/thumbs/<id>.jpg            view 0 with its mask outline (lazy-loaded by the grid)
+    card/points/<id>.png            the point cloud projected on three planes, coloured by confidence
+    card/gallery/<id>.png           the source mesh, for assets the render stage never drew
+
+Views and masks are not copied: the asset page links ``../artifacts/...``,
+so the card folder must stay inside its domain folder. Pictures are made
+once per stage key (``.cache.json``), so a second ``volsurf card`` on a
+large dataset redraws only what changed.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from manifests import io as mio
+from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED
+
+ASSETS_SRC = Path(__file__).resolve().parent / "browser_assets"
+#: Rows per data chunk; the first chunk alone draws the first grid page.
+CHUNK_ROWS = 1000
+#: Grid cells per page.
+PAGE_SIZE = 48
+#: Grid thumbnail size (width, height), pixels; JPEG quality.
+THUMB_SIZE = (160, 120)
+THUMB_QUALITY = 80
+#: Mask outline colour on thumbnails (RGB) and its width, pixels.
+OUTLINE_RGB = (255, 64, 160)
+OUTLINE_PX = 1
+#: Point-cloud projections: panel size, pixels, and the points drawn at most.
+POINTS_PANEL = 160
+POINTS_MAX = 20000
+CACHE_FILE = ".cache.json"
+
+#: The grid's columns: (key, title, kind); kind "num" sorts numerically.
+GRID_COLUMNS = [
+    ("id", "asset", "str"), ("label", "name", "str"), ("family", "family", "str"), ("domain", "domain", "str"),
+    ("status", "status", "str"), ("stage", "stopped at", "str"), ("reason", "reason", "str"),
+    ("volume", "volume", "num"), ("area", "area", "num"), ("xerr", "cross-check error", "num"),
+    ("tier", "tier", "str"), ("sheet", "sheet share", "num"), ("views", "views", "num"),
+    ("bad", "views bad", "num"), ("saturated", "views saturated", "num"), ("thumb", "thumbnail", "str"),
+    ("stages", "stages", "list"),
+]
+
+
+def _jsonable(v):
+    if isinstance(v, (dt.datetime, dt.date)):
+        return v.isoformat()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (np.floating, np.integer)):
+        return _jsonable(v.item())
+    if isinstance(v, bytes):
+        return f"<{len(v)} bytes>"
+    return v
+
+
+def data_script(kind: str, key, payload) -> str:
+    """The text of a data file: a call handing ``payload`` to the page."""
+    body = json.dumps(_jsonable(payload), separators=(",", ":"), ensure_ascii=True)
+    # a "</script>" inside a string must not end an inline script (defensive: files are loaded by src)
+    body = body.replace("</", "<\\/")
+    return f"VOLSURF_DATA({json.dumps(kind)},{json.dumps(key)},{body});\n"
+
+
+def write_data(folder: Path, rel: str, kind: str, key, payload) -> None:
+    mio.atomic_write_text(folder / "data" / rel, data_script(kind, key, payload))
+
+
+def _png(img, fmt="PNG", **kw) -> bytes:
+    buf = io.BytesIO()
+    img.save(buf, format=fmt, **kw)
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------ pictures
+def outline(mask: np.ndarray, width: int = OUTLINE_PX) -> np.ndarray:
+    """Boundary pixels of a bool mask (H, W): inside, with a neighbour outside."""
+    from scipy import ndimage
+
+    if not mask.any():
+        return mask
+    inner = ndimage.binary_erosion(mask, iterations=width, border_value=0)
+    return mask & ~inner
+
+
+def thumbnail(image_path: Path, mask_path: Path | None, size=THUMB_SIZE) -> bytes:
+    """JPEG of a view shrunk into ``size`` with its mask outline drawn on it."""
+    from PIL import Image
+
+    img = Image.open(image_path).convert("RGB")
+    img.thumbnail(size, Image.BILINEAR)
+    arr = np.asarray(img).copy()
+    if mask_path is not None and Path(mask_path).exists():
+        m = Image.open(mask_path).convert("L").resize(img.size, Image.NEAREST)
+        arr[outline(np.asarray(m) > 127)] = OUTLINE_RGB
+    return _png(Image.fromarray(arr), "JPEG", quality=THUMB_QUALITY)
+
+
+def points_image(points: np.ndarray, panel: int = POINTS_PANEL) -> bytes:
+    """Three orthographic projections (top x-y, front x-z, side y-z) of an (n, 4) cloud
+    (x, y, z, conf), nearer points drawn last, coloured by confidence (viridis, 0..1)."""
+    import matplotlib
+
+    from PIL import Image, ImageDraw
+
+    pts = np.asarray(points, np.float64)
+    if len(pts) > POINTS_MAX:
+        pts = pts[np.linspace(0, len(pts) - 1, POINTS_MAX).astype(int)]
+    xyz, conf = pts[:, :3], np.clip(pts[:, 3] if pts.shape[1] > 3 else np.ones(len(pts)), 0, 1)
+    lut = (matplotlib.colormaps["viridis"](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
+    colors = lut[(conf * 255).astype(int)]
+    out = np.full((panel + 14, 3 * panel, 3), 24, np.uint8)
+    half = float(np.abs(xyz).max()) * 1.05 if len(xyz) else 1.0
+    half = half or 1.0
+    # (horizontal axis, vertical axis, depth axis toward the viewer)
+    for k, (a, b, d) in enumerate(((0, 1, 2), (0, 2, 1), (1, 2, 0))):
+        depth = xyz[:, d] if d != 1 else -xyz[:, d]
+        order = np.argsort(depth)
+        u = ((xyz[order, a] / half + 1) / 2 * (panel - 1)).astype(int)
+        v = ((1 - (xyz[order, b] / half + 1) / 2) * (panel - 1)).astype(int)
+        ok = (u >= 0) & (u < panel) & (v >= 0) & (v < panel)
+        out[14 + v[ok], k * panel + u[ok]] = colors[order][ok]
+    img = Image.fromarray(out)
+    d = ImageDraw.Draw(img)
+    for k, name in enumerate(("top (x, y)", "front (x, z)", "side (y, z)")):
+        d.text((k * panel + 4, 1), name, fill=(220, 220, 220))
+        if k:
+            d.line([(k * panel, 0), (k * panel, panel + 14)], fill=(80, 80, 80))
+    return _png(img)
+
+
+# ------------------------------------------------------------------ rows
+def _label(ing: dict | None, asset_id: str) -> str:
+    if not ing:
+        return asset_id[:8]
+    src = ing.get("source_path")
+    return ing.get("family") or ing.get("shape") or (Path(src).name if src else None) or asset_id[:8]
+
+
+def overall(stage_rows: list[tuple[str, dict | None]]) -> tuple[str, str | None, str | None, str | None]:
+    """(status, stage, reason, error): the first stage that is not ok, or ok.
+
+    Stages without any row for the asset after its last ok stage make it
+    ``pending`` there.
+    """
+    for name, row in stage_rows:
+        if row is None:
+            return "pending", name, None, None
+        if row["status"] != STATUS_OK:
+            return row["status"], name, row.get("reason"), row.get("error")
+    return STATUS_OK, stage_rows[-1][0] if stage_rows else None, None, None
+
+
+def collect(runner) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]]:
+    """(stage names, grid rows in id order, stage rows by asset, views by asset) of a domain folder.
+
+    Stages with no manifest at all (never run) are left out.
+    """
+    rows = {st.name: runner.current_rows(st.name) for st in runner.stages}
+    stages = [s for s in rows if rows[s]]
+    views: dict[str, list] = {}
+    if "render" in rows and rows["render"]:
+        for v in runner.table_rows("render", "views"):
+            views.setdefault(v["asset_id"], []).append(v)
+        for vs in views.values():
+            vs.sort(key=lambda v: v["view"])
+    ids = sorted({a for s in stages for a in rows[s]})
+    grid, by_asset = [], {}
+    for a in ids:
+        per = {s: rows[s].get(a) for s in stages}
+        by_asset[a] = per
+        status, stage, reason, _ = overall(list(per.items()))
+        ing, m, w, r = per.get("ingest"), per.get("metrics"), per.get("watertight"), per.get("render")
+        ok = lambda row: row is not None and row["status"] == STATUS_OK  # noqa: E731
+        grid.append({
+            "id": a, "label": _label(ing, a), "family": (ing or {}).get("family") or (ing or {}).get("shape") or "",
+            "domain": runner.domain.name, "status": status, "stage": stage, "reason": reason,
+            "volume": m.get("volume") if ok(m) else None, "area": m.get("area") if ok(m) else None,
+            "xerr": m.get("volume_rel_diff") if ok(m) else None,
+            "tier": (w or {}).get("tier") or (m or {}).get("watertight_tier"),
+            "sheet": (w or {}).get("sheet_area_share"),
+            "views": len(views.get(a, [])) if ok(r) else None,
+            "bad": r.get("views_bad") if ok(r) else None, "saturated": r.get("views_saturated") if ok(r) else None,
+            "thumb": None,
+            "stages": [[(per[s] or {}).get("status", "pending")[:1] if per[s] else "-", (per[s] or {}).get("reason")]
+                       for s in stages],
+        })
+    return stages, grid, by_asset, views
+
+
+# ------------------------------------------------------------------ writing
+def copy_assets(folder: Path) -> None:
+    """The page and its static files (app.js, style.css) into ``folder``."""
+    (folder / "assets").mkdir(parents=True, exist_ok=True)
+    for src in ASSETS_SRC.iterdir():
+        if src.name == "index.html":
+            mio.atomic_write_bytes(folder / "index.html", src.read_bytes())
+        elif src.is_file():
+            mio.atomic_write_bytes(folder / "assets" / src.name, src.read_bytes())
+
+
+def write_rows(folder: Path, grid: list[dict]) -> int:
+    """Grid rows as compact arrays in CHUNK_ROWS chunks; returns the number of chunks."""
+    keys = [c[0] for c in GRID_COLUMNS]
+    chunks = max(1, math.ceil(len(grid) / CHUNK_ROWS))
+    for i in range(chunks):
+        part = [[r.get(k) for k in keys] for r in grid[i * CHUNK_ROWS:(i + 1) * CHUNK_ROWS]]
+        write_data(folder, f"rows-{i:04d}.js", "rows", i, part)
+    for old in (folder / "data").glob("rows-*.js"):
+        if int(old.stem.split("-")[1]) >= chunks:
+            old.unlink()
+    return chunks
+
+
+def write_summary(folder: Path, summary: dict) -> None:
+    base = {"columns": [{"key": k, "title": t, "kind": kind} for k, t, kind in GRID_COLUMNS],
+            "page_size": PAGE_SIZE, "chunk_rows": CHUNK_ROWS}
+    write_data(folder, "summary.js", "summary", None, base | summary)
+
+
+def _rel(root: Path, path: str | None) -> str | None:
+    """A domain-relative artifact path as seen from the card folder."""
+    return None if not path else "../" + path
+
+
+def asset_detail(root: Path, asset_id: str, label: str, per: dict, views: list[dict], pictures: dict) -> dict:
+    status, stage, reason, error = overall(list(per.items()))
+    vs = []
+    for v in views:
+        vs.append({k: v.get(k) for k in ("view", "K", "c2w", "position", "quaternion", "distance", "azimuth_deg",
+                                          "elevation_deg", "fov_deg", "width", "height", "shift_px", "coverage",
+                                          "empty", "clipped", "black", "saturated_share", "black_share", "saturated")}
+                  | {"image": _rel(root, v.get("image")), "mask": _rel(root, v.get("mask")),
+                     "depth": _rel(root, v.get("depth"))})
+    return {"id": asset_id, "label": label, "status": status, "stage": stage, "reason": reason, "error": error,
+            "rows": {s: r for s, r in per.items()}, "views": vs, **pictures}
+
+
+class Pictures:
+    """Thumbnails, point-cloud images and gallery renders, each made once per stage key."""
+
+    def __init__(self, runner, folder: Path):
+        self.runner, self.folder = runner, folder
+        self.cache_path = folder / CACHE_FILE
+        try:
+            self.cache = json.loads(self.cache_path.read_text())
+        except (OSError, ValueError):
+            self.cache = {}
+        self.gallery_jobs: list[dict] = []
+        self.problems: list[str] = []
+
+    def _fresh(self, kind: str, asset_id: str, key: str, rel: str) -> bool:
+        return self.cache.get(kind, {}).get(asset_id) == key and (self.folder / rel).exists()
+
+    def _mark(self, kind: str, asset_id: str, key: str) -> None:
+        self.cache.setdefault(kind, {})[asset_id] = key
+
+    def thumb(self, asset_id: str, render_row: dict, views: list[dict]) -> str | None:
+        rel = f"thumbs/{asset_id}.jpg"
+        if not views:
+            return None
+        if not self._fresh("thumb", asset_id, render_row["key"], rel):
+            v = views[0]
+            root = self.runner.root
+            try:
+                data = thumbnail(root / v["image"], root / v["mask"] if v.get("mask") else None)
+            except OSError as exc:
+                self.problems.append(f"{asset_id}: no thumbnail ({exc})")
+                return None
+            mio.atomic_write_bytes(self.folder / rel, data)
+            self._mark("thumb", asset_id, render_row["key"])
+        return rel
+
+    def points(self, asset_id: str, row: dict) -> str | None:
+        rel = f"points/{asset_id}.png"
+        arts = row.get("artifacts") or []
+        if not arts:
+            return None
+        if not self._fresh("points", asset_id, row["key"], rel):
+            try:
+                pts = np.load(self.runner.root / arts[0])
+            except (OSError, ValueError) as exc:
+                self.problems.append(f"{asset_id}: no point-cloud picture ({exc})")
+                return None
+            mio.atomic_write_bytes(self.folder / rel, points_image(pts))
+            self._mark("points", asset_id, row["key"])
+        return rel
+
+    def gallery(self, asset_id: str, ingest_row: dict | None) -> str | None:
+        """The source-mesh picture (queued: drawn by :meth:`render_gallery`)."""
+        if not ingest_row or ingest_row["status"] != STATUS_OK:
+            return None
+        from stages.ingest import MESH_ARTIFACT
+
+        mesh = self.runner.asset_dir("ingest", asset_id) / MESH_ARTIFACT
+        if not mesh.exists():
+            return None
+        rel = f"gallery/{asset_id}.png"
+        if not self._fresh("gallery", asset_id, ingest_row["key"], rel):
+            self.gallery_jobs.append({"mesh": str(mesh), "out": str(self.folder / rel), "id": asset_id,
+                                      "key": ingest_row["key"]})
+        return rel
+
+    def render_gallery(self) -> dict:
+        from pipeline.gallery import render_many
+
+        if not self.gallery_jobs:
+            return {"rendered": 0, "given_up": []}
+        (self.folder / "gallery").mkdir(parents=True, exist_ok=True)
+        res = render_many(self.gallery_jobs, self.folder)
+        for job in self.gallery_jobs:
+            if Path(job["out"]).exists():
+                self._mark("gallery", job["id"], job["key"])
+        return res
+
+    def save(self) -> None:
+        mio.atomic_write_json(self.cache_path, self.cache)
+
+
+def write_browser(runner, folder: Path, status_rows, qa, plots: list[str], extra: dict | None = None) -> dict:
+    """Write ``index.html`` and its data into ``folder``; returns what it wrote (counts, gallery ids)."""
+    stages, grid, by_asset, views = collect(runner)
+    pics = Pictures(runner, folder)
+    gallery_ids = []
+    for g in grid:
+        a, per = g["id"], by_asset[g["id"]]
+        r = per.get("render")
+        if r is not None and r["status"] == STATUS_OK and views.get(a):
+            g["thumb"] = pics.thumb(a, r, views[a])
+        else:
+            g["thumb"] = pics.gallery(a, per.get("ingest"))
+        if g["status"] in (STATUS_REJECTED, STATUS_FAILED):
+            gallery_ids.append(a)
+    gal = pics.render_gallery()
+    for g in grid:
+        if g["thumb"] and not (folder / g["thumb"]).exists():
+            g["thumb"] = None
+    for g in grid:
+        a, per = g["id"], by_asset[g["id"]]
+        rc = per.get("reconstruct")
+        pictures = {"thumb": g["thumb"], "gallery": None, "points": None}
+        if g["thumb"] and g["thumb"].startswith("gallery/"):
+            pictures["gallery"] = g["thumb"]
+        if rc is not None and rc["status"] == STATUS_OK:
+            pictures["points"] = pics.points(a, rc)
+        write_data(folder, f"asset/{a}.js", "asset", a,
+                   asset_detail(runner.root, a, g["label"], per, views.get(a, []), pictures))
+    pics.save()
+    thumbs = {g["id"]: g["thumb"] for g in grid}
+    chunks = write_rows(folder, grid)
+    reasons = {}
+    for s in stages:
+        for g in grid:
+            if g["stage"] == s and g["status"] in (STATUS_REJECTED, STATUS_FAILED):
+                reasons.setdefault(f"{s}: {g['reason']}", 0)
+                reasons[f"{s}: {g['reason']}"] += 1
+    summary = {
+        "domain": runner.domain.name, "root": str(runner.root), "generated_at": dt.datetime.now(dt.timezone.utc),
+        "n_assets": len(grid), "chunks": chunks, "stages": stages,
+        "status": [{"stage": s.stage, "ok": s.ok, "rejected": s.rejected, "failed": s.failed, "pending": s.pending,
+                    "stale": s.stale, "reasons": s.reasons} for s in status_rows],
+        "reasons": sorted(reasons.items(), key=lambda kv: -kv[1]),
+        "families": sorted({g["family"] for g in grid if g["family"]}),
+        "statuses": sorted({g["status"] for g in grid}),
+        "plots": plots, "gallery": [[a, thumbs[a]] for a in gallery_ids if thumbs[a]],
+        "qa": qa.to_json() if qa is not None else None,
+    } | (extra or {})
+    write_summary(folder, summary)
+    copy_assets(folder)
+    return {"assets": len(grid), "chunks": chunks, "gallery": summary["gallery"], "gallery_given_up": gal["given_up"],
+            "problems": pics.problems, "grid": grid}
+
+
+def write_synthetic(folder: Path, n: int, seed: int = 0) -> None:
+    """A card of ``n`` made-up assets (rows and tiny thumbnails only), for the browser benchmark."""
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    fams = ["brain", "tube", "star", "table", "tree"]
+    reasons = [None] * 8 + ["flat", "crosscheck_mismatch"]
+    grid = []
+    (folder / "thumbs").mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        a = f"{i:020x}"
+        rel = f"thumbs/{a}.jpg"
+        c = tuple(int(x) for x in rng.integers(0, 255, 3))
+        (folder / rel).write_bytes(_png(Image.new("RGB", (32, 24), c), "JPEG", quality=60))
+        reason = reasons[int(rng.integers(len(reasons)))]
+        grid.append({"id": a, "label": fams[i % 5], "family": fams[i % 5], "domain": "synthetic",
+                     "status": "rejected" if reason else "ok", "stage": "watertight" if reason else "reconstruct",
+                     "reason": reason, "volume": float(rng.uniform(0.01, 0.5)), "area": float(rng.uniform(0.5, 3)),
+                     "xerr": float(10 ** rng.uniform(-5, -1)), "tier": "closed", "sheet": 0.0, "views": 40,
+                     "bad": 0, "saturated": int(rng.integers(0, 3)), "thumb": rel,
+                     "stages": [["o", None]] * 6})
+    chunks = write_rows(folder, grid)
+    write_summary(folder, {"domain": "synthetic", "root": str(folder), "n_assets": n, "chunks": chunks,
+                           "stages": ["ingest", "watertight", "normalize", "metrics", "render", "reconstruct"],
+                           "status": [], "reasons": [], "families": fams, "statuses": ["ok", "rejected"],
+                           "plots": [], "gallery": [], "qa": None})
+    copy_assets(folder)
+
