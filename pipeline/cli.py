@@ -140,22 +140,26 @@ def export_cmd(
     source: SourceOpt = None,
     set_: SetOpt = None,
     require: Annotated[Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")] = None,
+    qa: Annotated[Optional[Path], typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude.")] = None,
 ):
     """Write the trainer table dataset.parquet: one row per asset with ground truth, views, points, features, split."""
     from pipeline.export import export
+    from pipeline.qa import load_qa
 
     bad = [r for r in (require or []) if r != "features"]
     try:
         if bad:
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
         ds = reader(domain, out, source, set_)
-        table, path = export(ds, ds.domain.export, require_features="features" in (require or []))
+        marks = load_qa(qa, ds.domain.name) if qa is not None else None
+        table, path = export(ds, ds.domain.export, require_features="features" in (require or []), qa=marks)
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
     splits = table.column("split").to_pylist()
     feats = sum(table.column("has_features").to_pylist())
+    excluded = f"; {len(marks.excluded())} excluded by QA marks" if marks is not None else ""
     console.print(f"wrote {path}: {table.num_rows} assets (train {splits.count('train')}, val {splits.count('val')}; "
-                  f"{feats} with features)", highlight=False)
+                  f"{feats} with features{excluded})", highlight=False)
 
 
 @app.command("card")

@@ -124,9 +124,35 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
     return pa.Table.from_pylist(out, schema=SCHEMA)
 
 
-def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> tuple[pa.Table, str]:
-    """Write ``dataset.parquet`` atomically; returns the table and its path."""
+#: Key of the trainer table's Parquet metadata that records the QA exclusions.
+QA_METADATA_KEY = b"volsurf.qa"
+
+
+def apply_qa(table: pa.Table, qa) -> pa.Table:
+    """Drop the assets ``qa`` (:class:`pipeline.qa.QaMarks`) excludes; the table's
+    schema metadata ``volsurf.qa`` records the file, every excluded asset
+    (``qa_excluded``, dropped or not in the table anyway) and its note."""
+    import json
+
+    import pyarrow.compute as pc
+
+    excluded = qa.excluded()
+    keep = pc.invert(pc.is_in(table.column("asset_id"), value_set=pa.array(sorted(excluded), pa.string())))
+    dropped = sorted(set(table.column("asset_id").to_pylist()) & set(excluded))
+    out = table.filter(keep)
+    meta = {"qa_file": qa.path, "qa_excluded": [{"asset_id": a, "note": n} for a, n in excluded.items()],
+            "qa_dropped": len(dropped)}
+    return out.replace_schema_metadata({**(out.schema.metadata or {}), QA_METADATA_KEY: json.dumps(meta).encode()})
+
+
+def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False, qa=None) -> tuple[pa.Table, str]:
+    """Write ``dataset.parquet`` atomically; returns the table and its path.
+
+    ``qa``: QA marks (:func:`pipeline.qa.load_qa`); their excluded assets are dropped (:func:`apply_qa`).
+    """
     table = build(ds, cfg, require_features)
+    if qa is not None:
+        table = apply_qa(table, qa)
     path = ds.root / EXPORT_FILE
     buf = pa.BufferOutputStream()
     pq.write_table(table, buf)

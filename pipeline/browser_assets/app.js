@@ -248,7 +248,7 @@ function viewCard(v) {
     el("div", { class: "frame" }, el("img", { class: "image", src: v.image, alt: "view " + v.view, loading: "lazy" }),
       v.mask ? el("img", { class: "overlay", src: v.mask, alt: "", loading: "lazy" }) : null),
     el("figcaption", {}, el("b", { text: "view " + v.view }), flags.length ? el("span", { class: "flag", text: " " + flags.join(", ") }) : null),
-    el("details", {}, el("summary", { text: "camera" }), cam, el("div", { class: "muted", text: "c2w (OpenCV) " + fmt(v.c2w) })));
+    el("details", { open: true }, el("summary", { text: "camera" }), cam, el("div", { class: "muted", text: "c2w (OpenCV) " + fmt(v.c2w) })));
 }
 async function showAsset(id) {
   $("#grid-view").hidden = true;
