@@ -182,6 +182,32 @@ def card_cmd(
                   f"reasons.png, contact_sheet.png", highlight=False)
 
 
+@app.command("view")
+def view_cmd(
+    asset_id: Annotated[str, typer.Argument(help="Asset id (or a unique prefix of it), as on the card's page.")],
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    source: SourceOpt = None,
+    set_: SetOpt = None,
+    rrd: Annotated[Optional[Path], typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd).")] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,
+):
+    """Write a Rerun recording (.rrd) of one asset: GT mesh, cameras as pinholes, images, masks, depth, point cloud."""
+    from pipeline.view import AssetNotFound, ViewUnavailable, resolve_asset, spawn_viewer, write_recording
+
+    try:
+        runner = reader(domain, out, source, set_)
+        full = resolve_asset(runner, asset_id)
+        path = rrd or runner.root / "rerun" / f"{full}.rrd"
+        info = write_recording(runner, full, path)
+        if spawn:
+            spawn_viewer(path)
+    except (ConfigError, SourceError, ManifestError, ViewUnavailable, AssetNotFound) as exc:
+        _fail(str(exc), 2)
+    console.print(f"wrote {path}: {'mesh, ' if info['mesh'] else ''}{info['cameras']} cameras, {info['images']} images, "
+                  f"{info['points']} points" + ("" if spawn else f" (open it: rerun {path})"), highlight=False)
+
+
 @app.command("status")
 def status_cmd(
     domain: DomainOpt = DEFAULT_DOMAIN,
