@@ -20,7 +20,6 @@ command.
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +41,11 @@ class AssetNotFound(Exception):
 
 
 def require_rerun():
-    if importlib.util.find_spec("rerun") is None:
-        raise ViewUnavailable(f"volsurf view needs the Rerun SDK: {INSTALL}")
-    import rerun as rr
-
+    """The ``rerun`` module, or :class:`ViewUnavailable` with the install command."""
+    try:
+        import rerun as rr
+    except ImportError:
+        raise ViewUnavailable(f"volsurf view needs the Rerun SDK: {INSTALL}") from None
     return rr
 
 
