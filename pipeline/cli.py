@@ -193,9 +193,10 @@ def view_cmd(
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,
 ):
     """Write a Rerun recording (.rrd) of one asset: GT mesh, cameras as pinholes, images, masks, depth, point cloud."""
-    from pipeline.view import AssetNotFound, ViewUnavailable, resolve_asset, spawn_viewer, write_recording
+    from pipeline.view import AssetNotFound, ViewUnavailable, require_rerun, resolve_asset, spawn_viewer, write_recording
 
     try:
+        require_rerun()
         runner = reader(domain, out, source, set_)
         full = resolve_asset(runner, asset_id)
         path = rrd or runner.root / "rerun" / f"{full}.rrd"
