@@ -14,6 +14,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from manifests.io import ManifestError
@@ -76,7 +77,7 @@ def reader(domain, out, source, overrides) -> Dataset:
 
 
 def _fail(message: str, code: int) -> None:
-    err.print(f"[red]error:[/] {message}", highlight=False)
+    err.print(f"[red]error:[/] {escape(message)}", highlight=False)  # messages may hold [brackets]: pip install 'x[y]'
     raise typer.Exit(code)
 
 
