@@ -86,6 +86,20 @@ def data_script(kind: str, key, payload) -> str:
     return f"VOLSURF_DATA({json.dumps(kind)},{json.dumps(key)},{body});\n"
 
 
+def read_data(path: Path) -> tuple:
+    """(kind, key, payload) of a data file written by :func:`write_data`."""
+    text = Path(path).read_text().rstrip()
+    head = "VOLSURF_DATA("
+    if not (text.startswith(head) and text.endswith(");")):
+        raise ValueError(f"{path}: not a card data file")
+    body = text[len(head):-2]
+    dec = json.JSONDecoder()
+    kind, i = dec.raw_decode(body)
+    key, j = dec.raw_decode(body, i + 1)
+    payload, _ = dec.raw_decode(body, j + 1)
+    return kind, key, payload
+
+
 def write_data(folder: Path, rel: str, kind: str, key, payload) -> None:
     mio.atomic_write_text(folder / "data" / rel, data_script(kind, key, payload))
 

@@ -77,16 +77,7 @@ def tiny_card(tiny_dataset):
 
 
 def data_payload(path: Path):
-    """The payload of a card data script (``VOLSURF_DATA(kind, key, payload);``)."""
-    import json
+    """The (kind, key, payload) of a card data script (``VOLSURF_DATA(kind, key, payload);``)."""
+    from pipeline.browser import read_data
 
-    text = path.read_text()
-    head = "VOLSURF_DATA("
-    assert text.startswith(head) and text.rstrip().endswith(");"), text[:80]
-    body = text[len(head):text.rstrip().rindex(")")]
-    # kind and key are JSON values before the payload: decode them one by one
-    dec = json.JSONDecoder()
-    kind, i = dec.raw_decode(body)
-    key, j = dec.raw_decode(body, i + 1)
-    payload, _ = dec.raw_decode(body, j + 1)
-    return kind, key, payload
+    return read_data(path)
