@@ -189,16 +189,16 @@ def overall(stage_rows: list[tuple[str, dict | None]]) -> tuple[str, str | None,
     return STATUS_OK, stage_rows[-1][0] if stage_rows else None, None, None
 
 
-def collect(runner) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]]:
+def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]]:
     """(stage names, grid rows in id order, stage rows by asset, views by asset) of a domain folder.
 
     Stages with no manifest at all (never run) are left out.
     """
-    rows = {st.name: runner.current_rows(st.name) for st in runner.stages}
+    rows = {st.name: ds.current_rows(st.name) for st in ds.stages}
     stages = [s for s in rows if rows[s]]
     views: dict[str, list] = {}
     if "render" in rows and rows["render"]:
-        for v in runner.table_rows("render", "views"):
+        for v in ds.table_rows("render", "views"):
             views.setdefault(v["asset_id"], []).append(v)
         for vs in views.values():
             vs.sort(key=lambda v: v["view"])
@@ -212,7 +212,7 @@ def collect(runner) -> tuple[list[str], list[dict], dict[str, dict], dict[str, l
         ok = lambda row: row is not None and row["status"] == STATUS_OK  # noqa: E731
         grid.append({
             "id": a, "label": _label(ing, a), "family": (ing or {}).get("family") or (ing or {}).get("shape") or "",
-            "domain": runner.domain.name, "status": status, "stage": stage, "reason": reason,
+            "domain": ds.domain.name, "status": status, "stage": stage, "reason": reason,
             "volume": m.get("volume") if ok(m) else None, "area": m.get("area") if ok(m) else None,
             "xerr": m.get("volume_rel_diff") if ok(m) else None,
             "tier": (w or {}).get("tier") or (m or {}).get("watertight_tier"),
@@ -277,8 +277,8 @@ def asset_detail(root: Path, asset_id: str, label: str, per: dict, views: list[d
 class Pictures:
     """Thumbnails, point-cloud images and gallery renders, each made once per stage key."""
 
-    def __init__(self, runner, folder: Path):
-        self.runner, self.folder = runner, folder
+    def __init__(self, ds, folder: Path):
+        self.ds, self.folder = ds, folder
         self.cache_path = folder / CACHE_FILE
         try:
             self.cache = json.loads(self.cache_path.read_text())
@@ -299,7 +299,7 @@ class Pictures:
             return None
         if not self._fresh("thumb", asset_id, render_row["key"], rel):
             v = views[0]
-            root = self.runner.root
+            root = self.ds.root
             try:
                 data = thumbnail(root / v["image"], root / v["mask"] if v.get("mask") else None)
             except OSError as exc:
@@ -316,7 +316,7 @@ class Pictures:
             return None
         if not self._fresh("points", asset_id, row["key"], rel):
             try:
-                pts = np.load(self.runner.root / arts[0])
+                pts = np.load(self.ds.root / arts[0])
             except (OSError, ValueError) as exc:
                 self.problems.append(f"{asset_id}: no point-cloud picture ({exc})")
                 return None
@@ -330,7 +330,7 @@ class Pictures:
             return None
         from stages.ingest import MESH_ARTIFACT
 
-        mesh = self.runner.asset_dir("ingest", asset_id) / MESH_ARTIFACT
+        mesh = self.ds.asset_dir("ingest", asset_id) / MESH_ARTIFACT
         if not mesh.exists():
             return None
         rel = f"gallery/{asset_id}.png"
@@ -355,10 +355,10 @@ class Pictures:
         mio.atomic_write_json(self.cache_path, self.cache)
 
 
-def write_browser(runner, folder: Path, status_rows, qa, plots: list[str], extra: dict | None = None) -> dict:
+def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: dict | None = None) -> dict:
     """Write ``index.html`` and its data into ``folder``; returns what it wrote (counts, gallery ids)."""
-    stages, grid, by_asset, views = collect(runner)
-    pics = Pictures(runner, folder)
+    stages, grid, by_asset, views = collect(ds)
+    pics = Pictures(ds, folder)
     gallery_ids = []
     for g in grid:
         a, per = g["id"], by_asset[g["id"]]
@@ -382,7 +382,7 @@ def write_browser(runner, folder: Path, status_rows, qa, plots: list[str], extra
         if rc is not None and rc["status"] == STATUS_OK:
             pictures["points"] = pics.points(a, rc)
         write_data(folder, f"asset/{a}.js", "asset", a,
-                   asset_detail(runner.root, a, g["label"], per, views.get(a, []), pictures))
+                   asset_detail(ds.root, a, g["label"], per, views.get(a, []), pictures))
     pics.save()
     thumbs = {g["id"]: g["thumb"] for g in grid}
     chunks = write_rows(folder, grid)
@@ -393,7 +393,7 @@ def write_browser(runner, folder: Path, status_rows, qa, plots: list[str], extra
                 reasons.setdefault(f"{s}: {g['reason']}", 0)
                 reasons[f"{s}: {g['reason']}"] += 1
     summary = {
-        "domain": runner.domain.name, "root": str(runner.root), "generated_at": dt.datetime.now(dt.timezone.utc),
+        "domain": ds.domain.name, "root": str(ds.root), "generated_at": dt.datetime.now(dt.timezone.utc),
         "n_assets": len(grid), "chunks": chunks, "stages": stages,
         "status": [{"stage": s.stage, "ok": s.ok, "rejected": s.rejected, "failed": s.failed, "pending": s.pending,
                     "stale": s.stale, "reasons": s.reasons} for s in status_rows],

@@ -198,10 +198,10 @@ def view_cmd(
 
     try:
         require_rerun()
-        runner = reader(domain, out, source, set_)
-        full = resolve_asset(runner, asset_id)
-        path = rrd or runner.root / "rerun" / f"{full}.rrd"
-        info = write_recording(runner, full, path)
+        ds = reader(domain, out, source, set_)
+        full = resolve_asset(ds, asset_id)
+        path = rrd or ds.root / "rerun" / f"{full}.rrd"
+        info = write_recording(ds, full, path)
         if spawn:
             spawn_viewer(path)
     except (ConfigError, SourceError, ManifestError, ViewUnavailable, AssetNotFound) as exc:

@@ -49,16 +49,16 @@ def require_rerun():
     return rr
 
 
-def resolve_asset(runner, asset_id: str) -> str:
+def resolve_asset(ds, asset_id: str) -> str:
     """The full asset id for ``asset_id`` or a unique prefix of it."""
-    ids = sorted(runner.current_rows(runner.stages[0].name))
+    ids = sorted(ds.current_rows(ds.stages[0].name))
     if asset_id in ids:
         return asset_id
     hits = [a for a in ids if a.startswith(asset_id)]
     if len(hits) == 1:
         return hits[0]
     if not hits:
-        raise AssetNotFound(f"no asset {asset_id!r} in {runner.root} (volsurf card lists them: card/index.html)")
+        raise AssetNotFound(f"no asset {asset_id!r} in {ds.root} (volsurf card lists them: card/index.html)")
     raise AssetNotFound(f"{asset_id!r} matches {len(hits)} assets ({', '.join(hits[:4])}, …): give more of the id")
 
 
@@ -67,7 +67,7 @@ def _ok(rows: dict, asset_id: str) -> dict | None:
     return r if r is not None and r["status"] == STATUS_OK else None
 
 
-def write_recording(runner, asset_id: str, path: Path) -> dict:
+def write_recording(ds, asset_id: str, path: Path) -> dict:
     """Write the recording of one asset to ``path``; returns what it holds.
 
     Returns
@@ -81,9 +81,9 @@ def write_recording(runner, asset_id: str, path: Path) -> dict:
     from stages.ingest import load_mesh_npz
     from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
 
-    asset_id = resolve_asset(runner, asset_id)
-    root = runner.root
-    rows = {st.name: runner.current_rows(st.name) for st in runner.stages}
+    asset_id = resolve_asset(ds, asset_id)
+    root = ds.root
+    rows = {st.name: ds.current_rows(st.name) for st in ds.stages}
     info = {"asset_id": asset_id, "path": str(path), "mesh": False, "cameras": 0, "images": 0, "points": 0}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -95,7 +95,7 @@ def write_recording(runner, asset_id: str, path: Path) -> dict:
     scale = float(norm["scale"]) if norm else 1.0
     wt = _ok(rows.get("watertight", {}), asset_id)
     if wt is not None:
-        v, f = load_mesh_npz(runner.asset_dir("watertight", asset_id) / WATERTIGHT_ARTIFACT)
+        v, f = load_mesh_npz(ds.asset_dir("watertight", asset_id) / WATERTIGHT_ARTIFACT)
         import trimesh
 
         vn = (v - center) * scale
@@ -107,7 +107,7 @@ def write_recording(runner, asset_id: str, path: Path) -> dict:
     if _ok(rows.get("render", {}), asset_id) is not None:
         rec.log("world/cameras", rr.AnnotationContext([(0, "background", (0, 0, 0, 0)), (1, "object", (255, 64, 160, 110))]),
                 static=True)
-        views = sorted((v for v in runner.table_rows("render", "views") if v["asset_id"] == asset_id), key=lambda v: v["view"])
+        views = sorted((v for v in ds.table_rows("render", "views") if v["asset_id"] == asset_id), key=lambda v: v["view"])
         for v in views:
             if v.get("K") is None or v.get("c2w") is None:
                 continue

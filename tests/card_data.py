@@ -16,6 +16,7 @@ import trimesh
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
+from pipeline.dataset import Dataset
 from pipeline.runner import RunOptions, Runner
 
 OVERRIDES = ("render.views=3", "render.width=160", "render.height=120", "reconstruct.backend=depth",
@@ -41,6 +42,11 @@ def cli_args(out: Path, src: Path) -> list[str]:
     return args
 
 
+def reader(out: Path, src: Path) -> Dataset:
+    """Read-only access, as the card, export and view commands have it."""
+    return Dataset(load_domain("generic", STAGES, OVERRIDES, str(src)), out)
+
+
 def make_runner(out: Path, src: Path) -> Runner:
     cfg = load_domain("generic", STAGES, OVERRIDES, str(src))
     return Runner(cfg, out, options=RunOptions(workers=2, quiet=True))
@@ -48,22 +54,22 @@ def make_runner(out: Path, src: Path) -> Runner:
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
-    """(runner, source folder, out folder) of the tiny dataset, stages run (features skipped)."""
+    """(dataset, source folder, out folder) of the tiny dataset, stages run (features skipped)."""
     base = tmp_path_factory.mktemp("tiny")
     src = write_sources(base / "src")
     out = base / "data"
     r = make_runner(out, src)
     r.run([s.name for s in STAGES if s.name != "features"])
-    return make_runner(out, src), src, out
+    return reader(out, src), src, out
 
 
-def card_copy(tiny_dataset, tmp_path: Path) -> Runner:
-    """A runner on a private copy of the tiny dataset (for tests that change it)."""
+def card_copy(tiny_dataset, tmp_path: Path) -> Dataset:
+    """A private copy of the tiny dataset (for tests that change it)."""
     import shutil
 
     _, src, out = tiny_dataset
     shutil.copytree(out, tmp_path / "data")
-    return make_runner(tmp_path / "data", src)
+    return reader(tmp_path / "data", src)
 
 
 @pytest.fixture(scope="session")
