@@ -55,9 +55,9 @@ CACHE_FILE = ".cache.json"
 GRID_COLUMNS = [
     ("id", "asset", "str"), ("label", "name", "str"), ("family", "family", "str"), ("domain", "domain", "str"),
     ("status", "status", "str"), ("stage", "stopped at", "str"), ("reason", "reason", "str"),
-    ("volume", "volume", "num"), ("area", "area", "num"), ("xerr", "cross-check error", "num"),
-    ("tier", "tier", "str"), ("sheet", "sheet share", "num"), ("views", "views", "num"),
-    ("bad", "views bad", "num"), ("saturated", "views saturated", "num"), ("thumb", "thumbnail", "str"),
+    ("volume", "volume", "num"), ("area", "area", "num"), ("xerr", "cross-check", "num"),
+    ("tier", "tier", "str"), ("sheet", "sheets", "num"), ("views", "views", "num"),
+    ("bad", "bad", "num"), ("saturated", "saturated", "num"), ("thumb", "thumbnail", "str"),
     ("stages", "stages", "list"),
 ]
 

@@ -142,13 +142,16 @@ function sortRows() {
 }
 const cmpId = (a, b) => (a.id < b.id ? -1 : a.id > b.id ? 1 : 0);
 
+const HELP = { xerr: "cross-check error |V_ray - V| / V (metrics)", sheet: "sheet area share (watertight)",
+  bad: "views empty, clipped or black (render)", saturated: "views with more than render.saturated_flag_share of the mask white",
+  stage: "the first stage that is not ok", stages: "status at every stage: ok, rejected, failed, no row" };
 const SHOWN = ["thumb", "id", "label", "family", "domain", "status", "stage", "reason", "volume", "area", "xerr",
   "tier", "sheet", "views", "bad", "saturated", "stages"];
 function drawHead() {
   const tr = el("tr");
   for (const key of SHOWN) {
     const c = V.summary.columns.find((x) => x.key === key);
-    const th = el("th", { text: c ? c.title : key, "data-key": key });
+    const th = el("th", { text: c ? c.title : key, "data-key": key, title: HELP[key] || null });
     if (key !== "thumb" && key !== "stages") th.addEventListener("click", () => {
       V.sort = { key, desc: V.sort.key === key ? !V.sort.desc : false };
       sortRows(); V.page = 0; drawGrid();
@@ -170,7 +173,7 @@ function drawGrid() {
       let td;
       if (key === "thumb") td = el("td", {}, r.thumb ? el("img", { class: "thumb", loading: "lazy", src: r.thumb, alt: r.id })
         : el("div", { class: "nothumb", text: "no picture" }));
-      else if (key === "id") td = el("td", {}, el("a", { href: "#/asset/" + r.id, class: "asset-link", text: r.id }));
+      else if (key === "id") td = el("td", {}, el("a", { href: "#/asset/" + r.id, class: "asset-link", title: r.id, text: r.id.slice(0, 10) }));
       else if (key === "status") td = el("td", {}, badge(r.status));
       else if (key === "stages") td = el("td", {}, dots(r.stages));
       else if (key === "xerr" || key === "sheet") td = el("td", { class: "num", text: pct(r[key]) });
@@ -248,7 +251,7 @@ function viewCard(v) {
     el("div", { class: "frame" }, el("img", { class: "image", src: v.image, alt: "view " + v.view, loading: "lazy" }),
       v.mask ? el("img", { class: "overlay", src: v.mask, alt: "", loading: "lazy" }) : null),
     el("figcaption", {}, el("b", { text: "view " + v.view }), flags.length ? el("span", { class: "flag", text: " " + flags.join(", ") }) : null),
-    el("details", { open: true }, el("summary", { text: "camera" }), cam, el("div", { class: "muted", text: "c2w (OpenCV) " + fmt(v.c2w) })));
+    el("details", { open: true }, el("summary", { text: "camera" }), cam, el("div", { class: "muted c2w", text: "c2w (OpenCV) " + fmt(v.c2w) })));
 }
 async function showAsset(id) {
   $("#grid-view").hidden = true;
