@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pipeline import browser  # noqa: E402
+from pipeline import browser
 
 TARGET_S = 3.0
 
@@ -72,8 +72,8 @@ def main(argv=None) -> int:
             grid = [dict(zip([c[0] for c in browser.GRID_COLUMNS], r)) for r in _rows(chunked)]
             browser.write_rows(single, grid)
             _, _, summary = _payload(single / "data" / "summary.js")
-            browser.write_summary(single, {k: v for k, v in summary.items() if k not in ("columns", "page_size", "chunk_rows")}
-                                  | {"chunks": 1})
+            own = {k: v for k, v in summary.items() if k not in ("columns", "page_size", "chunk_rows")}
+            browser.write_summary(single, own | {"chunks": 1})
         finally:
             browser.CHUNK_ROWS = rows
         with sync_playwright() as pw:
@@ -84,7 +84,8 @@ def main(argv=None) -> int:
     print(f"{'variant':<22}{'first page (page clock)':>26}{'first page (wall)':>20}{'all rows':>12}")
     for name, m in (("chunked (shipped)", a), ("one data file", b)):
         print(f"{name:<22}{m['first']:>25.2f}s{m['wall']:>19.2f}s{m['all']:>11.2f}s")
-    print(f"first grid page: {a['first']:.2f} s (target <= {TARGET_S} s: {'met' if a['first'] <= TARGET_S else 'MISSED'}); "
+    met = "met" if a["first"] <= TARGET_S else "MISSED"
+    print(f"first grid page: {a['first']:.2f} s (target <= {TARGET_S} s: {met}); "
           f"one-file baseline / chunked = x{b['first'] / max(a['first'], 1e-9):.1f}")
     return 0
 

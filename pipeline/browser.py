@@ -138,7 +138,6 @@ def points_image(points: np.ndarray, panel: int = POINTS_PANEL) -> bytes:
     """Three orthographic projections (top x-y, front x-z, side y-z) of an (n, 4) cloud
     (x, y, z, conf), nearer points drawn last, coloured by confidence (viridis, 0..1)."""
     import matplotlib
-
     from PIL import Image, ImageDraw
 
     pts = np.asarray(points, np.float64)
@@ -189,6 +188,10 @@ def overall(stage_rows: list[tuple[str, dict | None]]) -> tuple[str, str | None,
     return STATUS_OK, stage_rows[-1][0] if stage_rows else None, None, None
 
 
+def _ok(row: dict | None) -> bool:
+    return row is not None and row["status"] == STATUS_OK
+
+
 def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]]:
     """(stage names, grid rows in id order, stage rows by asset, views by asset) of a domain folder.
 
@@ -197,7 +200,7 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]
     rows = {st.name: ds.current_rows(st.name) for st in ds.stages}
     stages = [s for s in rows if rows[s]]
     views: dict[str, list] = {}
-    if "render" in rows and rows["render"]:
+    if rows.get("render"):
         for v in ds.table_rows("render", "views"):
             views.setdefault(v["asset_id"], []).append(v)
         for vs in views.values():
@@ -209,16 +212,15 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]
         by_asset[a] = per
         status, stage, reason, _ = overall(list(per.items()))
         ing, m, w, r = per.get("ingest"), per.get("metrics"), per.get("watertight"), per.get("render")
-        ok = lambda row: row is not None and row["status"] == STATUS_OK  # noqa: E731
         grid.append({
             "id": a, "label": _label(ing, a), "family": (ing or {}).get("family") or (ing or {}).get("shape") or "",
             "domain": ds.domain.name, "status": status, "stage": stage, "reason": reason,
-            "volume": m.get("volume") if ok(m) else None, "area": m.get("area") if ok(m) else None,
-            "xerr": m.get("volume_rel_diff") if ok(m) else None,
+            "volume": m.get("volume") if _ok(m) else None, "area": m.get("area") if _ok(m) else None,
+            "xerr": m.get("volume_rel_diff") if _ok(m) else None,
             "tier": (w or {}).get("tier") or (m or {}).get("watertight_tier"),
             "sheet": (w or {}).get("sheet_area_share"),
-            "views": len(views.get(a, [])) if ok(r) else None,
-            "bad": r.get("views_bad") if ok(r) else None, "saturated": r.get("views_saturated") if ok(r) else None,
+            "views": len(views.get(a, [])) if _ok(r) else None,
+            "bad": r.get("views_bad") if _ok(r) else None, "saturated": r.get("views_saturated") if _ok(r) else None,
             "thumb": None,
             "stages": [[(per[s] or {}).get("status", "pending")[:1] if per[s] else "-", (per[s] or {}).get("reason")]
                        for s in stages],

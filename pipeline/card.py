@@ -23,6 +23,7 @@ from manifests import io as mio
 from pipeline.dataset import Dataset
 from stages import artifacts as art
 
+
 def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)) -> Image.Image:
     views = collections.defaultdict(list)
     for v in ds.table_rows("render", "views"):
@@ -82,7 +83,8 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     fam = {g["id"]: g["family"] or ds.domain.name for g in grid}  # per family, else per domain
     plots.histograms([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "histograms.png")
     plots.volume_area([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "volume_area.png")
-    reasons = collections.Counter((g["stage"], g["reason"] or g["status"]) for g in grid if g["status"] in ("rejected", "failed"))
+    reasons = collections.Counter((g["stage"], g["reason"] or g["status"])
+                                  for g in grid if g["status"] in ("rejected", "failed"))
     plots.reasons([(s, r, n) for (s, r), n in reasons.items()], folder / "reasons.png")
     # one asset per label first (families), then the rest
     rendered = [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
@@ -112,16 +114,17 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     sheet = _rejected_sheet(folder, grid, page["gallery"])
     if sheet is not None:
         _save(sheet, folder / "rejected.png")
+        n = len(page["gallery"])
+        more = f"; the first {REJECTED_SHEET_MAX} here, all on the page" if n > REJECTED_SHEET_MAX else ""
         lines += ["## Rejected and failed assets", "",
-                  f"{len(page['gallery'])} with a picture (the source mesh where the render stage never ran)"
-                  + (f"; the first {REJECTED_SHEET_MAX} here, all on the page" if len(page["gallery"]) > REJECTED_SHEET_MAX else "")
-                  + ":", "", "![rejected assets](rejected.png)", ""]
+                  f"{n} with a picture (the source mesh where the render stage never ran){more}:", "",
+                  "![rejected assets](rejected.png)", ""]
     else:
         (folder / "rejected.png").unlink(missing_ok=True)
     if qa is not None:
         ex = qa.excluded()
-        lines += ["## QA marks", "", f"`qa.json`: {len(ex)} excluded of {len(qa.marks)} marked "
-                  f"(`volsurf export --qa {folder / 'qa.json'}` drops them).", ""]
+        lines += ["## QA marks", "", (f"`qa.json`: {len(ex)} excluded of {len(qa.marks)} marked "
+                                      f"(`volsurf export --qa {folder / 'qa.json'}` drops them)."), ""]
         if ex:
             lines += ["| asset | name | note |", "|---|---|---|"]
             lines += [f"| {a} | {label.get(a, '')} | {n.replace('|', '/')} |" for a, n in ex.items()]

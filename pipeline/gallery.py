@@ -72,7 +72,7 @@ def render_one(mesh_path: Path, out: Path) -> None:
         pos = dist * cameras.direction(az, el)
         focal = np.zeros(3)
         c2w = cameras.look_at(pos, focal, np.array([0.0, 0.0, 1.0]))
-        cam = dict(position=pos, focal=focal, c2w=c2w, fov_deg=fov, distance=dist, shift=(0, 0))
+        cam = {"position": pos, "focal": focal, "c2w": c2w, "fov_deg": fov, "distance": dist, "shift": (0, 0)}
         rgb, mask, _ = r.render(cam, extent=1.0)
     finally:
         r.close()
@@ -92,8 +92,8 @@ def render_many(jobs: list[dict], root: Path) -> dict:
         spec.write_text(json.dumps([jobs[i] for i in todo]))
         finished = 0
         try:
-            proc = subprocess.run([sys.executable, "-m", "pipeline.gallery", str(spec)], capture_output=True, text=True,
-                                  timeout=JOB_TIMEOUT_S * len(todo) + 30, cwd=code_root)
+            proc = subprocess.run([sys.executable, "-m", "pipeline.gallery", str(spec)], check=False,
+                                  capture_output=True, text=True, timeout=JOB_TIMEOUT_S * len(todo) + 30, cwd=code_root)
             out = proc.stdout
         except subprocess.TimeoutExpired as exc:
             out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")

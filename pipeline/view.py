@@ -100,14 +100,15 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
 
         vn = (v - center) * scale
         normals = np.asarray(trimesh.Trimesh(vn, f, process=False).vertex_normals)
-        rec.log("world/mesh", rr.Mesh3D(vertex_positions=vn.astype(np.float32), triangle_indices=f.astype(np.uint32),
-                                        vertex_normals=normals.astype(np.float32), albedo_factor=[0.75, 0.75, 0.78, 1.0]),
-                static=True)
+        mesh = rr.Mesh3D(vertex_positions=vn.astype(np.float32), triangle_indices=f.astype(np.uint32),
+                         vertex_normals=normals.astype(np.float32), albedo_factor=[0.75, 0.75, 0.78, 1.0])
+        rec.log("world/mesh", mesh, static=True)
         info["mesh"] = True
     if _ok(rows.get("render", {}), asset_id) is not None:
-        rec.log("world/cameras", rr.AnnotationContext([(0, "background", (0, 0, 0, 0)), (1, "object", (255, 64, 160, 110))]),
-                static=True)
-        views = sorted((v for v in ds.table_rows("render", "views") if v["asset_id"] == asset_id), key=lambda v: v["view"])
+        classes = [(0, "background", (0, 0, 0, 0)), (1, "object", (255, 64, 160, 110))]
+        rec.log("world/cameras", rr.AnnotationContext(classes), static=True)
+        views = sorted((v for v in ds.table_rows("render", "views") if v["asset_id"] == asset_id),
+                       key=lambda v: v["view"])
         for v in views:
             if v.get("K") is None or v.get("c2w") is None:
                 continue
@@ -137,7 +138,7 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
         conf = np.clip(pts[:, 3], 0, 1)
         colors = (matplotlib.colormaps["viridis"](conf)[:, :3] * 255).astype(np.uint8)
         rec.log("world/points", rr.Points3D(xyz, colors=colors, radii=0.003), static=True)
-        info["points"] = int(len(pts))
+        info["points"] = len(pts)
     rec.flush()
     rec.disconnect()
     return info

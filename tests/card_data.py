@@ -15,9 +15,9 @@ import pytest
 import trimesh
 
 from pipeline.config import load_domain
-from pipeline.registry import STAGES
 from pipeline.dataset import Dataset
-from pipeline.runner import RunOptions, Runner
+from pipeline.registry import STAGES
+from pipeline.runner import Runner, RunOptions
 
 OVERRIDES = ("render.views=3", "render.width=160", "render.height=120", "reconstruct.backend=depth",
              "reconstruct.n_min=500", "reconstruct.n_max=4000")

@@ -12,16 +12,17 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from card_data import GOOD, card_copy, cli_args
 from PIL import Image
 from typer.testing import CliRunner
 
-from card_data import GOOD, card_copy, cli_args, tiny_card, tiny_dataset  # noqa: F401 (fixtures)
 from pipeline import browser
 from pipeline.cli import app
 from pipeline.export import QA_METADATA_KEY
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-sync_api = pytest.importorskip("playwright.sync_api", reason="needs Playwright for Python: pip install 'volsurf[browser]'")
+sync_api = pytest.importorskip("playwright.sync_api",
+                               reason="needs Playwright for Python: pip install 'volsurf[browser]'")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="needs a system Chromium: apt-get install chromium "
                                                           "(no browser download: .ci/run installs it)")
 #: A screenshot whose pixels have a standard deviation below this is blank.
@@ -29,6 +30,8 @@ MIN_SCREENSHOT_STD = 10.0
 #: Milliseconds the page may take for a step (generous: a loaded 2-core machine).
 STEP_MS = 30_000
 cli = CliRunner()
+#: A page condition: every image matching a selector has loaded (a file that failed has naturalWidth 0).
+ALL_LOADED = "[...document.querySelectorAll('%s')].every(i => i.complete && i.naturalWidth > 0)"
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +97,7 @@ def test_grid_filter_and_asset_page(page, tiny_dataset, tiny_card, tmp_path):
     vol = {a: r["volume"] for a, r in runner.current_rows("metrics").items() if r["status"] == "ok"}
     first = page.get_attribute("#grid tbody tr:first-child", "data-id")
     assert first == max(vol, key=vol.get)
-    page.wait_for_function("[...document.querySelectorAll('#grid img.thumb')].every(i => i.complete && i.naturalWidth > 0)",
-                           timeout=STEP_MS)
+    page.wait_for_function(ALL_LOADED % "#grid img.thumb", timeout=STEP_MS)
     shot = tmp_path / "grid.png"
     page.screenshot(path=str(shot), full_page=True)
     assert _nonblank_png(shot)
@@ -105,8 +107,7 @@ def test_grid_filter_and_asset_page(page, tiny_dataset, tiny_card, tmp_path):
     page.click(f"#grid tbody tr[data-id='{a}'] a.asset-link")
     page.wait_for_selector("#asset-view .view", timeout=STEP_MS)
     assert page.locator("#asset-view .view").count() == n_views == 3
-    page.wait_for_function("[...document.querySelectorAll('#asset-view img')].every(i => i.complete && i.naturalWidth > 0)",
-                           timeout=STEP_MS)
+    page.wait_for_function(ALL_LOADED % "#asset-view img", timeout=STEP_MS)
     assert page.locator("#asset-view .view img.overlay").first.is_visible()
     page.uncheck("#overlay-toggle")
     assert not page.locator("#asset-view .view img.overlay").first.is_visible()

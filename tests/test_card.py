@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from card_data import GOOD, card_copy, cli_args, data_payload
 from PIL import Image
 from typer.testing import CliRunner
 
-from card_data import GOOD, card_copy, cli_args, data_payload, tiny_card, tiny_dataset  # noqa: F401 (fixtures)
 from pipeline import browser, plots
 from pipeline.cli import app
 from pipeline.export import QA_METADATA_KEY
@@ -136,8 +136,9 @@ def test_export_qa_drops_excluded_and_records_notes(tiny_dataset, tmp_path):
     ids = pq.read_table(out / "generic" / "dataset.parquet").column("asset_id").to_pylist()
     assert len(ids) == len(GOOD)
     flat = next(a for a, r in runner.current_rows("watertight").items() if r["reason"] == "flat")
-    qa = _qa(tmp_path / "qa.json", {ids[0]: {"exclude": True, "note": "mask off"}, ids[1]: {"exclude": False, "note": "ok"},
-                                    flat: {"exclude": True}})
+    marks = {ids[0]: {"exclude": True, "note": "mask off"}, ids[1]: {"exclude": False, "note": "ok"},
+             flat: {"exclude": True}}
+    qa = _qa(tmp_path / "qa.json", marks)
     res = cli.invoke(app, ["export", *args, "--qa", str(qa)])
     assert res.exit_code == 0 and "2 excluded by QA marks" in res.output, res.output
     t = pq.read_table(out / "generic" / "dataset.parquet")
@@ -151,8 +152,9 @@ def test_export_qa_drops_excluded_and_records_notes(tiny_dataset, tmp_path):
     assert t.num_rows == len(GOOD) and QA_METADATA_KEY not in (t.schema.metadata or {})
 
 
-@pytest.mark.parametrize("text, why", [("{", "not JSON"), ('{"marks": {}}', "not a volsurf QA file"),
-                                       ('{"format": "volsurf-qa", "domain": "corals", "marks": {}}', "domain 'corals'")])
+@pytest.mark.parametrize("text, why", [
+    ("{", "not JSON"), ('{"marks": {}}', "not a volsurf QA file"),
+    ('{"format": "volsurf-qa", "domain": "corals", "marks": {}}', "domain 'corals'")])
 def test_bad_qa_file_is_an_input_error(tiny_dataset, tmp_path, text, why):
     _, src, out = tiny_dataset
     (tmp_path / "qa.json").write_text(text)
@@ -164,7 +166,7 @@ def test_bad_qa_file_is_an_input_error(tiny_dataset, tmp_path, text, why):
 
 def test_card_shows_qa_marks_from_card_folder(tiny_dataset, tmp_path):
     runner = card_copy(tiny_dataset, tmp_path)
-    a = sorted(runner.current_rows("ingest"))[0]
+    a = min(runner.current_rows("ingest"))
     (runner.root / "card").mkdir(parents=True, exist_ok=True)
     _qa(runner.root / "card" / QA_FILE, {a: {"exclude": True, "note": "wrong scale"}})
     res = cli.invoke(app, ["card", *cli_args(runner.root.parent, tiny_dataset[1])])

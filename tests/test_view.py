@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from card_data import cli_args
 from typer.testing import CliRunner
 
-from card_data import cli_args, tiny_dataset  # noqa: F401 (fixture)
 from pipeline.cli import app
 
 REPO = Path(__file__).resolve().parent.parent
@@ -46,7 +46,7 @@ def test_recording_holds_mesh_cameras_images_points(tiny_dataset, tmp_path):
     pytest.importorskip("rerun", reason="needs the Rerun SDK: pip install 'volsurf[view]'")
     runner, src, out = tiny_dataset
     recon = runner.current_rows("reconstruct")
-    a = sorted(x for x, r in recon.items() if r["status"] == "ok")[0]
+    a = min(x for x, r in recon.items() if r["status"] == "ok")
     views = [v for v in runner.table_rows("render", "views") if v["asset_id"] == a]
     rrd = tmp_path / "asset.rrd"
     res = cli.invoke(app, ["view", a[:10], *cli_args(out, src), "--rrd", str(rrd)])
@@ -86,7 +86,8 @@ def test_view_without_rerun_exits_2_with_the_install_command(tiny_dataset):
     _, src, out = tiny_dataset
     code = ("import sys; sys.modules['rerun'] = None; from pipeline.cli import main; "
             f"sys.argv = ['volsurf', 'view', 'x', *{cli_args(out, src)!r}]; main()")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, cwd=REPO,
+                          timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert "pip install 'volsurf[view]'" in proc.stderr
 

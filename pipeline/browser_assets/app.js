@@ -230,8 +230,9 @@ function fillGalleryCaptions() {
 
 // ------------------------------------------------------------------ asset page
 function stageTable(name, row) {
-  const t = el("table", {}, el("caption", {}, name + " ", row ? badge(row.status) : badge("pending")));
-  if (!row) { t.append(el("tr", {}, el("td", { text: "no row" }))); return t; }
+  const none = el("span", { class: "badge s-pending", text: "not run" });
+  const t = el("table", {}, el("caption", {}, name + " ", row ? badge(row.status) : none));
+  if (!row) { t.append(el("tr", {}, el("td", { text: "no row for this asset" }))); return t; }
   for (const [k, v] of Object.entries(row)) t.append(el("tr", {}, el("td", { text: k }), el("td", { text: fmt(v) })));
   return t;
 }
