@@ -395,7 +395,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
                 reasons.setdefault(f"{s}: {g['reason']}", 0)
                 reasons[f"{s}: {g['reason']}"] += 1
     summary = {
-        "domain": ds.domain.name, "root": str(ds.root), "generated_at": dt.datetime.now(dt.timezone.utc),
+        "domain": ds.domain.name, "root": str(ds.root), "generated_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds"),
         "n_assets": len(grid), "chunks": chunks, "stages": stages,
         "status": [{"stage": s.stage, "ok": s.ok, "rejected": s.rejected, "failed": s.failed, "pending": s.pending,
                     "stale": s.stale, "reasons": s.reasons} for s in status_rows],

@@ -152,11 +152,14 @@ def test_marks_saved_as_qa_json_are_honoured_by_export(page, tiny_dataset, tmp_p
     assert t.column("asset_id").to_pylist() == ok[2:]
     meta = json.loads(t.schema.metadata[QA_METADATA_KEY])
     assert {m["asset_id"]: m["note"] for m in meta["qa_excluded"]} == {marked[0]: "mask misses the base", marked[1]: ""}
-    # the file in card/: volsurf card shows the marks, and a fresh browser sees them
+    # marks persist in the browser: a reload shows them
+    page.uncheck(f"#grid tbody tr[data-id='{marked[1]}'] input.qa-exclude")
+    _open(page, folder)
+    page.select_option("#f-qa", "excluded")
+    assert _shown_ids(page) == {marked[0]}
+    # the file in card/: volsurf card shows the marks, and the page takes them over older browser marks
     shutil.copy(saved, folder / "qa.json")
     write_card(runner, status(runner))
-    page.context.clear_cookies()
-    page.evaluate("localStorage.clear()")
     _open(page, folder)
     page.select_option("#f-qa", "excluded")
     assert _shown_ids(page) == set(marked)

@@ -175,3 +175,18 @@ def test_card_shows_qa_marks_from_card_folder(tiny_dataset, tmp_path):
     assert "## QA marks" in md and f"| {a} |" in md and "wrong scale" in md
     _, _, summary = data_payload(runner.root / "card" / "data" / "summary.js")
     assert summary["qa"]["marks"] == {a: {"exclude": True, "note": "wrong scale"}}
+
+
+def test_gallery_renders_the_good_meshes_when_one_cannot_be_drawn(tiny_dataset, tmp_path):
+    from pipeline.gallery import render_many
+
+    ds = tiny_dataset[0]
+    good = [ds.asset_dir("ingest", a) / "mesh.npz" for a, r in sorted(ds.current_rows("ingest").items())
+            if r["status"] == "ok"][:2]
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a mesh")
+    jobs = [{"mesh": str(m), "out": str(tmp_path / f"{i}.png")} for i, m in enumerate([good[0], bad, good[1]])]
+    res = render_many(jobs, tmp_path)
+    assert (tmp_path / "0.png").exists() and (tmp_path / "2.png").exists() and not (tmp_path / "1.png").exists()
+    assert res["rendered"] == 3 and res["given_up"] == []  # a drawing error costs its picture, not the child
+    assert _nonblank(tmp_path / "0.png")

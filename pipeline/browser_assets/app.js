@@ -59,12 +59,15 @@ function loadMarks() {
   if (qa && qa.marks) for (const [a, m] of Object.entries(qa.marks)) V.marks[a] = { exclude: !!m.exclude, note: m.note || "" };
   V.storeKey = "volsurf-qa:" + V.summary.domain + ":" + V.summary.root;
   try {
+    // marks made on this page since the card was written win over the card's qa.json
     const saved = JSON.parse(localStorage.getItem(V.storeKey) || "null");
-    if (saved && saved.marks) V.marks = saved.marks;
+    if (saved && saved.marks && saved.at > Date.parse(V.summary.generated_at)) V.marks = saved.marks;
   } catch (e) { /* no storage here: marks live until the page closes */ }
 }
-function storeMarks() {
-  try { localStorage.setItem(V.storeKey, JSON.stringify({ marks: V.marks })); } catch (e) { /* see loadMarks */ }
+function storeMarks(changed) {
+  if (changed) {
+    try { localStorage.setItem(V.storeKey, JSON.stringify({ marks: V.marks, at: Date.now() })); } catch (e) { /* see loadMarks */ }
+  }
   const n = Object.values(V.marks).filter((m) => m.exclude).length;
   $("#qa-count").textContent = n + " marked";
   $("#qa-count").dataset.count = n;
@@ -74,7 +77,7 @@ function setMark(id, exclude, note) {
   if (exclude !== null) m.exclude = exclude;
   if (note !== null) m.note = note;
   if (!m.exclude && !m.note) delete V.marks[id]; else V.marks[id] = m;
-  storeMarks();
+  storeMarks(true);
 }
 function qaJson() {
   return JSON.stringify({ format: "volsurf-qa", version: 1, domain: V.summary.domain,
@@ -307,7 +310,7 @@ async function main() {
   $("#next").addEventListener("click", () => { V.page++; drawGrid(); });
   $("#qa-download").addEventListener("click", downloadQa);
   $("#qa-save").addEventListener("click", saveQaToFolder);
-  $("#qa-clear").addEventListener("click", () => { V.marks = {}; storeMarks(); drawGrid(); });
+  $("#qa-clear").addEventListener("click", () => { V.marks = {}; storeMarks(true); drawGrid(); });
   window.addEventListener("hashchange", route);
   // the first chunk draws the first page; the rest load behind it, then filters see every row
   const first = await loadData("data/rows-0000.js", "rows", 0);
