@@ -50,6 +50,9 @@ OUTLINE_PX = 1
 POINTS_PANEL = 160
 POINTS_MAX = 20000
 CACHE_FILE = ".cache.json"
+#: Source meshes drawn per ``volsurf card`` at most (about 0.1-0.3 s each here); the rest are drawn
+#: by the next run (pictures are kept), so a first card of a huge, mostly rejected folder stays quick.
+GALLERY_MAX_PER_RUN = 1000
 
 #: The grid's columns: (key, title, kind); kind "num" sorts numerically.
 GRID_COLUMNS = [
@@ -287,6 +290,7 @@ class Pictures:
         except (OSError, ValueError):
             self.cache = {}
         self.gallery_jobs: list[dict] = []
+        self.gallery_deferred = 0
         self.problems: list[str] = []
 
     def _fresh(self, kind: str, asset_id: str, key: str, rel: str) -> bool:
@@ -337,6 +341,9 @@ class Pictures:
             return None
         rel = f"gallery/{asset_id}.png"
         if not self._fresh("gallery", asset_id, ingest_row["key"], rel):
+            if len(self.gallery_jobs) >= GALLERY_MAX_PER_RUN:
+                self.gallery_deferred += 1
+                return None
             self.gallery_jobs.append({"mesh": str(mesh), "out": str(self.folder / rel), "id": asset_id,
                                       "key": ingest_row["key"]})
         return rel
@@ -408,6 +415,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
     write_summary(folder, summary)
     copy_assets(folder)
     return {"assets": len(grid), "chunks": chunks, "gallery": summary["gallery"], "gallery_given_up": gal["given_up"],
+            "gallery_deferred": pics.gallery_deferred,
             "problems": pics.problems, "grid": grid}
 
 

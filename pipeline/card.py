@@ -116,6 +116,10 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
         _save(sheet, folder / "rejected.png")
         n = len(page["gallery"])
         more = f"; the first {REJECTED_SHEET_MAX} here, all on the page" if n > REJECTED_SHEET_MAX else ""
+        if page["gallery_deferred"]:
+            more += f"; {page['gallery_deferred']} more are drawn by the next `volsurf card`"
+        if page["gallery_given_up"]:
+            more += f"; {len(page['gallery_given_up'])} source meshes crashed or hung the renderer and have none"
         lines += ["## Rejected and failed assets", "",
                   f"{n} with a picture (the source mesh where the render stage never ran){more}:", "",
                   "![rejected assets](rejected.png)", ""]
