@@ -399,10 +399,11 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
     for s in stages:
         for g in grid:
             if g["stage"] == s and g["status"] in (STATUS_REJECTED, STATUS_FAILED):
-                reasons.setdefault(f"{s}: {g['reason']}", 0)
-                reasons[f"{s}: {g['reason']}"] += 1
+                k = f"{s}: {g['reason'] or g['status']}"  # the page's reason filter matches on this
+                reasons[k] = reasons.get(k, 0) + 1
+    now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
     summary = {
-        "domain": ds.domain.name, "root": str(ds.root), "generated_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds"),
+        "domain": ds.domain.name, "root": str(ds.root), "generated_at": now,
         "n_assets": len(grid), "chunks": chunks, "stages": stages,
         "status": [{"stage": s.stage, "ok": s.ok, "rejected": s.rejected, "failed": s.failed, "pending": s.pending,
                     "stale": s.stale, "reasons": s.reasons} for s in status_rows],
