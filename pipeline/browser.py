@@ -261,20 +261,20 @@ def write_summary(folder: Path, summary: dict) -> None:
     write_data(folder, "summary.js", "summary", None, base | summary)
 
 
-def _rel(root: Path, path: str | None) -> str | None:
-    """A domain-relative artifact path as seen from the card folder."""
+def _rel(path: str | None) -> str | None:
+    """A domain-relative artifact path as seen from the card folder (``card/`` sits in the domain folder)."""
     return None if not path else "../" + path
 
 
-def asset_detail(root: Path, asset_id: str, label: str, per: dict, views: list[dict], pictures: dict) -> dict:
+def asset_detail(asset_id: str, label: str, per: dict, views: list[dict], pictures: dict) -> dict:
+    """One asset's page data: every stage row, its views with cameras and flags, its pictures."""
     status, stage, reason, error = overall(list(per.items()))
     vs = []
     for v in views:
         vs.append({k: v.get(k) for k in ("view", "K", "c2w", "position", "quaternion", "distance", "azimuth_deg",
                                           "elevation_deg", "fov_deg", "width", "height", "shift_px", "coverage",
                                           "empty", "clipped", "black", "saturated_share", "black_share", "saturated")}
-                  | {"image": _rel(root, v.get("image")), "mask": _rel(root, v.get("mask")),
-                     "depth": _rel(root, v.get("depth"))})
+                  | {"image": _rel(v.get("image")), "mask": _rel(v.get("mask")), "depth": _rel(v.get("depth"))})
     return {"id": asset_id, "label": label, "status": status, "stage": stage, "reason": reason, "error": error,
             "rows": {s: r for s, r in per.items()}, "views": vs, **pictures}
 
@@ -391,7 +391,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
         if rc is not None and rc["status"] == STATUS_OK:
             pictures["points"] = pics.points(a, rc)
         write_data(folder, f"asset/{a}.js", "asset", a,
-                   asset_detail(ds.root, a, g["label"], per, views.get(a, []), pictures))
+                   asset_detail(a, g["label"], per, views.get(a, []), pictures))
     pics.save()
     thumbs = {g["id"]: g["thumb"] for g in grid}
     chunks = write_rows(folder, grid)
