@@ -34,6 +34,7 @@ import numpy as np
 
 from manifests import io as mio
 from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED
+from stages import artifacts as art
 
 ASSETS_SRC = Path(__file__).resolve().parent / "browser_assets"
 #: Rows per data chunk; the first chunk alone draws the first grid page.
@@ -128,11 +129,11 @@ def thumbnail(image_path: Path, mask_path: Path | None, size=THUMB_SIZE) -> byte
     """JPEG of a view shrunk into ``size`` with its mask outline drawn on it."""
     from PIL import Image
 
-    img = Image.open(image_path).convert("RGB")
+    img = Image.fromarray(art.read_image(image_path))
     img.thumbnail(size, Image.BILINEAR)
     arr = np.asarray(img).copy()
     if mask_path is not None and Path(mask_path).exists():
-        m = Image.open(mask_path).convert("L").resize(img.size, Image.NEAREST)
+        m = Image.fromarray(art.mask_array(art.read_mask(mask_path))).resize(img.size, Image.NEAREST)
         arr[outline(np.asarray(m) > 127)] = OUTLINE_RGB
     return _png(Image.fromarray(arr), "JPEG", quality=THUMB_QUALITY)
 
@@ -322,7 +323,7 @@ class Pictures:
             return None
         if not self._fresh("points", asset_id, row["key"], rel):
             try:
-                pts = np.load(self.ds.root / arts[0])
+                pts = art.read_npy(self.ds.root / arts[0])
             except (OSError, ValueError) as exc:
                 self.problems.append(f"{asset_id}: no point-cloud picture ({exc})")
                 return None

@@ -103,8 +103,9 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
         v = np.array([m["volume"] for m in metrics])
         a = np.array([m["area"] for m in metrics])
         e = np.array([m["volume_rel_diff"] for m in metrics])
-        lines += ["", f"Normalized volume: {v.min():.4g} – {v.max():.4g} (median {np.median(v):.4g}); "
-                  f"area: {a.min():.4g} – {a.max():.4g}; cross-check error: median {np.median(e):.3%}, max {e.max():.3%}."]
+        lines += ["", (f"Normalized volume: {v.min():.4g} – {v.max():.4g} (median {np.median(v):.4g}); "
+                       f"area: {a.min():.4g} – {a.max():.4g}; cross-check error: median {np.median(e):.3%}, "
+                       f"max {e.max():.3%}.")]
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]

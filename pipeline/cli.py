@@ -194,7 +194,14 @@ def view_cmd(
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,
 ):
     """Write a Rerun recording (.rrd) of one asset: GT mesh, cameras as pinholes, images, masks, depth, point cloud."""
-    from pipeline.view import AssetNotFound, ViewUnavailable, require_rerun, resolve_asset, spawn_viewer, write_recording
+    from pipeline.view import (
+        AssetNotFound,
+        ViewUnavailable,
+        require_rerun,
+        resolve_asset,
+        spawn_viewer,
+        write_recording,
+    )
 
     try:
         require_rerun()

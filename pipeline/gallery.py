@@ -14,7 +14,6 @@ the job in flight and starts a new child for the rest.
 
 from __future__ import annotations
 
-import io
 import json
 import subprocess
 import sys
@@ -34,13 +33,11 @@ DONE = "VOLSURF_GALLERY_DONE"
 def _pieces(mesh_path: Path):
     import trimesh
 
-    from stages.ingest import load_mesh_npz
+    from stages import artifacts as art
 
-    v, f = load_mesh_npz(mesh_path)
-    colors = None
-    with np.load(mesh_path) as data:
-        if "colors" in data:
-            colors = data["colors"][:, :3]
+    v, f = art.read_mesh(mesh_path)
+    colors = art.read_mesh_colors(mesh_path)
+    colors = colors[:, :3] if colors is not None else None
     if len(f) == 0:
         return []
     lo, hi = v.min(axis=0), v.max(axis=0)
@@ -53,9 +50,7 @@ def _pieces(mesh_path: Path):
 
 def render_one(mesh_path: Path, out: Path) -> None:
     """Draw one mesh to a PNG at ``out`` (the render stage's renderer, fixed camera)."""
-    from PIL import Image
-
-    from manifests import io as mio
+    from stages import artifacts as art
     from stages.geometry import cameras
     from stages.render import Renderer
 
@@ -76,10 +71,7 @@ def render_one(mesh_path: Path, out: Path) -> None:
         rgb, mask, _ = r.render(cam, extent=1.0)
     finally:
         r.close()
-    img = np.where(mask[..., None], rgb, np.uint8(40))
-    buf = io.BytesIO()
-    Image.fromarray(img.astype(np.uint8)).save(buf, format="PNG")
-    mio.atomic_write_bytes(Path(out), buf.getvalue())
+    art.write_image(Path(out), np.where(mask[..., None], rgb, np.uint8(40)).astype(np.uint8))
 
 
 def render_many(jobs: list[dict], root: Path) -> dict:

@@ -42,10 +42,14 @@ class AssetNotFound(Exception):
 
 def require_rerun():
     """The ``rerun`` module, or :class:`ViewUnavailable` with the install command."""
+    from stages.base import Unavailable, require
+
     try:
-        import rerun as rr
-    except ImportError:
-        raise ViewUnavailable(f"volsurf view needs the Rerun SDK: {INSTALL}") from None
+        require("volsurf view (the Rerun SDK)", ("rerun",), INSTALL)
+    except Unavailable as exc:
+        raise ViewUnavailable(str(exc)) from None
+    import rerun as rr
+
     return rr
 
 
@@ -76,9 +80,7 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
       ``asset_id``, ``path``, ``mesh`` (bool), ``cameras``, ``images``, ``points`` (counts).
     """
     rr = require_rerun()
-    from PIL import Image
-
-    from stages.ingest import load_mesh_npz
+    from stages import artifacts as art
     from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
 
     asset_id = resolve_asset(ds, asset_id)
@@ -95,7 +97,7 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
     scale = float(norm["scale"]) if norm else 1.0
     wt = _ok(rows.get("watertight", {}), asset_id)
     if wt is not None:
-        v, f = load_mesh_npz(ds.asset_dir("watertight", asset_id) / WATERTIGHT_ARTIFACT)
+        v, f = art.read_mesh(ds.asset_dir("watertight", asset_id) / WATERTIGHT_ARTIFACT)
         import trimesh
 
         vn = (v - center) * scale
@@ -120,18 +122,18 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
                     static=True)
             info["cameras"] += 1
             if v.get("image"):
-                rec.log(f"{ent}/image", rr.Image(np.asarray(Image.open(root / v["image"]).convert("RGB"))), static=True)
+                rec.log(f"{ent}/image", rr.Image(art.read_image(root / v["image"])), static=True)
                 info["images"] += 1
             if v.get("mask"):
-                m = (np.asarray(Image.open(root / v["mask"]).convert("L")) > 127).astype(np.uint8)
-                rec.log(f"{ent}/mask", rr.SegmentationImage(m), static=True)
+                mask = art.read_mask(root / v["mask"]).astype(np.uint8)
+                rec.log(f"{ent}/mask", rr.SegmentationImage(mask), static=True)
             if v.get("depth"):
-                rec.log(f"{ent}/depth", rr.DepthImage(np.load(root / v["depth"]), meter=1.0), static=True)
+                rec.log(f"{ent}/depth", rr.DepthImage(art.read_depth(root / v["depth"]), meter=1.0), static=True)
     rc = _ok(rows.get("reconstruct", {}), asset_id)
     if rc is not None and rc.get("artifacts"):
         import matplotlib
 
-        pts = np.load(root / rc["artifacts"][0])
+        pts = art.read_npy(root / rc["artifacts"][0])
         if len(pts) > MAX_POINTS:
             pts = pts[np.linspace(0, len(pts) - 1, MAX_POINTS).astype(int)]
         xyz = pts[:, :3] + np.asarray(rc.get("centroid") or (0, 0, 0), np.float32)  # stored recentered
