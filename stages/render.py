@@ -71,8 +71,9 @@ class RenderConfig:
     specular_power_range: tuple = option((5.0, 10.0), "Specular power range.")
     opacity: float = option(1.0, "Surface opacity.")
     min_coverage: float = option(DEFAULT_MIN_COVERAGE, "A view whose mask covers less than this share of the image is empty.")
-    saturated_flag_share: float = option(SATURATED_VIEW_SHARE, "A view with more than this share of its mask's pixels at 255 in "
-                                         "all channels counts as saturated (views_saturated; flagged, not rejected).")
+    saturated_flag_share: float = option(
+        SATURATED_VIEW_SHARE, "A view with more than this share of its mask's pixels at 255 in all channels counts as "
+        "saturated (views_saturated; flagged, not rejected).")
     max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
     png_compression: int = option(1, "PNG compression level 0-9 (1: fast).", significant=False)
 
