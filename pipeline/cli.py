@@ -91,7 +91,7 @@ def _summary(runner: Runner) -> None:
                       str(r.counts["failed"]), reasons, f"{r.seconds:.1f}")
     console.print(table)
     for name, why in runner.skipped.items():
-        console.print(f"[yellow]skipped {name}:[/] {why}", highlight=False)
+        console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)
     console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)
 
 

@@ -27,7 +27,7 @@ from manifests import io as mio
 from manifests.schemas import DONE_STATUSES, STATUS_OK, table_schema
 from pipeline.config import ConfigError, DomainConfig
 from pipeline.keys import asset_seed, stage_key
-from pipeline.registry import STAGES, chain
+from pipeline.registry import STAGES, chain, domain_stages
 from stages.base import AssetInput
 
 #: File in each artifact folder holding the key of the row that made it.
@@ -64,12 +64,13 @@ class Dataset:
     out : Path
       Dataset root; the domain folder is ``out / domain.name``.
     stages : list of Stage, optional
-      Pipeline order (default: the registry's).
+      Pipeline order (default: the registry's), less the stages that do not
+      apply to the domain (``Stage.applies``).
     """
 
     def __init__(self, domain: DomainConfig, out: Path, stages: list | None = None):
         self.domain = domain
-        self.stages = list(stages or STAGES)
+        self.stages = domain_stages(list(stages or STAGES), domain)
         self.by_name = {s.name: s for s in self.stages}
         self.root = Path(out) / domain.name
 
@@ -186,7 +187,7 @@ class Dataset:
                         artifact_dirs={u: self.asset_dir(u, asset_id) for u in ups},
                         tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
                     )
-                    items.append(Item(asset_id, key, seed, inp, {}, keys[st.needs][0]))
+                    items.append(Item(asset_id, key, seed, inp, {}, keys[ups[-1]][0]))
         items = [i for i in items if in_shard(i.asset_id, shard)]
         if limit is not None:
             items = items[:limit]

@@ -60,6 +60,7 @@ SCHEMA = pa.schema(
     + [_from(stage, col, name) for stage, col, name in FROM_STAGES]
     + [
         pa.field("camera_convention", pa.string()),
+        _from("render", "frame", "camera_frame"),
         pa.field("views", pa.list_(VIEW_TYPE)),
         pa.field("num_views", pa.int32()),
         pa.field("points", pa.string()),
@@ -115,7 +116,9 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
         out.append({
             "asset_id": asset_id, "domain": ds.domain.name,
             **{name: rows[_STAGE_OF[name]].get(_COLUMN_OF[name]) for name in _STAGE_OF},
-            "camera_convention": "opencv_c2w", "views": vs, "num_views": len(vs),
+            "camera_convention": "opencv_c2w",
+            "camera_frame": cur["render"][asset_id].get("frame") or "mesh_normalized",
+            "views": vs, "num_views": len(vs),
             "points": rc["artifacts"][0], "num_points": rc["num_points"], "points_backend": rc["backend"],
             "features": f["artifacts"][0] if f else None, "features_shape": [f["num_views"], f["dim"]] if f else None,
             "features_pooling": f["pooling"] if f else None, "has_features": f is not None,

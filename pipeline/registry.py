@@ -6,9 +6,10 @@ worker process by that module path.
 
 from __future__ import annotations
 
-from stages import features, ingest, metrics, normalize, reconstruct, render, watertight
+from stages import features, ingest, metrics, normalize, reconstruct, render, segment, sfm, watertight
 
-STAGES = [ingest.STAGE, watertight.STAGE, normalize.STAGE, metrics.STAGE, render.STAGE, reconstruct.STAGE, features.STAGE]
+STAGES = [ingest.STAGE, watertight.STAGE, normalize.STAGE, metrics.STAGE, segment.STAGE, sfm.STAGE, render.STAGE,
+          reconstruct.STAGE, features.STAGE]
 
 
 def stage_ref(stage) -> str:
@@ -25,11 +26,25 @@ def resolve_ref(ref: str):
 
 
 def chain(stages: list, name: str) -> list:
-    """The stages from the first down to ``name``, in order."""
+    """The stages from the first down to ``name``, in order. A stage ``needs``
+    names that is not in ``stages`` (one that does not apply to the domain,
+    see ``Stage.applies``) is skipped over: its own ``needs`` is followed."""
     by_name = {s.name: s for s in stages}
     if name not in by_name:
         raise KeyError(f"unknown stage {name!r}; stages: {', '.join(by_name)}")
+    known = {**{s.name: s for s in STAGES}, **by_name}
     out = [by_name[name]]
-    while out[-1].needs is not None:
-        out.append(by_name[out[-1].needs])
+    needs = out[-1].needs
+    while needs is not None:
+        if needs not in known:
+            raise KeyError(f"stage {out[-1].name!r} needs unknown stage {needs!r}")
+        st = known[needs]
+        if st.name in by_name:
+            out.append(st)
+        needs = st.needs
     return out[::-1]
+
+
+def domain_stages(stages: list, domain) -> list:
+    """The stages that are part of ``domain``'s pipeline (``Stage.applies``)."""
+    return [s for s in stages if s.applies is None or s.applies(domain)]

@@ -295,17 +295,30 @@ class Runner(Dataset):
         log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
         return Plan(stage, len(items), todo, tasks, tmps)
 
-    def preflight(self, stage: str, plan: Plan) -> None:
-        """Check the environment once, before any asset (only when there is work): the
-        modules the stage and its plugins declare, then the stage's own check.
-        Raises :class:`Unavailable` with the fix."""
+    def preflight(self, stage: str, plan: Plan) -> tuple[Plan, Unavailable | None]:
+        """Check the environment once, before any asset (only when an asset to do
+        needs it, see ``Stage.wants``): the modules the stage and its plugins
+        declare, then the stage's own check. Raises :class:`Unavailable` with the
+        fix. When some assets do not need what is missing, returns the plan without
+        the ones that do and the error (marked ``partial``) to raise after the rest ran."""
         st = self.by_name[stage]
-        if not plan.todo:
-            return
-        for what, modules, install in st.dependencies(self.cfg(stage)):
-            require(what, modules, install)
-        if st.preflight is not None:
-            self.extra_info.setdefault("preflight", {})[stage] = st.preflight(self.cfg(stage))
+        wanted = [i for i in plan.todo if st.wants is None or st.wants(i.inp)]
+        if not wanted:
+            return plan, None
+        try:
+            for what, modules, install in st.dependencies(self.cfg(stage)):
+                require(what, modules, install)
+            if st.preflight is not None:
+                self.extra_info.setdefault("preflight", {})[stage] = st.preflight(self.cfg(stage))
+        except Unavailable as exc:
+            if st.wants is None or len(wanted) == len(plan.todo):
+                raise
+            exc.partial = True
+            exc.args = (f"{exc} ({len(wanted)} of {len(plan.todo)} assets need it and stay pending)",)
+            keep = [n for n, i in enumerate(plan.todo) if not st.wants(i.inp)]
+            tasks = [dataclasses.replace(plan.tasks[n], task_id=k) for k, n in enumerate(keep)]
+            return Plan(stage, plan.inputs, [plan.todo[n] for n in keep], tasks, [plan.tmps[n] for n in keep]), exc
+        return plan, None
 
     def executor_for(self, plan: Plan):
         """The executor ``runner.executor`` names (in-process for ``--workers 0`` or no work)."""
@@ -378,12 +391,14 @@ class Runner(Dataset):
         plan = self.plan(stage)
         res.inputs, res.skipped = plan.inputs, plan.inputs - len(plan.todo)
         try:
-            self.preflight(stage, plan)
+            plan, missing = self.preflight(stage, plan)
             self.execute(plan, res, progress)
         finally:
             res.seconds = time.monotonic() - t0
         self.commit(stage)
         log.info("stage %s done: %s", stage, res.to_dict())
+        if missing is not None:
+            raise missing
         return res
 
     def run(self, stage_names: list[str], progress=None) -> dict[str, StageCounts]:
@@ -391,13 +406,16 @@ class Runner(Dataset):
         self._open_run()
         status = "failed"
         try:
+            if len(stage_names) == 1 and stage_names[0] not in self.by_name:
+                self.skipped[stage_names[0]] = f"not part of domain {self.domain.name!r} (photo scenes only)"
             for name in [s.name for s in self.stages if s.name in stage_names]:
                 try:
                     self.run_stage(name, progress)
                 except Unavailable as exc:
                     if not (self.by_name[name].optional and len(stage_names) > 1):
                         raise
-                    self.results.pop(name, None)
+                    if not exc.partial:
+                        self.results.pop(name, None)
                     self.skipped[name] = str(exc)
                     log.warning("stage %s skipped: %s", name, exc)
             status = "finished"

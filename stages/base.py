@@ -77,7 +77,13 @@ class Rejected(Exception):
 
 
 class Unavailable(Exception):
-    """A stage cannot run in this environment; the message says what to install."""
+    """A stage cannot run in this environment; the message says what to install.
+
+    ``partial``: the stage ran on the assets that did not need what is missing
+    (see ``Stage.wants``); the others stay pending.
+    """
+
+    partial: bool = False
 
 
 def missing_modules(requires) -> list[str]:
@@ -223,6 +229,16 @@ class Stage:
     extra_requires : callable, optional
       ``extra_requires(cfg) -> [(what, requires, install), ...]``: what the
       configured plugins need (the chosen reconstruct backend, say).
+    applies : callable, optional
+      ``applies(domain) -> bool``: whether the stage is part of a domain's
+      pipeline (the photo stages are left out of generator domains); a stage
+      that does not apply is skipped over, its dependents taking its input.
+      None: every domain.
+    wants : callable, optional
+      ``wants(inp) -> bool``, cheap, in the main process: whether an asset
+      needs what ``preflight`` checks (a model, say). When the preflight is
+      :class:`Unavailable`, the assets that do not want it still run and the
+      others stay pending; None: every asset wants it.
     """
 
     name: str
@@ -240,6 +256,8 @@ class Stage:
     requires: tuple = ()
     install: str = ""
     extra_requires: Callable | None = None
+    wants: Callable | None = None
+    applies: Callable | None = None
 
     def dependencies(self, cfg) -> list[tuple[str, tuple, str]]:
         """(what, modules, install hint) of the stage and of its configured plugins."""

@@ -146,7 +146,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         if spec["kind"] == "photos":
             cols["photos"] = len(spec["photos"])
             if not spec["photos"]:
-                raise Rejected("no_photos", "images/ and masks/ hold no pair with the same stem", cols)
+                raise Rejected("no_photos", "images/ holds no .png/.jpg photo", cols)
             if not spec["has_mesh"]:
                 raise Rejected("no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols)
         try:

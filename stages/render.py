@@ -74,6 +74,7 @@ class RenderConfig:
     saturated_flag_share: float = option(
         SATURATED_VIEW_SHARE, "A view with more than this share of its mask's pixels at 255 in all channels counts as "
         "saturated (views_saturated; flagged, not rejected).")
+    max_mask_border_share: float = option(0.5, "Photos: masks holding more of the border than this share get QA flags.")
     max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
     png_compression: int = option(1, "PNG compression level 0-9 (1: fast).", significant=False)
 
@@ -126,6 +127,11 @@ FIELDS = [
     pa.field("opacity", pa.float64()),
     pa.field("backend", pa.string()),
     pa.field("seconds_per_view", pa.float64()),
+    pa.field("mask_source", pa.string()),
+    pa.field("camera_source", pa.string()),
+    pa.field("frame", pa.string()),
+    pa.field("views_unregistered", pa.int32()),
+    pa.field("views_mask_qa", pa.int32()),
 ]
 
 VIEW_FIELDS = [
@@ -152,6 +158,11 @@ VIEW_FIELDS = [
     pa.field("saturated_share", pa.float64()),
     pa.field("black_share", pa.float64()),
     pa.field("saturated", pa.bool_()),
+    pa.field("mask_source", pa.string()),
+    pa.field("mask_area", pa.int64()),
+    pa.field("mask_border_share", pa.float64()),
+    pa.field("mask_qa", pa.string()),
+    pa.field("box_score", pa.float64()),
 ]
 
 
@@ -379,46 +390,77 @@ def normalized_pieces(inp) -> list:
     return [((v - c) * s, f, mat, nrm) for v, f, mat, nrm in load_pieces(inp)]
 
 
+def mask_qa(mask: np.ndarray, min_coverage: float, max_border_share: float) -> tuple[float, str | None]:
+    """(share of the image border inside the mask, QA flag): ``empty`` below
+    ``min_coverage``, ``border`` when the mask holds most of the border (a
+    segmenter that took the background), else None."""
+    border = np.concatenate([mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1]])
+    share = float(border.mean()) if border.size else 0.0
+    if mask.mean() < min_coverage:
+        return share, "empty"
+    return share, "border" if share > max_border_share else None
+
+
+#: Frames the cameras of the views live in (the ``render`` row's ``frame``).
+FRAME_MESH = "mesh_normalized"
+FRAME_SFM = "sfm_views"
+
+
 def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
     """Real photos (the food domain) are not rendered: their images and masks
-    become the views, with cameras from ``cameras.json`` when given, moved
-    into the normalized frame (position (p - center) * scale; K unchanged)."""
-    src = inp.path("ingest", SOURCE_DIR)
+    (the user's, else the segment stage's) become the views. Cameras from
+    ``cameras.json`` are moved into the ground-truth mesh's normalized frame
+    (position (p - center) * scale; K unchanged); cameras the sfm stage
+    recovered are already in the scene's views frame (``stages.sfm``).
+    Images without a camera (not registered by SfM) are left out."""
+    from stages.photos import has_cameras, scene_dir, view_masks
+
+    src = scene_dir(inp)
     norm = inp.rows["normalize"]
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
-    cams = {}
-    if (src / "cameras.json").is_file():
-        cams = art.read_json(src / "cameras.json")
-    spec_pairs = sorted((p.relative_to(src).as_posix(), (src / "masks").glob(p.stem + ".*")) for p in (src / "images").iterdir())
-    artifacts, rows, bad = {}, [], 0
-    for i, (img_rel, mask_glob) in enumerate(spec_pairs):
-        masks = sorted(mask_glob)
-        if not masks:
+    if has_cameras(src):
+        cams, frame, camera_source = art.read_json(src / "cameras.json"), FRAME_MESH, "user"
+    elif "sfm" in inp.artifact_dirs and inp.path("sfm", "cameras.json").is_file():
+        cams, frame, camera_source = art.read_json(inp.path("sfm", "cameras.json")), FRAME_SFM, "sfm"
+    else:
+        cams, frame, camera_source = {}, None, None
+    artifacts, rows, bad, unregistered, sources = {}, [], 0, 0, set()
+    for i, (img_path, mask_path, mask_source, seg) in enumerate(view_masks(inp)):
+        if mask_path is None:
             continue
-        img = art.read_image(src / img_rel)
-        mask = art.read_mask(masks[0])
+        cam = cams.get(img_path.name) if isinstance(cams, dict) else None
+        if frame == FRAME_SFM and cam is None:
+            unregistered += 1
+            continue
+        img = art.read_image(img_path)
+        mask = art.read_mask(mask_path)
         name = f"{i:03d}"
         artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(img, cfg.png_compression))
         artifacts[f"masks/{name}.png"] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
-        cam = cams.get(Path(img_rel).name)
         K = c2w = pos = quat = None
-        if cam is not None:
+        if isinstance(cam, dict) and "K" in cam and "c2w" in cam:
             M = np.array(cam["c2w"], float).reshape(4, 4)
-            M[:3, 3] = (M[:3, 3] - c) * s
+            if frame == FRAME_MESH:
+                M[:3, 3] = (M[:3, 3] - c) * s
             K, c2w, pos = list(map(float, cam["K"])), M.ravel().tolist(), M[:3, 3].tolist()
             quat = cameras.quaternion(M[:3, :3]).tolist()
         flags = view_flags(img, mask, cfg.min_coverage, cfg.saturated_flag_share)
+        border, qa = mask_qa(mask, cfg.min_coverage, cfg.max_mask_border_share)
         bad += flags["empty"] or flags["black"]
+        sources.add(mask_source)
         rows.append({"view": i, "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": None, "K": K,
                      "c2w": c2w, "position": pos, "quaternion": quat, "width": img.shape[1], "height": img.shape[0],
-                     "shift_px": [0, 0], **flags})
+                     "shift_px": [0, 0], **flags, "mask_source": mask_source, "mask_area": int(mask.sum()),
+                     "mask_border_share": border, "mask_qa": qa, "box_score": seg.get("box_score")})
     cols = {"preset": "photos", "views": len(rows), "views_bad": bad, "views_empty": sum(r["empty"] for r in rows),
             "views_clipped": sum(r["clipped"] for r in rows), "views_black": sum(r["black"] for r in rows),
             "views_saturated": sum(r["saturated"] for r in rows),
             "width": rows[0]["width"] if rows else None, "height": rows[0]["height"] if rows else None,
-            "material": "photo", "backend": "photos"}
+            "material": "photo", "backend": "photos", "mask_source": sources.pop() if len(sources) == 1 else "mixed",
+            "camera_source": camera_source, "frame": frame, "views_unregistered": unregistered,
+            "views_mask_qa": sum(r["mask_qa"] is not None for r in rows)}
     if not rows:
-        raise Rejected("no_photos", "no image has a mask", cols)
+        raise Rejected("no_photos", "no image has both a mask (masks/ or a segment.model) and a camera", cols)
     if bad > cfg.max_bad_view_share * len(rows):
         raise Rejected("bad_views", f"{bad} of {len(rows)} photos have an empty mask or are black", cols)
     return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
@@ -457,6 +499,7 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
                 "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(), "distance": cam["distance"],
                 "azimuth_deg": cam["azimuth_deg"], "elevation_deg": cam["elevation_deg"], "jitter": list(map(float, cam["jitter"])),
                 "fov_deg": cam["fov_deg"], "width": cfg.width, "height": cfg.height, "shift_px": list(cam["shift"]), **flags,
+                "mask_source": "render", "mask_area": int(mask.sum()),
             })
     finally:
         material, backend = r.material, r.backend
@@ -469,6 +512,7 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
         "light_elevation_deg": light["elevation"], "light_intensity": light["intensity"], "ambient": light["ambient"],
         "diffuse": light["diffuse"], "specular": light["specular"], "specular_power": light["specular_power"],
         "opacity": cfg.opacity, "backend": backend, "seconds_per_view": (time.perf_counter() - t0) / max(len(cams), 1),
+        "mask_source": "render", "camera_source": "render", "frame": FRAME_MESH,
     }
     if bad > cfg.max_bad_view_share * len(cams):
         raise Rejected("bad_views", f"{bad} of {len(cams)} views empty, clipped or black ({json.dumps(counts)})", cols)
@@ -522,7 +566,7 @@ def preflight(cfg: RenderConfig) -> dict:
 STAGE = Stage(
     name="render",
     version=1,
-    needs="metrics",
+    needs="sfm",
     config=RenderConfig,
     fields=FIELDS,
     run=run,

@@ -183,29 +183,46 @@ def scan_folder(root: Path) -> list[SourceItem]:
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg")
 CAMERAS_FILE = "cameras.json"
+PROMPT_FILE = "prompt.txt"
+
+
+def _is_photo_scene(folder: Path) -> bool:
+    """``images/`` with photos beside ``masks/``, ``cameras.json``, ``prompt.txt`` or ``mesh.<ext>``
+    (a bare ``images/`` folder is a texture folder, not a scene)."""
+    images = folder / "images"
+    if not images.is_dir() or not any(p.suffix.lower() in PHOTO_SUFFIXES for p in images.iterdir()):
+        return False
+    if (folder / "masks").is_dir() or (folder / CAMERAS_FILE).is_file() or (folder / PROMPT_FILE).is_file():
+        return True
+    return any(p.is_file() and p.stem == "mesh" and p.suffix.lower() in MESH_SUFFIXES for p in folder.iterdir())
 
 
 def photo_scenes(root: Path) -> list[Path]:
-    """Folders holding real photos: an ``images/`` and a ``masks/`` subfolder."""
-    return sorted(p.parent for p in root.rglob("images") if p.is_dir() and (p.parent / "masks").is_dir())
+    """Folders holding real photos (see :func:`_is_photo_scene`)."""
+    return sorted(p.parent for p in root.rglob("images") if p.is_dir() and _is_photo_scene(p.parent))
 
 
 def photo_item(root: Path, scene: Path) -> SourceItem | None:
     """One asset of real multi-view photos (the food domain).
 
-    A scene folder holds ``images/*`` and ``masks/*`` (same file stems; mask
-    nonzero = object), optionally ``cameras.json`` (per image file name: ``K``
-    9 floats and ``c2w`` 16 floats, OpenCV, the mesh's units) and the ground
-    truth as ``mesh.<obj|ply|stl|off|glb|gltf>``.
+    A scene folder holds ``images/*``, optionally ``masks/*`` (same file
+    stems; mask nonzero = object; images without one are segmented by the
+    ``segment`` stage), optionally ``cameras.json`` (per image file name:
+    ``K`` 9 floats and ``c2w`` 16 floats, OpenCV, the mesh's units; without
+    it the ``sfm`` stage recovers the cameras), optionally ``prompt.txt``
+    (the object's class, the segmenter's text prompt) and the ground truth as
+    ``mesh.<obj|ply|stl|off|glb|gltf>``.
     """
     images = sorted(p for p in (scene / "images").iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
-    masks = {p.stem: p for p in (scene / "masks").iterdir() if p.suffix.lower() in PHOTO_SUFFIXES}
-    pairs = [(i, masks[i.stem]) for i in images if i.stem in masks]
+    mask_dir = scene / "masks"
+    masks = {p.stem: p for p in mask_dir.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES} if mask_dir.is_dir() else {}
+    pairs = [(i, masks.get(i.stem)) for i in images]
     meshes = sorted(p for p in scene.iterdir() if p.is_file() and p.stem == "mesh" and p.suffix.lower() in MESH_SUFFIXES)
     main = meshes[0] if meshes else scene / "mesh.obj"
-    files = [x for pair in pairs for x in pair]
-    if (scene / CAMERAS_FILE).is_file():
-        files.append(scene / CAMERAS_FILE)
+    files = [x for pair in pairs for x in pair if x is not None]
+    for extra in (CAMERAS_FILE, PROMPT_FILE):
+        if (scene / extra).is_file():
+            files.append(scene / extra)
     if meshes:
         files += sidecars(main)
     h = hashlib.sha256()
@@ -221,7 +238,8 @@ def photo_item(root: Path, scene: Path) -> SourceItem | None:
             "path": main.relative_to(root).as_posix(),
             "has_mesh": bool(meshes),
             "sidecars": [f.relative_to(root).as_posix() for f in files],
-            "photos": [[i.relative_to(scene).as_posix(), m.relative_to(scene).as_posix()] for i, m in pairs],
+            "photos": [[i.relative_to(scene).as_posix(), m.relative_to(scene).as_posix() if m else None]
+                       for i, m in pairs],
         },
         columns={"source_path": rel, "format": "photos", "file_bytes": sum(f.stat().st_size for f in files),
                  "duplicate_paths": []},

@@ -75,12 +75,16 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
     assert np.median(d) < 0.03  # cameras moved into the normalized frame correctly
 
 
-def test_photos_without_cameras_need_a_model(tmp_path):
-    make_scene(tmp_path / "src" / "soup", with_cameras=False)
+def test_photos_without_cameras_that_sfm_cannot_register_are_rejected(tmp_path):
+    pytest.importorskip("pycolmap")
+    make_scene(tmp_path / "src" / "soup", with_cameras=False)  # one flat colour: no features to match
     r = run(tmp_path / "src", tmp_path / "out", "reconstruct.n_min=5000")
-    assert next(iter(r.current_rows("render").values()))["status"] == "ok"
-    rc = next(iter(r.current_rows("reconstruct").values()))
-    assert (rc["status"], rc["reason"]) == ("rejected", "no_cameras")
+    seg = next(iter(r.current_rows("segment").values()))
+    assert (seg["status"], seg["mask_source"], seg["masks_user"]) == ("ok", "user", VIEWS)
+    row = next(iter(r.current_rows("sfm").values()))
+    assert (row["status"], row["reason"], row["images"]) == ("rejected", "sfm_failed", VIEWS)
+    assert f"of {VIEWS} images registered" in row["error"] and "cameras.json" in row["error"]
+    assert r.current_rows("render") == {}
 
 
 def test_photo_scene_without_ground_truth_is_rejected(tmp_path):
@@ -92,3 +96,20 @@ def test_photo_scene_without_ground_truth_is_rejected(tmp_path):
     r.run(["ingest"])
     row = next(iter(r.current_rows("ingest").values()))
     assert (row["status"], row["reason"]) == ("rejected", "no_ground_truth_mesh")
+
+
+def test_without_pycolmap_scenes_lacking_cameras_stay_pending(tmp_path, monkeypatch):
+    from stages import sfm
+    from stages.base import Unavailable
+
+    def missing():
+        raise Unavailable(f"sfm stage needs pycolmap (No module named 'pycolmap'): {sfm.INSTALL}")
+
+    monkeypatch.setattr(sfm, "_require", missing)
+    make_scene(tmp_path / "src" / "with_cameras")
+    make_scene(tmp_path / "src" / "without", with_cameras=False)
+    r = run(tmp_path / "src", tmp_path / "out", "reconstruct.n_min=5000")
+    assert "pycolmap" in r.skipped["sfm"] and "1 of 2 assets" in r.skipped["sfm"]
+    ids = {row["source_path"]: a for a, row in r.current_rows("ingest").items()}
+    assert set(r.current_rows("sfm")) == {ids["with_cameras"]}  # the other has no row: pending
+    assert r.current_rows("reconstruct")[ids["with_cameras"]]["status"] == "ok"

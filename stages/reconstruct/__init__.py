@@ -113,7 +113,8 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
     backend = BACKENDS[cfg.backend]
     if backend.needs_cameras and any(v.K is None or v.c2w is None for v in views):
         raise Rejected("no_cameras", f"the {cfg.backend} backend needs every view's camera "
-                       "(photos without cameras.json: use mapanything or vggt)")
+                       "(a photo scene's cameras.json must name every image; without one the sfm stage "
+                       "recovers them; or use mapanything or vggt)")
     if backend.needs_depth and any(v.depth is None for v in views):
         raise Rejected("no_depth", f"the {cfg.backend} backend needs rendered depth maps "
                        "(real photos have none: use hull or a model)")
