@@ -9,7 +9,6 @@ image without one uses the ``segment`` stage's mask.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 #: The ingest stage's copy of the scene folder (``stages.ingest.SOURCE_DIR``).
@@ -55,7 +54,9 @@ def segments(inp) -> dict:
     """The segment stage's per-image record ({} when it predicted nothing)."""
     if "segment" not in inp.artifact_dirs or not inp.path("segment", SEGMENTS).is_file():
         return {}
-    return json.loads(inp.path("segment", SEGMENTS).read_text())
+    from stages import artifacts as art
+
+    return art.read_json(inp.path("segment", SEGMENTS))
 
 
 def view_masks(inp) -> list[tuple[Path, Path | None, str | None, dict]]:

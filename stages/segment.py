@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 from stages.photos import CAMERAS_FILE, PROMPT_FILE, SEGMENTS, is_photo, photo_domain, scene_dir, scene_images
 
@@ -222,20 +223,7 @@ def segment_image(models, image: np.ndarray, text: str, threshold: float) -> dic
 
 
 # ------------------------------------------------------------------ stage
-def _png(mask: np.ndarray):
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(mask.astype(np.uint8) * 255).save(buf, format="PNG", compress_level=1)
-    data = buf.getvalue()
-    return lambda path: path.write_bytes(data)
-
-
 def run(inp, cfg: SegmentConfig, rng) -> StageResult:
-    from PIL import Image
-
     if not is_photo(inp):
         return StageResult(columns={"mask_source": "render"})
     scene = scene_dir(inp)
@@ -252,16 +240,15 @@ def run(inp, cfg: SegmentConfig, rng) -> StageResult:
     text = detector_text(prompt)
     artifacts, segs, empty = {}, {}, 0
     for img_path in todo:
-        image = np.asarray(Image.open(img_path).convert("RGB"))
+        image = art.read_image(img_path)
         out = segment_image(models, image, text, cfg.box_threshold)
         area = int(out["mask"].sum())
         empty += area == 0
         segs[img_path.stem] = {"backend": cfg.backend, "box": out["box"], "box_score": out["box_score"],
                                "iou": out["iou"], "mask_area": area,
                                "mask": f"masks/{img_path.stem}.png"}
-        artifacts[f"masks/{img_path.stem}.png"] = _png(out["mask"])
-    text_json = json.dumps(segs, indent=1, sort_keys=True)
-    artifacts[SEGMENTS] = lambda path: path.write_text(text_json)
+        artifacts[f"masks/{img_path.stem}.png"] = art.writer(art.write_mask, out["mask"])
+    artifacts[SEGMENTS] = art.writer(art.write_json, segs)
     det, sam = model_paths(cfg)
     revision = "/".join(str(getattr(m.config, "_commit_hash", "") or "") for m in (models[0], models[2])).strip("/")
     cols.update(mask_source=cfg.backend if cols["masks_user"] == 0 else "mixed", prompt=prompt, prompt_source=where,

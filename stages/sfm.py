@@ -30,7 +30,6 @@ registered.
 
 from __future__ import annotations
 
-import json
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ import numpy as np
 import pyarrow as pa
 
 from manifests.schemas import vec3
+from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 from stages.photos import has_cameras, is_photo, photo_domain, scene_dir, view_masks
 
@@ -198,7 +198,6 @@ def to_views_frame(c2w: np.ndarray, centre: np.ndarray, scale: float) -> np.ndar
 
 # ------------------------------------------------------------------ stage
 def run(inp, cfg: SfmConfig, rng) -> StageResult:
-    from PIL import Image
 
     if not is_photo(inp):
         return StageResult(columns={"camera_source": "render"})
@@ -207,7 +206,7 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
     pycolmap = _require()
     per_image = view_masks(inp)
     images = [img for img, mask, _, _ in per_image if mask is not None]
-    masks = {img.name: np.asarray(Image.open(m).convert("L")) > 0 for img, m, _, _ in per_image if m is not None}
+    masks = {img.name: art.read_mask(m) for img, m, _, _ in per_image if m is not None}
     cols = {"camera_source": "sfm", "images": len(images), "colmap_version": str(getattr(pycolmap, "__version__", ""))}
     if len(images) < 2:
         raise Rejected("sfm_failed", f"{len(images)} masked images: structure from motion needs several",
@@ -219,7 +218,7 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
         if cfg.use_masks:
             mask_dir = Path(tmp)
             for name, m in masks.items():
-                Image.fromarray(m.astype(np.uint8) * 255).save(mask_dir / f"{name}.png")
+                art.write_mask(mask_dir / f"{name}.png", m)
         res = colmap(image_dir, [p.name for p in images], cfg, seed, mask_dir)
     reg = len(res["cameras"])
     cols.update(registered=reg, registered_share=reg / len(images), reprojection_error_px=res["error"],
@@ -244,8 +243,7 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
         K, c2w = cam
         out[img.name] = {"K": K.ravel().tolist(), "c2w": to_views_frame(c2w, centre, scale).ravel().tolist(),
                          "c2w_sfm": c2w.ravel().tolist()}
-    text = json.dumps(out, indent=1, sort_keys=True)
-    return StageResult(columns=cols, artifacts={ARTIFACT: lambda path: path.write_text(text)})
+    return StageResult(columns=cols, artifacts={ARTIFACT: art.writer(art.write_json, out)})
 
 
 def preflight(cfg: SfmConfig) -> dict:
