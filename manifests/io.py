@@ -12,6 +12,20 @@ one. Retries and re-runs append rows; :func:`compact` folds the parts back to
 one row per asset under a lock, writing the merged part before deleting the
 parts it replaces. A crash between those two steps leaves superseded rows on
 disk, which :func:`read_stage` hides and the next compaction removes.
+
+An extra table (``views``…) holds one row per natural key (asset and, say,
+view) for the key of the asset's current row in its stage's manifest:
+:func:`current_table` is what readers see and :func:`compact_table` what is
+kept on disk, whatever reruns, ``--force``, kills between parts or
+concurrent writers appended.
+
+Concurrency: any number of processes may write parts to one folder at once
+(parts have unique names and appear by rename); compactions of one folder
+take turns under its lock (waiting up to ``LOCK_WAIT_S``); a reader that
+finds a part gone between listing and reading (a compaction replaced it)
+lists again. Runs on one domain folder register in ``locks/`` with
+:func:`register_run`, which refuses a run whose assets overlap those of a
+live run (shards of one ``--shard I/N`` split never overlap).
 """
 
 from __future__ import annotations
@@ -33,6 +47,13 @@ TMP_PREFIX = ".tmp-"
 LOCK_NAME = ".compact.lock"
 #: A compaction lock older than this is taken to be left by a crash.
 LOCK_STALE_S = 3600.0
+#: How long a compaction waits for another process's compaction of the same folder (seconds).
+LOCK_WAIT_S = 120.0
+#: How often a waiting compaction looks at the lock again (seconds).
+LOCK_POLL_S = 0.02
+#: Listings a reader retries when a part vanishes between listing and reading.
+READ_RETRIES = 20
+RUN_LOCKS = "locks"
 
 
 class ManifestError(Exception):
@@ -180,38 +201,83 @@ def read_part(path: Path) -> pa.Table:
 
 
 def read_raw(stage_dir: Path, schema: pa.Schema | None = None) -> pa.Table | None:
-    """All rows of all parts, superseded ones included; None when empty."""
-    tables = []
-    for i, path in enumerate(part_paths(stage_dir)):
-        t = read_part(path)
-        t = conform(t, schema) if schema is not None else t
-        tables.append(t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())))
-    if not tables:
-        return None
-    return pa.concat_tables(tables, promote_options="permissive")
+    """All rows of all parts, superseded ones included; None when empty.
+
+    A part deleted between listing and reading (another process's compaction
+    committed its merged part first, then removed the ones it read) makes
+    the read start over from a fresh listing, up to ``READ_RETRIES`` times.
+    """
+    for attempt in range(READ_RETRIES):
+        paths = part_paths(stage_dir)
+        tables = []
+        try:
+            for i, path in enumerate(paths):
+                t = read_part(path)
+                t = conform(t, schema) if schema is not None else t
+                tables.append(t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())))
+        except ManifestError:
+            if attempt + 1 < READ_RETRIES and any(not p.exists() for p in paths):
+                time.sleep(LOCK_POLL_S * attempt)
+                continue
+            raise
+        if not tables:
+            return None
+        return pa.concat_tables(tables, promote_options="permissive")
+    return None  # not reached: the last attempt returns or raises
 
 
-def latest_per_asset(table: pa.Table) -> pa.Table:
-    """Keep the most recently finished row of every asset.
+def latest_per_key(table: pa.Table, key: tuple = ("asset_id",)) -> pa.Table:
+    """Keep the most recently finished row of every distinct value of the ``key`` columns.
 
-    Ties on ``finished_at`` go to the later part, then the later row.
+    Ties on ``finished_at`` go to the later part, then the later row. The
+    result is sorted by ``key``.
     """
     n = table.num_rows
+    if n == 0:
+        return table
+    cols = {f"k{j}": table.column(c) for j, c in enumerate(key)}
     order = pc.sort_indices(
         pa.table(
             {
-                "a": table.column("asset_id"),
+                **cols,
                 "t": table.column("finished_at"),
                 "p": table.column("_part") if "_part" in table.column_names else pa.array([0] * n),
                 "i": pa.array(range(n)),
             }
         ),
-        sort_keys=[("a", "ascending"), ("t", "descending"), ("p", "descending"), ("i", "descending")],
+        sort_keys=[*((k, "ascending") for k in cols), ("t", "descending"), ("p", "descending"), ("i", "descending")],
     )
     table = table.take(order)
-    ids = table.column("asset_id").to_pylist()
+    ids = list(zip(*(table.column(c).to_pylist() for c in key)))
     keep = [i for i in range(len(ids)) if i == 0 or ids[i] != ids[i - 1]]
     return table.take(pa.array(keep, pa.int64()))
+
+
+def latest_per_asset(table: pa.Table) -> pa.Table:
+    """Keep the most recently finished row of every asset (see :func:`latest_per_key`)."""
+    return latest_per_key(table, ("asset_id",))
+
+
+def current_table(raw: pa.Table, keys: dict[str, str], natural_key: tuple = (), keep_runs=()) -> pa.Table:
+    """The rows of an extra table that count: one per natural key, current key only.
+
+    Parameters
+    ----------
+    raw : pyarrow.Table
+      Rows as :func:`read_raw` returns them (``asset_id``, ``key``,
+      ``run_id``, ``finished_at`` and the natural-key columns).
+    keys : dict of str to str
+      Asset id to the key of its current ok row in the stage's manifest.
+    natural_key : tuple of str
+      Columns that, with ``asset_id``, name one row (``("view",)``).
+    keep_runs : collection of str
+      Run ids whose rows are kept whatever their key (runs still writing:
+      their main rows may not have landed yet).
+    """
+    ids, ks, runs = (raw.column(c).to_pylist() for c in ("asset_id", "key", "run_id"))
+    keep_runs = set(keep_runs)
+    keep = [i for i, (a, k, r) in enumerate(zip(ids, ks, runs)) if keys.get(a) == k or r in keep_runs]
+    return latest_per_key(raw.take(pa.array(keep, pa.int64())), ("asset_id", "key", *natural_key))
 
 
 def read_stage(stage_dir: Path, schema: pa.Schema | None = None) -> pa.Table | None:
@@ -242,19 +308,23 @@ def _lock_is_stale(lock: Path) -> bool:
     return False
 
 
-def _take_lock(lock: Path) -> bool:
-    for _ in range(2):
+def _take_lock(lock: Path, wait_s: float = LOCK_WAIT_S) -> bool:
+    """Take the lock file ``lock``, waiting up to ``wait_s`` for its holder."""
+    deadline = time.monotonic() + wait_s
+    while True:
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
             if _lock_is_stale(lock):
                 lock.unlink(missing_ok=True)
                 continue
-            return False
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(LOCK_POLL_S)
+            continue
         with os.fdopen(fd, "w") as fh:
             json.dump({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()}, fh)
         return True
-    return False
 
 
 def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
@@ -273,7 +343,10 @@ def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
     if not _take_lock(lock):
         return False
     try:
+        # under the lock no part is deleted by anyone else, so this listing holds
         parts = part_paths(folder)
+        if not parts:
+            return False
         tables = [conform(read_part(p), schema) for p in parts]
         merged = pa.concat_tables(
             [t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())) for i, t in enumerate(tables)]
@@ -302,20 +375,121 @@ def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
     return _rewrite(stage_dir, schema, tag, lambda merged, nparts: latest_per_asset(merged))
 
 
-def compact_table(table_dir: Path, schema: pa.Schema, keys: dict[str, str], tag: str) -> bool:
-    """Keep only the rows of an extra table whose (asset_id, key) is current.
+def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (),
+                  keep_runs=()) -> bool:
+    """Fold an extra table to one row per natural key for each asset's current key.
 
     ``keys`` maps asset id to the key of its current ok row in the stage's
-    main manifest; rows of other keys (superseded runs, a crash between the
-    two writes) are dropped. Same crash safety and lock as :func:`compact`.
+    main manifest, or is a function returning that map (called under the
+    table's lock, so rows a concurrent writer committed before are seen).
+    Rows of other keys (superseded runs, a crash between the two writes) are
+    dropped unless their run is in ``keep_runs`` (live runs: their main rows
+    may still be on the way); of several rows with one (asset, key, natural
+    key), the latest stays. Same crash safety and lock as :func:`compact`.
     """
 
     def select(merged, nparts):
-        ids = merged.column("asset_id").to_pylist()
-        ks = merged.column("key").to_pylist()
-        keep = [i for i, (a, k) in enumerate(zip(ids, ks)) if keys.get(a) == k]
-        if nparts == 1 and len(keep) == merged.num_rows:
+        current = keys() if callable(keys) else keys
+        out = current_table(merged, current, natural_key, keep_runs)
+        if nparts == 1 and out.num_rows == merged.num_rows:
             return None
-        return merged.take(pa.array(keep, pa.int64()))
+        return out
 
     return _rewrite(table_dir, schema, tag, select)
+
+
+# ------------------------------------------------------------------ run locks
+def _run_lock_live(info: dict, path: Path) -> bool:
+    """Whether the run a lock file describes is still running."""
+    if info.get("host") == socket.gethostname():
+        try:
+            os.kill(int(info["pid"]), 0)
+        except ProcessLookupError:
+            return False
+        except (PermissionError, KeyError, ValueError, TypeError):
+            return True
+        return True
+    try:  # another host: alive while it keeps touching its lock
+        return time.time() - path.stat().st_mtime < LOCK_STALE_S
+    except OSError:
+        return False
+
+
+def shards_overlap(a, b) -> bool:
+    """Whether two ``--shard`` splits (``None`` or ``(i, n)``) can hold a common asset."""
+    if a is None or b is None:
+        return True
+    return tuple(a) == tuple(b) or a[1] != b[1]
+
+
+class RunConflict(Exception):
+    """Another live run is working on the same assets of a domain folder."""
+
+
+def live_runs(root: Path, exclude: str | None = None) -> dict[str, dict]:
+    """Run id to lock info of the runs registered in ``root/locks`` that are alive.
+
+    Lock files of dead runs on this host are removed.
+    """
+    folder = Path(root) / RUN_LOCKS
+    out = {}
+    if not folder.is_dir():
+        return out
+    for path in sorted(folder.glob("run-*.json")):
+        try:
+            info = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue  # half-written by a starting run, or just removed
+        if info.get("run_id") == exclude:
+            continue
+        if _run_lock_live(info, path):
+            out[info["run_id"]] = info
+        elif info.get("host") == socket.gethostname():
+            path.unlink(missing_ok=True)
+    return out
+
+
+def register_run(root: Path, run_id: str, shard) -> Path:
+    """Register a run on a domain folder; refuse it when a live run overlaps it.
+
+    Two runs overlap unless they are different shards of one ``I/N`` split.
+    Of two overlapping runs the one that registered first (its lock's
+    ``time``, then run id) goes on and the other gets :class:`RunConflict`;
+    each checks after writing its own lock, so two runs started at once
+    never both proceed.
+
+    Returns
+    -------
+    path : Path
+      The run's lock file; :func:`touch_run` keeps it fresh, :func:`release_run` removes it.
+    """
+    folder = Path(root) / RUN_LOCKS
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"run-{run_id}.json"
+    info = {"run_id": run_id, "pid": os.getpid(), "host": socket.gethostname(), "time": time.time(),
+            "shard": list(shard) if shard is not None else None}
+    atomic_write_json(path, info)
+    me = (info["time"], run_id)
+    for other, o in live_runs(root, exclude=run_id).items():
+        if shards_overlap(shard, o.get("shard")) and (float(o.get("time", 0)), other) < me:
+            path.unlink(missing_ok=True)
+            where = "the whole folder" if o.get("shard") is None else f"shard {o['shard'][0]}/{o['shard'][1]}"
+            raise RunConflict(
+                f"run {other} (pid {o.get('pid')} on {o.get('host')}) is already working on {where} of {root}; "
+                "wait for it to finish, or split the work with disjoint --shard I/N of one N"
+            )
+    return path
+
+
+def touch_run(path: Path | None) -> None:
+    """Mark a registered run alive (its lock's mtime), for readers on other hosts."""
+    if path is not None:
+        try:
+            os.utime(path)
+        except OSError:
+            pass
+
+
+def release_run(path: Path | None) -> None:
+    if path is not None:
+        Path(path).unlink(missing_ok=True)

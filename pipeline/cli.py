@@ -17,13 +17,13 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from manifests.io import ManifestError
-from pipeline.config import ConfigError, load_domain
+from manifests.io import ManifestError, RunConflict
+from pipeline.config import ConfigError, check_out, load_domain
 from pipeline.dataset import Dataset
 from pipeline.progress import StageProgress
 from pipeline.registry import STAGES
 from pipeline.runner import FailFast, RunOptions, Runner
-from stages.base import Unavailable
+from stages.base import ConfigValueError, Unavailable
 from stages.sources import SourceError
 
 app = typer.Typer(
@@ -65,8 +65,6 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, overrides, quiet) -> Runner:
     cfg = load_domain(domain, STAGES, tuple(overrides or ()), source)
     opts = RunOptions(workers=workers, limit=limit, force=force, fail_fast=fail_fast, shard=parse_shard(shard), quiet=quiet)
-    if workers is not None and workers < 0:
-        raise ConfigError("--workers must be >= 0")
     return Runner(cfg, out, options=opts)
 
 
@@ -98,12 +96,13 @@ def _summary(runner: Runner) -> None:
 def _execute(stage_names: list[str], **kw) -> None:
     try:
         runner = make_runner(**kw)
+        check_out(runner.root)
         with StageProgress(quiet=kw["quiet"]) as progress:
             runner.run(stage_names, progress)
     except FailFast as exc:
         _summary(runner)
         _fail(str(exc), 1)
-    except (ConfigError, SourceError, ManifestError, Unavailable) as exc:
+    except (ConfigError, ConfigValueError, SourceError, ManifestError, RunConflict, Unavailable) as exc:
         _fail(str(exc), 2)
     _summary(runner)
 
@@ -152,6 +151,7 @@ def export_cmd(
         if bad:
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
         ds = reader(domain, out, source, set_)
+        check_out(ds.root)
         marks = load_qa(qa, ds.domain.name) if qa is not None else None
         table, path = export(ds, ds.domain.export, require_features="features" in (require or []), qa=marks)
     except (ConfigError, SourceError, ManifestError) as exc:
@@ -176,6 +176,7 @@ def card_cmd(
 
     try:
         ds = reader(domain, out, source, set_)
+        check_out(ds.root)
         folder = write_card(ds, status(ds))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)

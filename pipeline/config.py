@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import tomllib
 import types
 import typing
@@ -18,9 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.executors import EXECUTORS
-from stages.base import option
+from stages.base import ConfigValueError, check_config, option
 
 DOMAINS_DIR = Path(__file__).with_name("domains")
+#: A domain name: it becomes the folder OUT/<name>, so no separators, no leading dot.
+PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,99}")
 
 
 class ConfigError(Exception):
@@ -44,6 +47,10 @@ class RunnerConfig:
     max_tasks_per_worker: int = option(200, "Recycle a worker process after this many assets.", significant=False)
     flush_rows: int = option(64, "Write a manifest part after this many finished rows.", significant=False)
     flush_seconds: float = option(30.0, "... or after this many seconds, whichever comes first.", significant=False)
+
+    def __post_init__(self):
+        check_config(self, "runner", workers=(0, 4096), timeout_s=(1e-3, None), memory_mb=(0, None),
+                     max_tasks_per_worker=(1, None), flush_rows=(1, None), flush_seconds=(0.0, None))
 
 
 @dataclass
@@ -137,7 +144,35 @@ def build_config(config_type: type, values: dict, where: str):
         if choices and value not in choices:
             raise ConfigError(f"{where}: key {key!r} must be one of {list(choices)}, got {value!r}")
         kwargs[key] = _coerce(value, f.type)
-    return config_type(**kwargs)
+    try:
+        return config_type(**kwargs)
+    except ConfigValueError as exc:
+        key = str(exc).split(" ", 1)[0]
+        raise ConfigError(f"{where}: {exc} (fix it in the preset or with --set {key}=VALUE)") from None
+
+
+def check_out(root: Path) -> None:
+    """Make the domain folder ``root`` (``OUT/<domain>``) and prove it writable.
+
+    Raises
+    ------
+    ConfigError
+      ``--out`` (or a folder on the way) is a file, or the folder cannot be
+      created or written.
+    """
+    root = Path(root)
+    for p in [root.parent, *root.parent.parents]:
+        if p.exists() and not p.is_dir():
+            raise ConfigError(f"--out: {p} is a file, not a folder; pass --out a folder (new or existing)")
+    if root.exists() and not root.is_dir():
+        raise ConfigError(f"--out: {root} is a file, not a folder; pass --out a folder (new or existing)")
+    probe = root / f".write-probe-{os.getpid()}"
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write {root} ({exc.strerror or exc}); pass --out a folder you can write") from None
 
 
 def preset_path(domain: str) -> Path:
@@ -212,6 +247,9 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
         top["source"] = str(source)
     if not isinstance(top["seed"], int) or isinstance(top["seed"], bool):
         raise ConfigError(f"{path}: key 'seed' must be an integer, got {top['seed']!r}")
+    if not isinstance(top["name"], str) or not PLAIN_NAME.fullmatch(top["name"]):
+        raise ConfigError(f"{path}: key 'name' = {top['name']!r} must be a plain name (letters, digits, '.', '_', '-'; "
+                          "not starting with '.'): it names the folder OUT/<name>")
     if not isinstance(top["source"], str):
         raise ConfigError(f"{path}: key 'source' must be a string, got {top['source']!r}")
     for n, st in by_name.items():

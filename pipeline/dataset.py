@@ -7,6 +7,7 @@ Layout of a domain folder (``<out>/<domain>/``)::
     manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
     artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key``
     runs/<run_id>.json, .log         what ran, with versions and counts
+    locks/run-<run_id>.json          runs working on the folder now (manifests.io.register_run)
 
 A row is done when its key is the expected one, its status is ``ok`` or
 ``rejected``, and its artifact folder exists holding every listed file and
@@ -115,8 +116,12 @@ class Dataset:
         t = mio.read_raw(self.table_dir(table), table_schema(st.tables[table]))
         if t is None:
             return []
-        keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
-        return [r for r in t.drop_columns(["_part"]).to_pylist() if keys.get(r["asset_id"]) == r["key"]]
+        keys = self.current_keys(stage)
+        return mio.current_table(t, keys, st.table_key(table)).drop_columns(["_part"]).to_pylist()
+
+    def current_keys(self, stage: str) -> dict[str, str]:
+        """Asset id to the key of its current ok row in ``stage``'s manifest."""
+        return {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
 
     def input_table(self, stage: str, table: str) -> dict[str, list[dict]]:
         """A stage's extra-table rows by asset, as a downstream stage reads them:

@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from stages import artifacts
-from stages.base import AssetInput, Rejected, StageFailure
+from stages.base import AssetInput, Rejected, StageFailure, artifact_path
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
 POLL_S = 0.05
@@ -101,7 +101,7 @@ def execute(task: Task) -> Outcome:
         out_dir = Path(task.out_dir)
         with artifacts.batch_sync():  # durable before the runner renames the folder into place
             for name, writer in sorted(result.artifacts.items()):
-                path = out_dir / name
+                path = artifact_path(out_dir, name)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 writer(path)
                 if not path.exists():
@@ -112,7 +112,7 @@ def execute(task: Task) -> Outcome:
     except Rejected as exc:
         out.status, out.reason, out.error, out.columns = "rejected", exc.reason, exc.message or None, dict(exc.columns)
     except StageFailure as exc:
-        out.status, out.reason, out.error = "failed", exc.reason, exc.message or None
+        out.status, out.reason, out.error, out.columns = "failed", exc.reason, exc.message or None, dict(exc.columns)
     except MemoryError as exc:
         out.status, out.reason, out.error = "failed", "out_of_memory", f"MemoryError: {exc}"
     except Exception as exc:  # any other bug or tool error becomes a failed row
@@ -214,6 +214,24 @@ class _Worker:
         self.conn.close()
 
 
+#: Prefix of a pool's folder of worker stderr logs in the temp folder (then the owner's pid).
+WORKER_DIR_PREFIX = "volsurf-workers-"
+
+
+def sweep_worker_dirs() -> None:
+    """Remove worker log folders whose owning process is gone (killed before it could clean up)."""
+    for p in Path(tempfile.gettempdir()).glob(f"{WORKER_DIR_PREFIX}*-*"):
+        pid = p.name[len(WORKER_DIR_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(p, ignore_errors=True)
+        except (PermissionError, OverflowError):
+            pass
+
+
 class ProcessPool:
     """Run tasks in ``workers`` processes, isolating each asset.
 
@@ -236,7 +254,8 @@ class ProcessPool:
         self.memory_mb = int(memory_mb)
         self.max_tasks = max(1, int(max_tasks_per_worker))
         self.ctx = mp.get_context("spawn")
-        self.log_dir = Path(tempfile.mkdtemp(prefix="volsurf-workers-"))
+        sweep_worker_dirs()
+        self.log_dir = Path(tempfile.mkdtemp(prefix=f"{WORKER_DIR_PREFIX}{os.getpid()}-"))
         self.workers: list[_Worker] = []
         self._spawned = 0
 

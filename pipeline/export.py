@@ -19,7 +19,7 @@ from manifests.schemas import STATUS_OK
 from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
 from stages import artifacts as art
-from stages.base import option
+from stages.base import check_config, option
 from stages.render import VIEW_FIELDS
 
 EXPORT_FILE = "dataset.parquet"
@@ -29,6 +29,9 @@ EXPORT_FILE = "dataset.parquet"
 class ExportConfig:
     split_seed: int = option(42, "Seed of the train/validation split (the paper's 42).")
     train_share: float = option(0.8, "Share of assets in the train split (the paper's 80/20).")
+
+    def __post_init__(self):
+        check_config(self, "export", train_share=(0.0, 1.0))
 
 
 #: The per-view columns the trainer needs, typed as in the ``views`` manifest.

@@ -66,7 +66,10 @@ def validate(ds: Dataset) -> list[str]:
 
     Checks every manifest part reads and carries its stage's columns, that no
     asset has two rows on disk, that paths are relative and every listed
-    artifact exists, and that artifact folders hold the row's key.
+    artifact exists, and that artifact folders hold the row's key; and for
+    every extra table (``views``…) that its parts read, that no natural key
+    (asset and, say, view) has two rows on disk, and that no row is stale
+    (belongs to no current ok row of its stage).
     """
     problems: list[str] = []
     found_any = False
@@ -109,6 +112,54 @@ def validate(ds: Dataset) -> list[str]:
                     k = None
                 if k != r["key"]:
                     problems.append(f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's {r['key']!r}")
+        if st.tables:
+            current = _current_ok(ds, st.name)
+            for name in st.tables:
+                problems += _validate_table(ds, st, name, current)
     if not found_any:
         problems.append(f"{ds.root}: no manifests found (run 'volsurf run --domain {ds.domain.name}' first)")
+    return problems
+
+
+def _current_ok(ds: Dataset, stage: str) -> dict[str, str]:
+    try:
+        return ds.current_keys(stage)
+    except mio.ManifestError:
+        return {}
+
+
+def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list[str]:
+    """Problems of one extra table: unreadable parts, duplicates of a natural key, stale rows."""
+    problems: list[str] = []
+    natural = st.table_key(name)
+    cols = ["asset_id", "key", *natural, *(c for c in st.path_columns if c in {f.name for f in st.tables[name]})]
+    tables = []
+    for path in mio.part_paths(ds.table_dir(name)):
+        try:
+            t = mio.read_part(path)
+        except mio.ManifestError as exc:
+            problems.append(f"table {name}: {exc}")
+            continue
+        missing = [c for c in cols if c not in t.column_names]
+        if missing:
+            problems.append(f"table {name}: {path}: missing columns {missing}")
+            continue
+        tables.append(t.select(cols))
+    if not tables:
+        return problems
+    rows = pa.concat_tables(tables).to_pylist()
+    seen = collections.Counter((r["asset_id"], r["key"], *(r[c] for c in natural)) for r in rows)
+    for k, n in sorted(seen.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        if n > 1:
+            what = ", ".join(f"{c} {v}" for c, v in zip(natural, k[2:]))
+            problems.append(f"table {name}: asset {k[0]} {what} has {n} rows on disk "
+                            f"(rerun 'volsurf {st.name}' to compact)")
+    stale = collections.Counter(r["asset_id"] for r in rows if current.get(r["asset_id"]) != r["key"])
+    for asset_id, n in sorted(stale.items()):
+        problems.append(f"table {name}: asset {asset_id} has {n} stale rows (their key is not its current ok "
+                        f"{st.name} row's; rerun 'volsurf {st.name}' to compact)")
+    for r in rows:
+        for c in cols[2 + len(natural):]:
+            if r[c] and current.get(r["asset_id"]) == r["key"] and not (ds.root / r[c]).exists():
+                problems.append(f"table {name}: asset {r['asset_id']}: {c} missing: {r[c]}")
     return problems

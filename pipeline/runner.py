@@ -61,6 +61,14 @@ class RunOptions:
     shard: tuple[int, int] | None = None
     quiet: bool = False
 
+    def __post_init__(self):
+        if self.workers is not None and self.workers < 0:
+            raise ConfigError(f"--workers {self.workers}: must be >= 0 (0 runs in this process)")
+        if self.limit is not None and self.limit < 0:
+            raise ConfigError(f"--limit {self.limit}: must be >= 0 (leave it out to process every asset)")
+        if self.shard is not None and not (len(self.shard) == 2 and 0 <= self.shard[0] < self.shard[1]):
+            raise ConfigError(f"--shard {self.shard}: need I/N with 0 <= I < N")
+
 
 @dataclass
 class StageCounts:
@@ -148,6 +156,7 @@ class Runner(Dataset):
         self._log_handler: logging.Handler | None = None
         self.extra_info: dict = {}
         self.skipped: dict[str, str] = {}
+        self._lock: Path | None = None
 
     def inputs(self, stage: str) -> list[Item]:
         """The dataset's inputs of ``stage``, restricted by ``--shard`` and ``--limit``."""
@@ -186,11 +195,15 @@ class Runner(Dataset):
         mio.atomic_write_json(self.root / "runs" / f"{self.run_id}.json", info)
 
     def close(self, status: str = "finished") -> None:
-        self._write_run_info(status)
-        if self._log_handler is not None:
-            log.removeHandler(self._log_handler)
-            self._log_handler.close()
-            self._log_handler = None
+        try:
+            self._write_run_info(status)
+        finally:
+            mio.release_run(self._lock)
+            self._lock = None
+            if self._log_handler is not None:
+                log.removeHandler(self._log_handler)
+                self._log_handler.close()
+                self._log_handler = None
 
     def _place(self, stage: str, item: Item, tmp: Path, outcome: Outcome) -> None:
         """Move a finished asset's artifacts into place (or clear stale ones)."""
@@ -258,6 +271,7 @@ class Runner(Dataset):
         self._seq += 1
         mio.write_part(self.manifest_dir(stage), table, f"{self.run_id}-{self._seq:05d}")
         rows.clear()
+        mio.touch_run(self._lock)
 
     def _table_rows(self, stage: str, item: Item, outcome: Outcome, row: dict) -> dict[str, list[dict]]:
         """Extra-table rows of an ok outcome, with paths made domain-relative."""
@@ -378,10 +392,13 @@ class Runner(Dataset):
         mio.compact(self.manifest_dir(stage), st.schema, f"{self.run_id}-{self._seq + 1:05d}c")
         self._seq += 1
         if st.tables:
-            keys = {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
+            # keys are read under each table's lock; rows of other live runs (shards) stay, their main
+            # rows may still be on the way
+            live = mio.live_runs(self.root, exclude=self.run_id)
             for name, fields in st.tables.items():
                 self._seq += 1
-                mio.compact_table(self.table_dir(name), table_schema(fields), keys, f"{self.run_id}-{self._seq:05d}c")
+                mio.compact_table(self.table_dir(name), table_schema(fields), lambda: self.current_keys(stage),
+                                  f"{self.run_id}-{self._seq:05d}c", st.table_key(name), live)
 
     def run_stage(self, stage: str, progress=None) -> StageCounts:
         """Run ``stage`` on every input that is not done: plan, preflight, execute, commit."""
@@ -402,8 +419,17 @@ class Runner(Dataset):
         return res
 
     def run(self, stage_names: list[str], progress=None) -> dict[str, StageCounts]:
-        """Run the named stages in pipeline order, recording the run."""
-        self._open_run()
+        """Run the named stages in pipeline order, recording the run.
+
+        Raises :class:`manifests.io.RunConflict`, before anything is written,
+        when a live run on this folder works on overlapping assets.
+        """
+        self._lock = mio.register_run(self.root, self.run_id, self.opts.shard)
+        try:
+            self._open_run()
+        except BaseException:
+            mio.release_run(self._lock)
+            raise
         status = "failed"
         try:
             if len(stage_names) == 1 and stage_names[0] not in self.by_name:

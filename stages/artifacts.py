@@ -166,20 +166,40 @@ def write_json(path: Path, obj) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode("utf-8"))
 
 
-def write_link(path: Path, src: Path) -> None:
+def write_link(path: Path, src: Path, root: str | None = None) -> None:
     """Keep ``src`` as ``path``: a hard link to the real file (never a symlink
-    out of the dataset), or a durable copy where links are not possible."""
+    out of the dataset), or a durable copy where links are not possible.
+
+    With ``root`` (a resolved folder), a hard link is made only when the real
+    file lies inside it: a link to a file outside the source would let an edit
+    of the dataset edit that file. Nothing existing at ``path`` is replaced
+    (FileExistsError).
+    """
     real = os.path.realpath(src)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if os.path.lexists(path):
+        raise FileExistsError(f"{path} exists; an artifact copy never overwrites")
+    linkable = root is None or real == root or real.startswith(root.rstrip(os.sep) + os.sep)
     try:
+        if not linkable:
+            raise PermissionError("outside the source root: copied, not linked")
         os.link(real, path)
+    except FileExistsError:
+        raise
     except OSError:
         tmp = path.parent / tmp_name(path.name)
         shutil.copy2(real, tmp)
         if getattr(_batch, "paths", None) is None:
             _sync([tmp])
-        os.replace(tmp, path)
+        try:
+            os.link(tmp, path)  # a rename that never replaces what is there
+            os.unlink(tmp)
+        except FileExistsError:
+            os.unlink(tmp)
+            raise
+        except OSError:  # no hard links on this file system
+            os.replace(tmp, path)
     if not _batched(path):
         fsync_dir(path.parent)
 

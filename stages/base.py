@@ -19,6 +19,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import os
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -53,6 +56,86 @@ def option(default, doc: str, *, significant: bool = True, choices: tuple | None
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
+
+
+class ConfigValueError(ValueError):
+    """A config value outside its allowed range; the message names the key and what is allowed."""
+
+
+def check_config(cfg, section: str, ordered: tuple = (), **ranges) -> None:
+    """Validate a config dataclass when it is made (call from ``__post_init__``).
+
+    Every float (alone or in a tuple) must be finite, every field with
+    ``choices`` must hold one of them, ``ranges[name] = (lo, hi)`` bounds a
+    number or each number of a tuple (None: unbounded), and each field named
+    in ``ordered`` is a (lo, hi) pair with lo <= hi.
+
+    Raises
+    ------
+    ConfigValueError
+      Naming ``section.field``, the value and what is allowed.
+    """
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        key = f"{section}.{f.name}"
+        choices = f.metadata.get("choices")
+        if choices and v not in choices:
+            raise ConfigValueError(f"{key} = {v!r}: must be one of {', '.join(map(repr, choices))}")
+        values = v if isinstance(v, (tuple, list)) else (v,)
+        for x in values:
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ConfigValueError(f"{key} = {v!r}: must be a finite number")
+        if f.name in ranges:
+            lo, hi = ranges[f.name]
+            for x in values:
+                if not isinstance(x, (int, float)) or isinstance(x, bool):
+                    raise ConfigValueError(f"{key} = {v!r}: must be a number")
+                if (lo is not None and x < lo) or (hi is not None and x > hi):
+                    allowed = f">= {lo}" if hi is None else f"<= {hi}" if lo is None else f"between {lo} and {hi}"
+                    raise ConfigValueError(f"{key} = {v!r}: must be {allowed}")
+        if f.name in ordered and (len(v) != 2 or v[0] > v[1]):
+            raise ConfigValueError(f"{key} = {v!r}: must be a (low, high) pair with low <= high")
+
+
+def safe_name(name: str) -> str:
+    """An artifact name that stays inside its folder, valid UTF-8.
+
+    ``name`` is relative with ``/`` separators. Components that are empty,
+    ``.`` or ``..`` and absolute names raise ValueError; a component holding
+    bytes that are not UTF-8 (lone surrogates) or a NUL is percent-encoded.
+    """
+    parts = str(name).split("/")
+    if str(name).startswith("/") or any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"artifact name {name!r} is not a plain relative path")
+    out = []
+    for p in parts:
+        try:
+            p.encode("utf-8")
+            bad = "\0" in p or "\\" in p
+        except UnicodeEncodeError:
+            bad = True
+        out.append(urllib.parse.quote(os.fsencode(p), safe=" !#$&'()+,;=@[]^`{}~-._") if bad else p)
+    return "/".join(out)
+
+
+def artifact_path(folder: Path, name: str) -> Path:
+    """``folder / name``, checked to stay inside ``folder`` before anything is written there.
+
+    Raises
+    ------
+    ValueError
+      ``name`` is absolute, has a ``..`` component, or resolves (through a
+      symlink) outside ``folder``.
+    """
+    if safe_name(name) != name:
+        raise ValueError(f"artifact name {name!r} is not a safe name")
+    folder = Path(folder)
+    path = folder / name
+    root = os.path.realpath(folder)
+    real = os.path.realpath(path)
+    if not (real == root or real.startswith(root.rstrip(os.sep) + os.sep)):
+        raise ValueError(f"artifact {name!r} would be written outside its folder")
+    return path
 
 
 class Rejected(Exception):
@@ -109,12 +192,16 @@ def require(what: str, requires, install: str) -> None:
 
 
 class StageFailure(Exception):
-    """A known failure (unreadable file, tool error), with a reason code."""
+    """A known failure (unreadable file, tool error), with a reason code.
 
-    def __init__(self, reason: str, message: str = ""):
+    ``columns`` (optional) are stage columns worth keeping on the failed row.
+    """
+
+    def __init__(self, reason: str, message: str = "", columns: dict | None = None):
         super().__init__(f"{reason}: {message}" if message else reason)
         self.reason = reason
         self.message = message
+        self.columns = columns or {}
 
 
 #: Writes one artifact to the path it is given.
@@ -214,6 +301,11 @@ class Stage:
     presets : dict of str to dict
       Named sets of config values, chosen with ``preset = "<name>"`` in the
       stage's table (defaults < preset < explicit keys < ``--set``).
+    table_keys : dict of str to tuple of str
+      Columns that, with ``asset_id``, name one row of each extra table
+      (``{"views": ("view",)}``); a table left out is keyed by its first
+      column. Reruns, ``--force`` and concurrent writers never leave two
+      rows of one natural key for an asset's current key.
     preflight : callable, optional
       ``preflight(cfg) -> dict`` run once in the main process before any asset:
       checks the environment (a rendering backend, a model) and returns facts
@@ -251,6 +343,7 @@ class Stage:
     tables: dict = field(default_factory=dict)
     path_columns: tuple = ()
     presets: dict = field(default_factory=dict)
+    table_keys: dict = field(default_factory=dict)
     preflight: Callable | None = None
     optional: bool = False
     requires: tuple = ()
@@ -269,6 +362,10 @@ class Stage:
     @property
     def schema(self) -> pa.Schema:
         return stage_schema(self.fields)
+
+    def table_key(self, table: str) -> tuple:
+        """The natural key of an extra table, besides ``asset_id``."""
+        return tuple(self.table_keys.get(table, (self.tables[table][0].name,)))
 
 
 def config_fields(config_type: type) -> list[dataclasses.Field]:

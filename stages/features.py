@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageResult, Unavailable, option, require
+from stages.base import ConfigValueError, Rejected, Stage, StageResult, Unavailable, check_config, option, require
 
 ARTIFACT = "features.npy"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -46,6 +46,9 @@ class FeaturesConfig:
     image_size: int = option(224, "Square input size in pixels (a multiple of the patch size).")
     batch_size: int = option(16, "Views per forward pass.", significant=False)
     device: str = option("auto", "auto (GPU when present), cpu or cuda.", significant=False)
+
+    def __post_init__(self):
+        check_config(self, "features", image_size=(1, 8192), batch_size=(1, None))
 
 
 FIELDS = [
@@ -155,7 +158,11 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
 
 
 def preflight(cfg: FeaturesConfig) -> dict:
-    _, dev = load(cfg.model, cfg.device)
+    model, dev = load(cfg.model, cfg.device)
+    patch = int(model.config.patch_size)
+    if cfg.image_size % patch:
+        raise ConfigValueError(f"features.image_size = {cfg.image_size}: must be a multiple of the model's patch "
+                               f"size {patch}")
     return {"model": cfg.model, "device": dev}
 
 

@@ -6,13 +6,22 @@ Artifacts per asset:
   (V, 3) float64 in source units with every scene-node transform applied,
   ``faces`` (F, 3) int64; vertices are not merged or reordered. Generated
   assets with vertex colours add ``colors`` (V, 4) uint8.
-* ``source/…`` — the source file and its sidecars (hard links where the
-  file system allows, copies otherwise), kept for textured rendering.
+* ``source/…`` — the source file and its sidecars, laid out as they are
+  relative to one another below their deepest common folder (``source_file``
+  names the mesh file in it), kept for textured rendering. Hard links where
+  the file lies inside the source root and the file system allows, copies
+  otherwise; nothing existing is overwritten.
+
+The source boundary (see :mod:`stages.sources`) holds here too: a mesh is
+parsed with a resolver that hands out only the sidecar files enumeration
+found inside the source root, so a parser never opens anything else; a name
+it asks for and is refused is recorded in ``warnings``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,9 +31,17 @@ import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageFailure, StageResult, option
+from stages.base import Rejected, Stage, StageFailure, StageResult, check_config, option, safe_name
 from stages.generators import GENERATORS
-from stages.sources import PLACEHOLDER_TEXTURE_SIZE, generator_items, scan_folder, texture_image  # noqa: F401
+from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_image: kept for callers)
+    OUTSIDE_SOURCE,
+    escape_path,
+    PLACEHOLDER_TEXTURE_SIZE,
+    generator_items,
+    load_contained,
+    scan_folder,
+    texture_image,
+)
 
 MESH_ARTIFACT = "mesh.npz"
 SOURCE_DIR = "source"
@@ -35,6 +52,13 @@ class IngestConfig:
     count: int = option(24, "Number of assets a generator source makes.", significant=False)
     families: dict = option({}, "Family mixing weights of a generator with families (corals); empty: its defaults.", significant=False)
     max_faces: int = option(2_000_000, "Meshes with more faces are rejected as too_large.")
+    follow_symlinks: bool = option(False, "Read mesh files and sidecars that are symlinks leading out of the source "
+                                          "folder (default: such a mesh is rejected as outside_source, a sidecar dropped).",
+                                   significant=False)
+    max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
+
+    def __post_init__(self):
+        check_config(self, "ingest", count=(0, None), max_faces=(1, None), max_json_depth=(1, 10_000))
 
 
 FIELDS = [
@@ -57,7 +81,11 @@ FIELDS = [
     pa.field("texture", pa.string()),
     pa.field("has_texture", pa.bool_()),
     pa.field("photos", pa.int32()),
+    pa.field("source_file", pa.string()),
+    pa.field("warnings", pa.list_(pa.string())),
 ]
+#: Largest bound of coordinates accepted; beyond it areas and volumes overflow float64.
+MAX_COORD = 1e100
 
 
 def enumerate_source(source: str, cfg: IngestConfig, seed: int):
@@ -68,7 +96,7 @@ def enumerate_source(source: str, cfg: IngestConfig, seed: int):
     """
     if source.startswith("generator:"):
         return generator_items(source.split(":", 1)[1], cfg.count, seed, dict(cfg.families))
-    return scan_folder(Path(source))
+    return scan_folder(Path(source), cfg.follow_symlinks)
 
 
 def _texture_kind(geometries) -> str:
@@ -143,25 +171,49 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
     else:
         root = Path(spec["root"])
         path = root / spec["path"]
+        warnings = list(spec.get("warnings") or [])
+        cols["warnings"] = warnings
+        if spec.get("refused"):
+            raise Rejected(OUTSIDE_SOURCE, f"{escape_path(spec['path'])} is {spec['refused']}", cols)
+        if spec.get("error"):
+            raise StageFailure("unreadable", spec["error"], cols)
         if spec["kind"] == "photos":
             cols["photos"] = len(spec["photos"])
             if not spec["photos"]:
                 raise Rejected("no_photos", "images/ holds no .png/.jpg photo", cols)
             if not spec["has_mesh"]:
                 raise Rejected("no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols)
+        refused: list[str] = []
         try:
-            scene = trimesh.load(path, force="scene", process=False)
+            try:
+                scene, _ = load_contained(path, [root / p for p in spec["sidecars"]], cfg.max_json_depth, refused)
+            finally:
+                warnings += [f"{name!r}: not a sidecar inside the source root, not read" for name in refused]
+        except (StageFailure, Rejected) as exc:
+            exc.columns = {**cols, **exc.columns}
+            raise
         except Exception as exc:  # parsers raise anything; the row keeps it
-            raise StageFailure("unreadable", f"{type(exc).__name__}: {exc}") from exc
+            raise StageFailure("unreadable", f"{type(exc).__name__}: {exc}"[:2000], cols) from exc
         if len(scene.geometry) == 0:
-            raise Rejected("empty", "the file holds no geometry")
-        vertices, faces, geometries = _merged(scene)
+            raise Rejected("empty", "the file holds no geometry", cols)
+        try:  # decode images now: a truncated or broken image is this file's failure, not render's
+            for g in scene.geometry.values():
+                img = texture_image(getattr(getattr(g, "visual", None), "material", None))
+                if img is not None:
+                    img.load()
+            vertices, faces, geometries = _merged(scene)
+        except Exception as exc:  # PIL and trimesh raise OSError, SyntaxError, ValueError...
+            raise StageFailure("unreadable", f"{type(exc).__name__}: {exc}"[:2000], cols) from exc
         if not geometries:
             kinds = sorted({type(g).__name__ for g in scene.geometry.values()})
-            raise Rejected("no_faces", f"no triangle geometry (found {', '.join(kinds)})")
-        base = Path(spec["path"]).parent
-        for rel in [spec["path"], *spec["sidecars"]]:
-            artifacts[f"{SOURCE_DIR}/{Path(rel).relative_to(base).as_posix()}"] = art.writer(art.write_link, root / rel)
+            raise Rejected("no_faces", f"no triangle geometry (found {', '.join(kinds)})", cols)
+        files = [spec["path"], *spec["sidecars"]]
+        base = os.path.commonpath([os.path.dirname(f) or "." for f in files]) if len(files) > 1 else \
+            os.path.dirname(spec["path"])
+        for rel in files:
+            name = safe_name(f"{SOURCE_DIR}/{os.path.relpath(rel, base or '.')}")
+            artifacts[name] = art.writer(art.write_link, root / rel, str(root))
+        cols["source_file"] = safe_name(os.path.relpath(spec["path"], base or "."))
     cols["geometries"] = len(geometries)
     cols["vertices"] = len(vertices)
     cols["faces"] = len(faces)
@@ -169,9 +221,13 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         raise Rejected("empty", "no faces", cols)
     if not np.isfinite(vertices).all():
         raise Rejected("non_finite", f"{int((~np.isfinite(vertices)).any(axis=1).sum())} vertices are NaN or inf", cols)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise Rejected("bad_faces", f"face indices outside 0..{len(vertices) - 1}", cols)
     used = vertices[np.unique(faces)]
     lo, hi = used.min(axis=0), used.max(axis=0)
     cols["bbox_min"], cols["bbox_max"] = lo.tolist(), hi.tolist()
+    if max(np.abs(lo).max(), np.abs(hi).max()) > MAX_COORD:
+        raise Rejected("coordinates_out_of_range", f"coordinates beyond +-{MAX_COORD:g}: areas would overflow", cols)
     extent = hi - lo
     if np.count_nonzero(extent > 0) < 2:
         raise Rejected("degenerate", f"bounding box extents {extent.tolist()}: no area", cols)
@@ -186,7 +242,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
 
 STAGE = Stage(
     name="ingest",
-    version=1,
+    version=2,
     needs=None,
     config=IngestConfig,
     fields=FIELDS,

@@ -27,7 +27,7 @@ import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageResult, option
+from stages.base import Rejected, Stage, StageResult, check_config, option
 from stages.geometry.raycast import ray_volume
 from stages.ingest import MESH_ARTIFACT  # artifact-name constants only
 from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
@@ -44,6 +44,9 @@ class MetricsConfig:
     ray_grid: int = option(150, "Rays per side of each axis's grid (100-200 suffice).")
     ray_backend: str = option("auto", "Ray backend: auto (Embree when installed), embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
     max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area exceeds the source's by more than this share.")
+
+    def __post_init__(self):
+        check_config(self, "metrics", max_rel_diff=(0.0, None), ray_grid=(2, 10_000), max_area_gain=(0.0, None))
 
 
 FIELDS = [

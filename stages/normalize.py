@@ -29,7 +29,7 @@ import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageResult, option
+from stages.base import Rejected, Stage, StageResult, check_config, option
 from stages.geometry.sphere import minimum_sphere
 from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT  # the artifact-name constant only
 
@@ -42,6 +42,9 @@ class NormalizeConfig:
     outlier_method: str = option("axis", "Outlier rule: axis (any coordinate beyond sigma), radial (distance from the mean) or none.", choices=("axis", "radial", "none"))
     outlier_sigma: float = option(3.0, "Drop vertices more than this many standard deviations from the mean.")
     outlier_subset: int = option(50_000, "Vertices sampled (seeded, without replacement) to estimate mean and deviation.")
+
+    def __post_init__(self):
+        check_config(self, "normalize", outlier_sigma=(1e-6, None), outlier_subset=(1, None))
 
 
 FIELDS = [

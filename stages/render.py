@@ -29,10 +29,10 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageResult, Unavailable, option
+from stages.base import ConfigValueError, Rejected, Stage, StageResult, Unavailable, check_config, option
 from stages.geometry import cameras
 from stages.ingest import MESH_ARTIFACT, SOURCE_DIR  # artifact-name constants only
-from stages.sources import texture_image
+from stages.sources import load_contained, texture_image
 
 INSTALL_HINT = (
     "no working off-screen OpenGL for VTK. VTK's wheels render through EGL or OSMesa: install Mesa's EGL and "
@@ -77,6 +77,24 @@ class RenderConfig:
     max_mask_border_share: float = option(0.5, "Photos: masks holding more of the border than this share get QA flags.")
     max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
     png_compression: int = option(1, "PNG compression level 0-9 (1: fast).", significant=False)
+
+    def __post_init__(self):
+        check_config(
+            self, "render",
+            ordered=("azimuth_range", "distance_range", "fov_range", "lights_range", "light_elevation_range",
+                     "light_intensity_range", "ambient_range", "diffuse_range", "specular_range",
+                     "specular_power_range"),
+            width=(16, 16384), height=(16, 16384), views=(1, 100_000), max_elevation_deg=(-90.0, 90.0),
+            min_elevation_deg=(-90.0, 90.0), distance_range=(1e-6, None), distance_bias=(1e-6, None),
+            focal_jitter=(0.0, None), fov_range=(1.0, 179.0), lights_range=(0, 1000), image_shift=(0.0, 0.5),
+            light_intensity_range=(0.0, None), opacity=(0.0, 1.0), min_coverage=(0.0, 1.0),
+            max_bad_view_share=(0.0, 1.0), png_compression=(0, 9), up=(None, None),
+        )
+        if self.min_elevation_deg > self.max_elevation_deg:
+            raise ConfigValueError(f"render.min_elevation_deg = {self.min_elevation_deg}: must be <= "
+                                   f"render.max_elevation_deg = {self.max_elevation_deg}")
+        if len(self.up) != 3 or not any(self.up):
+            raise ConfigValueError(f"render.up = {self.up!r}: must be a non-zero 3-vector")
 
 
 PRESETS = {
@@ -207,11 +225,14 @@ def sample_lighting(cfg: RenderConfig, rng) -> dict:
 
 
 # ------------------------------------------------------------------ geometry
-def _pieces_from_source(path: Path):
-    """(vertices, faces, material dict) per textured geometry of a source file."""
+def _pieces_from_source(path: Path, folder: Path):
+    """(vertices, faces, material dict) per textured geometry of a source file.
+
+    The parser reads only files inside ``folder`` (the asset's copy of its source).
+    """
     import trimesh
 
-    scene = trimesh.load(path, force="scene", process=False)
+    scene, _ = load_contained(path, [p for p in folder.rglob("*") if p.is_file() and not p.is_symlink()])
     out = []
     for g in scene.dump(concatenate=False):
         if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
@@ -245,8 +266,8 @@ def load_pieces(inp) -> list:
     ing = inp.rows["ingest"]
     src_dir = inp.path("ingest", SOURCE_DIR)
     if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
-        main = src_dir / Path(ing["source_path"]).name
-        return _pieces_from_source(main)
+        main = src_dir / (ing.get("source_file") or Path(ing["source_path"]).name)
+        return _pieces_from_source(main, src_dir)
     import trimesh
 
     v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
@@ -572,6 +593,7 @@ STAGE = Stage(
     run=run,
     doc="Off-screen multi-view renders (RGB, mask, depth) with exact OpenCV cameras.",
     tables={"views": VIEW_FIELDS},
+    table_keys={"views": ("view",)},
     path_columns=("image", "mask", "depth"),
     presets=PRESETS,
     preflight=preflight,

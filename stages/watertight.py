@@ -42,7 +42,7 @@ import pyarrow as pa
 import trimesh
 
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageFailure, StageResult, option
+from stages.base import ConfigValueError, Rejected, Stage, StageFailure, StageResult, check_config, option
 from stages.geometry import repair
 from stages.geometry.remesh import remesh
 from stages.ingest import MESH_ARTIFACT  # the artifact-name constant only
@@ -71,6 +71,17 @@ class WatertightConfig:
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
     ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
+
+    def __post_init__(self):
+        check_config(self, "watertight", debris_area_share=(0.0, 1.0), remesh_resolution=(8, 4096),
+                     remesh_max_resolution=(8, 4096), remesh_min_cells_across=(0.0, None),
+                     max_surface_distance=(0.0, 1.0), manifoldplus_depth=(1, 16))
+        unknown = [t for t in self.tiers if t not in TIERS]
+        if unknown or not self.tiers:
+            raise ConfigValueError(f"watertight.tiers = {list(self.tiers)!r}: each must be one of {', '.join(TIERS)}")
+        if self.remesh_max_resolution < self.remesh_resolution:
+            raise ConfigValueError(f"watertight.remesh_max_resolution = {self.remesh_max_resolution}: must be >= "
+                                   f"watertight.remesh_resolution = {self.remesh_resolution}")
 
 
 FIELDS = [

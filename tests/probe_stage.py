@@ -1,6 +1,8 @@
 """A real downstream stage for runner tests, whose behaviour per asset is set
 by config: it can hang, allocate without bound, crash its process or raise,
-so the runner's isolation is exercised in real worker processes."""
+so the runner's isolation is exercised in real worker processes. It also
+writes an extra table, ``probe_views`` (``views`` rows per asset, natural key
+``view``, one small file each), so table idempotence is tested without rendering."""
 
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ class ProbeConfig:
     crash: tuple = option((), "Ingest indices whose process dies.", significant=False)
     raise_: tuple = option((), "Ingest indices that raise.", significant=False)
     reject: tuple = option((), "Ingest indices that are rejected.", significant=False)
+    views: int = option(3, "Rows of the probe_views table per asset.")
 
 
 def _index(inp) -> int:
@@ -56,7 +59,12 @@ def run(inp, cfg: ProbeConfig, rng) -> StageResult:
     def write(path):
         path.write_text(json.dumps({"value": value, "draw": draw}))
 
-    return StageResult(columns={"value": value, "draw": draw}, artifacts={"value.json": write})
+    artifacts = {"value.json": write}
+    rows = []
+    for v in range(cfg.views):
+        artifacts[f"view-{v}.txt"] = lambda path, v=v: path.write_text(f"{value * v}\n")
+        rows.append({"view": v, "value": value * v, "file": f"view-{v}.txt"})
+    return StageResult(columns={"value": value, "draw": draw}, artifacts=artifacts, tables={"probe_views": rows})
 
 
 STAGE = Stage(
@@ -67,4 +75,7 @@ STAGE = Stage(
     fields=[pa.field("value", pa.float64()), pa.field("draw", pa.float64())],
     run=run,
     doc="Test stage.",
+    tables={"probe_views": [pa.field("view", pa.int32()), pa.field("value", pa.float64()), pa.field("file", pa.string())]},
+    path_columns=("file",),
+    table_keys={"probe_views": ("view",)},
 )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -109,3 +110,36 @@ def test_config_errors_exit_2_with_the_fix(tmp_path):
     assert res.exit_code == 2 and "bogus" in res.output
     res = cli.invoke(app, ["ingest", "--out", str(tmp_path), "--shard", "4/4"])
     assert res.exit_code == 2 and "shard" in res.output
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--limit", "-1"], "--limit"),
+    (["--set", "watertight.tiers=['closd']"], "watertight.tiers"),
+    (["--set", "render.width=-5"], "render.width"),
+    (["--workers", "-2"], "--workers"),
+])
+def test_config_errors_exit_2_before_any_asset(tmp_path, args, needle):
+    res = cli.invoke(app, ["run", "--domain", "primitives", "--out", str(tmp_path / "out"), "-q",
+                           "--set", "ingest.count=2", *args])
+    assert res.exit_code == 2, res.output
+    assert needle in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "out" / "primitives" / "manifests").exists()
+
+
+def test_out_that_is_a_file_or_unwritable_exits_2(tmp_path):
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path / "file", tmp_path / "file" / "below"):
+        res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", str(out), "-q", "--set", "ingest.count=1"])
+        assert res.exit_code == 2, res.output
+        assert "--out" in res.output and "is a file" in res.output
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    # root writes a read-only folder anyway; /proc refuses new folders to everyone
+    target = ro if not os.access(ro, os.W_OK) else Path("/proc/self/volsurf-out")
+    try:
+        res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", str(target), "-q",
+                               "--set", "ingest.count=1"])
+        assert res.exit_code == 2 and "cannot write" in res.output, res.output
+    finally:
+        ro.chmod(0o700)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from pipeline.config import DOMAINS_DIR, ConfigError, load_domain, parse_override
@@ -72,3 +74,35 @@ def test_every_config_field_has_a_doc():
     for cls in [RunnerConfig] + [s.config for s in STAGES]:
         for f in config_fields(cls):
             assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
+
+
+#: Bad values, each with the key its exit-2 message must name.
+BAD_VALUES = [
+    ("watertight.tiers=['closed', 'remsh']", "watertight.tiers"),
+    ("watertight.tiers=[]", "watertight.tiers"),
+    ("render.width=0", "render.width"),
+    ("render.views=-3", "render.views"),
+    ("render.fov_range=[30.0, 20.0]", "render.fov_range"),
+    ("render.opacity=nan", "render.opacity"),
+    ("features.image_size=0", "features.image_size"),
+    ("normalize.outlier_sigma=-1.0", "normalize.outlier_sigma"),
+    ("metrics.max_rel_diff=inf", "metrics.max_rel_diff"),
+    ("ingest.count=-1", "ingest.count"),
+    ("ingest.max_faces=0", "ingest.max_faces"),
+    ("runner.timeout_s=-1", "runner.timeout_s"),
+    ("runner.flush_rows=0", "runner.flush_rows"),
+    ("export.train_share=1.5", "export.train_share"),
+]
+
+
+@pytest.mark.parametrize("override,key", BAD_VALUES)
+def test_bad_values_are_config_errors_naming_the_key(override, key):
+    with pytest.raises(ConfigError, match=re.escape(key)) as info:
+        load_domain("primitives", STAGES, (override,))
+    assert f"--set {key}=" in str(info.value)  # the message says how to fix it
+
+
+@pytest.mark.parametrize("name", ["../../x", "a/b", ".hidden", "", "x" * 200])
+def test_domain_name_must_be_plain(tmp_path, name):
+    with pytest.raises(ConfigError, match="plain name"):
+        load_domain(preset(tmp_path, f'name = "{name}"\nsource = "generator:primitives"\n'), STAGES)

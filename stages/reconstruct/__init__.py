@@ -30,7 +30,7 @@ import pyarrow as pa
 
 from manifests.schemas import vec3
 from stages import artifacts as art
-from stages.base import Rejected, Stage, StageResult, option
+from stages.base import ConfigValueError, Rejected, Stage, StageResult, check_config, option
 from stages.reconstruct.backend import BACKENDS, Backend, Prediction, View, register_backend
 from stages.reconstruct import depth, hull, mapanything, vggt  # noqa: F401  (they register themselves)
 from stages.reconstruct.aggregate import aggregate
@@ -59,6 +59,16 @@ class ReconstructConfig:
     hull_max_level: int = option(9, "hull: finest level (2**level cells per side).")
     hull_min_agreement: float = option(1.0, "hull: a voxel is inside when this share of the views that see it agree.")
     device: str = option("auto", "Model device: auto (GPU when present), cpu or cuda.", significant=False)
+
+    def __post_init__(self):
+        check_config(self, "reconstruct", n_max=(1, None), n_min=(0, None), conf_percentile=(0.0, 100.0),
+                     depth_noise=(0.0, None), hull_start_level=(1, 12), hull_max_level=(1, 12),
+                     hull_min_agreement=(0.0, 1.0))
+        if self.n_min > self.n_max:
+            raise ConfigValueError(f"reconstruct.n_min = {self.n_min}: must be <= reconstruct.n_max = {self.n_max}")
+        if self.hull_start_level > self.hull_max_level:
+            raise ConfigValueError(f"reconstruct.hull_start_level = {self.hull_start_level}: must be <= "
+                                   f"reconstruct.hull_max_level = {self.hull_max_level}")
 
 
 FIELDS = [

@@ -1,0 +1,307 @@
+"""Hostile and broken source folders, run through the real CLI.
+
+Every test builds a decoy tree around the source under ``tmp_path``::
+
+    world/secret/   files a hostile source points at (MTL, PNG, buffer, "passwd")
+    world/src/      the source folder handed to --source
+    out/            the only place a run may write
+
+and checks, for its class of input: the exit code, one row with a reason per
+file, nothing outside ``out/`` created or changed (the whole ``tmp_path`` but
+``out/`` is listed and hashed before and after), no artifact that is a hard
+link to or a copy of a file outside the source, and no traceback on the
+terminal.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from stages.sources import unescape_path
+
+REPO = Path(__file__).resolve().parent.parent
+#: A unit box with texture coordinates: 8 corners, 12 triangles.
+BOX = (
+    "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1\n"
+    "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+    "f 1/1 3/3 2/2\nf 1/1 4/4 3/3\nf 5/1 6/2 7/3\nf 5/1 7/3 8/4\nf 1/1 2/2 6/3\nf 1/1 6/3 5/4\n"
+    "f 2/1 3/2 7/3\nf 2/1 7/3 6/4\nf 3/1 4/2 8/3\nf 3/1 8/3 7/4\nf 4/1 1/2 5/3\nf 4/1 5/3 8/4\n"
+)
+
+
+def obj(*header: str, tag: str = "") -> str:
+    """The box with header lines (``mtllib …``) and a comment making its bytes unique."""
+    return f"# {tag}\n" + "".join(h + "\n" for h in header) + "usemtl m\n" + BOX
+
+
+def png(path: Path, color=(200, 30, 30)) -> Path:
+    from PIL import Image
+
+    Image.new("RGB", (16, 16), color).save(path)
+    return path
+
+
+class World:
+    """The decoy tree; ``src`` is the source, ``secret`` what it must not reach."""
+
+    def __init__(self, tmp_path: Path):
+        self.tmp = tmp_path
+        self.root = tmp_path / "world"
+        self.secret = self.root / "secret"
+        self.src = self.root / "src"
+        self.out = tmp_path / "out"
+        self.secret.mkdir(parents=True)
+        self.src.mkdir()
+        (self.secret / "passwd").write_text("root:x:0:0:not for datasets\n")
+        png(self.secret / "tex.png", (1, 2, 3))
+        (self.secret / "evil.mtl").write_text("newmtl m\nKd 1 0 0\nmap_Kd tex.png\n")
+        (self.secret / "data.bin").write_bytes(bytes(range(256)) * 4)
+        (self.secret / "mesh.obj").write_text(obj(tag="outside mesh"))
+        self.before: dict = {}
+
+    def run(self, *args: str, cwd: Path | None = None, source: str | None = None) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "generic", "--source",
+               source or str(self.src), "--out", str(self.out), "--workers", "1", "--quiet", *args]
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        self.before = snapshot(self.tmp)
+        return subprocess.run(cmd, check=False, capture_output=True, text=True, env=env, cwd=cwd or self.tmp,
+                              timeout=300)
+
+    def rows(self) -> dict[str, dict]:
+        parts = sorted((self.out / "generic" / "manifests" / "ingest").glob("part-*.parquet"))
+        rows = [r for p in parts for r in pq.read_table(p).to_pylist()]
+        return {r["source_path"]: r for r in rows}
+
+    def check(self, proc: subprocess.CompletedProcess, code: int = 0) -> dict[str, dict]:
+        """The checks every hostile run must pass; returns the rows by source path."""
+        terminal = proc.stdout + proc.stderr
+        assert proc.returncode == code, terminal
+        assert "Traceback" not in terminal, terminal
+        after = snapshot(self.tmp)
+        assert after == self.before, "files outside --out were created or changed"
+        outside = {}
+        for p in self.root.rglob("*"):
+            if p.is_file() and not p.is_symlink() and not p.resolve().is_relative_to(self.src.resolve()):
+                st = p.stat()
+                outside[(st.st_dev, st.st_ino)] = p
+                outside[digest(p)] = p
+        for a in self.out.rglob("*"):
+            if a.is_symlink():
+                raise AssertionError(f"artifact {a} is a symlink")
+            if a.is_file():
+                st = a.stat()
+                assert (st.st_dev, st.st_ino) not in outside, f"{a} is a hard link to {outside[(st.st_dev, st.st_ino)]}"
+                assert digest(a) not in outside, f"{a} is a copy of {outside[digest(a)]}"
+        rows = self.rows() if code == 0 else {}
+        for row in rows.values():
+            assert row["status"] in ("ok", "rejected", "failed")
+            if row["status"] != "ok":
+                assert row["reason"] and row["error"], row
+        return rows
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def snapshot(top: Path) -> dict:
+    """Every entry below ``top`` except ``out/``: its kind and content hash or link target."""
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(top):
+        if Path(dirpath) == top and "out" in dirnames:
+            dirnames.remove("out")
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            if p.is_symlink():
+                out[os.fsencode(p)] = ("link", os.readlink(p))
+            elif p.is_file():
+                st = p.stat()
+                try:
+                    out[os.fsencode(p)] = ("file", digest(p))
+                except PermissionError:
+                    out[os.fsencode(p)] = ("file", st.st_size, st.st_mtime_ns)
+            else:
+                out[os.fsencode(p)] = ("dir",)
+    return out
+
+
+def mesh_files(src: Path) -> set[str]:
+    return {os.path.relpath(os.path.join(d, f), src) for d, _, fs in os.walk(src) for f in fs
+            if os.path.splitext(f)[1].lower() in (".obj", ".gltf", ".glb", ".ply", ".stl", ".off")}
+
+
+def artifact_names(w: World, row: dict) -> list[str]:
+    return sorted(a.split("/", 3)[3] for a in row["artifacts"])
+
+
+@pytest.fixture
+def world(tmp_path) -> World:
+    return World(tmp_path)
+
+
+def test_sidecar_references_escaping_the_root_are_dropped(world):
+    s = world.src
+    (s / "deep" / "er").mkdir(parents=True)
+    (s / "deep" / "er" / "up.obj").write_text(obj("mtllib ../../../secret/evil.mtl", tag="up"))
+    # the write attack: a name whose artifact path would leave the output folder
+    (s / "deep" / "er" / "victim.obj").write_text(obj("mtllib ../../../../victim/new.mtl", tag="victim"))
+    (s / "passwd.obj").write_text(obj("mtllib ../../../../../../../../etc/passwd", tag="passwd"))
+    (s / "inside.mtl").write_text("newmtl m\nKd 1 0 0\nmap_Kd ../secret/tex.png\n")
+    (s / "tex_up.obj").write_text(obj("mtllib inside.mtl", tag="tex up"))
+    rows = world.check(world.run())
+    assert set(rows) == mesh_files(s)
+    for name in ("deep/er/up.obj", "deep/er/victim.obj", "passwd.obj", "tex_up.obj"):
+        row = rows[name]
+        assert row["status"] == "ok" and row["has_texture"] is False, row
+        assert any("outside the source root" in w for w in row["warnings"]), row["warnings"]
+    assert artifact_names(world, rows["deep/er/up.obj"]) == ["mesh.npz", "source/up.obj"]
+    assert artifact_names(world, rows["tex_up.obj"]) == ["mesh.npz", "source/inside.mtl", "source/tex_up.obj"]
+    assert not (world.tmp / "victim").exists()
+
+
+def test_absolute_references(world):
+    s = world.src
+    (s / "abs_out.obj").write_text(obj(f"mtllib {world.secret / 'evil.mtl'}", tag="abs out"))
+    (s / "etc.obj").write_text(obj("mtllib /etc/passwd", tag="etc"))
+    (s / "abs.mtl").write_text(f"newmtl m\nKd 1 0 0\nmap_Kd {world.secret / 'tex.png'}\n")
+    (s / "abs_tex.obj").write_text(obj("mtllib abs.mtl", tag="abs tex"))
+    # an absolute name inside the source, with a relative --source: read, as the file is ours
+    png(s / "good.png")
+    (s / "good.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {s / 'good.png'}\n")
+    (s / "abs_in.obj").write_text(obj(f"mtllib {s / 'good.mtl'}", tag="abs in"))
+    rows = world.check(world.run(source="world/src", cwd=world.tmp))
+    assert set(rows) == mesh_files(s)
+    for name in ("abs_out.obj", "etc.obj", "abs_tex.obj"):
+        assert rows[name]["status"] == "ok" and rows[name]["has_texture"] is False
+        assert any("outside the source root" in w for w in rows[name]["warnings"]), rows[name]["warnings"]
+    assert rows["abs_in.obj"]["has_texture"] is True
+    assert artifact_names(world, rows["abs_in.obj"]) == ["mesh.npz", "source/abs_in.obj", "source/good.mtl",
+                                                          "source/good.png"]
+
+
+def test_symlinks_leaving_the_root(world):
+    s = world.src
+    (s / "link_tex.png").symlink_to(world.secret / "tex.png")
+    (s / "m.mtl").write_text("newmtl m\nKd 1 0 0\nmap_Kd link_tex.png\n")
+    (s / "tex_link.obj").write_text(obj("mtllib m.mtl", tag="tex link"))
+    (s / "link.mtl").symlink_to(world.secret / "evil.mtl")
+    (s / "mtl_link.obj").write_text(obj("mtllib link.mtl", tag="mtl link"))
+    (s / "linked_mesh.obj").symlink_to(world.secret / "mesh.obj")
+    (s / "dirlink").symlink_to(world.secret, target_is_directory=True)
+    rows = world.check(world.run())
+    assert set(rows) == {"tex_link.obj", "mtl_link.obj", "linked_mesh.obj"}
+    assert (rows["linked_mesh.obj"]["status"], rows["linked_mesh.obj"]["reason"]) == ("rejected", "outside_source")
+    assert rows["linked_mesh.obj"]["artifacts"] == []
+    for name in ("tex_link.obj", "mtl_link.obj"):
+        assert rows[name]["has_texture"] is False
+        assert any("symlink leading outside" in w for w in rows[name]["warnings"]), rows[name]["warnings"]
+
+
+def test_follow_symlinks_reads_links_but_copies(world):
+    s = world.src
+    (s / "linked_mesh.obj").symlink_to(world.secret / "mesh.obj")
+    proc = world.run("--set", "ingest.follow_symlinks=true")
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    row = world.rows()["linked_mesh.obj"]
+    assert row["status"] == "ok"
+    copy = world.out / "generic" / row["artifacts"][[a.endswith(".obj") for a in row["artifacts"]].index(True)]
+    assert copy.stat().st_ino != (world.secret / "mesh.obj").stat().st_ino  # a copy, never a hard link
+    assert snapshot(world.tmp) == world.before
+
+
+def test_hostile_gltf(world):
+    s = world.src
+    good = {"asset": {"version": "2.0"}, "scenes": [{"nodes": []}], "nodes": []}
+    cases = {
+        "list.gltf": [1, 2, 3],
+        "int_uri.gltf": {**good, "buffers": [{"uri": 7, "byteLength": 4}]},
+        "null_buffers.gltf": {**good, "buffers": None},
+        "uri_up.gltf": {**good, "buffers": [{"uri": "../secret/data.bin", "byteLength": 1024}]},
+        "uri_abs.gltf": {**good, "buffers": [{"uri": str(world.secret / "data.bin"), "byteLength": 1024}]},
+        "uri_url.gltf": {**good, "buffers": [{"uri": "http://127.0.0.1:9/x.bin", "byteLength": 1024}]},
+    }
+    for name, doc in cases.items():
+        (s / name).write_text(json.dumps(doc))
+    (s / "deep.gltf").write_text("[" * 100_000 + "]" * 100_000)
+    (s / "deep_obj.gltf").write_text('{"a":' * 50_000 + "1" + "}" * 50_000)
+    rows = world.check(world.run())
+    assert set(rows) == mesh_files(s)
+    for name in ("list.gltf", "int_uri.gltf", "null_buffers.gltf", "deep.gltf", "deep_obj.gltf"):
+        assert (rows[name]["status"], rows[name]["reason"]) == ("failed", "unreadable"), rows[name]
+    for name in ("uri_up.gltf", "uri_abs.gltf", "uri_url.gltf"):
+        assert rows[name]["status"] in ("failed", "rejected"), rows[name]
+        assert rows[name]["reason"], rows[name]
+    assert any("outside the source root" in w for w in rows["uri_up.gltf"]["warnings"])
+
+
+def test_non_utf8_file_name_among_good_ones(world):
+    s = world.src
+    (s / "good.obj").write_text(obj(tag="good"))
+    raw = os.fsencode(s) + b"/caf\xe9 \\ x.obj"
+    with open(raw, "w") as fh:
+        fh.write(obj(tag="latin-1 name"))
+    rows = world.check(world.run())
+    assert set(rows) == {"good.obj", "caf\\xe9 \\\\ x.obj"}
+    assert all(r["status"] == "ok" for r in rows.values())
+    # the stored name gives back the exact bytes
+    assert unescape_path("caf\\xe9 \\\\ x.obj") == b"caf\xe9 \\ x.obj"
+    row = rows["caf\\xe9 \\\\ x.obj"]
+    assert all(a.encode("utf-8") for a in row["artifacts"])
+    # a rerun finds everything done
+    again = world.run()
+    assert again.returncode == 0 and "Traceback" not in again.stderr
+    assert len(world.rows()) == 2
+
+
+def test_broken_geometry_and_textures(world):
+    s = world.src
+    (s / "zero_index.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 0 1 2\nf 1 2 3\n")
+    (s / "huge.obj").write_text("v 0 0 0\nv 1e300 0 0\nv 0 1e300 0\nv 0 0 1e300\nf 1 2 3\nf 1 3 4\nf 1 2 4\nf 2 3 4\n")
+    big = png(world.tmp / "big.png")
+    from PIL import Image
+
+    Image.new("RGB", (4000, 4000), (9, 9, 9)).save(big)
+    (s / "trunc.png").write_bytes(big.read_bytes()[: 2000])
+    big.unlink()
+    (s / "trunc.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd trunc.png\n")
+    (s / "trunc.obj").write_text(obj("mtllib trunc.mtl", tag="trunc"))
+    (s / "garbage.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999999\nend_header\n")
+    rows = world.check(world.run())
+    assert set(rows) == mesh_files(s)
+    got = {k: (v["status"], v["reason"]) for k, v in rows.items()}
+    assert got["zero_index.obj"] == ("rejected", "bad_faces")
+    assert got["huge.obj"] == ("rejected", "coordinates_out_of_range")
+    assert got["trunc.obj"] == ("failed", "unreadable")
+    assert got["garbage.ply"] == ("failed", "unreadable")
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root reads files whatever their mode")
+def test_unreadable_file_is_its_own_row(world):
+    s = world.src
+    (s / "good.obj").write_text(obj(tag="good"))
+    (s / "locked.obj").write_text(obj(tag="locked"))
+    (s / "locked.obj").chmod(0)
+    try:
+        rows = world.check(world.run())
+    finally:
+        (s / "locked.obj").chmod(0o644)
+    assert (rows["locked.obj"]["status"], rows["locked.obj"]["reason"]) == ("failed", "unreadable")
+    assert rows["good.obj"]["status"] == "ok"
+
+
+def test_preset_name_that_is_not_a_plain_name(world):
+    (world.src / "good.obj").write_text(obj(tag="good"))
+    preset = world.root / "evil.toml"
+    preset.write_text('name = "../../escaped"\nsource = ""\n')
+    proc = world.run("--domain", str(preset))
+    world.check(proc, code=2)
+    assert "plain name" in proc.stderr and "'name'" in proc.stderr
+    assert not world.out.exists() and not (world.tmp.parent / "escaped").exists()
