@@ -305,3 +305,30 @@ def test_preset_name_that_is_not_a_plain_name(world):
     world.check(proc, code=2)
     assert "plain name" in proc.stderr and "'name'" in proc.stderr
     assert not world.out.exists() and not (world.tmp.parent / "escaped").exists()
+
+
+def test_write_link_never_overwrites_and_never_links_outside_the_root(tmp_path):
+    from stages import artifacts as art
+    from stages.base import artifact_path
+
+    root, outside, dest = tmp_path / "src", tmp_path / "outside.txt", tmp_path / "art"
+    root.mkdir()
+    dest.mkdir()
+    (root / "in.txt").write_text("inside")
+    outside.write_text("outside")
+    art.write_link(dest / "in.txt", root / "in.txt", str(root.resolve()))
+    assert (dest / "in.txt").stat().st_ino == (root / "in.txt").stat().st_ino  # inside: a hard link
+    art.write_link(dest / "out.txt", outside, str(root.resolve()))
+    assert (dest / "out.txt").stat().st_ino != outside.stat().st_ino  # outside: a copy
+    assert (dest / "out.txt").read_text() == "outside"
+    (dest / "taken.txt").write_text("mine")
+    for src in (root / "in.txt", outside):
+        with pytest.raises(FileExistsError):
+            art.write_link(dest / "taken.txt", src, str(root.resolve()))
+    assert (dest / "taken.txt").read_text() == "mine"
+    for bad in ("../x", "/etc/x", "a/../../x", "a//b", "."):
+        with pytest.raises(ValueError):
+            artifact_path(dest, bad)
+    (dest / "up").symlink_to(tmp_path, target_is_directory=True)
+    with pytest.raises(ValueError, match="outside its folder"):
+        artifact_path(dest, "up/escaped.txt")
