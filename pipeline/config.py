@@ -172,7 +172,8 @@ def check_out(root: Path) -> None:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        raise ConfigError(f"--out: cannot write {root} ({exc.strerror or exc}); pass --out a folder you can write") from None
+        raise ConfigError(f"--out: cannot write {root} ({exc.strerror or exc}); "
+                          "pass --out a folder you can write") from None
 
 
 def preset_path(domain: str) -> Path:

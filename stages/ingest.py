@@ -52,9 +52,12 @@ class IngestConfig:
     count: int = option(24, "Number of assets a generator source makes.", significant=False)
     families: dict = option({}, "Family mixing weights of a generator with families (corals); empty: its defaults.", significant=False)
     max_faces: int = option(2_000_000, "Meshes with more faces are rejected as too_large.")
-    follow_symlinks: bool = option(False, "Read mesh files and sidecars that are symlinks leading out of the source "
-                                          "folder (default: such a mesh is rejected as outside_source, a sidecar dropped).",
-                                   significant=False)
+    follow_symlinks: bool = option(
+        False,
+        "Read mesh files and sidecars that are symlinks leading out of the source folder "
+        "(default: such a mesh is rejected as outside_source, a sidecar dropped).",
+        significant=False,
+    )
     max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
 
     def __post_init__(self):

@@ -28,7 +28,8 @@ VIEWS = 4
 def run_domain(tmp_path, source=None, overrides=(), domain="generic", stages_upto="render"):
     names = [s.name for s in STAGES]
     # sources below link to ../shared/meshes: following those links is opted into
-    cfg = load_domain(domain, STAGES, ("ingest.follow_symlinks=true", *overrides), None if source is None else str(source))
+    cfg = load_domain(domain, STAGES, ("ingest.follow_symlinks=true", *overrides),
+                      None if source is None else str(source))
     r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True))
     r.run(names[: names.index(stages_upto) + 1])
     return r

@@ -249,7 +249,8 @@ def test_render_force_keeps_one_views_row_per_view(tmp_path):
             "reconstruct.n_min=10")
     cfg = load_domain("primitives", STAGES, sets)
     names = [s.name for s in STAGES]
-    Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True)).run(names[: names.index("reconstruct") + 1])
+    first = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True))
+    first.run(names[: names.index("reconstruct") + 1])
     for _ in range(2):
         r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True, force=True))
         r.run(["render"])
