@@ -225,11 +225,13 @@ def sample_lighting(cfg: RenderConfig, rng) -> dict:
 
 
 # ------------------------------------------------------------------ geometry
-def _pieces_from_source(path: Path, folder: Path):
+def _pieces_from_source(path: Path, folder: Path | None = None):
     """(vertices, faces, material dict) per textured geometry of a source file.
 
-    The parser reads only files inside ``folder`` (the asset's copy of its source).
+    The parser reads only files inside ``folder`` (the asset's copy of its
+    source; default: the file's own folder).
     """
+    folder = Path(path).parent if folder is None else Path(folder)
     import trimesh
 
     scene, _ = load_contained(path, [p for p in folder.rglob("*") if p.is_file() and not p.is_symlink()])
