@@ -68,6 +68,7 @@ def chain(mesh: trimesh.Trimesh, tmp: Path) -> dict:
         except Rejected as exc:
             out[name] = time.perf_counter() - t0
             out["outcome"] = f"{name}: {exc.reason}"
+            out["err"] = exc.message
             out.update({f"{name}_cols": exc.columns})
             return out
         out[name] = time.perf_counter() - t0

@@ -10,10 +10,25 @@ principal axes (``stages.geometry.raycast``). Both parity and winding
 counts are recorded; the one compared is ``winding`` when the source's
 winding is consistent (it handles overlapping parts) and ``parity``
 otherwise (it ignores flipped faces). An axis whose rays are mostly invalid
-(through holes) is left out of the median; with fewer than two axes left the
-asset is rejected ``crosscheck_undefined``. Above ``max_rel_diff`` it is
-rejected ``crosscheck_mismatch``. Rays do not check area, so a watertight
-area far above the source's is rejected ``area_mismatch``.
+(through holes) is left out of the median. Where the watertight solid is the
+generalized winding number's (``solid_method = winding``), or where fewer
+than two axes are left, the compared estimate is ``gwn`` instead: a
+Monte-Carlo estimate of the volume where the winding number of the
+(oriented) source exceeds 1/2, with libigl directly (no grid, no marching
+cubes), sampled as the watertight volume plus the sampled difference of the
+two indicators so its standard error is small. Above ``max_rel_diff`` the
+asset is rejected ``crosscheck_mismatch``; ``crosscheck_undefined`` remains
+for a source with no ray estimate and no winding-number estimate.
+
+Area: the label is the area of the closed solid's boundary, closing
+surfaces (filled holes, floors) included. Rays do not check area; what can
+go wrong is output surface *on* the source that is larger than the source
+faces it stands for (a sheet doubled into a slab, a bumpy remesh). So the
+output area farther than ``closing_distance`` from the source is set aside
+as closing, and the rest is compared with the source area less its sheets
+and internal faces: above ``1 + max_area_gain`` the asset is rejected
+``area_mismatch``. United parts (internal faces removed) and closed floors
+are never rejected by it.
 """
 
 from __future__ import annotations
@@ -28,6 +43,7 @@ import trimesh
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, option
+from stages.geometry import winding
 from stages.geometry.raycast import ray_volume
 from stages.ingest import MESH_ARTIFACT  # artifact-name constants only
 from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
@@ -43,7 +59,10 @@ class MetricsConfig:
     max_rel_diff: float = option(0.03, "Reject crosscheck_mismatch when |V_ray - V| / V exceeds this (the paper's 3%).")
     ray_grid: int = option(150, "Rays per side of each axis's grid (100-200 suffice).")
     ray_backend: str = option("auto", "Ray backend: auto (Embree when installed), embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
-    max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area exceeds the source's by more than this share.")
+    max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area on the source exceeds the source's bounding faces by more than this share.")
+    gwn_points: int = option(100_000, "Points of the Monte-Carlo winding-number cross-check (solid_method winding, or no ray estimate).")
+    closing_distance: float = option(0.01, "Output surface farther than this (normalized units) from the source is closing surface, left out of area_mismatch.")
+    area_samples: int = option(20_000, "Output surface points sampled to measure its closing share.")
 
 
 FIELDS = [
@@ -62,14 +81,20 @@ FIELDS = [
     pa.field("volume_ray_parity_axes", vec3()),
     pa.field("volume_ray_winding_axes", vec3()),
     pa.field("ray_invalid_share", vec3()),
+    pa.field("volume_gwn", pa.float64()),
+    pa.field("volume_gwn_stderr", pa.float64()),
     pa.field("area_source", pa.float64()),
     pa.field("area_ratio", pa.float64()),
+    pa.field("area_closing_share", pa.float64()),
+    pa.field("area_source_bounding", pa.float64()),
+    pa.field("area_on_source_ratio", pa.float64()),
     pa.field("sphericity", pa.float64()),
     pa.field("thin_shell", pa.bool_()),
     pa.field("bodies", pa.int32()),
     pa.field("overlapping", pa.bool_()),
     pa.field("source_winding_consistent", pa.bool_()),
     pa.field("watertight_tier", pa.string()),
+    pa.field("solid_method", pa.string()),
     pa.field("surface_distance", pa.float64()),
 ]
 
@@ -109,6 +134,7 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
         "overlapping": wt.get("overlapping"),
         "source_winding_consistent": wt.get("source_winding_consistent"),
         "watertight_tier": wt.get("tier"),
+        "solid_method": wt.get("solid_method"),
         "surface_distance": None if wt.get("surface_distance_src") is None else wt["surface_distance_src"] * scale,
         "ray_grid": cfg.ray_grid,
     }
@@ -134,19 +160,35 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
         ray_invalid_share=invalid,
         volume_ray=vray,
     )
-    if vray is None or naxes < 2:
+    if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
+        ref = trimesh.Trimesh(vn, f, process=False)
+        osrc, _ = winding.oriented_source(src.vertices, src.faces)
+        vg, se = winding.monte_carlo_volume(osrc.vertices, osrc.faces, cfg.gwn_points, rng, reference=ref)
+        cols.update(volume_gwn=vg, volume_gwn_stderr=se, ray_method="gwn", volume_ray=vg)
+        vray = vg
+    if vray is None:
         raise Rejected("crosscheck_undefined", f"{3 - naxes} of 3 axes have most rays through holes ({method} count)", cols)
     cols["volume_rel_diff"] = abs(vray - volume) / volume
     if cols["volume_rel_diff"] > cfg.max_rel_diff:
-        raise Rejected("crosscheck_mismatch", f"ray-cast {vray:.6g} vs watertight {volume:.6g} ({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})", cols)
-    if cols["area_ratio"] is not None and cols["area_ratio"] > 1.0 + cfg.max_area_gain:
-        raise Rejected("area_mismatch", f"watertight area {area:.6g} is {cols['area_ratio']:.3f}x the source's", cols)
+        raise Rejected("crosscheck_mismatch", f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} ({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})", cols)
+    # area: closing surface (far from the source) aside, the rest against the source's bounding faces
+    pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(vn, f, process=False), cfg.area_samples,
+                                           seed=int(rng.integers(1 << 31)))
+    d = winding.point_distance(pts, src.vertices, src.faces)
+    closing = float(np.mean(d > cfg.closing_distance))
+    s2 = scale**2
+    bounding = cols["area_source"] - ((wt.get("sheet_area") or 0.0) + (wt.get("internal_area") or 0.0)) * s2
+    cols.update(area_closing_share=closing, area_source_bounding=bounding,
+                area_on_source_ratio=area * (1.0 - closing) / bounding if bounding > 0 else None)
+    if cols["area_on_source_ratio"] is not None and cols["area_on_source_ratio"] > 1.0 + cfg.max_area_gain:
+        raise Rejected("area_mismatch", f"watertight area on the source {area * (1 - closing):.6g} is "
+                       f"{cols['area_on_source_ratio']:.3f}x the source's bounding faces", cols)
     return StageResult(columns=cols)
 
 
 STAGE = Stage(
     name="metrics",
-    version=1,
+    version=2,
     needs="normalize",
     config=MetricsConfig,
     fields=FIELDS,

@@ -13,8 +13,15 @@ wins:
     under ``debris_area_share`` of the area) are dropped; other open bodies
     fail the tier.
 ``remesh``
-    Signed-distance field and marching cubes of the bodies still open
-    (``stages.geometry.remesh``), united with the closed ones.
+    The solid of the bodies still open, by the generalized winding number
+    (``watertight.remesh_sign = "winding"``, ``stages.geometry.winding``):
+    each open part is oriented, faces are classified by the winding number
+    on their two sides (bounding, sheet, internal), sheets follow
+    ``watertight.sheets`` (``drop``: no volume, recorded as ``sheet_area``;
+    ``reject``), and marching cubes of the ``w > 1/2`` region, its level on
+    the bounding faces, is united with the closed bodies. ``remesh_sign =
+    "parity"`` is the earlier ray-parity vote (``stages.geometry.remesh``),
+    kept for comparison.
 ``manifoldplus``
     A user-installed ManifoldPlus binary (the paper's tool), under the
     runner's per-asset timeout. Opt-in.
@@ -43,7 +50,7 @@ import trimesh
 
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageFailure, StageResult, option
-from stages.geometry import repair
+from stages.geometry import repair, winding
 from stages.geometry.remesh import remesh
 from stages.ingest import MESH_ARTIFACT  # the artifact-name constant only
 
@@ -55,6 +62,8 @@ FLAT_REL = 1e-4
 #: A tier's output fails when more than this share of the input surface is
 #: far from it and outside it.
 LOST_SHARE = 0.01
+#: With ``watertight.sheets = "reject"``, sheets over this share of the area reject the asset.
+SHEET_REJECT_SHARE = 0.01
 #: Surface points sampled each way for the two-sided input/output distance.
 DISTANCE_SAMPLES = 20_000
 
@@ -68,6 +77,8 @@ class WatertightConfig:
     remesh_max_resolution: int = option(256, "Finest remesh grid, for thin shapes.")
     remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
     max_surface_distance: float = option(0.01, "Distance (share of the diagonal) past which input surface outside the output counts as lost, and past which the output's median distance to the input fails it.")
+    remesh_sign: str = option("winding", "Inside/outside of the remesh tier: 'winding' (generalized winding number > 1/2) or 'parity' (the earlier ray-parity vote).", choices=("winding", "parity"))
+    sheets: str = option("drop", "Faces that bound no volume (winding number below 1/2 on both sides): 'drop' (no volume, area recorded) or 'reject'.", choices=("drop", "reject"))
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
     ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
@@ -75,6 +86,7 @@ class WatertightConfig:
 
 FIELDS = [
     pa.field("tier", pa.string()),
+    pa.field("solid_method", pa.string()),
     pa.field("tiers_tried", pa.list_(pa.string())),
     pa.field("cavity_policy", pa.string()),
     pa.field("bodies_in", pa.int32()),
@@ -83,6 +95,10 @@ FIELDS = [
     pa.field("overlapping", pa.bool_()),
     pa.field("debris_dropped", pa.int32()),
     pa.field("holes_filled", pa.int32()),
+    pa.field("parts_flipped", pa.int32()),
+    pa.field("sheet_area", pa.float64()),
+    pa.field("sheet_area_share", pa.float64()),
+    pa.field("internal_area", pa.float64()),
     pa.field("source_winding_consistent", pa.bool_()),
     pa.field("volume_in", pa.float64()),
     pa.field("area_in", pa.float64()),
@@ -144,7 +160,57 @@ def tier_repair(v, f, cfg, rng):
     return out, {**info, "debris_dropped": asm.debris_dropped}
 
 
+class NoSolid(TierFailed):
+    """The input bounds no volume at all (no point has winding number above 1/2)."""
+
+
 def tier_remesh(v, f, cfg, rng):
+    if cfg.remesh_sign == "parity":
+        return _remesh_parity(v, f, cfg, rng)
+    # no debris dropped: small open parts are classified like the rest (a
+    # decal is a sheet, a small open box still bounds its volume)
+    asm = repair.assemble(v, f, repair=True, debris_area_share=0.0)
+    closed = [b.mesh for b in asm.solids] + ([b.mesh for b in asm.cavities] if cfg.cavities == "keep" else [])
+    info = {"solid_method": "winding", "debris_dropped": asm.debris_dropped, "parts_flipped": 0,
+            "sheet_area": 0.0, "internal_area": 0.0}
+    if not asm.open:
+        out, base = _finish(asm, cfg)
+        return out, {**base, **info}
+    parts = [b.mesh for b in asm.open]
+    diag = float(np.linalg.norm(trimesh.util.concatenate(parts + closed).extents)) or 1.0
+    eps = winding.OFFSET_REL * diag
+    info["parts_flipped"] = winding.orient_parts(parts, eps)
+    soup = trimesh.util.concatenate(parts)
+    others = [trimesh.util.concatenate(closed)] if closed else []
+    wb, wf = winding.side_winding(soup, eps, others)
+    cls = winding.classify_faces(wb, wf)
+    sheet = cls == winding.SHEET
+    info["sheet_area"] = float(soup.area_faces[sheet].sum())
+    info["internal_area"] = float(soup.area_faces[cls == winding.INTERNAL].sum())
+    # sheets stay in the field (the solid is the source's w > 1/2); they are
+    # only left out of the surface that the output must not lose
+    kept = trimesh.Trimesh(soup.vertices, soup.faces[~sheet], process=False)
+    info["check_surface"] = trimesh.util.concatenate(closed + ([kept] if len(kept.faces) else []))
+    extra, res = [], None
+    if (~sheet).any():
+        wb, wf = winding.side_winding(soup, eps)
+        bounding = winding.classify_faces(wb, wf) == winding.BOUNDARY
+        m, rinfo = winding.winding_remesh(soup, bounding, cfg.remesh_resolution, cfg.remesh_max_resolution,
+                                          cfg.remesh_min_cells_across, seed=int(rng.integers(1 << 31)),
+                                          backend=cfg.ray_backend)
+        res = rinfo["resolution"]
+        if m is not None:
+            bodies = [p for p in repair.split_bodies(m) if p.is_watertight and p.volume > 0]
+            if bodies:
+                keep = max(p.volume for p in bodies) * 1e-4  # marching-cubes specks
+                extra = [p for p in bodies if p.volume >= keep]
+    if not extra and not asm.solids:
+        raise NoSolid("no point has winding number above 1/2: the input bounds no volume (a sheet or a soup of sheets)")
+    out, base = _finish(asm, cfg, extra)
+    return out, {**base, **info, "remesh_resolution": res}
+
+
+def _remesh_parity(v, f, cfg, rng):
     asm = repair.assemble(v, f, repair=True, debris_area_share=cfg.debris_area_share)
     extra, res = [], None
     if asm.open:
@@ -161,7 +227,9 @@ def tier_remesh(v, f, cfg, rng):
         keep = max(p.volume for p in parts) * 1e-4  # marching-cubes specks
         extra = [p for p in parts if p.volume >= keep]
     out, info = _finish(asm, cfg, extra)
-    return out, {**info, "debris_dropped": asm.debris_dropped, "remesh_resolution": res}
+    return out, {**info, "debris_dropped": asm.debris_dropped, "remesh_resolution": res, "solid_method": "parity"}
+
+
 
 
 def tier_manifoldplus(v, f, cfg, rng):
@@ -212,7 +280,9 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, tol: float, n:
         _, exact, _ = trimesh.proximity.closest_point(b, pa_[far])
         far = far[exact > tol]
         if len(far):
-            lost = float((~b.contains(pa_[far])).sum() / len(pa_))
+            # outside by the winding number: trimesh's ray-based contains() was
+            # wrong for up to a quarter of such points on united game assets
+            lost = float((winding.gwn(b.vertices, b.faces, pa_[far]) <= winding.INSIDE).sum() / len(pa_))
     d = np.concatenate([da, db])
     return float(d.mean()), float(d.max()), lost, float(np.median(db))
 
@@ -235,6 +305,7 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
         cols["volume_in"] = float(probe.volume)
     tried, reasons = [], []
     out = info = dist = None
+    no_solid = False
     diag = float(np.linalg.norm(src.extents)) or 1.0
     for name in cfg.tiers:
         tried.append(name)
@@ -243,10 +314,15 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
             out, info = TIER_FUNCS[name](v, f, cfg, rng)
         except TierFailed as exc:
             reasons.append(f"{name}: {exc}")
+            no_solid = no_solid or isinstance(exc, NoSolid)
             continue
         problem = verify(out)
         if not problem:
-            dist = surface_distance(src, out, rng, cfg.max_surface_distance * diag)
+            # sheets bound nothing: only the faces that should bound the solid can be lost
+            check = info.pop("check_surface", None)
+            if check is None or len(check.faces) == 0:
+                check = src
+            dist = surface_distance(check, out, rng, cfg.max_surface_distance * diag)
             lost, stray = dist[2], dist[3]
             if lost > LOST_SHARE:
                 problem = f"misses {lost:.1%} of the input surface (farther than watertight.max_surface_distance, outside the output)"
@@ -262,7 +338,17 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
     if out is None:
         if _flat(probe):
             raise Rejected("flat", "zero-volume sheet: " + "; ".join(reasons), cols)
+        if no_solid:
+            raise Rejected("no_solid", "; ".join(reasons), cols)
         raise Rejected("watertight_failed", "; ".join(reasons), cols)
+    sheet_area = info.get("sheet_area", 0.0)
+    cols.update(solid_method=info.get("solid_method", "surface" if tried[-1] in ("closed", "repair") else tried[-1]),
+                parts_flipped=info.get("parts_flipped", 0), sheet_area=sheet_area,
+                sheet_area_share=sheet_area / cols["area_in"] if cols["area_in"] > 0 else 0.0,
+                internal_area=info.get("internal_area", 0.0))
+    if cfg.sheets == "reject" and cols["sheet_area_share"] > SHEET_REJECT_SHARE:
+        raise Rejected("sheets", f"{cols['sheet_area_share']:.1%} of the area is single-sided sheets that bound no volume "
+                       "(watertight.sheets = 'reject')", cols)
     if _flat(out):
         raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
     mean_d, max_d = dist[0], dist[1]
@@ -287,10 +373,10 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
 
 STAGE = Stage(
     name="watertight",
-    version=1,
+    version=2,
     needs="ingest",
     config=WatertightConfig,
     fields=FIELDS,
     run=run,
-    doc="Make a verified closed mesh for ground truth (tiers: closed, repair, remesh; optional ManifoldPlus).",
+    doc="Make a verified closed mesh for ground truth (tiers: closed, repair, remesh by winding number; optional ManifoldPlus).",
 )

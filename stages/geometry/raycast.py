@@ -84,7 +84,7 @@ def _fill_invalid(length: np.ndarray, invalid: np.ndarray) -> np.ndarray:
     return length[idx[0], idx[1]]
 
 
-def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float):
+def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float, return_faces: bool = False):
     """All crossings of parallel rays ``origins + t d`` with the mesh.
 
     Returns
@@ -96,20 +96,26 @@ def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, 
     s : (h,) float
       +1 where the ray enters (face normal against ``d``), -1 where it leaves.
 
+    tri : (h,) int, only with ``return_faces``
+      The face hit.
+
     A crossing reported twice (the ray meets an edge, and both faces report
     it with the same facing) is kept once.
     """
     dirs = np.broadcast_to(d, origins.shape)
     tri, ray_idx, loc = ray.intersects_id(origins, np.ascontiguousarray(dirs), multiple_hits=True, return_locations=True)
     if len(tri) == 0:
-        return np.zeros(0), np.zeros(0, np.int64), np.zeros(0)
+        empty = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
+        return empty + (np.zeros(0, np.int64),) if return_faces else empty
     t = np.einsum("ij,j->i", loc - origins[ray_idx], d)
     facing = np.sign(mesh.face_normals[tri] @ d)  # +1 leaving, -1 entering
     order = np.lexsort((t, ray_idx))
-    t, r, s = t[order], ray_idx[order], -facing[order]
+    t, r, s, tri = t[order], ray_idx[order], -facing[order], np.asarray(tri)[order]
     tol = DUP_HIT_REL_TOL * max(span, 1e-300)
     dup = np.zeros(len(t), bool)
     dup[1:] = (r[1:] == r[:-1]) & (np.abs(t[1:] - t[:-1]) < tol) & (s[1:] == s[:-1])
+    if return_faces:
+        return t[~dup], r[~dup], s[~dup], tri[~dup]
     return t[~dup], r[~dup], s[~dup]
 
 
