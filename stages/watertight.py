@@ -73,8 +73,8 @@ class WatertightConfig:
     tiers: tuple = option(("closed", "repair", "remesh"), "Tiers to try, in order (closed, repair, remesh, manifoldplus).")
     cavities: str = option("keep", "Inner shells: 'keep' (material volume) or 'fill' (exterior volume, like ManifoldPlus).", choices=("keep", "fill"))
     debris_area_share: float = option(0.01, "Open fragments with less than this share of the total area are dropped as debris.")
-    remesh_resolution: int = option(128, "Remesh grid cells along the longest side.")
-    remesh_max_resolution: int = option(256, "Finest remesh grid, for thin shapes.")
+    remesh_resolution: int = option(96, "Remesh grid cells along the longest side.")
+    remesh_max_resolution: int = option(192, "Finest remesh grid, for thin parts (the bound on a remesh's work).")
     remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
     max_surface_distance: float = option(0.01, "Distance (share of the diagonal) past which input surface outside the output counts as lost, and past which the output's median distance to the input fails it.")
     remesh_sign: str = option("winding", "Inside/outside of the remesh tier: 'winding' (generalized winding number > 1/2) or 'parity' (the earlier ray-parity vote).", choices=("winding", "parity"))
@@ -182,17 +182,14 @@ def tier_remesh(v, f, cfg, rng):
     info["parts_flipped"] = winding.orient_parts(parts, eps)
     soup = trimesh.util.concatenate(parts)
     others = [trimesh.util.concatenate(closed)] if closed else []
-    wb, wf = winding.side_winding(soup, eps, others)
-    cls = winding.classify_faces(wb, wf)
-    sheet = cls == winding.SHEET
-    info["sheet_area"] = float(soup.area_faces[sheet].sum())
+    # sheets bound no volume: they leave the field, and the surface the output must not lose
+    kept, cls = winding.without_sheets(soup, eps, others)
+    info["sheet_area"] = float(soup.area_faces[cls == winding.SHEET].sum())
     info["internal_area"] = float(soup.area_faces[cls == winding.INTERNAL].sum())
-    # sheets stay in the field (the solid is the source's w > 1/2); they are
-    # only left out of the surface that the output must not lose
-    kept = trimesh.Trimesh(soup.vertices, soup.faces[~sheet], process=False)
     info["check_surface"] = trimesh.util.concatenate(closed + ([kept] if len(kept.faces) else []))
     extra, res = [], None
-    if (~sheet).any():
+    if len(kept.faces):
+        soup = kept
         wb, wf = winding.side_winding(soup, eps)
         bounding = winding.classify_faces(wb, wf) == winding.BOUNDARY
         m, rinfo = winding.winding_remesh(soup, bounding, cfg.remesh_resolution, cfg.remesh_max_resolution,

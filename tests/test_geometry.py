@@ -226,7 +226,7 @@ def test_soup_of_sheets_is_rejected(tmp_path):
     soup = trimesh.Trimesh(tris.reshape(-1, 3), np.arange(300).reshape(-1, 3), process=False)
     with pytest.raises(Rejected) as exc:
         run_chain(soup, tmp_path, upto="watertight")
-    assert exc.value.reason == "watertight_failed" and "no well-defined inside" in exc.value.message
+    assert exc.value.reason == "no_solid" and "winding number" in exc.value.message
 
 
 def test_manifoldplus_tier_missing_binary_says_how_to_install(tmp_path):

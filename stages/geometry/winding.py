@@ -44,12 +44,18 @@ from stages.geometry.raycast import intersector, sorted_hits
 
 #: A point is inside the solid where its winding number exceeds this.
 INSIDE = 0.5
+#: Error of libigl's fast winding number against the exact one (its
+#: Barnes-Hut far field, beta = 2), measured below 2e-3 on our meshes.
+FWN_ERROR = 2e-3
 #: Face classes (``classify_faces``).
 BOUNDARY, SHEET, INTERNAL = 0, 1, 2
 #: A face bounds the solid only where one side's winding number exceeds 1/2 by this.
 SHEET_MARGIN = 0.05
 #: Sample points per face for classification: barycentric coordinates.
 FACE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [4 / 6, 1 / 6, 1 / 6], [1 / 6, 4 / 6, 1 / 6], [1 / 6, 1 / 6, 4 / 6]])
+#: Meshes with more faces are classified by one sample per face (a fine
+#: tessellation has no large face that is partly inside another part).
+FOUR_SAMPLE_FACES = 5000
 #: Offset of the classification samples off each face, share of the diagonal.
 OFFSET_REL = 1e-4
 #: An open part is flipped when the mean winding number of the part alone on
@@ -72,6 +78,11 @@ PAD_VOXELS = 3
 LATTICE_JITTER = (0.1234567, 0.2345678, 0.3456789)
 #: Most grid points (the bound on a remesh's work; 256^3).
 MAX_GRID_POINTS = 256**3
+#: Local thickness: samples, log-spaced steps along the inward normal, and the
+#: first step (share of the extent).
+THICKNESS_SAMPLES = 256
+THICKNESS_STEPS = 24
+THICKNESS_MIN_REL = 1e-3
 #: Local thickness quantile (area-weighted) that sets the cell size.
 THIN_QUANTILE = 0.1
 #: A crossing point farther than this many cells from every bounding face
@@ -93,9 +104,11 @@ def gwn(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarr
 
 
 def face_samples(mesh: trimesh.Trimesh, eps: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points just behind and just in front of each face (F, k, 3) each."""
+    """Points just behind and just in front of each face (F, k, 3) each: k = 4
+    on meshes of at most FOUR_SAMPLE_FACES faces, the centroid (k = 1) above."""
     tri = mesh.triangles
-    p = np.einsum("kj,fjd->fkd", FACE_BARY, tri)
+    bary = FACE_BARY if len(tri) <= FOUR_SAMPLE_FACES else FACE_BARY[:1]
+    p = np.einsum("kj,fjd->fkd", bary, tri)
     n = mesh.face_normals[:, None, :]
     return p - eps * n, p + eps * n
 
@@ -107,22 +120,31 @@ def side_winding(mesh: trimesh.Trimesh, eps: float, others=()) -> tuple[np.ndarr
     w = gwn(mesh.vertices, mesh.faces, q)
     for o in others:
         w = w + gwn(o.vertices, o.faces, q)
-    k = FACE_BARY.shape[0]
-    w = w.reshape(2, len(mesh.faces), k)
+    w = w.reshape(2, len(mesh.faces), -1)
     return w[0], w[1]
 
 
 def classify_faces(wb: np.ndarray, wf: np.ndarray) -> np.ndarray:
-    """BOUNDARY where the solid's boundary crosses the face somewhere, SHEET
-    where it is outside on both sides everywhere, INTERNAL where inside on both."""
-    ib, jf = wb > INSIDE, wf > INSIDE
-    # a crossing needs one side clearly inside: a sliver where w barely tops
-    # 1/2 (a bent sheet's hollow) bounds no volume worth a grid
-    crossing = (((wb > INSIDE + SHEET_MARGIN) & ~jf) | ((wf > INSIDE + SHEET_MARGIN) & ~ib)).any(axis=1)
-    out = np.full(len(wb), BOUNDARY)
-    out[~crossing & ~ib.any(axis=1)] = SHEET
-    out[~crossing & ib.all(axis=1)] = INTERNAL
+    """Per face, from the winding numbers at its samples behind (``wb``) and in front (``wf``).
+
+    BOUNDARY where one side is clearly inside (above 1/2 by SHEET_MARGIN) and
+    the other outside at some sample; INTERNAL where both sides are inside
+    everywhere; SHEET otherwise (no side clearly inside: it bounds no volume).
+    """
+    cross = ((wb > INSIDE + SHEET_MARGIN) & (wf <= INSIDE)) | ((wf > INSIDE + SHEET_MARGIN) & (wb <= INSIDE))
+    out = np.full(len(wb), SHEET)
+    out[((wb > INSIDE) & (wf > INSIDE)).all(axis=1)] = INTERNAL
+    out[cross.any(axis=1)] = BOUNDARY
     return out
+
+
+def without_sheets(mesh: trimesh.Trimesh, eps: float, others=()) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """``mesh`` less its sheet faces (classified with ``others`` in the field); returns (mesh, class per face)."""
+    wb, wf = side_winding(mesh, eps, others)
+    cls = classify_faces(wb, wf)
+    kept = trimesh.Trimesh(mesh.vertices, mesh.faces[cls != SHEET], process=False)
+    kept.remove_unreferenced_vertices()
+    return kept, cls
 
 
 def orient_parts(parts: list[trimesh.Trimesh], eps: float) -> int:
@@ -140,11 +162,12 @@ def orient_parts(parts: list[trimesh.Trimesh], eps: float) -> int:
     return flipped
 
 
-def oriented_source(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, int]:
+def oriented_source(vertices: np.ndarray, faces: np.ndarray, sheets: bool = True) -> tuple[trimesh.Trimesh, int]:
     """The source as the winding number sees it: coincident vertices merged,
     duplicate and degenerate faces dropped, each part consistently wound,
-    closed parts outward (an inward part inside another stays: a cavity) and
-    open parts oriented by ``orient_parts``. Returns (mesh, parts flipped)."""
+    closed parts outward (an inward part inside another stays: a cavity),
+    open parts oriented by ``orient_parts`` and, with ``sheets`` True, sheet
+    faces removed (``without_sheets``). Returns (mesh, parts flipped)."""
     from stages.geometry import repair
 
     mesh, _, _ = repair.cleaned(vertices, faces)
@@ -160,8 +183,12 @@ def oriented_source(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Tr
             p.invert()
             flipped += 1
     opened = [p for p in parts if not any(p is c for c in closed)]
-    flipped += orient_parts(opened, OFFSET_REL * float(np.linalg.norm(mesh.extents)))
-    return (trimesh.util.concatenate(parts) if parts else mesh), flipped
+    eps = OFFSET_REL * float(np.linalg.norm(mesh.extents))
+    flipped += orient_parts(opened, eps)
+    out = trimesh.util.concatenate(parts) if parts else mesh
+    if opened and sheets:
+        out, _ = without_sheets(out, eps)
+    return out, flipped
 
 
 def caps(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, list]:
@@ -399,19 +426,25 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
 
 
 
-def local_thickness(closed_like: trimesh.Trimesh, faces_mask: np.ndarray, backend: str, n: int, seed: int) -> np.ndarray:
-    """Inward ray length from area-weighted samples of the masked faces (NaN where the ray escapes)."""
-    sub = closed_like.copy()
+def local_thickness(soup: trimesh.Trimesh, faces_mask: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """Local thickness of the solid behind the masked faces: along the inward
+    normal from area-weighted samples, the distance where ``w`` drops back to
+    1/2 (log-spaced steps; NaN where the solid does not end within the extent
+    or the back of the face is not inside)."""
     if not faces_mask.any():
         return np.zeros(0)
-    pts, fid = trimesh.sample.sample_surface(trimesh.Trimesh(closed_like.vertices, closed_like.faces[faces_mask],
-                                                             process=False), n, seed=seed)
-    nrm = closed_like.face_normals[faces_mask][fid]
-    ray, _ = intersector(sub, backend)
-    eps = 1e-6 * float(closed_like.scale)
-    loc, ridx, _ = ray.intersects_location(pts - eps * nrm, -nrm, multiple_hits=False)
+    sub = trimesh.Trimesh(soup.vertices, soup.faces[faces_mask], process=False)
+    pts, fid = trimesh.sample.sample_surface(sub, n, seed=seed)
+    nrm = sub.face_normals[fid]
+    ext = float(soup.extents.max())
+    t = np.geomspace(ext * THICKNESS_MIN_REL, ext, THICKNESS_STEPS)
+    q = pts[:, None, :] - t[None, :, None] * nrm[:, None, :]
+    inside = (gwn(soup.vertices, soup.faces, q.reshape(-1, 3)) > INSIDE).reshape(len(pts), len(t))
     out = np.full(len(pts), np.nan)
-    out[ridx] = np.linalg.norm(loc - pts[ridx], axis=1)
+    ends = ~inside
+    first = np.argmax(ends, axis=1)
+    ok = inside[:, 0] & ends.any(axis=1)
+    out[ok] = np.sqrt(t[first[ok] - 1] * t[first[ok]])
     return out
 
 
@@ -441,11 +474,7 @@ def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int 
     h_min = ext / max_resolution
     thickness = None
     if boundary.any():
-        cv, cf, _ = caps(soup.vertices, soup.faces)
-        closed = trimesh.Trimesh(cv, np.concatenate([soup.faces, cf]), process=False)
-        mask = np.zeros(len(closed.faces), bool)
-        mask[: len(soup.faces)] = boundary
-        t = local_thickness(closed, mask, backend, 2000, seed)
+        t = local_thickness(soup, boundary, THICKNESS_SAMPLES, seed)
         t = t[np.isfinite(t) & (t > 0)]
         if len(t):
             thickness = float(np.quantile(t, THIN_QUANTILE))
@@ -505,9 +534,11 @@ def monte_carlo_volume(vertices: np.ndarray, faces: np.ndarray, n: int, rng, ref
     its volume plus the sampled difference of the two indicators, which has
     far lower variance. Returns (volume, standard error).
     """
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    if reference is not None:
-        lo, hi = np.minimum(lo, reference.bounds[0]), np.maximum(hi, reference.bounds[1])
+    boxes = ([(vertices.min(axis=0), vertices.max(axis=0))] if len(faces) else []) + \
+        ([tuple(reference.bounds)] if reference is not None else [])
+    if not boxes:
+        return 0.0, 0.0
+    lo, hi = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
     box = float(np.prod(hi - lo))
     q = rng.uniform(lo, hi, size=(n, 3))
     x = (gwn(vertices, faces, q) > INSIDE).astype(np.float64)
