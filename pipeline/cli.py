@@ -224,7 +224,7 @@ def status_cmd(
     source: SourceOpt = None,
     set_: SetOpt = None,
 ):
-    """Per stage: ok / rejected / failed / pending counts and the top reasons."""
+    """Per stage: ok / rejected / failed / pending counts, the yield (ok share of the decided) and the top reasons."""
     from pipeline.report import status
 
     try:
@@ -233,12 +233,13 @@ def status_cmd(
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
     table = Table(title=f"{ds.domain.name} — {ds.root}", show_edge=False)
-    for col in ("stage", "ok", "rejected", "failed", "pending", "stale", "top reasons"):
+    for col in ("stage", "ok", "rejected", "failed", "pending", "stale", "yield", "top reasons"):
         table.add_column(col)
     for s in rows:
         reasons = ", ".join(f"{k} {v}" for k, v in s.reasons)
         pending = "?" if s.pending is None else str(s.pending)
-        table.add_row(s.stage, str(s.ok), str(s.rejected), str(s.failed), pending, str(s.stale), reasons)
+        share = "-" if s.yield_share is None else f"{s.yield_share:.0%}"
+        table.add_row(s.stage, str(s.ok), str(s.rejected), str(s.failed), pending, str(s.stale), share, reasons)
     console.print(table)
     for s in rows:
         if s.note:

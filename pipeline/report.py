@@ -28,6 +28,12 @@ class StageStatus:
     reasons: list = field(default_factory=list)
     note: str = ""
 
+    @property
+    def yield_share(self) -> float | None:
+        """Share of the assets this stage decided (ok, rejected or failed) that are ok."""
+        done = self.ok + self.rejected + self.failed
+        return self.ok / done if done else None
+
 
 def status(ds: Dataset) -> list[StageStatus]:
     """Per stage: ok / rejected / failed rows with the current key, pending

@@ -49,6 +49,7 @@ def test_run_status_validate(tmp_path):
     res = cli.invoke(app, ["status", *args])
     assert res.exit_code == 0 and re.search(r"ingest\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0", res.output), res.output
     assert re.search(r"reconstruct\s+│\s+4\s+│", res.output), res.output
+    assert re.search(r"metrics\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0\s+│\s+0\s+│\s+100%", res.output), res.output  # yield
     res = cli.invoke(app, ["export", *args])
     assert res.exit_code == 0 and "4 assets" in res.output, res.output
     res = cli.invoke(app, ["card", *args])

@@ -28,7 +28,8 @@ GAME_VOLUME_REL_TOL = 0.01  # ok volume vs an independent Monte-Carlo winding-nu
 #: with the watertight mesh as control variate the error is that of the
 #: (small) disagreement region, far below plain sampling's.
 GAME_MC_POINTS = 200_000
-GAME_MC_MAX_STDERR = 0.002
+GAME_MC_MAX_POINTS = 3_200_000
+GAME_MC_MAX_STDERR = 0.0033  # 1% is then three standard errors
 #: The game assets still rejected, with the reason we defend (issue 11 note).
 GAME_REJECTED = {"3d-platformer-coin.glb": "watertight_failed"}
 
@@ -222,8 +223,9 @@ def test_game_assets_yield_and_independent_volumes(shared_meshes, tmp_path):
     grid, no orientation code of ours); the rejected ones are the known ones.
 
     Bounded: 200k points per asset with the watertight mesh as control
-    variate (its standard error is asserted below GAME_MC_MAX_STDERR); the
-    plain 2M-point estimate runs in bench/geometry.py --acceptance.
+    variate, four times more until its standard error is below
+    GAME_MC_MAX_STDERR (1% is then three standard errors); the plain
+    2M-point estimate of the issue runs in ``bench/geometry.py``.
     """
     from helpers import glob_rows
     from pipeline.config import load_domain
@@ -251,7 +253,11 @@ def test_game_assets_yield_and_independent_volumes(shared_meshes, tmp_path):
         v, f = load_mesh_npz(r.root / f"artifacts/ingest/{a}/mesh.npz")
         wv, wf = load_mesh_npz(r.root / f"artifacts/watertight/{a}/watertight.npz")
         ref = trimesh.Trimesh(wv, wf, process=False)
-        est, se = winding.monte_carlo_volume(v, f, GAME_MC_POINTS, rng, reference=ref)
         vol = rows[a]["volume_raw"]
+        n = GAME_MC_POINTS
+        est, se = winding.monte_carlo_volume(v, f, n, rng, reference=ref)
+        while se >= GAME_MC_MAX_STDERR * vol and n < GAME_MC_MAX_POINTS:  # more points where the error is large
+            n *= 4
+            est, se = winding.monte_carlo_volume(v, f, n, rng, reference=ref)
         assert se < GAME_MC_MAX_STDERR * vol, names[a]
         assert vol == pytest.approx(est, rel=GAME_VOLUME_REL_TOL), names[a]
