@@ -1,8 +1,13 @@
-"""Seconds per asset for watertight, normalize and metrics.
+"""Seconds per asset for watertight, normalize and metrics; yield.
 
 Runs the stage functions in this process on the shared meshes (when
-../shared/meshes exists), a ~100k-face and a ~300k-face mesh, and prints a
-table. Baselines run in the same command:
+../shared/meshes exists: the game assets and the rest apart), a ~100k-face
+and two ~300k-face meshes (one closed, one cut open), and prints a table.
+Baselines run in the same command:
+
+* tiers: the remesh tier's winding-number solid (the default) against the
+  earlier ray-parity vote (``watertight.remesh_sign = "parity"``), same
+  stages otherwise: yield, median and max seconds per asset per group;
 
 * min sphere: ``trimesh.nsphere.minimum_nsphere`` on the same kept vertices
   (ratio of seconds and of radius);
@@ -10,7 +15,11 @@ table. Baselines run in the same command:
 * watertight: a ManifoldPlus binary (``manifold`` on PATH, or
   $MANIFOLDPLUS) on the same meshes, with its volume error, when present.
 
-    python bench/geometry.py [--quick]
+    python bench/geometry.py [--quick] [--acceptance]
+
+``--acceptance``: each game asset labelled ok against the issue's plain
+Monte-Carlo estimate (2M uniform points over the bounding box, libigl's
+winding number of the ingest mesh as authored).
 """
 
 from __future__ import annotations
@@ -49,17 +58,21 @@ def synthetic() -> dict[str, trimesh.Trimesh]:
     big = trimesh.creation.icosphere(subdivisions=7)  # 327,680 faces
     big.apply_transform(np.diag([1.0, 0.7, 0.5, 1.0]))
     mid = trimesh.creation.torus(1.0, 0.3, major_sections=400, minor_sections=125)  # 100,000 faces
-    return {"torus_100k (synthetic)": mid, "ellipsoid_327k (synthetic)": big}
+    cut = big.copy()  # a non-planar cut along two planes: only the remesh tier closes it
+    c = cut.triangles_center
+    cut.update_faces(~((c[:, 0] > 0.5) & (c[:, 2] > 0.25)))
+    cut.remove_unreferenced_vertices()
+    return {"torus_100k (synthetic)": mid, "ellipsoid_327k (synthetic)": big, "ellipsoid_327k_cut (synthetic)": cut}
 
 
-def chain(mesh: trimesh.Trimesh, tmp: Path) -> dict:
+def chain(mesh: trimesh.Trimesh, tmp: Path, wt_cfg=None) -> dict:
     """Time each stage function on one mesh; returns seconds and outcome."""
     rng = np.random.default_rng(0)
     d = {"ingest": tmp / "ingest"}
     d["ingest"].mkdir(parents=True)
     art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows, out = {"ingest": {"bodies": None}}, {"faces": len(mesh.faces)}
-    for name, mod, cfg in (("watertight", watertight, watertight.WatertightConfig()),
+    for name, mod, cfg in (("watertight", watertight, wt_cfg or watertight.WatertightConfig()),
                            ("normalize", normalize, normalize.NormalizeConfig()),
                            ("metrics", metrics, metrics.MetricsConfig())):
         t0 = time.perf_counter()
@@ -110,6 +123,39 @@ def sphere_baseline(mesh: trimesh.Trimesh) -> tuple[float, float, float, float]:
     return ours, time.perf_counter() - t0, r, float(rt)
 
 
+def group(name: str) -> str:
+    if name.endswith("(synthetic)"):
+        return "synthetic"
+    return "gameassets" if name.startswith("gameassets/") else "shared"
+
+
+def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
+    """The issue's check in full: plain Monte Carlo, 2M points, libigl on the ingest mesh."""
+    from stages.geometry.winding import gwn
+
+    print(f"\nacceptance: ok game assets vs plain Monte Carlo ({n:,} points, libigl, mesh as authored)")
+    rng = np.random.default_rng(2)
+    worst = 0.0
+    for i, (name, mesh) in enumerate(meshes.items()):
+        if group(name) != "gameassets":
+            continue
+        r = chain(mesh, tmp / f"acc{i}")
+        if r["outcome"] != "ok":
+            print(f"  {name[:44]:44s} {r['outcome']}: {r.get('err', '')[:100]}")
+            continue
+        lo, hi = mesh.bounds
+        t0 = time.perf_counter()
+        inside = np.concatenate([gwn(mesh.vertices, mesh.faces, rng.uniform(lo, hi, size=(n // 8, 3))) > 0.5
+                                 for _ in range(8)])
+        p = inside.mean()
+        box = float(np.prod(hi - lo))
+        est, se = box * p, box * np.sqrt(p * (1 - p) / n)
+        v = r["metrics_cols"]["volume_raw"]
+        worst = max(worst, abs(v / est - 1))
+        print(f"  {name[:44]:44s} V={v:.6g} MC={est:.6g}±{se:.2g} ({v / est - 1:+.3%}) {time.perf_counter() - t0:.1f}s")
+    print(f"  largest |V/MC - 1|: {worst:.3%}")
+
+
 def main() -> None:
     quick = "--quick" in sys.argv
     meshes: dict[str, trimesh.Trimesh] = {}
@@ -124,23 +170,45 @@ def main() -> None:
     meshes.update(synthetic())
     exe = os.environ.get("MANIFOLDPLUS") or shutil.which("manifold")
     print(f"ray backend: {'embree' if has_embree() else 'triangle'}; ManifoldPlus: {exe or 'not on PATH (side-by-side skipped)'}")
-    print(f"{'mesh':44s} {'faces':>7s} {'tier':>8s} {'wt s':>6s} {'norm s':>6s} {'met s':>6s} {'n+m s':>6s}  outcome")
+    old_cfg = watertight.WatertightConfig(remesh_sign="parity")
+    print(f"{'mesh':44s} {'faces':>7s} | old (parity remesh): {'tier':>7s} {'wt s':>6s} {'all s':>6s} outcome"
+          f" | new (winding remesh): {'tier':>7s} {'wt s':>6s} {'n+m s':>6s} {'all s':>6s} outcome")
+    per = {}
     totals = {"watertight": [], "nm": []}
     mp_rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, mesh) in enumerate(meshes.items()):
+            o = chain(mesh, Path(tmp) / f"o{i}", old_cfg)
             r = chain(mesh, Path(tmp) / str(i))
+            row = per.setdefault(group(name), {"old": [], "new": []})
+            for key, x in (("old", o), ("new", r)):
+                x["total"] = x["watertight"] + x.get("normalize", 0) + x.get("metrics", 0)
+                row[key].append(x)
             tier = (r.get("watertight_cols") or {}).get("tier") or "-"
+            otier = (o.get("watertight_cols") or {}).get("tier") or "-"
             nm = r.get("normalize", 0) + r.get("metrics", 0)
             totals["watertight"].append(r["watertight"])
             if "metrics" in r:
                 totals["nm"].append(nm)
-            print(f"{name[:44]:44s} {r['faces']:7d} {tier:>8s} {r['watertight']:6.2f} {r.get('normalize', 0):6.2f} "
-                  f"{r.get('metrics', 0):6.2f} {nm:6.2f}  {r['outcome']}")
+            print(f"{name[:44]:44s} {r['faces']:7d} | {otier:>7s} {o['watertight']:6.2f} {o['total']:6.2f} "
+                  f"{o['outcome'][:28]:28s} | {tier:>7s} {r['watertight']:6.2f} {nm:6.2f} {r['total']:6.2f} {r['outcome']}")
             if exe and not quick:
                 wt = r.get("watertight_cols") or {}
                 dt, vol = manifoldplus(mesh, exe)
                 mp_rows.append((name, r["watertight"], dt, wt.get("volume_out"), vol))
+        print("\nper group: yield (metrics ok), median and max seconds per asset (watertight + normalize + metrics)")
+        for g, row in per.items():
+            line = [f"  {g:10s} ({len(row['new'])} meshes)"]
+            for key in ("old", "new"):
+                xs = row[key]
+                ok = sum(x["outcome"] == "ok" for x in xs)
+                t = np.array([x["total"] for x in xs])
+                w = np.array([x["watertight"] for x in xs])
+                line.append(f"{key}: yield {ok}/{len(xs)} ({ok / len(xs):.0%}), median {np.median(t):.2f} s, max {t.max():.2f} s "
+                            f"(watertight median {np.median(w):.2f} s, max {w.max():.2f} s)")
+            print(" | ".join(line))
+        if "--acceptance" in sys.argv:
+            acceptance(meshes, Path(tmp))
     print(f"\nmedian seconds: watertight {np.median(totals['watertight']):.3f}, normalize+metrics {np.median(totals['nm']):.3f}")
     if mp_rows:
         print("\nManifoldPlus side by side (volume ratio to ours)")

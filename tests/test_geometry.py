@@ -274,29 +274,6 @@ def test_cavity_fill_policy_is_caught_by_the_cross_check(tmp_path):
     assert out["metrics"]["volume_rel_diff"] == pytest.approx(0.125, rel=0.01)  # 1 - 0.5**3
 
 
-def test_area_guard(tmp_path):
-    with pytest.raises(Rejected) as exc:
-        run_chain(CASES["box_open_top"]["mesh"], tmp_path)
-    assert exc.value.reason == "area_mismatch" and exc.value.columns["area_ratio"] == pytest.approx(1.2)
-
-
-def test_crosscheck_undefined_on_an_open_quarter_shell(tmp_path):
-    s = trimesh.creation.icosphere(4)
-    c = s.triangles_center
-    quarter = s.copy()
-    quarter.update_faces((c[:, 0] > 0) & (c[:, 1] > 0))
-    quarter.remove_unreferenced_vertices()
-    cfg = watertight.WatertightConfig(tiers=("remesh",), max_surface_distance=1.0)
-    try:
-        out = run_chain(quarter, tmp_path, watertight=cfg)
-    except Rejected as exc:
-        assert exc.reason in ("crosscheck_undefined", "watertight_failed")
-        if exc.reason == "crosscheck_undefined":
-            assert sum(x > metrics.MAX_INVALID_SHARE for x in exc.columns["ray_invalid_share"]) >= 2
-    else:
-        pytest.fail(f"an open quarter shell passed: {out['metrics']}")
-
-
 def test_primitives_through_the_runner(tmp_path):
     """Normalized volume and area of every primitive: analytic (0.1%) and exact mesh value."""
     from helpers import glob_rows
@@ -327,24 +304,47 @@ def test_primitives_through_the_runner(tmp_path):
         assert m["watertight_tier"] == "closed"
 
 
+#: Shared (non-game) meshes labelled before issue 11; they must stay labelled.
+SHARED_OK_BEFORE = {
+    "rc_coral.stl", "textured_simple_reoriented.obj", "ycb_pear_vhacd.obj", "spot_textured.glb", "ods_penguin.obj",
+    "ods_plane_holes.obj", "ods_sphere.obj", "ods_torus.obj", "ods_wingnut.obj", "tri_7_8ths_cube.stl",
+    "tri_BoxTextured.glb", "tri_Duck.glb", "capsule.obj", "tri_featuretype.STL", "ods_hand_lowres.obj",
+    "ods_human_man_smpl.obj",
+}
+#: Labelled since the winding-number remesh (open scan, soup of parts, holed wall) and the area guard
+#: that no longer rejects closed floors (the open cube).
+SHARED_OK_NOW = SHARED_OK_BEFORE | {"hab_mcap_montipora_capitata.ply", "igl_truck.obj", "tri_wallhole.obj",
+                                    "ods_cube_no_bottom.obj"}
+
+
 def test_shared_meshes_are_verified_or_rejected(shared_meshes, tmp_path):
+    import shutil
+
     from helpers import glob_rows
     from pipeline.config import load_domain
     from pipeline.registry import STAGES
     from pipeline.runner import RunOptions, Runner
 
-    cfg = load_domain("generic", STAGES, source=str(shared_meshes))
-    r = Runner(cfg, tmp_path, options=RunOptions(workers=2, quiet=True))
-    r.run([s.name for s in STAGES])
+    src = tmp_path / "src"
+    for sub in sorted(shared_meshes.iterdir()):
+        if sub.is_dir() and sub.name != "gameassets":  # the game assets have their own test (test_winding.py)
+            shutil.copytree(sub, src / sub.name)
+    cfg = load_domain("generic", STAGES, source=str(src))
+    r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=2, quiet=True))
+    r.run(["ingest", "watertight", "normalize", "metrics"])
+    ing = {x["asset_id"]: x["source_path"].split("/")[-1] for x in glob_rows(r.manifest_dir("ingest"))}
     wt = glob_rows(r.manifest_dir("watertight"))
     assert len(wt) == 21  # every mesh with faces
     for row in wt:
         assert row["status"] in ("ok", "rejected"), row
         if row["status"] == "rejected":
-            assert row["reason"] in ("watertight_failed", "flat")
+            assert row["reason"] in ("watertight_failed", "flat", "no_solid")
         elif row["tier"] == "closed" and row["cavities"] == 0 and not row["overlapping"]:
             assert row["volume_out"] == pytest.approx(row["volume_in"], rel=1e-12)
+    ok = set()
     for row in glob_rows(r.manifest_dir("metrics")):
         assert row["status"] in ("ok", "rejected")
         if row["status"] == "ok":
             assert row["volume_rel_diff"] < 0.03
+            ok.add(ing[row["asset_id"]])
+    assert ok == SHARED_OK_NOW
