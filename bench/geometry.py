@@ -152,7 +152,8 @@ def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
         est, se = box * p, box * np.sqrt(p * (1 - p) / n)
         v = r["metrics_cols"]["volume_raw"]
         worst = max(worst, abs(v / est - 1))
-        print(f"  {name[:44]:44s} V={v:.6g} MC={est:.6g}±{se:.2g} ({v / est - 1:+.3%}) {time.perf_counter() - t0:.1f}s")
+        print(f"  {name[:44]:44s} V={v:.6g} MC={est:.6g}±{se:.2g} ({v / est - 1:+.3%}) "
+              f"{time.perf_counter() - t0:.1f}s")
     print(f"  largest |V/MC - 1|: {worst:.3%}")
 
 
@@ -191,7 +192,8 @@ def main() -> None:
             if "metrics" in r:
                 totals["nm"].append(nm)
             print(f"{name[:44]:44s} {r['faces']:7d} | {otier:>7s} {o['watertight']:6.2f} {o['total']:6.2f} "
-                  f"{o['outcome'][:28]:28s} | {tier:>7s} {r['watertight']:6.2f} {nm:6.2f} {r['total']:6.2f} {r['outcome']}")
+                  f"{o['outcome'][:28]:28s} | {tier:>7s} {r['watertight']:6.2f} {nm:6.2f} {r['total']:6.2f} "
+                  f"{r['outcome']}")
             if exe and not quick:
                 wt = r.get("watertight_cols") or {}
                 dt, vol = manifoldplus(mesh, exe)
@@ -204,8 +206,8 @@ def main() -> None:
                 ok = sum(x["outcome"] == "ok" for x in xs)
                 t = np.array([x["total"] for x in xs])
                 w = np.array([x["watertight"] for x in xs])
-                line.append(f"{key}: yield {ok}/{len(xs)} ({ok / len(xs):.0%}), median {np.median(t):.2f} s, max {t.max():.2f} s "
-                            f"(watertight median {np.median(w):.2f} s, max {w.max():.2f} s)")
+                line.append(f"{key}: yield {ok}/{len(xs)} ({ok / len(xs):.0%}), median {np.median(t):.2f} s, "
+                            f"max {t.max():.2f} s (watertight median {np.median(w):.2f} s, max {w.max():.2f} s)")
             print(" | ".join(line))
         if "--acceptance" in sys.argv:
             acceptance(meshes, Path(tmp))

@@ -59,9 +59,12 @@ class MetricsConfig:
     max_rel_diff: float = option(0.03, "Reject crosscheck_mismatch when |V_ray - V| / V exceeds this (the paper's 3%).")
     ray_grid: int = option(150, "Rays per side of each axis's grid (100-200 suffice).")
     ray_backend: str = option("auto", "Ray backend: auto (Embree when installed), embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
-    max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area on the source exceeds the source's bounding faces by more than this share.")
-    gwn_points: int = option(100_000, "Points of the Monte-Carlo winding-number cross-check (solid_method winding, or no ray estimate).")
-    closing_distance: float = option(0.01, "Output surface farther than this (normalized units) from the source is closing surface, left out of area_mismatch.")
+    max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area on the source exceeds "
+                                  "the source's bounding faces by more than this share.")
+    gwn_points: int = option(100_000, "Points of the Monte-Carlo winding-number cross-check "
+                             "(solid_method winding, or no ray estimate).")
+    closing_distance: float = option(0.01, "Output surface farther than this (normalized units) from the source "
+                                     "is closing surface, left out of area_mismatch.")
     area_samples: int = option(20_000, "Output surface points sampled to measure its closing share.")
 
 
@@ -170,7 +173,8 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
         raise Rejected("crosscheck_undefined", f"{3 - naxes} of 3 axes have most rays through holes ({method} count)", cols)
     cols["volume_rel_diff"] = abs(vray - volume) / volume
     if cols["volume_rel_diff"] > cfg.max_rel_diff:
-        raise Rejected("crosscheck_mismatch", f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} ({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})", cols)
+        raise Rejected("crosscheck_mismatch", f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} "
+                       f"({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})", cols)
     # area: closing surface (far from the source) aside, the rest against the source's bounding faces
     pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(vn, f, process=False), cfg.area_samples,
                                            seed=int(rng.integers(1 << 31)))

@@ -77,8 +77,10 @@ class WatertightConfig:
     remesh_max_resolution: int = option(192, "Finest remesh grid, for thin parts (the bound on a remesh's work).")
     remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
     max_surface_distance: float = option(0.01, "Distance (share of the diagonal) past which input surface outside the output counts as lost, and past which the output's median distance to the input fails it.")
-    remesh_sign: str = option("winding", "Inside/outside of the remesh tier: 'winding' (generalized winding number > 1/2) or 'parity' (the earlier ray-parity vote).", choices=("winding", "parity"))
-    sheets: str = option("drop", "Faces that bound no volume (winding number below 1/2 on both sides): 'drop' (no volume, area recorded) or 'reject'.", choices=("drop", "reject"))
+    remesh_sign: str = option("winding", "Inside/outside of the remesh tier: 'winding' (generalized winding number "
+                              "> 1/2) or 'parity' (the earlier ray-parity vote).", choices=("winding", "parity"))
+    sheets: str = option("drop", "Faces that bound no volume (winding number below 1/2 on both sides): "
+                         "'drop' (no volume, area recorded) or 'reject'.", choices=("drop", "reject"))
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
     ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
@@ -344,8 +346,8 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
                 sheet_area_share=sheet_area / cols["area_in"] if cols["area_in"] > 0 else 0.0,
                 internal_area=info.get("internal_area", 0.0))
     if cfg.sheets == "reject" and cols["sheet_area_share"] > SHEET_REJECT_SHARE:
-        raise Rejected("sheets", f"{cols['sheet_area_share']:.1%} of the area is single-sided sheets that bound no volume "
-                       "(watertight.sheets = 'reject')", cols)
+        raise Rejected("sheets", f"{cols['sheet_area_share']:.1%} of the area is single-sided sheets that bound "
+                       "no volume (watertight.sheets = 'reject')", cols)
     if _flat(out):
         raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
     mean_d, max_d = dist[0], dist[1]
@@ -375,5 +377,6 @@ STAGE = Stage(
     config=WatertightConfig,
     fields=FIELDS,
     run=run,
-    doc="Make a verified closed mesh for ground truth (tiers: closed, repair, remesh by winding number; optional ManifoldPlus).",
+    doc="Make a verified closed mesh for ground truth (tiers: closed, repair, remesh by winding number; "
+        "optional ManifoldPlus).",
 )

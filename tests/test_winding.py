@@ -112,7 +112,8 @@ def test_winding_remesh_area_within_1pct_of_analytic(name):
     assert watertight.verify(out) == ""
     if vol is None:  # a cap of 3% of the area cut by a plane: the solid is the sphere less the cap
         hcap = 0.06
-        vol = CASES["sphere"]["volume"] - math.pi * hcap**2 * (3 - hcap) / 3 * CASES["sphere"]["volume"] / (4 / 3 * math.pi)
+        ideal = 4 / 3 * math.pi
+        vol = CASES["sphere"]["volume"] * (1 - math.pi * hcap**2 * (3 - hcap) / 3 / ideal)
         s = CASES["sphere"]["mesh"]
         area = s.area * (1 - hcap / 2) + math.pi * (1 - (1 - hcap) ** 2)  # sphere less the cap's area, plus the disc
     assert out.volume == pytest.approx(vol, rel=VOLUME_REL_TOL)
@@ -177,7 +178,8 @@ def _metrics_on(src: trimesh.Trimesh, wt_mesh: trimesh.Trimesh, tmp_path, wt_row
     for p in d.values():
         p.mkdir(parents=True)
     npz_writer(np.asarray(src.vertices, float), np.asarray(src.faces, np.int64))(d["ingest"] / MESH_ARTIFACT)
-    npz_writer(np.asarray(wt_mesh.vertices, float), np.asarray(wt_mesh.faces, np.int64))(d["watertight"] / watertight.ARTIFACT)
+    wt_write = npz_writer(np.asarray(wt_mesh.vertices, float), np.asarray(wt_mesh.faces, np.int64))
+    wt_write(d["watertight"] / watertight.ARTIFACT)
     rows = {"ingest": {}, "watertight": wt_row, "normalize": {"center": [0.0, 0.0, 0.0], "scale": 1.0}}
     return metrics.run(AssetInput("t", rows, d), metrics.MetricsConfig(), np.random.default_rng(0))
 

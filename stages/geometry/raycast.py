@@ -84,7 +84,8 @@ def _fill_invalid(length: np.ndarray, invalid: np.ndarray) -> np.ndarray:
     return length[idx[0], idx[1]]
 
 
-def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float, return_faces: bool = False):
+def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float,
+                return_faces: bool = False):
     """All crossings of parallel rays ``origins + t d`` with the mesh.
 
     Returns

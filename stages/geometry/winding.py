@@ -66,6 +66,8 @@ ORIENT_MARGIN = 0.1
 APEX_LIFT = 0.25
 #: Where the cap's bound reaches 1/2 minus this, ``w_C`` is evaluated.
 BOUND_MARGIN = 0.05
+#: A cone is evaluated at a point where its bound reaches this (the rest is bounded).
+CONE_NEAR = 0.01
 #: Coarse lattice stride (grid cells) for the cap's bound and interpolation.
 COARSE_STRIDE = 4
 #: A coarse cell whose corners are farther than this many coarse cells from
@@ -101,6 +103,22 @@ def gwn(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarr
     return np.asarray(igl.fast_winding_number(np.ascontiguousarray(vertices, np.float64),
                                               np.ascontiguousarray(faces, np.int64),
                                               np.ascontiguousarray(points, np.float64)))
+
+
+def gwn_exact(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Exact generalized winding number (libigl's ``winding_number``), for the caps:
+    their long, thin fan triangles make the fast evaluation slower than the exact one
+    (33 vs 13 microseconds per point for a 199-triangle cap, measured)."""
+    import igl
+
+    if len(points) == 0 or len(faces) == 0:
+        return np.zeros(len(points))
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return np.asarray(igl.winding_number(np.ascontiguousarray(vertices[used], np.float64),
+                                         np.ascontiguousarray(remap[faces], np.int64),
+                                         np.ascontiguousarray(points, np.float64)))
 
 
 def face_samples(mesh: trimesh.Trimesh, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +255,8 @@ def caps(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarra
         tri = np.stack([vertices[et], vertices[es], np.broadcast_to(apex, (len(es), 3))], axis=1)
         area = float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2)
         radius = float(np.linalg.norm(np.concatenate([pts, apex[None]]) - apex, axis=1).max())
-        cones.append((apex, radius, area))
+        start = sum(len(x) for x in cap_faces) - len(es)
+        cones.append((apex, radius, area, start, start + len(es)))
     return np.concatenate(verts), np.concatenate(cap_faces).astype(np.int64), cones
 
 
@@ -254,11 +273,31 @@ def _coarse_bound(axes: list[np.ndarray], cones: list, stride: int) -> tuple[np.
     grow = stride * h * np.sqrt(3.0)
     C = np.stack(np.meshgrid(*ca, indexing="ij"), axis=-1).reshape(-1, 3)
     bound = np.zeros(len(C))
-    for apex, radius, area in cones:
+    for apex, radius, area, _, _ in cones:
         d = np.linalg.norm(C - apex, axis=1) - radius - grow
         with np.errstate(divide="ignore"):
             bound += np.where(d > 0, area / (4 * np.pi * np.maximum(d, 1e-300) ** 2), np.inf)
     return bound.reshape(tuple(len(a) for a in ca)), ca
+
+
+def _cap_winding(cv: np.ndarray, cf: np.ndarray, cones: list, pts: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``w_C`` at points, good enough to decide ``W - w_C > 1/2``: each cone is
+    evaluated exactly where its bound reaches CONE_NEAR; where the bound of
+    the others could still flip the decision, all of the cap is."""
+    wc = np.zeros(len(pts))
+    far = np.zeros(len(pts))
+    for apex, radius, area, a, b in cones:
+        d = np.linalg.norm(pts - apex, axis=1) - radius
+        with np.errstate(divide="ignore"):
+            bound = np.where(d > 0, area / (4 * np.pi * np.maximum(d, 1e-300) ** 2), np.inf)
+        near = bound >= CONE_NEAR
+        if near.any():
+            wc[near] += gwn_exact(cv, cf[a:b], pts[near])
+        far += np.where(near, 0.0, bound)
+    unsure = np.abs(W - wc - INSIDE) <= far
+    if unsure.any():
+        wc[unsure] = gwn_exact(cv, cf, pts[unsure])
+    return wc
 
 
 def _upsample(cells: np.ndarray, stride: int, shape: tuple) -> np.ndarray:
@@ -384,7 +423,7 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
             ni = np.argwhere(nodes)
             npts = np.stack([ca[k][ni[:, k]] for k in range(3)], axis=1)
             wc = np.zeros(hot.shape)
-            wc[nodes] = gwn(cv, cf, npts)
+            wc[nodes] = gwn_exact(cv, cf, npts)
             dc = np.zeros(hot.shape)
             dc[nodes] = point_distance(npts, cv, cf)
             h = float(axes[0][1] - axes[0][0])
@@ -411,7 +450,7 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
             n_cap = len(idx)
             if n_cap:
                 pts = np.stack([axes[k][idx[:, k]] for k in range(3)], axis=1)
-                wv = Wsel[exact] - gwn(cv, cf, pts)
+                wv = Wsel[exact] - _cap_winding(cv, cf, cones, pts, Wsel[exact])
                 w[exact] = wv
                 inside[exact] = wv > INSIDE
     idx = np.argwhere(need)
@@ -420,7 +459,8 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
         wv = gwn(soup.vertices, soup.faces, pts)
         w[need] = wv
         inside[need] = wv > INSIDE
-    stats = {"cones": len(cones), "cap_evaluations": int(n_cap), "cap_interpolated": n_interp, "direct_evaluations": int(len(idx)),
+    stats = {"cones": len(cones), "cap_evaluations": int(n_cap), "cap_interpolated": n_interp,
+             "direct_evaluations": int(len(idx)),
              "invalid_ray_share": float(1.0 - valid.mean())}
     return inside, w, stats
 
@@ -493,7 +533,8 @@ def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int 
         return None, info
     # crossing points: a 6-neighbour on the other side
     st = ndimage.generate_binary_structure(3, 1)
-    cross = (ndimage.binary_dilation(inside, st) & ~inside) | (inside & ~ndimage.binary_erosion(inside, st, border_value=0))
+    cross = (ndimage.binary_dilation(inside, st) & ~inside) | \
+        (inside & ~ndimage.binary_erosion(inside, st, border_value=0))
     idx = np.argwhere(cross)
     pts = np.stack([axes[k][idx[:, k]] for k in range(3)], axis=1)
     d = point_distance(pts, soup.vertices, soup.faces[boundary])
