@@ -16,7 +16,7 @@ from geom_helpers import run_chain  # noqa: E402
 from stages import metrics, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
 from stages.geometry import winding  # noqa: E402
-from stages.ingest import MESH_ARTIFACT, npz_writer  # noqa: E402
+from stages.ingest import MESH_ARTIFACT, npz_writer  # noqa: E402  (kept writer alias of stages.artifacts)
 
 #: Stated accuracies (issue 11).
 AREA_REL_TOL = 0.01  # winding remesh area vs analytic, synthetic cases
