@@ -61,7 +61,7 @@ class MetricsConfig:
     ray_backend: str = option("auto", "Ray backend: auto (Embree when installed), embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
     max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area on the source exceeds "
                                   "the source's bounding faces by more than this share.")
-    gwn_points: int = option(100_000, "Points of the Monte-Carlo winding-number cross-check "
+    gwn_points: int = option(50_000, "Points of the Monte-Carlo winding-number cross-check "
                              "(solid_method winding, or no ray estimate).")
     closing_distance: float = option(0.01, "Output surface farther than this (normalized units) from the source "
                                      "is closing surface, left out of area_mismatch.")
@@ -165,7 +165,9 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
     )
     if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
         ref = trimesh.Trimesh(vn, f, process=False)
-        osrc, _ = winding.oriented_source(src.vertices, src.faces)
+        # the watertight row says whether any open part was flipped or any face is a sheet
+        osrc, _ = winding.oriented_source(src.vertices, src.faces, sheets=bool(wt.get("sheet_area")),
+                                          orient=wt.get("parts_flipped") != 0)
         vg, se = winding.monte_carlo_volume(osrc.vertices, osrc.faces, cfg.gwn_points, rng, reference=ref)
         cols.update(volume_gwn=vg, volume_gwn_stderr=se, ray_method="gwn", volume_ray=vg)
         vray = vg

@@ -183,17 +183,27 @@ def tier_remesh(v, f, cfg, rng):
     eps = winding.OFFSET_REL * diag
     info["parts_flipped"] = winding.orient_parts(parts, eps)
     soup = trimesh.util.concatenate(parts)
-    others = [trimesh.util.concatenate(closed)] if closed else []
+    # the open parts' winding numbers at their face samples, then the closed parts' added
+    own = winding.side_winding(soup, eps)
+    if closed:
+        allc = trimesh.util.concatenate(closed)
+        back, front = winding.face_samples(soup, eps)
+        extra_w = winding.gwn(allc.vertices, allc.faces, np.concatenate([back.reshape(-1, 3), front.reshape(-1, 3)]))
+        extra_w = extra_w.reshape(2, len(soup.faces), -1)
+        sides = (own[0] + extra_w[0], own[1] + extra_w[1])
+    else:
+        sides = own
     # sheets bound no volume: they leave the field, and the surface the output must not lose
-    kept, cls = winding.without_sheets(soup, eps, others)
+    kept, cls = winding.without_sheets(soup, eps, sides=sides)
     info["sheet_area"] = float(soup.area_faces[cls == winding.SHEET].sum())
     info["internal_area"] = float(soup.area_faces[cls == winding.INTERNAL].sum())
     info["check_surface"] = trimesh.util.concatenate(closed + ([kept] if len(kept.faces) else []))
     extra, res = [], None
     if len(kept.faces):
-        soup = kept
-        wb, wf = winding.side_winding(soup, eps)
-        bounding = winding.classify_faces(wb, wf) == winding.BOUNDARY
+        if (cls == winding.SHEET).any():
+            soup = kept
+            own = winding.side_winding(soup, eps)
+        bounding = winding.classify_faces(*own) == winding.BOUNDARY
         m, rinfo = winding.winding_remesh(soup, bounding, cfg.remesh_resolution, cfg.remesh_max_resolution,
                                           cfg.remesh_min_cells_across, seed=int(rng.integers(1 << 31)),
                                           backend=cfg.ray_backend)

@@ -156,9 +156,10 @@ def classify_faces(wb: np.ndarray, wf: np.ndarray) -> np.ndarray:
     return out
 
 
-def without_sheets(mesh: trimesh.Trimesh, eps: float, others=()) -> tuple[trimesh.Trimesh, np.ndarray]:
-    """``mesh`` less its sheet faces (classified with ``others`` in the field); returns (mesh, class per face)."""
-    wb, wf = side_winding(mesh, eps, others)
+def without_sheets(mesh: trimesh.Trimesh, eps: float, others=(), sides=None) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """``mesh`` less its sheet faces (classified with ``others`` in the field; ``sides``: the
+    winding numbers of ``mesh`` + ``others`` at its samples when known); returns (mesh, class per face)."""
+    wb, wf = sides if sides is not None else side_winding(mesh, eps, others)
     cls = classify_faces(wb, wf)
     kept = trimesh.Trimesh(mesh.vertices, mesh.faces[cls != SHEET], process=False)
     kept.remove_unreferenced_vertices()
@@ -180,12 +181,14 @@ def orient_parts(parts: list[trimesh.Trimesh], eps: float) -> int:
     return flipped
 
 
-def oriented_source(vertices: np.ndarray, faces: np.ndarray, sheets: bool = True) -> tuple[trimesh.Trimesh, int]:
+def oriented_source(vertices: np.ndarray, faces: np.ndarray, sheets: bool = True,
+                    orient: bool = True) -> tuple[trimesh.Trimesh, int]:
     """The source as the winding number sees it: coincident vertices merged,
     duplicate and degenerate faces dropped, each part consistently wound,
     closed parts outward (an inward part inside another stays: a cavity),
     open parts oriented by ``orient_parts`` and, with ``sheets`` True, sheet
-    faces removed (``without_sheets``). Returns (mesh, parts flipped)."""
+    faces removed (``without_sheets``); ``orient`` False skips the open
+    parts' orientation (known to flip none). Returns (mesh, parts flipped)."""
     from stages.geometry import repair
 
     mesh, _, _ = repair.cleaned(vertices, faces)
@@ -202,7 +205,8 @@ def oriented_source(vertices: np.ndarray, faces: np.ndarray, sheets: bool = True
             flipped += 1
     opened = [p for p in parts if not any(p is c for c in closed)]
     eps = OFFSET_REL * float(np.linalg.norm(mesh.extents))
-    flipped += orient_parts(opened, eps)
+    if orient:
+        flipped += orient_parts(opened, eps)
     out = trimesh.util.concatenate(parts) if parts else mesh
     if opened and sheets:
         out, _ = without_sheets(out, eps)
