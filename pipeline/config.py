@@ -35,11 +35,23 @@ def _default_workers() -> int:
 
 
 @dataclass(frozen=True)
+class RayConfig:
+    """The Ray executor's settings (``[runner.ray]``); none of it changes a result."""
+
+    address: str = option("", "Ray cluster address (host:6379 or ray://host:10001); empty: $RAY_ADDRESS, else a local cluster.", significant=False)
+    num_cpus: float = option(1.0, "CPUs each CPU-stage task reserves.", significant=False)
+    task_gpus: float = option(0.0, "GPUs each CPU-stage task reserves (e.g. 0.25 lets render use a GPU's EGL).", significant=False)
+    gpus_per_actor: float = option(1.0, "GPUs each model actor (reconstruct model backends, features) reserves.", significant=False)
+    actors: int = option(0, "Model actors per stage; 0: one per gpus_per_actor GPUs in the cluster (at least 1).", significant=False)
+    max_in_flight: int = option(2, "Assets queued on one model actor at a time (the next loads while one infers).", significant=False)
+
+
+@dataclass(frozen=True)
 class RunnerConfig:
     """How assets are executed; none of it changes a result."""
 
     workers: int = option(_default_workers(), "Worker processes (default: CPU count); 0 runs in this process, for debugging.", significant=False)
-    executor: str = option("process", "Where assets run: process (isolated worker processes) or inprocess; "
+    executor: str = option("process", "Where assets run: process (isolated worker processes), ray (a Ray cluster) or inprocess; "
                            "--workers 0 always runs in-process. Other executors plug in by registration.",
                            significant=False, choices=EXECUTORS)
     timeout_s: float = option(900.0, "Per-asset wall-clock limit in seconds (worker processes only).", significant=False)
@@ -47,6 +59,7 @@ class RunnerConfig:
     max_tasks_per_worker: int = option(200, "Recycle a worker process after this many assets.", significant=False)
     flush_rows: int = option(64, "Write a manifest part after this many finished rows.", significant=False)
     flush_seconds: float = option(30.0, "... or after this many seconds, whichever comes first.", significant=False)
+    ray: RayConfig = option(RayConfig(), "Ray executor settings: the [runner.ray] table.", significant=False)
 
     def __post_init__(self):
         check_config(self, "runner", workers=(0, 4096), timeout_s=(1e-3, None), memory_mb=(0, None),
@@ -123,6 +136,13 @@ def _coerce(value, annotation):
     return value
 
 
+def _nested_type(annotation):
+    """The dataclass a field holds (``runner.ray``), or None."""
+    if isinstance(annotation, str):
+        annotation = globals().get(annotation, annotation)
+    return annotation if dataclasses.is_dataclass(annotation) and isinstance(annotation, type) else None
+
+
 def build_config(config_type: type, values: dict, where: str):
     """Instantiate ``config_type`` from ``values``, checking keys and types.
 
@@ -138,6 +158,12 @@ def build_config(config_type: type, values: dict, where: str):
         if key not in fields:
             raise ConfigError(f"{where}: unknown key {key!r}; known keys: {', '.join(sorted(fields))}")
         f = fields[key]
+        nested = _nested_type(f.type)
+        if nested is not None:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: key {key!r} must be a table of {nested.__name__} fields, got {value!r}")
+            kwargs[key] = build_config(nested, value, f"{where[:-1]}.{key}]" if where.endswith("]") else f"{where}.{key}")
+            continue
         if not _type_ok(value, f.type):
             raise ConfigError(f"{where}: key {key!r} must be {f.type}, got {value!r} ({type(value).__name__})")
         choices = f.metadata.get("choices")
@@ -242,8 +268,10 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
             top[parts[0]] = value
         elif len(parts) == 2 and parts[0] in tables:
             tables[parts[0]][parts[1]] = value
+        elif len(parts) == 3 and parts[:2] == ["runner", "ray"]:
+            tables["runner"].setdefault("ray", {})[parts[2]] = value
         else:
-            raise ConfigError(f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}")
+            raise ConfigError(f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, runner.ray.<field>=, export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}")
     if source is not None:
         top["source"] = str(source)
     if not isinstance(top["seed"], int) or isinstance(top["seed"], bool):

@@ -352,3 +352,14 @@ def make_executor(name: str, workers: int, runner_cfg):
     if name not in EXECUTORS:
         raise KeyError(f"unknown executor {name!r}; registered: {', '.join(EXECUTORS)}")
     return EXECUTORS[name](workers, runner_cfg)
+
+
+def _ray(workers: int, runner_cfg):
+    # Ray is imported only when this executor is used (pip install 'volsurf[ray]')
+    from pipeline.executors_ray import RayExecutor
+
+    return RayExecutor(runner_cfg)
+
+
+_ray.checks_nodes = True  # runs each stage's preflight on every node, not in the driver
+register_executor("ray", _ray)

@@ -43,7 +43,7 @@ from stages.base import Unavailable, require
 
 log = logging.getLogger("volsurf")
 #: Packages whose versions are recorded in every run's metadata.
-RECORDED_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "pyvista", "vtk", "pymeshlab", "pyarrow", "typer", "embreex")
+RECORDED_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "pyvista", "vtk", "pymeshlab", "pyarrow", "typer", "embreex", "ray")
 
 
 class FailFast(Exception):
@@ -148,6 +148,8 @@ class Runner(Dataset):
 
     def __init__(self, domain: DomainConfig, out: Path, stages: list | None = None, options: RunOptions | None = None):
         super().__init__(domain, out, stages)
+        # absolute: workers on other nodes (Ray) or in other working directories read these paths
+        self.root = self.root.absolute()
         self.opts = options or RunOptions()
         self.run_id = f"{utcnow():%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex[:6]}"
         self._seq = 0
@@ -319,6 +321,9 @@ class Runner(Dataset):
         wanted = [i for i in plan.todo if st.wants is None or st.wants(i.inp)]
         if not wanted:
             return plan, None
+        workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
+        if workers != 0 and getattr(EXECUTORS.get(self.domain.runner.executor), "checks_nodes", False):
+            return plan, None  # a cluster executor runs these checks on every node itself (execute)
         try:
             for what, modules, install in st.dependencies(self.cfg(stage)):
                 require(what, modules, install)
@@ -348,6 +353,13 @@ class Runner(Dataset):
         stage = plan.stage
         st = self.by_name[stage]
         executor = self.executor_for(plan)
+        if plan.todo and hasattr(executor, "preflight"):
+            try:  # every node runs the stage's preflight and checks it sees the output folder
+                self.extra_info.setdefault("preflight", {})[stage] = executor.preflight(
+                    st, self.cfg(stage), self.artifact_root(stage))
+            except BaseException:
+                executor.close()
+                raise
         buffer: list[dict] = []
         extra: dict[str, list[dict]] = {name: [] for name in st.tables}
         last_flush = time.monotonic()
@@ -379,6 +391,8 @@ class Runner(Dataset):
                     raise FailFast(f"{stage} failed on {item.asset_id}: {row['reason']}: {row['error']}")
         finally:
             executor.close()
+            if hasattr(executor, "info"):
+                self.extra_info.setdefault("executor", {})[stage] = executor.info()
             self._flush(stage, buffer, extra)
             for tmp in plan.tmps:
                 if tmp.exists():

@@ -331,6 +331,10 @@ class Stage:
       needs what ``preflight`` checks (a model, say). When the preflight is
       :class:`Unavailable`, the assets that do not want it still run and the
       others stay pending; None: every asset wants it.
+    accelerated : callable, optional
+      ``accelerated(cfg) -> bool``: the stage runs a model (on a GPU when
+      there is one) for this config. A Ray run serves such a stage from a
+      pool of long-lived actors that load the model once.
     """
 
     name: str
@@ -358,6 +362,7 @@ class Stage:
         if self.extra_requires is not None:
             out += list(self.extra_requires(cfg))
         return out
+    accelerated: Callable | None = None
 
     @property
     def schema(self) -> pa.Schema:
@@ -366,6 +371,24 @@ class Stage:
     def table_key(self, table: str) -> tuple:
         """The natural key of an extra table, besides ``asset_id``."""
         return tuple(self.table_keys.get(table, (self.tables[table][0].name,)))
+
+
+#: Models this process loaded, by key: one per process (a worker, an actor).
+MODEL_LOADS: dict = {}
+_MODEL_CACHE: dict = {}
+
+
+def cached_model(key: tuple, loader: Callable[[], Any]):
+    """The model ``loader()`` returns, loaded once per process per ``key``.
+
+    A worker process or a Ray actor serves many assets; the load (seconds
+    to minutes for a real checkpoint) happens on its first asset only.
+    ``MODEL_LOADS`` counts the loads, for the run record and the tests.
+    """
+    if key not in _MODEL_CACHE:
+        _MODEL_CACHE[key] = loader()
+        MODEL_LOADS[repr(key)] = MODEL_LOADS.get(repr(key), 0) + 1
+    return _MODEL_CACHE[key]
 
 
 def config_fields(config_type: type) -> list[dataclasses.Field]:

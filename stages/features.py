@@ -23,7 +23,8 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import ConfigValueError, Rejected, Stage, StageResult, Unavailable, check_config, option, require
+from stages.base import (ConfigValueError, Rejected, Stage, StageResult, Unavailable, cached_model, check_config, option,
+                         require)
 
 ARTIFACT = "features.npy"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -36,7 +37,6 @@ HOW_TO = (
 #: What the stage imports beyond the core dependencies, and how to install it.
 REQUIRES = ("torch", "transformers")
 INSTALL = "pip install torch 'transformers>=4.56'"
-_MODELS: dict = {}  # (model, device) -> (model, processor facts), one load per worker process
 
 
 @dataclass(frozen=True)
@@ -79,12 +79,8 @@ def load(model: str, device: str = "auto"):
         raise Unavailable(f"features: no model configured; {HOW_TO}")
     torch, cls = _require()
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    key = (model, dev)
-    if key not in _MODELS:
-        kwargs = {"local_files_only": True} if Path(model).exists() else {}
-        m = cls.from_pretrained(model, **kwargs).to(dev).eval()
-        _MODELS[key] = m
-    return _MODELS[key], dev
+    kwargs = {"local_files_only": True} if Path(model).exists() else {}
+    return cached_model(("features", model, dev), lambda: cls.from_pretrained(model, **kwargs).to(dev).eval()), dev
 
 
 def preprocess(images: list[np.ndarray], masks: list[np.ndarray], size: int) -> np.ndarray:
@@ -178,4 +174,5 @@ STAGE = Stage(
     optional=True,
     requires=REQUIRES,
     install=INSTALL,
+    accelerated=lambda cfg: True,
 )

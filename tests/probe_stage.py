@@ -29,6 +29,7 @@ class ProbeConfig:
     raise_: tuple = option((), "Ingest indices that raise.", significant=False)
     reject: tuple = option((), "Ingest indices that are rejected.", significant=False)
     views: int = option(3, "Rows of the probe_views table per asset.")
+    actor: bool = option(False, "Declare the stage accelerated: a Ray run serves it from actors.", significant=False)
 
 
 def _index(inp) -> int:
@@ -79,4 +80,5 @@ STAGE = Stage(
                             pa.field("file", pa.string())]},
     path_columns=("file",),
     table_keys={"probe_views": ("view",)},
+    accelerated=lambda cfg: cfg.actor,
 )

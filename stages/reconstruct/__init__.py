@@ -156,4 +156,5 @@ STAGE = Stage(
     preflight=preflight,
     extra_requires=lambda cfg: [(f"reconstruct backend {cfg.backend!r}", BACKENDS[cfg.backend].requires,
                                  BACKENDS[cfg.backend].install)],
+    accelerated=lambda cfg: BACKENDS[cfg.backend].load is not None,  # the model backends
 )

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.base import Unavailable
+from stages.base import Unavailable, cached_model
 
 
 def to_numpy(x) -> np.ndarray:
@@ -46,7 +46,8 @@ def load_pretrained(backend: str, model: str, device: str, import_class, install
     except ImportError as exc:
         raise Unavailable(f"reconstruct backend {backend!r} is not installed ({exc}): {install}") from exc
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    return cls.from_pretrained(model).to(dev).eval(), dev
+    # once per process: a worker or a Ray actor serves many assets with one load
+    return cached_model((backend, model, dev), lambda: cls.from_pretrained(model).to(dev).eval()), dev
 
 
 @contextmanager

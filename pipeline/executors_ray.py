@@ -1,0 +1,554 @@
+"""The Ray executor: the same ``run(tasks) -> Outcomes`` on a Ray cluster.
+
+CPU stages run as Ray tasks (``runner.ray.num_cpus``, ``task_gpus`` and
+``runner.memory_mb`` as the memory resource), at most as many in flight as
+the cluster has slots for, so a task's clock starts when it can start. A
+stage that runs a model (``Stage.accelerated(cfg)``: reconstruct's model
+backends, features) runs in a pool of long-lived actors
+(``runner.ray.actors``, ``gpus_per_actor``, ``max_in_flight``) that load
+the model once and serve many assets.
+
+Failures map to the process pool's reasons: an asset past
+``runner.timeout_s`` is ``timeout`` (its task is cancelled, its actor
+killed and replaced), an allocation past ``runner.memory_mb`` (a soft
+``RLIMIT_DATA`` above the worker's own footprint) or Ray's memory monitor
+is ``out_of_memory``, a worker that dies is ``worker_crashed`` with the
+tail of its stderr. Ray retries nothing (``max_retries=0``): retries across
+runs are the runner's (``runner.max_attempts``).
+
+The driver stays the only writer of manifests and the only judge of what
+is done: workers write artifacts into the temporary folder the runner
+names, on the shared output folder, and return rows. Before a stage runs,
+every node runs the stage's preflight and checks that it sees the output
+folder at the same path (:class:`ClusterError`, exit code 2, otherwise).
+"""
+
+from __future__ import annotations
+
+import collections
+import faulthandler
+import os
+import resource
+import socket
+import time
+import uuid
+from pathlib import Path
+
+from pipeline.config import ConfigError
+from pipeline.executors import STDERR_TAIL, Outcome, Task, execute
+from stages.base import Unavailable
+
+#: How long one ``ray.wait`` blocks before the clocks are checked (seconds).
+POLL_S = 0.2
+#: How long each warm-up task holds its slot (seconds).
+WARM_HOLD_S = 0.5
+INSTALL_HINT = "pip install 'volsurf[ray]' (or pip install ray)"
+#: Names of the facts a node check returns that are about the node, not the stage.
+SHARED_FIX = (
+    "every Ray node must see the output folder at the same path: put OUT on a shared filesystem (NFS, Lustre, "
+    "CephFS...) mounted at the same mount point on every node, or run on one machine"
+)
+
+
+class ClusterError(ConfigError):
+    """The cluster cannot run this stage as configured (the message names the fix)."""
+
+
+def require_ray():
+    """The ``ray`` module, or :class:`Unavailable` with the install command."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise Unavailable(f"runner.executor = \"ray\" needs Ray ({exc}): {INSTALL_HINT}") from exc
+    return ray
+
+
+def ray_version() -> str | None:
+    try:
+        from importlib import metadata
+
+        return metadata.version("ray")
+    except Exception:  # noqa: BLE001 - not installed
+        return None
+
+
+def connect(address: str = ""):
+    """Join the cluster at ``address`` (else ``$RAY_ADDRESS``, else start a local one)."""
+    ray = require_ray()
+    if not ray.is_initialized():
+        addr = address or os.environ.get("RAY_ADDRESS") or None
+        try:
+            ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except ConnectionError as exc:
+            raise ClusterError(f"cannot reach the Ray cluster at {addr!r} ({exc}): start one with `ray start --head` "
+                               "and pass --ray-address host:6379 (or set RAY_ADDRESS)") from exc
+    return ray
+
+
+# ------------------------------------------------------------------ worker side
+def _map_gpu() -> dict:
+    """Point VTK's EGL device and torch at the GPU Ray gave this worker."""
+    import ray
+
+    ids = [str(i) for i in ray.get_gpu_ids()]
+    facts = {"host": socket.gethostname(), "node_id": ray.get_runtime_context().get_node_id(), "gpu_ids": ids}
+    if ids:
+        # Ray narrows CUDA_VISIBLE_DEVICES to these ids (so torch's cuda:0 is
+        # the first of them); EGL enumerates every device, so it needs the id.
+        os.environ["VTK_DEFAULT_EGL_DEVICE_INDEX"] = ids[0]
+        facts["egl_device"] = ids[0]
+        facts["cuda_visible_devices"] = os.environ.get("CUDA_VISIBLE_DEVICES")
+        try:
+            import torch
+
+            if torch.cuda.is_available():
+                torch.cuda.set_device(0)
+                facts["torch_device"] = f"cuda:0 ({torch.cuda.get_device_name(0)})"
+        except ImportError:
+            pass
+    return facts
+
+
+def _vm_data_bytes() -> int:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmData:"):
+                    return int(line.split()[1]) << 10
+    except OSError:
+        pass
+    return 0
+
+
+def run_one(task: Task, memory_mb: int) -> Outcome:
+    """Run one task in this (reused) worker: stderr to ``<out_dir>.stderr`` on
+    the shared folder, a soft data limit ``memory_mb`` above what the worker
+    already holds, both undone afterwards."""
+    stderr_path = task.out_dir + ".stderr"
+    saved = os.dup(2)
+    fd = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    os.dup2(fd, 2)
+    os.close(fd)
+    faulthandler.enable(file=2, all_threads=False)  # a fatal signal leaves its name in the tail
+    old = resource.getrlimit(resource.RLIMIT_DATA)
+    try:
+        if memory_mb > 0:
+            cap = _vm_data_bytes() + (int(memory_mb) << 20)
+            hard = old[1]
+            if hard == resource.RLIM_INFINITY or cap <= hard:
+                resource.setrlimit(resource.RLIMIT_DATA, (cap, hard))
+        _map_gpu()
+        return execute(task)
+    finally:
+        try:
+            resource.setrlimit(resource.RLIMIT_DATA, old)
+        except (ValueError, OSError):
+            pass
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def node_check(stage_ref: str, cfg, token_path: str, token: str, run_preflight: bool) -> dict:
+    """On one node: the GPU mapping, the shared-folder check and the stage's preflight."""
+    from pipeline.registry import resolve_ref
+
+    facts = _map_gpu()
+    try:
+        facts["shared"] = Path(token_path).read_text() == token
+    except OSError:
+        facts["shared"] = False
+    stage = resolve_ref(stage_ref)
+    if run_preflight and facts["shared"]:
+        from stages.base import require
+
+        try:  # the runner's preflight, here on this node: declared modules, then the stage's own check
+            for what, modules, install in stage.dependencies(cfg):
+                require(what, modules, install)
+            if stage.preflight is not None:
+                facts["preflight"] = stage.preflight(cfg)
+        except Unavailable as exc:
+            facts["unavailable"] = str(exc)
+    return facts
+
+
+class StageActor:
+    """A long-lived worker for a model stage: checks itself once, loads the
+    model on its first asset (``stages.base.cached_model``), serves many."""
+
+    def __init__(self, stage_ref: str, cfg, token_path: str, token: str, memory_mb: int):
+        self.memory_mb = memory_mb
+        try:
+            self.facts = node_check(stage_ref, cfg, token_path, token, True)
+        except Exception as exc:  # noqa: BLE001 - reported to the driver as the actor's facts
+            self.facts = {"host": socket.gethostname(), "shared": True, "unavailable": f"{type(exc).__name__}: {exc}"}
+
+    def ready(self) -> dict:
+        return self.facts
+
+    def run(self, task: Task) -> Outcome:
+        return run_one(task, self.memory_mb)
+
+    def model_loads(self) -> dict:
+        from stages.base import MODEL_LOADS
+
+        return dict(MODEL_LOADS)
+
+
+def _warm(stage_ref: str, hold_s: float) -> int:
+    from pipeline.registry import resolve_ref
+
+    t0 = time.monotonic()
+    resolve_ref(stage_ref)
+    time.sleep(max(0.0, hold_s - (time.monotonic() - t0)))  # held, so each slot gets its own worker
+    return os.getpid()
+
+
+# ------------------------------------------------------------------ driver side
+def _tail(path: str) -> str:
+    """The end of a task's stderr, without faulthandler's list of extension modules."""
+    try:
+        with open(path, "rb") as fh:
+            text = fh.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+    lines = [ln for ln in text.splitlines() if not ln.startswith("Extension modules:")]
+    return "\n".join(lines).strip()[-STDERR_TAIL:]
+
+
+def _fatal(tail: str) -> str | None:
+    """faulthandler's ``Fatal Python error: Aborted`` line, with the signal's name."""
+    names = {"Aborted": "SIGABRT", "Segmentation fault": "SIGSEGV", "Bus error": "SIGBUS",
+             "Floating-point exception": "SIGFPE", "Illegal instruction": "SIGILL"}
+    for ln in tail.splitlines():
+        if ln.startswith("Fatal Python error:"):
+            what = ln.split(":", 1)[1].strip()
+            return f"{what} ({names[what]})" if what in names else what
+    return None
+
+
+def _drop(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+class _Actor:
+    def __init__(self, handle, index: int):
+        self.handle, self.index = handle, index
+        self.ready_ref = handle.ready.remote()
+        self.facts: dict | None = None
+        self.queue: collections.deque = collections.deque()  # (task, ref); the head is running
+        self.started = 0.0
+
+
+class RayExecutor:
+    """Run tasks on a Ray cluster (see the module docstring).
+
+    Parameters
+    ----------
+    runner_cfg : RunnerConfig
+      ``timeout_s``, ``memory_mb`` and the ``ray`` table.
+    address : str, optional
+      Cluster address; overrides ``runner.ray.address``.
+    """
+
+    def __init__(self, runner_cfg, address: str | None = None):
+        self.cfg = runner_cfg
+        self.rcfg = runner_cfg.ray
+        self.ray = connect(address or self.rcfg.address)
+        self.timeout_s = float(runner_cfg.timeout_s)
+        self.memory_mb = int(runner_cfg.memory_mb)
+        self.actors: list[_Actor] = []
+        self.stage_ref: str | None = None
+        self.stage_cfg = None
+        self.accelerated = False
+        self.token: tuple[str, str] | None = None
+        self._info: dict = {"ray_version": ray_version(), "address": self._address()}
+        self._spawned = 0
+        self._inflight: dict = {}
+
+    def _address(self) -> str | None:
+        try:
+            return self.ray.get_runtime_context().gcs_address
+        except Exception:  # noqa: BLE001 - informational only
+            return None
+
+    # --------------------------------------------------------------- resources
+    def _nodes(self) -> list[dict]:
+        return [n for n in self.ray.nodes() if n.get("Alive") and n.get("Resources", {}).get("CPU", 0) > 0]
+
+    def _actor_gpus(self) -> float:
+        total = self.ray.cluster_resources().get("GPU", 0.0)
+        return float(self.rcfg.gpus_per_actor) if total > 0 else 0.0
+
+    def _check_fits(self, accelerated: bool) -> None:
+        nodes = self._nodes()
+        if not nodes:
+            raise ClusterError("the Ray cluster has no alive node with CPUs: start workers with `ray start --address HEAD:6379`")
+        most = lambda r: max(n["Resources"].get(r, 0.0) for n in nodes)  # noqa: E731
+        need_mem = self.memory_mb * 2**20
+        if self.memory_mb > 0 and need_mem > most("memory"):
+            raise ClusterError(f"runner.memory_mb={self.memory_mb} is more than any Ray node offers "
+                               f"({most('memory') / 2**20:.0f} MiB): lower runner.memory_mb")
+        cpus = self.rcfg.num_cpus
+        if cpus > most("CPU"):
+            raise ClusterError(f"runner.ray.num_cpus={cpus:g} is more than any Ray node has ({most('CPU'):g}): lower it")
+        gpus = self._actor_gpus() if accelerated else self.rcfg.task_gpus
+        if gpus > most("GPU") and (not accelerated or gpus > 0):
+            which = "gpus_per_actor" if accelerated else "task_gpus"
+            raise ClusterError(f"runner.ray.{which}={gpus:g} is more than any Ray node has ({most('GPU'):g}): lower it")
+
+    def _options(self, gpus: float) -> dict:
+        opts = {"num_cpus": self.rcfg.num_cpus, "num_gpus": gpus}
+        if self.memory_mb > 0:
+            opts["memory"] = self.memory_mb * 2**20
+        return opts
+
+    def _capacity(self) -> int:
+        res = self.ray.cluster_resources()
+        slots = res.get("CPU", 1.0) / max(self.rcfg.num_cpus, 1e-9)
+        if self.rcfg.task_gpus > 0:
+            slots = min(slots, res.get("GPU", 0.0) / self.rcfg.task_gpus)
+        if self.memory_mb > 0:
+            slots = min(slots, res.get("memory", 0.0) / (self.memory_mb * 2**20))
+        return max(1, int(slots + 1e-9))
+
+    # --------------------------------------------------------------- preflight
+    def preflight(self, stage, cfg, folder: Path) -> dict:
+        """Check every node (or, for a model stage, start the actor pool, each
+        actor checking itself); returns the facts for the run record."""
+        from pipeline.registry import stage_ref
+
+        self.stage_ref, self.stage_cfg = stage_ref(stage), cfg
+        self.accelerated = bool(stage.accelerated and stage.accelerated(cfg))
+        self._check_fits(self.accelerated)
+        folder = Path(folder).resolve()
+        folder.mkdir(parents=True, exist_ok=True)
+        from manifests.io import tmp_name
+
+        token_path = folder / tmp_name("shared-check")
+        token = uuid.uuid4().hex
+        token_path.write_text(token)
+        self.token = (str(token_path), token)
+        try:
+            if self.accelerated:
+                facts = self._start_actors()
+            else:
+                facts = self._check_nodes(stage)
+        except BaseException:
+            _drop(str(token_path))
+            raise
+        bad = [f for f in facts if not f.get("shared")]
+        if bad:
+            hosts = ", ".join(sorted({f.get("host", "?") for f in bad}))
+            raise ClusterError(f"Ray node(s) {hosts} cannot see the output folder {folder}: {SHARED_FIX}")
+        missing = [f for f in facts if f.get("unavailable")]
+        if missing:
+            raise Unavailable(f"on Ray node {missing[0].get('host', '?')}: {missing[0]['unavailable']}")
+        self._info.update(nodes=len(self._nodes()), checks=facts)
+        if self.accelerated:
+            self._info.update(actors=len(self.actors), gpus_per_actor=self._actor_gpus())
+        else:
+            self._info.update(task_slots=self._capacity())
+        out = dict(facts[0].get("preflight") or {})
+        out["ray_nodes"] = [{k: v for k, v in f.items() if k != "preflight"} for f in facts]
+        return out
+
+    def _check_nodes(self, stage) -> list[dict]:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        check = self.ray.remote(node_check)
+        refs = [check.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote(self.stage_ref, self.stage_cfg, *self.token, True) for n in self._nodes()]
+        facts = self.ray.get(refs)
+        # start one worker per slot with the stage imported, so no asset's clock pays for it
+        warm = self.ray.remote(_warm).options(**self._options(self.rcfg.task_gpus), max_retries=0)
+        self.ray.get([warm.remote(self.stage_ref, WARM_HOLD_S) for _ in range(self._capacity())])
+        return facts
+
+    def _new_actor(self) -> _Actor:
+        cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus()), max_restarts=0, max_task_retries=0)
+        handle = cls.remote(self.stage_ref, self.stage_cfg, *self.token, self.memory_mb)
+        self._spawned += 1
+        return _Actor(handle, self._spawned - 1)
+
+    def _n_actors(self) -> int:
+        if self.rcfg.actors > 0:
+            return int(self.rcfg.actors)
+        gpus = self._actor_gpus()
+        total = self.ray.cluster_resources().get("GPU", 0.0)
+        return max(1, int(total / gpus + 1e-9)) if gpus > 0 else 1
+
+    def _start_actors(self) -> list[dict]:
+        self.actors = [self._new_actor() for _ in range(self._n_actors())]
+        facts = []
+        for a in self.actors:
+            try:
+                a.facts = self.ray.get(a.ready_ref)
+            except self.ray.exceptions.RayError as exc:
+                a.facts = {"shared": True, "unavailable": f"the actor died while starting: {exc}"}
+            facts.append(a.facts)
+        return facts
+
+    # --------------------------------------------------------------- outcomes
+    def _failure(self, task: Task, exc, started: float) -> Outcome:
+        ex = self.ray.exceptions
+        if isinstance(exc, ex.OutOfMemoryError):
+            reason, error = "out_of_memory", "Ray's memory monitor killed the worker (node memory nearly full)"
+        elif isinstance(exc, ex.TaskCancelledError):
+            reason, error = "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s"
+        elif isinstance(exc, ex.RayTaskError):
+            reason, error = "exception", str(exc)[-STDERR_TAIL:]
+        else:  # WorkerCrashedError, ActorDiedError, NodeDiedError, ObjectLostError...
+            fatal = _fatal(_tail(task.out_dir + ".stderr"))
+            why = fatal or f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+            reason, error = "worker_crashed", f"Ray worker process died ({why})"
+        return self._failed(task, reason, error, started)
+
+    def _failed(self, task: Task, reason: str, error: str, started: float) -> Outcome:
+        tail = _tail(task.out_dir + ".stderr")
+        if tail:
+            error = f"{error}\nstderr tail:\n{tail}"
+        return Outcome(task_id=task.task_id, status="failed", reason=reason, error=error,
+                       duration_s=time.monotonic() - started)
+
+    def _get(self, task: Task, ref, started: float) -> Outcome:
+        try:
+            out = self.ray.get(ref)
+        except self.ray.exceptions.RayError as exc:
+            out = self._failure(task, exc, started)
+        _drop(task.out_dir + ".stderr")
+        return out
+
+    # --------------------------------------------------------------- running
+    def run(self, tasks):
+        tasks = list(tasks)
+        if not tasks:
+            return
+        if self.stage_ref is None:
+            raise RuntimeError("RayExecutor.preflight(stage, cfg, folder) must run before run()")
+        if self.accelerated:
+            yield from self._run_actors(tasks)
+        else:
+            yield from self._run_tasks(tasks)
+
+    def _run_tasks(self, tasks):
+        ray = self.ray
+        remote = ray.remote(run_one).options(**self._options(self.rcfg.task_gpus), max_retries=0)
+        pending = collections.deque(tasks)
+        inflight: dict = self._inflight  # ref -> (task, submitted); close() cancels what is left
+        capacity = self._capacity()
+        while pending or inflight:
+            while pending and len(inflight) < capacity:
+                t = pending.popleft()
+                inflight[remote.remote(t, self.memory_mb)] = (t, time.monotonic())
+            refs = list(inflight)
+            ready, rest = ray.wait(refs, num_returns=1, timeout=POLL_S)
+            if ready and rest:
+                more, _ = ray.wait(rest, num_returns=len(rest), timeout=0)
+                ready += more
+            for ref in ready:
+                t, started = inflight.pop(ref)
+                yield self._get(t, ref, started)
+            now = time.monotonic()
+            for ref, (t, started) in list(inflight.items()):
+                if now - started > self.timeout_s:
+                    ray.cancel(ref, force=True)
+                    del inflight[ref]
+                    out = self._failed(t, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s", started)
+                    _drop(t.out_dir + ".stderr")
+                    yield out
+
+    def _replace(self, a: _Actor, pending: collections.deque, head_done: bool) -> None:
+        """Kill an actor, put its queued (not started) assets back, start another.
+        ``head_done``: the running asset's outcome is already taken off the queue."""
+        for t, _ in reversed(list(a.queue)[0 if head_done else 1:]):
+            pending.appendleft(t)
+        a.queue.clear()
+        try:
+            self.ray.kill(a.handle, no_restart=True)
+        except Exception:  # noqa: BLE001 - already dead
+            pass
+        self.actors[self.actors.index(a)] = self._new_actor()
+        self._info["actors_replaced"] = self._info.get("actors_replaced", 0) + 1
+
+    def _run_actors(self, tasks):
+        ray = self.ray
+        pending = collections.deque(tasks)
+        depth = max(1, int(self.rcfg.max_in_flight))
+        while pending or any(a.queue for a in self.actors):
+            # a replacement actor takes work once it has started (its check done)
+            for a in self.actors:
+                if a.facts is None:
+                    done, _ = ray.wait([a.ready_ref], timeout=0)
+                    if done:
+                        try:
+                            a.facts = ray.get(a.ready_ref)
+                        except ray.exceptions.RayError as exc:
+                            raise Unavailable(f"a replacement Ray actor could not start: {exc}") from exc
+                        if a.facts.get("unavailable"):
+                            raise Unavailable(f"on Ray node {a.facts.get('host', '?')}: {a.facts['unavailable']}")
+                if a.facts is None:
+                    continue
+                while pending and len(a.queue) < depth:
+                    t = pending.popleft()
+                    if not a.queue:
+                        a.started = time.monotonic()
+                    a.queue.append((t, a.handle.run.remote(t)))
+            heads = {a.queue[0][1]: a for a in self.actors if a.queue}
+            if not heads:
+                time.sleep(POLL_S)
+                continue
+            ready, _ = ray.wait(list(heads), num_returns=1, timeout=POLL_S)
+            for ref in ready:
+                a = heads[ref]
+                t, _ = a.queue.popleft()
+                started = a.started
+                a.started = time.monotonic()
+                try:
+                    out = ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    out = self._failure(t, exc, started)
+                    if isinstance(exc, ray.exceptions.RayActorError):
+                        self._replace(a, pending, head_done=True)
+                _drop(t.out_dir + ".stderr")
+                yield out
+            now = time.monotonic()
+            for a in list(self.actors):
+                if a.queue and now - a.started > self.timeout_s:
+                    t, _ = a.queue[0]
+                    out = self._failed(t, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s", a.started)
+                    _drop(t.out_dir + ".stderr")
+                    self._replace(a, pending, head_done=False)
+                    yield out
+
+    # --------------------------------------------------------------- closing
+    def info(self) -> dict:
+        """Facts for the run record: Ray version, cluster, actors and their model loads."""
+        return dict(self._info)
+
+    def close(self) -> None:
+        for ref in list(self._inflight):
+            try:
+                self.ray.cancel(ref, force=True)
+            except Exception:  # noqa: BLE001 - finished meanwhile
+                pass
+        self._inflight.clear()
+        if self.actors:
+            loads = []
+            for a in self.actors:
+                try:
+                    loads.append(self.ray.get(a.handle.model_loads.remote(), timeout=30))
+                except Exception:  # noqa: BLE001 - a dead actor loads nothing more
+                    loads.append(None)
+            self._info["model_loads"] = loads
+            for a in self.actors:
+                try:
+                    self.ray.kill(a.handle, no_restart=True)
+                except Exception:  # noqa: BLE001
+                    pass
+            self.actors = []
+        if self.token is not None:
+            _drop(self.token[0])
+            self.token = None

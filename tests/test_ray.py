@@ -1,0 +1,243 @@
+"""The Ray executor on one local cluster (2 CPUs, 1 logical GPU) shared by the module.
+
+Same manifests as the process pool, same failure reasons, model actors that
+load once, a Ray worker killed mid-run, a driver killed mid-run.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import glob_rows, runner, stable
+
+ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'volsurf[ray]' (CI installs it)")
+
+from pipeline.config import load_domain  # noqa: E402
+from pipeline.registry import STAGES  # noqa: E402
+from pipeline.runner import RunOptions, Runner  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+#: Columns that measure time or place, not results.
+TIMING = ("duration_s", "peak_rss_mb", "run_id", "finished_at", "seconds_per_view", "tier_seconds")
+SMALL = {
+    "primitives": ("ingest.count=3", "render.views=3", "render.width=96", "render.height=72",
+                   "reconstruct.backend=depth", "reconstruct.n_min=100"),
+    "corals": ("ingest.count=2", "render.views=3", "render.width=96", "render.height=72",
+               "reconstruct.backend=hull", "reconstruct.n_min=100", "reconstruct.hull_max_level=6"),
+}
+BAD = ("hang = [1]\nhog = [2]\ncrash = [3]\nraise_ = [4]\nreject = [5]\n")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """One local Ray cluster for the module; its workers import this checkout and tests/."""
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO), str(HERE)] + ([old] if old else []))
+    ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+    if old is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = old
+
+
+def _nan_free(v):
+    return "NaN" if isinstance(v, float) and v != v else v
+
+
+def _stable(rows):
+    """Rows without timing columns (NaN made comparable), sorted by asset and view."""
+    return sorted(({k: _nan_free(v) for k, v in r.items() if k not in TIMING} for r in rows),
+                  key=lambda r: (r["asset_id"], r.get("view")))
+
+
+def _domain_runner(domain, out, executor, *extra):
+    cfg = load_domain(domain, STAGES, SMALL[domain] + extra + (f"runner.executor={executor}",))
+    return Runner(cfg, out, options=RunOptions(workers=2, quiet=True))
+
+
+@pytest.fixture(scope="module")
+def both(cluster, tmp_path_factory):
+    """Primitives and corals down to reconstruct, on the process pool and on Ray."""
+    out = {}
+    for executor in ("process", "ray"):
+        root = tmp_path_factory.mktemp(executor)
+        runs = []
+        for domain in SMALL:
+            r = _domain_runner(domain, root, executor)
+            r.run([s.name for s in STAGES if s.name != "features"])
+            runs.append(r)
+        out[executor] = runs
+    return out
+
+
+def test_same_manifests_as_the_process_pool(both):
+    for pool, rayr in zip(both["process"], both["ray"]):
+        for st in [s.name for s in STAGES if s.name != "features"]:
+            a, b = _stable(glob_rows(pool.manifest_dir(st))), _stable(glob_rows(rayr.manifest_dir(st)))
+            assert a == b, (pool.domain.name, st)
+        views_a = _stable(glob_rows(pool.table_dir("views")))
+        assert views_a and views_a == _stable(glob_rows(rayr.table_dir("views")))
+        assert rayr.results["render"].counts["ok"] >= 1
+    info = rayr.extra_info
+    assert info["executor"]["render"]["ray_version"] == ray.__version__
+    assert all(n["shared"] for n in info["preflight"]["render"]["ray_nodes"])
+    assert "backend" in info["preflight"]["render"]  # the render self-test ran on the node
+    import json
+
+    run = json.loads((rayr.root / "runs" / f"{rayr.run_id}.json").read_text())
+    assert run["packages"]["ray"] == ray.__version__
+
+
+def _by_index(r):
+    ingest = {row["asset_id"]: int(row["source_path"].split(":")[1]) for row in glob_rows(r.manifest_dir("ingest"))}
+    return {ingest[row["asset_id"]]: row for row in glob_rows(r.manifest_dir("probe"))}
+
+
+@pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
+def test_bad_assets_give_the_process_pool_reasons(cluster, probe_preset, tmp_path, actor):
+    preset = probe_preset(count=8, runner='timeout_s = 4.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
+                          probe=BAD + f"actor = {str(actor).lower()}\n")
+    r = runner(preset, tmp_path / "out", workers=2)
+    r.run(["ingest", "probe"])
+    rows = _by_index(r)
+    assert len(rows) == 8
+    assert (rows[1]["status"], rows[1]["reason"]) == ("failed", "timeout")
+    assert (rows[2]["status"], rows[2]["reason"]) == ("failed", "out_of_memory")
+    assert (rows[3]["status"], rows[3]["reason"]) == ("failed", "worker_crashed")
+    assert "SIGABRT" in rows[3]["error"]
+    assert (rows[4]["status"], rows[4]["reason"]) == ("failed", "exception")
+    assert "ValueError: probe asked to raise" in rows[4]["error"]
+    assert (rows[5]["status"], rows[5]["reason"]) == ("rejected", "probe_reject")
+    assert all(rows[i]["status"] == "ok" for i in (0, 6, 7))
+    info = r.extra_info["executor"]["probe"]
+    if actor:
+        assert info["actors"] == 1 and info["actors_replaced"] == 2  # the hang's and the crash's
+    else:
+        assert "actors" not in info
+    assert not list((r.root / "artifacts" / "probe").glob(".tmp-*"))
+
+
+def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
+    transformers = pytest.importorskip("transformers")
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    cfg = transformers.DINOv3ViTConfig(hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=96,
+                                       patch_size=16, image_size=64, num_register_tokens=2)
+    model = tmp_path_factory.mktemp("tiny-dinov3")
+    transformers.DINOv3ViTModel(cfg).save_pretrained(model)
+    args = (f"features.model={model}", "features.image_size=64", "runner.ray.actors=1", "features.device=cpu")
+    got = {}
+    for executor, base in (("process", both["process"][0]), ("ray", both["ray"][0])):
+        cfg_d = load_domain("primitives", STAGES, SMALL["primitives"] + args + (f"runner.executor={executor}",))
+        r = Runner(cfg_d, base.root.parent, options=RunOptions(workers=0 if executor == "process" else 2, quiet=True))
+        r.run(["features"])
+        rows = r.current_rows("features")
+        assert rows and all(x["status"] == "ok" for x in rows.values())
+        got[executor] = {a: np.load(r.root / x["artifacts"][0]) for a, x in rows.items()}
+        if executor == "ray":
+            info = r.extra_info["executor"]["features"]
+            assert info["actors"] == 1 and len(rows) >= 2
+            # one load in the one actor, for every asset it served
+            assert info["model_loads"] == [{repr(("features", str(model), "cpu")): 1}]
+    assert got["process"].keys() == got["ray"].keys()
+    for a in got["process"]:
+        assert np.array_equal(got["process"][a], got["ray"][a])
+
+
+def _ray_workers_running(name: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if (d / "cmdline").read_bytes().startswith(f"ray::{name}".encode()):
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_killing_a_ray_worker_mid_run(cluster, probe_preset, tmp_path):
+    preset = probe_preset(count=8, runner='executor = "ray"\n', probe="sleep_s = 0.6\n")
+    r = runner(preset, tmp_path / "out", workers=2)
+    r.run(["ingest"])
+    killed = []
+
+    def kill_one():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not killed:
+            pids = _ray_workers_running("run_one")
+            if pids and r.results.get("probe") and sum(r.results["probe"].counts.values()) >= 2:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+            time.sleep(0.05)
+
+    t = threading.Thread(target=kill_one)
+    t.start()
+    r.run(["probe"])
+    t.join()
+    assert killed, "no Ray worker was running a task to kill"
+    rows = glob_rows(r.manifest_dir("probe"))
+    assert len(rows) == 8
+    statuses = sorted((x["status"], x["reason"]) for x in rows)
+    assert statuses.count(("ok", None)) >= 7 and set(statuses) <= {("ok", None), ("failed", "worker_crashed")}
+    # the next run retries what the kill failed
+    r2 = runner(preset, tmp_path / "out", workers=2)
+    r2.run(["probe"])
+    assert r2.results["probe"].skipped + r2.results["probe"].counts["ok"] == 8
+
+
+def _parts(folder: Path) -> int:
+    return len(list(folder.glob("part-*.parquet"))) if folder.is_dir() else 0
+
+
+def test_killing_the_driver_then_rerunning_resumes(cluster, probe_preset, tmp_path):
+    preset = probe_preset(count=10, runner='flush_rows = 1\nexecutor = "ray"\n', probe="sleep_s = 0.4\n")
+    script = HERE / "run_probe.py"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(HERE)]), "RAY_ADDRESS": cluster}
+    clean = tmp_path / "clean"
+    subprocess.run([sys.executable, str(script), str(preset), str(clean), "0"], check=True, env=env, timeout=300)
+    crashed = tmp_path / "crashed"
+    cmd = [sys.executable, str(script), str(preset), str(crashed), "2", "ray"]
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    probe_dir = crashed / "probe_domain" / "manifests" / "probe"
+    deadline = time.monotonic() + 180
+    while _parts(probe_dir) < 3 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "run finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 3 <= len(glob_rows(probe_dir)) < 10
+    subprocess.run(cmd, check=True, env=env, timeout=300)
+    for stage in ("ingest", "probe"):
+        a = glob_rows(clean / "probe_domain" / "manifests" / stage)
+        b = glob_rows(crashed / "probe_domain" / "manifests" / stage)
+        assert len(b) == len({x["asset_id"] for x in b}) == 10
+        assert stable(a) == stable(b)
+    assert [p for p in crashed.rglob("*") if p.name.startswith(".tmp-")] == []
+
+
+def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_preset, tmp_path):
+    from pipeline.executors_ray import ClusterError, node_check
+
+    preset = probe_preset(count=2, runner='memory_mb = 100000000\nexecutor = "ray"\n')
+    with pytest.raises(ClusterError, match="runner.memory_mb"):
+        runner(preset, tmp_path / "out", workers=2).run(["ingest"])
+    # a node that reads another token at the output path does not share the folder
+    token = tmp_path / "token"
+    token.write_text("a")
+    check = ray.remote(node_check)
+    assert ray.get(check.remote("stages.ingest:STAGE", None, str(token), "a", False))["shared"] is True
+    assert ray.get(check.remote("stages.ingest:STAGE", None, str(token), "b", False))["shared"] is False
+    assert ray.get(check.remote("stages.ingest:STAGE", None, str(tmp_path / "absent"), "a", False))["shared"] is False
