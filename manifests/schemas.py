@@ -17,6 +17,8 @@ STATUS_FAILED = "failed"
 STATUSES = (STATUS_OK, STATUS_REJECTED, STATUS_FAILED)
 #: A row with one of these statuses (and its artifacts present) is done.
 DONE_STATUSES = (STATUS_OK, STATUS_REJECTED)
+#: Reason of a failed row that used up ``runner.max_attempts``: not retried unless asked.
+REASON_GAVE_UP = "gave_up"
 
 COMMON_FIELDS = [
     pa.field("asset_id", pa.string(), nullable=False),
@@ -30,6 +32,7 @@ COMMON_FIELDS = [
     pa.field("seed", pa.int64(), nullable=False),
     pa.field("duration_s", pa.float64()),
     pa.field("peak_rss_mb", pa.float64()),
+    pa.field("attempts", pa.int32()),
     pa.field("artifacts", pa.list_(pa.string())),
     pa.field("run_id", pa.string(), nullable=False),
     pa.field("finished_at", pa.timestamp("us", tz="UTC"), nullable=False),

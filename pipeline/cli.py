@@ -48,6 +48,10 @@ FailFastOpt = Annotated[bool, typer.Option("--fail-fast", help="Stop at the firs
 ShardOpt = Annotated[Optional[str], typer.Option("--shard", help="Run only shard I of N, written I/N with 0 <= I < N (assets split by id hash).")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stage.field=value (TOML value), runner.field=value, seed=N. Repeatable.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar; print only the summary.")]
+ExecutorOpt = Annotated[Optional[str], typer.Option("--executor", help="Where assets run: process (default), ray or inprocess; sets runner.executor.")]
+RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster to join (host:6379 or ray://host:10001); default $RAY_ADDRESS, else a local cluster. Sets runner.ray.address.")]
+RetryOpt = Annotated[bool, typer.Option("--retry-failed", help="Try again assets that gave up (failed runner.max_attempts times).")]
+OnlyOpt = Annotated[Optional[list[str]], typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up.")]
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -62,9 +66,16 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     return i, n
 
 
-def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, overrides, quiet) -> Runner:
-    cfg = load_domain(domain, STAGES, tuple(overrides or ()), source)
-    opts = RunOptions(workers=workers, limit=limit, force=force, fail_fast=fail_fast, shard=parse_shard(shard), quiet=quiet)
+def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, overrides, quiet, executor=None,
+                ray_address=None, retry_failed=False, only=None) -> Runner:
+    overrides = tuple(overrides or ())
+    if executor is not None:
+        overrides += (f"runner.executor={executor}",)
+    if ray_address is not None:
+        overrides += (f'runner.ray.address="{ray_address}"',)
+    cfg = load_domain(domain, STAGES, overrides, source)
+    opts = RunOptions(workers=workers, limit=limit, force=force, fail_fast=fail_fast, shard=parse_shard(shard), quiet=quiet,
+                      retry_failed=retry_failed, only=tuple(only) if only else None)
     return Runner(cfg, out, options=opts)
 
 
@@ -121,9 +132,14 @@ def _run_command(stage_names: list[str]):
         shard: ShardOpt = None,
         set_: SetOpt = None,
         quiet: QuietOpt = False,
+        executor: ExecutorOpt = None,
+        ray_address: RayAddressOpt = None,
+        retry_failed: RetryOpt = False,
+        only: OnlyOpt = None,
     ):
         _execute(stage_names, domain=domain, out=out, source=source, workers=workers, limit=limit, force=force,
-                 fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet)
+                 fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet, executor=executor,
+                 ray_address=ray_address, retry_failed=retry_failed, only=only)
 
     return command
 
@@ -245,6 +261,39 @@ def status_cmd(
     for s in rows:
         if s.note:
             console.print(f"{s.stage}: pending unknown: {s.note}", highlight=False)
+
+
+@app.command("failures")
+def failures_cmd(
+    domain: DomainOpt = DEFAULT_DOMAIN,
+    out: OutOpt = Path("data"),
+    source: SourceOpt = None,
+    set_: SetOpt = None,
+    show: Annotated[int, typer.Option("--show", help="Asset ids listed per reason.")] = 5,
+):
+    """Failed assets grouped by stage and reason, with a stderr tail and the command that reproduces one in-process."""
+    from pipeline.report import failures, reproduce_command
+
+    try:
+        ds = reader(domain, out, source, set_)
+        groups = failures(ds)
+    except (ConfigError, SourceError, ManifestError) as exc:
+        _fail(str(exc), 2)
+    if not groups:
+        console.print(f"{ds.root}: no failed assets", highlight=False)
+        return
+    for g in groups:
+        extra = f" (last tries: {', '.join(f'{k} {v}' for k, v in g.last_reasons.most_common())})" if g.last_reasons else ""
+        console.print(f"[bold]{g.stage}: {g.reason}[/] — {len(g.assets)} asset(s), attempts up to {max(g.attempts)}{extra}",
+                      highlight=False)
+        ids = ", ".join(g.assets[:show]) + (f" … (+{len(g.assets) - show})" if len(g.assets) > show else "")
+        console.print(f"  assets: {ids}", highlight=False)
+        tail = g.tail()
+        if tail:
+            console.print("  error (" + g.assets[0] + "):\n" + "\n".join("    " + ln for ln in tail.splitlines()),
+                          highlight=False, markup=False)
+        console.print("  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, source, tuple(set_ or ())),
+                      highlight=False, markup=False)
 
 
 @app.command("validate")

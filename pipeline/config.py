@@ -57,6 +57,7 @@ class RunnerConfig:
     timeout_s: float = option(900.0, "Per-asset wall-clock limit in seconds (worker processes only).", significant=False)
     memory_mb: int = option(8192, "Per-asset memory cap in MiB (worker processes only).", significant=False)
     max_tasks_per_worker: int = option(200, "Recycle a worker process after this many assets.", significant=False)
+    max_attempts: int = option(3, "Tries per asset across runs; a failure that reaches it becomes reason gave_up (not retried unless --retry-failed).", significant=False)
     flush_rows: int = option(64, "Write a manifest part after this many finished rows.", significant=False)
     flush_seconds: float = option(30.0, "... or after this many seconds, whichever comes first.", significant=False)
     ray: RayConfig = option(RayConfig(), "Ray executor settings: the [runner.ray] table.", significant=False)
@@ -293,6 +294,8 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
     export = build_config(ExportConfig, tables.pop("export"), f"{path} [export]")
     if runner.workers < 0:
         raise ConfigError(f"{path} [runner]: workers must be >= 0")
+    if runner.max_attempts < 1:
+        raise ConfigError(f"{path} [runner]: max_attempts must be >= 1")
     cfgs = {n: build_config(by_name[n].config, tables[n], f"{path} [{n}]") for n in by_name}
     return DomainConfig(name=str(top["name"]), source=top["source"], seed=top["seed"], runner=runner, stages=cfgs,
                         preset=str(path), export=export)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import pyarrow as pa
 
 from manifests import io as mio
-from manifests.schemas import COMMON_NAMES, DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
+from manifests.schemas import COMMON_NAMES, DONE_STATUSES, REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
 from pipeline.config import ConfigError
 from pipeline.dataset import KEY_FILE, Dataset
 from stages.sources import SourceError
@@ -61,10 +61,75 @@ def status(ds: Dataset) -> list[StageStatus]:
             else:
                 s.stale += 1
         if items is not None:
-            s.pending = sum(1 for i in items if not ds.row_done(st.name, rows.get(i.asset_id), i.key))
+            s.pending = sum(1 for i in items if not (ds.row_done(st.name, rows.get(i.asset_id), i.key)
+                                                      or _gave_up(rows.get(i.asset_id), i.key)))
         s.reasons = reasons.most_common(3)
         out.append(s)
     return out
+
+
+def _gave_up(row: dict | None, key: str) -> bool:
+    return row is not None and row["key"] == key and row["status"] == STATUS_FAILED and row["reason"] == REASON_GAVE_UP
+
+
+#: Lines of a failed row's error (its stderr tail) ``volsurf failures`` shows.
+ERROR_TAIL_LINES = 12
+
+
+@dataclass
+class FailureGroup:
+    """The current failed rows of one stage with one reason."""
+
+    stage: str
+    reason: str
+    assets: list = field(default_factory=list)
+    attempts: list = field(default_factory=list)
+    example_error: str = ""
+    last_reasons: collections.Counter = field(default_factory=collections.Counter)
+
+    def tail(self, lines: int = ERROR_TAIL_LINES) -> str:
+        return "\n".join((self.example_error or "").strip().splitlines()[-lines:])
+
+
+def _last_reason(error: str | None) -> str:
+    # a gave_up row's error reads "after N attempts (runner.max_attempts), last: <reason>: <error>"
+    if error and ", last: " in error:
+        return error.split(", last: ", 1)[1].split(":", 1)[0].strip()
+    return "?"
+
+
+def failures(ds: Dataset) -> list[FailureGroup]:
+    """Failed rows with the current key, grouped by stage and reason (largest group first
+    within a stage); for ``gave_up`` the reasons of the last tries are counted too."""
+    out = []
+    for st in ds.stages:
+        groups: dict[str, FailureGroup] = {}
+        for asset_id, row in sorted(ds.current_rows(st.name).items()):
+            if row["status"] != STATUS_FAILED or row["key"] != ds.key_chain(asset_id, st.name)[st.name][0]:
+                continue
+            g = groups.setdefault(row["reason"] or "?", FailureGroup(st.name, row["reason"] or "?"))
+            if not g.assets:
+                g.example_error = row["error"] or ""
+            g.assets.append(asset_id)
+            g.attempts.append(row.get("attempts") or 1)
+            if row["reason"] == REASON_GAVE_UP:
+                g.last_reasons[_last_reason(row["error"])] += 1
+        out += sorted(groups.values(), key=lambda g: (-len(g.assets), g.reason))
+    return out
+
+
+def reproduce_command(stage: str, asset_id: str, domain: str, out, source: str | None = None,
+                      overrides: tuple = ()) -> str:
+    """The command that runs one asset of one stage again, in this process (a debugger works)."""
+    import shlex
+
+    parts = ["volsurf", stage, "--domain", str(domain), "--out", str(out)]
+    if source:
+        parts += ["--source", source]
+    for o in overrides:
+        parts += ["--set", o]
+    parts += ["--only", asset_id, "--workers", "0"]
+    return shlex.join(parts)
 
 
 def validate(ds: Dataset) -> list[str]:

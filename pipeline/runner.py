@@ -31,7 +31,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests import io as mio
-from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
+from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline import __version__
 from pipeline.config import ConfigError, DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
@@ -60,6 +60,8 @@ class RunOptions:
     fail_fast: bool = False
     shard: tuple[int, int] | None = None
     quiet: bool = False
+    retry_failed: bool = False
+    only: tuple[str, ...] | None = None
 
     def __post_init__(self):
         if self.workers is not None and self.workers < 0:
@@ -159,10 +161,20 @@ class Runner(Dataset):
         self.extra_info: dict = {}
         self.skipped: dict[str, str] = {}
         self._lock: Path | None = None
+        self._current: dict[str, dict] = {}  # each stage's rows as its plan saw them (attempt counts)
 
     def inputs(self, stage: str) -> list[Item]:
-        """The dataset's inputs of ``stage``, restricted by ``--shard`` and ``--limit``."""
+        """The dataset's inputs of ``stage``, restricted by ``--only``, ``--shard`` and ``--limit``."""
+        if self.opts.only:
+            wanted = set(self.opts.only)
+            return [i for i in super().inputs(stage, self.opts.shard) if i.asset_id in wanted][: self.opts.limit]
         return super().inputs(stage, self.opts.shard, self.opts.limit)
+
+    def gave_up(self, row: dict | None, key: str) -> bool:
+        """Whether ``row`` records that ``key`` used up its attempts (and is not to be retried)."""
+        if row is None or row["key"] != key or row["status"] != STATUS_FAILED or row["reason"] != REASON_GAVE_UP:
+            return False
+        return not (self.opts.retry_failed or self.opts.only or self.opts.force)
 
     # -------------------------------------------------------------- running
     def _open_run(self) -> None:
@@ -225,11 +237,23 @@ class Runner(Dataset):
             if final.exists():
                 shutil.rmtree(final, ignore_errors=True)
 
+    def _attempts(self, stage: str, item: Item, outcome: Outcome) -> int:
+        """Tries under this key: one more than the previous row's when that row failed with the same key."""
+        prev = self._current.get(stage, {}).get(item.asset_id)
+        n = 1
+        if prev is not None and prev["key"] == item.key and prev["status"] == STATUS_FAILED:
+            n = (prev.get("attempts") or 1) + 1
+        if outcome.status == STATUS_FAILED and n >= self.domain.runner.max_attempts:
+            last = f"{outcome.reason}: {outcome.error}" if outcome.error else str(outcome.reason)
+            outcome.reason, outcome.error = REASON_GAVE_UP, f"after {n} attempts (runner.max_attempts), last: {last}"
+        return n
+
     def _row(self, stage, item: Item, outcome: Outcome) -> dict:
         st = self.by_name[stage]
         names = {f.name for f in st.fields}
         cols = {**item.base, **outcome.columns}
         unknown = sorted(set(cols) - names)
+        attempts = self._attempts(stage, item, outcome)  # first: a last failed try becomes gave_up
         row = {
             "asset_id": item.asset_id,
             "status": outcome.status,
@@ -242,6 +266,7 @@ class Runner(Dataset):
             "seed": item.seed,
             "duration_s": outcome.duration_s,
             "peak_rss_mb": outcome.peak_rss_mb,
+            "attempts": attempts,
             "artifacts": [f"artifacts/{stage}/{item.asset_id}/{a}" for a in outcome.artifacts],
             "run_id": self.run_id,
             "finished_at": utcnow(),
@@ -304,7 +329,9 @@ class Runner(Dataset):
             log.info("removed leftover of a crashed run: %s", removed)
         items = self.inputs(stage)
         current = self.current_rows(stage)
-        todo = [i for i in items if self.opts.force or not self.row_done(stage, current.get(i.asset_id), i.key)]
+        self._current[stage] = current
+        todo = [i for i in items if self.opts.force or not (self.row_done(stage, current.get(i.asset_id), i.key)
+                                                            or self.gave_up(current.get(i.asset_id), i.key))]
         ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
         tmps = [art_root / mio.tmp_name(item.asset_id) for item in todo]
         tasks = [Task(n, ref, item.inp, cfg, item.seed, str(tmp)) for n, (item, tmp) in enumerate(zip(todo, tmps))]

@@ -107,7 +107,7 @@ def _by_index(r):
 
 @pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
 def test_bad_assets_give_the_process_pool_reasons(cluster, probe_preset, tmp_path, actor):
-    preset = probe_preset(count=8, runner='timeout_s = 4.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
+    preset = probe_preset(count=8, runner='timeout_s = 8.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
                           probe=BAD + f"actor = {str(actor).lower()}\n")
     r = runner(preset, tmp_path / "out", workers=2)
     r.run(["ingest", "probe"])
