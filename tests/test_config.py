@@ -68,10 +68,10 @@ def test_parse_override_values():
 
 
 def test_every_config_field_has_a_doc():
-    from pipeline.config import RunnerConfig
+    from pipeline.config import RayConfig, RunnerConfig
     from stages.base import config_fields
 
-    for cls in [RunnerConfig] + [s.config for s in STAGES]:
+    for cls in [RunnerConfig, RayConfig] + [s.config for s in STAGES]:
         for f in config_fields(cls):
             assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
 
