@@ -109,6 +109,12 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]
+    from pipeline.report import artifact_bytes
+
+    sizes = {k: v for k, v in artifact_bytes(ds).items() if v[1]}
+    if sizes:
+        lines += ["", "Bytes on disk per asset: " + ", ".join(f"{k} {t / n / 1e6:.2f} MB" for k, (t, n) in sizes.items())
+                  + f"; all stages {sum(t / n for t, n in sizes.values()) / 1e6:.2f} MB"]
     lines += ["", "Browse every asset: open `index.html` in this folder (a static page, no server).", "",
               "![histograms](histograms.png)", "", "![volume against area](volume_area.png)", "",
               "![reject reasons](reasons.png)", "", "![contact sheet](contact_sheet.png)", ""]

@@ -92,12 +92,13 @@ def _fail(message: str, code: int) -> None:
 
 def _summary(runner: Runner) -> None:
     table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
-    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "seconds"):
+    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "seconds", "MB/asset"):
         table.add_column(col)
     for name, r in runner.results.items():
         reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
+        per = r.bytes_per_asset()
         table.add_row(name, str(r.inputs), str(r.skipped), str(r.counts["ok"]), str(r.counts["rejected"]),
-                      str(r.counts["failed"]), reasons, f"{r.seconds:.1f}")
+                      str(r.counts["failed"]), reasons, f"{r.seconds:.1f}", "" if per is None else f"{per / 1e6:.2f}")
     console.print(table)
     for name, why in runner.skipped.items():
         console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)

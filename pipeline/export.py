@@ -35,7 +35,7 @@ class ExportConfig:
 
 
 #: The per-view columns the trainer needs, typed as in the ``views`` manifest.
-VIEW_KEYS = ("view", "image", "mask", "depth", "K", "c2w", "width", "height")
+VIEW_KEYS = ("view", "image", "mask", "depth", "depth_offset", "depth_step", "K", "c2w", "width", "height")
 VIEW_TYPE = pa.struct([f for f in VIEW_FIELDS if f.name in VIEW_KEYS])
 
 #: Columns taken from a stage's row, typed as that stage's schema declares them:

@@ -38,6 +38,7 @@ from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (i
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
 from pipeline.keys import config_hash
 from pipeline.registry import stage_ref
+from pipeline.report import folder_bytes
 from stages import artifacts as art
 from stages.base import Unavailable, require
 
@@ -82,6 +83,10 @@ class StageCounts:
     counts: collections.Counter = field(default_factory=collections.Counter)
     reasons: collections.Counter = field(default_factory=collections.Counter)
     seconds: float = 0.0
+    bytes: int = 0  # artifacts written by this run's ok assets
+
+    def bytes_per_asset(self) -> float | None:
+        return self.bytes / self.counts[STATUS_OK] if self.counts.get(STATUS_OK) else None
 
     def to_dict(self) -> dict:
         return {
@@ -91,6 +96,8 @@ class StageCounts:
             **{s: self.counts.get(s, 0) for s in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED)},
             "reasons": dict(self.reasons),
             "seconds": round(self.seconds, 3),
+            "bytes": self.bytes,
+            "bytes_per_asset": self.bytes_per_asset(),
         }
 
 
@@ -403,6 +410,8 @@ class Runner(Dataset):
                 for name, trows in self._table_rows(stage, item, outcome, row).items():
                     extra[name].extend(trows)
                 buffer.append(row)
+                if row["status"] == STATUS_OK and row["artifacts"]:
+                    res.bytes += folder_bytes(self.asset_dir(stage, item.asset_id))
                 res.counts[row["status"]] += 1
                 if row["reason"]:
                     res.reasons[row["reason"]] += 1

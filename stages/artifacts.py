@@ -13,10 +13,14 @@ files back together: measured here, 40 views' images, masks and depth take
 Formats:
 
 * images: RGB PNG, (H, W, 3) uint8 — :func:`write_image` / :func:`read_image`
-* masks: 8-bit PNG, 255 = object — :func:`write_mask` / :func:`read_mask` (bool)
-* depth: :data:`DEPTH_SUFFIX` files, (H, W) float32 in normalized units, 0 off
-  the object — :func:`write_depth` / :func:`read_depth` (the one pair to change
-  for another depth encoding)
+* masks: 1-bit PNG (half the bytes of an 8-bit one), 1 = object —
+  :func:`write_mask` / :func:`read_mask` (bool; 8-bit masks read too)
+* depth: 16-bit PNG (:data:`DEPTH_SUFFIX`), 0 off the object, else
+  ``depth = offset + (value - 1) * step`` in normalized units, ``offset`` and
+  ``step`` in the PNG's ``volsurf-depth`` text chunk and in the views row;
+  ``step`` is :data:`DEPTH_STEP` (error at most half of it) —
+  :func:`encode_depth` / :func:`write_depth` / :func:`read_depth` ((H, W)
+  float32; ``.npy`` depth of older datasets reads too)
 * arrays: ``.npy`` — :func:`write_npy` / :func:`read_npy`; ``.npz`` —
   :func:`write_npz` / :func:`read_npz`
 * meshes: ``.npz`` with ``vertices`` (V, 3) float64, ``faces`` (F, 3) int64 and
@@ -41,7 +45,19 @@ import numpy as np
 from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 
 #: File suffix of a depth map written by :func:`write_depth`.
-DEPTH_SUFFIX = ".npy"
+DEPTH_SUFFIX = ".png"
+#: Depth quantization step, normalized units (the object's diameter is 1): the
+#: stored depth is within DEPTH_STEP / 2 = 2e-5 of the rendered one, a fifth of
+#: the 1e-4 budget. Measured on 1024x768 coral views (zlib level 6): 16-bit PNG
+#: 95 kB at this step, 109 kB at 2e-5, 121 kB at range / 65534 (7e-6), vs
+#: 3.1 MB as float32 .npy; float16 in a compressed .npz is 44 kB but its error
+#: at depth 3 is 1e-3, ten times the budget.
+DEPTH_STEP = 4e-5
+#: zlib level of depth PNGs: 6 saves 12-15% over 1 for ~20 ms a view.
+DEPTH_PNG_LEVEL = 6
+#: PNG text chunk holding a depth map's offset and step.
+DEPTH_CHUNK = "volsurf-depth"
+_Q_MAX = 65535
 
 
 _batch = threading.local()  # .paths: files written inside batch_sync, not yet fsynced
@@ -123,8 +139,31 @@ def encode_png(array: np.ndarray, level: int = 1) -> bytes:
 
 
 def mask_array(mask: np.ndarray) -> np.ndarray:
-    """A boolean mask as the stored 8-bit image (255 = object)."""
-    return np.asarray(mask, bool).astype(np.uint8) * 255
+    """A boolean mask as the stored image: bool, written as a 1-bit PNG (1 = object)."""
+    return np.ascontiguousarray(np.asarray(mask, bool))
+
+
+def encode_depth(depth: np.ndarray, level: int = DEPTH_PNG_LEVEL) -> tuple[bytes, float, float]:
+    """(16-bit PNG bytes, offset, step) of an (H, W) depth map (0 = background).
+
+    ``offset`` is the nearest depth; the step is :data:`DEPTH_STEP`, or coarser
+    when the depth range would not fit 65534 steps (never for a unit-diameter
+    object)."""
+    from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
+
+    d = np.asarray(depth, np.float64)
+    on = d > 0
+    offset = float(d[on].min()) if on.any() else 0.0
+    span = float(d[on].max()) - offset if on.any() else 0.0
+    step = max(DEPTH_STEP, span / (_Q_MAX - 1))
+    q = np.zeros(d.shape, np.uint16)
+    q[on] = np.minimum(np.rint((d[on] - offset) / step) + 1, _Q_MAX).astype(np.uint16)
+    info = PngInfo()
+    info.add_text(DEPTH_CHUNK, json.dumps({"offset": offset, "step": step, "units": "normalized"}))
+    buf = io.BytesIO()
+    Image.fromarray(q).save(buf, format="PNG", compress_level=level, pnginfo=info)
+    return buf.getvalue(), offset, step
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
@@ -142,7 +181,7 @@ def write_mask(path: Path, mask: np.ndarray, level: int = 1) -> None:
 
 
 def write_depth(path: Path, depth: np.ndarray) -> None:
-    write_bytes(path, npy_bytes(np.asarray(depth, np.float32)))
+    write_bytes(path, encode_depth(depth)[0])
 
 
 def write_npy(path: Path, array: np.ndarray) -> None:
@@ -223,8 +262,27 @@ def read_mask(path: Path) -> np.ndarray:
 
 
 def read_depth(path: Path) -> np.ndarray:
-    """(H, W) float32 depth written by :func:`write_depth`."""
-    return np.load(path)
+    """(H, W) float32 depth in normalized units (0 off the object) written by :func:`write_depth`."""
+    from PIL import Image
+
+    if Path(path).suffix == ".npy":  # datasets written before depth was compressed
+        return np.load(path)
+    with Image.open(path) as im:
+        return _decode_depth(im)
+
+
+def read_depth_bytes(data: bytes) -> np.ndarray:
+    """:func:`read_depth` of the bytes :func:`encode_depth` made."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        return _decode_depth(im)
+
+
+def _decode_depth(im) -> np.ndarray:
+    meta = json.loads(im.text[DEPTH_CHUNK])
+    q = np.asarray(im).astype(np.float64)
+    return np.where(q > 0, meta["offset"] + (q - 1) * meta["step"], 0.0).astype(np.float32)
 
 
 def read_npy(path: Path) -> np.ndarray:

@@ -138,6 +138,8 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
     if cfg.image_size % patch:
         raise Rejected("bad_config", f"features.image_size={cfg.image_size} is not a multiple of the patch size {patch}")
     views = sorted(inp.tables["views"], key=lambda r: r["view"])
+    if any(not v.get("image") or not v.get("mask") for v in views):
+        raise Rejected("no_images", "features need the views' images and masks: keep rgb and mask in render.outputs")
     images = [art.read_image(inp.path("render", v["image"])) for v in views]
     masks = [art.read_mask(inp.path("render", v["mask"])) for v in views]
     feats = embed(model, dev, preprocess(images, masks, cfg.image_size), masks, cfg).astype(np.float16)

@@ -13,9 +13,10 @@ Cameras and conventions: ``stages.geometry.cameras`` (OpenCV, c2w). Per view
 a row in the ``views`` manifest; per asset a ``render`` row with the lights,
 shading and quality counts.
 
-Artifacts per asset: ``images/NNN.png`` (RGB), ``masks/NNN.png`` (255 =
-object), ``depth/NNN.npy`` (float32, H x W, normalized units, 0 off-object),
-all written and read through :mod:`stages.artifacts`.
+Artifacts per asset, each chosen by ``render.outputs``: ``images/NNN.png``
+(RGB), ``masks/NNN.png`` (1-bit, 1 = object), ``depth/NNN.png`` (16-bit,
+normalized units through the row's ``depth_offset`` and ``depth_step``, 0
+off-object), all written and read through :mod:`stages.artifacts`.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ INSTALL_HINT = (
     "mesa-dri-drivers) or OSMesa (apt-get install libosmesa6), or on a GPU box the NVIDIA driver with its EGL library"
 )
 NEUTRAL_COLOR = (0.7, 0.7, 0.7)
+#: What ``render.outputs`` can name (each view's RGB image, mask and depth map).
+OUTPUTS = ("rgb", "mask", "depth")
 #: Views whose mask covers less than this share of the image are "empty".
 DEFAULT_MIN_COVERAGE = 0.002
 #: A view is "saturated" when more than this share of its mask's pixels is
@@ -76,7 +79,13 @@ class RenderConfig:
         "saturated (views_saturated; flagged, not rejected).")
     max_mask_border_share: float = option(0.5, "Photos: masks holding more of the border than this share get QA flags.")
     max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
-    png_compression: int = option(1, "PNG compression level 0-9 (1: fast).", significant=False)
+    png_compression: int = option(3, "PNG compression level 0-9 of images and masks (3: as fast as 1, 6% smaller).", significant=False)
+    outputs: tuple = option(OUTPUTS, "What is written per view: any of rgb, mask, depth (flags and cameras always).")
+
+    def __post_init__(self):
+        unknown = sorted(set(self.outputs) - set(OUTPUTS))
+        if unknown:
+            raise ValueError(f"render.outputs: unknown {unknown}; choose from {list(OUTPUTS)}")
 
     def __post_init__(self):
         check_config(
@@ -157,6 +166,8 @@ VIEW_FIELDS = [
     pa.field("image", pa.string()),
     pa.field("mask", pa.string()),
     pa.field("depth", pa.string()),
+    pa.field("depth_offset", pa.float64()),
+    pa.field("depth_step", pa.float64()),
     pa.field("K", pa.list_(pa.float64(), 9)),
     pa.field("c2w", pa.list_(pa.float64(), 16)),
     pa.field("position", pa.list_(pa.float64(), 3)),
@@ -512,12 +523,19 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
             saturated += flags["saturated"]
             bad += flags["empty"] or flags["clipped"] or flags["black"]
             name = f"{cam['view']:03d}"
-            artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(rgb, cfg.png_compression))
-            artifacts[f"masks/{name}.png"] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
-            artifacts[f"depth/{name}{art.DEPTH_SUFFIX}"] = art.writer(art.write_depth, depth)
+            paths = {"image": None, "mask": None, "depth": None, "depth_offset": None, "depth_step": None}
+            if "rgb" in cfg.outputs:
+                paths["image"] = f"images/{name}.png"
+                artifacts[paths["image"]] = art.encoded(art.encode_png(rgb, cfg.png_compression))
+            if "mask" in cfg.outputs:
+                paths["mask"] = f"masks/{name}.png"
+                artifacts[paths["mask"]] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
+            if "depth" in cfg.outputs:
+                data, paths["depth_offset"], paths["depth_step"] = art.encode_depth(depth)
+                paths["depth"] = f"depth/{name}{art.DEPTH_SUFFIX}"
+                artifacts[paths["depth"]] = art.encoded(data)
             rows.append({
-                "view": cam["view"], "image": f"images/{name}.png", "mask": f"masks/{name}.png",
-                "depth": f"depth/{name}{art.DEPTH_SUFFIX}",
+                "view": cam["view"], **paths,
                 "K": cam["K"].ravel().tolist(), "c2w": cam["c2w"].ravel().tolist(), "position": list(map(float, cam["position"])),
                 "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(), "distance": cam["distance"],
                 "azimuth_deg": cam["azimuth_deg"], "elevation_deg": cam["elevation_deg"], "jitter": list(map(float, cam["jitter"])),

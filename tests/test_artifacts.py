@@ -32,7 +32,8 @@ def test_every_format_round_trips(tmp_path):
     assert np.array_equal(art.read_image(tmp_path / "a/img.png"), rgb)
     assert np.array_equal(art.read_mask(tmp_path / "a/mask.png"), mask)
     d = art.read_depth(tmp_path / f"a/depth{art.DEPTH_SUFFIX}")
-    assert d.dtype == np.float32 and np.array_equal(d, depth)
+    assert d.dtype == np.float32 and np.abs(d - depth).max() <= art.DEPTH_STEP / 2 + 1e-7
+    assert np.array_equal(d > 0, depth > 0)
     assert art.read_npy(tmp_path / "a/x.npy").dtype == np.float16
     z = art.read_npz(tmp_path / "a/x.npz")
     assert np.array_equal(z["a"], v) and np.array_equal(z["b"], f)

@@ -107,8 +107,8 @@ def load_views(inp) -> list[View]:
     """The asset's rendered views, in view order, from the ``views`` table."""
     views = []
     for v in sorted(inp.tables["views"], key=lambda r: r["view"]):
-        img = art.read_image(inp.path("render", v["image"]))
-        mask = art.read_mask(inp.path("render", v["mask"]))
+        img = art.read_image(inp.path("render", v["image"])) if v.get("image") else None  # render.outputs
+        mask = art.read_mask(inp.path("render", v["mask"])) if v.get("mask") else None
         depth_map = art.read_depth(inp.path("render", v["depth"])) if v.get("depth") else None
         K = np.array(v["K"]).reshape(3, 3) if v.get("K") is not None else None
         c2w = np.array(v["c2w"]).reshape(4, 4) if v.get("c2w") is not None else None
@@ -121,6 +121,10 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
     if not views:
         raise Rejected("no_views", "the asset has no rendered views")
     backend = BACKENDS[cfg.backend]
+    if any(v.mask is None for v in views):
+        raise Rejected("no_masks", "every backend needs the views' masks: keep mask in render.outputs")
+    if backend.load is not None and any(v.image is None for v in views):
+        raise Rejected("no_images", f"the {cfg.backend} backend needs the views' images: keep rgb in render.outputs")
     if backend.needs_cameras and any(v.K is None or v.c2w is None for v in views):
         raise Rejected("no_cameras", f"the {cfg.backend} backend needs every view's camera "
                        "(a photo scene's cameras.json must name every image; without one the sfm stage "
