@@ -48,13 +48,13 @@ from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 DEPTH_SUFFIX = ".png"
 #: Depth quantization step, normalized units (the object's diameter is 1): the
 #: stored depth is within DEPTH_STEP / 2 = 2e-5 of the rendered one, a fifth of
-#: the 1e-4 budget. Measured on 1024x768 coral views (zlib level 6): 16-bit PNG
+#: the 1e-4 budget. Measured on 1024x768 coral views (zlib level 4-6): 16-bit PNG
 #: 95 kB at this step, 109 kB at 2e-5, 121 kB at range / 65534 (7e-6), vs
 #: 3.1 MB as float32 .npy; float16 in a compressed .npz is 44 kB but its error
 #: at depth 3 is 1e-3, ten times the budget.
 DEPTH_STEP = 4e-5
-#: zlib level of depth PNGs: 6 saves 12-15% over 1 for ~20 ms a view.
-DEPTH_PNG_LEVEL = 6
+#: zlib level of depth PNGs: 4 saves 13% over 1 for ~10 ms a view (6: 1.5% more, 15 ms more).
+DEPTH_PNG_LEVEL = 4
 #: PNG text chunk holding a depth map's offset and step.
 DEPTH_CHUNK = "volsurf-depth"
 _Q_MAX = 65535
@@ -152,13 +152,13 @@ def encode_depth(depth: np.ndarray, level: int = DEPTH_PNG_LEVEL) -> tuple[bytes
     from PIL import Image
     from PIL.PngImagePlugin import PngInfo
 
-    d = np.asarray(depth, np.float64)
+    d = np.asarray(depth, np.float32)  # float32 resolves 1e-6 at depth 5: far below the step
     on = d > 0
     offset = float(d[on].min()) if on.any() else 0.0
     span = float(d[on].max()) - offset if on.any() else 0.0
-    step = max(DEPTH_STEP, span / (_Q_MAX - 1))
-    q = np.zeros(d.shape, np.uint16)
-    q[on] = np.minimum(np.rint((d[on] - offset) / step) + 1, _Q_MAX).astype(np.uint16)
+    step = max(DEPTH_STEP, span / (_Q_MAX - 2))
+    q = np.rint((d - np.float32(offset)) * np.float32(1.0 / step)) + 1
+    q = np.where(on, np.clip(q, 1, _Q_MAX), 0).astype(np.uint16)
     info = PngInfo()
     info.add_text(DEPTH_CHUNK, json.dumps({"offset": offset, "step": step, "units": "normalized"}))
     buf = io.BytesIO()
