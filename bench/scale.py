@@ -29,7 +29,7 @@ os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPAT
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
-from pipeline.runner import RunOptions, Runner  # noqa: E402
+from pipeline.runner import Runner, RunOptions  # noqa: E402
 
 WORKLOAD = ["ingest", "watertight", "normalize", "metrics"]
 

@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
-from pipeline.runner import RunOptions, Runner  # noqa: E402
+from pipeline.runner import Runner, RunOptions  # noqa: E402
 from stages import artifacts as art  # noqa: E402
 from stages import render  # noqa: E402
 

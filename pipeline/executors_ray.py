@@ -286,7 +286,10 @@ class RayExecutor:
         nodes = self._nodes()
         if not nodes:
             raise ClusterError("the Ray cluster has no alive node with CPUs: start workers with `ray start --address HEAD:6379`")
-        most = lambda r: max(n["Resources"].get(r, 0.0) for n in nodes)  # noqa: E731
+
+        def most(resource_name: str) -> float:
+            return max(n["Resources"].get(resource_name, 0.0) for n in nodes)
+
         need_mem = self.memory_mb * 2**20
         if self.memory_mb > 0 and need_mem > most("memory"):
             raise ClusterError(f"runner.memory_mb={self.memory_mb} is more than any Ray node offers "

@@ -8,7 +8,7 @@ from PIL import Image
 
 from pipeline.config import ConfigError, load_domain
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
 from stages import artifacts as art
 from stages import render
 from stages.geometry import cameras

@@ -16,14 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import glob_rows, runner, stable
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'volsurf[ray]' (CI installs it)")
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
-from pipeline.runner import RunOptions, Runner  # noqa: E402
+from pipeline.runner import Runner, RunOptions  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import shlex
 
+from helpers import glob_rows, runner
 from typer.testing import CliRunner
 
-from helpers import glob_rows, runner
 from pipeline.report import failures, status
 
 
