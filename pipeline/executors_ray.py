@@ -40,6 +40,8 @@ from stages.base import Unavailable
 
 #: How long one ``ray.wait`` blocks before the clocks are checked (seconds).
 POLL_S = 0.2
+#: How long a model actor may take to start: be scheduled, check its node, load nothing yet (seconds).
+ACTOR_START_S = 900.0
 #: How long each warm-up task holds its slot (seconds).
 WARM_HOLD_S = 0.5
 INSTALL_HINT = "pip install 'volsurf[ray]' (or pip install ray)"
@@ -388,7 +390,11 @@ class RayExecutor:
         facts = []
         for a in self.actors:
             try:
-                a.facts = self.ray.get(a.ready_ref)
+                a.facts = self.ray.get(a.ready_ref, timeout=ACTOR_START_S)
+            except self.ray.exceptions.GetTimeoutError:
+                a.facts = {"shared": True, "unavailable": f"no model actor started within {ACTOR_START_S:g} s: the "
+                           f"cluster has no free {self._options(self._actor_gpus())} (lower runner.ray.actors or "
+                           "gpus_per_actor, or free a GPU)"}
             except self.ray.exceptions.RayError as exc:
                 a.facts = {"shared": True, "unavailable": f"the actor died while starting: {exc}"}
             facts.append(a.facts)

@@ -148,6 +148,8 @@ def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
         if executor == "ray":
             info = r.extra_info["executor"]["features"]
             assert info["actors"] == 1 and len(rows) >= 2
+            # the actor's (logical) GPU is the EGL device and torch's
+            assert info["checks"][0]["gpu_ids"] == ["0"] and info["checks"][0]["egl_device"] == "0"
             # one load in the one actor, for every asset it served
             assert info["model_loads"] == [{repr(("features", str(model), "cpu")): 1}]
     assert got["process"].keys() == got["ray"].keys()
