@@ -98,7 +98,7 @@ def _summary(runner: Runner) -> None:
         reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
         per = r.bytes_per_asset()
         table.add_row(name, str(r.inputs), str(r.skipped), str(r.counts["ok"]), str(r.counts["rejected"]),
-                      str(r.counts["failed"]), reasons, f"{r.seconds:.1f}", "" if per is None else f"{per / 1e6:.2f}")
+                      str(r.counts["failed"]), reasons, f"{r.seconds:.1f}", f"{per / 1e6:.2f}" if per else "")
     console.print(table)
     for name, why in runner.skipped.items():
         console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)

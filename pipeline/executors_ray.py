@@ -79,12 +79,31 @@ def connect(address: str = ""):
     ray = require_ray()
     if not ray.is_initialized():
         addr = address or os.environ.get("RAY_ADDRESS") or None
+        if addr:
+            _reachable(addr)
         try:
             ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False)
         except ConnectionError as exc:
             raise ClusterError(f"cannot reach the Ray cluster at {addr!r} ({exc}): start one with `ray start --head` "
                                "and pass --ray-address host:6379 (or set RAY_ADDRESS)") from exc
     return ray
+
+
+#: Seconds to wait for a TCP connection to a cluster address before calling it unreachable.
+CONNECT_S = 10.0
+
+
+def _reachable(addr: str) -> None:
+    """Fail fast on an address nobody listens at (``ray.init`` would retry for minutes)."""
+    hostport = addr.split("://", 1)[-1]
+    if addr == "auto" or ":" not in hostport:
+        return
+    host, port = hostport.rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_S).close()
+    except (OSError, ValueError) as exc:
+        raise ClusterError(f"no Ray cluster at {addr!r} ({exc}): start one with `ray start --head --port 6379` and "
+                           "pass --ray-address HOST:6379 (or set RAY_ADDRESS), or leave both unset for a local cluster") from exc
 
 
 # ------------------------------------------------------------------ worker side

@@ -242,3 +242,13 @@ def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_prese
     assert ray.get(check.remote("stages.ingest:STAGE", None, str(token), "a", False))["shared"] is True
     assert ray.get(check.remote("stages.ingest:STAGE", None, str(token), "b", False))["shared"] is False
     assert ray.get(check.remote("stages.ingest:STAGE", None, str(tmp_path / "absent"), "a", False))["shared"] is False
+
+
+def test_an_unreachable_cluster_is_a_config_error_naming_the_fix(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RAY_ADDRESS", None)
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out", str(tmp_path),
+                          "--executor", "ray", "--ray-address", "127.0.0.1:1", "-q"],
+                         capture_output=True, text=True, env=env, timeout=120, cwd=REPO)
+    assert res.returncode == 2, res.stderr
+    assert "ray start --head" in res.stderr
