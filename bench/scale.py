@@ -25,7 +25,8 @@ from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
+_old = os.environ.get("PYTHONPATH")
+os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([_old] if _old else []))  # Ray workers import this checkout
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402

@@ -72,7 +72,8 @@ def main() -> None:
         for name, (nbytes, secs) in totals.items():
             print(f"{name}: {nbytes / assets / 1e6:6.2f} MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views), "
                   f"{secs / views * 1e3:5.1f} ms encode + write per view")
-        print(f"new / old bytes: {totals['new'][0] / totals['old'][0]:.3f}; time: {totals['new'][1] / totals['old'][1]:.2f}; "
+        ratio_b, ratio_t = totals["new"][0] / totals["old"][0], totals["new"][1] / totals["old"][1]
+        print(f"new / old bytes: {ratio_b:.3f}; time: {ratio_t:.2f}; "
               f"max depth error {err:.2e} normalized units (budget 1e-4)")
 
 

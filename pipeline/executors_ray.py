@@ -103,7 +103,8 @@ def _reachable(addr: str) -> None:
         socket.create_connection((host, int(port)), timeout=CONNECT_S).close()
     except (OSError, ValueError) as exc:
         raise ClusterError(f"no Ray cluster at {addr!r} ({exc}): start one with `ray start --head --port 6379` and "
-                           "pass --ray-address HOST:6379 (or set RAY_ADDRESS), or leave both unset for a local cluster") from exc
+                           "pass --ray-address HOST:6379 (or set RAY_ADDRESS), or leave both unset for a local "
+                           "cluster") from exc
 
 
 # ------------------------------------------------------------------ worker side
@@ -306,7 +307,8 @@ class RayExecutor:
     def _check_fits(self, accelerated: bool) -> None:
         nodes = self._nodes()
         if not nodes:
-            raise ClusterError("the Ray cluster has no alive node with CPUs: start workers with `ray start --address HEAD:6379`")
+            raise ClusterError("the Ray cluster has no alive node with CPUs: start workers with "
+                               "`ray start --address HEAD:6379`")
 
         def most(resource_name: str) -> float:
             return max(n["Resources"].get(resource_name, 0.0) for n in nodes)
@@ -317,7 +319,8 @@ class RayExecutor:
                                f"({most('memory') / 2**20:.0f} MiB): lower runner.memory_mb")
         cpus = self.rcfg.num_cpus
         if cpus > most("CPU"):
-            raise ClusterError(f"runner.ray.num_cpus={cpus:g} is more than any Ray node has ({most('CPU'):g}): lower it")
+            raise ClusterError(f"runner.ray.num_cpus={cpus:g} is more than any Ray node has ({most('CPU'):g}): "
+                               "lower it")
         gpus = self._actor_gpus() if accelerated else self.rcfg.task_gpus
         if gpus > most("GPU") and (not accelerated or gpus > 0):
             which = "gpus_per_actor" if accelerated else "task_gpus"
@@ -392,7 +395,8 @@ class RayExecutor:
         return facts
 
     def _new_actor(self) -> _Actor:
-        cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus()), max_restarts=0, max_task_retries=0)
+        cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus()), max_restarts=0,
+                                                  max_task_retries=0)
         handle = cls.remote(self.stage_ref, self.stage_cfg, *self.token, self.memory_mb)
         self._spawned += 1
         return _Actor(handle, self._spawned - 1)
@@ -546,7 +550,8 @@ class RayExecutor:
             for a in list(self.actors):
                 if a.queue and now - a.started > self.timeout_s:
                     t, _ = a.queue[0]
-                    out = self._failed(t, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s", a.started)
+                    why = f"no result after runner.timeout_s={self.timeout_s:g} s"
+                    out = self._failed(t, "timeout", why, a.started)
                     _drop(t.out_dir + ".stderr")
                     self._replace(a, pending, head_done=False)
                     yield out

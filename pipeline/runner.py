@@ -44,7 +44,8 @@ from stages.base import Unavailable, require
 
 log = logging.getLogger("volsurf")
 #: Packages whose versions are recorded in every run's metadata.
-RECORDED_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "pyvista", "vtk", "pymeshlab", "pyarrow", "typer", "embreex", "ray")
+RECORDED_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "pyvista", "vtk", "pymeshlab", "pyarrow", "typer", "embreex",
+                     "ray")
 
 
 class FailFast(Exception):

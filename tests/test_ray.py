@@ -106,7 +106,8 @@ def _by_index(r):
 
 @pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
 def test_bad_assets_give_the_process_pool_reasons(cluster, probe_preset, tmp_path, actor):
-    preset = probe_preset(count=8, runner='timeout_s = 8.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
+    preset = probe_preset(count=8,
+                          runner='timeout_s = 8.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
                           probe=BAD + f"actor = {str(actor).lower()}\n")
     r = runner(preset, tmp_path / "out", workers=2)
     r.run(["ingest", "probe"])
@@ -247,8 +248,8 @@ def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_prese
 def test_an_unreachable_cluster_is_a_config_error_naming_the_fix(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("RAY_ADDRESS", None)
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out", str(tmp_path),
-                          "--executor", "ray", "--ray-address", "127.0.0.1:1", "-q"],
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives",
+                          "--out", str(tmp_path), "--executor", "ray", "--ray-address", "127.0.0.1:1", "-q"],
                          capture_output=True, text=True, env=env, timeout=120, cwd=REPO)
     assert res.returncode == 2, res.stderr
     assert "ray start --head" in res.stderr

@@ -33,7 +33,8 @@ def test_an_always_crashing_asset_gives_up_after_max_attempts(probe_preset, tmp_
     probe_status = next(s for s in status(r4) if s.stage == "probe")
     assert (probe_status.failed, probe_status.pending, probe_status.reasons) == (1, 0, [("gave_up", 1)])
     (group,) = failures(r4)
-    assert (group.stage, group.reason, group.attempts, dict(group.last_reasons)) == ("probe", "gave_up", [3], {"worker_crashed": 1})
+    assert (group.stage, group.reason, group.attempts) == ("probe", "gave_up", [3])
+    assert dict(group.last_reasons) == {"worker_crashed": 1}
     # --retry-failed tries it once more (and it gives up again)
     r5 = runner(preset, out, workers=1, retry_failed=True)
     r5.run(["probe"])
@@ -53,7 +54,8 @@ def test_failures_command_and_its_reproducing_command(tmp_path):
     cli = CliRunner()
     base = ["--domain", "primitives", "--out", str(tmp_path), "--set", "ingest.count=3"]
     # a 1 ms budget: every ingest times out in the worker pool
-    res = cli.invoke(app, ["ingest", "-q", "-w", "1", *base, "--set", "runner.timeout_s=0.001", "--set", "runner.max_attempts=1"])
+    res = cli.invoke(app, ["ingest", "-q", "-w", "1", *base, "--set", "runner.timeout_s=0.001",
+                           "--set", "runner.max_attempts=1"])
     assert res.exit_code == 0, res.output
     res = cli.invoke(app, ["failures", *base])
     assert res.exit_code == 0, res.output
