@@ -34,7 +34,7 @@ def old_files(rgb, mask, depth, level_rgb: int) -> dict[str, bytes]:
 
 
 def new_files(rgb, mask, depth, level_rgb: int) -> dict[str, bytes]:
-    return {"rgb.png": art.encode_png(rgb, level_rgb), "mask.png": art.encode_png(art.mask_array(mask), level_rgb),
+    return {"rgb.png": art.encode_png(rgb, level_rgb), "mask.png": art.encode_mask(mask, level_rgb),
             "depth.png": art.encode_depth(depth)[0]}
 
 

@@ -139,8 +139,13 @@ def encode_png(array: np.ndarray, level: int = 1) -> bytes:
 
 
 def mask_array(mask: np.ndarray) -> np.ndarray:
-    """A boolean mask as the stored image: bool, written as a 1-bit PNG (1 = object)."""
-    return np.ascontiguousarray(np.asarray(mask, bool))
+    """A boolean mask as an 8-bit image (255 = object), for display."""
+    return np.asarray(mask, bool).astype(np.uint8) * 255
+
+
+def encode_mask(mask: np.ndarray, level: int = 1) -> bytes:
+    """The stored mask: a 1-bit PNG (1 = object), half the bytes of an 8-bit one."""
+    return encode_png(np.ascontiguousarray(np.asarray(mask, bool)), level)
 
 
 def encode_depth(depth: np.ndarray, level: int = DEPTH_PNG_LEVEL) -> tuple[bytes, float, float]:
@@ -177,7 +182,7 @@ def write_image(path: Path, rgb: np.ndarray, level: int = 1) -> None:
 
 
 def write_mask(path: Path, mask: np.ndarray, level: int = 1) -> None:
-    write_bytes(path, encode_png(mask_array(mask), level))
+    write_bytes(path, encode_mask(mask, level))
 
 
 def write_depth(path: Path, depth: np.ndarray) -> None:

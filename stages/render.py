@@ -470,7 +470,7 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
         mask = art.read_mask(mask_path)
         name = f"{i:03d}"
         artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(img, cfg.png_compression))
-        artifacts[f"masks/{name}.png"] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
+        artifacts[f"masks/{name}.png"] = art.encoded(art.encode_mask(mask, cfg.png_compression))
         K = c2w = pos = quat = None
         if isinstance(cam, dict) and "K" in cam and "c2w" in cam:
             M = np.array(cam["c2w"], float).reshape(4, 4)
@@ -529,7 +529,7 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
                 artifacts[paths["image"]] = art.encoded(art.encode_png(rgb, cfg.png_compression))
             if "mask" in cfg.outputs:
                 paths["mask"] = f"masks/{name}.png"
-                artifacts[paths["mask"]] = art.encoded(art.encode_png(art.mask_array(mask), cfg.png_compression))
+                artifacts[paths["mask"]] = art.encoded(art.encode_mask(mask, cfg.png_compression))
             if "depth" in cfg.outputs:
                 data, paths["depth_offset"], paths["depth_step"] = art.encode_depth(depth)
                 paths["depth"] = f"depth/{name}{art.DEPTH_SUFFIX}"
