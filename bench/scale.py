@@ -17,6 +17,7 @@ import os
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"
+os.environ.setdefault("RAY_worker_niceness", "0")  # as the executor sets for a local cluster
 
 import sys  # noqa: E402
 import tempfile  # noqa: E402

@@ -81,6 +81,10 @@ def connect(address: str = ""):
         addr = address or os.environ.get("RAY_ADDRESS") or None
         if addr:
             _reachable(addr)
+        else:
+            # Ray starts its workers at nice 15: on a machine doing anything else they get a
+            # fraction of a core each (measured: 2 CPUs ran like 1.1). The process pool runs at 0.
+            os.environ.setdefault("RAY_worker_niceness", "0")
         try:
             ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False)
         except ConnectionError as exc:
