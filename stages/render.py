@@ -85,9 +85,7 @@ class RenderConfig:
     def __post_init__(self):
         unknown = sorted(set(self.outputs) - set(OUTPUTS))
         if unknown:
-            raise ValueError(f"render.outputs: unknown {unknown}; choose from {list(OUTPUTS)}")
-
-    def __post_init__(self):
+            raise ConfigValueError(f"render.outputs {list(self.outputs)}: unknown {unknown}; choose from {list(OUTPUTS)}")
         check_config(
             self, "render",
             ordered=("azimuth_range", "distance_range", "fov_range", "lights_range", "light_elevation_range",
