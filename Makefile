@@ -18,7 +18,7 @@ $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet -e '.[test,features,browser,view,segment,photos]'
+	$(BIN)/python -m pip install --quiet -e '.[test,features,browser,view,segment,photos,export]'
 	touch $@
 
 setup: $(BIN)/.installed

@@ -141,26 +141,36 @@ def export_cmd(
     set_: SetOpt = None,
     require: Annotated[Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")] = None,
     qa: Annotated[Optional[Path], typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude.")] = None,
+    fmt: Annotated[str, typer.Option("--format", "-f", help="parquet (dataset.parquet only), hf (a Hugging Face dataset folder in export/hf) or webdataset (tar shards in export/webdataset); each writes dataset.parquet too.")] = "parquet",
 ):
-    """Write the trainer table dataset.parquet: one row per asset with ground truth, views, points, features, split."""
-    from pipeline.export import export
+    """Write the trainer table dataset.parquet (one row per sample: ground truth, views, points, features, split), and with --format an hf or webdataset copy."""
+    from pipeline.export import export, export_as
+    from pipeline.exports import FORMATS
     from pipeline.qa import load_qa
+    from pipeline.splits import SplitError
 
     bad = [r for r in (require or []) if r != "features"]
     try:
         if bad:
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
+        if fmt not in FORMATS:
+            raise ConfigError(f"--format {fmt!r}: use one of {', '.join(FORMATS)}")
         ds = reader(domain, out, source, set_)
         check_out(ds.root)
         marks = load_qa(qa, ds.domain.name) if qa is not None else None
         table, path = export(ds, ds.domain.export, require_features="features" in (require or []), qa=marks)
-    except (ConfigError, SourceError, ManifestError) as exc:
+        folder = export_as(ds, table, fmt, ds.domain.export)
+    except (ConfigError, SourceError, ManifestError, SplitError, Unavailable) as exc:
         _fail(str(exc), 2)
     splits = table.column("split").to_pylist()
     feats = sum(table.column("has_features").to_pylist())
     excluded = f"; {len(marks.excluded())} excluded by QA marks" if marks is not None else ""
-    console.print(f"wrote {path}: {table.num_rows} assets (train {splits.count('train')}, val {splits.count('val')}; "
+    counts = ", ".join(f"{s} {splits.count(s)}" for s in dict.fromkeys(splits))
+    assets = len(set(table.column("asset_id").to_pylist()))
+    console.print(f"wrote {path}: {table.num_rows} samples of {assets} assets ({counts or 'empty'}; "
                   f"{feats} with features{excluded})", highlight=False)
+    if folder:
+        console.print(f"wrote {folder} ({fmt})", highlight=False)
 
 
 @app.command("card")

@@ -1,21 +1,24 @@
 """``volsurf export``: the trainer table ``dataset.parquet``.
 
-One row per asset whose current metrics, render and reconstruct rows are ok,
-joining ground truth, cross-check figures and flags, the views with their
-cameras, the point cloud and (when the features stage ran) the DINOv3
-features, plus a deterministic train/validation split by hashed asset id.
+One row per sample (an asset and a set of its views, from the reconstruct
+stage's ``samples`` table, with its own cloud) of every asset whose current
+metrics, render and reconstruct rows are ok, joining ground truth,
+cross-check figures and flags, the sample's views with their cameras, its
+point cloud and (when the features stage ran) the rows of the DINOv3
+features of its views, plus a deterministic split with exact counts
+(:mod:`pipeline.splits`).
 Written atomically into the domain folder; paths stay relative to it.
 """
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from manifests.schemas import STATUS_OK
+from pipeline import splits
 from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
 from stages import artifacts as art
@@ -27,8 +30,12 @@ EXPORT_FILE = "dataset.parquet"
 
 @dataclass(frozen=True)
 class ExportConfig:
-    split_seed: int = option(42, "Seed of the train/validation split (the paper's 42).")
-    train_share: float = option(0.8, "Share of assets in the train split (the paper's 80/20).")
+    split_seed: int = option(42, "Seed of the split (the paper's 42).")
+    shares: dict = option(dict(splits.DEFAULT_SHARES), "Share of assets per split, summing to 1 "
+                          "(the paper's 80/20, no test).")
+    group_by: str = option("", "Trainer-table column whose values never straddle splits (e.g. family); "
+                           "empty: per asset.")
+    shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
 
     def __post_init__(self):
         check_config(self, "export", train_share=(0.0, 1.0))
@@ -42,7 +49,7 @@ VIEW_TYPE = pa.struct([f for f in VIEW_FIELDS if f.name in VIEW_KEYS])
 #: (stage, column in the stage's row, column in the trainer table).
 FROM_STAGES = (
     ("ingest", "source_path", "source_path"), ("ingest", "format", "format"), ("ingest", "generator", "generator"),
-    ("ingest", "shape", "shape"),
+    ("ingest", "shape", "shape"), ("ingest", "family", "family"),
     ("metrics", "volume", "volume"), ("metrics", "area", "area"), ("metrics", "volume_raw", "volume_raw"),
     ("metrics", "area_raw", "area_raw"),
     ("normalize", "scale", "scale"), ("normalize", "center", "center"),
@@ -59,7 +66,7 @@ def _from(stage: str, column: str, name: str | None = None) -> pa.Field:
 
 
 SCHEMA = pa.schema(
-    [pa.field("asset_id", pa.string()), pa.field("domain", pa.string())]
+    [pa.field("asset_id", pa.string()), pa.field("sample", pa.int32()), pa.field("domain", pa.string())]
     + [_from(stage, col, name) for stage, col, name in FROM_STAGES]
     + [
         pa.field("camera_convention", pa.string()),
@@ -69,8 +76,12 @@ SCHEMA = pa.schema(
         pa.field("points", pa.string()),
         _from("reconstruct", "num_points"),
         _from("reconstruct", "backend", "points_backend"),
+        _from("reconstruct", "cloud_scale"),
+        _from("reconstruct", "cloud_scale_factor"),
+        _from("reconstruct", "conf_threshold"),
         pa.field("features", pa.string()),
         pa.field("features_shape", pa.list_(pa.int32())),
+        pa.field("features_rows", pa.list_(pa.int32())),
         _from("features", "pooling", "features_pooling"),
         pa.field("has_features", pa.bool_()),
         pa.field("split", pa.string()),
@@ -80,10 +91,18 @@ _STAGE_OF = {name: stage for stage, _, name in FROM_STAGES}
 _COLUMN_OF = {name: col for _, col, name in FROM_STAGES}
 
 
-def split_of(asset_id: str, seed: int, train_share: float) -> str:
-    """'train' or 'val', from a hash of (seed, asset id): stable, order-free."""
-    u = int.from_bytes(hashlib.sha256(f"{seed}/{asset_id}".encode()).digest()[:8], "big") / 2**64
-    return "train" if u < train_share else "val"
+def assign_splits(rows: list[dict], cfg: ExportConfig) -> None:
+    """Set every row's ``split`` (per asset, or per ``cfg.group_by`` value)."""
+    if cfg.group_by and cfg.group_by not in SCHEMA.names:
+        raise splits.SplitError(f"export.group_by = {cfg.group_by!r} is not a trainer-table column: "
+                                f"{', '.join(SCHEMA.names)}")
+    groups: dict[str, str | None] = {}
+    for r in rows:
+        g = r.get(cfg.group_by) if cfg.group_by else None
+        groups[r["asset_id"]] = None if g is None else str(g)
+    split = splits.assign(groups, cfg.shares, cfg.split_seed)
+    for r in rows:
+        r["split"] = split[r["asset_id"]]
 
 
 def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.Table:
@@ -105,6 +124,10 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
     views: dict[str, list] = {}
     for v in ds.table_rows("render", "views"):
         views.setdefault(v["asset_id"], []).append({k: v[k] for k in VIEW_TYPE.names})
+    samples: dict[str, list] = {}
+    for x in ds.table_rows("reconstruct", "samples"):
+        if x["status"] == "ok":
+            samples.setdefault(x["asset_id"], []).append(x)
     out = []
     for asset_id in sorted(cur["reconstruct"]):
         if not all(asset_id in cur[s] for s in ("metrics", "render")):
@@ -116,17 +139,23 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
             continue
         vs = sorted(views.get(asset_id, []), key=lambda x: x["view"])
         rows = {"ingest": i, "metrics": m, "normalize": n}
-        out.append({
+        rank = {v["view"]: k for k, v in enumerate(vs)}
+        base = {
             "asset_id": asset_id, "domain": ds.domain.name,
             **{name: rows[_STAGE_OF[name]].get(_COLUMN_OF[name]) for name in _STAGE_OF},
             "camera_convention": "opencv_c2w",
             "camera_frame": cur["render"][asset_id].get("frame") or "mesh_normalized",
-            "views": vs, "num_views": len(vs),
-            "points": rc["artifacts"][0], "num_points": rc["num_points"], "points_backend": rc["backend"],
+            "points_backend": rc["backend"], "cloud_scale": rc.get("cloud_scale"),
             "features": f["artifacts"][0] if f else None, "features_shape": [f["num_views"], f["dim"]] if f else None,
             "features_pooling": f["pooling"] if f else None, "has_features": f is not None,
-            "split": split_of(asset_id, cfg.split_seed, cfg.train_share),
-        })
+        }
+        for smp in sorted(samples.get(asset_id, []), key=lambda x: x["sample"]):
+            sv = [vs[rank[v]] for v in smp["views"] if v in rank]
+            out.append({**base, "sample": smp["sample"], "views": sv, "num_views": len(sv), "points": smp["points"],
+                        "num_points": smp["num_points"], "cloud_scale_factor": smp["cloud_scale_factor"],
+                        "conf_threshold": smp["conf_threshold"],
+                        "features_rows": [rank[v["view"]] for v in sv] if f else None})
+    assign_splits(out, cfg)
     return pa.Table.from_pylist(out, schema=SCHEMA)
 
 
@@ -159,8 +188,26 @@ def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False, qa=No
     table = build(ds, cfg, require_features)
     if qa is not None:
         table = apply_qa(table, qa)
+        rows = table.to_pylist()
+        assign_splits(rows, cfg)  # exact counts over the assets QA kept
+        table = pa.Table.from_pylist(rows, schema=table.schema)
     path = ds.root / EXPORT_FILE
     buf = pa.BufferOutputStream()
     pq.write_table(table, buf)
     art.write_bytes(path, buf.getvalue().to_pybytes())
     return table, str(path)
+
+
+def export_as(ds: Dataset, table: pa.Table, fmt: str, cfg: ExportConfig) -> str | None:
+    """Write ``table`` in ``fmt`` (``hf`` or ``webdataset``) beside it; the folder, or None for parquet."""
+    from pipeline import exports
+
+    if fmt not in exports.FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; known: {', '.join(exports.FORMATS)}")
+    if fmt == "parquet":
+        return None
+    if fmt == "hf":
+        from pipeline.exports import hf as mod
+    else:
+        from pipeline.exports import wds as mod
+    return str(mod.write(ds, table, cfg))

@@ -3,9 +3,12 @@
 DINOv3 ViT-S/16 through Hugging Face transformers (``DINOv3ViTModel``,
 transformers >= 4.56), weights from a local folder or a hub id
 (``features.model``); nothing is downloaded by tests or CI. Preprocessing
-is ours (no torchvision): the view composited on black, resized to
-``image_size`` (a multiple of the patch size), scaled to [0, 1] and
-normalized with the ImageNet mean and std. Descriptors are the pooler
+is ours (no torchvision): the view composited on black, fitted into an
+``image_size`` square (a multiple of the patch size) without distortion —
+``aspect = "pad"`` resizes the longer side to ``image_size`` and pads the
+shorter one with black, centred (the background is black already);
+``"squash"`` resizes both sides to ``image_size`` as earlier versions did —
+then scaled to [0, 1] and normalized with the ImageNet mean and std. Descriptors are the pooler
 (CLS) output, or the mean of the patch tokens under the mask
 (``pooling = "mask_mean"``); stored as float16 (V, D) in ``features.npy``.
 
@@ -36,6 +39,7 @@ HOW_TO = (
 #: What the stage imports beyond the core dependencies, and how to install it.
 REQUIRES = ("torch", "transformers")
 INSTALL = "pip install torch 'transformers>=4.56'"
+ASPECTS = ("pad", "squash")
 _MODELS: dict = {}  # (model, device) -> (model, processor facts), one load per worker process
 
 
@@ -44,6 +48,7 @@ class FeaturesConfig:
     model: str = option("", "Local DINOv3 folder or hub id (empty: the stage waits, assets stay pending).")
     pooling: str = option("cls", "Descriptor: cls (pooler output) or mask_mean (mean of patch tokens under the mask).", choices=("cls", "mask_mean"))
     image_size: int = option(224, "Square input size in pixels (a multiple of the patch size).")
+    aspect: str = option("pad", "pad (keep the aspect ratio: longer side to image_size, black padding) or squash (distorts).", choices=ASPECTS)
     batch_size: int = option(16, "Views per forward pass.", significant=False)
     device: str = option("auto", "auto (GPU when present), cpu or cuda.", significant=False)
 
@@ -55,6 +60,7 @@ FIELDS = [
     pa.field("model", pa.string()),
     pa.field("model_revision", pa.string()),
     pa.field("pooling", pa.string()),
+    pa.field("aspect", pa.string()),
     pa.field("num_views", pa.int32()),
     pa.field("dim", pa.int32()),
     pa.field("dtype", pa.string()),
@@ -87,27 +93,45 @@ def load(model: str, device: str = "auto"):
     return _MODELS[key], dev
 
 
-def preprocess(images: list[np.ndarray], masks: list[np.ndarray], size: int) -> np.ndarray:
-    """(V, 3, size, size) float32: masked views on black, resized, ImageNet-normalized."""
+def fit(image, size: int, aspect: str = "pad", resample=None):
+    """A PIL image fitted into a ``size`` square: padded (aspect kept) or squashed."""
+    from PIL import Image
+
+    resample = Image.BILINEAR if resample is None else resample
+    if aspect == "squash":
+        return image.resize((size, size), resample)
+    if aspect != "pad":
+        raise ValueError(f"features.aspect must be one of {ASPECTS}, got {aspect!r}")
+    w, h = image.size
+    s = size / max(w, h)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    canvas = Image.new(image.mode, (size, size), 0)
+    canvas.paste(image.resize((nw, nh), resample), ((size - nw) // 2, (size - nh) // 2))
+    return canvas
+
+
+def preprocess(images: list[np.ndarray], masks: list[np.ndarray], size: int, aspect: str = "pad") -> np.ndarray:
+    """(V, 3, size, size) float32: masked views on black, fitted (:func:`fit`), ImageNet-normalized."""
     from PIL import Image
 
     out = np.empty((len(images), 3, size, size), np.float32)
     mean, std = np.array(IMAGENET_MEAN, np.float32), np.array(IMAGENET_STD, np.float32)
     for i, (img, m) in enumerate(zip(images, masks)):
         rgb = np.where(m[..., None], img, 0).astype(np.uint8)
-        x = np.asarray(Image.fromarray(rgb).resize((size, size), Image.BILINEAR), np.float32) / 255.0
+        x = np.asarray(fit(Image.fromarray(rgb), size, aspect), np.float32) / 255.0
         out[i] = ((x - mean) / std).transpose(2, 0, 1)
     return out
 
 
-def patch_masks(masks: list[np.ndarray], size: int, patch: int) -> np.ndarray:
-    """(V, P) bool: patches whose resized mask is mostly object."""
+def patch_masks(masks: list[np.ndarray], size: int, patch: int, aspect: str = "pad") -> np.ndarray:
+    """(V, P) bool: patches whose fitted mask is mostly object (same geometry as :func:`preprocess`)."""
     from PIL import Image
 
     g = size // patch
     out = []
     for m in masks:
-        small = np.asarray(Image.fromarray(m.astype(np.uint8) * 255).resize((g, g), Image.BOX), np.float32) / 255.0
+        full = fit(Image.fromarray(m.astype(np.uint8) * 255), size, aspect)
+        small = np.asarray(full.resize((g, g), Image.BOX), np.float32) / 255.0
         out.append((small >= 0.5).ravel())
     return np.array(out)
 
@@ -118,7 +142,7 @@ def embed(model, dev: str, batch: np.ndarray, masks: list[np.ndarray], cfg: Feat
 
     feats = []
     patch = int(model.config.patch_size)
-    pm = patch_masks(masks, cfg.image_size, patch) if cfg.pooling == "mask_mean" else None
+    pm = patch_masks(masks, cfg.image_size, patch, cfg.aspect) if cfg.pooling == "mask_mean" else None
     with torch.inference_mode():
         for s in range(0, len(batch), cfg.batch_size):
             x = torch.from_numpy(batch[s : s + cfg.batch_size]).to(dev)
@@ -144,11 +168,12 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
     views = sorted(inp.tables["views"], key=lambda r: r["view"])
     images = [art.read_image(inp.path("render", v["image"])) for v in views]
     masks = [art.read_mask(inp.path("render", v["mask"])) for v in views]
-    feats = embed(model, dev, preprocess(images, masks, cfg.image_size), masks, cfg).astype(np.float16)
+    feats = embed(model, dev, preprocess(images, masks, cfg.image_size, cfg.aspect), masks, cfg).astype(np.float16)
     cols = {
         "model": cfg.model,
         "model_revision": str(getattr(model.config, "_commit_hash", "") or "") or None,
         "pooling": cfg.pooling,
+        "aspect": cfg.aspect,
         "num_views": len(views),
         "dim": int(feats.shape[1]),
         "dtype": "float16",
@@ -168,7 +193,7 @@ def preflight(cfg: FeaturesConfig) -> dict:
 
 STAGE = Stage(
     name="features",
-    version=1,
+    version=2,
     needs="reconstruct",
     config=FeaturesConfig,
     fields=FIELDS,

@@ -71,7 +71,7 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
     pts = art.read_npy(r.root / rc["artifacts"][0])
     norm = next(iter(r.current_rows("normalize").values()))
     unit = trimesh.Trimesh((mesh.vertices - np.asarray(norm["center"])) * norm["scale"], mesh.faces)
-    _, d, _ = trimesh.proximity.closest_point(unit, pts[::20, :3] + np.asarray(rc["centroid"]))
+    _, d, _ = trimesh.proximity.closest_point(unit, pts[::20, :3] / rc["cloud_scale_factor"] + np.asarray(rc["centroid"]))
     assert np.median(d) < 0.03  # cameras moved into the normalized frame correctly
 
 

@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from pipeline.config import load_domain
-from pipeline.export import SCHEMA, split_of
+from pipeline.export import SCHEMA
 from pipeline.registry import STAGES
 from pipeline.runner import RunOptions, Runner
 from stages import reconstruct
@@ -42,11 +42,12 @@ def rendered(tmp_path_factory):
     return out
 
 
-def surface_distance(r: Runner, asset_id: str, points: np.ndarray, centroid) -> np.ndarray:
+def surface_distance(r: Runner, asset_id: str, points: np.ndarray, centroid, factor: float = 1.0) -> np.ndarray:
+    """Distance to the normalized GT surface of cloud points mapped back from the cloud frame."""
     norm = r.current_rows("normalize")[asset_id]
     v, f = art.read_mesh(r.root / f"artifacts/ingest/{asset_id}/mesh.npz")
     mesh = trimesh.Trimesh((v - np.asarray(norm["center"])) * norm["scale"], f, process=False)
-    _, d, _ = trimesh.proximity.closest_point(mesh, points[:, :3][::20] + np.asarray(centroid))
+    _, d, _ = trimesh.proximity.closest_point(mesh, points[:, :3][::20] / factor + np.asarray(centroid))
     return d
 
 
@@ -68,7 +69,7 @@ def test_weight_free_backends_lie_on_the_surface(rendered, backend, tol):
         assert row["points_raw"] - removed == len(pts)
         if backend == "hull" and shapes[a] == "torus":
             continue  # not convex: its hull is not its surface
-        assert np.median(surface_distance(r, a, pts, row["centroid"])) <= tol, (shapes[a], backend)
+        assert np.median(surface_distance(r, a, pts, row["centroid"], row["cloud_scale_factor"])) <= tol, (shapes[a], backend)
 
 
 def test_too_few_points_and_percentile(rendered, tmp_path):
@@ -155,7 +156,7 @@ def test_model_adapters_on_documented_outputs(rendered, backend):
     if backend == "mapanything":
         assert not (np.abs(pred.points[pred.valid & ~pred.background]).sum(axis=1) == 0).any()  # zeros selected away
     assert pts[:, 3].min() >= 1  # model confidence kept as is
-    d = surface_distance(r, asset_id, pts, counts["centroid"])
+    d = surface_distance(r, asset_id, pts, counts["centroid"], counts["cloud_scale_factor"])
     assert np.median(d) < 0.02  # the mask selection kept surface points only
 
 
@@ -198,7 +199,7 @@ def test_features_with_a_tiny_dinov3(rendered, tiny_dinov3):
     imgs = [art.read_image(r.root / v["image"]) for v in views]
     masks = [art.read_mask(r.root / v["mask"]) for v in views]
     cfg = r.cfg("features")
-    ref = features.embed(model, dev, features.preprocess(imgs, masks, 64), masks, cfg).astype(np.float16)
+    ref = features.embed(model, dev, features.preprocess(imgs, masks, 64, cfg.aspect), masks, cfg).astype(np.float16)
     assert np.array_equal(ref, f)
     # a second run reads the cache and computes nothing
     r2 = runner(rendered, *args)
@@ -238,11 +239,11 @@ def test_export_table_and_readme_example(rendered, tiny_dinov3, monkeypatch):
         assert row["has_features"] and row["features_shape"] == [VIEWS, 48]
         for p in [row["points"], row["features"]] + [v[k] for v in row["views"] for k in ("image", "mask", "depth")]:
             assert (r.root / p).exists(), p
-        assert row["split"] == split_of(row["asset_id"], 42, 0.8)
     # features of another config: rows stay, without features; --require drops them
     r2 = runner(rendered, "reconstruct.backend=depth")
     t2, _ = export(r2, r2.domain.export)
     assert t2.num_rows == 7
+    assert table.column("split").to_pylist().count("train") == 6  # round(0.8 * 7), exact (pipeline.splits)
     # the README's ten-line example runs on it
     text = (REPO / "manifests" / "README.md").read_text()
     code = re.search(r"Load one sample.*?```python\n(.*?)```", text, re.S).group(1)
@@ -255,11 +256,3 @@ def test_export_table_and_readme_example(rendered, tiny_dinov3, monkeypatch):
     exec(compile(code, "README example", "exec"), scope)
     assert scope["points"].shape[1] == 4 and scope["images"].shape[0] == VIEWS and scope["K"].shape == (VIEWS, 3, 3)
     assert pq.read_table(path).num_rows == 7
-
-
-def test_split_is_deterministic_and_80_20():
-    ids = [f"{i:020x}" for i in range(20000)]
-    s = [split_of(a, 42, 0.8) for a in ids]
-    assert s == [split_of(a, 42, 0.8) for a in ids]
-    assert s.count("train") / len(s) == pytest.approx(0.8, abs=0.01)
-    assert s != [split_of(a, 7, 0.8) for a in ids]

@@ -79,6 +79,10 @@ class Backend:
     load, infer : callable, optional
       Model backends: ``load(model, device) -> (model, device)`` and
       ``infer(model_obj, views, device, load_images=None) -> Prediction``.
+    conf_min, conf_percentile : float
+      The backend's default low-confidence filter (``reconstruct.conf_min`` /
+      ``conf_percentile`` = -1): drop points with confidence below
+      ``conf_min``, and below this percentile of the sample's confidences.
     """
 
     name: str
@@ -90,6 +94,8 @@ class Backend:
     preflight: Callable | None = None
     load: Callable | None = None
     infer: Callable | None = None
+    conf_min: float = 0.0
+    conf_percentile: float = 0.0
 
 
 #: name → Backend; the choices of ``reconstruct.backend``.

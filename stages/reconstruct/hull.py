@@ -1,9 +1,16 @@
 """Backend ``hull``: a weight-free visual hull carved from the masks and cameras, coarse to fine.
 
 Voxels inside every view's mask are kept, the surface layer is split into 8
-and tested again, until the surface holds ``n_min`` points (or
-``hull_max_level``). Points are surface voxel centers; confidence is the
-share of the views that see the point and agree it is inside.
+and tested again, until the surface points that pass the confidence filter
+number ``n_min`` (or ``hull_max_level``). Points are surface voxel centers.
+
+Confidence: the share of the sample's views that **observe** the point —
+it projects inside the view's silhouette and is not hidden behind other hull
+points (a point z-buffer per view, bins as wide as a voxel's footprint,
+depth tolerance ``HULL_VIS_TOL_CELLS`` cells). Surface seen by many views is
+well constrained; the far side of a one-view hull, the floor of a
+concavity, the inside of a torus's hole are seen by few or none. Default
+filter: points observed by no view are dropped (``HULL_CONF_MIN``).
 """
 
 from __future__ import annotations
@@ -11,11 +18,46 @@ from __future__ import annotations
 import numpy as np
 
 from stages.geometry import cameras
+from stages.reconstruct.aggregate import conf_rule
 from stages.reconstruct.backend import Backend, Prediction, View, register_backend
 
 #: Half-width of the hull's root box, normalized units (the object lies in
 #: the unit-diameter sphere; a little slack for outlier-dropped vertices).
 HULL_HALF_WIDTH = 0.55
+#: A hull point is visible in a view when it lies within this many cell
+#: sizes behind the nearest hull point in its z-buffer bin.
+HULL_VIS_TOL_CELLS = 2.0
+#: Default low-confidence filter: points no view observes are dropped.
+HULL_CONF_MIN = 1e-6
+
+
+def observed_share(points: np.ndarray, views: list[View], cell: float) -> np.ndarray:
+    """Share of ``views`` in which each point is inside the silhouette and front-most
+    (within ``HULL_VIS_TOL_CELLS`` cells) among ``points`` in its z-buffer bin."""
+    if len(points) == 0 or not views:
+        return np.zeros(len(points))
+    count = np.zeros(len(points), np.int32)
+    for v in views:
+        uv, z = cameras.project(points, v.K, v.c2w)
+        h, wd = v.mask.shape
+        u, w = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        ok = (z > 0) & (u >= 0) & (u < wd) & (w >= 0) & (w < h)
+        inside = np.zeros(len(points), bool)
+        inside[ok] = v.mask[w[ok], u[ok]]
+        if not ok.any():
+            continue
+        # bins about one voxel footprint wide, so the surface has no holes to see through
+        foot = cell * float(v.K[0, 0]) / float(np.median(z[ok]))
+        b = max(1.0, 1.5 * foot)
+        bu, bw = np.floor(uv[ok, 0] / b).astype(np.int64), np.floor(uv[ok, 1] / b).astype(np.int64)
+        nbu = int(wd / b) + 2
+        key = (bw + 1) * nbu + (bu + 1)
+        zbuf = np.full(int(key.max()) + 1, np.inf)
+        np.minimum.at(zbuf, key, z[ok])
+        front = np.zeros(len(points), bool)
+        front[ok] = z[ok] <= zbuf[key] + HULL_VIS_TOL_CELLS * cell
+        count += inside & front
+    return count / len(views)
 
 
 def _votes(points: np.ndarray, views: list[View]) -> tuple[np.ndarray, np.ndarray]:
@@ -71,10 +113,11 @@ def predict_hull(views: list[View], cfg) -> Prediction:
                 filled[inb] |= _member(ikeys, lin(anc, 2**lev))
             surf |= ~filled
         surf_idx = occ_idx[surf]
-        if len(surf_idx) >= cfg.n_min or level >= cfg.hull_max_level or len(surf_idx) == 0:
-            pts = -HULL_HALF_WIDTH + (surf_idx + 0.5) * h
-            s, i = _votes(pts, views)
-            conf = np.where(s > 0, i / np.maximum(s, 1), 0.0)
+        pts = -HULL_HALF_WIDTH + (surf_idx + 0.5) * h
+        conf = observed_share(pts, views, h)
+        # refine until the surface that survives the confidence filter holds n_min points
+        kept = int((conf >= max(conf_rule(cfg)[0], 1e-12)).sum())
+        if kept >= cfg.n_min or level >= cfg.hull_max_level or len(surf_idx) == 0:
             m = len(pts)
             return Prediction(pts, conf, np.ones(m, bool), np.zeros(m, bool), np.full(m, -1), level=level)
         interior.append((level, np.sort(lin(occ_idx[~surf], n))))
@@ -90,4 +133,5 @@ BACKEND = register_backend(Backend(
     name="hull",
     predict=lambda views, cfg, rng: predict_hull(views, cfg),
     needs_cameras=True,
+    conf_min=HULL_CONF_MIN,
 ))

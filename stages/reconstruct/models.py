@@ -12,6 +12,11 @@ import numpy as np
 
 from stages.base import Unavailable
 
+#: Default low-confidence filter of the model backends: the lowest 10 % of a
+#: sample's points by the model's own confidence are dropped (the paper filters
+#: low-confidence points without giving the cut; this is volsurf's choice).
+MODEL_CONF_PERCENTILE = 10.0
+
 
 def to_numpy(x) -> np.ndarray:
     if hasattr(x, "detach"):
@@ -63,9 +68,15 @@ def masked_image_files(views):
         yield paths
 
 
+_LOADED: dict = {}  # (backend, model, device) -> (model, device): one load per process, reused by every sample
+
+
 def model_predict(backend, cfg, views):
-    """Load the backend's model (``cfg.model``, ``cfg.device``) and run it; the revision goes in the prediction."""
-    model_obj, dev = backend.load(cfg.model, cfg.device)
+    """Load the backend's model (``cfg.model``, ``cfg.device``) once and run it; the revision goes in the prediction."""
+    key = (backend.name, cfg.model, cfg.device)
+    if key not in _LOADED:
+        _LOADED[key] = backend.load(cfg.model, cfg.device)
+    model_obj, dev = _LOADED[key]
     pred = backend.infer(model_obj, views, dev)
     revision = str(getattr(getattr(model_obj, "config", None), "_commit_hash", "") or "")
     pred.model_revision = revision or pred.model_revision

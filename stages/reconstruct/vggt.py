@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from stages.reconstruct.backend import Backend, Prediction, View, register_backend
-from stages.reconstruct.models import (load_pretrained, masked_image_files, model_predict, model_preflight, resize_mask,
-                                       to_numpy)
+from stages.reconstruct.models import (MODEL_CONF_PERCENTILE, load_pretrained, masked_image_files, model_predict, model_preflight,
+                                       resize_mask, to_numpy)
 
 INSTALL = "pip install 'vggt @ git+https://github.com/facebookresearch/vggt'"
 
@@ -63,4 +63,5 @@ BACKEND = register_backend(Backend(
     preflight=lambda cfg: model_preflight(BACKEND, cfg),
     load=load,
     infer=infer,
+    conf_percentile=MODEL_CONF_PERCENTILE,
 ))

@@ -1,0 +1,52 @@
+"""What the hf and webdataset exports share: which columns, and one sample's payload."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from manifests.trainer import load_sample
+
+#: Trainer-table columns that hold paths or per-view lists; the exports carry
+#: their contents (images, masks, arrays, cameras) instead.
+PAYLOAD_COLUMNS = ("views", "points", "features", "features_rows", "features_shape", "split")
+
+
+def scalar_fields(schema: pa.Schema) -> list[pa.Field]:
+    """The trainer table's label, flag and provenance columns."""
+    return [f for f in schema if f.name not in PAYLOAD_COLUMNS]
+
+
+def payload(root: Path, row: dict) -> dict:
+    """One sample: arrays from the table row plus the views' PNG bytes as stored."""
+    s = load_sample(root, row)
+    s["image_png"] = [(Path(root) / v["image"]).read_bytes() for v in row["views"]]
+    s["mask_png"] = [(Path(root) / v["mask"]).read_bytes() for v in row["views"]]
+    return s
+
+
+def payload_bytes(p: dict) -> int:
+    """Approximate encoded size of a payload, for shard bounds."""
+    n = sum(map(len, p["image_png"])) + sum(map(len, p["mask_png"])) + p["points"].nbytes
+    if p["features"] is not None:
+        n += p["features"].nbytes
+    return n + p["K"].nbytes + p["c2w"].nbytes + 1024
+
+
+def split_rows(table: pa.Table) -> dict[str, list[dict]]:
+    """Rows by split, splits in first-seen order of train, val, test, then others."""
+    out: dict[str, list[dict]] = {}
+    for r in table.to_pylist():
+        out.setdefault(r["split"], []).append(r)
+    order = {k: i for i, k in enumerate(("train", "val", "test"))}
+    return dict(sorted(out.items(), key=lambda kv: (order.get(kv[0], 99), kv[0])))
+
+
+def feature_dim(root: Path, rows: list[dict]) -> int | None:
+    """D of the features, from the first row that has them; None when none has."""
+    for r in rows:
+        if r.get("features"):
+            return int(np.load(Path(root) / r["features"], mmap_mode="r").shape[1])
+    return None
