@@ -3,7 +3,8 @@
 Artifacts per asset:
 
 * ``mesh.npz`` — the merged geometry used for measurement: ``vertices``
-  (V, 3) float64 in source units with every scene-node transform applied,
+  (V, 3) float64 in source units with every scene-node transform applied
+  and turned into the **+z-up frame** (``up_axis``; the rotation is in the row),
   ``faces`` (F, 3) int64; vertices are not merged or reordered. Generated
   assets with vertex colours add ``colors`` (V, 4) uint8.
 * ``source/…`` — the source file and its sidecars, laid out as they are
@@ -45,6 +46,14 @@ from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_i
 
 MESH_ARTIFACT = "mesh.npz"
 SOURCE_DIR = "source"
+UP_AXES = ("auto", "y", "z")
+#: Formats whose specification fixes +y up (glTF 2.0, section 3.4).
+Y_UP_FORMATS = (".glb", ".gltf")
+#: x' = R x for each source up axis: +y up to +z up is +90 degrees about x (y -> z, z -> -y).
+UP_ROTATIONS = {
+    "z": np.eye(3),
+    "y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),
+}
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,11 @@ class IngestConfig:
         significant=False,
     )
     max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
+
+    up_axis: str = option("auto", "Source up axis, rotated to +z up before anything is measured: auto (glTF/GLB +y by "
+                          "their spec, generated assets z, other files default_up), y or z.", choices=UP_AXES)
+    default_up: str = option("z", "Up axis auto assumes for OBJ/PLY/STL/OFF files (generic and human presets: y).",
+                             choices=("y", "z"))
 
     def __post_init__(self):
         check_config(self, "ingest", count=(0, None), max_faces=(1, None), max_json_depth=(1, 10_000))
@@ -86,9 +100,21 @@ FIELDS = [
     pa.field("photos", pa.int32()),
     pa.field("source_file", pa.string()),
     pa.field("warnings", pa.list_(pa.string())),
+    pa.field("up_axis", pa.string()),
+    pa.field("up_rotation", pa.list_(pa.float64(), 9)),
 ]
 #: Largest bound of coordinates accepted; beyond it areas and volumes overflow float64.
 MAX_COORD = 1e100
+
+
+def resolve_up(spec: dict, cfg: IngestConfig) -> str:
+    """The source's up axis, ``y`` or ``z``, for a source item."""
+    if cfg.up_axis != "auto":
+        return cfg.up_axis
+    if spec["kind"] == "generator":
+        return "z"  # the generators build z-up
+    return "y" if Path(spec["path"]).suffix.lower() in Y_UP_FORMATS else cfg.default_up
+
 
 
 def enumerate_source(source: str, cfg: IngestConfig, seed: int):
@@ -217,6 +243,11 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             name = safe_name(f"{SOURCE_DIR}/{os.path.relpath(rel, base or '.')}")
             artifacts[name] = art.writer(art.write_link, root / rel, str(root))
         cols["source_file"] = safe_name(os.path.relpath(spec["path"], base or "."))
+    up = resolve_up(spec, cfg)
+    R = UP_ROTATIONS[up]
+    cols["up_axis"], cols["up_rotation"] = up, R.ravel().tolist()
+    if up != "z":
+        vertices = vertices @ R.T
     cols["geometries"] = len(geometries)
     cols["vertices"] = len(vertices)
     cols["faces"] = len(faces)

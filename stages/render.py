@@ -263,13 +263,20 @@ def _pieces_from_source(path: Path, folder: Path | None = None):
     return out
 
 
+def up_rotation(ingest_row: dict) -> np.ndarray:
+    """R (3, 3) that ingest turned the source +z up with (its ``up_rotation``; identity when absent)."""
+    r = ingest_row.get("up_rotation")
+    return np.eye(3) if r is None else np.asarray(r, float).reshape(3, 3)
+
+
 def load_pieces(inp) -> list:
     """The asset's renderable pieces: the textured source, else the ingest mesh."""
     ing = inp.rows["ingest"]
     src_dir = inp.path("ingest", SOURCE_DIR)
     if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
         main = src_dir / (ing.get("source_file") or Path(ing["source_path"]).name)
-        return _pieces_from_source(main, src_dir)
+        R = up_rotation(ing)  # the source file is in its own frame; ingest measured it +z up
+        return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in _pieces_from_source(main, src_dir)]
     import trimesh
 
     v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
@@ -441,6 +448,7 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
     src = scene_dir(inp)
     norm = inp.rows["normalize"]
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
+    R = up_rotation(inp.rows["ingest"])
     if has_cameras(src):
         cams, frame, camera_source = art.read_json(src / "cameras.json"), FRAME_MESH, "user"
     elif "sfm" in inp.artifact_dirs and inp.path("sfm", "cameras.json").is_file():
@@ -464,6 +472,7 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
         if isinstance(cam, dict) and "K" in cam and "c2w" in cam:
             M = np.array(cam["c2w"], float).reshape(4, 4)
             if frame == FRAME_MESH:
+                M[:3] = R @ M[:3]  # into the +z-up frame the mesh was measured in
                 M[:3, 3] = (M[:3, 3] - c) * s
             K, c2w, pos = list(map(float, cam["K"])), M.ravel().tolist(), M[:3, 3].tolist()
             quat = cameras.quaternion(M[:3, :3]).tolist()

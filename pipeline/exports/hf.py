@@ -98,9 +98,9 @@ ds["train"][0]["images"][0]                # PIL image
 
 
 def write(ds, table: pa.Table, cfg) -> Path:
-    """Write ``<domain>/export/hf``; returns the folder."""
-    ds = _datasets()
-    ds.disable_progress_bars()
+    """Write ``<domain>/export/hf`` of a :class:`pipeline.dataset.Dataset`; returns the folder."""
+    hf = _datasets()
+    hf.disable_progress_bars()
     root = ds.root
     by_split = split_rows(table)
     dim = feature_dim(root, [r for rows in by_split.values() for r in rows])
@@ -127,7 +127,7 @@ def write(ds, table: pa.Table, cfg) -> Path:
         files[split] = []
         for i, shard in enumerate(shards):
             name = f"data/{split}-{i:05d}-of-{len(shards):05d}.parquet"
-            ds.Dataset.from_list(shard, features=features).to_parquet(str(tmp / name))
+            hf.Dataset.from_list(shard, features=features).to_parquet(str(tmp / name))
             files[split].append(name)
         counts[split] = len(rows)
     nbytes = {s: sum((tmp / f).stat().st_size for f in fs) for s, fs in files.items()}
