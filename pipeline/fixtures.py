@@ -1,10 +1,13 @@
 """``make fixtures``: regenerate the tiny fixture dataset and compare it with goldens.
 
 A few primitives and two corals, three views each, every stage but features,
-then ``volsurf validate`` and a comparison with ``tests/golden/``:
+then ``volsurf validate``, the ``webdataset`` export (read back with the
+standard library's ``tarfile``) and a comparison with ``tests/golden/``:
 
 * ``fixtures.json`` — per asset: normalized volume and area (relative
-  tolerance ``VALUE_REL_TOL``), raw volume, views and point counts (exact);
+  tolerance ``VALUE_REL_TOL``), raw volume, views and point counts, the
+  ``samples`` table (view count, view indices, points, status per sample)
+  and the export (split, samples in the shards) (exact);
 * ``thumbs/<asset>.png`` — view 0 at 64 x 48; the new render must match it
   within ``IMAGE_MAD_TOL`` mean absolute difference (0-255) and
   ``MASK_IOU_MIN`` silhouette IoU — never byte for byte.
@@ -20,6 +23,7 @@ import argparse
 import io
 import json
 import sys
+import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +31,7 @@ from PIL import Image
 
 from manifests import io as mio
 from pipeline.config import load_domain
+from pipeline.export import export, export_as
 from pipeline.registry import STAGES
 from pipeline.report import validate
 from pipeline.runner import RunOptions, Runner
@@ -56,20 +61,40 @@ def _thumb(r: Runner, view: dict) -> np.ndarray:
     return np.asarray(Image.fromarray(art.read_image(r.root / view["image"])).resize(THUMB, Image.BILINEAR))
 
 
+def exported(r: Runner) -> dict[str, dict]:
+    """Per asset: its split and the samples the webdataset shards hold, read back with tarfile."""
+    table, _ = export(r, r.domain.export)
+    folder = Path(export_as(r, table, "webdataset", r.domain.export))
+    split = {x["asset_id"]: x["split"] for x in table.to_pylist()}
+    found: dict[str, set] = {}
+    for tar in sorted(folder.glob("*.tar")):
+        with tarfile.open(tar) as t:
+            for name in t.getnames():
+                key = name.split(".", 1)[0]
+                found.setdefault(key.rsplit("_", 1)[0], set()).add(key)
+    return {a: {"split": s, "samples": len(found.get(a, ()))} for a, s in split.items()}
+
+
 def measure(runners: list[Runner]) -> tuple[dict, dict]:
     """(values by asset, thumbnails by asset)."""
     values, thumbs = {}, {}
     for r in runners:
         metrics = r.current_rows("metrics")
         recon = r.current_rows("reconstruct")
-        views = {}
+        views, samples = {}, {}
         for v in r.table_rows("render", "views"):
             views.setdefault(v["asset_id"], []).append(v)
+        for x in r.table_rows("reconstruct", "samples"):
+            samples.setdefault(x["asset_id"], []).append(x)
+        exp = exported(r)
         for a, m in sorted(metrics.items()):
             vs = sorted(views.get(a, []), key=lambda v: v["view"])
             values[a] = {
                 "domain": r.domain.name, "status": m["status"], "volume": m["volume"], "area": m["area"],
                 "volume_raw": m["volume_raw"], "views": len(vs), "points": (recon.get(a) or {}).get("num_points"),
+                "samples": [[x["n_views"], x["views"], x["num_points"], x["status"]]
+                            for x in sorted(samples.get(a, []), key=lambda x: x["sample"])],
+                "export": exp.get(a),
             }
             if vs:
                 thumbs[a] = _thumb(r, vs[0])
@@ -91,9 +116,9 @@ def compare(values: dict, thumbs: dict, golden: Path = GOLDEN) -> list[str]:
             problems.append(f"{a}: produced but not in the goldens")
             continue
         w, g = want[a], values[a]
-        for k in ("domain", "status", "views", "points"):
-            if w[k] != g[k]:
-                problems.append(f"{a}: {k} {g[k]!r} != golden {w[k]!r}")
+        for k in ("domain", "status", "views", "points", "samples", "export"):
+            if w.get(k) != g.get(k):
+                problems.append(f"{a}: {k} {g.get(k)!r} != golden {w.get(k)!r}")
         for k in ("volume", "area", "volume_raw"):
             if w[k] is None or g[k] is None:
                 if w[k] != g[k]:

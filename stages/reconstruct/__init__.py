@@ -60,6 +60,8 @@ ARTIFACT = "points.npy"
 DRAW_ATTEMPTS = 1000
 #: Cloud points (seeded subset) whose distance to the ground-truth surface is measured per sample.
 SURFACE_ERROR_POINTS = 1000
+#: Seeded samples of the ground-truth surface the error is measured against.
+SURFACE_SAMPLES = 200_000
 
 
 @dataclass(frozen=True)
@@ -198,8 +200,10 @@ def load_views(inp) -> list[View]:
 
 
 def _gt_surface(inp):
-    """The normalized ground-truth mesh (trimesh), or None when the asset has none upstream."""
+    """A KD-tree over seeded samples of the normalized ground-truth surface, or None
+    when the asset has no ground truth upstream."""
     import trimesh
+    from scipy.spatial import cKDTree
 
     from stages.watertight import ARTIFACT as WATERTIGHT  # the artifact-name constant only
 
@@ -208,20 +212,21 @@ def _gt_surface(inp):
         norm = inp.rows["normalize"]
     except (KeyError, FileNotFoundError):
         return None
-    return trimesh.Trimesh((v - np.asarray(norm["center"])) * float(norm["scale"]), f, process=False)
+    mesh = trimesh.Trimesh((v - np.asarray(norm["center"])) * float(norm["scale"]), f, process=False)
+    pts, _ = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=0)
+    return cKDTree(np.concatenate([pts, mesh.vertices]))
 
 
-def surface_error(mesh, pts: np.ndarray, counts: dict) -> tuple[float | None, float | None]:
+def surface_error(tree, pts: np.ndarray, counts: dict) -> tuple[float | None, float | None]:
     """(median, 90th percentile) distance of cloud points, mapped back to the normalized
-    frame, to the ground-truth surface: few-view clouds are coarse, and this says how much."""
-    import trimesh
-
-    if mesh is None or len(pts) == 0:
+    frame, to the ground-truth surface (its nearest of ``SURFACE_SAMPLES`` seeded surface
+    samples: exact to about their spacing, ~0.003 on a unit-diameter object): few-view
+    clouds are coarse, and this says how much."""
+    if tree is None or len(pts) == 0:
         return None, None
     rng = np.random.default_rng(0)
     sub = pts[rng.choice(len(pts), size=min(SURFACE_ERROR_POINTS, len(pts)), replace=False), :3].astype(np.float64)
-    world = sub / counts["cloud_scale_factor"] + np.asarray(counts["centroid"])
-    _, d, _ = trimesh.proximity.closest_point(mesh, world)
+    d, _ = tree.query(sub / counts["cloud_scale_factor"] + np.asarray(counts["centroid"]))
     return float(np.median(d)), float(np.percentile(d, 90))
 
 

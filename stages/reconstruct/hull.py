@@ -1,8 +1,9 @@
 """Backend ``hull``: a weight-free visual hull carved from the masks and cameras, coarse to fine.
 
-Voxels inside every view's mask are kept, the surface layer is split into 8
-and tested again, until the surface points that pass the confidence filter
-number ``n_min`` (or ``hull_max_level``). Points are surface voxel centers.
+Voxels inside every view's mask are kept, the observed surface layer (see
+below) is split into 8 and tested again, until the surface points that pass
+the confidence filter number ``n_min`` (or ``hull_max_level``); surface no
+view observes is left coarse (it would be filtered out). Points are surface voxel centers.
 
 Confidence: the share of the sample's views that **observe** the point —
 it projects inside the view's silhouette and is not hidden behind other hull
@@ -116,14 +117,17 @@ def predict_hull(views: list[View], cfg) -> Prediction:
         pts = -HULL_HALF_WIDTH + (surf_idx + 0.5) * h
         conf = observed_share(pts, views, h)
         # refine until the surface that survives the confidence filter holds n_min points
-        kept = int((conf >= max(conf_rule(cfg)[0], 1e-12)).sum())
-        if kept >= cfg.n_min or level >= cfg.hull_max_level or len(surf_idx) == 0:
+        cmin = conf_rule(cfg)[0]
+        observed = conf >= cmin if cmin > 0 else np.ones(len(conf), bool)
+        if int(observed.sum()) >= cfg.n_min or level >= cfg.hull_max_level or len(surf_idx) == 0:
             m = len(pts)
             return Prediction(pts, conf, np.ones(m, bool), np.zeros(m, bool), np.full(m, -1), level=level)
-        interior.append((level, np.sort(lin(occ_idx[~surf], n))))
-        # refine the surface layer only: the hull's inside needs no points
+        # refine the observed surface layer only: the hull's inside needs no points, and
+        # surface no view observes would be filtered out; both stay as filled coarse cells
+        rest = np.concatenate([occ_idx[~surf], surf_idx[~observed]])
+        interior.append((level, np.sort(lin(rest, n))))
         child = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-        idx = (surf_idx[:, None, :] * 2 + child[None]).reshape(-1, 3)
+        idx = (surf_idx[observed][:, None, :] * 2 + child[None]).reshape(-1, 3)
         level += 1
         n *= 2
         h /= 2
