@@ -6,6 +6,8 @@
   when ``card/qa.json`` exists.
 * ``histograms.png``, ``volume_area.png``, ``reasons.png`` — matplotlib
   figures (:mod:`pipeline.plots`), on the page too.
+* ``confidence.png`` — point confidence of a strided subset of every sample's cloud, and in
+  ``card.md`` a table of the samples per view count.
 * ``contact_sheet.png`` — a few views of a few assets (one per family first).
 * ``rejected.png`` — one picture per rejected or failed asset (the source
   mesh where the render stage never ran), labelled with its reason.
@@ -66,6 +68,42 @@ def _rejected_sheet(folder: Path, grid: list[dict], gallery: list, cols: int = 6
     return sheet
 
 
+#: Confidence histogram: at most this many points per sample, from at most this many samples.
+CONF_HIST_POINTS, CONF_HIST_SAMPLES = 2000, 500
+
+
+def _samples(ds: Dataset) -> list[dict]:
+    if "reconstruct" not in ds.by_name or "samples" not in ds.by_name["reconstruct"].tables:
+        return []
+    return [x for x in ds.table_rows("reconstruct", "samples") if x["status"] == "ok" and x["points"]]
+
+
+def _confidences(ds: Dataset, samples: list[dict]) -> np.ndarray:
+    out = []
+    for x in samples[:CONF_HIST_SAMPLES]:
+        try:
+            c = np.load(ds.root / x["points"], mmap_mode="r")[:, 3]
+        except (OSError, ValueError):
+            continue
+        out.append(np.asarray(c[:: max(1, len(c) // CONF_HIST_POINTS)], float))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _sample_lines(samples: list[dict]) -> list[str]:
+    """The card's table of samples per view count: points, low-confidence share, surface error."""
+    if not samples:
+        return []
+    lines = ["", "| views per sample | samples | points (median) | dropped low-conf (share) "
+             "| surface error p90 (median) |", "|---|---|---|---|---|"]
+    for n in sorted({x["n_views"] for x in samples}, reverse=True):
+        xs = [x for x in samples if x["n_views"] == n]
+        drop = sum(x["dropped_low_conf"] for x in xs) / max(1, sum(x["points_raw"] for x in xs))
+        errs = [x["surface_error_p90"] for x in xs if x["surface_error_p90"] is not None]
+        err = f"{np.median(errs):.4f}" if errs else "-"
+        lines.append(f"| {n} | {len(xs)} | {int(np.median([x['num_points'] for x in xs]))} | {drop:.1%} | {err} |")
+    return lines
+
+
 def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     """Write the card of a dataset's domain folder; returns its folder."""
     from pipeline import plots
@@ -86,6 +124,10 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     reasons = collections.Counter((g["stage"], g["reason"] or g["status"])
                                   for g in grid if g["status"] in ("rejected", "failed"))
     plots.reasons([(s, r, n) for (s, r), n in reasons.items()], folder / "reasons.png")
+    samples = _samples(ds)
+    backends = sorted({r["backend"] for r in ds.current_rows("reconstruct").values() if r.get("backend")}) \
+        if "reconstruct" in ds.by_name else []
+    plots.confidence(_confidences(ds, samples), ", ".join(backends) or "-", folder / "confidence.png")
     # one asset per label first (families), then the rest
     rendered = [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
     seen, first, rest = set(), [], []
@@ -109,8 +151,10 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]
+    lines += _sample_lines(samples)
     lines += ["", "Browse every asset: open `index.html` in this folder (a static page, no server).", "",
               "![histograms](histograms.png)", "", "![volume against area](volume_area.png)", "",
+              "![point confidence](confidence.png)", "",
               "![reject reasons](reasons.png)", "", "![contact sheet](contact_sheet.png)", ""]
     sheet = _rejected_sheet(folder, grid, page["gallery"])
     if sheet is not None:

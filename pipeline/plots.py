@@ -139,6 +139,20 @@ def volume_area(rows: list[dict], path: Path) -> None:
     _save(fig, path)
 
 
+def confidence(values: np.ndarray, backend: str, path: Path) -> None:
+    """Histogram of point confidences (a strided subset of every ok sample's cloud)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 3.6), layout="constrained")
+    ax.set_xlabel(f"point confidence ({backend})")
+    ax.set_ylabel("points")
+    if len(values) == 0:
+        _empty(ax)
+    else:
+        ax.hist(values, bins=BINS, color="tab:blue")
+    ax.set_title(f"point confidence (n={len(values)})", fontsize=10)
+    _save(fig, path)
+
+
 def reasons(counts: list[tuple[str, str, int]], path: Path) -> None:
     """Bar chart of (stage, reason, assets) for rejected and failed rows."""
     plt = _plt()
