@@ -26,8 +26,9 @@ def read_rows(root: Path, split: str | None = None, table: str = TABLE_FILE) -> 
 
 def cameras(row: dict) -> tuple[np.ndarray, np.ndarray]:
     """(K (V, 3, 3), c2w (V, 4, 4)) float32, OpenCV; NaN where a view has no camera."""
-    K = np.array([v["K"] if v["K"] is not None else [np.nan] * 9 for v in row["views"]], np.float32).reshape(-1, 3, 3)
-    c2w = np.array([v["c2w"] if v["c2w"] is not None else [np.nan] * 16 for v in row["views"]], np.float32).reshape(-1, 4, 4)
+    vs = row["views"]
+    K = np.array([v["K"] if v["K"] is not None else [np.nan] * 9 for v in vs], np.float32).reshape(-1, 3, 3)
+    c2w = np.array([v["c2w"] if v["c2w"] is not None else [np.nan] * 16 for v in vs], np.float32).reshape(-1, 4, 4)
     return K, c2w
 
 

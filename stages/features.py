@@ -48,7 +48,8 @@ class FeaturesConfig:
     model: str = option("", "Local DINOv3 folder or hub id (empty: the stage waits, assets stay pending).")
     pooling: str = option("cls", "Descriptor: cls (pooler output) or mask_mean (mean of patch tokens under the mask).", choices=("cls", "mask_mean"))
     image_size: int = option(224, "Square input size in pixels (a multiple of the patch size).")
-    aspect: str = option("pad", "pad (keep the aspect ratio: longer side to image_size, black padding) or squash (distorts).", choices=ASPECTS)
+    aspect: str = option("pad", "pad (keep the aspect ratio: longer side to image_size, black padding) or squash "
+                         "(distorts).", choices=ASPECTS)
     batch_size: int = option(16, "Views per forward pass.", significant=False)
     device: str = option("auto", "auto (GPU when present), cpu or cuda.", significant=False)
 

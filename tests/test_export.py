@@ -22,7 +22,8 @@ BASE = (f"ingest.count={COUNT}", f"render.views={VIEWS}", "render.width=160", "r
 
 
 def runner(out: Path, *overrides) -> Runner:
-    return Runner(load_domain("primitives", STAGES, BASE + tuple(overrides)), out, options=RunOptions(workers=0, quiet=True))
+    cfg = load_domain("primitives", STAGES, BASE + tuple(overrides))
+    return Runner(cfg, out, options=RunOptions(workers=0, quiet=True))
 
 
 @pytest.fixture(scope="module")

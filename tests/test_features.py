@@ -22,7 +22,8 @@ def disc_view(w=682, h=512, r=150):
 def extent(x: np.ndarray) -> tuple[float, float]:
     """(width, height) of the object in a preprocessed (3, S, S) input, sub-pixel by coverage."""
     black = ((0 - np.array(features.IMAGENET_MEAN)) / np.array(features.IMAGENET_STD)).astype(np.float32)
-    cover = np.clip(np.abs(x[0] - black[0]) / np.abs((200 / 255 - features.IMAGENET_MEAN[0]) / features.IMAGENET_STD[0] - black[0]), 0, 1)
+    red = (200 / 255 - features.IMAGENET_MEAN[0]) / features.IMAGENET_STD[0]
+    cover = np.clip(np.abs(x[0] - black[0]) / np.abs(red - black[0]), 0, 1)
     return float(cover.sum(axis=1).max()), float(cover.sum(axis=0).max())
 
 

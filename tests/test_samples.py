@@ -117,7 +117,8 @@ def test_rescaled_source_gives_the_same_clouds_and_labels(pair):
     tb, _ = export(b, b.domain.export)
     for col in ("volume", "area", "sphericity", "cloud_scale_factor"):
         assert np.allclose(ta.column(col).to_pylist(), tb.column(col).to_pylist(), rtol=LABEL_RTOL), col
-    assert np.allclose(np.array(tb.column("volume_raw").to_pylist()) / np.array(ta.column("volume_raw").to_pylist()), 1000, rtol=LABEL_RTOL)
+    ratio = np.array(tb.column("volume_raw").to_pylist()) / np.array(ta.column("volume_raw").to_pylist())
+    assert np.allclose(ratio, 1000, rtol=LABEL_RTOL)
 
 
 def test_rescaled_source_gives_the_same_features(pair, tmp_path):
@@ -131,8 +132,9 @@ def test_rescaled_source_gives_the_same_features(pair, tmp_path):
     DINOv3ViTModel(cfg).save_pretrained(tmp_path / "dino")
     feats = []
     for r in pair:
-        r2 = Runner(load_domain("generic", STAGES, BASE + (f"features.model={tmp_path / 'dino'}", "features.image_size=64"),
-                                source=r.domain.source), r.root.parent, options=RunOptions(workers=0, quiet=True))
+        sets = BASE + (f"features.model={tmp_path / 'dino'}", "features.image_size=64")
+        r2 = Runner(load_domain("generic", STAGES, sets, source=r.domain.source), r.root.parent,
+                    options=RunOptions(workers=0, quiet=True))
         r2.run(["features"])
         row = next(iter(r2.current_rows("features").values()))
         feats.append(np.load(r2.root / row["artifacts"][0]).astype(np.float32))

@@ -33,7 +33,8 @@ def figure(tmp_path_factory):
 
 
 def _run(out, src, *sets) -> Runner:
-    r = Runner(load_domain("generic", STAGES, SETS + sets, source=str(src)), out, options=RunOptions(workers=0, quiet=True))
+    cfg = load_domain("generic", STAGES, SETS + sets, source=str(src))
+    r = Runner(cfg, out, options=RunOptions(workers=0, quiet=True))
     r.run(["ingest", "watertight", "normalize", "metrics", "render"])
     return r
 
@@ -51,7 +52,8 @@ def test_gltf_figure_stands_upright_with_the_same_labels(figure, tmp_path):
     ing = next(iter(up.current_rows("ingest").values()))
     assert ing["up_axis"] == "y" and np.allclose(ing["up_rotation"], UP_ROTATIONS["y"].ravel())
     lo, hi = np.array(ing["bbox_min"]), np.array(ing["bbox_max"])
-    assert np.argmax(hi - lo) == 2 and hi[2] - lo[2] == pytest.approx(0.87 + 0.15 + 0.2 + 0.87, abs=0.01)  # tall along z
+    # tall along z now
+    assert np.argmax(hi - lo) == 2 and hi[2] - lo[2] == pytest.approx(0.87 + 0.15 + 0.2 + 0.87, abs=0.01)
     aspects = _aspects(up)
     assert len(aspects) == 4 and min(aspects) >= UPRIGHT_MIN_ASPECT, aspects
     # read as z-up (what volsurf did before up_axis) the figure lies on its side in every view

@@ -66,7 +66,8 @@ def example(root: Path, row: dict, names: list[str], dim: int | None) -> tuple[d
 
 def _card(domain: str, features, counts: dict[str, int], files: dict[str, list[str]], nbytes: dict[str, int]) -> str:
     yaml = {
-        "configs": [{"config_name": "default", "data_files": [{"split": s, "path": f"data/{s}-*.parquet"} for s in files]}],
+        "configs": [{"config_name": "default",
+                     "data_files": [{"split": s, "path": f"data/{s}-*.parquet"} for s in files]}],
         "dataset_info": {"features": features._to_yaml_list(),
                          "splits": [{"name": s, "num_bytes": nbytes[s], "num_examples": counts[s]} for s in files]},
         "tags": ["volsurf", "3d", "multi-view", "volume-estimation"],

@@ -52,8 +52,8 @@ from stages.reconstruct.mapanything import mapanything_prediction
 from stages.reconstruct.vggt import vggt_prediction
 
 __all__ = ["ARTIFACT", "BACKENDS", "Backend", "FIELDS", "HULL_HALF_WIDTH", "Prediction", "ReconstructConfig", "STAGE",
-           "SAMPLE_FIELDS", "View", "aggregate", "draw_view_sets", "load_model", "load_views", "mapanything_prediction", "predict_depth", "predict_hull",
-           "predict_model", "preflight", "register_backend", "run", "vggt_prediction"]
+           "SAMPLE_FIELDS", "View", "aggregate", "draw_view_sets", "load_model", "load_views", "mapanything_prediction",
+           "predict_depth", "predict_hull", "predict_model", "preflight", "register_backend", "run", "vggt_prediction"]
 
 ARTIFACT = "points.npy"
 #: Attempts at drawing a view set not drawn before for the same count.
@@ -71,13 +71,15 @@ class ReconstructConfig:
     model: str = option("", "Local checkpoint folder or hub id for mapanything / vggt.")
     n_max: int = option(50_000, "Keep at most this many points (seeded subsample without replacement).")
     n_min: int = option(20_000, "Fewer points than this: rejected too_few_points.")
-    view_counts: list = option([40], "Views per sample, one or more counts (capped at the views rendered); the paper's N_img.")
+    view_counts: list = option([40], "Views per sample, one or more counts (capped at the views rendered); "
+                               "the paper's N_img.")
     samples_per_count: int = option(1, "View sets drawn per count (distinct; all views make one set).")
-    cloud_scale: str = option("own_sphere", "Cloud frame: own_sphere (scaled so the cloud's own minimum sphere has diameter 1) "
-                              "or none (the backend's units).", choices=CLOUD_SCALES)
-    conf_min: float = option(-1.0, "Drop points with confidence below this; -1: the backend's default (hull 1e-6, depth 0.5).")
-    conf_percentile: float = option(-1.0, "Drop points below this percentile of the sample's confidences; -1: the backend's "
-                                    "default (models 10, else 0).")
+    cloud_scale: str = option("own_sphere", "Cloud frame: own_sphere (scaled so the cloud's own minimum sphere has "
+                              "diameter 1) or none (the backend's units).", choices=CLOUD_SCALES)
+    conf_min: float = option(-1.0, "Drop points with confidence below this; -1: the backend's default "
+                             "(hull 1e-6, depth 0.5).")
+    conf_percentile: float = option(-1.0, "Drop points below this percentile of the sample's confidences; "
+                                    "-1: the backend's default (models 10, else 0).")
     depth_noise: float = option(0.0, "depth backend: Gaussian noise along the ray, normalized units.")
     hull_start_level: int = option(5, "hull: root grid is 2**level cells per side.")
     hull_max_level: int = option(9, "hull: finest level (2**level cells per side).")
@@ -261,7 +263,8 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
             artifacts[name] = art.writer(art.write_npy, pts)
         row = {"sample": k, "n_views": len(vset), "views": vset, "points": name if ok else None,
                "status": SAMPLE_OK if ok else SAMPLE_TOO_FEW, "num_points": len(pts), "hull_level": pred.level,
-               "surface_error_median": err[0], "surface_error_p90": err[1], "seconds": time.perf_counter() - t0, **counts}
+               "surface_error_median": err[0], "surface_error_p90": err[1],
+               "seconds": time.perf_counter() - t0, **counts}
         rows.append(row)
         if first is None:
             first = (pred, counts, len(pts), len(vset))
