@@ -35,7 +35,7 @@ def figure(tmp_path_factory):
 def _run(out, src, *sets) -> Runner:
     cfg = load_domain("generic", STAGES, SETS + sets, source=str(src))
     r = Runner(cfg, out, options=RunOptions(workers=0, quiet=True))
-    r.run(["ingest", "watertight", "normalize", "metrics", "render"])
+    r.run([s.name for s in STAGES if s.name not in ("reconstruct", "features")])
     return r
 
 
