@@ -133,6 +133,10 @@ for _st in STAGES:
 app.command(name="run", help="Run every stage in order, each on what the one before it passed.")(_run_command([s.name for s in STAGES]))
 
 
+FORMAT_HELP = ("parquet (dataset.parquet only), hf (a Hugging Face dataset folder in export/hf) or webdataset "
+               "(tar shards in export/webdataset); each writes dataset.parquet too.")
+
+
 @app.command("export")
 def export_cmd(
     domain: DomainOpt = DEFAULT_DOMAIN,
@@ -141,9 +145,10 @@ def export_cmd(
     set_: SetOpt = None,
     require: Annotated[Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")] = None,
     qa: Annotated[Optional[Path], typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude.")] = None,
-    fmt: Annotated[str, typer.Option("--format", "-f", help="parquet (dataset.parquet only), hf (a Hugging Face dataset folder in export/hf) or webdataset (tar shards in export/webdataset); each writes dataset.parquet too.")] = "parquet",
+    fmt: Annotated[str, typer.Option("--format", "-f", help=FORMAT_HELP)] = "parquet",
 ):
-    """Write the trainer table dataset.parquet (one row per sample: ground truth, views, points, features, split), and with --format an hf or webdataset copy."""
+    """Write the trainer table dataset.parquet (one row per sample: ground truth, views, points, features,
+    split), and with --format an hf or webdataset copy."""
     from pipeline.export import export, export_as
     from pipeline.exports import FORMATS
     from pipeline.qa import load_qa
