@@ -87,7 +87,9 @@ class ReconstructConfig:
     device: str = option("auto", "Model device: auto (GPU when present), cpu or cuda.", significant=False)
 
     def __post_init__(self):
-        check_config(self, "reconstruct", n_max=(1, None), n_min=(0, None), conf_percentile=(0.0, 100.0),
+        # conf_min / conf_percentile = -1: the backend's default
+        check_config(self, "reconstruct", n_max=(1, None), n_min=(0, None), conf_percentile=(-1.0, 100.0),
+                     conf_min=(-1.0, None), view_counts=(1, None), samples_per_count=(1, None),
                      depth_noise=(0.0, None), hull_start_level=(1, 12), hull_max_level=(1, 12),
                      hull_min_agreement=(0.0, 1.0))
         if self.n_min > self.n_max:
