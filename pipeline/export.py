@@ -22,7 +22,7 @@ from pipeline import splits
 from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
 from stages import artifacts as art
-from stages.base import check_config, option
+from stages.base import ConfigValueError, check_config, option
 from stages.render import VIEW_FIELDS
 
 EXPORT_FILE = "dataset.parquet"
@@ -38,7 +38,11 @@ class ExportConfig:
     shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
 
     def __post_init__(self):
-        check_config(self, "export", train_share=(0.0, 1.0))
+        check_config(self, "export", shard_mb=(1e-3, None))
+        try:
+            splits.check_shares(self.shares)
+        except splits.SplitError as exc:
+            raise ConfigValueError(str(exc)) from exc
 
 
 #: The per-view columns the trainer needs, typed as in the ``views`` manifest.

@@ -40,11 +40,11 @@ def check_shares(shares: dict) -> dict[str, float]:
     out = {}
     for name, v in shares.items():
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-            raise SplitError(f"export.shares.{name} = {v!r}: a share must be a number >= 0")
+            raise SplitError(f"export.shares = {dict(shares)!r}: share {name!r} = {v!r} must be a number >= 0")
         out[str(name)] = float(v)
     total = sum(out.values())
     if abs(total - 1.0) > SHARE_SUM_TOL:
-        raise SplitError(f"export.shares sum to {total:g}, not 1: {out}")
+        raise SplitError(f"export.shares = {out!r}: the shares sum to {total:g}, not 1")
     return out
 
 

@@ -91,7 +91,8 @@ BAD_VALUES = [
     ("ingest.max_faces=0", "ingest.max_faces"),
     ("runner.timeout_s=-1", "runner.timeout_s"),
     ("runner.flush_rows=0", "runner.flush_rows"),
-    ("export.train_share=1.5", "export.train_share"),
+    ("export.shares={train = 1.5, val = -0.5}", "export.shares"),
+    ("export.shard_mb=0", "export.shard_mb"),
 ]
 
 

@@ -68,7 +68,7 @@ def test_bad_shares_are_a_config_error(built):
 
     args = ["export", "--domain", "primitives", "--out", str(built)] + [x for o in BASE for x in ("--set", o)]
     res = CliRunner().invoke(app, [*args, "--set", "export.shares={train = 0.9, val = 0.2}"])
-    assert res.exit_code == 2 and "sum to" in res.output
+    assert res.exit_code == 2 and "sum to" in res.output and "export.shares" in res.output
     res = CliRunner().invoke(app, [*args, "--set", "export.group_by=nope"])
     assert res.exit_code == 2 and "group_by" in res.output
     res = CliRunner().invoke(app, [*args, "--format", "zip"])
