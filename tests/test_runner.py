@@ -86,10 +86,11 @@ def test_bad_assets_fail_in_isolation(probe_preset, tmp_path):
     # index 1 hangs, 2 allocates without bound, 3 aborts its process, 4 raises, 5 is rejected
     preset = probe_preset(
         count=8,
-        runner="timeout_s = 3.0\nmemory_mb = 600\n",
         probe="hang = [1]\nhog = [2]\ncrash = [3]\nraise_ = [4]\nreject = [5]\n",
     )
-    r = runner(preset, tmp_path / "out", workers=2)
+    # ingest first without the tight limits: on a loaded machine a worker's imports alone can take seconds
+    runner(preset, tmp_path / "out", workers=2).run(["ingest"])
+    r = runner(preset, tmp_path / "out", ["runner.timeout_s=3.0", "runner.memory_mb=600"], workers=2)
     t0 = time.monotonic()
     r.run(["ingest", "probe"])
     assert time.monotonic() - t0 < 60
