@@ -12,7 +12,7 @@ FIXTURES ?= build/fixtures
 TORCH_SPEC ?= torch>=2.4,<2.14
 BIN    := $(VENV)/bin
 
-.PHONY: setup dataset test fixtures bench clean
+.PHONY: setup dataset test lint fixtures bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,8 +29,12 @@ dataset: setup
 	$(BIN)/volsurf card --domain $(DOMAIN) --out $(OUT) $(ARGS)
 	$(BIN)/volsurf status --domain $(DOMAIN) --out $(OUT) $(ARGS)
 
-test: setup
+# lint (ruff: pyflakes, pycodestyle, import order; config in pyproject.toml), then the suite
+test: setup lint
 	$(BIN)/python -m pytest
+
+lint: setup
+	$(BIN)/ruff check .
 
 # regenerate the tiny fixture dataset, validate it, compare with tests/golden/
 # (make fixtures UPDATE=1 rewrites the goldens: review them as a diff)

@@ -37,7 +37,10 @@ def main() -> None:
         t0 = time.perf_counter()
         trimesh.creation.icosphere(subdivisions=sub)
         base = time.perf_counter() - t0
-        print(f"{fam:12s} {np.median(times):9.2f} {max(times):7.2f} {int(np.median(faces)):8d} {base:12.3f} {np.median(times) / max(base, 1e-6):7.0f}x")
+        print(
+            f"{fam:12s} {np.median(times):9.2f} {max(times):7.2f} {int(np.median(faces)):8d} {base:12.3f} "
+            f"{np.median(times) / max(base, 1e-6):7.0f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -38,10 +38,10 @@ import trimesh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from stages import artifacts as art  # noqa: E402
 from stages import metrics, normalize, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
 from stages.geometry.raycast import has_embree, ray_volume  # noqa: E402
-from stages import artifacts as art  # noqa: E402
 from stages.ingest import MESH_ARTIFACT  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "meshes"
@@ -72,9 +72,11 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, wt_cfg=None) -> dict:
     d["ingest"].mkdir(parents=True)
     art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows, out = {"ingest": {"bodies": None}}, {"faces": len(mesh.faces)}
-    for name, mod, cfg in (("watertight", watertight, wt_cfg or watertight.WatertightConfig()),
-                           ("normalize", normalize, normalize.NormalizeConfig()),
-                           ("metrics", metrics, metrics.MetricsConfig())):
+    for name, mod, cfg in (
+        ("watertight", watertight, wt_cfg or watertight.WatertightConfig()),
+        ("normalize", normalize, normalize.NormalizeConfig()),
+        ("metrics", metrics, metrics.MetricsConfig()),
+    ):
         t0 = time.perf_counter()
         try:
             res = mod.run(AssetInput("b", dict(rows), dict(d)), cfg, rng)
@@ -100,7 +102,9 @@ def manifoldplus(mesh: trimesh.Trimesh, exe: str) -> tuple[float, float | None]:
         src, dst = Path(tmp) / "in.obj", Path(tmp) / "out.obj"
         mesh.export(src)
         t0 = time.perf_counter()
-        subprocess.run([exe, "--input", str(src), "--output", str(dst), "--depth", "8"], capture_output=True, timeout=600)
+        subprocess.run(
+            [exe, "--input", str(src), "--output", str(dst), "--depth", "8"], capture_output=True, timeout=600
+        )
         dt = time.perf_counter() - t0
         if not dst.exists():
             return dt, None
@@ -133,8 +137,10 @@ def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
     """The issue's check in full: plain Monte Carlo, 2M points, libigl on the ingest mesh."""
     from stages.geometry.winding import gwn
 
-    print(f"\nacceptance: ok game assets vs plain Monte Carlo ({n:,} points, libigl; the mesh de-duplicated and "
-          "oriented per body by trimesh)")
+    print(
+        f"\nacceptance: ok game assets vs plain Monte Carlo ({n:,} points, libigl; the mesh de-duplicated and "
+        "oriented per body by trimesh)"
+    )
     rng = np.random.default_rng(2)
     worst = 0.0
     for i, (name, mesh) in enumerate(meshes.items()):
@@ -153,15 +159,15 @@ def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
         mesh = trimesh.util.concatenate(bodies)
         lo, hi = mesh.bounds
         t0 = time.perf_counter()
-        inside = np.concatenate([gwn(mesh.vertices, mesh.faces, rng.uniform(lo, hi, size=(n // 8, 3))) > 0.5
-                                 for _ in range(8)])
+        inside = np.concatenate(
+            [gwn(mesh.vertices, mesh.faces, rng.uniform(lo, hi, size=(n // 8, 3))) > 0.5 for _ in range(8)]
+        )
         p = inside.mean()
         box = float(np.prod(hi - lo))
         est, se = box * p, box * np.sqrt(p * (1 - p) / n)
         v = r["metrics_cols"]["volume_raw"]
         worst = max(worst, abs(v / est - 1))
-        print(f"  {name[:44]:44s} V={v:.6g} MC={est:.6g}±{se:.2g} ({v / est - 1:+.3%}) "
-              f"{time.perf_counter() - t0:.1f}s")
+        print(f"  {name[:44]:44s} V={v:.6g} MC={est:.6g}±{se:.2g} ({v / est - 1:+.3%}) {time.perf_counter() - t0:.1f}s")
     print(f"  largest |V/MC - 1|: {worst:.3%}")
 
 
@@ -178,10 +184,15 @@ def main() -> None:
         print(f"(no {SHARED}: synthetic meshes only)")
     meshes.update(synthetic())
     exe = os.environ.get("MANIFOLDPLUS") or shutil.which("manifold")
-    print(f"ray backend: {'embree' if has_embree() else 'triangle'}; ManifoldPlus: {exe or 'not on PATH (side-by-side skipped)'}")
+    print(
+        f"ray backend: {'embree' if has_embree() else 'triangle'}; ManifoldPlus: "
+        f"{exe or 'not on PATH (side-by-side skipped)'}"
+    )
     old_cfg = watertight.WatertightConfig(remesh_sign="parity")
-    print(f"{'mesh':44s} {'faces':>7s} | old (parity remesh): {'tier':>7s} {'wt s':>6s} {'all s':>6s} outcome"
-          f" | new (winding remesh): {'tier':>7s} {'wt s':>6s} {'n+m s':>6s} {'all s':>6s} outcome")
+    print(
+        f"{'mesh':44s} {'faces':>7s} | old (parity remesh): {'tier':>7s} {'wt s':>6s} {'all s':>6s} outcome"
+        f" | new (winding remesh): {'tier':>7s} {'wt s':>6s} {'n+m s':>6s} {'all s':>6s} outcome"
+    )
     per = {}
     totals = {"watertight": [], "nm": []}
     mp_rows = []
@@ -199,9 +210,11 @@ def main() -> None:
             totals["watertight"].append(r["watertight"])
             if "metrics" in r:
                 totals["nm"].append(nm)
-            print(f"{name[:44]:44s} {r['faces']:7d} | {otier:>7s} {o['watertight']:6.2f} {o['total']:6.2f} "
-                  f"{o['outcome'][:28]:28s} | {tier:>7s} {r['watertight']:6.2f} {nm:6.2f} {r['total']:6.2f} "
-                  f"{r['outcome']}")
+            print(
+                f"{name[:44]:44s} {r['faces']:7d} | {otier:>7s} {o['watertight']:6.2f} {o['total']:6.2f} "
+                f"{o['outcome'][:28]:28s} | {tier:>7s} {r['watertight']:6.2f} {nm:6.2f} {r['total']:6.2f} "
+                f"{r['outcome']}"
+            )
             if exe and not quick:
                 wt = r.get("watertight_cols") or {}
                 dt, vol = manifoldplus(mesh, exe)
@@ -214,23 +227,33 @@ def main() -> None:
                 ok = sum(x["outcome"] == "ok" for x in xs)
                 t = np.array([x["total"] for x in xs])
                 w = np.array([x["watertight"] for x in xs])
-                line.append(f"{key}: yield {ok}/{len(xs)} ({ok / len(xs):.0%}), median {np.median(t):.2f} s, "
-                            f"max {t.max():.2f} s (watertight median {np.median(w):.2f} s, max {w.max():.2f} s)")
+                line.append(
+                    f"{key}: yield {ok}/{len(xs)} ({ok / len(xs):.0%}), median {np.median(t):.2f} s, "
+                    f"max {t.max():.2f} s (watertight median {np.median(w):.2f} s, max {w.max():.2f} s)"
+                )
             print(" | ".join(line))
         if "--acceptance" in sys.argv:
             acceptance(meshes, Path(tmp))
-    print(f"\nmedian seconds: watertight {np.median(totals['watertight']):.3f}, normalize+metrics {np.median(totals['nm']):.3f}")
+    print(
+        f"\nmedian seconds: watertight {np.median(totals['watertight']):.3f}, normalize+metrics "
+        f"{np.median(totals['nm']):.3f}"
+    )
     if mp_rows:
         print("\nManifoldPlus side by side (volume ratio to ours)")
         for name, ours, dt, v_ours, v_mp in mp_rows:
             ratio = (v_mp / v_ours) if (v_mp and v_ours) else float("nan")
-            print(f"  {name[:44]:44s} ours {ours:6.2f}s  ManifoldPlus {dt:6.2f}s  speedup x{dt / max(ours, 1e-9):6.1f}  V_mp/V_ours {ratio:.4f}")
+            print(
+                f"  {name[:44]:44s} ours {ours:6.2f}s  ManifoldPlus {dt:6.2f}s  speedup "
+                f"x{dt / max(ours, 1e-9):6.1f}  V_mp/V_ours {ratio:.4f}"
+            )
     print("\nbaselines in this command")
     for name in ("generic/ods_penguin.obj", "human/ods_human_man_smpl.obj", "torus_100k (synthetic)"):
         if name in meshes:
             ours, theirs, r, rt = sphere_baseline(meshes[name])
-            print(f"  min sphere {name[:34]:34s} ours {ours:.3f}s r={r:.6f} | trimesh.nsphere {theirs:.3f}s r={rt:.6f} "
-                  f"(x{theirs / max(ours, 1e-9):.1f} slower, radius {rt / r - 1:+.3%})")
+            print(
+                f"  min sphere {name[:34]:34s} ours {ours:.3f}s r={r:.6f} | trimesh.nsphere {theirs:.3f}s r={rt:.6f} "
+                f"(x{theirs / max(ours, 1e-9):.1f} slower, radius {rt / r - 1:+.3%})"
+            )
     if has_embree():
         m = meshes["torus_100k (synthetic)"]
         t0 = time.perf_counter()

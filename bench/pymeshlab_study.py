@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import geometry as B  # noqa: E402
+
 from stages.geometry import repair, winding  # noqa: E402
 
 

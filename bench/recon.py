@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
-from pipeline.runner import RunOptions, Runner  # noqa: E402
+from pipeline.runner import Runner, RunOptions  # noqa: E402
 from stages import reconstruct  # noqa: E402
 
 
@@ -41,7 +41,9 @@ def main() -> None:
                 t0 = time.perf_counter()
                 res = reconstruct.run(it.inp, rc, np.random.default_rng(0))
                 times.append(time.perf_counter() - t0)
-                print(f"  {backend:6s} {shapes[it.asset_id]:10s} {times[-1]:6.2f} s  {res.columns['num_points']} points")
+                print(
+                    f"  {backend:6s} {shapes[it.asset_id]:10s} {times[-1]:6.2f} s  {res.columns['num_points']} points"
+                )
             print(f"{backend}: median {np.median(times):.2f} s per asset")
 
 

@@ -73,11 +73,19 @@ def naive(mesh, cfg, out: Path) -> float:
     for cam in cams:
         pl = pv.Plotter(off_screen=True, window_size=(W, H), lighting="none")
         pl.set_background("black")
-        pl.add_mesh(poly, color=render.NEUTRAL_COLOR, ambient=light["ambient"], diffuse=light["diffuse"],
-                    specular=light["specular"], specular_power=light["specular_power"])
+        pl.add_mesh(
+            poly,
+            color=render.NEUTRAL_COLOR,
+            ambient=light["ambient"],
+            diffuse=light["diffuse"],
+            specular=light["specular"],
+            specular_power=light["specular_power"],
+        )
         for az, el, inten in zip(light["azimuth"], light["elevation"], light["intensity"]):
             d = render.cameras.direction(az, el)
-            pl.add_light(pv.Light(position=tuple(d * 10), focal_point=(0, 0, 0), intensity=inten, light_type="scene light"))
+            pl.add_light(
+                pv.Light(position=tuple(d * 10), focal_point=(0, 0, 0), intensity=inten, light_type="scene light")
+            )
         pl.camera.position, pl.camera.focal_point = tuple(cam["position"]), tuple(cam["focal"])
         pl.camera.up, pl.camera.view_angle = tuple(-cam["c2w"][:3, 1]), cam["fov_deg"]
         rgb = pl.screenshot(return_img=True)
@@ -93,7 +101,10 @@ def naive(mesh, cfg, out: Path) -> float:
 
 def main() -> None:
     views = int(sys.argv[sys.argv.index("--views") + 1]) if "--views" in sys.argv else 20
-    print(f"{W}x{H}, {LIGHTS} lights, {views} views, RGB + mask + depth to disk; backend {render.preflight(config(1))['backend']}")
+    print(
+        f"{W}x{H}, {LIGHTS} lights, {views} views, RGB + mask + depth to disk; backend "
+        f"{render.preflight(config(1))['backend']}"
+    )
     for name, mesh in meshes().items():
         with tempfile.TemporaryDirectory() as a, tempfile.TemporaryDirectory() as b:
             fast = ours(mesh, config(views), Path(a))
@@ -101,9 +112,12 @@ def main() -> None:
             ca, cb = coverage(Path(a)), coverage(Path(b))
             if "--keep" in sys.argv:
                 import shutil
+
                 shutil.copytree(a, f"/tmp/bench-render-{name.split()[0]}", dirs_exist_ok=True)
-        print(f"{name:20s} volsurf {fast:6.2f} views/s   naive loop {slow:6.2f} views/s   x{fast / slow:.1f}   "
-              f"(mask coverage {ca:.3f} vs {cb:.3f})")
+        print(
+            f"{name:20s} volsurf {fast:6.2f} views/s   naive loop {slow:6.2f} views/s   x{fast / slow:.1f}   "
+            f"(mask coverage {ca:.3f} vs {cb:.3f})"
+        )
 
 
 if __name__ == "__main__":

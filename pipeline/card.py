@@ -93,8 +93,11 @@ def _sample_lines(samples: list[dict]) -> list[str]:
     """The card's table of samples per view count: points, low-confidence share, surface error."""
     if not samples:
         return []
-    lines = ["", "| views per sample | samples | points (median) | dropped low-conf (share) "
-             "| surface error p90 (median) |", "|---|---|---|---|---|"]
+    lines = [
+        "",
+        "| views per sample | samples | points (median) | dropped low-conf (share) | surface error p90 (median) |",
+        "|---|---|---|---|---|",
+    ]
     for n in sorted({x["n_views"] for x in samples}, reverse=True):
         xs = [x for x in samples if x["n_views"] == n]
         drop = sum(x["dropped_low_conf"] for x in xs) / max(1, sum(x["points_raw"] for x in xs))
@@ -121,33 +124,53 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     fam = {g["id"]: g["family"] or ds.domain.name for g in grid}  # per family, else per domain
     plots.histograms([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "histograms.png")
     plots.volume_area([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "volume_area.png")
-    reasons = collections.Counter((g["stage"], g["reason"] or g["status"])
-                                  for g in grid if g["status"] in ("rejected", "failed"))
+    reasons = collections.Counter(
+        (g["stage"], g["reason"] or g["status"]) for g in grid if g["status"] in ("rejected", "failed")
+    )
     plots.reasons([(s, r, n) for (s, r), n in reasons.items()], folder / "reasons.png")
     samples = _samples(ds)
-    backends = sorted({r["backend"] for r in ds.current_rows("reconstruct").values() if r.get("backend")}) \
-        if "reconstruct" in ds.by_name else []
+    backends = (
+        sorted({r["backend"] for r in ds.current_rows("reconstruct").values() if r.get("backend")})
+        if "reconstruct" in ds.by_name
+        else []
+    )
     plots.confidence(_confidences(ds, samples), ", ".join(backends) or "-", folder / "confidence.png")
     # one asset per label first (families), then the rest
-    rendered = [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
+    rendered = (
+        [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
+    )
     seen, first, rest = set(), [], []
     for a in sorted(rendered, key=lambda a: (label.get(a, ""), a)):
         (rest if label.get(a) in seen else first).append(a)
         seen.add(label.get(a))
     picked = (first + rest)[:max_assets]
     _save(_contact_sheet(ds, picked, label), folder / "contact_sheet.png")
-    lines = [f"# Dataset card: {ds.domain.name}", "", f"Folder: `{ds.root}`", "",
-             "| stage | ok | rejected | failed | pending | stale | top reasons |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Dataset card: {ds.domain.name}",
+        "",
+        f"Folder: `{ds.root}`",
+        "",
+        "| stage | ok | rejected | failed | pending | stale | top reasons |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for s in status_rows:
         reasons = ", ".join(f"{k} {v}" for k, v in s.reasons) or ""
-        lines.append(f"| {s.stage} | {s.ok} | {s.rejected} | {s.failed} | {'?' if s.pending is None else s.pending} | {s.stale} | {reasons} |")
+        lines.append(
+            f"| {s.stage} | {s.ok} | {s.rejected} | {s.failed} | {'?' if s.pending is None else s.pending} | "
+            f"{s.stale} | {reasons} |"
+        )
     if metrics:
         v = np.array([m["volume"] for m in metrics])
         a = np.array([m["area"] for m in metrics])
         e = np.array([m["volume_rel_diff"] for m in metrics])
-        lines += ["", (f"Normalized volume: {v.min():.4g} – {v.max():.4g} (median {np.median(v):.4g}); "
-                       f"area: {a.min():.4g} – {a.max():.4g}; cross-check error: median {np.median(e):.3%}, "
-                       f"max {e.max():.3%}.")]
+        lines += [
+            "",
+            (
+                f"Normalized volume: {v.min():.4g} – {v.max():.4g} (median {np.median(v):.4g}); "
+                f"area: {a.min():.4g} – {a.max():.4g}; cross-check error: median {np.median(e):.3%}, "
+                f"max {e.max():.3%}."
+            ),
+        ]
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]
@@ -155,13 +178,28 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
 
     sizes = {k: v for k, v in artifact_bytes(ds).items() if v[1]}
     if sizes:
-        lines += ["", "Bytes on disk per asset: " + ", ".join(f"{k} {t / n / 1e6:.2f} MB" for k, (t, n) in sizes.items())
-                  + f"; all stages {sum(t / n for t, n in sizes.values()) / 1e6:.2f} MB"]
+        lines += [
+            "",
+            "Bytes on disk per asset: "
+            + ", ".join(f"{k} {t / n / 1e6:.2f} MB" for k, (t, n) in sizes.items())
+            + f"; all stages {sum(t / n for t, n in sizes.values()) / 1e6:.2f} MB",
+        ]
     lines += _sample_lines(samples)
-    lines += ["", "Browse every asset: open `index.html` in this folder (a static page, no server).", "",
-              "![histograms](histograms.png)", "", "![volume against area](volume_area.png)", "",
-              "![point confidence](confidence.png)", "",
-              "![reject reasons](reasons.png)", "", "![contact sheet](contact_sheet.png)", ""]
+    lines += [
+        "",
+        "Browse every asset: open `index.html` in this folder (a static page, no server).",
+        "",
+        "![histograms](histograms.png)",
+        "",
+        "![volume against area](volume_area.png)",
+        "",
+        "![point confidence](confidence.png)",
+        "",
+        "![reject reasons](reasons.png)",
+        "",
+        "![contact sheet](contact_sheet.png)",
+        "",
+    ]
     sheet = _rejected_sheet(folder, grid, page["gallery"])
     if sheet is not None:
         _save(sheet, folder / "rejected.png")
@@ -171,15 +209,27 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
             more += f"; {page['gallery_deferred']} more are drawn by the next `volsurf card`"
         if page["gallery_given_up"]:
             more += f"; {len(page['gallery_given_up'])} source meshes crashed or hung the renderer and have none"
-        lines += ["## Rejected and failed assets", "",
-                  f"{n} with a picture (the source mesh where the render stage never ran){more}:", "",
-                  "![rejected assets](rejected.png)", ""]
+        lines += [
+            "## Rejected and failed assets",
+            "",
+            f"{n} with a picture (the source mesh where the render stage never ran){more}:",
+            "",
+            "![rejected assets](rejected.png)",
+            "",
+        ]
     else:
         (folder / "rejected.png").unlink(missing_ok=True)
     if qa is not None:
         ex = qa.excluded()
-        lines += ["## QA marks", "", (f"`qa.json`: {len(ex)} excluded of {len(qa.marks)} marked "
-                                      f"(`volsurf export --qa {folder / 'qa.json'}` drops them)."), ""]
+        lines += [
+            "## QA marks",
+            "",
+            (
+                f"`qa.json`: {len(ex)} excluded of {len(qa.marks)} marked "
+                f"(`volsurf export --qa {folder / 'qa.json'}` drops them)."
+            ),
+            "",
+        ]
         if ex:
             lines += ["| asset | name | note |", "|---|---|---|"]
             lines += [f"| {a} | {label.get(a, '')} | {n.replace('|', '/')} |" for a, n in ex.items()]

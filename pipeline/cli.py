@@ -22,7 +22,7 @@ from pipeline.config import ConfigError, check_out, load_domain
 from pipeline.dataset import Dataset
 from pipeline.progress import StageProgress
 from pipeline.registry import STAGES
-from pipeline.runner import FailFast, RunOptions, Runner
+from pipeline.runner import FailFast, Runner, RunOptions
 from stages.base import ConfigValueError, Unavailable
 from stages.sources import SourceError
 
@@ -38,20 +38,54 @@ err = Console(stderr=True, soft_wrap=True)
 DEFAULT_DOMAIN = "corals"
 
 # Options shared by every command, defined once.
-DomainOpt = Annotated[str, typer.Option("--domain", "-d", help="Domain preset name (see pipeline/domains/) or a path to a .toml preset.")]
+DomainOpt = Annotated[
+    str, typer.Option("--domain", "-d", help="Domain preset name (see pipeline/domains/) or a path to a .toml preset.")
+]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Dataset root; the domain writes to OUT/<domain>/.")]
-SourceOpt = Annotated[Optional[str], typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")]
-WorkersOpt = Annotated[Optional[int], typer.Option("--workers", "-w", help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count).")]
+SourceOpt = Annotated[
+    Optional[str], typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")
+]
+WorkersOpt = Annotated[
+    Optional[int],
+    typer.Option(
+        "--workers",
+        "-w",
+        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count).",
+    ),
+]
 LimitOpt = Annotated[Optional[int], typer.Option("--limit", help="Process at most this many assets (in id order).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Re-run assets even when they are done.")]
 FailFastOpt = Annotated[bool, typer.Option("--fail-fast", help="Stop at the first failed asset (exit code 1).")]
-ShardOpt = Annotated[Optional[str], typer.Option("--shard", help="Run only shard I of N, written I/N with 0 <= I < N (assets split by id hash).")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a config value: stage.field=value (TOML value), runner.field=value, seed=N. Repeatable.")]
+ShardOpt = Annotated[
+    Optional[str],
+    typer.Option("--shard", help="Run only shard I of N, written I/N with 0 <= I < N (assets split by id hash)."),
+]
+SetOpt = Annotated[
+    Optional[list[str]],
+    typer.Option(
+        "--set", help="Override a config value: stage.field=value (TOML value), runner.field=value, seed=N. Repeatable."
+    ),
+]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar; print only the summary.")]
-ExecutorOpt = Annotated[Optional[str], typer.Option("--executor", help="Where assets run: process (default), ray or inprocess; sets runner.executor.")]
-RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster to join (host:6379 or ray://host:10001); default $RAY_ADDRESS, else a local cluster. Sets runner.ray.address.")]
-RetryOpt = Annotated[bool, typer.Option("--retry-failed", help="Try again assets that gave up (failed runner.max_attempts times).")]
-OnlyOpt = Annotated[Optional[list[str]], typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up.")]
+ExecutorOpt = Annotated[
+    Optional[str],
+    typer.Option("--executor", help="Where assets run: process (default), ray or inprocess; sets runner.executor."),
+]
+RayAddressOpt = Annotated[
+    Optional[str],
+    typer.Option(
+        "--ray-address",
+        help="Ray cluster to join (host:6379 or ray://host:10001); default $RAY_ADDRESS, else a local cluster. "
+        "Sets runner.ray.address.",
+    ),
+]
+RetryOpt = Annotated[
+    bool, typer.Option("--retry-failed", help="Try again assets that gave up (failed runner.max_attempts times).")
+]
+OnlyOpt = Annotated[
+    Optional[list[str]],
+    typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up."),
+]
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -66,16 +100,38 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     return i, n
 
 
-def make_runner(domain, out, source, workers, limit, force, fail_fast, shard, overrides, quiet, executor=None,
-                ray_address=None, retry_failed=False, only=None) -> Runner:
+def make_runner(
+    domain,
+    out,
+    source,
+    workers,
+    limit,
+    force,
+    fail_fast,
+    shard,
+    overrides,
+    quiet,
+    executor=None,
+    ray_address=None,
+    retry_failed=False,
+    only=None,
+) -> Runner:
     overrides = tuple(overrides or ())
     if executor is not None:
         overrides += (f"runner.executor={executor}",)
     if ray_address is not None:
         overrides += (f'runner.ray.address="{ray_address}"',)
     cfg = load_domain(domain, STAGES, overrides, source)
-    opts = RunOptions(workers=workers, limit=limit, force=force, fail_fast=fail_fast, shard=parse_shard(shard), quiet=quiet,
-                      retry_failed=retry_failed, only=tuple(only) if only else None)
+    opts = RunOptions(
+        workers=workers,
+        limit=limit,
+        force=force,
+        fail_fast=fail_fast,
+        shard=parse_shard(shard),
+        quiet=quiet,
+        retry_failed=retry_failed,
+        only=tuple(only) if only else None,
+    )
     return Runner(cfg, out, options=opts)
 
 
@@ -97,8 +153,17 @@ def _summary(runner: Runner) -> None:
     for name, r in runner.results.items():
         reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
         per = r.bytes_per_asset()
-        table.add_row(name, str(r.inputs), str(r.skipped), str(r.counts["ok"]), str(r.counts["rejected"]),
-                      str(r.counts["failed"]), reasons, f"{r.seconds:.1f}", f"{per / 1e6:.2f}" if per else "")
+        table.add_row(
+            name,
+            str(r.inputs),
+            str(r.skipped),
+            str(r.counts["ok"]),
+            str(r.counts["rejected"]),
+            str(r.counts["failed"]),
+            reasons,
+            f"{r.seconds:.1f}",
+            f"{per / 1e6:.2f}" if per else "",
+        )
     console.print(table)
     for name, why in runner.skipped.items():
         console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)
@@ -138,20 +203,40 @@ def _run_command(stage_names: list[str]):
         retry_failed: RetryOpt = False,
         only: OnlyOpt = None,
     ):
-        _execute(stage_names, domain=domain, out=out, source=source, workers=workers, limit=limit, force=force,
-                 fail_fast=fail_fast, shard=shard, overrides=set_, quiet=quiet, executor=executor,
-                 ray_address=ray_address, retry_failed=retry_failed, only=only)
+        _execute(
+            stage_names,
+            domain=domain,
+            out=out,
+            source=source,
+            workers=workers,
+            limit=limit,
+            force=force,
+            fail_fast=fail_fast,
+            shard=shard,
+            overrides=set_,
+            quiet=quiet,
+            executor=executor,
+            ray_address=ray_address,
+            retry_failed=retry_failed,
+            only=only,
+        )
 
     return command
 
 
 for _st in STAGES:
-    app.command(name=_st.name, help=f"{_st.doc} (stage '{_st.name}', needs: {_st.needs or 'a source'})")(_run_command([_st.name]))
-app.command(name="run", help="Run every stage in order, each on what the one before it passed.")(_run_command([s.name for s in STAGES]))
+    app.command(name=_st.name, help=f"{_st.doc} (stage '{_st.name}', needs: {_st.needs or 'a source'})")(
+        _run_command([_st.name])
+    )
+app.command(name="run", help="Run every stage in order, each on what the one before it passed.")(
+    _run_command([s.name for s in STAGES])
+)
 
 
-FORMAT_HELP = ("parquet (dataset.parquet only), hf (a Hugging Face dataset folder in export/hf) or webdataset "
-               "(tar shards in export/webdataset); each writes dataset.parquet too.")
+FORMAT_HELP = (
+    "parquet (dataset.parquet only), hf (a Hugging Face dataset folder in export/hf) or webdataset "
+    "(tar shards in export/webdataset); each writes dataset.parquet too."
+)
 
 
 @app.command("export")
@@ -160,8 +245,13 @@ def export_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
-    require: Annotated[Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")] = None,
-    qa: Annotated[Optional[Path], typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude.")] = None,
+    require: Annotated[
+        Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")
+    ] = None,
+    qa: Annotated[
+        Optional[Path],
+        typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude."),
+    ] = None,
     fmt: Annotated[str, typer.Option("--format", "-f", help=FORMAT_HELP)] = "parquet",
 ):
     """Write the trainer table dataset.parquet (one row per sample: ground truth, views, points, features,
@@ -189,8 +279,11 @@ def export_cmd(
     excluded = f"; {len(marks.excluded())} excluded by QA marks" if marks is not None else ""
     counts = ", ".join(f"{s} {splits.count(s)}" for s in dict.fromkeys(splits))
     assets = len(set(table.column("asset_id").to_pylist()))
-    console.print(f"wrote {path}: {table.num_rows} samples of {assets} assets ({counts or 'empty'}; "
-                  f"{feats} with features{excluded})", highlight=False)
+    console.print(
+        f"wrote {path}: {table.num_rows} samples of {assets} assets ({counts or 'empty'}; "
+        f"{feats} with features{excluded})",
+        highlight=False,
+    )
     if folder:
         console.print(f"wrote {folder} ({fmt})", highlight=False)
 
@@ -202,7 +295,7 @@ def card_cmd(
     source: SourceOpt = None,
     set_: SetOpt = None,
 ):
-    """Write the dataset card to OUT/<domain>/card/: index.html (browser with QA marks), card.md, plots, contact sheet."""
+    """Write the dataset card to OUT/<domain>/card/: index.html (browser, QA marks), card.md, plots, contact sheet."""
     from pipeline.card import write_card
     from pipeline.report import status
 
@@ -212,8 +305,11 @@ def card_cmd(
         folder = write_card(ds, status(ds))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
-    console.print(f"wrote {folder}/index.html (open it in a browser), card.md, histograms.png, volume_area.png, "
-                  f"reasons.png, contact_sheet.png", highlight=False)
+    console.print(
+        f"wrote {folder}/index.html (open it in a browser), card.md, histograms.png, volume_area.png, "
+        f"reasons.png, contact_sheet.png",
+        highlight=False,
+    )
 
 
 @app.command("view")
@@ -223,7 +319,10 @@ def view_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
-    rrd: Annotated[Optional[Path], typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd).")] = None,
+    rrd: Annotated[
+        Optional[Path],
+        typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd)."),
+    ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,
 ):
     """Write a Rerun recording (.rrd) of one asset: GT mesh, cameras as pinholes, images, masks, depth, point cloud."""
@@ -246,8 +345,11 @@ def view_cmd(
             spawn_viewer(path)
     except (ConfigError, SourceError, ManifestError, ViewUnavailable, AssetNotFound) as exc:
         _fail(str(exc), 2)
-    console.print(f"wrote {path}: {'mesh, ' if info['mesh'] else ''}{info['cameras']} cameras, {info['images']} images, "
-                  f"{info['points']} points" + ("" if spawn else f" (open it: rerun {path})"), highlight=False)
+    console.print(
+        f"wrote {path}: {'mesh, ' if info['mesh'] else ''}{info['cameras']} cameras, {info['images']} images, "
+        f"{info['points']} points" + ("" if spawn else f" (open it: rerun {path})"),
+        highlight=False,
+    )
 
 
 @app.command("status")
@@ -299,17 +401,27 @@ def failures_cmd(
         console.print(f"{ds.root}: no failed assets", highlight=False)
         return
     for g in groups:
-        extra = f" (last tries: {', '.join(f'{k} {v}' for k, v in g.last_reasons.most_common())})" if g.last_reasons else ""
-        console.print(f"[bold]{g.stage}: {g.reason}[/] — {len(g.assets)} asset(s), attempts up to {max(g.attempts)}{extra}",
-                      highlight=False)
+        extra = (
+            f" (last tries: {', '.join(f'{k} {v}' for k, v in g.last_reasons.most_common())})" if g.last_reasons else ""
+        )
+        console.print(
+            f"[bold]{g.stage}: {g.reason}[/] — {len(g.assets)} asset(s), attempts up to {max(g.attempts)}{extra}",
+            highlight=False,
+        )
         ids = ", ".join(g.assets[:show]) + (f" … (+{len(g.assets) - show})" if len(g.assets) > show else "")
         console.print(f"  assets: {ids}", highlight=False)
         tail = g.tail()
         if tail:
-            console.print("  error (" + g.assets[0] + "):\n" + "\n".join("    " + ln for ln in tail.splitlines()),
-                          highlight=False, markup=False)
-        console.print("  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, source, tuple(set_ or ())),
-                      highlight=False, markup=False)
+            console.print(
+                "  error (" + g.assets[0] + "):\n" + "\n".join("    " + ln for ln in tail.splitlines()),
+                highlight=False,
+                markup=False,
+            )
+        console.print(
+            "  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, source, tuple(set_ or ())),
+            highlight=False,
+            markup=False,
+        )
 
 
 @app.command("validate")

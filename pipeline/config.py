@@ -38,33 +38,68 @@ def _default_workers() -> int:
 class RayConfig:
     """The Ray executor's settings (``[runner.ray]``); none of it changes a result."""
 
-    address: str = option("", "Ray cluster address (host:6379 or ray://host:10001); empty: $RAY_ADDRESS, else a local cluster.", significant=False)
+    address: str = option(
+        "",
+        "Ray cluster address (host:6379 or ray://host:10001); empty: $RAY_ADDRESS, else a local cluster.",
+        significant=False,
+    )
     num_cpus: float = option(1.0, "CPUs each CPU-stage task reserves.", significant=False)
-    task_gpus: float = option(0.0, "GPUs each CPU-stage task reserves (e.g. 0.25 lets render use a GPU's EGL).", significant=False)
-    gpus_per_actor: float = option(1.0, "GPUs each model actor (reconstruct model backends, features) reserves.", significant=False)
-    actors: int = option(0, "Model actors per stage; 0: one per gpus_per_actor GPUs in the cluster (at least 1).", significant=False)
-    max_in_flight: int = option(2, "Assets queued on one model actor at a time (the next loads while one infers).", significant=False)
+    task_gpus: float = option(
+        0.0, "GPUs each CPU-stage task reserves (e.g. 0.25 lets render use a GPU's EGL).", significant=False
+    )
+    gpus_per_actor: float = option(
+        1.0, "GPUs each model actor (reconstruct model backends, features) reserves.", significant=False
+    )
+    actors: int = option(
+        0, "Model actors per stage; 0: one per gpus_per_actor GPUs in the cluster (at least 1).", significant=False
+    )
+    max_in_flight: int = option(
+        2, "Assets queued on one model actor at a time (the next loads while one infers).", significant=False
+    )
 
 
 @dataclass(frozen=True)
 class RunnerConfig:
     """How assets are executed; none of it changes a result."""
 
-    workers: int = option(_default_workers(), "Worker processes (default: CPU count); 0 runs in this process, for debugging.", significant=False)
-    executor: str = option("process", "Where assets run: process (isolated worker processes), ray (a Ray cluster) or inprocess; "
-                           "--workers 0 always runs in-process. Other executors plug in by registration.",
-                           significant=False, choices=EXECUTORS)
-    timeout_s: float = option(900.0, "Per-asset wall-clock limit in seconds (worker processes only).", significant=False)
+    workers: int = option(
+        _default_workers(),
+        "Worker processes (default: CPU count); 0 runs in this process, for debugging.",
+        significant=False,
+    )
+    executor: str = option(
+        "process",
+        "Where assets run: process (isolated worker processes), ray (a Ray cluster) or inprocess; "
+        "--workers 0 always runs in-process. Other executors plug in by registration.",
+        significant=False,
+        choices=EXECUTORS,
+    )
+    timeout_s: float = option(
+        900.0, "Per-asset wall-clock limit in seconds (worker processes only).", significant=False
+    )
     memory_mb: int = option(8192, "Per-asset memory cap in MiB (worker processes only).", significant=False)
     max_tasks_per_worker: int = option(200, "Recycle a worker process after this many assets.", significant=False)
-    max_attempts: int = option(3, "Tries per asset across runs; a failure that reaches it becomes reason gave_up (not retried unless --retry-failed).", significant=False)
+    max_attempts: int = option(
+        3,
+        "Tries per asset across runs; a failure that reaches it becomes reason gave_up (not retried unless "
+        "--retry-failed).",
+        significant=False,
+    )
     flush_rows: int = option(64, "Write a manifest part after this many finished rows.", significant=False)
     flush_seconds: float = option(30.0, "... or after this many seconds, whichever comes first.", significant=False)
     ray: RayConfig = option(RayConfig(), "Ray executor settings: the [runner.ray] table.", significant=False)
 
     def __post_init__(self):
-        check_config(self, "runner", workers=(0, 4096), timeout_s=(1e-3, None), memory_mb=(0, None),
-                     max_tasks_per_worker=(1, None), flush_rows=(1, None), flush_seconds=(0.0, None))
+        check_config(
+            self,
+            "runner",
+            workers=(0, 4096),
+            timeout_s=(1e-3, None),
+            memory_mb=(0, None),
+            max_tasks_per_worker=(1, None),
+            flush_rows=(1, None),
+            flush_seconds=(0.0, None),
+        )
 
 
 @dataclass
@@ -121,7 +156,11 @@ def _type_ok(value, annotation) -> bool:
         return isinstance(value, int) and not isinstance(value, bool)
     if origin in (list, tuple):
         args = [a for a in typing.get_args(annotation) if a is not Ellipsis]
-        return isinstance(value, (list, tuple)) and all(_type_ok(v, args[0]) for v in value) if args else isinstance(value, (list, tuple))
+        return (
+            isinstance(value, (list, tuple)) and all(_type_ok(v, args[0]) for v in value)
+            if args
+            else isinstance(value, (list, tuple))
+        )
     if annotation in (list, tuple):
         return isinstance(value, (list, tuple))
     return isinstance(value, annotation)
@@ -163,7 +202,9 @@ def build_config(config_type: type, values: dict, where: str):
         if nested is not None:
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}: key {key!r} must be a table of {nested.__name__} fields, got {value!r}")
-            kwargs[key] = build_config(nested, value, f"{where[:-1]}.{key}]" if where.endswith("]") else f"{where}.{key}")
+            kwargs[key] = build_config(
+                nested, value, f"{where[:-1]}.{key}]" if where.endswith("]") else f"{where}.{key}"
+            )
             continue
         if not _type_ok(value, f.type):
             raise ConfigError(f"{where}: key {key!r} must be {f.type}, got {value!r} ({type(value).__name__})")
@@ -199,8 +240,9 @@ def check_out(root: Path) -> None:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        raise ConfigError(f"--out: cannot write {root} ({exc.strerror or exc}); "
-                          "pass --out a folder you can write") from None
+        raise ConfigError(
+            f"--out: cannot write {root} ({exc.strerror or exc}); pass --out a folder you can write"
+        ) from None
 
 
 def preset_path(domain: str) -> Path:
@@ -213,7 +255,9 @@ def preset_path(domain: str) -> Path:
     p = DOMAINS_DIR / f"{domain}.toml"
     if not p.is_file():
         known = sorted(x.stem for x in DOMAINS_DIR.glob("*.toml"))
-        raise ConfigError(f"unknown domain {domain!r}; known domains: {', '.join(known)} (or pass a path to a .toml preset)")
+        raise ConfigError(
+            f"unknown domain {domain!r}; known domains: {', '.join(known)} (or pass a path to a .toml preset)"
+        )
     return p
 
 
@@ -262,7 +306,10 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
         elif key in tables and isinstance(value, dict):
             tables[key] = dict(value)
         else:
-            raise ConfigError(f"{path}: unknown key {key!r}; expected name, source, seed, [runner], [export] or a stage table ({', '.join(by_name)})")
+            raise ConfigError(
+                f"{path}: unknown key {key!r}; expected name, source, seed, [runner], [export] or a stage table "
+                f"({', '.join(by_name)})"
+            )
     for text in overrides:
         parts, value = parse_override(text)
         if len(parts) == 1 and parts[0] in ("source", "seed"):
@@ -272,14 +319,19 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
         elif len(parts) == 3 and parts[:2] == ["runner", "ray"]:
             tables["runner"].setdefault("ray", {})[parts[2]] = value
         else:
-            raise ConfigError(f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, runner.ray.<field>=, export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}")
+            raise ConfigError(
+                f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, runner.ray.<field>=, "
+                f"export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}"
+            )
     if source is not None:
         top["source"] = str(source)
     if not isinstance(top["seed"], int) or isinstance(top["seed"], bool):
         raise ConfigError(f"{path}: key 'seed' must be an integer, got {top['seed']!r}")
     if not isinstance(top["name"], str) or not PLAIN_NAME.fullmatch(top["name"]):
-        raise ConfigError(f"{path}: key 'name' = {top['name']!r} must be a plain name (letters, digits, '.', '_', '-'; "
-                          "not starting with '.'): it names the folder OUT/<name>")
+        raise ConfigError(
+            f"{path}: key 'name' = {top['name']!r} must be a plain name (letters, digits, '.', '_', '-'; "
+            "not starting with '.'): it names the folder OUT/<name>"
+        )
     if not isinstance(top["source"], str):
         raise ConfigError(f"{path}: key 'source' must be a string, got {top['source']!r}")
     for n, st in by_name.items():
@@ -297,5 +349,12 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
     if runner.max_attempts < 1:
         raise ConfigError(f"{path} [runner]: max_attempts must be >= 1")
     cfgs = {n: build_config(by_name[n].config, tables[n], f"{path} [{n}]") for n in by_name}
-    return DomainConfig(name=str(top["name"]), source=top["source"], seed=top["seed"], runner=runner, stages=cfgs,
-                        preset=str(path), export=export)
+    return DomainConfig(
+        name=str(top["name"]),
+        source=top["source"],
+        seed=top["seed"],
+        runner=runner,
+        stages=cfgs,
+        preset=str(path),
+        export=export,
+    )

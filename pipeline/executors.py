@@ -221,7 +221,7 @@ WORKER_DIR_PREFIX = "volsurf-workers-"
 def sweep_worker_dirs() -> None:
     """Remove worker log folders whose owning process is gone (killed before it could clean up)."""
     for p in Path(tempfile.gettempdir()).glob(f"{WORKER_DIR_PREFIX}*-*"):
-        pid = p.name[len(WORKER_DIR_PREFIX):].split("-", 1)[0]
+        pid = p.name[len(WORKER_DIR_PREFIX) :].split("-", 1)[0]
         if not pid.isdigit():
             continue
         try:
@@ -268,8 +268,9 @@ class ProcessPool:
         tail = _tail(w.stderr, w.offset)
         if tail:
             error = f"{error}\nstderr tail:\n{tail}"
-        return Outcome(task_id=w.task.task_id, status="failed", reason=reason, error=error,
-                       duration_s=time.monotonic() - w.started)
+        return Outcome(
+            task_id=w.task.task_id, status="failed", reason=reason, error=error, duration_s=time.monotonic() - w.started
+        )
 
     def run(self, tasks):
         pending = list(tasks)[::-1]
@@ -303,7 +304,9 @@ class ProcessPool:
                         outcome = self._failed(w, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s")
                         replace = True
                     elif outcome is None and self.memory_mb > 0 and _rss_mb(w.proc.pid) > self.memory_mb:
-                        outcome = self._failed(w, "out_of_memory", f"resident memory above runner.memory_mb={self.memory_mb}")
+                        outcome = self._failed(
+                            w, "out_of_memory", f"resident memory above runner.memory_mb={self.memory_mb}"
+                        )
                         replace = True
                     if replace:
                         if w.task is not None:
@@ -341,8 +344,12 @@ def register_executor(name: str, factory: Callable) -> Callable:
 
 
 register_executor("inprocess", lambda workers, runner_cfg: InProcess())
-register_executor("process", lambda workers, runner_cfg: ProcessPool(
-    workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker))
+register_executor(
+    "process",
+    lambda workers, runner_cfg: ProcessPool(
+        workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker
+    ),
+)
 
 
 def make_executor(name: str, workers: int, runner_cfg):

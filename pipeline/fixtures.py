@@ -34,7 +34,7 @@ from pipeline.config import load_domain
 from pipeline.export import export, export_as
 from pipeline.registry import STAGES
 from pipeline.report import validate
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
 from stages import artifacts as art
 
 GOLDEN = Path(__file__).resolve().parent.parent / "tests" / "golden"
@@ -90,10 +90,17 @@ def measure(runners: list[Runner]) -> tuple[dict, dict]:
         for a, m in sorted(metrics.items()):
             vs = sorted(views.get(a, []), key=lambda v: v["view"])
             values[a] = {
-                "domain": r.domain.name, "status": m["status"], "volume": m["volume"], "area": m["area"],
-                "volume_raw": m["volume_raw"], "views": len(vs), "points": (recon.get(a) or {}).get("num_points"),
-                "samples": [[x["n_views"], x["views"], x["num_points"], x["status"]]
-                            for x in sorted(samples.get(a, []), key=lambda x: x["sample"])],
+                "domain": r.domain.name,
+                "status": m["status"],
+                "volume": m["volume"],
+                "area": m["area"],
+                "volume_raw": m["volume_raw"],
+                "views": len(vs),
+                "points": (recon.get(a) or {}).get("num_points"),
+                "samples": [
+                    [x["n_views"], x["views"], x["num_points"], x["status"]]
+                    for x in sorted(samples.get(a, []), key=lambda x: x["sample"])
+                ],
                 "export": exp.get(a),
             }
             if vs:
@@ -133,7 +140,10 @@ def compare(values: dict, thumbs: dict, golden: Path = GOLDEN) -> list[str]:
             mr, mn = ref.max(axis=2) > 8, new.max(axis=2) > 8
             iou = float((mr & mn).sum() / max((mr | mn).sum(), 1))
             if mad > IMAGE_MAD_TOL or iou < MASK_IOU_MIN:
-                problems.append(f"{a}: view 0 differs from its golden (mean abs diff {mad:.2f} > {IMAGE_MAD_TOL} or IoU {iou:.3f} < {MASK_IOU_MIN})")
+                problems.append(
+                    f"{a}: view 0 differs from its golden (mean abs diff {mad:.2f} > {IMAGE_MAD_TOL} or IoU "
+                    f"{iou:.3f} < {MASK_IOU_MIN})"
+                )
         elif a in thumbs:
             problems.append(f"{a}: no golden thumbnail {tp}")
     return problems

@@ -35,7 +35,10 @@ class StageProgress:
 
     @staticmethod
     def _tally(c, skipped: int) -> str:
-        return f"[green]ok {c['ok']}[/] [yellow]rejected {c['rejected']}[/] [red]failed {c['failed']}[/] [dim]done before {skipped}[/]"
+        return (
+            f"[green]ok {c['ok']}[/] [yellow]rejected {c['rejected']}[/] [red]failed {c['failed']}[/] "
+            f"[dim]done before {skipped}[/]"
+        )
 
     def start(self, stage: str, total: int, skipped: int):
         c = collections.Counter()

@@ -61,8 +61,11 @@ def status(ds: Dataset) -> list[StageStatus]:
             else:
                 s.stale += 1
         if items is not None:
-            s.pending = sum(1 for i in items if not (ds.row_done(st.name, rows.get(i.asset_id), i.key)
-                                                      or _gave_up(rows.get(i.asset_id), i.key)))
+            s.pending = sum(
+                1
+                for i in items
+                if not (ds.row_done(st.name, rows.get(i.asset_id), i.key) or _gave_up(rows.get(i.asset_id), i.key))
+            )
         s.reasons = reasons.most_common(3)
         out.append(s)
     return out
@@ -145,8 +148,9 @@ def failures(ds: Dataset) -> list[FailureGroup]:
     return out
 
 
-def reproduce_command(stage: str, asset_id: str, domain: str, out, source: str | None = None,
-                      overrides: tuple = ()) -> str:
+def reproduce_command(
+    stage: str, asset_id: str, domain: str, out, source: str | None = None, overrides: tuple = ()
+) -> str:
     """The command that runs one asset of one stage again, in this process (a debugger works)."""
     import shlex
 
@@ -192,14 +196,18 @@ def validate(ds: Dataset) -> list[str]:
         seen = collections.Counter(r["asset_id"] for r in rows)
         for asset_id, n in sorted(seen.items()):
             if n > 1:
-                problems.append(f"{st.name}: asset {asset_id} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)")
+                problems.append(
+                    f"{st.name}: asset {asset_id} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)"
+                )
         for r in rows:
             if r["status"] not in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED):
                 problems.append(f"{st.name}: asset {r['asset_id']} has unknown status {r['status']!r}")
             arts = r["artifacts"] or []
             for a in arts:
                 if a.startswith("/") or ".." in a.split("/"):
-                    problems.append(f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}")
+                    problems.append(
+                        f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}"
+                    )
                 elif not (ds.root / a).exists():
                     problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
             if arts and r["status"] in DONE_STATUSES:
@@ -209,7 +217,10 @@ def validate(ds: Dataset) -> list[str]:
                 except OSError:
                     k = None
                 if k != r["key"]:
-                    problems.append(f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's {r['key']!r}")
+                    problems.append(
+                        f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's "
+                        f"{r['key']!r}"
+                    )
         if st.tables:
             current = _current_ok(ds, st.name)
             for name in st.tables:
@@ -250,14 +261,17 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
     for k, n in sorted(seen.items(), key=lambda kv: tuple(map(str, kv[0]))):
         if n > 1:
             what = ", ".join(f"{c} {v}" for c, v in zip(natural, k[2:]))
-            problems.append(f"table {name}: asset {k[0]} {what} has {n} rows on disk "
-                            f"(rerun 'volsurf {st.name}' to compact)")
+            problems.append(
+                f"table {name}: asset {k[0]} {what} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)"
+            )
     stale = collections.Counter(r["asset_id"] for r in rows if current.get(r["asset_id"]) != r["key"])
     for asset_id, n in sorted(stale.items()):
-        problems.append(f"table {name}: asset {asset_id} has {n} stale rows (their key is not its current ok "
-                        f"{st.name} row's; rerun 'volsurf {st.name}' to compact)")
+        problems.append(
+            f"table {name}: asset {asset_id} has {n} stale rows (their key is not its current ok "
+            f"{st.name} row's; rerun 'volsurf {st.name}' to compact)"
+        )
     for r in rows:
-        for c in cols[2 + len(natural):]:
+        for c in cols[2 + len(natural) :]:
             if r[c] and current.get(r["asset_id"]) == r["key"] and not (ds.root / r[c]).exists():
                 problems.append(f"table {name}: asset {r['asset_id']}: {c} missing: {r[c]}")
     return problems

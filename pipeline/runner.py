@@ -44,8 +44,19 @@ from stages.base import Unavailable, require
 
 log = logging.getLogger("volsurf")
 #: Packages whose versions are recorded in every run's metadata.
-RECORDED_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "pyvista", "vtk", "pymeshlab", "pyarrow", "typer", "embreex",
-                     "ray")
+RECORDED_PACKAGES = (
+    "numpy",
+    "scipy",
+    "trimesh",
+    "manifold3d",
+    "pyvista",
+    "vtk",
+    "pymeshlab",
+    "pyarrow",
+    "typer",
+    "embreex",
+    "ray",
+)
 
 
 class FailFast(Exception):
@@ -125,7 +136,12 @@ def git_revision() -> str | None:
         rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
         if rev.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(
+            ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
         return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return None
@@ -280,13 +296,24 @@ class Runner(Dataset):
             "finished_at": utcnow(),
         }
         if unknown:
-            return {**row, "status": STATUS_FAILED, "reason": "bad_columns", "artifacts": [],
-                    "error": f"stage {stage} returned undeclared columns {unknown}"}
+            return {
+                **row,
+                "status": STATUS_FAILED,
+                "reason": "bad_columns",
+                "artifacts": [],
+                "error": f"stage {stage} returned undeclared columns {unknown}",
+            }
         try:
             pa.Table.from_pylist([{**row, **cols}], schema=st.schema)
         except (pa.ArrowException, TypeError, ValueError) as exc:
-            return {**row, **item.base, "status": STATUS_FAILED, "reason": "bad_columns", "artifacts": [],
-                    "error": f"stage {stage} returned columns that do not fit its schema: {exc}"}
+            return {
+                **row,
+                **item.base,
+                "status": STATUS_FAILED,
+                "reason": "bad_columns",
+                "artifacts": [],
+                "error": f"stage {stage} returned columns that do not fit its schema: {exc}",
+            }
         return {**row, **cols}
 
     def _flush(self, stage: str, rows: list[dict], extra: dict[str, list[dict]]) -> None:
@@ -320,7 +347,13 @@ class Runner(Dataset):
                 continue
             fixed = []
             for r in trows:
-                r = {**r, "asset_id": item.asset_id, "key": item.key, "run_id": self.run_id, "finished_at": row["finished_at"]}
+                r = {
+                    **r,
+                    "asset_id": item.asset_id,
+                    "key": item.key,
+                    "run_id": self.run_id,
+                    "finished_at": row["finished_at"],
+                }
                 for c in st.path_columns:
                     if r.get(c):
                         r[c] = prefix + r[c]
@@ -338,8 +371,14 @@ class Runner(Dataset):
         items = self.inputs(stage)
         current = self.current_rows(stage)
         self._current[stage] = current
-        todo = [i for i in items if self.opts.force or not (self.row_done(stage, current.get(i.asset_id), i.key)
-                                                            or self.gave_up(current.get(i.asset_id), i.key))]
+        todo = [
+            i
+            for i in items
+            if self.opts.force
+            or not (
+                self.row_done(stage, current.get(i.asset_id), i.key) or self.gave_up(current.get(i.asset_id), i.key)
+            )
+        ]
         ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
         tmps = [art_root / mio.tmp_name(item.asset_id) for item in todo]
         tasks = [Task(n, ref, item.inp, cfg, item.seed, str(tmp)) for n, (item, tmp) in enumerate(zip(todo, tmps))]
@@ -391,7 +430,8 @@ class Runner(Dataset):
         if plan.todo and hasattr(executor, "preflight"):
             try:  # every node runs the stage's preflight and checks it sees the output folder
                 self.extra_info.setdefault("preflight", {})[stage] = executor.preflight(
-                    st, self.cfg(stage), self.artifact_root(stage))
+                    st, self.cfg(stage), self.artifact_root(stage)
+                )
             except BaseException:
                 executor.close()
                 raise
@@ -420,8 +460,10 @@ class Runner(Dataset):
                     log.warning("%s %s %s: %s", stage, item.asset_id, row["status"], row["reason"])
                 if bar is not None:
                     progress.advance(bar, row["status"])
-                if (len(buffer) >= self.domain.runner.flush_rows
-                        or time.monotonic() - last_flush > self.domain.runner.flush_seconds):
+                if (
+                    len(buffer) >= self.domain.runner.flush_rows
+                    or time.monotonic() - last_flush > self.domain.runner.flush_seconds
+                ):
                     self._flush(stage, buffer, extra)
                     last_flush = time.monotonic()
                 if self.opts.fail_fast and row["status"] == STATUS_FAILED:
@@ -448,8 +490,14 @@ class Runner(Dataset):
             live = mio.live_runs(self.root, exclude=self.run_id)
             for name, fields in st.tables.items():
                 self._seq += 1
-                mio.compact_table(self.table_dir(name), table_schema(fields), lambda: self.current_keys(stage),
-                                  f"{self.run_id}-{self._seq:05d}c", st.table_key(name), live)
+                mio.compact_table(
+                    self.table_dir(name),
+                    table_schema(fields),
+                    lambda: self.current_keys(stage),
+                    f"{self.run_id}-{self._seq:05d}c",
+                    st.table_key(name),
+                    live,
+                )
 
     def run_stage(self, stage: str, progress=None) -> StageCounts:
         """Run ``stage`` on every input that is not done: plan, preflight, execute, commit."""

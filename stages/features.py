@@ -26,8 +26,17 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import (ConfigValueError, Rejected, Stage, StageResult, Unavailable, cached_model, check_config, option,
-                         require)
+from stages.base import (
+    ConfigValueError,
+    Rejected,
+    Stage,
+    StageResult,
+    Unavailable,
+    cached_model,
+    check_config,
+    option,
+    require,
+)
 
 ARTIFACT = "features.npy"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -46,10 +55,17 @@ ASPECTS = ("pad", "squash")
 @dataclass(frozen=True)
 class FeaturesConfig:
     model: str = option("", "Local DINOv3 folder or hub id (empty: the stage waits, assets stay pending).")
-    pooling: str = option("cls", "Descriptor: cls (pooler output) or mask_mean (mean of patch tokens under the mask).", choices=("cls", "mask_mean"))
+    pooling: str = option(
+        "cls",
+        "Descriptor: cls (pooler output) or mask_mean (mean of patch tokens under the mask).",
+        choices=("cls", "mask_mean"),
+    )
     image_size: int = option(224, "Square input size in pixels (a multiple of the patch size).")
-    aspect: str = option("pad", "pad (keep the aspect ratio: longer side to image_size, black padding) or squash "
-                         "(distorts).", choices=ASPECTS)
+    aspect: str = option(
+        "pad",
+        "pad (keep the aspect ratio: longer side to image_size, black padding) or squash (distorts).",
+        choices=ASPECTS,
+    )
     batch_size: int = option(16, "Views per forward pass.", significant=False)
     device: str = option("auto", "auto (GPU when present), cpu or cuda.", significant=False)
 
@@ -161,7 +177,9 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
     model, dev = load(cfg.model, cfg.device)
     patch = int(model.config.patch_size)
     if cfg.image_size % patch:
-        raise Rejected("bad_config", f"features.image_size={cfg.image_size} is not a multiple of the patch size {patch}")
+        raise Rejected(
+            "bad_config", f"features.image_size={cfg.image_size} is not a multiple of the patch size {patch}"
+        )
     views = sorted(inp.tables["views"], key=lambda r: r["view"])
     if any(not v.get("image") or not v.get("mask") for v in views):
         raise Rejected("no_images", "features need the views' images and masks: keep rgb and mask in render.outputs")
@@ -185,8 +203,9 @@ def preflight(cfg: FeaturesConfig) -> dict:
     model, dev = load(cfg.model, cfg.device)
     patch = int(model.config.patch_size)
     if cfg.image_size % patch:
-        raise ConfigValueError(f"features.image_size = {cfg.image_size}: must be a multiple of the model's patch "
-                               f"size {patch}")
+        raise ConfigValueError(
+            f"features.image_size = {cfg.image_size}: must be a multiple of the model's patch size {patch}"
+        )
     return {"model": cfg.model, "device": dev}
 
 

@@ -36,8 +36,8 @@ from stages.base import Rejected, Stage, StageFailure, StageResult, check_config
 from stages.generators import GENERATORS
 from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_image: kept for callers)
     OUTSIDE_SOURCE,
-    escape_path,
     PLACEHOLDER_TEXTURE_SIZE,
+    escape_path,
     generator_items,
     load_contained,
     scan_folder,
@@ -59,7 +59,9 @@ UP_ROTATIONS = {
 @dataclass(frozen=True)
 class IngestConfig:
     count: int = option(24, "Number of assets a generator source makes.", significant=False)
-    families: dict = option({}, "Family mixing weights of a generator with families (corals); empty: its defaults.", significant=False)
+    families: dict = option(
+        {}, "Family mixing weights of a generator with families (corals); empty: its defaults.", significant=False
+    )
     max_faces: int = option(2_000_000, "Meshes with more faces are rejected as too_large.")
     follow_symlinks: bool = option(
         False,
@@ -69,10 +71,15 @@ class IngestConfig:
     )
     max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
 
-    up_axis: str = option("auto", "Source up axis, rotated to +z up before anything is measured: auto (glTF/GLB +y by "
-                          "their spec, generated assets z, other files default_up), y or z.", choices=UP_AXES)
-    default_up: str = option("z", "Up axis auto assumes for OBJ/PLY/STL/OFF files (generic and human presets: y).",
-                             choices=("y", "z"))
+    up_axis: str = option(
+        "auto",
+        "Source up axis, rotated to +z up before anything is measured: auto (glTF/GLB +y by "
+        "their spec, generated assets z, other files default_up), y or z.",
+        choices=UP_AXES,
+    )
+    default_up: str = option(
+        "z", "Up axis auto assumes for OBJ/PLY/STL/OFF files (generic and human presets: y).", choices=("y", "z")
+    )
 
     def __post_init__(self):
         check_config(self, "ingest", count=(0, None), max_faces=(1, None), max_json_depth=(1, 10_000))
@@ -114,7 +121,6 @@ def resolve_up(spec: dict, cfg: IngestConfig) -> str:
     if spec["kind"] == "generator":
         return "z"  # the generators build z-up
     return "y" if Path(spec["path"]).suffix.lower() in Y_UP_FORMATS else cfg.default_up
-
 
 
 def enumerate_source(source: str, cfg: IngestConfig, seed: int):
@@ -211,7 +217,9 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             if not spec["photos"]:
                 raise Rejected("no_photos", "images/ holds no .png/.jpg photo", cols)
             if not spec["has_mesh"]:
-                raise Rejected("no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols)
+                raise Rejected(
+                    "no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols
+                )
         refused: list[str] = []
         try:
             try:
@@ -237,8 +245,11 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             kinds = sorted({type(g).__name__ for g in scene.geometry.values()})
             raise Rejected("no_faces", f"no triangle geometry (found {', '.join(kinds)})", cols)
         files = [spec["path"], *spec["sidecars"]]
-        base = os.path.commonpath([os.path.dirname(f) or "." for f in files]) if len(files) > 1 else \
-            os.path.dirname(spec["path"])
+        base = (
+            os.path.commonpath([os.path.dirname(f) or "." for f in files])
+            if len(files) > 1
+            else os.path.dirname(spec["path"])
+        )
         for rel in files:
             name = safe_name(f"{SOURCE_DIR}/{os.path.relpath(rel, base or '.')}")
             artifacts[name] = art.writer(art.write_link, root / rel, str(root))

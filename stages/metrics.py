@@ -58,13 +58,25 @@ THIN_SHELL_THICKNESS = 0.02
 class MetricsConfig:
     max_rel_diff: float = option(0.03, "Reject crosscheck_mismatch when |V_ray - V| / V exceeds this (the paper's 3%).")
     ray_grid: int = option(150, "Rays per side of each axis's grid (100-200 suffice).")
-    ray_backend: str = option("auto", "Ray backend: auto (Embree when installed), embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
-    max_area_gain: float = option(0.10, "Reject area_mismatch when the watertight area on the source exceeds "
-                                  "the source's bounding faces by more than this share.")
-    gwn_points: int = option(50_000, "Points of the Monte-Carlo winding-number cross-check "
-                             "(solid_method winding, or no ray estimate).")
-    closing_distance: float = option(0.01, "Output surface farther than this (normalized units) from the source "
-                                     "is closing surface, left out of area_mismatch.")
+    ray_backend: str = option(
+        "auto",
+        "Ray backend: auto (Embree when installed), embree or triangle.",
+        significant=False,
+        choices=("auto", "embree", "triangle"),
+    )
+    max_area_gain: float = option(
+        0.10,
+        "Reject area_mismatch when the watertight area on the source exceeds "
+        "the source's bounding faces by more than this share.",
+    )
+    gwn_points: int = option(
+        50_000, "Points of the Monte-Carlo winding-number cross-check (solid_method winding, or no ray estimate)."
+    )
+    closing_distance: float = option(
+        0.01,
+        "Output surface farther than this (normalized units) from the source "
+        "is closing surface, left out of area_mismatch.",
+    )
     area_samples: int = option(20_000, "Output surface points sampled to measure its closing share.")
 
     def __post_init__(self):
@@ -169,29 +181,44 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
     if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
         ref = trimesh.Trimesh(vn, f, process=False)
         # the watertight row says whether any open part was flipped or any face is a sheet
-        osrc, _ = winding.oriented_source(src.vertices, src.faces, sheets=bool(wt.get("sheet_area")),
-                                          orient=wt.get("parts_flipped") != 0)
+        osrc, _ = winding.oriented_source(
+            src.vertices, src.faces, sheets=bool(wt.get("sheet_area")), orient=wt.get("parts_flipped") != 0
+        )
         vg, se = winding.monte_carlo_volume(osrc.vertices, osrc.faces, cfg.gwn_points, rng, reference=ref)
         cols.update(volume_gwn=vg, volume_gwn_stderr=se, ray_method="gwn", volume_ray=vg)
         vray = vg
     if vray is None:
-        raise Rejected("crosscheck_undefined", f"{3 - naxes} of 3 axes have most rays through holes ({method} count)", cols)
+        raise Rejected(
+            "crosscheck_undefined", f"{3 - naxes} of 3 axes have most rays through holes ({method} count)", cols
+        )
     cols["volume_rel_diff"] = abs(vray - volume) / volume
     if cols["volume_rel_diff"] > cfg.max_rel_diff:
-        raise Rejected("crosscheck_mismatch", f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} "
-                       f"({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})", cols)
+        raise Rejected(
+            "crosscheck_mismatch",
+            f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} "
+            f"({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})",
+            cols,
+        )
     # area: closing surface (far from the source) aside, the rest against the source's bounding faces
-    pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(vn, f, process=False), cfg.area_samples,
-                                           seed=int(rng.integers(1 << 31)))
+    pts, _ = trimesh.sample.sample_surface(
+        trimesh.Trimesh(vn, f, process=False), cfg.area_samples, seed=int(rng.integers(1 << 31))
+    )
     d = winding.point_distance(pts, src.vertices, src.faces)
     closing = float(np.mean(d > cfg.closing_distance))
     s2 = scale**2
     bounding = cols["area_source"] - ((wt.get("sheet_area") or 0.0) + (wt.get("internal_area") or 0.0)) * s2
-    cols.update(area_closing_share=closing, area_source_bounding=bounding,
-                area_on_source_ratio=area * (1.0 - closing) / bounding if bounding > 0 else None)
+    cols.update(
+        area_closing_share=closing,
+        area_source_bounding=bounding,
+        area_on_source_ratio=area * (1.0 - closing) / bounding if bounding > 0 else None,
+    )
     if cols["area_on_source_ratio"] is not None and cols["area_on_source_ratio"] > 1.0 + cfg.max_area_gain:
-        raise Rejected("area_mismatch", f"watertight area on the source {area * (1 - closing):.6g} is "
-                       f"{cols['area_on_source_ratio']:.3f}x the source's bounding faces", cols)
+        raise Rejected(
+            "area_mismatch",
+            f"watertight area on the source {area * (1 - closing):.6g} is "
+            f"{cols['area_on_source_ratio']:.3f}x the source's bounding faces",
+            cols,
+        )
     return StageResult(columns=cols)
 
 
@@ -204,4 +231,3 @@ STAGE = Stage(
     run=run,
     doc="Normalized signed volume and area, with a ray-cast cross-check on the original mesh.",
 )
-

@@ -38,10 +38,18 @@ METHODS = ("sphere", "aabb", "pca_obb", "min_obb")
 
 @dataclass(frozen=True)
 class NormalizeConfig:
-    method: str = option("sphere", "Scale reference: sphere (exact minimum bounding sphere), aabb, pca_obb or min_obb.", choices=METHODS)
-    outlier_method: str = option("axis", "Outlier rule: axis (any coordinate beyond sigma), radial (distance from the mean) or none.", choices=("axis", "radial", "none"))
+    method: str = option(
+        "sphere", "Scale reference: sphere (exact minimum bounding sphere), aabb, pca_obb or min_obb.", choices=METHODS
+    )
+    outlier_method: str = option(
+        "axis",
+        "Outlier rule: axis (any coordinate beyond sigma), radial (distance from the mean) or none.",
+        choices=("axis", "radial", "none"),
+    )
     outlier_sigma: float = option(3.0, "Drop vertices more than this many standard deviations from the mean.")
-    outlier_subset: int = option(50_000, "Vertices sampled (seeded, without replacement) to estimate mean and deviation.")
+    outlier_subset: int = option(
+        50_000, "Vertices sampled (seeded, without replacement) to estimate mean and deviation."
+    )
 
     def __post_init__(self):
         check_config(self, "normalize", outlier_sigma=(1e-6, None), outlier_subset=(1, None))

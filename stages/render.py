@@ -52,19 +52,27 @@ SATURATED_VIEW_SHARE = 0.05
 
 @dataclass(frozen=True)
 class RenderConfig:
-    preset: str = option("generic", "Protocol preset the values below came from: generic, corals or human.", choices=("generic", "corals", "human"))
+    preset: str = option(
+        "generic",
+        "Protocol preset the values below came from: generic, corals or human.",
+        choices=("generic", "corals", "human"),
+    )
     width: int = option(682, "Image width, pixels.")
     height: int = option(512, "Image height, pixels.")
     views: int = option(40, "Views per object.")
     azimuth_range: tuple = option((0.0, 360.0), "Camera azimuth range, degrees (uniform).")
     max_elevation_deg: float = option(84.0, "Cameras stay below this |elevation| (area-uniform on the band).")
     min_elevation_deg: float = option(-84.0, "Lowest camera elevation, degrees.")
-    distance_range: tuple = option((3.0, 3.7), "Camera distance to the focal point, multiples of the extent (diameter 1).")
+    distance_range: tuple = option(
+        (3.0, 3.7), "Camera distance to the focal point, multiples of the extent (diameter 1)."
+    )
     distance_bias: float = option(1.5, "Distance = lo + (hi - lo) * u**bias, u uniform: > 1 favours closer views.")
     focal_jitter: float = option(0.03, "Focal point offset, uniform per axis in +-this, multiples of the extent.")
     fov_range: tuple = option((24.0, 28.0), "Vertical field of view range, degrees (uniform).")
     up: tuple = option((0.0, 0.0, 1.0), "Camera up vector.")
-    image_shift: float = option(0.0, "Random image translation, up to this share of width/height, black-padded (corals).")
+    image_shift: float = option(
+        0.0, "Random image translation, up to this share of width/height, black-padded (corals)."
+    )
     lights_range: tuple = option((25, 35), "Number of scene lights (inclusive range), at evenly spaced azimuths.")
     light_elevation_range: tuple = option((-80.0, 80.0), "Light elevations, degrees (uniform).")
     light_intensity_range: tuple = option((0.13, 0.16), "Light intensity range.")
@@ -73,33 +81,67 @@ class RenderConfig:
     specular_range: tuple = option((0.15, 0.3), "Specular coefficient range.")
     specular_power_range: tuple = option((5.0, 10.0), "Specular power range.")
     opacity: float = option(1.0, "Surface opacity.")
-    min_coverage: float = option(DEFAULT_MIN_COVERAGE, "A view whose mask covers less than this share of the image is empty.")
+    min_coverage: float = option(
+        DEFAULT_MIN_COVERAGE, "A view whose mask covers less than this share of the image is empty."
+    )
     saturated_flag_share: float = option(
-        SATURATED_VIEW_SHARE, "A view with more than this share of its mask's pixels at 255 in all channels counts as "
-        "saturated (views_saturated; flagged, not rejected).")
+        SATURATED_VIEW_SHARE,
+        "A view with more than this share of its mask's pixels at 255 in all channels counts as "
+        "saturated (views_saturated; flagged, not rejected).",
+    )
     max_mask_border_share: float = option(0.5, "Photos: masks holding more of the border than this share get QA flags.")
-    max_bad_view_share: float = option(0.1, "Reject the asset when more than this share of views is empty, clipped or black.")
-    png_compression: int = option(3, "PNG compression level 0-9 of images and masks (3: as fast as 1, 6% smaller).", significant=False)
+    max_bad_view_share: float = option(
+        0.1, "Reject the asset when more than this share of views is empty, clipped or black."
+    )
+    png_compression: int = option(
+        3, "PNG compression level 0-9 of images and masks (3: as fast as 1, 6% smaller).", significant=False
+    )
     outputs: tuple = option(OUTPUTS, "What is written per view: any of rgb, mask, depth (flags and cameras always).")
 
     def __post_init__(self):
         unknown = sorted(set(self.outputs) - set(OUTPUTS))
         if unknown:
-            raise ConfigValueError(f"render.outputs {list(self.outputs)}: unknown {unknown}; choose from {list(OUTPUTS)}")
+            raise ConfigValueError(
+                f"render.outputs {list(self.outputs)}: unknown {unknown}; choose from {list(OUTPUTS)}"
+            )
         check_config(
-            self, "render",
-            ordered=("azimuth_range", "distance_range", "fov_range", "lights_range", "light_elevation_range",
-                     "light_intensity_range", "ambient_range", "diffuse_range", "specular_range",
-                     "specular_power_range"),
-            width=(16, 16384), height=(16, 16384), views=(1, 100_000), max_elevation_deg=(-90.0, 90.0),
-            min_elevation_deg=(-90.0, 90.0), distance_range=(1e-6, None), distance_bias=(1e-6, None),
-            focal_jitter=(0.0, None), fov_range=(1.0, 179.0), lights_range=(0, 1000), image_shift=(0.0, 0.5),
-            light_intensity_range=(0.0, None), opacity=(0.0, 1.0), min_coverage=(0.0, 1.0),
-            max_bad_view_share=(0.0, 1.0), png_compression=(0, 9), up=(None, None),
+            self,
+            "render",
+            ordered=(
+                "azimuth_range",
+                "distance_range",
+                "fov_range",
+                "lights_range",
+                "light_elevation_range",
+                "light_intensity_range",
+                "ambient_range",
+                "diffuse_range",
+                "specular_range",
+                "specular_power_range",
+            ),
+            width=(16, 16384),
+            height=(16, 16384),
+            views=(1, 100_000),
+            max_elevation_deg=(-90.0, 90.0),
+            min_elevation_deg=(-90.0, 90.0),
+            distance_range=(1e-6, None),
+            distance_bias=(1e-6, None),
+            focal_jitter=(0.0, None),
+            fov_range=(1.0, 179.0),
+            lights_range=(0, 1000),
+            image_shift=(0.0, 0.5),
+            light_intensity_range=(0.0, None),
+            opacity=(0.0, 1.0),
+            min_coverage=(0.0, 1.0),
+            max_bad_view_share=(0.0, 1.0),
+            png_compression=(0, 9),
+            up=(None, None),
         )
         if self.min_elevation_deg > self.max_elevation_deg:
-            raise ConfigValueError(f"render.min_elevation_deg = {self.min_elevation_deg}: must be <= "
-                                   f"render.max_elevation_deg = {self.max_elevation_deg}")
+            raise ConfigValueError(
+                f"render.min_elevation_deg = {self.min_elevation_deg}: must be <= "
+                f"render.max_elevation_deg = {self.max_elevation_deg}"
+            )
         if len(self.up) != 3 or not any(self.up):
             raise ConfigValueError(f"render.up = {self.up!r}: must be a non-zero 3-vector")
 
@@ -212,8 +254,21 @@ def sample_cameras(cfg: RenderConfig, rng) -> list[dict]:
         pos = focal + dist[i] * cameras.direction(az[i], el[i])
         c2w = cameras.look_at(pos, focal, up)
         K = cameras.intrinsics(cfg.width, cfg.height, fov[i], (int(sx[i]), int(sy[i])))
-        out.append(dict(view=i, position=pos, focal=focal, c2w=c2w, K=K, distance=float(dist[i]), azimuth_deg=float(az[i]),
-                        elevation_deg=float(el[i]), jitter=focal, fov_deg=float(fov[i]), shift=(int(sx[i]), int(sy[i]))))
+        out.append(
+            dict(
+                view=i,
+                position=pos,
+                focal=focal,
+                c2w=c2w,
+                K=K,
+                distance=float(dist[i]),
+                azimuth_deg=float(az[i]),
+                elevation_deg=float(el[i]),
+                jitter=focal,
+                fov_deg=float(fov[i]),
+                shift=(int(sx[i]), int(sy[i])),
+            )
+        )
     return out
 
 
@@ -322,8 +377,14 @@ class Renderer:
             poly = pv.PolyData(np.ascontiguousarray(v), faces)
             poly.point_data["Normals"] = normals
             poly.point_data.active_normals = normals
-            kw = dict(ambient=lighting["ambient"], diffuse=lighting["diffuse"], specular=lighting["specular"],
-                      specular_power=lighting["specular_power"], opacity=opacity, lighting=True)
+            kw = dict(
+                ambient=lighting["ambient"],
+                diffuse=lighting["diffuse"],
+                specular=lighting["specular"],
+                specular_power=lighting["specular_power"],
+                opacity=opacity,
+                lighting=True,
+            )
             kind = mat["kind"]
             if kind == "image":
                 poly.active_texture_coordinates = mat["uv"]
@@ -340,7 +401,9 @@ class Renderer:
             self.kinds.add(kind)
         for az, el, inten in zip(lighting["azimuth"], lighting["elevation"], lighting["intensity"]):
             d = cameras.direction(az, el)
-            self.pl.add_light(pv.Light(position=tuple(d * 10.0), focal_point=(0, 0, 0), intensity=inten, light_type="scene light"))
+            self.pl.add_light(
+                pv.Light(position=tuple(d * 10.0), focal_point=(0, 0, 0), intensity=inten, light_type="scene light")
+            )
         self.pl.render()
         self.backend = type(self.pl.ren_win).__name__
         import vtk
@@ -405,8 +468,9 @@ def _shift(a: np.ndarray, sx: int, sy: int) -> np.ndarray:
     return out
 
 
-def view_flags(rgb: np.ndarray, mask: np.ndarray, min_coverage: float,
-               saturated_flag_share: float = SATURATED_VIEW_SHARE) -> dict:
+def view_flags(
+    rgb: np.ndarray, mask: np.ndarray, min_coverage: float, saturated_flag_share: float = SATURATED_VIEW_SHARE
+) -> dict:
     """Quality flags of one view: rgb (H, W, 3) uint8, mask (H, W) bool.
 
     ``saturated_share`` / ``black_share``: share of the mask's pixels at 255
@@ -419,8 +483,15 @@ def view_flags(rgb: np.ndarray, mask: np.ndarray, min_coverage: float,
     inside = rgb[mask]
     sat = float((inside == 255).all(axis=1).sum() / n) if n else 0.0
     blk = float((inside == 0).all(axis=1).sum() / n) if n else 0.0
-    return {"coverage": cov, "empty": cov < min_coverage, "clipped": border, "black": bool(rgb.max() == 0),
-            "saturated_share": sat, "black_share": blk, "saturated": sat > saturated_flag_share}
+    return {
+        "coverage": cov,
+        "empty": cov < min_coverage,
+        "clipped": border,
+        "black": bool(rgb.max() == 0),
+        "saturated_share": sat,
+        "black_share": blk,
+        "saturated": sat > saturated_flag_share,
+    }
 
 
 def normalized_pieces(inp) -> list:
@@ -489,17 +560,45 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
         border, qa = mask_qa(mask, cfg.min_coverage, cfg.max_mask_border_share)
         bad += flags["empty"] or flags["black"]
         sources.add(mask_source)
-        rows.append({"view": i, "image": f"images/{name}.png", "mask": f"masks/{name}.png", "depth": None, "K": K,
-                     "c2w": c2w, "position": pos, "quaternion": quat, "width": img.shape[1], "height": img.shape[0],
-                     "shift_px": [0, 0], **flags, "mask_source": mask_source, "mask_area": int(mask.sum()),
-                     "mask_border_share": border, "mask_qa": qa, "box_score": seg.get("box_score")})
-    cols = {"preset": "photos", "views": len(rows), "views_bad": bad, "views_empty": sum(r["empty"] for r in rows),
-            "views_clipped": sum(r["clipped"] for r in rows), "views_black": sum(r["black"] for r in rows),
-            "views_saturated": sum(r["saturated"] for r in rows),
-            "width": rows[0]["width"] if rows else None, "height": rows[0]["height"] if rows else None,
-            "material": "photo", "backend": "photos", "mask_source": sources.pop() if len(sources) == 1 else "mixed",
-            "camera_source": camera_source, "frame": frame, "views_unregistered": unregistered,
-            "views_mask_qa": sum(r["mask_qa"] is not None for r in rows)}
+        rows.append(
+            {
+                "view": i,
+                "image": f"images/{name}.png",
+                "mask": f"masks/{name}.png",
+                "depth": None,
+                "K": K,
+                "c2w": c2w,
+                "position": pos,
+                "quaternion": quat,
+                "width": img.shape[1],
+                "height": img.shape[0],
+                "shift_px": [0, 0],
+                **flags,
+                "mask_source": mask_source,
+                "mask_area": int(mask.sum()),
+                "mask_border_share": border,
+                "mask_qa": qa,
+                "box_score": seg.get("box_score"),
+            }
+        )
+    cols = {
+        "preset": "photos",
+        "views": len(rows),
+        "views_bad": bad,
+        "views_empty": sum(r["empty"] for r in rows),
+        "views_clipped": sum(r["clipped"] for r in rows),
+        "views_black": sum(r["black"] for r in rows),
+        "views_saturated": sum(r["saturated"] for r in rows),
+        "width": rows[0]["width"] if rows else None,
+        "height": rows[0]["height"] if rows else None,
+        "material": "photo",
+        "backend": "photos",
+        "mask_source": sources.pop() if len(sources) == 1 else "mixed",
+        "camera_source": camera_source,
+        "frame": frame,
+        "views_unregistered": unregistered,
+        "views_mask_qa": sum(r["mask_qa"] is not None for r in rows),
+    }
     if not rows:
         raise Rejected("no_photos", "no image has both a mask (masks/ or a segment.model) and a camera", cols)
     if bad > cfg.max_bad_view_share * len(rows):
@@ -541,26 +640,55 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
                 data, paths["depth_offset"], paths["depth_step"] = art.encode_depth(depth)
                 paths["depth"] = f"depth/{name}{art.DEPTH_SUFFIX}"
                 artifacts[paths["depth"]] = art.encoded(data)
-            rows.append({
-                "view": cam["view"], **paths,
-                "K": cam["K"].ravel().tolist(), "c2w": cam["c2w"].ravel().tolist(), "position": list(map(float, cam["position"])),
-                "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(), "distance": cam["distance"],
-                "azimuth_deg": cam["azimuth_deg"], "elevation_deg": cam["elevation_deg"], "jitter": list(map(float, cam["jitter"])),
-                "fov_deg": cam["fov_deg"], "width": cfg.width, "height": cfg.height, "shift_px": list(cam["shift"]), **flags,
-                "mask_source": "render", "mask_area": int(mask.sum()),
-            })
+            rows.append(
+                {
+                    "view": cam["view"],
+                    **paths,
+                    "K": cam["K"].ravel().tolist(),
+                    "c2w": cam["c2w"].ravel().tolist(),
+                    "position": list(map(float, cam["position"])),
+                    "quaternion": cameras.quaternion(cam["c2w"][:3, :3]).tolist(),
+                    "distance": cam["distance"],
+                    "azimuth_deg": cam["azimuth_deg"],
+                    "elevation_deg": cam["elevation_deg"],
+                    "jitter": list(map(float, cam["jitter"])),
+                    "fov_deg": cam["fov_deg"],
+                    "width": cfg.width,
+                    "height": cfg.height,
+                    "shift_px": list(cam["shift"]),
+                    **flags,
+                    "mask_source": "render",
+                    "mask_area": int(mask.sum()),
+                }
+            )
     finally:
         material, backend = r.material, r.backend
         r.close()
     cols = {
-        "preset": cfg.preset, "views": len(cams), "views_bad": bad, "views_empty": counts["empty"],
-        "views_clipped": counts["clipped"], "views_black": counts["black"], "views_saturated": saturated,
-        "width": cfg.width, "height": cfg.height,
-        "material": material, "lights": len(light["azimuth"]), "light_azimuth_deg": light["azimuth"],
-        "light_elevation_deg": light["elevation"], "light_intensity": light["intensity"], "ambient": light["ambient"],
-        "diffuse": light["diffuse"], "specular": light["specular"], "specular_power": light["specular_power"],
-        "opacity": cfg.opacity, "backend": backend, "seconds_per_view": (time.perf_counter() - t0) / max(len(cams), 1),
-        "mask_source": "render", "camera_source": "render", "frame": FRAME_MESH,
+        "preset": cfg.preset,
+        "views": len(cams),
+        "views_bad": bad,
+        "views_empty": counts["empty"],
+        "views_clipped": counts["clipped"],
+        "views_black": counts["black"],
+        "views_saturated": saturated,
+        "width": cfg.width,
+        "height": cfg.height,
+        "material": material,
+        "lights": len(light["azimuth"]),
+        "light_azimuth_deg": light["azimuth"],
+        "light_elevation_deg": light["elevation"],
+        "light_intensity": light["intensity"],
+        "ambient": light["ambient"],
+        "diffuse": light["diffuse"],
+        "specular": light["specular"],
+        "specular_power": light["specular_power"],
+        "opacity": cfg.opacity,
+        "backend": backend,
+        "seconds_per_view": (time.perf_counter() - t0) / max(len(cams), 1),
+        "mask_source": "render",
+        "camera_source": "render",
+        "frame": FRAME_MESH,
     }
     if bad > cfg.max_bad_view_share * len(cams):
         raise Rejected("bad_views", f"{bad} of {len(cams)} views empty, clipped or black ({json.dumps(counts)})", cols)
@@ -573,13 +701,36 @@ def _selftest() -> dict:
     import vtk
 
     sphere = pv.Sphere(radius=0.5)
-    r = Renderer([(np.asarray(sphere.points, float), sphere.faces.reshape(-1, 4)[:, 1:], {"kind": "neutral"},
-                   np.asarray(sphere.point_normals))],
-                 {"azimuth": [0.0], "elevation": [45.0], "intensity": [1.0], "ambient": 0.2, "diffuse": 0.8,
-                  "specular": 0.0, "specular_power": 1.0}, 32, 24)
+    r = Renderer(
+        [
+            (
+                np.asarray(sphere.points, float),
+                sphere.faces.reshape(-1, 4)[:, 1:],
+                {"kind": "neutral"},
+                np.asarray(sphere.point_normals),
+            )
+        ],
+        {
+            "azimuth": [0.0],
+            "elevation": [45.0],
+            "intensity": [1.0],
+            "ambient": 0.2,
+            "diffuse": 0.8,
+            "specular": 0.0,
+            "specular_power": 1.0,
+        },
+        32,
+        24,
+    )
     pos = np.array([3.0, 0.0, 0.0])
-    cam = dict(position=pos, focal=np.zeros(3), c2w=cameras.look_at(pos, np.zeros(3), np.array([0, 0, 1.0])),
-               fov_deg=30.0, distance=3.0, shift=(0, 0))
+    cam = dict(
+        position=pos,
+        focal=np.zeros(3),
+        c2w=cameras.look_at(pos, np.zeros(3), np.array([0, 0, 1.0])),
+        fov_deg=30.0,
+        distance=3.0,
+        shift=(0, 0),
+    )
     rgb, mask, _ = r.render(cam)
     backend = r.backend
     r.close()
@@ -601,7 +752,9 @@ def preflight(cfg: RenderConfig) -> dict:
     code = "import json; from stages.render import _selftest; print('VOLSURF_SELFTEST ' + json.dumps(_selftest()))"
     root = str(Path(__file__).resolve().parents[1])  # the checkout, for the child process
     try:
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S, cwd=root)
+        proc = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S, cwd=root
+        )
     except subprocess.TimeoutExpired as exc:
         raise Unavailable(f"render self-test hung for {SELFTEST_TIMEOUT_S} s: {INSTALL_HINT}") from exc
     for line in proc.stdout.splitlines():

@@ -120,7 +120,7 @@ def unescape_path(text: str) -> bytes:
     """The original file name bytes of an :func:`escape_path` string."""
     out, pos = bytearray(), 0
     for m in _ESCAPED.finditer(text):
-        out += text[pos:m.start()].encode("utf-8")
+        out += text[pos : m.start()].encode("utf-8")
         out += b"\\" if m.group(1) is None else bytes([int(m.group(1), 16)])
         pos = m.end()
     out += text[pos:].encode("utf-8")
@@ -180,8 +180,10 @@ class _Refs:
                 self.warnings.append(f"{what} {shown!r}: outside the source root, not read")
                 return None
             if not self.follow:
-                self.warnings.append(f"{what} {shown!r}: symlink leading outside the source root, not read "
-                                     "(set ingest.follow_symlinks = true to allow)")
+                self.warnings.append(
+                    f"{what} {shown!r}: symlink leading outside the source root, not read "
+                    "(set ingest.follow_symlinks = true to allow)"
+                )
                 return None
         if not os.path.exists(real):
             self.warnings.append(f"{what} {shown!r}: not found")
@@ -347,8 +349,9 @@ def scan_folder(root: Path, follow_symlinks: bool = False) -> list[SourceItem]:
     """
     root = Path(root).expanduser()
     if not root.is_dir():
-        raise SourceError(f"source folder not found: {escape_path(str(root))} "
-                          "(pass --source PATH to a folder of meshes)")
+        raise SourceError(
+            f"source folder not found: {escape_path(str(root))} (pass --source PATH to a folder of meshes)"
+        )
     real_root = os.path.realpath(root)
     items: dict[str, SourceItem] = {}
     scenes = photo_scenes(Path(real_root))
@@ -430,11 +433,20 @@ def photo_item(root: Path, scene: Path, follow_symlinks: bool = False) -> Source
     try:
         images = _scene_files(scene / "images", real_root, follow_symlinks)
         mask_dir = scene / "masks"
-        masks = ({p.stem: p for p in _scene_files(mask_dir, real_root, follow_symlinks)}
-                 if mask_dir.is_dir() and not mask_dir.is_symlink() else {})
+        masks = (
+            {p.stem: p for p in _scene_files(mask_dir, real_root, follow_symlinks)}
+            if mask_dir.is_dir() and not mask_dir.is_symlink()
+            else {}
+        )
         pairs = [(i, masks.get(i.stem)) for i in images]
-        meshes = sorted(p for p in scene.iterdir() if p.stem == "mesh" and p.suffix.lower() in MESH_SUFFIXES
-                        and p.is_file() and (follow_symlinks or inside(os.path.realpath(p), real_root)))
+        meshes = sorted(
+            p
+            for p in scene.iterdir()
+            if p.stem == "mesh"
+            and p.suffix.lower() in MESH_SUFFIXES
+            and p.is_file()
+            and (follow_symlinks or inside(os.path.realpath(p), real_root))
+        )
         main = meshes[0] if meshes else scene / "mesh.obj"
         files = [x for pair in pairs for x in pair if x is not None]
         for extra in (scene / CAMERAS_FILE, scene / PROMPT_FILE):
@@ -460,8 +472,9 @@ def photo_item(root: Path, scene: Path, follow_symlinks: bool = False) -> Source
             "path": main.relative_to(root).as_posix(),
             "has_mesh": bool(meshes),
             "sidecars": [f.relative_to(root).as_posix() for f in files],
-            "photos": [[i.relative_to(scene).as_posix(), m.relative_to(scene).as_posix() if m else None]
-                       for i, m in pairs],
+            "photos": [
+                [i.relative_to(scene).as_posix(), m.relative_to(scene).as_posix() if m else None] for i, m in pairs
+            ],
             "warnings": list(refs.warnings),
         },
         columns={"source_path": escape_path(rel), "format": "photos", "file_bytes": size, "duplicate_paths": []},
@@ -600,8 +613,9 @@ def load_contained(path: Path, allowed, max_json_depth: int = 64, refused: list 
                 stream = fh
             except UnicodeEncodeError:  # trimesh names nodes after the file: give it no name to encode
                 stream = io.BytesIO(fh.read())
-            scene = trimesh.load(stream, file_type=path.suffix.lower().lstrip("."), force="scene", process=False,
-                                 resolver=resolver)
+            scene = trimesh.load(
+                stream, file_type=path.suffix.lower().lstrip("."), force="scene", process=False, resolver=resolver
+            )
     except RecursionError as exc:
         raise StageFailure("unreadable", "RecursionError: the file nests too deep") from exc
     return scene, resolver.refused
@@ -623,7 +637,12 @@ def generator_items(name: str, count: int, seed: int, weights: dict | None = Non
             SourceItem(
                 asset_id=asset_id,
                 spec={"kind": "generator", "generator": name, "index": i, "params": params},
-                columns={"source_path": f"{name}:{i}", "format": "generated", "file_bytes": None, "duplicate_paths": []},
+                columns={
+                    "source_path": f"{name}:{i}",
+                    "format": "generated",
+                    "file_bytes": None,
+                    "duplicate_paths": [],
+                },
             )
         )
     return items

@@ -70,31 +70,67 @@ DISTANCE_SAMPLES = 20_000
 
 @dataclass(frozen=True)
 class WatertightConfig:
-    tiers: tuple = option(("closed", "repair", "remesh"), "Tiers to try, in order (closed, repair, remesh, manifoldplus).")
-    cavities: str = option("keep", "Inner shells: 'keep' (material volume) or 'fill' (exterior volume, like ManifoldPlus).", choices=("keep", "fill"))
-    debris_area_share: float = option(0.01, "Open fragments with less than this share of the total area are dropped as debris.")
+    tiers: tuple = option(
+        ("closed", "repair", "remesh"), "Tiers to try, in order (closed, repair, remesh, manifoldplus)."
+    )
+    cavities: str = option(
+        "keep",
+        "Inner shells: 'keep' (material volume) or 'fill' (exterior volume, like ManifoldPlus).",
+        choices=("keep", "fill"),
+    )
+    debris_area_share: float = option(
+        0.01, "Open fragments with less than this share of the total area are dropped as debris."
+    )
     remesh_resolution: int = option(96, "Remesh grid cells along the longest side.")
     remesh_max_resolution: int = option(192, "Finest remesh grid, for thin parts (the bound on a remesh's work).")
-    remesh_min_cells_across: float = option(4.0, "Refine the remesh grid until the mean thickness spans this many cells.")
-    max_surface_distance: float = option(0.01, "Distance (share of the diagonal) past which input surface outside the output counts as lost, and past which the output's median distance to the input fails it.")
-    remesh_sign: str = option("winding", "Inside/outside of the remesh tier: 'winding' (generalized winding number "
-                              "> 1/2) or 'parity' (the earlier ray-parity vote).", choices=("winding", "parity"))
-    sheets: str = option("drop", "Faces that bound no volume (winding number below 1/2 on both sides): "
-                         "'drop' (no volume, area recorded) or 'reject'.", choices=("drop", "reject"))
+    remesh_min_cells_across: float = option(
+        4.0, "Refine the remesh grid until the mean thickness spans this many cells."
+    )
+    max_surface_distance: float = option(
+        0.01,
+        "Distance (share of the diagonal) past which input surface outside the output counts as lost, and past "
+        "which the output's median distance to the input fails it.",
+    )
+    remesh_sign: str = option(
+        "winding",
+        "Inside/outside of the remesh tier: 'winding' (generalized winding number "
+        "> 1/2) or 'parity' (the earlier ray-parity vote).",
+        choices=("winding", "parity"),
+    )
+    sheets: str = option(
+        "drop",
+        "Faces that bound no volume (winding number below 1/2 on both sides): "
+        "'drop' (no volume, area recorded) or 'reject'.",
+        choices=("drop", "reject"),
+    )
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
-    ray_backend: str = option("auto", "Ray backend for remeshing: auto, embree or triangle.", significant=False, choices=("auto", "embree", "triangle"))
+    ray_backend: str = option(
+        "auto",
+        "Ray backend for remeshing: auto, embree or triangle.",
+        significant=False,
+        choices=("auto", "embree", "triangle"),
+    )
 
     def __post_init__(self):
-        check_config(self, "watertight", debris_area_share=(0.0, 1.0), remesh_resolution=(8, 4096),
-                     remesh_max_resolution=(8, 4096), remesh_min_cells_across=(0.0, None),
-                     max_surface_distance=(0.0, 1.0), manifoldplus_depth=(1, 16))
+        check_config(
+            self,
+            "watertight",
+            debris_area_share=(0.0, 1.0),
+            remesh_resolution=(8, 4096),
+            remesh_max_resolution=(8, 4096),
+            remesh_min_cells_across=(0.0, None),
+            max_surface_distance=(0.0, 1.0),
+            manifoldplus_depth=(1, 16),
+        )
         unknown = [t for t in self.tiers if t not in TIERS]
         if unknown or not self.tiers:
             raise ConfigValueError(f"watertight.tiers = {list(self.tiers)!r}: each must be one of {', '.join(TIERS)}")
         if self.remesh_max_resolution < self.remesh_resolution:
-            raise ConfigValueError(f"watertight.remesh_max_resolution = {self.remesh_max_resolution}: must be >= "
-                                   f"watertight.remesh_resolution = {self.remesh_resolution}")
+            raise ConfigValueError(
+                f"watertight.remesh_max_resolution = {self.remesh_max_resolution}: must be >= "
+                f"watertight.remesh_resolution = {self.remesh_resolution}"
+            )
 
 
 FIELDS = [
@@ -184,8 +220,13 @@ def tier_remesh(v, f, cfg, rng):
     # decal is a sheet, a small open box still bounds its volume)
     asm = repair.assemble(v, f, repair=True, debris_area_share=0.0)
     closed = [b.mesh for b in asm.solids] + ([b.mesh for b in asm.cavities] if cfg.cavities == "keep" else [])
-    info = {"solid_method": "winding", "debris_dropped": asm.debris_dropped, "parts_flipped": 0,
-            "sheet_area": 0.0, "internal_area": 0.0}
+    info = {
+        "solid_method": "winding",
+        "debris_dropped": asm.debris_dropped,
+        "parts_flipped": 0,
+        "sheet_area": 0.0,
+        "internal_area": 0.0,
+    }
     if not asm.open:
         out, base = _finish(asm, cfg)
         return out, {**base, **info}
@@ -215,9 +256,15 @@ def tier_remesh(v, f, cfg, rng):
             soup = kept
             own = winding.side_winding(soup, eps)
         bounding = winding.classify_faces(*own) == winding.BOUNDARY
-        m, rinfo = winding.winding_remesh(soup, bounding, cfg.remesh_resolution, cfg.remesh_max_resolution,
-                                          cfg.remesh_min_cells_across, seed=int(rng.integers(1 << 31)),
-                                          backend=cfg.ray_backend)
+        m, rinfo = winding.winding_remesh(
+            soup,
+            bounding,
+            cfg.remesh_resolution,
+            cfg.remesh_max_resolution,
+            cfg.remesh_min_cells_across,
+            seed=int(rng.integers(1 << 31)),
+            backend=cfg.ray_backend,
+        )
         res = rinfo["resolution"]
         if m is not None:
             bodies = [p for p in repair.split_bodies(m) if p.is_watertight and p.volume > 0]
@@ -236,8 +283,14 @@ def _remesh_parity(v, f, cfg, rng):
     if asm.open:
         soup = trimesh.util.concatenate([b.mesh for b in asm.open])
         try:
-            m, rinfo = remesh(soup, cfg.remesh_resolution, cfg.remesh_max_resolution, cfg.remesh_min_cells_across,
-                              seed=int(rng.integers(1 << 31)), backend=cfg.ray_backend)
+            m, rinfo = remesh(
+                soup,
+                cfg.remesh_resolution,
+                cfg.remesh_max_resolution,
+                cfg.remesh_min_cells_across,
+                seed=int(rng.integers(1 << 31)),
+                backend=cfg.ray_backend,
+            )
         except ValueError as exc:
             raise TierFailed(str(exc)) from exc
         res = rinfo["resolution"]
@@ -250,21 +303,23 @@ def _remesh_parity(v, f, cfg, rng):
     return out, {**info, "debris_dropped": asm.debris_dropped, "remesh_resolution": res, "solid_method": "parity"}
 
 
-
-
 def tier_manifoldplus(v, f, cfg, rng):
     exe = shutil.which(cfg.manifoldplus_bin)
     if exe is None:
         raise StageFailure(
             "manifoldplus_missing",
             f"ManifoldPlus binary {cfg.manifoldplus_bin!r} not on PATH: build it from "
-            "https://github.com/hjwdzh/ManifoldPlus and set watertight.manifoldplus_bin, or drop 'manifoldplus' from watertight.tiers",
+            "https://github.com/hjwdzh/ManifoldPlus and set watertight.manifoldplus_bin, or drop 'manifoldplus' "
+            "from watertight.tiers",
         )
     with tempfile.TemporaryDirectory(prefix="volsurf-mp-") as tmp:
         src, dst = Path(tmp) / "in.obj", Path(tmp) / "out.obj"
         trimesh.Trimesh(v, f, process=False).export(src)
-        proc = subprocess.run([exe, "--input", str(src), "--output", str(dst), "--depth", str(cfg.manifoldplus_depth)],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [exe, "--input", str(src), "--output", str(dst), "--depth", str(cfg.manifoldplus_depth)],
+            capture_output=True,
+            text=True,
+        )
         if proc.returncode != 0 or not dst.exists():
             raise TierFailed(f"ManifoldPlus exit {proc.returncode}: {proc.stderr[-1500:]}")
         out = trimesh.load(dst, force="mesh", process=True)
@@ -345,7 +400,10 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
             dist = surface_distance(check, out, rng, cfg.max_surface_distance * diag)
             lost, stray = dist[2], dist[3]
             if lost > LOST_SHARE:
-                problem = f"misses {lost:.1%} of the input surface (farther than watertight.max_surface_distance, outside the output)"
+                problem = (
+                    f"misses {lost:.1%} of the input surface (farther than "
+                    "watertight.max_surface_distance, outside the output)"
+                )
             elif stray > cfg.max_surface_distance * diag:
                 problem = f"strays from the input (median output-to-input distance {stray / diag:.2%} of the diagonal)"
         if problem:
@@ -362,13 +420,20 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
             raise Rejected("no_solid", "; ".join(reasons), cols)
         raise Rejected("watertight_failed", "; ".join(reasons), cols)
     sheet_area = info.get("sheet_area", 0.0)
-    cols.update(solid_method=info.get("solid_method", "surface" if tried[-1] in ("closed", "repair") else tried[-1]),
-                parts_flipped=info.get("parts_flipped", 0), sheet_area=sheet_area,
-                sheet_area_share=sheet_area / cols["area_in"] if cols["area_in"] > 0 else 0.0,
-                internal_area=info.get("internal_area", 0.0))
+    cols.update(
+        solid_method=info.get("solid_method", "surface" if tried[-1] in ("closed", "repair") else tried[-1]),
+        parts_flipped=info.get("parts_flipped", 0),
+        sheet_area=sheet_area,
+        sheet_area_share=sheet_area / cols["area_in"] if cols["area_in"] > 0 else 0.0,
+        internal_area=info.get("internal_area", 0.0),
+    )
     if cfg.sheets == "reject" and cols["sheet_area_share"] > SHEET_REJECT_SHARE:
-        raise Rejected("sheets", f"{cols['sheet_area_share']:.1%} of the area is single-sided sheets that bound "
-                       "no volume (watertight.sheets = 'reject')", cols)
+        raise Rejected(
+            "sheets",
+            f"{cols['sheet_area_share']:.1%} of the area is single-sided sheets that bound "
+            "no volume (watertight.sheets = 'reject')",
+            cols,
+        )
     if _flat(out):
         raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
     mean_d, max_d = dist[0], dist[1]
@@ -399,5 +464,5 @@ STAGE = Stage(
     fields=FIELDS,
     run=run,
     doc="Make a verified closed mesh for ground truth (tiers: closed, repair, remesh by winding number; "
-        "optional ManifoldPlus).",
+    "optional ManifoldPlus).",
 )

@@ -60,7 +60,9 @@ def cases(seed: int = 0) -> dict:
     tris = rng.uniform(-0.02, 0.02, size=(20, 3, 3)) + rng.uniform(3, 5, size=(20, 1, 3))
     debris = trimesh.Trimesh(tris.reshape(-1, 3), np.arange(60).reshape(-1, 3), process=False)
     out["sphere_debris"] = dict(mesh=trimesh.util.concatenate([s, debris]), volume=s.volume)
-    soup = trimesh.Trimesh(s.vertices[s.faces].reshape(-1, 3), np.arange(3 * len(s.faces)).reshape(-1, 3), process=False)
+    soup = trimesh.Trimesh(
+        s.vertices[s.faces].reshape(-1, 3), np.arange(3 * len(s.faces)).reshape(-1, 3), process=False
+    )
     out["sphere_soup"] = dict(mesh=soup, volume=s.volume)
     inner = _sphere(0.5)
     inner.invert()

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from stages import artifacts as art
 from stages import metrics, normalize, watertight
 from stages.base import AssetInput, StageResult
-from stages import artifacts as art
 from stages.ingest import MESH_ARTIFACT
 
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pyarrow.dataset as ds
+from probe_stage import STAGE as PROBE
 
 from pipeline.config import load_domain
-from pipeline.runner import RunOptions, Runner
-from probe_stage import STAGE as PROBE
+from pipeline.runner import Runner, RunOptions
 from stages.ingest import STAGE as INGEST
 
 STAGES = [INGEST, PROBE]

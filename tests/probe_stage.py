@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from stages.base import Rejected, Stage, StageResult, option
 from stages import artifacts as art
+from stages.base import Rejected, Stage, StageResult, option
 from stages.ingest import MESH_ARTIFACT
 
 

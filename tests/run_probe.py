@@ -5,9 +5,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from pipeline.config import load_domain  # noqa: E402
-from pipeline.runner import RunOptions, Runner  # noqa: E402
 from probe_stage import STAGE as PROBE  # noqa: E402
+
+from pipeline.config import load_domain  # noqa: E402
+from pipeline.runner import Runner, RunOptions  # noqa: E402
 from stages.ingest import STAGE as INGEST  # noqa: E402
 
 if __name__ == "__main__":

@@ -72,14 +72,19 @@ def test_run_status_validate(tmp_path):
 
 def snapshot(folder: Path) -> dict:
     """Every file under ``folder``: relative path → (size, mtime)."""
-    return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture
 def dataset(tmp_path):
     out = tmp_path / "data"
-    res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", str(out), "-q", "-w", "0", "--set", "ingest.count=3"])
+    res = cli.invoke(
+        app, ["ingest", "--domain", "primitives", "--out", str(out), "-q", "-w", "0", "--set", "ingest.count=3"]
+    )
     assert res.exit_code == 0, res.output
     return out / "primitives"
 
@@ -113,15 +118,19 @@ def test_config_errors_exit_2_with_the_fix(tmp_path):
     assert res.exit_code == 2 and "shard" in res.output
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--limit", "-1"], "--limit"),
-    (["--set", "watertight.tiers=['closd']"], "watertight.tiers"),
-    (["--set", "render.width=-5"], "render.width"),
-    (["--workers", "-2"], "--workers"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--limit", "-1"], "--limit"),
+        (["--set", "watertight.tiers=['closd']"], "watertight.tiers"),
+        (["--set", "render.width=-5"], "render.width"),
+        (["--workers", "-2"], "--workers"),
+    ],
+)
 def test_config_errors_exit_2_before_any_asset(tmp_path, args, needle):
-    res = cli.invoke(app, ["run", "--domain", "primitives", "--out", str(tmp_path / "out"), "-q",
-                           "--set", "ingest.count=2", *args])
+    res = cli.invoke(
+        app, ["run", "--domain", "primitives", "--out", str(tmp_path / "out"), "-q", "--set", "ingest.count=2", *args]
+    )
     assert res.exit_code == 2, res.output
     assert needle in res.output and "Traceback" not in res.output
     assert not (tmp_path / "out" / "primitives" / "manifests").exists()
@@ -139,8 +148,9 @@ def test_out_that_is_a_file_or_unwritable_exits_2(tmp_path):
     # root writes a read-only folder anyway; /proc refuses new folders to everyone
     target = ro if not os.access(ro, os.W_OK) else Path("/proc/self/volsurf-out")
     try:
-        res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", str(target), "-q",
-                               "--set", "ingest.count=1"])
+        res = cli.invoke(
+            app, ["ingest", "--domain", "primitives", "--out", str(target), "-q", "--set", "ingest.count=1"]
+        )
         assert res.exit_code == 2 and "cannot write" in res.output, res.output
     finally:
         ro.chmod(0o700)

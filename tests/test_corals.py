@@ -54,7 +54,7 @@ def test_family_weights_and_scale():
 def test_corals_domain_ingests_families(tmp_path):
     from pipeline.config import load_domain
     from pipeline.registry import STAGES
-    from pipeline.runner import RunOptions, Runner
+    from pipeline.runner import Runner, RunOptions
 
     cfg = load_domain("corals", STAGES, ("ingest.count=6",))
     assert cfg.stages["render"].preset == "corals" and cfg.stages["render"].width == 1024

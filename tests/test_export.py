@@ -13,7 +13,7 @@ from pipeline import splits
 from pipeline.config import load_domain
 from pipeline.export import export, export_as
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
 
 COUNT = 5
 VIEWS = 3

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 import trimesh
-
 from cases import cases
 from geom_helpers import run_chain
+
 from stages import metrics, normalize, watertight
 from stages.base import Rejected
 from stages.geometry import raycast
@@ -88,7 +88,9 @@ def test_normalization_invariant_under_rigid_motion_and_scale():
     rng = np.random.default_rng(3)
 
     def normalized(v):
-        keep, _ = normalize.outlier_mask(v, cfg.outlier_method, cfg.outlier_sigma, cfg.outlier_subset, np.random.default_rng(0))
+        keep, _ = normalize.outlier_mask(
+            v, cfg.outlier_method, cfg.outlier_sigma, cfg.outlier_subset, np.random.default_rng(0)
+        )
         c, r, _ = normalize.reference(v[keep], "sphere", 0)
         return (v - c) / (2 * r)
 
@@ -149,7 +151,9 @@ def test_raycast_pitfalls(backend):
     holed = CASES["sphere_holes_5pct"]["mesh"]
     axes, _ = raycast.ray_volume(holed, backend=backend)
     assert all(a.invalid_parity > 0.05 for a in axes)  # odd rays are seen...
-    assert np.median([a.parity for a in axes]) == pytest.approx(CASES["sphere"]["volume"], rel=RAY_REL_TOL)  # ...and filled
+    assert np.median([a.parity for a in axes]) == pytest.approx(
+        CASES["sphere"]["volume"], rel=RAY_REL_TOL
+    )  # ...and filled
     over = CASES["overlapping"]
     axes, _ = raycast.ray_volume(over["mesh"], backend=backend)
     parity, winding = np.median([a.parity for a in axes]), np.median([a.winding for a in axes])
@@ -188,7 +192,9 @@ def test_watertight_cases(name, tmp_path):
         assert cols["debris_dropped"] == 20
 
 
-@pytest.mark.parametrize("name", ["sphere", "sphere_holes_5pct", "sphere_cap_removed", "torus", "box_open_top", "sphere_dup_flipped"])
+@pytest.mark.parametrize(
+    "name", ["sphere", "sphere_holes_5pct", "sphere_cap_removed", "torus", "box_open_top", "sphere_dup_flipped"]
+)
 def test_remesh_alone(name):
     from stages.geometry.remesh import remesh
 
@@ -242,7 +248,10 @@ def test_manifoldplus_tier_runs_the_binary_contract(tmp_path):
     """Drives the subprocess contract (--input, --output, --depth) with a
     stand-in executable that copies its input; the real binary is opt-in."""
     exe = tmp_path / "fake-manifold"
-    exe.write_text('#!/bin/sh\nwhile [ $# -gt 0 ]; do case $1 in --input) i=$2;; --output) o=$2;; esac; shift; done\ncp "$i" "$o"\n')
+    exe.write_text(
+        '#!/bin/sh\nwhile [ $# -gt 0 ]; do case $1 in --input) i=$2;; --output) o=$2;; esac; shift; done\ncp '
+        '"$i" "$o"\n'
+    )
     exe.chmod(0o755)
     cfg = watertight.WatertightConfig(tiers=("manifoldplus",), manifoldplus_bin=str(exe))
     cols = run_chain(CASES["box"]["mesh"], tmp_path / "run", upto="watertight", watertight=cfg)["watertight"]
@@ -253,7 +262,9 @@ def test_manifoldplus_tier_runs_the_binary_contract(tmp_path):
 @pytest.mark.parametrize("name", ["sphere", "sphere_holes_5pct", "overlapping", "sphere_dup_flipped", "hollow_keep"])
 def test_metrics_cross_check_passes(name, tmp_path):
     case = CASES[name]
-    out = run_chain(case["mesh"], tmp_path, watertight=watertight.WatertightConfig(cavities=case.get("cavities", "keep")))
+    out = run_chain(
+        case["mesh"], tmp_path, watertight=watertight.WatertightConfig(cavities=case.get("cavities", "keep"))
+    )
     m, n = out["metrics"], out["normalize"]
     assert n["radius"] * n["scale"] * 2 == pytest.approx(1.0, abs=DIAMETER_TOL)
     assert m["volume"] == pytest.approx(case["volume"] * n["scale"] ** 3, rel=CASE_REL_TOL)
@@ -277,9 +288,10 @@ def test_cavity_fill_policy_is_caught_by_the_cross_check(tmp_path):
 def test_primitives_through_the_runner(tmp_path):
     """Normalized volume and area of every primitive: analytic (0.1%) and exact mesh value."""
     from helpers import glob_rows
+
     from pipeline.config import load_domain
     from pipeline.registry import STAGES
-    from pipeline.runner import RunOptions, Runner
+    from pipeline.runner import Runner, RunOptions
     from stages import artifacts as art
 
     cfg = load_domain("primitives", STAGES, ("ingest.count=7",))
@@ -306,24 +318,41 @@ def test_primitives_through_the_runner(tmp_path):
 
 #: Shared (non-game) meshes labelled before issue 11; they must stay labelled.
 SHARED_OK_BEFORE = {
-    "rc_coral.stl", "textured_simple_reoriented.obj", "ycb_pear_vhacd.obj", "spot_textured.glb", "ods_penguin.obj",
-    "ods_plane_holes.obj", "ods_sphere.obj", "ods_torus.obj", "ods_wingnut.obj", "tri_7_8ths_cube.stl",
-    "tri_BoxTextured.glb", "tri_Duck.glb", "capsule.obj", "tri_featuretype.STL", "ods_hand_lowres.obj",
+    "rc_coral.stl",
+    "textured_simple_reoriented.obj",
+    "ycb_pear_vhacd.obj",
+    "spot_textured.glb",
+    "ods_penguin.obj",
+    "ods_plane_holes.obj",
+    "ods_sphere.obj",
+    "ods_torus.obj",
+    "ods_wingnut.obj",
+    "tri_7_8ths_cube.stl",
+    "tri_BoxTextured.glb",
+    "tri_Duck.glb",
+    "capsule.obj",
+    "tri_featuretype.STL",
+    "ods_hand_lowres.obj",
     "ods_human_man_smpl.obj",
 }
 #: Labelled since the winding-number remesh (open scan, soup of parts, holed wall) and the area guard
 #: that no longer rejects closed floors (the open cube).
-SHARED_OK_NOW = SHARED_OK_BEFORE | {"hab_mcap_montipora_capitata.ply", "igl_truck.obj", "tri_wallhole.obj",
-                                    "ods_cube_no_bottom.obj"}
+SHARED_OK_NOW = SHARED_OK_BEFORE | {
+    "hab_mcap_montipora_capitata.ply",
+    "igl_truck.obj",
+    "tri_wallhole.obj",
+    "ods_cube_no_bottom.obj",
+}
 
 
 def test_shared_meshes_are_verified_or_rejected(shared_meshes, tmp_path):
     import shutil
 
     from helpers import glob_rows
+
     from pipeline.config import load_domain
     from pipeline.registry import STAGES
-    from pipeline.runner import RunOptions, Runner
+    from pipeline.runner import Runner, RunOptions
 
     src = tmp_path / "src"
     for sub in sorted(shared_meshes.iterdir()):

@@ -7,10 +7,10 @@ import shutil
 import numpy as np
 import pytest
 import trimesh
-
 from helpers import glob_rows, runner
-from stages.generators import primitives
+
 from stages import artifacts as art
+from stages.generators import primitives
 from stages.sources import scan_folder
 
 #: Tessellated primitives must match the analytic volume and area this well.

@@ -48,8 +48,16 @@ def _table(ids, t0=0):
 
     schema = STAGES[0].schema
     rows = [
-        {"asset_id": a, "status": "ok", "key": f"k{a}{t0}", "stage_version": 1, "config_hash": "c", "seed": 1,
-         "run_id": "r", "finished_at": dt.datetime(2026, 1, 1, 0, 0, t0, tzinfo=dt.timezone.utc)}
+        {
+            "asset_id": a,
+            "status": "ok",
+            "key": f"k{a}{t0}",
+            "stage_version": 1,
+            "config_hash": "c",
+            "seed": 1,
+            "run_id": "r",
+            "finished_at": dt.datetime(2026, 1, 1, 0, 0, t0, tzinfo=dt.timezone.utc),
+        }
         for a in ids
     ]
     return pa.Table.from_pylist(rows, schema=schema), schema
@@ -77,10 +85,14 @@ def test_compaction_skips_when_locked(tmp_path):
     t1, schema = _table(["a"], 1)
     mio.write_part(tmp_path, t1, "1")
     mio.write_part(tmp_path, t1, "2")
-    (tmp_path / mio.LOCK_NAME).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()}))
+    (tmp_path / mio.LOCK_NAME).write_text(
+        json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()})
+    )
     assert not mio.compact(tmp_path, schema, "3")
     # a lock left by a dead process is broken
-    (tmp_path / mio.LOCK_NAME).write_text(json.dumps({"pid": 2**22 + 12345, "host": socket.gethostname(), "time": time.time()}))
+    (tmp_path / mio.LOCK_NAME).write_text(
+        json.dumps({"pid": 2**22 + 12345, "host": socket.gethostname(), "time": time.time()})
+    )
     assert mio.compact(tmp_path, schema, "3")
 
 
@@ -105,7 +117,9 @@ def test_outside_readers_read_the_manifest_by_glob(tmp_path, reader):
 
     from pipeline.cli import app
 
-    res = CliRunner().invoke(app, ["ingest", "--domain", "primitives", "--out", str(tmp_path), "-q", "-w", "0", "--set", "ingest.count=3"])
+    res = CliRunner().invoke(
+        app, ["ingest", "--domain", "primitives", "--out", str(tmp_path), "-q", "-w", "0", "--set", "ingest.count=3"]
+    )
     assert res.exit_code == 0, res.output
     glob = str(tmp_path / "primitives" / "manifests" / "ingest" / "part-*.parquet")
     if reader == "pyarrow":

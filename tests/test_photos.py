@@ -11,9 +11,9 @@ from PIL import Image
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
-from stages import render
+from pipeline.runner import Runner, RunOptions
 from stages import artifacts as art
+from stages import render
 from stages.geometry import cameras
 
 VIEWS = 12
@@ -28,7 +28,9 @@ def make_scene(folder, with_cameras=True):
     (folder / "masks").mkdir()
     mesh.export(folder / "mesh.obj")
     light = render.sample_lighting(render.RenderConfig(), np.random.default_rng(0))
-    r = render.Renderer([(mesh.vertices, mesh.faces, {"kind": "color", "color": (0.9, 0.6, 0.3)}, mesh.vertex_normals)], light, 320, 240)
+    r = render.Renderer(
+        [(mesh.vertices, mesh.faces, {"kind": "color", "color": (0.9, 0.6, 0.3)}, mesh.vertex_normals)], light, 320, 240
+    )
     cams = {}
     rng = np.random.default_rng(1)
     az, el = cameras.sample_directions(VIEWS, 70.0, rng)
@@ -40,7 +42,10 @@ def make_scene(folder, with_cameras=True):
         rgb, mask, _ = r.render(cam, extent=diameter)  # photos are not in the unit frame
         Image.fromarray(rgb).save(folder / "images" / f"IMG_{i:02d}.jpg", quality=95)
         Image.fromarray(mask.astype(np.uint8) * 255).save(folder / "masks" / f"IMG_{i:02d}.png")
-        cams[f"IMG_{i:02d}.jpg"] = {"K": cameras.intrinsics(320, 240, 26.0).ravel().tolist(), "c2w": c2w.ravel().tolist()}
+        cams[f"IMG_{i:02d}.jpg"] = {
+            "K": cameras.intrinsics(320, 240, 26.0).ravel().tolist(),
+            "c2w": c2w.ravel().tolist(),
+        }
     r.close()
     if with_cameras:
         (folder / "cameras.json").write_text(json.dumps(cams))
@@ -71,7 +76,9 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
     pts = art.read_npy(r.root / rc["artifacts"][0])
     norm = next(iter(r.current_rows("normalize").values()))
     unit = trimesh.Trimesh((mesh.vertices - np.asarray(norm["center"])) * norm["scale"], mesh.faces)
-    _, d, _ = trimesh.proximity.closest_point(unit, pts[::20, :3] / rc["cloud_scale_factor"] + np.asarray(rc["centroid"]))
+    _, d, _ = trimesh.proximity.closest_point(
+        unit, pts[::20, :3] / rc["cloud_scale_factor"] + np.asarray(rc["centroid"])
+    )
     assert np.median(d) < 0.03  # cameras moved into the normalized frame correctly
 
 

@@ -9,12 +9,12 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 
 import numpy as np
 import pytest
-
 from helpers import runner
+
 from pipeline import executors
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
 from stages import artifacts as art
 from stages.reconstruct import BACKENDS, Backend, Prediction, register_backend
 
@@ -107,6 +107,7 @@ def test_declared_requirements_are_checked_before_any_asset(probe_preset, tmp_pa
     import dataclasses
 
     from probe_stage import STAGE as PROBE
+
     from stages.base import Unavailable
     from stages.ingest import STAGE as INGEST
 

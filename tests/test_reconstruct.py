@@ -13,10 +13,10 @@ import trimesh
 from pipeline.config import load_domain
 from pipeline.export import SCHEMA
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
+from stages import artifacts as art
 from stages import reconstruct
 from stages.base import Unavailable
-from stages import artifacts as art
 
 #: The issue's accuracy bounds, as shares of the unit diameter.
 DEPTH_SURFACE_TOL = 0.01
@@ -65,19 +65,29 @@ def test_weight_free_backends_lie_on_the_surface(rendered, backend, tol):
         assert 20_000 <= len(pts) <= 50_000 and row["num_points"] == len(pts)
         assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
         assert np.allclose(pts[:, :3].mean(axis=0), 0, atol=5e-3)  # recentered (before the subsample)
-        removed = row["dropped_background"] + row["dropped_invalid"] + row["dropped_low_conf"] + row["dropped_subsample"]
+        removed = (
+            row["dropped_background"] + row["dropped_invalid"] + row["dropped_low_conf"] + row["dropped_subsample"]
+        )
         assert row["points_raw"] - removed == len(pts)
         if backend == "hull" and shapes[a] == "torus":
             continue  # not convex: its hull is not its surface
-        assert np.median(surface_distance(r, a, pts, row["centroid"], row["cloud_scale_factor"])) <= tol, (shapes[a], backend)
+        assert np.median(surface_distance(r, a, pts, row["centroid"], row["cloud_scale_factor"])) <= tol, (
+            shapes[a],
+            backend,
+        )
 
 
 def test_too_few_points_and_percentile(rendered, tmp_path):
     r = runner(rendered, "reconstruct.backend=depth", "reconstruct.n_min=10000000", "reconstruct.n_max=20000000")
     r.run(["reconstruct"])
     assert {x["reason"] for x in r.current_rows("reconstruct").values()} == {"too_few_points"}
-    pred = reconstruct.Prediction(np.random.default_rng(0).normal(size=(1000, 3)), np.linspace(1, 10, 1000), np.ones(1000, bool),
-                                  np.zeros(1000, bool), np.zeros(1000, int))
+    pred = reconstruct.Prediction(
+        np.random.default_rng(0).normal(size=(1000, 3)),
+        np.linspace(1, 10, 1000),
+        np.ones(1000, bool),
+        np.zeros(1000, bool),
+        np.zeros(1000, int),
+    )
     cfg = reconstruct.ReconstructConfig(conf_percentile=10, n_max=500, n_min=1)
     pts, counts = reconstruct.aggregate(pred, cfg, np.random.default_rng(0))
     assert counts["dropped_low_conf"] == 100 and len(pts) == 500 and counts["dropped_subsample"] == 400
@@ -113,8 +123,13 @@ class FakeMapAnything:
             pc = np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], -1)
             pw = pc @ v.c2w[:3, :3].T + v.c2w[:3, 3]
             pw[~m] = 0.0
-            out.append({"pts3d": torch.from_numpy(pw[None]).float(), "conf": torch.from_numpy(1 + 5 * m[None].astype(np.float32)),
-                        "mask": torch.from_numpy(m[None, ..., None])})
+            out.append(
+                {
+                    "pts3d": torch.from_numpy(pw[None]).float(),
+                    "conf": torch.from_numpy(1 + 5 * m[None].astype(np.float32)),
+                    "mask": torch.from_numpy(m[None, ..., None]),
+                }
+            )
         return out
 
 
@@ -138,8 +153,12 @@ class FakeVGGT:
             z = np.where(d > 0, d, 5.0)  # background: some far garbage
             pc = np.stack([(U - K[0, 2]) / K[0, 0] * z, (V - K[1, 2]) / K[1, 1] * z, z], -1)
             wp[0, i] = pc @ v.c2w[:3, :3].T + v.c2w[:3, 3]
-        return {"world_points": torch.from_numpy(wp), "world_points_conf": torch.ones(1, S, h, w) * 2.0,
-                "depth": torch.zeros(1, S, h, w, 1), "pose_enc": torch.zeros(1, S, 9)}
+        return {
+            "world_points": torch.from_numpy(wp),
+            "world_points_conf": torch.ones(1, S, h, w) * 2.0,
+            "depth": torch.zeros(1, S, h, w, 1),
+            "pose_enc": torch.zeros(1, S, 9),
+        }
 
 
 @pytest.mark.parametrize("backend", ["mapanything", "vggt"])
@@ -148,7 +167,11 @@ def test_model_adapters_on_documented_outputs(rendered, backend):
     asset_id = sorted(r.current_rows("ingest"))[0]
     views = _views(r, asset_id)
     fake = FakeMapAnything(views) if backend == "mapanything" else FakeVGGT(views)
-    loader = (lambda paths: [{"img": p} for p in paths]) if backend == "mapanything" else (lambda paths: torch.zeros(len(paths), 3, 4, 4))
+    loader = (
+        (lambda paths: [{"img": p} for p in paths])
+        if backend == "mapanything"
+        else (lambda paths: torch.zeros(len(paths), 3, 4, 4))
+    )
     pred = reconstruct.predict_model(backend, fake, views, "cpu", load_images=loader)
     cfg = reconstruct.ReconstructConfig(n_min=1000)
     pts, counts = reconstruct.aggregate(pred, cfg, np.random.default_rng(0))
@@ -174,15 +197,27 @@ def tiny_dinov3(tmp_path_factory):
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
     torch.manual_seed(0)
-    cfg = DINOv3ViTConfig(hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=96,
-                          patch_size=16, image_size=64, num_register_tokens=2)
+    cfg = DINOv3ViTConfig(
+        hidden_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=96,
+        patch_size=16,
+        image_size=64,
+        num_register_tokens=2,
+    )
     path = tmp_path_factory.mktemp("tiny-dinov3")
     DINOv3ViTModel(cfg).save_pretrained(path)
     return path
 
 
 def test_features_with_a_tiny_dinov3(rendered, tiny_dinov3):
-    args = ("reconstruct.backend=depth", f"features.model={tiny_dinov3}", "features.image_size=64", "features.batch_size=5")
+    args = (
+        "reconstruct.backend=depth",
+        f"features.model={tiny_dinov3}",
+        "features.image_size=64",
+        "features.batch_size=5",
+    )
     r = runner(rendered, *args)
     r.run(["reconstruct", "features"])
     rows = r.current_rows("features")
@@ -195,7 +230,9 @@ def test_features_with_a_tiny_dinov3(rendered, tiny_dinov3):
     from stages import features
 
     model, dev = features.load(str(tiny_dinov3), "cpu")
-    views = sorted([v for v in r.table_rows("render", "views") if v["asset_id"] == row["asset_id"]], key=lambda v: v["view"])
+    views = sorted(
+        [v for v in r.table_rows("render", "views") if v["asset_id"] == row["asset_id"]], key=lambda v: v["view"]
+    )
     imgs = [art.read_image(r.root / v["image"]) for v in views]
     masks = [art.read_mask(r.root / v["mask"]) for v in views]
     cfg = r.cfg("features")
@@ -218,7 +255,18 @@ def test_features_without_a_model_stay_pending(rendered, tmp_path):
     from pipeline.cli import app
 
     cli = CliRunner()
-    args = ["--domain", "primitives", "--out", str(rendered), "--set", "ingest.count=7", "--set", f"render.views={VIEWS}", "--set", "reconstruct.backend=depth"]
+    args = [
+        "--domain",
+        "primitives",
+        "--out",
+        str(rendered),
+        "--set",
+        "ingest.count=7",
+        "--set",
+        f"render.views={VIEWS}",
+        "--set",
+        "reconstruct.backend=depth",
+    ]
     res = cli.invoke(app, ["features", "-q", "-w", "0", *args])
     assert res.exit_code == 2 and "features.model" in res.output
     res = cli.invoke(app, ["run", "-q", "-w", "0", *args])

@@ -14,9 +14,9 @@ from PIL import Image, ImageDraw
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
-from stages import render
+from pipeline.runner import Runner, RunOptions
 from stages import artifacts as art
+from stages import render
 from stages.geometry import cameras
 
 #: Acceptance numbers of the render issue.
@@ -28,8 +28,9 @@ VIEWS = 4
 def run_domain(tmp_path, source=None, overrides=(), domain="generic", stages_upto="render"):
     names = [s.name for s in STAGES]
     # sources below link to ../shared/meshes: following those links is opted into
-    cfg = load_domain(domain, STAGES, ("ingest.follow_symlinks=true", *overrides),
-                      None if source is None else str(source))
+    cfg = load_domain(
+        domain, STAGES, ("ingest.follow_symlinks=true", *overrides), None if source is None else str(source)
+    )
     r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True))
     r.run(names[: names.index(stages_upto) + 1])
     return r
@@ -101,7 +102,12 @@ def test_cameras_match_mask_and_depth_on_primitives(tmp_path):
 def test_cameras_match_mask_and_depth_on_shared_meshes(shared_meshes, tmp_path):
     src = tmp_path / "src"
     src.mkdir()
-    for rel in ("generic/ods_penguin.obj", "generic/tri_Duck.glb", "human/ods_human_man_smpl.obj", "coral/rc_coral.stl"):
+    for rel in (
+        "generic/ods_penguin.obj",
+        "generic/tri_Duck.glb",
+        "human/ods_human_man_smpl.obj",
+        "coral/rc_coral.stl",
+    ):
         (src / Path(rel).name).symlink_to(shared_meshes / rel)
     r = run_domain(tmp_path, src, (f"render.views={VIEWS}",))
     assert r.results["render"].counts["ok"] == 4
@@ -133,7 +139,9 @@ def test_textures_and_materials(shared_meshes, tmp_path):
         rgb = art.read_image(r.root / v["image"]).astype(float)
         return rgb[art.read_mask(r.root / v["mask"])].mean(axis=0)
 
-    red, duck, banana, grey = (mean_rgb(n) for n in ("red.ply", "Duck.glb", "banana/textured_simple_reoriented.obj", "penguin.obj"))
+    red, duck, banana, grey = (
+        mean_rgb(n) for n in ("red.ply", "Duck.glb", "banana/textured_simple_reoriented.obj", "penguin.obj")
+    )
     assert red[0] > 2 * red[1] and red[0] > 2 * red[2]  # vertex colours reach the image
     assert duck[2] < 0.6 * duck[0] and banana[2] < 0.6 * banana[0]  # yellow textures, not grey
     assert abs(grey[0] - grey[2]) < 10  # neutral material is grey
@@ -149,7 +157,9 @@ def test_presets_set_resolution_and_views(tmp_path):
     # explicit keys win over the preset
     mixed = load_domain("generic", STAGES, ("render.preset=corals", "render.width=100")).stages["render"]
     assert (mixed.width, mixed.height) == (100, 768)
-    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=1", "render.preset=corals", "render.views=3"))
+    r = run_domain(
+        tmp_path, domain="primitives", overrides=("ingest.count=1", "render.preset=corals", "render.views=3")
+    )
     views = r.table_rows("render", "views")
     assert len(views) == 3 and {(v["width"], v["height"]) for v in views} == {(1024, 768)}
     img = Image.open(r.root / views[0]["image"])
@@ -180,12 +190,20 @@ def test_renders_are_reproducible(tmp_path):
     for x, y in zip(va, vb):
         assert np.array_equal(art.read_image(a.root / x["image"]), art.read_image(b.root / y["image"]))
     # a changed render setting re-keys the stage
-    c = run_domain(tmp_path / "a", domain="primitives", overrides=("ingest.count=2", "render.views=3", "render.fov_range=[30.0, 31.0]"))
+    c = run_domain(
+        tmp_path / "a",
+        domain="primitives",
+        overrides=("ingest.count=2", "render.views=3", "render.fov_range=[30.0, 31.0]"),
+    )
     assert c.results["render"].counts["ok"] == 2 and c.results["metrics"].skipped == 2
 
 
 def test_clipped_views_are_flagged_and_rejected(tmp_path):
-    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=1", "render.views=3", "render.distance_range=[0.9, 0.9]"))
+    r = run_domain(
+        tmp_path,
+        domain="primitives",
+        overrides=("ingest.count=1", "render.views=3", "render.distance_range=[0.9, 0.9]"),
+    )
     row = next(iter(r.current_rows("render").values()))
     assert (row["status"], row["reason"]) == ("rejected", "bad_views")
     assert row["views_clipped"] == 3
@@ -196,10 +214,18 @@ def test_clipped_views_are_flagged_and_rejected(tmp_path):
 def test_preflight_reports_a_missing_backend():
     env = {**os.environ, "VTK_DEFAULT_OPENGL_WINDOW": "vtkXOpenGLRenderWindow"}
     env.pop("DISPLAY", None)
-    code = ("from stages.render import preflight, RenderConfig\n"
-            "from stages.base import Unavailable\n"
-            "try:\n    preflight(RenderConfig())\nexcept Unavailable as e:\n    print('UNAVAILABLE', e)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300,
-                         cwd=Path(__file__).resolve().parent.parent)
+    code = (
+        "from stages.render import preflight, RenderConfig\n"
+        "from stages.base import Unavailable\n"
+        "try:\n    preflight(RenderConfig())\nexcept Unavailable as e:\n    print('UNAVAILABLE', e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
     assert "UNAVAILABLE" in out.stdout and "apt-get install" in out.stdout, out.stdout + out.stderr
     assert render.preflight(render.RenderConfig())["backend"].startswith("vtk")

@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from helpers import glob_rows, runner, stable
+
 from pipeline.report import validate
 
 HERE = Path(__file__).resolve().parent
@@ -109,7 +109,9 @@ def test_bad_assets_fail_in_isolation(probe_preset, tmp_path):
         assert rows[i]["peak_rss_mb"] > 0 and rows[i]["duration_s"] >= 0
     assert validate(r) == []
     # failed rows are retried on the next run; rejected ones are done
-    r2 = runner(preset, tmp_path / "out", ["probe.hang=[]", "probe.hog=[]", "probe.crash=[]", "probe.raise_=[]"], workers=2)
+    r2 = runner(
+        preset, tmp_path / "out", ["probe.hang=[]", "probe.hog=[]", "probe.crash=[]", "probe.raise_=[]"], workers=2
+    )
     r2.run(["probe"])
     assert r2.results["probe"].counts["ok"] == 4
     assert r2.results["probe"].skipped == 4
@@ -156,7 +158,9 @@ def test_kill_9_then_rerun_matches_uninterrupted_run(probe_preset, tmp_path):
     subprocess.run([sys.executable, str(script), str(preset), str(clean), "1"], check=True, env=env, timeout=300)
 
     crashed = tmp_path / "crashed"
-    proc = subprocess.Popen([sys.executable, str(script), str(preset), str(crashed), "1"], env=env, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(preset), str(crashed), "1"], env=env, start_new_session=True
+    )
     probe_dir = crashed / "probe_domain" / "manifests" / "probe"
     deadline = time.monotonic() + 120
     while _parts(probe_dir) < 3 and time.monotonic() < deadline and proc.poll() is None:

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline import keys
 from pipeline import dataset as dataset_mod
+from pipeline import keys
 from pipeline.config import load_domain
 from pipeline.export import export
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
 from stages.reconstruct import draw_view_sets
 
 VIEWS = 30

@@ -16,8 +16,8 @@ import traceback
 
 import pyarrow as pa
 import pytest
-
 from helpers import glob_rows, runner, stable
+
 from manifests import io as mio
 from manifests.schemas import table_schema
 from pipeline.report import validate

@@ -9,7 +9,7 @@ from PIL import Image
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
-from pipeline.runner import RunOptions, Runner
+from pipeline.runner import Runner, RunOptions
 from stages.ingest import UP_ROTATIONS
 
 #: A standing figure's mask at elevation 0 is at least this many times taller than wide.

@@ -13,6 +13,7 @@ pytest.importorskip("igl", reason="libigl (pip install libigl) computes the gene
 
 from cases import cases  # noqa: E402
 from geom_helpers import run_chain  # noqa: E402
+
 from stages import metrics, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
 from stages.geometry import winding  # noqa: E402
@@ -245,9 +246,10 @@ def test_game_assets_yield_and_independent_volumes(shared_meshes, tmp_path):
     2M-point estimate of the issue runs in ``bench/geometry.py``.
     """
     from helpers import glob_rows
+
     from pipeline.config import load_domain
     from pipeline.registry import STAGES
-    from pipeline.runner import RunOptions, Runner
+    from pipeline.runner import Runner, RunOptions
     from stages.ingest import load_mesh_npz
 
     src = shared_meshes / "gameassets"

@@ -42,18 +42,31 @@ from scipy import ndimage, sparse
 GENERATOR_VERSION = 1
 #: Infinigen's family mixing weights (diff-growth -> table/leather here; fan on request).
 DEFAULT_WEIGHTS = {
-    "brain": 0.1, "honeycomb": 0.1, "cauliflower": 0.2, "tube": 0.15, "tree": 0.2,
-    "elkhorn": 0.15, "star": 0.2, "table": 0.075, "leather": 0.075, "fan": 0.0,
+    "brain": 0.1,
+    "honeycomb": 0.1,
+    "cauliflower": 0.2,
+    "tube": 0.15,
+    "tree": 0.2,
+    "elkhorn": 0.15,
+    "star": 0.2,
+    "table": 0.075,
+    "leather": 0.075,
+    "fan": 0.0,
 }
 FAMILIES = tuple(DEFAULT_WEIGHTS)
 #: Grid cells along the longest side for field families.
 GRID = 88
 PALETTES = {
-    "brain": [(196, 160, 90), (150, 110, 60)], "honeycomb": [(210, 180, 120), (160, 120, 80)],
-    "cauliflower": [(230, 200, 170), (200, 150, 130)], "tube": [(220, 120, 60), (240, 180, 90)],
-    "tree": [(180, 80, 140), (230, 150, 200)], "elkhorn": [(200, 170, 110), (240, 220, 160)],
-    "fan": [(170, 40, 60), (230, 90, 80)], "star": [(120, 170, 110), (170, 210, 140)],
-    "table": [(150, 120, 160), (210, 180, 210)], "leather": [(190, 170, 120), (120, 150, 110)],
+    "brain": [(196, 160, 90), (150, 110, 60)],
+    "honeycomb": [(210, 180, 120), (160, 120, 80)],
+    "cauliflower": [(230, 200, 170), (200, 150, 130)],
+    "tube": [(220, 120, 60), (240, 180, 90)],
+    "tree": [(180, 80, 140), (230, 150, 200)],
+    "elkhorn": [(200, 170, 110), (240, 220, 160)],
+    "fan": [(170, 40, 60), (230, 90, 80)],
+    "star": [(120, 170, 110), (170, 210, 140)],
+    "table": [(150, 120, 160), (210, 180, 210)],
+    "leather": [(190, 170, 120), (120, 150, 110)],
 }
 
 
@@ -147,7 +160,9 @@ def largest_body(m: trimesh.Trimesh) -> trimesh.Trimesh:
 def _laplacian(mesh: trimesh.Trimesh) -> sparse.csr_matrix:
     e = mesh.edges_unique
     n = len(mesh.vertices)
-    A = sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    A = sparse.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    ).tocsr()
     deg = np.asarray(A.sum(axis=1)).ravel()
     return (A - sparse.diags(deg)).tocsr() / deg.mean()
 
@@ -274,7 +289,7 @@ def fan(rng) -> trimesh.Trimesh:
         i, a, depth = frontier.pop()
         if depth > 5:
             continue
-        for da in ((-0.35, 0.35) if rng.uniform() < 0.7 else (0.0,)):
+        for da in (-0.35, 0.35) if rng.uniform() < 0.7 else (0.0,):
             b = a + da + rng.normal(scale=0.1)
             q = nodes[i] + 0.32 * np.array([math.cos(b), 0.0, math.sin(b)])
             nodes.append(q)
@@ -355,8 +370,14 @@ def _colors(mesh: trimesh.Trimesh, family: str, rng) -> np.ndarray:
 BUILDERS = {
     "brain": lambda rng: reaction_diffusion(rng, 0.055, 0.062),
     "honeycomb": lambda rng: reaction_diffusion(rng, 0.070, 0.065),
-    "cauliflower": cauliflower, "tube": tube, "tree": tree, "elkhorn": elkhorn,
-    "fan": fan, "star": star, "table": table, "leather": leather,
+    "cauliflower": cauliflower,
+    "tube": tube,
+    "tree": tree,
+    "elkhorn": elkhorn,
+    "fan": fan,
+    "star": star,
+    "table": table,
+    "leather": leather,
 }
 
 

@@ -21,7 +21,9 @@ import math
 import numpy as np
 
 
-def sample_directions(n: int, max_elev_deg: float, rng, min_elev_deg: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def sample_directions(
+    n: int, max_elev_deg: float, rng, min_elev_deg: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Area-uniform directions on the sphere band min_elev < elev < max_elev.
 
     Uniform in azimuth and in sin(elevation) (uniform in elevation angle
@@ -56,7 +58,9 @@ def look_at(position: np.ndarray, focal: np.ndarray, up: np.ndarray) -> np.ndarr
 def intrinsics(width: int, height: int, fov_deg: float, shift: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """K for a vertical field of view ``fov_deg``; ``shift`` moves the image (pixels)."""
     fy = (height / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
-    return np.array([[fy, 0.0, (width - 1) / 2.0 + shift[0]], [0.0, fy, (height - 1) / 2.0 + shift[1]], [0.0, 0.0, 1.0]])
+    return np.array(
+        [[fy, 0.0, (width - 1) / 2.0 + shift[0]], [0.0, fy, (height - 1) / 2.0 + shift[1]], [0.0, 0.0, 1.0]]
+    )
 
 
 def quaternion(R: np.ndarray) -> np.ndarray:

@@ -41,8 +41,8 @@ DUP_HIT_REL_TOL = 1e-7
 
 def has_embree() -> bool:
     try:
-        from trimesh.ray import ray_pyembree  # noqa: F401
         import embreex  # noqa: F401
+        from trimesh.ray import ray_pyembree  # noqa: F401
     except ImportError:
         return False
     return True
@@ -84,8 +84,9 @@ def _fill_invalid(length: np.ndarray, invalid: np.ndarray) -> np.ndarray:
     return length[idx[0], idx[1]]
 
 
-def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float,
-                return_faces: bool = False):
+def sorted_hits(
+    mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, span: float, return_faces: bool = False
+):
     """All crossings of parallel rays ``origins + t d`` with the mesh.
 
     Returns
@@ -104,7 +105,9 @@ def sorted_hits(mesh: trimesh.Trimesh, ray, origins: np.ndarray, d: np.ndarray, 
     it with the same facing) is kept once.
     """
     dirs = np.broadcast_to(d, origins.shape)
-    tri, ray_idx, loc = ray.intersects_id(origins, np.ascontiguousarray(dirs), multiple_hits=True, return_locations=True)
+    tri, ray_idx, loc = ray.intersects_id(
+        origins, np.ascontiguousarray(dirs), multiple_hits=True, return_locations=True
+    )
     if len(tri) == 0:
         empty = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
         return empty + (np.zeros(0, np.int64),) if return_faces else empty

@@ -43,9 +43,9 @@ import pyarrow as pa
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import ConfigValueError, Rejected, Stage, StageResult, check_config, option
-from stages.reconstruct.backend import BACKENDS, Backend, Prediction, View, register_backend
 from stages.reconstruct import depth, hull, mapanything, vggt  # noqa: F401  (they register themselves)
 from stages.reconstruct.aggregate import CLOUD_SCALES, aggregate, conf_rule
+from stages.reconstruct.backend import BACKENDS, Backend, Prediction, View, register_backend
 from stages.reconstruct.depth import predict_depth
 from stages.reconstruct.hull import HULL_HALF_WIDTH, predict_hull
 from stages.reconstruct.mapanything import mapanything_prediction

@@ -6,8 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 from stages.reconstruct.backend import Backend, Prediction, View, register_backend
-from stages.reconstruct.models import (MODEL_CONF_PERCENTILE, load_pretrained, masked_image_files, model_predict,
-                                       model_preflight, resize_mask, to_numpy)
+from stages.reconstruct.models import (
+    MODEL_CONF_PERCENTILE,
+    load_pretrained,
+    masked_image_files,
+    model_predict,
+    model_preflight,
+    resize_mask,
+    to_numpy,
+)
 
 INSTALL = "pip install 'mapanything @ git+https://github.com/facebookresearch/map-anything'"
 
