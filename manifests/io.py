@@ -308,9 +308,9 @@ def _lock_is_stale(lock: Path) -> bool:
     return False
 
 
-def _take_lock(lock: Path, wait_s: float = LOCK_WAIT_S) -> bool:
-    """Take the lock file ``lock``, waiting up to ``wait_s`` for its holder."""
-    deadline = time.monotonic() + wait_s
+def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
+    """Take the lock file ``lock``, waiting up to ``wait_s`` (default ``LOCK_WAIT_S``) for its holder."""
+    deadline = time.monotonic() + (LOCK_WAIT_S if wait_s is None else wait_s)
     while True:
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
@@ -367,8 +367,8 @@ def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
 def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
     """Fold all parts into one holding the latest row per asset.
 
-    Skipped (returns False) when another process holds the lock or there is
-    nothing to fold.
+    Skipped (returns False) when another live process holds the lock past
+    ``LOCK_WAIT_S`` or there is nothing to fold.
     """
     if len(part_paths(stage_dir)) <= 1:
         return False

@@ -76,7 +76,7 @@ def test_compaction_keeps_latest_row_per_asset(tmp_path):
     assert mio.read_stage(tmp_path, schema).to_pylist() == logical
 
 
-def test_compaction_skips_when_locked(tmp_path):
+def test_compaction_skips_when_locked(tmp_path, monkeypatch):
     import json
     import os
     import socket
@@ -85,6 +85,7 @@ def test_compaction_skips_when_locked(tmp_path):
     t1, schema = _table(["a"], 1)
     mio.write_part(tmp_path, t1, "1")
     mio.write_part(tmp_path, t1, "2")
+    monkeypatch.setattr(mio, "LOCK_WAIT_S", 0.5)  # a live holder: wait briefly, then skip
     (tmp_path / mio.LOCK_NAME).write_text(
         json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()})
     )

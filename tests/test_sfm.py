@@ -206,7 +206,8 @@ def test_photos_only_run_without_models(scenes, tmp_path_factory):
     dists = {}
     for name in ("cow_cameras", "cow_sfm"):
         pts = np.load(r.root / rc[ids[name]]["artifacts"][0])
-        p = pts[:, :3] + np.asarray(rc[ids[name]]["centroid"])
+        # back from the cloud frame (own sphere) to the backend frame: cloud = (points - centroid) * factor
+        p = pts[:, :3] / rc[ids[name]]["cloud_scale_factor"] + np.asarray(rc[ids[name]]["centroid"])
         if name == "cow_sfm":
             p = s2 * p @ R2.T + t2
         _, d, _ = trimesh.proximity.closest_point(unit, p[::10])
