@@ -233,10 +233,12 @@ def tier_remesh(v, f, cfg, rng):
     parts = [b.mesh for b in asm.open]
     diag = float(np.linalg.norm(trimesh.util.concatenate(parts + closed).extents)) or 1.0
     eps = winding.OFFSET_REL * diag
-    info["parts_flipped"] = winding.orient_parts(parts, eps)
+    part_sides: list = []
+    info["parts_flipped"] = winding.orient_parts(parts, eps, part_sides)
     soup = trimesh.util.concatenate(parts)
-    # the open parts' winding numbers at their face samples, then the closed parts' added
-    own = winding.side_winding(soup, eps)
+    # the open parts' winding numbers at their face samples (one unflipped part: as orient_parts
+    # measured them), then the closed parts' added
+    own = part_sides[0] if len(parts) == 1 and part_sides[0] is not None else winding.side_winding(soup, eps)
     if closed:
         allc = trimesh.util.concatenate(closed)
         back, front = winding.face_samples(soup, eps)
@@ -352,7 +354,7 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, tol: float, n:
     lost = 0.0
     if len(far):
         # sample-to-sample distance overestimates; measure the candidates exactly
-        _, exact, _ = trimesh.proximity.closest_point(b, pa_[far])
+        exact = winding.point_distance(pa_[far], b.vertices, b.faces)  # libigl's AABB tree
         far = far[exact > tol]
         if len(far):
             # outside by the winding number: trimesh's ray-based contains() was

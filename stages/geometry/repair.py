@@ -10,7 +10,8 @@ united exactly by manifold3d so shared volume counts once.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+from dataclasses import dataclass, field, replace
 
 import manifold3d as m3
 import numpy as np
@@ -29,6 +30,12 @@ FILL_PASSES = 3
 FLAT_BODY_REL = 1e-4
 #: Two volumes agree "to machine precision" within this relative difference.
 EXACT_REL_TOL = 1e-9
+#: ``cleaned`` keeps this many recent results (the watertight tiers clean the same input up to four times).
+CLEANED_CACHE_SIZE = 2
+_cleaned_cache: dict = {}
+#: ``assemble`` keeps this many recent repaired assemblies (the repair and remesh tiers repeat one).
+ASSEMBLE_CACHE_SIZE = 2
+_assemble_cache: dict = {}
 
 
 @dataclass
@@ -53,11 +60,49 @@ class Assembly:
     winding_consistent: bool = True
 
 
+def _content_key(vertices: np.ndarray, faces: np.ndarray) -> tuple:
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int64)
+    return (v.shape, f.shape, hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
+            hashlib.blake2b(f.tobytes(), digest_size=16).digest())
+
+
+def _remember(cache: dict, size: int, key, value) -> None:
+    while len(cache) >= size:
+        cache.pop(next(iter(cache)))
+    cache[key] = value
+
+
+def _row_keys(rows: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per row of indices below ``n``, equal exactly where the rows are
+    (a 1-D unique is several times faster than ``np.unique(axis=0)``); rows as
+    bytes where ``n ** width`` overflows."""
+    rows = np.ascontiguousarray(rows, np.int64)
+    if float(max(n, 1)) ** rows.shape[1] < 2.0**62:
+        key = np.zeros(len(rows), np.int64)
+        for k in range(rows.shape[1]):
+            key = key * max(n, 1) + rows[:, k]
+        return key
+    return rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
+
+
 def cleaned(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, int, int]:
     """Merge coincident vertices; drop degenerate and duplicate faces.
 
     Returns the mesh and the numbers of degenerate and duplicate faces removed.
+    Results are cached by the input's content (the caller gets a copy, with
+    trimesh's cached adjacency and normals, free to modify).
     """
+    key = _content_key(vertices, faces)
+    hit = _cleaned_cache.get(key)
+    if hit is None:
+        hit = _cleaned(vertices, faces)
+        _remember(_cleaned_cache, CLEANED_CACHE_SIZE, key, hit)
+    mesh, ndeg, ndup = hit
+    return mesh.copy(include_cache=True), ndeg, ndup
+
+
+def _cleaned(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, int, int]:
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
     mesh.merge_vertices()
     f = mesh.faces
@@ -65,7 +110,7 @@ def cleaned(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, i
     degenerate |= mesh.area_faces <= 0
     keep = ~degenerate
     srt = np.sort(f, axis=1)
-    _, first = np.unique(srt, axis=0, return_index=True)
+    _, first = np.unique(_row_keys(srt, len(mesh.vertices)), return_index=True)
     uniq = np.zeros(len(f), bool)
     uniq[first] = True
     dup = keep & ~uniq
@@ -81,8 +126,8 @@ def boundary_loops(mesh: trimesh.Trimesh) -> list[list[tuple[int, int]]]:
     filling it with face (b, a, c) keeps the winding consistent.
     """
     edges = mesh.edges  # directed, per face
-    key = np.sort(edges, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    key = _row_keys(np.sort(edges, axis=1), len(mesh.vertices))
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
     bnd = edges[counts[inv.reshape(-1)] == 1]
     nxt: dict[int, list[int]] = {}
     for a, b in bnd:
@@ -195,7 +240,30 @@ def _thin(mesh: trimesh.Trimesh) -> bool:
     return 2.0 * abs(float(mesh.volume)) / max(float(mesh.area), 1e-300) < FLAT_BODY_REL * max(diag, 1e-300)
 
 
+def _copy_assembly(asm: Assembly) -> Assembly:
+    def bodies(xs):
+        return [Body(x.mesh.copy(include_cache=True), x.closed) for x in xs]
+
+    return replace(asm, solids=bodies(asm.solids), cavities=bodies(asm.cavities), open=bodies(asm.open))
+
+
 def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01) -> Assembly:
+    """``_assemble``, cached for ``repair`` True: a repaired assembly that dropped
+    no debris at share ``s`` is the one at any share up to ``s`` (no open body is
+    smaller). The caller gets copies of the bodies, free to modify."""
+    if not repair:
+        return _assemble(vertices, faces, repair, debris_area_share)
+    key = _content_key(vertices, faces)
+    hit = _assemble_cache.get(key)
+    share, cached = hit if hit is not None else (None, None)
+    if cached is not None and (share == debris_area_share or (not cached.debris_dropped and debris_area_share < share)):
+        return _copy_assembly(cached)
+    asm = _assemble(vertices, faces, repair, debris_area_share)
+    _remember(_assemble_cache, ASSEMBLE_CACHE_SIZE, key, (debris_area_share, _copy_assembly(asm)))
+    return asm
+
+
+def _assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01) -> Assembly:
     """Split into bodies and classify them as solids, cavities or open.
 
     Parameters

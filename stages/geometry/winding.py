@@ -166,11 +166,15 @@ def without_sheets(mesh: trimesh.Trimesh, eps: float, others=(), sides=None) -> 
     return kept, cls
 
 
-def orient_parts(parts: list[trimesh.Trimesh], eps: float) -> int:
-    """Flip (in place) open parts that enclose volume on their front side; returns how many."""
+def orient_parts(parts: list[trimesh.Trimesh], eps: float, sides: list | None = None) -> int:
+    """Flip (in place) open parts that enclose volume on their front side; returns how many.
+
+    ``sides``, when a list, receives per part its own ``side_winding`` (None for a flipped part)."""
     flipped = 0
     for p in parts:
         if len(p.faces) == 0:
+            if sides is not None:
+                sides.append(None)
             continue
         wb, wf = side_winding(p, eps)
         a = p.area_faces
@@ -178,6 +182,8 @@ def orient_parts(parts: list[trimesh.Trimesh], eps: float) -> int:
         if m < -ORIENT_MARGIN:
             p.invert()
             flipped += 1
+        if sides is not None:
+            sides.append(None if m < -ORIENT_MARGIN else (wb, wf))
     return flipped
 
 
