@@ -73,6 +73,14 @@ def _remember(cache: dict, size: int, key, value) -> None:
     cache[key] = value
 
 
+def _copy(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A copy with trimesh's cached adjacency and normals. A cached property is read
+    first: that drops cache entries the mesh's last edit made stale, which a copy
+    would otherwise carry over as valid."""
+    _ = mesh.face_normals
+    return mesh.copy(include_cache=True)
+
+
 def _row_keys(rows: np.ndarray, n: int) -> np.ndarray:
     """One int64 per row of indices below ``n``, equal exactly where the rows are
     (a 1-D unique is several times faster than ``np.unique(axis=0)``); rows as
@@ -99,7 +107,7 @@ def cleaned(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, i
         hit = _cleaned(vertices, faces)
         _remember(_cleaned_cache, CLEANED_CACHE_SIZE, key, hit)
     mesh, ndeg, ndup = hit
-    return mesh.copy(include_cache=True), ndeg, ndup
+    return _copy(mesh), ndeg, ndup
 
 
 def _cleaned(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, int, int]:
@@ -226,6 +234,12 @@ def split_bodies(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
     """Connected components over shared edges (no face lost)."""
     if len(mesh.faces) == 0:
         return []
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+    if not labels.any():
+        # one body (the common case for large scans): what trimesh's submesh of all faces gives
+        one = _copy(mesh)
+        one.remove_unreferenced_vertices()
+        return [one]
     # repair=False: trimesh's split would otherwise quietly fill holes
     return list(mesh.split(only_watertight=False, repair=False))
 
@@ -242,7 +256,7 @@ def _thin(mesh: trimesh.Trimesh) -> bool:
 
 def _copy_assembly(asm: Assembly) -> Assembly:
     def bodies(xs):
-        return [Body(x.mesh.copy(include_cache=True), x.closed) for x in xs]
+        return [Body(_copy(x.mesh), x.closed) for x in xs]
 
     return replace(asm, solids=bodies(asm.solids), cavities=bodies(asm.cavities), open=bodies(asm.open))
 

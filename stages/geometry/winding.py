@@ -94,15 +94,33 @@ LEVEL_CELLS = 1.0
 CAP_CELLS = 3.0
 
 
+#: Recent libigl fast-winding-number hierarchies kept for reuse (keyed by the mesh's content).
+FWN_CACHE_SIZE = 2
+_fwn_cache: dict = {}
+
+
 def gwn(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Generalized winding number of a triangle soup at ``points`` (libigl)."""
+    """Generalized winding number of a triangle soup at ``points`` (libigl's
+    ``FastWindingNumberBVH``, the same evaluation as ``igl.fast_winding_number``;
+    the hierarchy of a recent mesh is reused, not rebuilt)."""
+    import hashlib
+
     import igl
 
     if len(points) == 0 or len(faces) == 0:
         return np.zeros(len(points))
-    return np.asarray(igl.fast_winding_number(np.ascontiguousarray(vertices, np.float64),
-                                              np.ascontiguousarray(faces, np.int64),
-                                              np.ascontiguousarray(points, np.float64)))
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int64)
+    key = (v.shape, f.shape, hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
+           hashlib.blake2b(f.tobytes(), digest_size=16).digest())
+    bvh = _fwn_cache.get(key)
+    if bvh is None:
+        bvh = igl.FastWindingNumberBVH()
+        bvh.init(v, f)
+        while len(_fwn_cache) >= FWN_CACHE_SIZE:
+            _fwn_cache.pop(next(iter(_fwn_cache)))
+        _fwn_cache[key] = bvh
+    return np.asarray(bvh.winding_number(np.ascontiguousarray(points, np.float64)))
 
 
 def gwn_exact(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
