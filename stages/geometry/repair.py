@@ -215,8 +215,21 @@ def fill_holes(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, int, int]:
     return out, filled, left
 
 
+#: ``to_manifold`` keeps this many recent results (``combine`` and ``verify`` convert the same mesh).
+MANIFOLD_CACHE_SIZE = 2
+_manifold_cache: dict = {}
+
+
 def to_manifold(mesh: trimesh.Trimesh) -> m3.Manifold | None:
-    """A manifold3d solid of a closed mesh, or None when it is not valid."""
+    """A manifold3d solid of a closed mesh, or None when it is not valid (cached
+    by content; manifold3d solids are immutable)."""
+    key = _content_key(mesh.vertices, mesh.faces)
+    if key not in _manifold_cache:
+        _remember(_manifold_cache, MANIFOLD_CACHE_SIZE, key, _to_manifold(mesh))
+    return _manifold_cache[key]
+
+
+def _to_manifold(mesh: trimesh.Trimesh) -> m3.Manifold | None:
     # copies: nanobind refuses read-only arrays, and trimesh's may be read-only
     m = m3.Manifold(m3.Mesh64(vert_properties=np.array(mesh.vertices, np.float64, order="C"),
                               tri_verts=np.array(mesh.faces, np.uint64, order="C")))
