@@ -59,6 +59,8 @@ TIERS = ("closed", "repair", "remesh", "manifoldplus")
 #: Mean thickness 2V/A below this share of the bounding-box diagonal: a
 #: zero-volume sheet, rejected ``flat``.
 FLAT_REL = 1e-4
+#: Remeshed bodies below this share of the largest body's volume are marching-cubes specks, dropped.
+SPECK_SHARE = 1e-4
 #: A tier's output fails when more than this share of the input surface is
 #: far from it and outside it.
 LOST_SHARE = 0.01
@@ -269,14 +271,21 @@ def tier_remesh(v, f, cfg, rng):
         )
         res = rinfo["resolution"]
         if m is not None:
-            bodies = [p for p in repair.split_bodies(m) if p.is_watertight and p.volume > 0]
-            if bodies:
-                keep = max(p.volume for p in bodies) * 1e-4  # marching-cubes specks
-                extra = [p for p in bodies if p.volume >= keep]
+            extra = _closed_bodies(m)
     if not extra and not asm.solids:
         raise NoSolid("no point has winding number above 1/2: the input bounds no volume (a sheet or a soup of sheets)")
     out, base = _finish(asm, cfg, extra)
     return out, {**base, **info, "remesh_resolution": res}
+
+
+def _closed_bodies(m) -> list:
+    """The closed, positive bodies of a marching-cubes output, less specks below
+    ``SPECK_SHARE`` of the largest body's volume."""
+    bodies = [p for p in repair.split_bodies(m) if p.is_watertight and p.volume > 0]
+    if not bodies:
+        return []
+    keep = max(p.volume for p in bodies) * SPECK_SHARE
+    return [p for p in bodies if p.volume >= keep]
 
 
 def _remesh_parity(v, f, cfg, rng):
@@ -296,11 +305,9 @@ def _remesh_parity(v, f, cfg, rng):
         except ValueError as exc:
             raise TierFailed(str(exc)) from exc
         res = rinfo["resolution"]
-        parts = [p for p in repair.split_bodies(m) if p.is_watertight and p.volume > 0]
-        if not parts:
+        extra = _closed_bodies(m)
+        if not extra:
             raise TierFailed("remesh produced no closed body")
-        keep = max(p.volume for p in parts) * 1e-4  # marching-cubes specks
-        extra = [p for p in parts if p.volume >= keep]
     out, info = _finish(asm, cfg, extra)
     return out, {**info, "debris_dropped": asm.debris_dropped, "remesh_resolution": res, "solid_method": "parity"}
 
