@@ -8,7 +8,14 @@ checks and worker warm-up are. BLAS threads are pinned to 1 so a worker is
 one CPU. Targets (issue 12): Ray 2 CPUs >= 1.8x Ray 1 CPU, Ray within 10%
 of the process pool.
 
-    python bench/scale.py [--count N]
+This machine's own ceiling for the workload is measured in the same run,
+with no executor at all: half the corals in one process, then the same half
+in two processes side by side (``ceiling = 2 x solo / pair``). On a shared
+2-core VM that ceiling moves from run to run (measured 1.6 to 1.9), so each
+configuration runs ``--reps`` times, interleaved, and the medians are
+compared.
+
+    python bench/scale.py [--count N (96)] [--reps R (2)]
 """
 
 from __future__ import annotations
@@ -19,6 +26,8 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"
 os.environ.setdefault("RAY_worker_niceness", "0")  # as the executor sets for a local cluster
 
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -34,10 +43,15 @@ from pipeline.registry import STAGES  # noqa: E402
 from pipeline.runner import Runner, RunOptions  # noqa: E402
 
 WORKLOAD = ["ingest", "watertight", "normalize", "metrics"]
+CONFIGS = [("process", 1), ("process", 2), ("ray", 1), ("ray", 2)]
+
+
+def _arg(name: str, default: int) -> int:
+    return int(sys.argv[sys.argv.index(name) + 1]) if name in sys.argv else default
 
 
 def run_once(executor: str, cpus: int, count: int, out: Path) -> tuple[float, float]:
-    """(seconds for the workload, seconds to start the cluster)."""
+    """(seconds for the workload, seconds to start the cluster); ``cpus`` 0: in this process."""
     start = 0.0
     if executor == "ray":
         import ray
@@ -63,20 +77,59 @@ def run_once(executor: str, cpus: int, count: int, out: Path) -> tuple[float, fl
     return secs, start
 
 
+def ceiling(count: int, tmp: Path, rep: int) -> float:
+    """This machine's parallel speed-up for the workload without an executor:
+    2 x (one in-process run of ``count`` corals) / (two such runs side by side),
+    each child timing its own run after its imports (a pair starts together)."""
+    def solo(tag: str) -> subprocess.Popen:
+        p = subprocess.Popen([sys.executable, __file__, "--solo", str(tmp / f"solo{rep}{tag}"), str(count)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert p.stdout.readline().strip() == "ready"
+        return p
+
+    def go(procs: list) -> float:
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        return max(float(p.communicate()[0]) for p in procs)
+
+    one = go([solo("a")])
+    return 2 * one / go([solo("b"), solo("c")])
+
+
 def main() -> None:
-    count = int(sys.argv[sys.argv.index("--count") + 1]) if "--count" in sys.argv else 8
-    times = {}
+    if "--solo" in sys.argv:  # one in-process run (a child of ceiling())
+        i = sys.argv.index("--solo")
+        print("ready", flush=True)
+        sys.stdin.readline()
+        print(run_once("inprocess", 0, int(sys.argv[i + 2]), Path(sys.argv[i + 1]))[0])
+        return
+    count, reps = _arg("--count", 96), _arg("--reps", 2)
+    times: dict = {c: [] for c in CONFIGS}
+    ceilings = []
     with tempfile.TemporaryDirectory() as tmp:
-        for executor in ("process", "ray"):
-            for cpus in (1, 2):
-                secs, start = run_once(executor, cpus, count, Path(tmp) / f"{executor}{cpus}")
-                times[(executor, cpus)] = secs
+        for rep in range(reps):
+            for executor, cpus in CONFIGS:
+                secs, start = run_once(executor, cpus, count, Path(tmp) / f"{executor}{cpus}-{rep}")
+                times[(executor, cpus)].append(secs)
                 extra = f" (cluster start {start:.1f} s, not counted)" if executor == "ray" else ""
-                print(f"{executor:8s} {cpus} CPU: {secs:6.1f} s for {count} corals x {len(WORKLOAD)} stages{extra}")
-    print(f"ray 2 CPUs vs ray 1 CPU:        x{times[('ray', 1)] / times[('ray', 2)]:.2f} (target >= 1.8)")
-    print(f"process 2 vs process 1:         x{times[('process', 1)] / times[('process', 2)]:.2f}")
+                print(f"rep {rep}: {executor:8s} {cpus} CPU: {secs:6.1f} s for {count} corals x {len(WORKLOAD)} "
+                      f"stages{extra}", flush=True)
+            ceilings.append(ceiling(count // 2, Path(tmp), rep))
+            print(f"rep {rep}: machine ceiling (2 in-process runs of {count // 2} corals side by side): "
+                  f"x{ceilings[-1]:.2f}", flush=True)
+    med = {c: statistics.median(v) for c, v in times.items()}
+    print(f"\nmedians of {reps} runs, {count} corals x {len(WORKLOAD)} stages:")
+    for (executor, cpus), secs in med.items():
+        print(f"  {executor:8s} {cpus} CPU: {secs:6.1f} s")
+    ray_x, pool_x, top = med[("ray", 1)] / med[("ray", 2)], med[("process", 1)] / med[("process", 2)], \
+        statistics.median(ceilings)
+    print(f"ray 2 CPUs vs ray 1 CPU:        x{ray_x:.2f} (target >= 1.8)")
+    print(f"process 2 vs process 1:         x{pool_x:.2f}")
+    print(f"machine ceiling, no executor:   x{top:.2f} (runs: {', '.join(f'{c:.2f}' for c in ceilings)}); "
+          f"ray reaches {ray_x / top:.0%} of it, the pool {pool_x / top:.0%}")
     for cpus in (1, 2):
-        ratio = times[("ray", cpus)] / times[("process", cpus)]
+        ratio = med[("ray", cpus)] / med[("process", cpus)]
         print(f"ray / process pool, {cpus} CPU:    {ratio:.2f} (target <= 1.10)")
 
 

@@ -313,6 +313,8 @@ class ProcessPool:
                             w.task = None
                         w.kill()
                         self.workers.remove(w)
+                    elif outcome is not None and pending:
+                        w.assign(pending.pop())  # the worker starts its next asset while the driver files this one
                     if outcome is not None:
                         yield outcome
         finally:

@@ -40,6 +40,8 @@ from stages.base import Unavailable
 
 #: How long one ``ray.wait`` blocks before the clocks are checked (seconds).
 POLL_S = 0.2
+#: Assets a task slot has queued behind the running one (no idle round trip between two assets).
+QUEUED_PER_SLOT = 1
 #: How long a model actor may take to start: be scheduled, check its node, load nothing yet (seconds).
 ACTOR_START_S = 900.0
 #: How long each warm-up task holds its slot (seconds).
@@ -230,6 +232,11 @@ def _warm(stage_ref: str, hold_s: float) -> int:
 
 
 # ------------------------------------------------------------------ driver side
+#: Task workers each (driver node, job) has had started and held by a warm-up: Ray keeps them for
+#: the job's later stages (one executor a stage), which then skip the hold.
+_WARMED: dict[tuple[str, str], int] = {}
+
+
 def _tail(path: str) -> str:
     """The end of a task's stderr, without faulthandler's list of extension modules."""
     try:
@@ -293,6 +300,10 @@ class RayExecutor:
         self._info: dict = {"ray_version": ray_version(), "address": self._address()}
         self._spawned = 0
         self._inflight: dict = {}
+
+    def _job(self) -> tuple[str, str]:
+        ctx = self.ray.get_runtime_context()
+        return ctx.get_node_id(), ctx.get_job_id()
 
     def _address(self) -> str | None:
         try:
@@ -393,9 +404,15 @@ class RayExecutor:
         refs = [check.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
                 .remote(self.stage_ref, self.stage_cfg, *self.token, True) for n in self._nodes()]
         facts = self.ray.get(refs)
-        # start one worker per slot with the stage imported, so no asset's clock pays for it
+        # start one worker per slot with the stage imported, so no asset's clock pays for it; the
+        # workers live on to the next stage, which then only imports its module (no hold: measured
+        # 0.5 s a stage of idle slots, a fifth of a 24-coral geometry chain's gap to linear scaling)
+        capacity = self._capacity()
+        job = self._job()
+        hold = WARM_HOLD_S if _WARMED.get(job, 0) < capacity else 0.0
         warm = self.ray.remote(_warm).options(**self._options(self.rcfg.task_gpus), max_retries=0)
-        self.ray.get([warm.remote(self.stage_ref, WARM_HOLD_S) for _ in range(self._capacity())])
+        pids = self.ray.get([warm.remote(self.stage_ref, hold) for _ in range(capacity)])
+        _WARMED[job] = max(_WARMED.get(job, 0), len(set(pids)))
         return facts
 
     def _new_actor(self) -> _Actor:
@@ -473,28 +490,46 @@ class RayExecutor:
         ray = self.ray
         remote = ray.remote(run_one).options(**self._options(self.rcfg.task_gpus), max_retries=0)
         pending = collections.deque(tasks)
-        inflight: dict = self._inflight  # ref -> (task, submitted); close() cancels what is left
+        # ref -> [task, started or None]; close() cancels what is left. Up to QUEUED_PER_SLOT assets a
+        # slot wait queued in Ray, so a freed worker starts its next one without a round trip to this
+        # loop; a queued asset's clock starts when a slot frees (submission order is Ray's order).
+        inflight: dict = self._inflight
         capacity = self._capacity()
         while pending or inflight:
-            while pending and len(inflight) < capacity:
+            while pending and len(inflight) < capacity * (1 + QUEUED_PER_SLOT):
                 t = pending.popleft()
-                inflight[remote.remote(t, self.memory_mb)] = (t, time.monotonic())
+                inflight[remote.remote(t, self.memory_mb)] = [t, None]
+            self._start_clocks(capacity)
             refs = list(inflight)
             ready, rest = ray.wait(refs, num_returns=1, timeout=POLL_S)
             if ready and rest:
                 more, _ = ray.wait(rest, num_returns=len(rest), timeout=0)
                 ready += more
+            outs = []
             for ref in ready:
                 t, started = inflight.pop(ref)
-                yield self._get(t, ref, started)
+                outs.append(self._get(t, ref, started if started is not None else time.monotonic()))
+            self._start_clocks(capacity)
+            yield from outs
             now = time.monotonic()
             for ref, (t, started) in list(inflight.items()):
-                if now - started > self.timeout_s:
+                if started is not None and now - started > self.timeout_s:
                     ray.cancel(ref, force=True)
                     del inflight[ref]
                     out = self._failed(t, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s", started)
                     _drop(t.out_dir + ".stderr")
                     yield out
+
+    def _start_clocks(self, capacity: int) -> None:
+        """Start the clocks of the oldest queued assets while fewer than ``capacity`` run."""
+        now = time.monotonic()
+        running = sum(1 for v in self._inflight.values() if v[1] is not None)
+        for v in self._inflight.values():
+            if running >= capacity:
+                break
+            if v[1] is None:
+                v[1] = now
+                running += 1
 
     def _replace(self, a: _Actor, pending: collections.deque, head_done: bool) -> None:
         """Kill an actor, put its queued (not started) assets back, start another.

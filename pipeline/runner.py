@@ -113,6 +113,14 @@ class StageCounts:
         }
 
 
+def expected_cost(item) -> float:
+    """An asset's seconds in the upstream stages (0 for the first stage): the
+    order to submit a stage's assets in, longest first, so that no slot idles
+    at the stage's end behind one late large asset (a sort by size that keeps
+    the given order among equals)."""
+    return float(sum(r.get("duration_s") or 0.0 for r in item.inp.rows.values()))
+
+
 @dataclass
 class Plan:
     """What a stage run will do: the inputs it saw and, of those, the items to run
@@ -379,6 +387,7 @@ class Runner(Dataset):
                 self.row_done(stage, current.get(i.asset_id), i.key) or self.gave_up(current.get(i.asset_id), i.key)
             )
         ]
+        todo.sort(key=expected_cost, reverse=True)  # longest first: the stage's last asset ends soonest
         ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
         tmps = [art_root / mio.tmp_name(item.asset_id) for item in todo]
         tasks = [Task(n, ref, item.inp, cfg, item.seed, str(tmp)) for n, (item, tmp) in enumerate(zip(todo, tmps))]
