@@ -4,9 +4,10 @@ The workload is the geometry chain (ingest, watertight, normalize, metrics)
 on generated corals, each configuration into its own fresh folder. Ray runs
 on a local cluster started for the configuration (``ray.init(num_cpus=N)``);
 the cluster start is reported apart and not counted, the per-stage node
-checks and worker warm-up are. BLAS threads are pinned to 1 so a worker is
-one CPU. Targets (issue 12): Ray 2 CPUs >= 1.8x Ray 1 CPU, Ray within 10%
-of the process pool.
+checks and worker warm-up are. BLAS and libigl threads are pinned to 1 so
+a worker is one CPU (libigl would otherwise run a 1-CPU worker on both
+cores). Targets (issue 12): Ray 2 CPUs >= 1.8x Ray 1 CPU, Ray within 10% of
+the process pool.
 
 This machine's own ceiling for the workload is measured in the same run,
 with no executor at all: half the corals in one process, then the same half
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import os
 
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "IGL_NUM_THREADS"):
     os.environ[_v] = "1"
 os.environ.setdefault("RAY_worker_niceness", "0")  # as the executor sets for a local cluster
 

@@ -143,8 +143,21 @@ def _die_with_parent() -> None:
         pass
 
 
-def _worker_main(conn, memory_mb: int, stderr_path: str) -> None:
+#: Environment variables that size native thread pools (libigl's parallel_for reads its own once).
+THREAD_VARS = ("IGL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def share_threads(threads: int) -> None:
+    """Size this worker's native thread pools to its share of the CPUs, unless the user set them:
+    N workers on N cores each running libigl on every core would spend CPU switching (measured:
+    libigl's winding number runs on 2 threads of a 2-core machine by default)."""
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, str(max(1, int(threads))))
+
+
+def _worker_main(conn, memory_mb: int, stderr_path: str, threads: int = 1) -> None:
     _die_with_parent()
+    share_threads(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     fd = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
     os.dup2(fd, 2)
@@ -190,11 +203,11 @@ def _tail(path: Path, offset: int) -> str:
 
 
 class _Worker:
-    def __init__(self, ctx, index: int, memory_mb: int, log_dir: Path):
+    def __init__(self, ctx, index: int, memory_mb: int, log_dir: Path, threads: int = 1):
         self.stderr = log_dir / f"worker-{index}.stderr"
         parent, child = ctx.Pipe()
         self.conn = parent
-        self.proc = ctx.Process(target=_worker_main, args=(child, memory_mb, str(self.stderr)), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, memory_mb, str(self.stderr), threads), daemon=True)
         self.proc.start()
         child.close()
         self.task: Task | None = None
@@ -260,7 +273,7 @@ class ProcessPool:
         self._spawned = 0
 
     def _spawn(self) -> _Worker:
-        w = _Worker(self.ctx, self._spawned, self.memory_mb, self.log_dir)
+        w = _Worker(self.ctx, self._spawned, self.memory_mb, self.log_dir, max(1, (os.cpu_count() or 1) // self.n))
         self._spawned += 1
         return w
 

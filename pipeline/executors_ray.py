@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import faulthandler
+import math
 import os
 import resource
 import socket
@@ -35,7 +36,7 @@ import uuid
 from pathlib import Path
 
 from pipeline.config import ConfigError
-from pipeline.executors import STDERR_TAIL, Outcome, Task, execute
+from pipeline.executors import STDERR_TAIL, Outcome, Task, execute, share_threads
 from stages.base import Unavailable
 
 #: How long one ``ray.wait`` blocks before the clocks are checked (seconds).
@@ -137,6 +138,16 @@ def _map_gpu() -> dict:
     return facts
 
 
+def ray_cpus() -> float:
+    """The CPUs Ray gave this worker's task or actor (1 if it cannot say)."""
+    import ray
+
+    try:
+        return float(ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)) or 1.0
+    except Exception:  # noqa: BLE001 - an older Ray
+        return 1.0
+
+
 def _vm_data_bytes() -> int:
     try:
         with open("/proc/self/status") as fh:
@@ -166,6 +177,7 @@ def run_one(task: Task, memory_mb: int) -> Outcome:
             if hard == resource.RLIM_INFINITY or cap <= hard:
                 resource.setrlimit(resource.RLIMIT_DATA, (cap, hard))
         _map_gpu()
+        share_threads(math.ceil(float(ray_cpus())))
         return execute(task)
     finally:
         try:
@@ -226,7 +238,10 @@ def _warm(stage_ref: str, hold_s: float) -> int:
     from pipeline.registry import resolve_ref
 
     t0 = time.monotonic()
-    resolve_ref(stage_ref)
+    try:
+        resolve_ref(stage_ref)
+    except Exception:  # noqa: BLE001 - the node check that follows reports what is missing
+        pass
     time.sleep(max(0.0, hold_s - (time.monotonic() - t0)))  # held, so each slot gets its own worker
     return os.getpid()
 
@@ -400,20 +415,20 @@ class RayExecutor:
     def _check_nodes(self, stage) -> list[dict]:
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        check = self.ray.remote(node_check)
-        refs = [check.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
-                .remote(self.stage_ref, self.stage_cfg, *self.token, True) for n in self._nodes()]
-        facts = self.ray.get(refs)
-        # start one worker per slot with the stage imported, so no asset's clock pays for it; the
-        # workers live on to the next stage, which then only imports its module (no hold: measured
-        # 0.5 s a stage of idle slots, a fifth of a 24-coral geometry chain's gap to linear scaling)
+        # first start one worker per slot with the stage imported, so no asset's clock pays for it;
+        # the workers live on to the next stage, which then only imports its module (no hold:
+        # measured 0.5 s a stage of idle slots). The node checks then run in those warm workers
+        # (run first, each check started a worker of its own: 0.8 s more at 2 CPUs, measured).
         capacity = self._capacity()
         job = self._job()
         hold = WARM_HOLD_S if _WARMED.get(job, 0) < capacity else 0.0
         warm = self.ray.remote(_warm).options(**self._options(self.rcfg.task_gpus), max_retries=0)
         pids = self.ray.get([warm.remote(self.stage_ref, hold) for _ in range(capacity)])
         _WARMED[job] = max(_WARMED.get(job, 0), len(set(pids)))
-        return facts
+        check = self.ray.remote(node_check)
+        refs = [check.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote(self.stage_ref, self.stage_cfg, *self.token, True) for n in self._nodes()]
+        return self.ray.get(refs)
 
     def _new_actor(self) -> _Actor:
         cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus()), max_restarts=0,
