@@ -160,24 +160,28 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
     src = trimesh.Trimesh((sv - center) * scale, sf, process=False)
     cols["area_source"] = surface_area(src.vertices, src.faces)
     cols["area_ratio"] = area / cols["area_source"] if cols["area_source"] > 0 else None
-    axes, backend = ray_volume(src, n=cfg.ray_grid, backend=cfg.ray_backend)
-    par = [a.parity for a in axes]
-    win = [a.winding for a in axes]
-    method = "winding" if wt.get("source_winding_consistent") else "parity"
-    chosen = win if method == "winding" else par
-    invalid = [a.invalid_winding if method == "winding" else a.invalid_parity for a in axes]
-    vray, naxes = _median_valid(chosen, invalid)
-    cols.update(
-        ray_method=method,
-        ray_backend=backend,
-        volume_ray_axes=chosen,
-        volume_ray_parity_axes=par,
-        volume_ray_winding_axes=win,
-        volume_ray_parity=_median_valid(par, [a.invalid_parity for a in axes])[0],
-        volume_ray_winding=_median_valid(win, [a.invalid_winding for a in axes])[0],
-        ray_invalid_share=invalid,
-        volume_ray=vray,
-    )
+    vray, naxes = None, 0
+    if wt.get("solid_method") != "winding":
+        # a winding-number solid closes an open source, whose rays a count cannot judge: its
+        # cross-check is the Monte-Carlo estimate below (no rays cast: 0.5 s on 300k faces)
+        axes, backend = ray_volume(src, n=cfg.ray_grid, backend=cfg.ray_backend)
+        par = [a.parity for a in axes]
+        win = [a.winding for a in axes]
+        method = "winding" if wt.get("source_winding_consistent") else "parity"
+        chosen = win if method == "winding" else par
+        invalid = [a.invalid_winding if method == "winding" else a.invalid_parity for a in axes]
+        vray, naxes = _median_valid(chosen, invalid)
+        cols.update(
+            ray_method=method,
+            ray_backend=backend,
+            volume_ray_axes=chosen,
+            volume_ray_parity_axes=par,
+            volume_ray_winding_axes=win,
+            volume_ray_parity=_median_valid(par, [a.invalid_parity for a in axes])[0],
+            volume_ray_winding=_median_valid(win, [a.invalid_winding for a in axes])[0],
+            ray_invalid_share=invalid,
+            volume_ray=vray,
+        )
     if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
         ref = trimesh.Trimesh(vn, f, process=False)
         # the watertight row says whether any open part was flipped or any face is a sheet

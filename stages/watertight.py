@@ -197,6 +197,8 @@ def _finish(asm: repair.Assembly, cfg, extra_solids=()) -> tuple[trimesh.Trimesh
 
 
 def tier_closed(v, f, cfg, rng):
+    if not repair.cleaned(v, f)[0].is_watertight:  # an open body: no need to split (0.3 s on 300k faces)
+        raise TierFailed("open bodies (edges with one face)")
     asm = repair.assemble(v, f, repair=False)
     if asm.open or asm.duplicate_removed:
         raise TierFailed(f"{len(asm.open)} open or inverted bodies, {asm.duplicate_removed} duplicate faces")
@@ -233,16 +235,17 @@ def tier_remesh(v, f, cfg, rng):
         out, base = _finish(asm, cfg)
         return out, {**base, **info}
     parts = [b.mesh for b in asm.open]
-    diag = float(np.linalg.norm(trimesh.util.concatenate(parts + closed).extents)) or 1.0
+    bounds = np.array([b.bounds for b in parts + closed])
+    diag = float(np.linalg.norm(bounds[:, 1].max(axis=0) - bounds[:, 0].min(axis=0))) or 1.0
     eps = winding.OFFSET_REL * diag
     part_sides: list = []
     info["parts_flipped"] = winding.orient_parts(parts, eps, part_sides)
-    soup = trimesh.util.concatenate(parts)
+    soup = joined(parts)
     # the open parts' winding numbers at their face samples (one unflipped part: as orient_parts
     # measured them), then the closed parts' added
     own = part_sides[0] if len(parts) == 1 and part_sides[0] is not None else winding.side_winding(soup, eps)
     if closed:
-        allc = trimesh.util.concatenate(closed)
+        allc = joined(closed)
         back, front = winding.face_samples(soup, eps)
         extra_w = winding.gwn(allc.vertices, allc.faces, np.concatenate([back.reshape(-1, 3), front.reshape(-1, 3)]))
         extra_w = extra_w.reshape(2, len(soup.faces), -1)
@@ -253,7 +256,7 @@ def tier_remesh(v, f, cfg, rng):
     kept, cls = winding.without_sheets(soup, eps, sides=sides)
     info["sheet_area"] = float(soup.area_faces[cls == winding.SHEET].sum())
     info["internal_area"] = float(soup.area_faces[cls == winding.INTERNAL].sum())
-    info["check_surface"] = trimesh.util.concatenate(closed + ([kept] if len(kept.faces) else []))
+    info["check_surface"] = joined(closed + ([kept] if len(kept.faces) else []))
     extra, res = [], None
     if len(kept.faces):
         if (cls == winding.SHEET).any():
@@ -276,6 +279,11 @@ def tier_remesh(v, f, cfg, rng):
         raise NoSolid("no point has winding number above 1/2: the input bounds no volume (a sheet or a soup of sheets)")
     out, base = _finish(asm, cfg, extra)
     return out, {**base, **info, "remesh_resolution": res}
+
+
+def joined(meshes: list) -> trimesh.Trimesh:
+    """One mesh of several (the mesh itself when there is one: no copy of a large mesh, its caches kept)."""
+    return meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
 
 
 def _closed_bodies(m) -> list:

@@ -46,6 +46,21 @@ def test_min_sphere_matches_brute_force():
         assert r == pytest.approx(brute_force_sphere(pts), rel=1e-12)
 
 
+def test_min_sphere_core_matches_the_whole_set():
+    # above CORE_POINTS the ball is solved on a random core grown by what it misses: a few far
+    # outliers (which a random core of 4096 rarely holds) must still end up on the sphere
+    from stages.geometry.sphere import CORE_POINTS, _exact
+
+    rng = np.random.default_rng(3)
+    for t in range(4):
+        pts = rng.normal(size=(8 * CORE_POINTS, 3)) * rng.uniform(0.2, 2.0, size=3)
+        pts = np.vstack([pts, rng.normal(size=(3, 3)) * 10.0])
+        c, r, support = minimum_sphere(pts, seed=t)
+        c0, r0 = _exact(pts, np.random.default_rng(t))
+        assert r == pytest.approx(r0, rel=1e-12) and np.allclose(c, c0, atol=1e-9 * r0)
+        assert np.linalg.norm(pts - c, axis=1).max() <= r * (1 + SPHERE_REL_TOL)
+
+
 @pytest.mark.parametrize("shape", ["ellipsoid", "plate", "planar", "line", "cow"])
 def test_min_sphere_hard_inputs(shape):
     rng = np.random.default_rng(2)
@@ -270,8 +285,11 @@ def test_metrics_cross_check_passes(name, tmp_path):
     assert m["volume"] == pytest.approx(case["volume"] * n["scale"] ** 3, rel=CASE_REL_TOL)
     assert m["volume_raw"] == pytest.approx(case["volume"], rel=CASE_REL_TOL)
     assert m["volume_rel_diff"] < 0.03
-    assert m["ray_method"] == ("winding" if out["watertight"]["source_winding_consistent"] else "parity")
-    assert m["volume_ray_parity"] is not None and m["volume_ray_winding"] is not None
+    if out["watertight"]["solid_method"] == "winding":  # an open source: the Monte-Carlo check, no rays cast
+        assert m["ray_method"] == "gwn" and m["volume_ray_parity"] is None and m["volume_gwn"] is not None
+    else:
+        assert m["ray_method"] == ("winding" if out["watertight"]["source_winding_consistent"] else "parity")
+        assert m["volume_ray_parity"] is not None and m["volume_ray_winding"] is not None
 
 
 def test_cavity_fill_policy_is_caught_by_the_cross_check(tmp_path):

@@ -105,6 +105,8 @@ def cleaned(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, i
     hit = _cleaned_cache.get(key)
     if hit is None:
         hit = _cleaned(vertices, faces)
+        # every tier asks these first: computed once here, every copy carries them
+        _ = hit[0].is_watertight, hit[0].is_winding_consistent, hit[0].face_adjacency
         _remember(_cleaned_cache, CLEANED_CACHE_SIZE, key, hit)
     mesh, ndeg, ndup = hit
     return _copy(mesh), ndeg, ndup
@@ -328,10 +330,11 @@ def _assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area
                 asm.holes_filled += filled
                 if filled == 0 or joined.is_watertight:
                     break
-            parts = split_bodies(joined)
-            for b in parts:
-                if not b.is_winding_consistent:
-                    trimesh.repair.fix_winding(b)
+            if asm.holes_filled:  # else the bodies are the parts as they were (no edge joins two of them)
+                parts = split_bodies(joined)
+                for b in parts:
+                    if not b.is_winding_consistent:
+                        trimesh.repair.fix_winding(b)
     bodies = []
     for b in parts:
         b.remove_unreferenced_vertices()

@@ -4,7 +4,9 @@ Welzl's move-to-front algorithm (Gärtner's formulation) on the convex-hull
 vertices, with the inner scan vectorized: each pass finds the first point
 outside the current ball with numpy instead of a Python loop, so 50,000
 points all on the hull (an ellipsoid) take well under a second.
-``trimesh.nsphere.minimum_nsphere`` is not used: it is approximate (up to
+Large sets are solved on a random core grown by the points its ball misses
+(exact at the end: the ball encloses every point and no smaller ball
+encloses the core). ``trimesh.nsphere.minimum_nsphere`` is not used: it is approximate (up to
 ~10% too large on thin plates), slow on large hulls and raises on exactly
 planar input.
 
@@ -22,6 +24,10 @@ from scipy.spatial import ConvexHull, QhullError
 SPHERE_REL_TOL = 1e-12
 #: Relative singular value below which a point set is taken as flat.
 FLAT_REL_TOL = 1e-12
+#: Point sets larger than this are solved on a random core of this many points, grown by
+#: the points its ball misses (a dense convex mesh has every vertex on its hull: 163k
+#: points took 1.6 s through the hull of all of them).
+CORE_POINTS = 4096
 
 
 def _ball(support: list[np.ndarray]) -> tuple[np.ndarray, float]:
@@ -101,11 +107,31 @@ def minimum_sphere(points: np.ndarray, seed: int = 0) -> tuple[np.ndarray, float
     support : (k, 3) float64
       Points on the boundary that define the sphere (2 <= k <= 4).
     """
-    pts = hull_points(points)
-    if len(pts) == 0:
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
         raise ValueError("minimum_sphere of no points")
-    pts = pts[np.random.default_rng(seed).permutation(len(pts))]
-    center, radius = _mtf(pts, len(pts), [])
-    d = np.linalg.norm(pts - center, axis=1)
-    support = pts[np.abs(d - radius) <= 1e-9 * max(radius, 1e-300)]
+    rng = np.random.default_rng(seed)
+    if len(points) <= CORE_POINTS:
+        center, radius = _exact(points, rng)
+    else:
+        # the ball of a random core, grown by the points it misses until it misses none: then it
+        # is the ball of all points (it encloses them, and no smaller ball encloses the core)
+        core = points[rng.choice(len(points), CORE_POINTS, replace=False)]
+        while True:
+            center, radius = _exact(core, rng)
+            d2 = np.einsum("ij,ij->i", points - center, points - center)
+            out = np.flatnonzero(d2 > (radius * (1.0 + SPHERE_REL_TOL)) ** 2)
+            if len(out) == 0:
+                break
+            far = out[np.argsort(-d2[out])[:CORE_POINTS]]
+            core = np.concatenate([hull_points(core), points[far]])
+    d = np.linalg.norm(points - center, axis=1)
+    support = np.unique(points[np.abs(d - radius) <= 1e-9 * max(radius, 1e-300)], axis=0)
     return center, float(radius), support
+
+
+def _exact(points: np.ndarray, rng) -> tuple[np.ndarray, float]:
+    """Welzl's move-to-front on the hull vertices of ``points``."""
+    pts = hull_points(points)
+    pts = pts[rng.permutation(len(pts))]
+    return _mtf(pts, len(pts), [])

@@ -92,6 +92,8 @@ THIN_QUANTILE = 0.1
 LEVEL_CELLS = 1.0
 #: Field magnitude away from the surface, in cells.
 CAP_CELLS = 3.0
+#: Multiplier of the plane hash in ``coplanar_overlaps`` (an odd 64-bit constant, FNV-1a's prime).
+PLANE_HASH = 0x100000001B3
 
 
 #: Recent libigl fast-winding-number hierarchies kept for reuse (keyed by the mesh's content).
@@ -231,7 +233,7 @@ def oriented_source(vertices: np.ndarray, faces: np.ndarray, sheets: bool = True
     eps = OFFSET_REL * float(np.linalg.norm(mesh.extents))
     if orient:
         flipped += orient_parts(opened, eps)
-    out = trimesh.util.concatenate(parts) if parts else mesh
+    out = (parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)) if parts else mesh
     if opened and sheets:
         out, _ = without_sheets(out, eps)
     return out, flipped
@@ -362,16 +364,30 @@ def coplanar_overlaps(mesh: trimesh.Trimesh, labels: np.ndarray) -> np.ndarray:
     d = np.einsum("ij,ij->i", n, mesh.triangles[:, 0])
     scale = max(float(mesh.scale), 1e-300)
     key = np.concatenate([np.round(n * 1e6), np.round(d[:, None] / scale * 1e6)], axis=1).astype(np.int64)
-    _, grp, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    # one 64-bit hash per plane (a collision only puts two planes in one group: more checks, still conservative)
+    h = np.zeros(len(key), np.uint64)
+    with np.errstate(over="ignore"):
+        for k in range(key.shape[1]):
+            h = (h ^ key[:, k].astype(np.uint64)) * np.uint64(PLANE_HASH)
+    _, grp, cnt = np.unique(h, return_inverse=True, return_counts=True)
     grp = grp.reshape(-1)
     flagged = np.zeros(len(n), bool)
+    multi = cnt[grp] > 1
+    if not multi.any():
+        return flagged
+    tol = 1e-9 * scale
+    cand = np.flatnonzero(multi)
+    cand = cand[np.argsort(grp[cand], kind="stable")]
+    starts = np.flatnonzero(np.r_[True, np.diff(grp[cand]) != 0])
+    lab = labels[cand]
+    mixed = np.minimum.reduceat(lab, starts) != np.maximum.reduceat(lab, starts)  # planes shared by two parts
+    ends = np.r_[starts[1:], len(cand)]
+    if not mixed.any():
+        return flagged
     tb = mesh.triangles
     bmin, bmax = tb.min(axis=1), tb.max(axis=1)
-    tol = 1e-9 * scale
-    for g in np.flatnonzero(cnt > 1):
-        fs = np.flatnonzero(grp == g)
-        if len(np.unique(labels[fs])) < 2:
-            continue
+    for a, b in zip(starts[mixed], ends[mixed]):
+        fs = cand[a:b]
         if len(fs) > 2000:
             flagged[fs] = True
             continue
