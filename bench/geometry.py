@@ -157,6 +157,10 @@ def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
         for b in bodies:
             trimesh.repair.fix_normals(b, multibody=False)
         mesh = trimesh.util.concatenate(bodies)
+        if r["watertight_cols"].get("sheet_area"):  # sheets bound no volume by definition (the flag), as in the test
+            from stages.geometry.winding import OFFSET_REL, without_sheets
+
+            mesh, _ = without_sheets(mesh, OFFSET_REL * float(np.linalg.norm(mesh.extents)))
         lo, hi = mesh.bounds
         t0 = time.perf_counter()
         inside = np.concatenate(
