@@ -194,3 +194,32 @@ def test_interrupted_artifact_swap_is_not_done(probe_preset, tmp_path):
     r2.run(["ingest", "probe"])
     assert r2.results["probe"].counts["ok"] == 1
     assert validate(r2) == []
+
+
+def test_plan_submits_the_longest_upstream_assets_first(probe_preset, tmp_path):
+    # a stage's last asset should not start late behind a queue of small ones: the plan orders
+    # its tasks by the assets' seconds in the upstream stages, longest first (index-aligned)
+    r = runner(probe_preset(count=5), tmp_path / "out", workers=0)
+    r.run(["ingest"])
+    items = r.inputs("probe")
+    secs = [0.1, 3.0, 1.0, 2.0, 0.5]
+    for item, s in zip(items, secs):
+        item.inp.rows["ingest"]["duration_s"] = s
+    r.inputs = lambda stage: items
+    plan = r.plan("probe")
+    got = [i.inp.rows["ingest"]["duration_s"] for i in plan.todo]
+    assert got == sorted(secs, reverse=True)
+    assert [t.inp.asset_id for t in plan.tasks] == [i.asset_id for i in plan.todo]
+    assert [t.task_id for t in plan.tasks] == list(range(5))
+
+
+def test_workers_size_native_threads_to_their_cpu_share(monkeypatch):
+    # N workers on N cores, each running libigl on every core, would fight over the CPUs; a
+    # user's own setting wins
+    from pipeline.executors import THREAD_VARS, share_threads
+
+    for var in THREAD_VARS:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    share_threads(3)
+    assert os.environ["IGL_NUM_THREADS"] == "3" and os.environ["OMP_NUM_THREADS"] == "7"
