@@ -35,7 +35,9 @@ import io
 import json
 import os
 import shutil
+import struct
 import threading
+import zlib
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
@@ -53,8 +55,8 @@ DEPTH_SUFFIX = ".png"
 #: 3.1 MB as float32 .npy; float16 in a compressed .npz is 44 kB but its error
 #: at depth 3 is 1e-3, ten times the budget.
 DEPTH_STEP = 4e-5
-#: zlib level of depth PNGs: 4 saves 13% over 1 for ~10 ms a view (6: 1.5% more, 15 ms more).
-DEPTH_PNG_LEVEL = 4
+#: zlib level of depth PNGs (with the "up" row filter, 1024x768: level 3 4.4 ms, 67 kB; 1: 4.1 ms, 69 kB).
+DEPTH_PNG_LEVEL = 3
 #: PNG text chunk holding a depth map's offset and step.
 DEPTH_CHUNK = "volsurf-depth"
 _Q_MAX = 65535
@@ -129,13 +131,45 @@ def writer(write: Callable, *args, **kwargs) -> Callable[[Path], None]:
     return deferred
 
 
-def encode_png(array: np.ndarray, level: int = 1) -> bytes:
-    """PNG bytes of an (H, W, 3) or (H, W) uint8 array; ``level`` is zlib's 0-9 (1: fast)."""
-    from PIL import Image
+#: PNG row filter of the views' RGB images (0, none) and depth maps (2, up), written by
+#: :func:`png_bytes`: renders on a flat background compress as well unfiltered as with PIL's
+#: adaptive filters, in less than half the time (1024x768: RGB 3.9 vs 9.1 ms, depth 4.4 vs 13.8 ms,
+#: measured; depth maps 20% larger).
+RGB_FILTER, DEPTH_FILTER = 0, 2
 
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(array)).save(buf, format="PNG", compress_level=level)
-    return buf.getvalue()
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def png_bytes(rows: np.ndarray, width: int, bit_depth: int, color_type: int, level: int, row_filter: int = 0,
+              text: dict | None = None) -> bytes:
+    """A PNG from its packed scanlines ``rows`` ((H, row bytes) uint8, big-endian
+    samples) with one filter for every row (0 none, 2 up) and zlib ``level``;
+    ``text``: tEXt chunks (keyword -> Latin-1 text). Any PNG reader decodes it."""
+    rows = np.ascontiguousarray(rows, np.uint8)
+    if row_filter == 2 and len(rows) > 1:
+        rows = np.concatenate([rows[:1], rows[1:] - rows[:-1]])  # uint8 wraps: PNG's "up", mod 256
+    elif row_filter not in (0, 2):
+        raise ValueError(f"row filter {row_filter}: 0 (none) or 2 (up)")
+    data = np.concatenate([np.full((len(rows), 1), row_filter, np.uint8), rows], axis=1).tobytes()
+    out = [b"\x89PNG\r\n\x1a\n",
+           _chunk(b"IHDR", struct.pack(">IIBBBBB", width, len(rows), bit_depth, color_type, 0, 0, 0))]
+    for key, value in (text or {}).items():
+        out.append(_chunk(b"tEXt", key.encode("latin-1") + b"\0" + value.encode("latin-1")))
+    out += [_chunk(b"IDAT", zlib.compress(data, level)), _chunk(b"IEND", b"")]
+    return b"".join(out)
+
+
+def encode_png(array: np.ndarray, level: int = 1) -> bytes:
+    """PNG bytes of an (H, W, 3) or (H, W) uint8 array (a bool (H, W) array: 1-bit);
+    ``level`` is zlib's 0-9 (1: fast)."""
+    a = np.ascontiguousarray(array)
+    if a.dtype == bool and a.ndim == 2:
+        return png_bytes(np.packbits(a, axis=1), a.shape[1], 1, 0, level)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise ValueError(f"encode_png: need (H, W) or (H, W, 3) uint8, got {a.shape} {a.dtype}")
+    return png_bytes(a.reshape(a.shape[0], -1), a.shape[1], 8, 2 if a.ndim == 3 else 0, level, RGB_FILTER)
 
 
 def mask_array(mask: np.ndarray) -> np.ndarray:
@@ -154,21 +188,16 @@ def encode_depth(depth: np.ndarray, level: int = DEPTH_PNG_LEVEL) -> tuple[bytes
     ``offset`` is the nearest depth; the step is :data:`DEPTH_STEP`, or coarser
     when the depth range would not fit 65534 steps (never for a unit-diameter
     object)."""
-    from PIL import Image
-    from PIL.PngImagePlugin import PngInfo
-
     d = np.asarray(depth, np.float32)  # float32 resolves 1e-6 at depth 5: far below the step
     on = d > 0
     offset = float(d[on].min()) if on.any() else 0.0
     span = float(d[on].max()) - offset if on.any() else 0.0
     step = max(DEPTH_STEP, span / (_Q_MAX - 2))
     q = np.rint((d - np.float32(offset)) * np.float32(1.0 / step)) + 1
-    q = np.where(on, np.clip(q, 1, _Q_MAX), 0).astype(np.uint16)
-    info = PngInfo()
-    info.add_text(DEPTH_CHUNK, json.dumps({"offset": offset, "step": step, "units": "normalized"}))
-    buf = io.BytesIO()
-    Image.fromarray(q).save(buf, format="PNG", compress_level=level, pnginfo=info)
-    return buf.getvalue(), offset, step
+    q = np.where(on, np.clip(q, 1, _Q_MAX), 0).astype(">u2")
+    meta = json.dumps({"offset": offset, "step": step, "units": "normalized"})
+    rows = q.view(np.uint8).reshape(q.shape[0], -1)
+    return png_bytes(rows, q.shape[1], 16, 0, level, DEPTH_FILTER, {DEPTH_CHUNK: meta}), offset, step
 
 
 def npy_bytes(array: np.ndarray) -> bytes:

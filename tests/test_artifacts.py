@@ -88,3 +88,24 @@ def test_batch_sync_defers_and_makes_every_file_durable(tmp_path, monkeypatch):
     assert synced == []  # a failed task's files are discarded, not synced
     art.write_npy(tmp_path / "c.npy", np.arange(3))  # outside a batch: fsynced at once
     assert synced and synced[0].endswith("c.npy")
+
+
+def test_png_writer_round_trips_through_pil():
+    # our own scanline writer (no filter for RGB, "up" for depth: uint8 wrap-around) must read
+    # back bit-exact in any PNG reader; masks are 1-bit
+    import io
+
+    from PIL import Image
+
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, (31, 45, 3), dtype=np.uint8)
+    grey = rng.integers(0, 256, (31, 45), dtype=np.uint8)
+    mask = rng.random((31, 45)) > 0.5
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(art.encode_png(rgb)))), rgb)
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(art.encode_png(grey)))), grey)
+    im = Image.open(io.BytesIO(art.encode_mask(mask)))
+    assert im.mode == "1" and np.array_equal(np.asarray(im), mask)
+    depth = np.where(mask, rng.uniform(2.0, 4.0, mask.shape), 0.0).astype(np.float32)
+    data, offset, step = art.encode_depth(depth)
+    back = art.read_depth_bytes(data)
+    assert np.array_equal(back > 0, mask) and np.abs(back - depth).max() <= step / 2 + 1e-6

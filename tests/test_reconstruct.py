@@ -304,3 +304,17 @@ def test_export_table_and_readme_example(rendered, tiny_dinov3, monkeypatch):
     exec(compile(code, "README example", "exec"), scope)
     assert scope["points"].shape[1] == 4 and scope["images"].shape[0] == VIEWS and scope["K"].shape == (VIEWS, 3, 3)
     assert pq.read_table(path).num_rows == 7
+
+
+def test_hull_reads_only_masks_and_cameras(rendered, monkeypatch):
+    # decoding every view's depth and RGB was a third of the hull backend's time on corals
+    r = runner(rendered, "reconstruct.backend=hull")
+
+    def refuse(*_a, **_k):
+        raise AssertionError("the hull backend read an image or a depth map")
+
+    monkeypatch.setattr(art, "read_depth", refuse)
+    monkeypatch.setattr(art, "read_image", refuse)
+    inp = next(i for i in r.inputs("reconstruct")).inp
+    res = reconstruct.run(inp, reconstruct.ReconstructConfig(backend="hull"), np.random.default_rng(0))
+    assert res.artifacts

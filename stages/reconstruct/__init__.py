@@ -190,13 +190,15 @@ def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu
     return BACKENDS[backend].infer(model_obj, views, device, load_images)
 
 
-def load_views(inp) -> list[View]:
-    """The asset's rendered views, in view order, from the ``views`` table."""
+def load_views(inp, images: bool = True, depths: bool = True) -> list[View]:
+    """The asset's rendered views, in view order, from the ``views`` table
+    (``images`` / ``depths`` False: those are not read, for a backend that needs
+    only masks and cameras; decoding them was a third of the hull backend's time)."""
     views = []
     for v in sorted(inp.tables["views"], key=lambda r: r["view"]):
-        img = art.read_image(inp.path("render", v["image"])) if v.get("image") else None  # render.outputs
+        img = art.read_image(inp.path("render", v["image"])) if images and v.get("image") else None  # render.outputs
         mask = art.read_mask(inp.path("render", v["mask"])) if v.get("mask") else None
-        depth_map = art.read_depth(inp.path("render", v["depth"])) if v.get("depth") else None
+        depth_map = art.read_depth(inp.path("render", v["depth"])) if depths and v.get("depth") else None
         K = np.array(v["K"]).reshape(3, 3) if v.get("K") is not None else None
         c2w = np.array(v["c2w"]).reshape(4, 4) if v.get("c2w") is not None else None
         views.append(View(img, mask, depth_map, K, c2w))
@@ -235,23 +237,25 @@ def surface_error(tree, pts: np.ndarray, counts: dict) -> tuple[float | None, fl
 
 
 def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
-    views = load_views(inp)
-    if not views:
+    table = inp.tables["views"]
+    if not table:
         raise Rejected("no_views", "the asset has no rendered views")
     if cfg.samples_per_count < 1:
         raise Rejected("bad_config", "reconstruct.samples_per_count must be >= 1")
     backend = BACKENDS[cfg.backend]
-    if any(v.mask is None for v in views):
+    if any(not v.get("mask") for v in table):
         raise Rejected("no_masks", "every backend needs the views' masks: keep mask in render.outputs")
-    if backend.load is not None and any(v.image is None for v in views):
+    images = backend.load is not None or backend.needs_images
+    if images and any(not v.get("image") for v in table):
         raise Rejected("no_images", f"the {cfg.backend} backend needs the views' images: keep rgb in render.outputs")
+    if backend.needs_depth and any(not v.get("depth") for v in table):
+        raise Rejected("no_depth", f"the {cfg.backend} backend needs rendered depth maps "
+                       "(real photos have none: use hull or a model)")
+    views = load_views(inp, images=images, depths=backend.needs_depth)
     if backend.needs_cameras and any(v.K is None or v.c2w is None for v in views):
         raise Rejected("no_cameras", f"the {cfg.backend} backend needs every view's camera "
                        "(a photo scene's cameras.json must name every image; without one the sfm stage "
                        "recovers them; or use mapanything or vggt)")
-    if backend.needs_depth and any(v.depth is None for v in views):
-        raise Rejected("no_depth", f"the {cfg.backend} backend needs rendered depth maps "
-                       "(real photos have none: use hull or a model)")
     ids = sorted(int(v["view"]) for v in inp.tables["views"])
     pos = {vid: i for i, vid in enumerate(ids)}
     sets = draw_view_sets(ids, cfg.view_counts, cfg.samples_per_count, rng)

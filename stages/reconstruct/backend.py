@@ -68,7 +68,10 @@ class Backend:
     needs_cameras : bool
       Every view must carry K and c2w (else the asset is rejected ``no_cameras``).
     needs_depth : bool
-      Every view must carry a depth map (else rejected ``no_depth``).
+      Every view must carry a depth map (else rejected ``no_depth``); read only then.
+    needs_images : bool
+      The views' RGB images are read for ``predict`` (model backends, with
+      ``load``, always get them); else only masks and cameras are read.
     requires : tuple of str
       Modules it imports (checked before the first asset).
     install : str
@@ -89,6 +92,7 @@ class Backend:
     predict: Callable[..., Prediction]
     needs_cameras: bool = False
     needs_depth: bool = False
+    needs_images: bool = False
     requires: tuple = ()
     install: str = ""
     preflight: Callable | None = None
