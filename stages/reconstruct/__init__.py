@@ -60,8 +60,6 @@ ARTIFACT = "points.npy"
 DRAW_ATTEMPTS = 1000
 #: Cloud points (seeded subset) whose distance to the ground-truth surface is measured per sample.
 SURFACE_ERROR_POINTS = 1000
-#: Seeded samples of the ground-truth surface the error is measured against.
-SURFACE_SAMPLES = 200_000
 
 
 @dataclass(frozen=True)
@@ -206,10 +204,9 @@ def load_views(inp, images: bool = True, depths: bool = True) -> list[View]:
 
 
 def _gt_surface(inp):
-    """A KD-tree over seeded samples of the normalized ground-truth surface, or None
-    when the asset has no ground truth upstream."""
-    import trimesh
-    from scipy.spatial import cKDTree
+    """The normalized ground-truth surface as libigl's AABB tree (with its vertices
+    and faces), or None when the asset has no ground truth upstream."""
+    import igl
 
     from stages.watertight import ARTIFACT as WATERTIGHT  # the artifact-name constant only
 
@@ -218,21 +215,25 @@ def _gt_surface(inp):
         norm = inp.rows["normalize"]
     except (KeyError, FileNotFoundError):
         return None
-    mesh = trimesh.Trimesh((v - np.asarray(norm["center"])) * float(norm["scale"]), f, process=False)
-    pts, _ = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=0)
-    return cKDTree(np.concatenate([pts, mesh.vertices]))
+    v = np.ascontiguousarray((v - np.asarray(norm["center"])) * float(norm["scale"]), np.float64)
+    f = np.ascontiguousarray(f, np.int64)
+    tree = igl.AABB()
+    tree.init(v, f)
+    return tree, v, f
 
 
-def surface_error(tree, pts: np.ndarray, counts: dict) -> tuple[float | None, float | None]:
-    """(median, 90th percentile) distance of cloud points, mapped back to the normalized
-    frame, to the ground-truth surface (its nearest of ``SURFACE_SAMPLES`` seeded surface
-    samples: exact to about their spacing, ~0.003 on a unit-diameter object): few-view
-    clouds are coarse, and this says how much."""
-    if tree is None or len(pts) == 0:
+def surface_error(gt, pts: np.ndarray, counts: dict) -> tuple[float | None, float | None]:
+    """(median, 90th percentile) exact distance of ``SURFACE_ERROR_POINTS`` cloud points,
+    mapped back to the normalized frame, to the ground-truth surface: few-view clouds
+    are coarse, and this says how much. (It was the nearest of 200k surface samples,
+    exact to their spacing and a fifth of the hull backend's time on corals.)"""
+    if gt is None or len(pts) == 0:
         return None, None
+    tree, v, f = gt
     rng = np.random.default_rng(0)
     sub = pts[rng.choice(len(pts), size=min(SURFACE_ERROR_POINTS, len(pts)), replace=False), :3].astype(np.float64)
-    d, _ = tree.query(sub / counts["cloud_scale_factor"] + np.asarray(counts["centroid"]))
+    d2, _, _ = tree.squared_distance(v, f, sub / counts["cloud_scale_factor"] + np.asarray(counts["centroid"]))
+    d = np.sqrt(np.asarray(d2))
     return float(np.median(d)), float(np.percentile(d, 90))
 
 
