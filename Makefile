@@ -40,7 +40,7 @@ lint: setup
 # (make fixtures UPDATE=1 rewrites the goldens: review them as a diff)
 fixtures: setup
 	rm -rf $(FIXTURES)
-	$(BIN)/python -m pipeline.fixtures --out $(FIXTURES) $(if $(UPDATE),--update,)
+	$(BIN)/python tests/make_fixtures.py --out $(FIXTURES) $(if $(UPDATE),--update,)
 
 bench: setup
 	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

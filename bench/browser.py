@@ -1,6 +1,6 @@
 """Time for the card's page to show its first grid page, in headless Chromium (the system's).
 
-A synthetic card of N assets (rows and tiny thumbnails only, ``pipeline.browser.write_synthetic``)
+A synthetic card of N assets (rows and tiny thumbnails only, ``pipeline.card.browser.write_synthetic``)
 is opened from ``file://``; the figure is the time from navigation start to the first grid page
 drawn (the page's own ``performance.now()`` mark, and the wall clock around ``goto``), then to
 every row loaded (filters see all of them). Baseline in the same run: the same rows in one data
@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pipeline import browser
+from pipeline.card import browser
 
 TARGET_S = 3.0
 

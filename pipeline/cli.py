@@ -17,14 +17,12 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from manifests.io import ManifestError, RunConflict
-from pipeline.config import ConfigError, check_out, load_domain
+from pipeline.config import check_out, load_domain
 from pipeline.dataset import Dataset
+from pipeline.errors import USER_ERRORS, ConfigError
 from pipeline.progress import StageProgress
 from pipeline.registry import STAGES
 from pipeline.runner import FailFast, Runner, RunOptions
-from stages.base import ConfigValueError, Unavailable
-from stages.sources import SourceError
 
 app = typer.Typer(
     help="volsurf: build datasets of scale-normalized volume and surface area from 3D meshes.",
@@ -179,7 +177,7 @@ def _execute(stage_names: list[str], **kw) -> None:
     except FailFast as exc:
         _summary(runner)
         _fail(str(exc), 1)
-    except (ConfigError, ConfigValueError, SourceError, ManifestError, RunConflict, Unavailable) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     _summary(runner)
 
@@ -256,10 +254,8 @@ def export_cmd(
 ):
     """Write the trainer table dataset.parquet (one row per sample: ground truth, views, points, features,
     split), and with --format an hf or webdataset copy."""
-    from pipeline.export import export, export_as
-    from pipeline.exports import FORMATS
-    from pipeline.qa import load_qa
-    from pipeline.splits import SplitError
+    from pipeline.card.qa import load_qa
+    from pipeline.export import FORMATS, export, export_as
 
     bad = [r for r in (require or []) if r != "features"]
     try:
@@ -272,7 +268,7 @@ def export_cmd(
         marks = load_qa(qa, ds.domain.name) if qa is not None else None
         table, path = export(ds, ds.domain.export, require_features="features" in (require or []), qa=marks)
         folder = export_as(ds, table, fmt, ds.domain.export)
-    except (ConfigError, SourceError, ManifestError, SplitError, Unavailable) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     splits = table.column("split").to_pylist()
     feats = sum(table.column("has_features").to_pylist())
@@ -303,7 +299,7 @@ def card_cmd(
         ds = reader(domain, out, source, set_)
         check_out(ds.root)
         folder = write_card(ds, status(ds))
-    except (ConfigError, SourceError, ManifestError) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     console.print(
         f"wrote {folder}/index.html (open it in a browser), card.md, histograms.png, volume_area.png, "
@@ -327,8 +323,6 @@ def view_cmd(
 ):
     """Write a Rerun recording (.rrd) of one asset: GT mesh, cameras as pinholes, images, masks, depth, point cloud."""
     from pipeline.view import (
-        AssetNotFound,
-        ViewUnavailable,
         require_rerun,
         resolve_asset,
         spawn_viewer,
@@ -343,7 +337,7 @@ def view_cmd(
         info = write_recording(ds, full, path)
         if spawn:
             spawn_viewer(path)
-    except (ConfigError, SourceError, ManifestError, ViewUnavailable, AssetNotFound) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     console.print(
         f"wrote {path}: {'mesh, ' if info['mesh'] else ''}{info['cameras']} cameras, {info['images']} images, "
@@ -365,7 +359,7 @@ def status_cmd(
     try:
         ds = reader(domain, out, source, set_)
         rows = status(ds)
-    except (ConfigError, SourceError, ManifestError) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     table = Table(title=f"{ds.domain.name} — {ds.root}", show_edge=False)
     for col in ("stage", "ok", "rejected", "failed", "pending", "stale", "yield", "top reasons"):
@@ -395,7 +389,7 @@ def failures_cmd(
     try:
         ds = reader(domain, out, source, set_)
         groups = failures(ds)
-    except (ConfigError, SourceError, ManifestError) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     if not groups:
         console.print(f"{ds.root}: no failed assets", highlight=False)
@@ -436,7 +430,7 @@ def validate_cmd(
     try:
         ds = reader(domain, out, None, set_)
         problems = validate(ds)
-    except (ConfigError, SourceError) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc), 2)
     if problems:
         for p in problems:

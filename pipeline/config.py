@@ -18,16 +18,14 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline import splits
+from pipeline.errors import ConfigError, SplitError
 from pipeline.executors import EXECUTORS
 from stages.base import ConfigValueError, check_config, option
 
 DOMAINS_DIR = Path(__file__).with_name("domains")
 #: A domain name: it becomes the folder OUT/<name>, so no separators, no leading dot.
 PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,99}")
-
-
-class ConfigError(Exception):
-    """A domain preset or a ``--set`` override is invalid."""
 
 
 def _default_workers() -> int:
@@ -100,6 +98,25 @@ class RunnerConfig:
             flush_rows=(1, None),
             flush_seconds=(0.0, None),
         )
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """``volsurf export``'s settings (``[export]``): the split and the shard size."""
+
+    split_seed: int = option(42, "Seed of the split (the paper's 42).")
+    shares: dict = option(dict(splits.DEFAULT_SHARES), "Share of assets per split, summing to 1 "
+                          "(the paper's 80/20, no test).")
+    group_by: str = option("", "Trainer-table column whose values never straddle splits (e.g. family); "
+                           "empty: per asset.")
+    shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
+
+    def __post_init__(self):
+        check_config(self, "export", shard_mb=(1e-3, None))
+        try:
+            splits.check_shares(self.shares)
+        except SplitError as exc:
+            raise ConfigValueError(str(exc)) from exc
 
 
 @dataclass
@@ -340,7 +357,6 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
             if preset not in st.presets:
                 raise ConfigError(f"{path} [{n}]: unknown preset {preset!r}; known: {', '.join(st.presets)}")
             tables[n] = {**st.presets[preset], **tables[n]}
-    from pipeline.export import ExportConfig
 
     runner = build_config(RunnerConfig, tables.pop("runner"), f"{path} [runner]")
     export = build_config(ExportConfig, tables.pop("export"), f"{path} [export]")

@@ -21,12 +21,14 @@ of it.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from manifests import io as mio
 from manifests.schemas import DONE_STATUSES, STATUS_OK, table_schema
-from pipeline.config import ConfigError, DomainConfig
+from pipeline.config import DomainConfig
+from pipeline.errors import ConfigError
 from pipeline.keys import asset_seed, stage_key
 from pipeline.registry import STAGES, chain, domain_stages
 from stages.base import AssetInput
@@ -197,3 +199,28 @@ class Dataset:
         if limit is not None:
             items = items[:limit]
         return items
+
+
+def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
+    """Per stage: (bytes on disk of the current ok rows' artifact folders, number of those assets)."""
+    out = {}
+    for st in ds.stages:
+        total, n = 0, 0
+        for asset_id, row in ds.current_rows(st.name).items():
+            if row["status"] == STATUS_OK and row.get("artifacts"):
+                total += folder_bytes(ds.asset_dir(st.name, asset_id))
+                n += 1
+        out[st.name] = (total, n)
+    return out
+
+
+def folder_bytes(folder) -> int:
+    """Bytes of the files under ``folder`` (0 when absent)."""
+    total = 0
+    for dirpath, _, files in os.walk(folder):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(dirpath, f))
+            except OSError:
+                pass
+    return total

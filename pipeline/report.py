@@ -10,8 +10,8 @@ import pyarrow as pa
 
 from manifests import io as mio
 from manifests.schemas import COMMON_NAMES, DONE_STATUSES, REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
-from pipeline.config import ConfigError
 from pipeline.dataset import KEY_FILE, Dataset
+from pipeline.errors import ConfigError
 from stages.sources import SourceError
 
 
@@ -69,33 +69,6 @@ def status(ds: Dataset) -> list[StageStatus]:
         s.reasons = reasons.most_common(3)
         out.append(s)
     return out
-
-
-def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
-    """Per stage: (bytes on disk of the current ok rows' artifact folders, number of those assets)."""
-    out = {}
-    for st in ds.stages:
-        total, n = 0, 0
-        for asset_id, row in ds.current_rows(st.name).items():
-            if row["status"] == STATUS_OK and row.get("artifacts"):
-                total += folder_bytes(ds.asset_dir(st.name, asset_id))
-                n += 1
-        out[st.name] = (total, n)
-    return out
-
-
-def folder_bytes(folder) -> int:
-    """Bytes of the files under ``folder`` (0 when absent)."""
-    import os
-
-    total = 0
-    for dirpath, _, files in os.walk(folder):
-        for f in files:
-            try:
-                total += os.path.getsize(os.path.join(dirpath, f))
-            except OSError:
-                pass
-    return total
 
 
 def _gave_up(row: dict | None, key: str) -> bool:

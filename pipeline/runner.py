@@ -33,12 +33,12 @@ import pyarrow as pa
 from manifests import io as mio
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline import __version__
-from pipeline.config import ConfigError, DomainConfig
-from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
+from pipeline.config import DomainConfig
+from pipeline.dataset import KEY_FILE, Dataset, Item, folder_bytes, in_shard  # noqa: F401  (in_shard: re-exported)
+from pipeline.errors import ConfigError
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
 from pipeline.keys import config_hash
 from pipeline.registry import stage_ref
-from pipeline.report import folder_bytes
 from stages import artifacts as art
 from stages.base import Unavailable, require
 

@@ -23,14 +23,12 @@ from __future__ import annotations
 import hashlib
 import math
 
+from pipeline.errors import SplitError
+
 #: The paper's default: 80/20 train/validation, no test split.
 DEFAULT_SHARES = {"train": 0.8, "val": 0.2, "test": 0.0}
 #: Shares must sum to 1 within this.
 SHARE_SUM_TOL = 1e-6
-
-
-class SplitError(ValueError):
-    """Shares that do not describe a split (negative, not summing to 1)."""
 
 
 def check_shares(shares: dict) -> dict[str, float]:

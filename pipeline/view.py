@@ -25,19 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from manifests.schemas import STATUS_OK
+from pipeline.errors import AssetNotFound, ViewUnavailable
 
 INSTALL = "pip install 'volsurf[view]'   (or: pip install rerun-sdk)"
 APPLICATION_ID = "volsurf"
 #: Points drawn at most (a seeded, evenly spaced subsample above it).
 MAX_POINTS = 200_000
-
-
-class ViewUnavailable(Exception):
-    """The viewer's optional dependency is not installed."""
-
-
-class AssetNotFound(Exception):
-    """No asset (or several) match the given id."""
 
 
 def require_rerun():
@@ -81,7 +74,6 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
     """
     rr = require_rerun()
     from stages import artifacts as art
-    from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
 
     asset_id = resolve_asset(ds, asset_id)
     root = ds.root
@@ -97,7 +89,7 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
     scale = float(norm["scale"]) if norm else 1.0
     wt = _ok(rows.get("watertight", {}), asset_id)
     if wt is not None:
-        v, f = art.read_mesh(ds.asset_dir("watertight", asset_id) / WATERTIGHT_ARTIFACT)
+        v, f = art.read_mesh(ds.asset_dir("watertight", asset_id) / art.WATERTIGHT_ARTIFACT)
         import trimesh
 
         vn = (v - center) * scale

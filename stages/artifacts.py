@@ -46,6 +46,26 @@ import numpy as np
 
 from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 
+# ---------------------------------------------------------------- names
+# Every artifact and scene file name a stage writes or another reads, defined once here, so a stage never
+# imports another stage for a constant.
+#: ingest: the parsed mesh (+z up, source units).
+MESH_ARTIFACT = "mesh.npz"
+#: ingest: the folder holding the asset's kept copy of its source file(s) (and a photo scene's files).
+SOURCE_DIR = "source"
+#: watertight: the closed mesh the labels are measured on.
+WATERTIGHT_ARTIFACT = "watertight.npz"
+#: sfm: the recovered cameras; also the name of a photo scene's own cameras file.
+CAMERAS_FILE = "cameras.json"
+#: a photo scene's text prompt (the segmenter's class name).
+PROMPT_FILE = "prompt.txt"
+#: segment: the per-photo boxes and mask sources.
+SEGMENTS_FILE = "segments.json"
+#: reconstruct: the per-sample point clouds.
+POINTS_ARTIFACT = "points.npy"
+#: features: the per-view DINO features.
+FEATURES_ARTIFACT = "features.npy"
+
 #: File suffix of a depth map written by :func:`write_depth`.
 DEPTH_SUFFIX = ".png"
 #: Depth quantization step, normalized units (the object's diameter is 1): the

@@ -38,7 +38,7 @@ from stages.base import (
     require,
 )
 
-ARTIFACT = "features.npy"
+ARTIFACT = art.FEATURES_ARTIFACT
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 HOW_TO = (

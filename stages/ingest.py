@@ -44,8 +44,8 @@ from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_i
     texture_image,
 )
 
-MESH_ARTIFACT = "mesh.npz"
-SOURCE_DIR = "source"
+MESH_ARTIFACT = art.MESH_ARTIFACT
+SOURCE_DIR = art.SOURCE_DIR
 UP_AXES = ("auto", "y", "z")
 #: Formats whose specification fixes +y up (glTF 2.0, section 3.4).
 Y_UP_FORMATS = (".glb", ".gltf")

@@ -45,8 +45,6 @@ from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, check_config, option
 from stages.geometry import winding
 from stages.geometry.raycast import ray_volume
-from stages.ingest import MESH_ARTIFACT  # artifact-name constants only
-from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
 
 #: An axis with more than this share of invalid rays is left out of the median.
 MAX_INVALID_SHARE = 0.5
@@ -138,7 +136,7 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
     norm = inp.rows["normalize"]
     wt = inp.rows["watertight"]
     center, scale = np.asarray(norm["center"], np.float64), float(norm["scale"])
-    v, f = art.read_mesh(inp.artifact("watertight", WATERTIGHT_ARTIFACT))
+    v, f = art.read_mesh(inp.artifact("watertight", art.WATERTIGHT_ARTIFACT))
     vn = (v - center) * scale
     volume, area = signed_volume(vn, f), surface_area(vn, f)
     cols = {
@@ -156,7 +154,7 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
         "surface_distance": None if wt.get("surface_distance_src") is None else wt["surface_distance_src"] * scale,
         "ray_grid": cfg.ray_grid,
     }
-    sv, sf = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
+    sv, sf = art.read_mesh(inp.artifact("ingest", art.MESH_ARTIFACT))
     src = trimesh.Trimesh((sv - center) * scale, sf, process=False)
     cols["area_source"] = surface_area(src.vertices, src.faces)
     cols["area_ratio"] = area / cols["area_source"] if cols["area_source"] > 0 else None

@@ -31,7 +31,6 @@ from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, check_config, option
 from stages.geometry.sphere import minimum_sphere
-from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT  # the artifact-name constant only
 
 METHODS = ("sphere", "aabb", "pca_obb", "min_obb")
 
@@ -111,7 +110,7 @@ def reference(points: np.ndarray, method: str, seed: int) -> tuple[np.ndarray, f
 
 
 def run(inp, cfg: NormalizeConfig, rng) -> StageResult:
-    v, _ = art.read_mesh(inp.artifact("watertight", WATERTIGHT_ARTIFACT))
+    v, _ = art.read_mesh(inp.artifact("watertight", art.WATERTIGHT_ARTIFACT))
     keep, nsub = outlier_mask(v, cfg.outlier_method, cfg.outlier_sigma, cfg.outlier_subset, rng)
     cols = {
         "normalization": cfg.method,

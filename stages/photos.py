@@ -11,13 +11,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from stages import artifacts as art
+
 #: The ingest stage's copy of the scene folder (``stages.ingest.SOURCE_DIR``).
-SOURCE_DIR = "source"
+SOURCE_DIR = art.SOURCE_DIR
 #: The segment stage's per-image record (box, score, mask area).
-SEGMENTS = "segments.json"
+SEGMENTS = art.SEGMENTS_FILE
 SUFFIXES = (".png", ".jpg", ".jpeg")  # stages.sources.PHOTO_SUFFIXES
-CAMERAS_FILE = "cameras.json"
-PROMPT_FILE = "prompt.txt"
+CAMERAS_FILE = art.CAMERAS_FILE
+PROMPT_FILE = art.PROMPT_FILE
 
 
 def photo_domain(domain) -> bool:
@@ -54,7 +56,6 @@ def segments(inp) -> dict:
     """The segment stage's per-image record ({} when it predicted nothing)."""
     if "segment" not in inp.artifact_dirs or not inp.path("segment", SEGMENTS).is_file():
         return {}
-    from stages import artifacts as art
 
     return art.read_json(inp.path("segment", SEGMENTS))
 

@@ -42,7 +42,7 @@ from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 from stages.photos import has_cameras, is_photo, photo_domain, scene_dir, view_masks
 
-ARTIFACT = "cameras.json"
+ARTIFACT = art.CAMERAS_FILE
 INSTALL = "pip install pycolmap (or the photos extra: pip install 'volsurf[photos]')"
 #: A sparse point is on the object when it falls inside the mask in this share of the views that see it.
 OBJECT_POINT_AGREEMENT = 0.9

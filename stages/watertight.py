@@ -52,9 +52,8 @@ from stages import artifacts as art
 from stages.base import ConfigValueError, Rejected, Stage, StageFailure, StageResult, check_config, option
 from stages.geometry import repair, winding
 from stages.geometry.remesh import remesh
-from stages.ingest import MESH_ARTIFACT  # the artifact-name constant only
 
-ARTIFACT = "watertight.npz"
+ARTIFACT = art.WATERTIGHT_ARTIFACT
 TIERS = ("closed", "repair", "remesh", "manifoldplus")
 #: Mean thickness 2V/A below this share of the bounding-box diagonal: a
 #: zero-volume sheet, rejected ``flat``.
@@ -380,7 +379,7 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, tol: float, n:
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:
-    v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
+    v, f = art.read_mesh(inp.artifact("ingest", art.MESH_ARTIFACT))
     for t in cfg.tiers:
         if t not in TIERS:
             raise StageFailure("bad_config", f"unknown watertight tier {t!r}; known: {TIERS}")

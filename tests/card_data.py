@@ -84,6 +84,6 @@ def tiny_card(tiny_dataset):
 
 def data_payload(path: Path):
     """The (kind, key, payload) of a card data script (``VOLSURF_DATA(kind, key, payload);``)."""
-    from pipeline.browser import read_data
+    from pipeline.card.browser import read_data
 
     return read_data(path)

@@ -16,7 +16,7 @@ from card_data import GOOD, card_copy, cli_args
 from PIL import Image
 from typer.testing import CliRunner
 
-from pipeline import browser
+from pipeline.card import browser
 from pipeline.cli import app
 from pipeline.export import QA_METADATA_KEY
 

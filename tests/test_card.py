@@ -11,10 +11,10 @@ from card_data import GOOD, card_copy, cli_args, data_payload
 from PIL import Image
 from typer.testing import CliRunner
 
-from pipeline import browser, plots
+from pipeline.card import browser, plots
+from pipeline.card.qa import QA_FILE, QaError, load_qa
 from pipeline.cli import app
 from pipeline.export import QA_METADATA_KEY
-from pipeline.qa import QA_FILE, QaError, load_qa
 from stages.render import SATURATED_VIEW_SHARE, view_flags
 
 cli = CliRunner()
@@ -178,7 +178,7 @@ def test_card_shows_qa_marks_from_card_folder(tiny_dataset, tmp_path):
 
 
 def test_gallery_renders_the_good_meshes_when_one_cannot_be_drawn(tiny_dataset, tmp_path):
-    from pipeline.gallery import render_many
+    from pipeline.card.gallery import render_many
 
     ds = tiny_dataset[0]
     good = [ds.asset_dir("ingest", a) / "mesh.npz" for a, r in sorted(ds.current_rows("ingest").items())

@@ -5,11 +5,10 @@ from __future__ import annotations
 import json
 import shutil
 
+import make_fixtures as fixtures
 import numpy as np
 import pytest
 from PIL import Image
-
-from pipeline import fixtures
 
 
 @pytest.fixture(scope="module")

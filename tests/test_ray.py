@@ -231,7 +231,7 @@ def test_killing_the_driver_then_rerunning_resumes(cluster, probe_preset, tmp_pa
 
 
 def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_preset, tmp_path):
-    from pipeline.executors_ray import ClusterError, node_check
+    from pipeline.executors.ray import ClusterError, node_check
 
     preset = probe_preset(count=2, runner='memory_mb = 100000000\nexecutor = "ray"\n')
     with pytest.raises(ClusterError, match="runner.memory_mb"):

@@ -49,7 +49,7 @@ def noise_texture(size: int = 512, seed: int = 0) -> np.ndarray:
 def photograph(mesh_file, folder, with_cameras: bool, with_masks: bool = True, with_mesh: bool = True) -> dict:
     """30 views around the mesh in its own units, as a photo scene; returns the true cameras."""
     pieces = [(v, f, {**m, "image": noise_texture()} if m["kind"] == "image" else m, n)
-              for v, f, m, n in render._pieces_from_source(mesh_file)]
+              for v, f, m, n in render.pieces_from_source(mesh_file)]
     allv = np.concatenate([p[0] for p in pieces])
     center, diam = (allv.min(0) + allv.max(0)) / 2, float(np.linalg.norm(allv.max(0) - allv.min(0)))
     light = render.sample_lighting(render.RenderConfig(), np.random.default_rng(0))

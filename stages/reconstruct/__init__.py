@@ -55,7 +55,7 @@ __all__ = ["ARTIFACT", "BACKENDS", "Backend", "FIELDS", "HULL_HALF_WIDTH", "Pred
            "SAMPLE_FIELDS", "View", "aggregate", "draw_view_sets", "load_model", "load_views", "mapanything_prediction",
            "predict_depth", "predict_hull", "predict_model", "preflight", "register_backend", "run", "vggt_prediction"]
 
-ARTIFACT = "points.npy"
+ARTIFACT = art.POINTS_ARTIFACT
 #: Attempts at drawing a view set not drawn before for the same count.
 DRAW_ATTEMPTS = 1000
 #: Cloud points (seeded subset) whose distance to the ground-truth surface is measured per sample.
@@ -208,10 +208,8 @@ def _gt_surface(inp):
     and faces), or None when the asset has no ground truth upstream."""
     import igl
 
-    from stages.watertight import ARTIFACT as WATERTIGHT  # the artifact-name constant only
-
     try:
-        v, f = art.read_mesh(inp.artifact("watertight", WATERTIGHT))
+        v, f = art.read_mesh(inp.artifact("watertight", art.WATERTIGHT_ARTIFACT))
         norm = inp.rows["normalize"]
     except (KeyError, FileNotFoundError):
         return None

@@ -17,6 +17,9 @@ Artifacts per asset, each chosen by ``render.outputs``: ``images/NNN.png``
 (RGB), ``masks/NNN.png`` (1-bit, 1 = object), ``depth/NNN.png`` (16-bit,
 normalized units through the row's ``depth_offset`` and ``depth_step``, 0
 off-object), all written and read through :mod:`stages.artifacts`.
+
+The package, by job: ``renderer`` (VTK drawing and the self-test), ``views`` (per-view flags), ``adopt``
+(photo scenes become views); here the config, presets, sampling and the stage itself.
 """
 
 from __future__ import annotations
@@ -30,24 +33,33 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import ConfigValueError, Rejected, Stage, StageResult, Unavailable, check_config, option
+from stages.base import ConfigValueError, Rejected, Stage, StageResult, check_config, option
 from stages.geometry import cameras
-from stages.ingest import MESH_ARTIFACT, SOURCE_DIR  # artifact-name constants only
-from stages.sources import load_contained, texture_image
-
-INSTALL_HINT = (
-    "no working off-screen OpenGL for VTK. VTK's wheels render through EGL or OSMesa: install Mesa's EGL and "
-    "software driver (Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri; Fedora: dnf install mesa-libEGL "
-    "mesa-dri-drivers) or OSMesa (apt-get install libosmesa6), or on a GPU box the NVIDIA driver with its EGL library"
+from stages.render.adopt import FRAME_MESH, FRAME_SFM, adopt_photos
+from stages.render.renderer import (
+    INSTALL_HINT,
+    NEUTRAL_COLOR,
+    SELFTEST_TIMEOUT_S,
+    Renderer,
+    pieces_from_source,
+    preflight,
+    up_rotation,
 )
-NEUTRAL_COLOR = (0.7, 0.7, 0.7)
+from stages.render.views import DEFAULT_MIN_COVERAGE, SATURATED_VIEW_SHARE, mask_qa, view_flags
+
+__all__ = [
+    "FRAME_MESH",
+    "FRAME_SFM",
+    "INSTALL_HINT",
+    "NEUTRAL_COLOR",
+    "SELFTEST_TIMEOUT_S",
+    "mask_qa",
+    "adopt_photos",
+]
+
 #: What ``render.outputs`` can name (each view's RGB image, mask and depth map).
 OUTPUTS = ("rgb", "mask", "depth")
 #: Views whose mask covers less than this share of the image are "empty".
-DEFAULT_MIN_COVERAGE = 0.002
-#: A view is "saturated" when more than this share of its mask's pixels is
-#: white (255 in all channels): flagged and counted, never fixed or rejected.
-SATURATED_VIEW_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -288,211 +300,23 @@ def sample_lighting(cfg: RenderConfig, rng) -> dict:
     }
 
 
-# ------------------------------------------------------------------ geometry
-def _pieces_from_source(path: Path, folder: Path | None = None):
-    """(vertices, faces, material dict) per textured geometry of a source file.
-
-    The parser reads only files inside ``folder`` (the asset's copy of its
-    source; default: the file's own folder).
-    """
-    folder = Path(path).parent if folder is None else Path(folder)
-    import trimesh
-
-    scene, _ = load_contained(path, [p for p in folder.rglob("*") if p.is_file() and not p.is_symlink()])
-    out = []
-    for g in scene.dump(concatenate=False):
-        if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
-            continue
-        mat = {"kind": "neutral"}
-        vis = g.visual
-        if vis.kind == "texture" and vis.uv is not None and len(vis.uv) == len(g.vertices):
-            m = vis.material
-            img = texture_image(m)
-            if img is not None:
-                mat = {"kind": "image", "uv": np.asarray(vis.uv, float), "image": np.asarray(img.convert("RGB"))}
-            else:
-                color = getattr(m, "baseColorFactor", None)
-                if color is None:
-                    color = getattr(m, "diffuse", None)
-                if color is not None:
-                    c = np.asarray(color, float)[:3]
-                    mat = {"kind": "color", "color": tuple((c / 255.0 if c.max() > 1 else c).tolist())}
-        elif vis.kind == "vertex":
-            mat = {"kind": "vertex_color", "colors": np.asarray(vis.vertex_colors)[:, :3]}
-        elif vis.kind == "face":
-            fc = np.asarray(vis.face_colors)[:, :3]
-            if len(np.unique(fc, axis=0)) > 1:
-                mat = {"kind": "face_color", "colors": fc}
-        out.append((np.asarray(g.vertices, float), np.asarray(g.faces), mat, np.asarray(g.vertex_normals)))
-    return out
-
-
-def up_rotation(ingest_row: dict) -> np.ndarray:
-    """R (3, 3) that ingest turned the source +z up with (its ``up_rotation``; identity when absent)."""
-    r = ingest_row.get("up_rotation")
-    return np.eye(3) if r is None else np.asarray(r, float).reshape(3, 3)
-
-
 def load_pieces(inp) -> list:
     """The asset's renderable pieces: the textured source, else the ingest mesh."""
     ing = inp.rows["ingest"]
-    src_dir = inp.path("ingest", SOURCE_DIR)
+    src_dir = inp.path("ingest", art.SOURCE_DIR)
     if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
         main = src_dir / (ing.get("source_file") or Path(ing["source_path"]).name)
         R = up_rotation(ing)  # the source file is in its own frame; ingest measured it +z up
-        return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in _pieces_from_source(main, src_dir)]
+        return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in pieces_from_source(main, src_dir)]
     import trimesh
 
-    v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
-    colors = art.read_mesh_colors(inp.artifact("ingest", MESH_ARTIFACT))
+    v, f = art.read_mesh(inp.artifact("ingest", art.MESH_ARTIFACT))
+    colors = art.read_mesh_colors(inp.artifact("ingest", art.MESH_ARTIFACT))
     colors = colors[:, :3] if colors is not None else None
     mat = {"kind": "vertex_color", "colors": colors} if colors is not None else {"kind": "neutral"}
     return [(v, f, mat, np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals))]
 
 
-# ------------------------------------------------------------------ rendering
-class Renderer:
-    """One off-screen window reused for every view of an asset.
-
-    Parameters
-    ----------
-    pieces : list
-      (vertices (n, 3) in the normalized frame, faces, material, normals).
-    lighting : dict
-      From :func:`sample_lighting`.
-    """
-
-    def __init__(self, pieces, lighting: dict, width: int, height: int, opacity: float = 1.0):
-        import pyvista as pv
-
-        self.w, self.h = width, height
-        self.pl = pv.Plotter(off_screen=True, window_size=(width, height), lighting="none")
-        # no multisampling: a resolved multisample z-buffer takes its depth from a
-        # sample off the pixel centre, which shifted masks by ~0.3 px against K
-        self.pl.ren_win.SetMultiSamples(0)
-        self.pl.set_background("black")
-        self.kinds = set()
-        for v, f, mat, normals in pieces:
-            faces = np.hstack([np.full((len(f), 1), 3), f]).astype(np.int64).ravel()
-            poly = pv.PolyData(np.ascontiguousarray(v), faces)
-            poly.point_data["Normals"] = normals
-            poly.point_data.active_normals = normals
-            kw = dict(
-                ambient=lighting["ambient"],
-                diffuse=lighting["diffuse"],
-                specular=lighting["specular"],
-                specular_power=lighting["specular_power"],
-                opacity=opacity,
-                lighting=True,
-            )
-            kind = mat["kind"]
-            if kind == "image":
-                poly.active_texture_coordinates = mat["uv"]
-                self.pl.add_mesh(poly, texture=pv.Texture(mat["image"]), **kw)
-            elif kind in ("vertex_color", "face_color"):
-                cols = np.asarray(mat["colors"], np.uint8)
-                if kind == "vertex_color":
-                    poly.point_data["rgb"] = cols
-                else:
-                    poly.cell_data["rgb"] = cols
-                self.pl.add_mesh(poly, scalars="rgb", rgb=True, **kw)
-            else:
-                self.pl.add_mesh(poly, color=mat.get("color", NEUTRAL_COLOR), **kw)
-            self.kinds.add(kind)
-        for az, el, inten in zip(lighting["azimuth"], lighting["elevation"], lighting["intensity"]):
-            d = cameras.direction(az, el)
-            self.pl.add_light(
-                pv.Light(position=tuple(d * 10.0), focal_point=(0, 0, 0), intensity=inten, light_type="scene light")
-            )
-        self.pl.render()
-        self.backend = type(self.pl.ren_win).__name__
-        import vtk
-
-        self._w2i = vtk.vtkWindowToImageFilter()
-        self._w2i.SetInput(self.pl.ren_win)
-        self._w2i.SetInputBufferTypeToRGB()
-        self._w2i.ReadFrontBufferOff()
-        self._w2i.ShouldRerenderOff()
-        self._z = vtk.vtkFloatArray()
-
-    @property
-    def material(self) -> str:
-        for k in ("image", "vertex_color", "face_color", "color"):
-            if k in self.kinds:
-                return k
-        return "neutral"
-
-    def render(self, cam: dict, extent: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rgb (H, W, 3) uint8, mask (H, W) bool, depth (H, W) float32) of one view.
-
-        ``extent``: the scene fits in a ball of this diameter around the focal
-        point (1 in the normalized frame); it sets the clipping range.
-        """
-        from vtk.util.numpy_support import vtk_to_numpy
-
-        c = self.pl.camera
-        c.position = tuple(cam["position"])
-        c.focal_point = tuple(cam["focal"])
-        c.up = tuple(-cam["c2w"][:3, 1])  # OpenCV y is down
-        c.view_angle = cam["fov_deg"]
-        near = max(cam["distance"] - extent, 1e-3 * extent)
-        far = cam["distance"] + extent
-        c.clipping_range = (near, far)
-        self.pl.ren_win.Render()
-        self._w2i.Modified()
-        self._w2i.Update()
-        rgb = vtk_to_numpy(self._w2i.GetOutput().GetPointData().GetScalars()).reshape(self.h, self.w, -1)[::-1, :, :3]
-        self.pl.ren_win.GetZbufferData(0, 0, self.w - 1, self.h - 1, self._z)
-        zb = vtk_to_numpy(self._z).reshape(self.h, self.w)[::-1]
-        n, f = c.clipping_range
-        mask = zb < 1.0
-        zn = 2.0 * zb.astype(np.float64) - 1.0
-        depth = np.where(mask, 2.0 * n * f / ((f + n) - zn * (f - n)), 0.0).astype(np.float32)
-        rgb = np.ascontiguousarray(rgb)
-        sx, sy = cam["shift"]
-        if sx or sy:
-            rgb, mask, depth = (_shift(a, sx, sy) for a in (rgb, mask, depth))
-        return rgb, mask, depth
-
-    def close(self) -> None:
-        self.pl.close()
-
-
-def _shift(a: np.ndarray, sx: int, sy: int) -> np.ndarray:
-    """Translate an image by (sx right, sy down) pixels, padding with zeros."""
-    out = np.zeros_like(a)
-    h, w = a.shape[:2]
-    ys, yd = (slice(0, h - sy), slice(sy, h)) if sy >= 0 else (slice(-sy, h), slice(0, h + sy))
-    xs, xd = (slice(0, w - sx), slice(sx, w)) if sx >= 0 else (slice(-sx, w), slice(0, w + sx))
-    out[yd, xd] = a[ys, xs]
-    return out
-
-
-def view_flags(
-    rgb: np.ndarray, mask: np.ndarray, min_coverage: float, saturated_flag_share: float = SATURATED_VIEW_SHARE
-) -> dict:
-    """Quality flags of one view: rgb (H, W, 3) uint8, mask (H, W) bool.
-
-    ``saturated_share`` / ``black_share``: share of the mask's pixels at 255
-    (resp. 0) in all channels (0 for an empty mask); ``saturated`` when the
-    first is above ``saturated_flag_share``.
-    """
-    n = int(np.count_nonzero(mask))
-    cov = n / mask.size
-    border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
-    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    every, some = r & g & b, r | g | b  # 255 in every channel / above 0 in some (20x faster than rgb[mask])
-    sat = float(np.count_nonzero(mask & (every == 255)) / n) if n else 0.0
-    blk = float(np.count_nonzero(mask & (some == 0)) / n) if n else 0.0
-    return {
-        "coverage": cov,
-        "empty": cov < min_coverage,
-        "clipped": border,
-        "black": not some.any(),
-        "saturated_share": sat,
-        "black_share": blk,
-        "saturated": sat > saturated_flag_share,
-    }
 
 
 def normalized_pieces(inp) -> list:
@@ -500,111 +324,6 @@ def normalized_pieces(inp) -> list:
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
     return [((v - c) * s, f, mat, nrm) for v, f, mat, nrm in load_pieces(inp)]
 
-
-def mask_qa(mask: np.ndarray, min_coverage: float, max_border_share: float) -> tuple[float, str | None]:
-    """(share of the image border inside the mask, QA flag): ``empty`` below
-    ``min_coverage``, ``border`` when the mask holds most of the border (a
-    segmenter that took the background), else None."""
-    border = np.concatenate([mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1]])
-    share = float(border.mean()) if border.size else 0.0
-    if mask.mean() < min_coverage:
-        return share, "empty"
-    return share, "border" if share > max_border_share else None
-
-
-#: Frames the cameras of the views live in (the ``render`` row's ``frame``).
-FRAME_MESH = "mesh_normalized"
-FRAME_SFM = "sfm_views"
-
-
-def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
-    """Real photos (the food domain) are not rendered: their images and masks
-    (the user's, else the segment stage's) become the views. Cameras from
-    ``cameras.json`` are moved into the ground-truth mesh's normalized frame
-    (position (p - center) * scale; K unchanged); cameras the sfm stage
-    recovered are already in the scene's views frame (``stages.sfm``).
-    Images without a camera (not registered by SfM) are left out."""
-    from stages.photos import has_cameras, scene_dir, view_masks
-
-    src = scene_dir(inp)
-    norm = inp.rows["normalize"]
-    c, s = np.asarray(norm["center"], float), float(norm["scale"])
-    R = up_rotation(inp.rows["ingest"])
-    if has_cameras(src):
-        cams, frame, camera_source = art.read_json(src / "cameras.json"), FRAME_MESH, "user"
-    elif "sfm" in inp.artifact_dirs and inp.path("sfm", "cameras.json").is_file():
-        cams, frame, camera_source = art.read_json(inp.path("sfm", "cameras.json")), FRAME_SFM, "sfm"
-    else:
-        cams, frame, camera_source = {}, None, None
-    artifacts, rows, bad, unregistered, sources = {}, [], 0, 0, set()
-    for i, (img_path, mask_path, mask_source, seg) in enumerate(view_masks(inp)):
-        if mask_path is None:
-            continue
-        cam = cams.get(img_path.name) if isinstance(cams, dict) else None
-        if frame == FRAME_SFM and cam is None:
-            unregistered += 1
-            continue
-        img = art.read_image(img_path)
-        mask = art.read_mask(mask_path)
-        name = f"{i:03d}"
-        artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(img, cfg.png_compression))
-        artifacts[f"masks/{name}.png"] = art.encoded(art.encode_mask(mask, cfg.png_compression))
-        K = c2w = pos = quat = None
-        if isinstance(cam, dict) and "K" in cam and "c2w" in cam:
-            M = np.array(cam["c2w"], float).reshape(4, 4)
-            if frame == FRAME_MESH:
-                M[:3] = R @ M[:3]  # into the +z-up frame the mesh was measured in
-                M[:3, 3] = (M[:3, 3] - c) * s
-            K, c2w, pos = list(map(float, cam["K"])), M.ravel().tolist(), M[:3, 3].tolist()
-            quat = cameras.quaternion(M[:3, :3]).tolist()
-        flags = view_flags(img, mask, cfg.min_coverage, cfg.saturated_flag_share)
-        border, qa = mask_qa(mask, cfg.min_coverage, cfg.max_mask_border_share)
-        bad += flags["empty"] or flags["black"]
-        sources.add(mask_source)
-        rows.append(
-            {
-                "view": i,
-                "image": f"images/{name}.png",
-                "mask": f"masks/{name}.png",
-                "depth": None,
-                "K": K,
-                "c2w": c2w,
-                "position": pos,
-                "quaternion": quat,
-                "width": img.shape[1],
-                "height": img.shape[0],
-                "shift_px": [0, 0],
-                **flags,
-                "mask_source": mask_source,
-                "mask_area": int(mask.sum()),
-                "mask_border_share": border,
-                "mask_qa": qa,
-                "box_score": seg.get("box_score"),
-            }
-        )
-    cols = {
-        "preset": "photos",
-        "views": len(rows),
-        "views_bad": bad,
-        "views_empty": sum(r["empty"] for r in rows),
-        "views_clipped": sum(r["clipped"] for r in rows),
-        "views_black": sum(r["black"] for r in rows),
-        "views_saturated": sum(r["saturated"] for r in rows),
-        "width": rows[0]["width"] if rows else None,
-        "height": rows[0]["height"] if rows else None,
-        "material": "photo",
-        "backend": "photos",
-        "mask_source": sources.pop() if len(sources) == 1 else "mixed",
-        "camera_source": camera_source,
-        "frame": frame,
-        "views_unregistered": unregistered,
-        "views_mask_qa": sum(r["mask_qa"] is not None for r in rows),
-    }
-    if not rows:
-        raise Rejected("no_photos", "no image has both a mask (masks/ or a segment.model) and a camera", cols)
-    if bad > cfg.max_bad_view_share * len(rows):
-        raise Rejected("bad_views", f"{bad} of {len(rows)} photos have an empty mask or are black", cols)
-    return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
 
 
 def run(inp, cfg: RenderConfig, rng) -> StageResult:
@@ -695,74 +414,6 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
         raise Rejected("bad_views", f"{bad} of {len(cams)} views empty, clipped or black ({json.dumps(counts)})", cols)
     return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
 
-
-def _selftest() -> dict:
-    """Render a tiny sphere here; returns the backend, raises when nothing is drawn."""
-    import pyvista as pv
-    import vtk
-
-    sphere = pv.Sphere(radius=0.5)
-    r = Renderer(
-        [
-            (
-                np.asarray(sphere.points, float),
-                sphere.faces.reshape(-1, 4)[:, 1:],
-                {"kind": "neutral"},
-                np.asarray(sphere.point_normals),
-            )
-        ],
-        {
-            "azimuth": [0.0],
-            "elevation": [45.0],
-            "intensity": [1.0],
-            "ambient": 0.2,
-            "diffuse": 0.8,
-            "specular": 0.0,
-            "specular_power": 1.0,
-        },
-        32,
-        24,
-    )
-    pos = np.array([3.0, 0.0, 0.0])
-    cam = dict(
-        position=pos,
-        focal=np.zeros(3),
-        c2w=cameras.look_at(pos, np.zeros(3), np.array([0, 0, 1.0])),
-        fov_deg=30.0,
-        distance=3.0,
-        shift=(0, 0),
-    )
-    rgb, mask, _ = r.render(cam)
-    backend = r.backend
-    r.close()
-    if not mask.any() or rgb.max() == 0:
-        raise RuntimeError(f"the self-test scene rendered empty with {backend}")
-    return {"backend": backend, "vtk": vtk.vtkVersion.GetVTKVersion()}
-
-
-#: Seconds the start-up self-test may take.
-SELFTEST_TIMEOUT_S = 120
-
-
-def preflight(cfg: RenderConfig) -> dict:
-    """Start-up self-test in a child process (a missing GL backend can crash
-    VTK outright); fails with what to install when no backend works."""
-    import subprocess
-    import sys
-
-    code = "import json; from stages.render import _selftest; print('VOLSURF_SELFTEST ' + json.dumps(_selftest()))"
-    root = str(Path(__file__).resolve().parents[1])  # the checkout, for the child process
-    try:
-        proc = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S, cwd=root
-        )
-    except subprocess.TimeoutExpired as exc:
-        raise Unavailable(f"render self-test hung for {SELFTEST_TIMEOUT_S} s: {INSTALL_HINT}") from exc
-    for line in proc.stdout.splitlines():
-        if line.startswith("VOLSURF_SELFTEST "):
-            return json.loads(line.split(" ", 1)[1])
-    tail = "\n".join((proc.stderr or "").strip().splitlines()[-5:])
-    raise Unavailable(f"render self-test failed (exit code {proc.returncode}): {INSTALL_HINT}\n{tail}")
 
 
 STAGE = Stage(

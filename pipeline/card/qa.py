@@ -16,17 +16,13 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.config import ConfigError
+from pipeline.errors import QaError
 
 QA_FORMAT = "volsurf-qa"
 QA_VERSION = 1
 QA_FILE = "qa.json"
 #: Notes longer than this are cut (a note is a remark, not a report).
 MAX_NOTE = 2000
-
-
-class QaError(ConfigError):
-    """A qa.json file that cannot be read or does not hold QA marks."""
 
 
 @dataclass

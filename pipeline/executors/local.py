@@ -1,15 +1,7 @@
-"""Executors: where a stage function runs for each asset.
-
-The interface is one method, ``run(tasks) -> iterator of Outcome``, in
-completion order; ``close()`` stops everything. :class:`InProcess` runs tasks
-in this process (``--workers 0``, for debugging: no timeout or memory cap).
-:class:`ProcessPool` runs each task in a worker process and turns a crash,
-a hang (``runner.timeout_s``) or a blown memory cap (``runner.memory_mb``)
-into a failed outcome while the other tasks go on. Executors are a registry
-(:data:`EXECUTORS`, name → factory) chosen by ``runner.executor``: a
-distributed engine implements the same ``run`` and calls
-:func:`register_executor`; neither the runner nor the stages change.
-"""
+"""The executors on this machine: :class:`InProcess` (``--workers 0``, for debugging: no timeout or memory
+cap) and :class:`ProcessPool`, which runs each task in a worker process and turns a crash, a hang
+(``runner.timeout_s``) or a blown memory cap (``runner.memory_mb``) into a failed outcome while the other
+tasks go on."""
 
 from __future__ import annotations
 
@@ -21,106 +13,13 @@ import shutil
 import signal
 import tempfile
 import time
-import traceback
-from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
-from typing import Callable
 
-import numpy as np
-
-from stages import artifacts
-from stages.base import AssetInput, Rejected, StageFailure, artifact_path
+from pipeline.executors.base import STDERR_TAIL, Outcome, Task, execute, share_threads
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
 POLL_S = 0.05
-#: Characters of a worker's stderr kept on a failed row.
-STDERR_TAIL = 2000
-
-
-@dataclass
-class Task:
-    """One asset for one stage; everything picklable."""
-
-    task_id: int
-    stage_ref: str
-    inp: AssetInput
-    cfg: object
-    seed: int
-    out_dir: str
-
-
-@dataclass
-class Outcome:
-    """What happened to a task."""
-
-    task_id: int
-    status: str
-    reason: str | None = None
-    error: str | None = None
-    columns: dict = field(default_factory=dict)
-    artifacts: list = field(default_factory=list)
-    tables: dict = field(default_factory=dict)
-    duration_s: float = 0.0
-    peak_rss_mb: float | None = None
-
-
-def _reset_peak_rss() -> None:
-    # Writing 5 to clear_refs resets VmHWM (Linux >= 4.0) so the peak is per task.
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-    except OSError:
-        pass
-
-
-def _peak_rss_mb() -> float | None:
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    try:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    except (OSError, ValueError):
-        return None
-
-
-def execute(task: Task) -> Outcome:
-    """Run one task here and now; never raises for a stage's own error."""
-    from pipeline.registry import resolve_ref
-
-    _reset_peak_rss()
-    t0 = time.perf_counter()
-    out = Outcome(task_id=task.task_id, status="ok")
-    try:
-        stage = resolve_ref(task.stage_ref)
-        result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
-        out_dir = Path(task.out_dir)
-        with artifacts.batch_sync():  # durable before the runner renames the folder into place
-            for name, writer in sorted(result.artifacts.items()):
-                path = artifact_path(out_dir, name)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                writer(path)
-                if not path.exists():
-                    raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
-        out.columns = dict(result.columns)
-        out.artifacts = sorted(result.artifacts)
-        out.tables = dict(result.tables)
-    except Rejected as exc:
-        out.status, out.reason, out.error, out.columns = "rejected", exc.reason, exc.message or None, dict(exc.columns)
-    except StageFailure as exc:
-        out.status, out.reason, out.error, out.columns = "failed", exc.reason, exc.message or None, dict(exc.columns)
-    except MemoryError as exc:
-        out.status, out.reason, out.error = "failed", "out_of_memory", f"MemoryError: {exc}"
-    except Exception as exc:  # any other bug or tool error becomes a failed row
-        tb = traceback.format_exc(limit=6)
-        out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
-    out.duration_s = time.perf_counter() - t0
-    out.peak_rss_mb = _peak_rss_mb()
-    return out
 
 
 class InProcess:
@@ -142,17 +41,6 @@ def _die_with_parent() -> None:
     except (OSError, AttributeError):
         pass
 
-
-#: Environment variables that size native thread pools (libigl's parallel_for reads its own once).
-THREAD_VARS = ("IGL_NUM_THREADS", "OMP_NUM_THREADS")
-
-
-def share_threads(threads: int) -> None:
-    """Size this worker's native thread pools to its share of the CPUs, unless the user set them:
-    N workers on N cores each running libigl on every core would spend CPU switching (measured:
-    libigl's winding number runs on 2 threads of a 2-core machine by default)."""
-    for var in THREAD_VARS:
-        os.environ.setdefault(var, str(max(1, int(threads))))
 
 
 def _worker_main(conn, memory_mb: int, stderr_path: str, threads: int = 1) -> None:
@@ -348,40 +236,3 @@ class ProcessPool:
 
 
 #: name → ``factory(workers, runner_cfg) -> executor``; the choices of ``runner.executor``.
-EXECUTORS: dict[str, Callable] = {}
-
-
-def register_executor(name: str, factory: Callable) -> Callable:
-    """Add (or replace) an executor: ``factory(workers: int, runner_cfg)`` returns an
-    object with ``run(tasks) -> iterator of Outcome`` (completion order) and ``close()``."""
-    EXECUTORS[name] = factory
-    return factory
-
-
-register_executor("inprocess", lambda workers, runner_cfg: InProcess())
-register_executor(
-    "process",
-    lambda workers, runner_cfg: ProcessPool(
-        workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker
-    ),
-)
-
-
-def make_executor(name: str, workers: int, runner_cfg):
-    """The executor registered as ``name``; ``workers == 0`` always means in-process."""
-    if workers == 0:
-        name = "inprocess"
-    if name not in EXECUTORS:
-        raise KeyError(f"unknown executor {name!r}; registered: {', '.join(EXECUTORS)}")
-    return EXECUTORS[name](workers, runner_cfg)
-
-
-def _ray(workers: int, runner_cfg):
-    # Ray is imported only when this executor is used (pip install 'volsurf[ray]')
-    from pipeline.executors_ray import RayExecutor
-
-    return RayExecutor(runner_cfg)
-
-
-_ray.checks_nodes = True  # runs each stage's preflight on every node, not in the driver
-register_executor("ray", _ray)

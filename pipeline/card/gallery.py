@@ -8,7 +8,7 @@ in a **child process**: a mesh that crashes VTK costs its thumbnail, not the
 card. The child reports each finished job; after a crash the parent skips
 the job in flight and starts a new child for the rest.
 
-``python -m pipeline.gallery JOBS.json`` is the child: a JSON list of
+``python -m pipeline.card.gallery JOBS.json`` is the child: a JSON list of
 ``{"mesh": path, "out": path}``.
 """
 
@@ -52,7 +52,7 @@ def render_one(mesh_path: Path, out: Path) -> None:
     """Draw one mesh to a PNG at ``out`` (the render stage's renderer, fixed camera)."""
     from stages import artifacts as art
     from stages.geometry import cameras
-    from stages.render import Renderer
+    from stages.render.renderer import Renderer
 
     pieces = _pieces(Path(mesh_path))
     if not pieces:
@@ -84,7 +84,7 @@ def render_many(jobs: list[dict], root: Path) -> dict:
         spec.write_text(json.dumps([jobs[i] for i in todo]))
         finished = 0
         try:
-            proc = subprocess.run([sys.executable, "-m", "pipeline.gallery", str(spec)], check=False,
+            proc = subprocess.run([sys.executable, "-m", "pipeline.card.gallery", str(spec)], check=False,
                                   capture_output=True, text=True, timeout=JOB_TIMEOUT_S * len(todo) + 30, cwd=code_root)
             out = proc.stdout
         except subprocess.TimeoutExpired as exc:

@@ -7,7 +7,7 @@ loaded on demand by inserting a ``<script>`` tag:
 
 ::
 
-    card/index.html                 the page (plain JS and CSS from pipeline/browser_assets/)
+    card/index.html                 the page (plain JS and CSS from pipeline/card/browser_assets/)
     card/assets/app.js, style.css
     card/data/summary.js            counts per stage and reason, plots, columns, facets, QA marks
     card/data/rows-NNNN.js          the grid's rows, CHUNK_ROWS per file, in id order
@@ -335,9 +335,8 @@ class Pictures:
         """The source-mesh picture (queued: drawn by :meth:`render_gallery`)."""
         if not ingest_row or ingest_row["status"] != STATUS_OK:
             return None
-        from stages.ingest import MESH_ARTIFACT
 
-        mesh = self.ds.asset_dir("ingest", asset_id) / MESH_ARTIFACT
+        mesh = self.ds.asset_dir("ingest", asset_id) / art.MESH_ARTIFACT
         if not mesh.exists():
             return None
         rel = f"gallery/{asset_id}.png"
@@ -350,7 +349,7 @@ class Pictures:
         return rel
 
     def render_gallery(self) -> dict:
-        from pipeline.gallery import render_many
+        from pipeline.card.gallery import render_many
 
         if not self.gallery_jobs:
             return {"rendered": 0, "given_up": []}

@@ -12,7 +12,7 @@ standard library's ``tarfile``) and a comparison with ``tests/golden/``:
   within ``IMAGE_MAD_TOL`` mean absolute difference (0-255) and
   ``MASK_IOU_MIN`` silhouette IoU — never byte for byte.
 
-``python -m pipeline.fixtures --out build/fixtures [--update]``: ``--update``
+``python tests/make_fixtures.py --out build/fixtures [--update]``: ``--update``
 rewrites the goldens (review them as a diff). Exit code 1 lists every
 difference.
 """
@@ -37,7 +37,7 @@ from pipeline.report import validate
 from pipeline.runner import Runner, RunOptions
 from stages import artifacts as art
 
-GOLDEN = Path(__file__).resolve().parent.parent / "tests" / "golden"
+GOLDEN = Path(__file__).resolve().parent / "golden"
 VALUE_REL_TOL = 1e-6
 IMAGE_MAD_TOL = 6.0
 MASK_IOU_MIN = 0.95
@@ -112,7 +112,7 @@ def compare(values: dict, thumbs: dict, golden: Path = GOLDEN) -> list[str]:
     """Differences against the goldens; empty when everything matches."""
     path = golden / "fixtures.json"
     if not path.exists():
-        return [f"no goldens at {path}: run python -m pipeline.fixtures --update"]
+        return [f"no goldens at {path}: run python tests/make_fixtures.py --update"]
     want = json.loads(path.read_text())
     problems = []
     for a in sorted(set(want) | set(values)):

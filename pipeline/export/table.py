@@ -1,4 +1,4 @@
-"""``volsurf export``: the trainer table ``dataset.parquet``.
+"""The trainer table ``dataset.parquet``: what ``volsurf export`` writes first, in every format.
 
 One row per sample (an asset and a set of its views, from the reconstruct
 stage's ``samples`` table, with its own cloud) of every asset whose current
@@ -12,37 +12,18 @@ Written atomically into the domain folder; paths stay relative to it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from manifests.schemas import STATUS_OK
 from pipeline import splits
+from pipeline.config import ExportConfig
 from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
 from stages import artifacts as art
-from stages.base import ConfigValueError, check_config, option
 from stages.render import VIEW_FIELDS
 
 EXPORT_FILE = "dataset.parquet"
-
-
-@dataclass(frozen=True)
-class ExportConfig:
-    split_seed: int = option(42, "Seed of the split (the paper's 42).")
-    shares: dict = option(dict(splits.DEFAULT_SHARES), "Share of assets per split, summing to 1 "
-                          "(the paper's 80/20, no test).")
-    group_by: str = option("", "Trainer-table column whose values never straddle splits (e.g. family); "
-                           "empty: per asset.")
-    shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
-
-    def __post_init__(self):
-        check_config(self, "export", shard_mb=(1e-3, None))
-        try:
-            splits.check_shares(self.shares)
-        except splits.SplitError as exc:
-            raise ConfigValueError(str(exc)) from exc
 
 
 #: The per-view columns the trainer needs, typed as in the ``views`` manifest.
@@ -168,7 +149,7 @@ QA_METADATA_KEY = b"volsurf.qa"
 
 
 def apply_qa(table: pa.Table, qa) -> pa.Table:
-    """Drop the assets ``qa`` (:class:`pipeline.qa.QaMarks`) excludes; the table's
+    """Drop the assets ``qa`` (:class:`pipeline.card.qa.QaMarks`) excludes; the table's
     schema metadata ``volsurf.qa`` records the file, every excluded asset
     (``qa_excluded``, dropped or not in the table anyway) and its note."""
     import json
@@ -187,7 +168,7 @@ def apply_qa(table: pa.Table, qa) -> pa.Table:
 def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False, qa=None) -> tuple[pa.Table, str]:
     """Write ``dataset.parquet`` atomically; returns the table and its path.
 
-    ``qa``: QA marks (:func:`pipeline.qa.load_qa`); their excluded assets are dropped (:func:`apply_qa`).
+    ``qa``: QA marks (:func:`pipeline.card.qa.load_qa`); their excluded assets are dropped (:func:`apply_qa`).
     """
     table = build(ds, cfg, require_features)
     if qa is not None:
@@ -200,18 +181,3 @@ def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False, qa=No
     pq.write_table(table, buf)
     art.write_bytes(path, buf.getvalue().to_pybytes())
     return table, str(path)
-
-
-def export_as(ds: Dataset, table: pa.Table, fmt: str, cfg: ExportConfig) -> str | None:
-    """Write ``table`` in ``fmt`` (``hf`` or ``webdataset``) beside it; the folder, or None for parquet."""
-    from pipeline import exports
-
-    if fmt not in exports.FORMATS:
-        raise ValueError(f"unknown export format {fmt!r}; known: {', '.join(exports.FORMATS)}")
-    if fmt == "parquet":
-        return None
-    if fmt == "hf":
-        from pipeline.exports import hf as mod
-    else:
-        from pipeline.exports import wds as mod
-    return str(mod.write(ds, table, cfg))

@@ -29,8 +29,7 @@ import numpy as np
 import pyarrow as pa
 
 from manifests import io as mio
-from pipeline.exports import EXPORT_DIR, replace_dir, shard_bytes
-from pipeline.exports.common import payload, scalar_fields, split_rows
+from pipeline.export.common import EXPORT_DIR, payload, replace_dir, scalar_fields, shard_bytes, split_rows
 
 FOLDER = "webdataset"
 

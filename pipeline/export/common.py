@@ -1,13 +1,35 @@
-"""What the hf and webdataset exports share: which columns, and one sample's payload."""
+"""What the export formats share: where they write, the folder swap, which columns, and one sample's payload."""
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
+from manifests import io as mio
 from manifests.trainer import load_sample
+
+#: The folder under the domain folder that holds every non-parquet export (``export/<format>/``).
+EXPORT_DIR = "export"
+
+
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Put a finished temporary folder in place of ``final`` (old one removed)."""
+    old = None
+    if final.exists():
+        old = final.parent / mio.tmp_name(f"old-{final.name}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    mio.fsync_dir(final.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def shard_bytes(shard_mb: float) -> int:
+    return max(1, int(shard_mb * 2**20))
 
 #: Trainer-table columns that hold paths or per-view lists; the exports carry
 #: their contents (images, masks, arrays, cameras) instead.

@@ -21,8 +21,16 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests import io as mio
-from pipeline.exports import EXPORT_DIR, replace_dir, shard_bytes
-from pipeline.exports.common import feature_dim, payload, payload_bytes, scalar_fields, split_rows
+from pipeline.export.common import (
+    EXPORT_DIR,
+    feature_dim,
+    payload,
+    payload_bytes,
+    replace_dir,
+    scalar_fields,
+    shard_bytes,
+    split_rows,
+)
 from stages.base import Unavailable
 
 FOLDER = "hf"

@@ -1,17 +1,5 @@
-"""``volsurf card``: a dataset card in ``<domain>/card/`` so a user sees the data.
-
-* ``index.html`` — the dataset browser (:mod:`pipeline.browser`): summary,
-  a paged, filterable grid, one page per asset, QA marks saved as ``qa.json``.
-* ``card.md`` — counts per stage and reason, ranges of the labels, QA marks
-  when ``card/qa.json`` exists.
-* ``histograms.png``, ``volume_area.png``, ``reasons.png`` — matplotlib
-  figures (:mod:`pipeline.plots`), on the page too.
-* ``confidence.png`` — point confidence of a strided subset of every sample's cloud, and in
-  ``card.md`` a table of the samples per view count.
-* ``contact_sheet.png`` — a few views of a few assets (one per family first).
-* ``rejected.png`` — one picture per rejected or failed asset (the source
-  mesh where the render stage never ran), labelled with its reason.
-"""
+"""``card.md`` and its figures: counts per stage and reason, label ranges, the contact sheet and the
+rejected gallery (the page itself is :mod:`pipeline.card.browser`)."""
 
 from __future__ import annotations
 
@@ -109,9 +97,9 @@ def _sample_lines(samples: list[dict]) -> list[str]:
 
 def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     """Write the card of a dataset's domain folder; returns its folder."""
-    from pipeline import plots
-    from pipeline.browser import write_browser
-    from pipeline.qa import QA_FILE, load_qa
+    from pipeline.card import plots
+    from pipeline.card.browser import write_browser
+    from pipeline.card.qa import QA_FILE, load_qa
 
     folder = ds.root / "card"
     folder.mkdir(parents=True, exist_ok=True)
@@ -174,7 +162,7 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]
-    from pipeline.report import artifact_bytes
+    from pipeline.dataset import artifact_bytes
 
     sizes = {k: v for k, v in artifact_bytes(ds).items() if v[1]}
     if sizes:

@@ -1,0 +1,131 @@
+"""What every executor shares: the task and outcome types, running one task here (:func:`execute`), and the
+:class:`Executor` protocol a new engine implements."""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, Protocol
+
+import numpy as np
+
+from stages import artifacts
+from stages.base import AssetInput, Rejected, StageFailure, artifact_path
+
+#: Characters of a worker's stderr kept on a failed row.
+STDERR_TAIL = 2000
+
+
+@dataclass
+class Task:
+    """One asset for one stage; everything picklable."""
+
+    task_id: int
+    stage_ref: str
+    inp: AssetInput
+    cfg: object
+    seed: int
+    out_dir: str
+
+
+@dataclass
+class Outcome:
+    """What happened to a task."""
+
+    task_id: int
+    status: str
+    reason: str | None = None
+    error: str | None = None
+    columns: dict = field(default_factory=dict)
+    artifacts: list = field(default_factory=list)
+    tables: dict = field(default_factory=dict)
+    duration_s: float = 0.0
+    peak_rss_mb: float | None = None
+
+
+def _reset_peak_rss() -> None:
+    # Writing 5 to clear_refs resets VmHWM (Linux >= 4.0) so the peak is per task.
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+def _peak_rss_mb() -> float | None:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    try:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except (OSError, ValueError):
+        return None
+
+
+def execute(task: Task) -> Outcome:
+    """Run one task here and now; never raises for a stage's own error."""
+    from pipeline.registry import resolve_ref
+
+    _reset_peak_rss()
+    t0 = time.perf_counter()
+    out = Outcome(task_id=task.task_id, status="ok")
+    try:
+        stage = resolve_ref(task.stage_ref)
+        result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
+        out_dir = Path(task.out_dir)
+        with artifacts.batch_sync():  # durable before the runner renames the folder into place
+            for name, writer in sorted(result.artifacts.items()):
+                path = artifact_path(out_dir, name)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                writer(path)
+                if not path.exists():
+                    raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
+        out.columns = dict(result.columns)
+        out.artifacts = sorted(result.artifacts)
+        out.tables = dict(result.tables)
+    except Rejected as exc:
+        out.status, out.reason, out.error, out.columns = "rejected", exc.reason, exc.message or None, dict(exc.columns)
+    except StageFailure as exc:
+        out.status, out.reason, out.error, out.columns = "failed", exc.reason, exc.message or None, dict(exc.columns)
+    except MemoryError as exc:
+        out.status, out.reason, out.error = "failed", "out_of_memory", f"MemoryError: {exc}"
+    except Exception as exc:  # any other bug or tool error becomes a failed row
+        tb = traceback.format_exc(limit=6)
+        out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
+    out.duration_s = time.perf_counter() - t0
+    out.peak_rss_mb = _peak_rss_mb()
+    return out
+
+
+#: Environment variables that size native thread pools (libigl's parallel_for reads its own once).
+THREAD_VARS = ("IGL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def share_threads(threads: int) -> None:
+    """Size this worker's native thread pools to its share of the CPUs, unless the user set them:
+    N workers on N cores each running libigl on every core would spend CPU switching (measured:
+    libigl's winding number runs on 2 threads of a 2-core machine by default)."""
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, str(max(1, int(threads))))
+
+
+class Executor(Protocol):
+    """Where a stage function runs for each asset.
+
+    ``run`` yields one :class:`Outcome` per task in completion order and never raises for a stage's own
+    error; ``close`` stops everything it started. An engine that runs work on other machines also sets
+    ``checks_nodes = True`` on its factory and implements ``preflight(stage, cfg, folder) -> dict`` (the
+    runner then leaves the dependency and preflight checks to it: each node runs them).
+    """
+
+    def run(self, tasks: Iterable[Task]) -> Iterator[Outcome]: ...
+
+    def close(self) -> None: ...
