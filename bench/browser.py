@@ -6,7 +6,7 @@ drawn (the page's own ``performance.now()`` mark, and the wall clock around ``go
 every row loaded (filters see all of them). Baseline in the same run: the same rows in one data
 file (no chunks). Target (issue 15): first grid page in <= 3 s for 5,000 assets.
 
-    python bench/browser.py [--n 5000] [--repeat 3]
+    python bench/browser.py [--n 5000] [--repeat 3] [--json PATH]
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=5000, help="synthetic assets")
     ap.add_argument("--repeat", type=int, default=3, help="page loads per variant (median)")
+    ap.add_argument("--json", type=Path, help="also write the figures to this JSON file (bench/report.py)")
     args = ap.parse_args(argv)
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     try:
@@ -87,6 +88,14 @@ def main(argv=None) -> int:
     met = "met" if a["first"] <= TARGET_S else "MISSED"
     print(f"first grid page: {a['first']:.2f} s (target <= {TARGET_S} s: {met}); "
           f"one-file baseline / chunked = x{b['first'] / max(a['first'], 1e-9):.1f}")
+    from report import Figures
+
+    figs = Figures("bench/browser.py", "Card page in headless Chromium")
+    for name, m in (("chunked (shipped)", a), ("one data file (baseline)", b)):
+        figs.add(f"{args.n} assets, {name}: first grid page (page clock, target <= {TARGET_S} s)", m["first"], "s")
+        figs.add(f"{args.n} assets, {name}: first grid page (wall)", m["wall"], "s")
+        figs.add(f"{args.n} assets, {name}: every row loaded", m["all"], "s")
+    figs.write(args.json)
     return 0
 
 

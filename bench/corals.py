@@ -5,7 +5,7 @@ the median and max build time and face count, against a baseline in the same
 command: a trimesh icosphere of the same face count (the cheapest closed mesh
 of that size), so the ratio says what the family's growth costs.
 
-    python bench/corals.py [--n 3]
+    python bench/corals.py [--n 3] [--json PATH]
 """
 
 from __future__ import annotations
@@ -20,11 +20,15 @@ import trimesh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from report import Figures, json_path  # noqa: E402
+
 from stages.generators import corals  # noqa: E402
 
 
 def main() -> None:
     n = int(sys.argv[sys.argv.index("--n") + 1]) if "--n" in sys.argv else 3
+    out = json_path()
+    figs = Figures("bench/corals.py", "Procedural corals: seconds per coral")
     print(f"{'family':12s} {'median s':>9s} {'max s':>7s} {'faces':>8s} {'icosphere s':>12s} {'ratio':>7s}")
     for fam in corals.FAMILIES:
         times, faces = [], []
@@ -41,6 +45,9 @@ def main() -> None:
             f"{fam:12s} {np.median(times):9.2f} {max(times):7.2f} {int(np.median(faces)):8d} {base:12.3f} "
             f"{np.median(times) / max(base, 1e-6):7.0f}x"
         )
+        figs.add(f"{fam}: median s per coral ({int(np.median(faces))} faces)", float(np.median(times)), "s")
+        figs.add(f"{fam}: icosphere of the same faces (baseline)", base, "s")
+    figs.write(out)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ Baselines run in the same command:
 * watertight: a ManifoldPlus binary (``manifold`` on PATH, or
   $MANIFOLDPLUS) on the same meshes, with its volume error, when present.
 
-    python bench/geometry.py [--quick] [--acceptance]
+    python bench/geometry.py [--quick] [--acceptance] [--json PATH]
 
 ``--acceptance``: each game asset labelled ok against the issue's plain
 Monte-Carlo estimate (2M uniform points over the bounding box, libigl's
@@ -37,6 +37,8 @@ import trimesh
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from report import Figures, json_path  # noqa: E402
 
 from stages import artifacts as art  # noqa: E402
 from stages import metrics, normalize, watertight  # noqa: E402
@@ -133,7 +135,7 @@ def group(name: str) -> str:
     return "gameassets" if name.startswith("gameassets/") else "shared"
 
 
-def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
+def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> float:
     """The issue's check in full: plain Monte Carlo, 2M points, libigl on the ingest mesh."""
     from stages.geometry.winding import gwn
 
@@ -173,10 +175,13 @@ def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
         worst = max(worst, abs(v / est - 1))
         print(f"  {name[:44]:44s} V={v:.6g} MC={est:.6g}±{se:.2g} ({v / est - 1:+.3%}) {time.perf_counter() - t0:.1f}s")
     print(f"  largest |V/MC - 1|: {worst:.3%}")
+    return worst
 
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    out = json_path()
+    figs = Figures("bench/geometry.py", "Geometry: watertight, normalize, metrics")
     meshes: dict[str, trimesh.Trimesh] = {}
     if SHARED.is_dir():
         for p in sorted(SHARED.rglob("*")):
@@ -235,13 +240,20 @@ def main() -> None:
                     f"{key}: yield {ok}/{len(xs)} ({ok / len(xs):.0%}), median {np.median(t):.2f} s, "
                     f"max {t.max():.2f} s (watertight median {np.median(w):.2f} s, max {w.max():.2f} s)"
                 )
+                label = f"{g} ({len(xs)} meshes), {'parity' if key == 'old' else 'winding'} remesh"
+                figs.add(f"{label}: yield", f"{ok}/{len(xs)}")
+                figs.add(f"{label}: median s per asset (watertight + normalize + metrics)", float(np.median(t)), "s")
+                figs.add(f"{label}: max s per asset", float(t.max()), "s")
             print(" | ".join(line))
         if "--acceptance" in sys.argv:
-            acceptance(meshes, Path(tmp))
+            figs.add("acceptance: largest |V / plain Monte Carlo - 1| of the ok game assets",
+                     f"{acceptance(meshes, Path(tmp)):.3%}")
     print(
         f"\nmedian seconds: watertight {np.median(totals['watertight']):.3f}, normalize+metrics "
         f"{np.median(totals['nm']):.3f}"
     )
+    figs.add("all meshes: median watertight", float(np.median(totals["watertight"])), "s")
+    figs.add("all meshes: median normalize + metrics", float(np.median(totals["nm"])), "s")
     if mp_rows:
         print("\nManifoldPlus side by side (volume ratio to ours)")
         for name, ours, dt, v_ours, v_mp in mp_rows:
@@ -258,6 +270,9 @@ def main() -> None:
                 f"  min sphere {name[:34]:34s} ours {ours:.3f}s r={r:.6f} | trimesh.nsphere {theirs:.3f}s r={rt:.6f} "
                 f"(x{theirs / max(ours, 1e-9):.1f} slower, radius {rt / r - 1:+.3%})"
             )
+            figs.add(f"min sphere {name}: ours", ours, "s")
+            figs.add(f"min sphere {name}: trimesh.nsphere (baseline)", theirs, "s")
+            figs.add(f"min sphere {name}: trimesh radius / ours - 1", f"{rt / r - 1:+.3%}")
     if has_embree():
         m = meshes["torus_100k (synthetic)"]
         t0 = time.perf_counter()
@@ -267,6 +282,9 @@ def main() -> None:
         ray_volume(m, backend="triangle")
         tt = time.perf_counter() - t0
         print(f"  ray cross-check 100k faces: embree {te:.2f}s vs numpy triangle backend {tt:.2f}s (x{tt / te:.1f})")
+        figs.add("ray cross-check 100k faces: Embree", te, "s")
+        figs.add("ray cross-check 100k faces: numpy triangle backend (baseline)", tt, "s")
+    figs.write(out)
 
 
 if __name__ == "__main__":

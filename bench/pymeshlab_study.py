@@ -9,7 +9,7 @@
    (the shared coral scan, the truck): volume against the winding-number
    solid's Monte-Carlo estimate, and seconds.
 
-    python bench/pymeshlab_study.py        (needs: pip install pymeshlab)
+    python bench/pymeshlab_study.py [--json PATH]       (needs: pip install pymeshlab)
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import geometry as B  # noqa: E402
+from report import Figures, json_path  # noqa: E402
 
 from stages.geometry import repair, winding  # noqa: E402
 
@@ -61,6 +62,8 @@ def poisson(mesh: trimesh.Trimesh, depth: int = 8):
 
 
 def main() -> None:
+    out = json_path()
+    figs = Figures("bench/pymeshlab_study.py", "pymeshlab against our watertight tiers")
     meshes = {}
     for p in sorted(B.SHARED.rglob("*")):
         if p.suffix.lower() in B.SUFFIXES:
@@ -89,6 +92,10 @@ def main() -> None:
                   f"{r['watertight']:6.2f} {r['outcome']}")
     print(f"open meshes {stats['open']}: MeshLab closed {stats['ml_closed']}, of which volume within 1% of "
           f"ours {stats['ml_within_1pct']}; ours labelled {stats['ours_ok']}")
+    figs.add("open meshes", stats["open"])
+    figs.add("closed by MeshLab meshing_close_holes", stats["ml_closed"])
+    figs.add("of those, volume within 1% of ours", stats["ml_within_1pct"])
+    figs.add("labelled by our tiers", stats["ours_ok"])
     print("\n2. screened Poisson (depth 8) as a scan tier vs the winding-number solid")
     rng = np.random.default_rng(0)
     for name in ("coral/hab_mcap_montipora_capitata.ply", "generic/igl_truck.obj"):
@@ -101,6 +108,12 @@ def main() -> None:
         vo = (r.get("watertight_cols") or {}).get("volume_out")
         print(f"  {name}: Poisson V={out.volume:.6g} watertight={out.is_watertight} in {dt:.2f}s | winding tier "
               f"V={vo} in {r['watertight']:.2f}s | Monte-Carlo w>1/2 V={v:.6g} ± {se:.2g}")
+        figs.add(f"{name}: screened Poisson watertight", bool(out.is_watertight))
+        figs.add(f"{name}: screened Poisson V / Monte Carlo", float(out.volume / v), "x")
+        figs.add(f"{name}: screened Poisson", dt, "s")
+        figs.add(f"{name}: winding tier V / Monte Carlo", float(vo / v) if vo else "-", "x")
+        figs.add(f"{name}: winding tier", r["watertight"], "s")
+    figs.write(out)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ colour and z-buffer read from that frame. Naive: a new plotter per view,
 ``screenshot()`` for RGB and ``get_image_depth()`` (which renders again)
 for depth, mask thresholded from depth.
 
-    python bench/render.py [--views N]
+    python bench/render.py [--views N] [--json PATH]
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import trimesh
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from report import Figures, json_path  # noqa: E402
 
 from stages import render  # noqa: E402
 
@@ -101,10 +103,11 @@ def naive(mesh, cfg, out: Path) -> float:
 
 def main() -> None:
     views = int(sys.argv[sys.argv.index("--views") + 1]) if "--views" in sys.argv else 20
-    print(
-        f"{W}x{H}, {LIGHTS} lights, {views} views, RGB + mask + depth to disk; backend "
-        f"{render.preflight(config(1))['backend']}"
-    )
+    out = json_path()
+    figs = Figures("bench/render.py", "Rendering: views per second against the naive loop")
+    backend = render.preflight(config(1))["backend"]
+    print(f"{W}x{H}, {LIGHTS} lights, {views} views, RGB + mask + depth to disk; backend {backend}")
+    figs.note(f"{W}x{H}, {LIGHTS} lights, {views} views, RGB + mask + depth to disk; backend {backend}.")
     for name, mesh in meshes().items():
         with tempfile.TemporaryDirectory() as a, tempfile.TemporaryDirectory() as b:
             fast = ours(mesh, config(views), Path(a))
@@ -118,6 +121,10 @@ def main() -> None:
             f"{name:20s} volsurf {fast:6.2f} views/s   naive loop {slow:6.2f} views/s   x{fast / slow:.1f}   "
             f"(mask coverage {ca:.3f} vs {cb:.3f})"
         )
+        figs.add(f"{name}: volsurf", fast, "views/s")
+        figs.add(f"{name}: naive loop (baseline)", slow, "views/s")
+        figs.add(f"{name}: volsurf / naive", fast / slow, "x")
+    figs.write(out)
 
 
 if __name__ == "__main__":

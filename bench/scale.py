@@ -16,7 +16,7 @@ in two processes side by side (``ceiling = 2 x solo / pair``). On a shared
 configuration runs ``--reps`` times, interleaved, and the medians are
 compared.
 
-    python bench/scale.py [--count N (96)] [--reps R (2)]
+    python bench/scale.py [--count N (96)] [--reps R (2)] [--json PATH]
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 _old = os.environ.get("PYTHONPATH")
 os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([_old] if _old else []))  # Ray workers import this checkout
+
+from report import Figures, json_path  # noqa: E402
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
@@ -106,6 +108,8 @@ def main() -> None:
         print(run_once("inprocess", 0, int(sys.argv[i + 2]), Path(sys.argv[i + 1]))[0])
         return
     count, reps = _arg("--count", 96), _arg("--reps", 2)
+    out = json_path()
+    figs = Figures("bench/scale.py", "Scaling: process pool and Ray at 1 and 2 CPUs")
     times: dict = {c: [] for c in CONFIGS}
     ceilings = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,6 +127,7 @@ def main() -> None:
     print(f"\nmedians of {reps} runs, {count} corals x {len(WORKLOAD)} stages:")
     for (executor, cpus), secs in med.items():
         print(f"  {executor:8s} {cpus} CPU: {secs:6.1f} s")
+        figs.add(f"{executor} {cpus} CPU: median of {reps} runs, {count} corals x {len(WORKLOAD)} stages", secs, "s")
     ray_x, pool_x, top = med[("ray", 1)] / med[("ray", 2)], med[("process", 1)] / med[("process", 2)], \
         statistics.median(ceilings)
     print(f"ray 2 CPUs vs ray 1 CPU:        x{ray_x:.2f} (target >= 1.8)")
@@ -132,6 +137,11 @@ def main() -> None:
     for cpus in (1, 2):
         ratio = med[("ray", cpus)] / med[("process", cpus)]
         print(f"ray / process pool, {cpus} CPU:    {ratio:.2f} (target <= 1.10)")
+        figs.add(f"ray / process pool, {cpus} CPU (target <= 1.10)", ratio, "x")
+    figs.add("ray 2 CPUs / ray 1 CPU (target >= 1.8)", ray_x, "x")
+    figs.add("process pool 2 CPUs / 1 CPU", pool_x, "x")
+    figs.add("machine ceiling, no executor (median of the runs)", top, "x")
+    figs.write(out)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ every view both ways through the same atomic, fsynced write: old (RGB and
 mask PNG at ``render.png_compression``, 16-bit PNG depth). Reports MB per
 asset, milliseconds of encode + write per view, and the depth error.
 
-    python bench/sizes.py [--count N]
+    python bench/sizes.py [--count N] [--json PATH]
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from report import Figures, json_path  # noqa: E402
 
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
@@ -40,6 +42,8 @@ def new_files(rgb, mask, depth, level_rgb: int) -> dict[str, bytes]:
 
 def main() -> None:
     count = int(sys.argv[sys.argv.index("--count") + 1]) if "--count" in sys.argv else 2
+    out = json_path()
+    figs = Figures("bench/sizes.py", "Render outputs: bytes and write time per asset")
     with tempfile.TemporaryDirectory() as tmp:
         r = Runner(load_domain("corals", STAGES, (f"ingest.count={count}",)), Path(tmp),
                    options=RunOptions(workers=0, quiet=True))
@@ -72,9 +76,16 @@ def main() -> None:
         for name, (nbytes, secs) in totals.items():
             print(f"{name}: {nbytes / assets / 1e6:6.2f} MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views), "
                   f"{secs / views * 1e3:5.1f} ms encode + write per view")
+            figs.add(f"{name} encoding: MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views)",
+                     nbytes / assets / 1e6, "MB")
+            figs.add(f"{name} encoding: encode + write per view", secs / views * 1e3, "ms")
         ratio_b, ratio_t = totals["new"][0] / totals["old"][0], totals["new"][1] / totals["old"][1]
         print(f"new / old bytes: {ratio_b:.3f}; time: {ratio_t:.2f}; "
               f"max depth error {err:.2e} normalized units (budget 1e-4)")
+        figs.add("new / old bytes", ratio_b, "x")
+        figs.add("new / old encode + write time", ratio_t, "x")
+        figs.add("max depth error (budget 1e-4)", err, "normalized units")
+    figs.write(out)
 
 
 if __name__ == "__main__":
