@@ -42,8 +42,11 @@ fixtures: setup
 	rm -rf $(FIXTURES)
 	$(BIN)/python -m pipeline.fixtures --out $(FIXTURES) $(if $(UPDATE),--update,)
 
+# make bench JSON=1: each writes bench/results/NAME.json, then bench/report.py rewrites docs/benchmarks.md
 bench: setup
-	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	@for b in bench/*.py; do [ "$$b" = bench/report.py ] && continue; echo "== $$b"; \
+	  $(BIN)/python $$b $(if $(JSON),--json bench/results/$$(basename $$b .py).json,) || exit 1; done
+	$(if $(JSON),$(BIN)/python bench/report.py,)
 
 clean:
 	rm -rf build $(OUT)
