@@ -167,8 +167,9 @@ def check_make(argv: list[str], where: str) -> None:
         assert var in variables, f"{where}: the Makefile has no variable {var}"
     if "dataset" in argv:  # ARGS goes to every command of the target: run, export, card, status
         for cmd in ("run", "export", "card", "status"):
-            check_volsurf([cmd, "--domain", assigned.get("DOMAIN", "corals"), *shlex.split(assigned.get("ARGS", ""))],
-                          where)
+            check_volsurf(
+                [cmd, "--domain", assigned.get("DOMAIN", "corals"), *shlex.split(assigned.get("ARGS", ""))], where
+            )
 
 
 def check_toml(block: str, where: str, tmp_path: Path) -> None:
