@@ -103,6 +103,8 @@ def _without_json(args: list[str]) -> list[str]:
 def _value(fig: dict) -> str:
     v = fig["value"]
     text = f"{v:,}" if isinstance(v, int) and not isinstance(v, bool) else str(v)
+    if fig["unit"] == "x":  # a ratio
+        return f"×{text}"
     return f"{text} {fig['unit']}".strip()
 
 
