@@ -66,7 +66,7 @@ def test_stages_write_artifacts_through_the_module():
     """No stage or export encodes or writes an artifact file by itself."""
     pattern = re.compile(r"np\.save|(?<!art)\.write_bytes\(|\.write_text\(|os\.replace|Image\.open|np\.load")
     files = [p for p in sorted((REPO / "stages").rglob("*.py")) if p.name != "artifacts.py"]
-    files.append(REPO / "pipeline" / "export.py")
+    files.append(REPO / "pipeline" / "export" / "table.py")
     hits = [f"{p.relative_to(REPO)}:{n}: {line.strip()}" for p in files
             for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert hits == [], hits
