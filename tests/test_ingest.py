@@ -153,3 +153,29 @@ def test_missing_source_folder_is_a_clear_error(tmp_path):
     r = runner(folder_preset(tmp_path, tmp_path / "nope"), tmp_path / "out", workers=0)
     with pytest.raises(SourceError, match="--source"):
         r.run(["ingest"])
+
+
+def test_generated_ids_survive_last_bit_changes_in_the_draws():
+    """A numpy release may draw a float a last bit apart; the asset id and the geometry must not follow."""
+    from stages.generators import GENERATORS
+    from stages.sources.items import stable_params
+
+    for name in ("primitives", "corals"):
+        gen = GENERATORS[name]
+        for i in range(8):
+            params = gen.draw_params(42, i, None)
+            nudged = _nudge(params)
+            assert nudged != params
+            assert stable_params(nudged) == stable_params(params), (name, i)
+
+
+def _nudge(value):
+    import numpy as np
+
+    if isinstance(value, float):
+        return float(np.nextafter(value, np.inf))
+    if isinstance(value, dict):
+        return {k: _nudge(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_nudge(v) for v in value]
+    return value

@@ -101,8 +101,26 @@ def failed_item(rel: str, spec_extra: dict, fmt: str) -> SourceItem:
     )
 
 
+#: Significant digits a generator's drawn parameters keep. The asset id hashes them, and the last bits of a
+#: float drawn through numpy can differ between numpy releases (seen: one primitive of seven changed its id
+#: on a fresh install); rounded, the same seed names the same asset on every install, and the geometry is
+#: built from the rounded values so the id and the shape agree.
+PARAM_DIGITS = 12
+
+
+def stable_params(value):
+    """``value`` (a JSON-ready structure) with every float rounded to :data:`PARAM_DIGITS` significant digits."""
+    if isinstance(value, float):
+        return float(f"{value:.{PARAM_DIGITS}g}")
+    if isinstance(value, dict):
+        return {k: stable_params(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [stable_params(v) for v in value]
+    return value
+
+
 def generator_items(name: str, count: int, seed: int, weights: dict | None = None) -> list[SourceItem]:
-    """``count`` assets of generator ``name`` under domain ``seed``."""
+    """``count`` assets of generator ``name`` under domain ``seed`` (parameters through :func:`stable_params`)."""
     from stages.generators import GENERATORS
 
     if name not in GENERATORS:
@@ -110,7 +128,7 @@ def generator_items(name: str, count: int, seed: int, weights: dict | None = Non
     gen = GENERATORS[name]
     items = []
     for i in range(count):
-        params = gen.draw_params(seed, i, weights or None)
+        params = stable_params(gen.draw_params(seed, i, weights or None))
         ident = {"generator": name, "version": gen.GENERATOR_VERSION, "params": params, "seed": seed, "index": i}
         asset_id = canonical_hash(ident)[:ID_HEX]
         items.append(
