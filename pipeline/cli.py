@@ -148,7 +148,8 @@ def _fail(message: str, code: int) -> None:
 
 def _summary(runner: Runner) -> None:
     table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
-    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "seconds", "MB/asset"):
+    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "slots", "seconds",
+                "MB/asset"):
         table.add_column(col)
     for name, r in runner.results.items():
         reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
@@ -161,6 +162,7 @@ def _summary(runner: Runner) -> None:
             str(r.counts["rejected"]),
             str(r.counts["failed"]),
             reasons,
+            "" if r.slots is None else f"{r.slots}" + (" (memory)" if r.slots_limited_by == "memory" else ""),
             f"{r.seconds:.1f}",
             f"{per / 1e6:.2f}" if per else "",
         )

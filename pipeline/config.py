@@ -44,6 +44,12 @@ class RayConfig:
         significant=False,
     )
     num_cpus: float = option(1.0, "CPUs each CPU-stage task reserves.", significant=False)
+    task_memory_mb: int = option(
+        0,
+        "Memory each CPU-stage task reserves in Ray's scheduler (MiB); 0: measured per stage (1.25 x the largest "
+        "peak so far, 1024 before the first). The cap runner.memory_mb is enforced in the worker either way.",
+        significant=False,
+    )
     task_gpus: float = option(
         0.0, "GPUs each CPU-stage task reserves (e.g. 0.25 lets render use a GPU's EGL).", significant=False
     )

@@ -126,6 +126,8 @@ def execute(task: Task) -> Outcome:
 class InProcess:
     """Run tasks one after another in this process."""
 
+    slots = 1  # tasks at a time (the runner reports it)
+
     def run(self, tasks):
         for task in tasks:
             yield execute(task)
@@ -271,6 +273,7 @@ class ProcessPool:
         self.log_dir = Path(tempfile.mkdtemp(prefix=f"{WORKER_DIR_PREFIX}{os.getpid()}-"))
         self.workers: list[_Worker] = []
         self._spawned = 0
+        self.slots, self.slots_limited_by = self.n, "workers"  # tasks at a time (the runner reports it)
 
     def _spawn(self) -> _Worker:
         w = _Worker(self.ctx, self._spawned, self.memory_mb, self.log_dir, max(1, (os.cpu_count() or 1) // self.n))
@@ -287,6 +290,8 @@ class ProcessPool:
 
     def run(self, tasks):
         pending = list(tasks)[::-1]
+        self.slots = min(self.n, max(1, len(pending)))
+        self.slots_limited_by = "workers" if self.slots == self.n else "assets"
         self.log_dir.mkdir(parents=True, exist_ok=True)
         try:
             while pending or any(w.task is not None for w in self.workers):
@@ -376,11 +381,11 @@ def make_executor(name: str, workers: int, runner_cfg):
     return EXECUTORS[name](workers, runner_cfg)
 
 
-def _ray(workers: int, runner_cfg):
+def _ray(workers: int | None, runner_cfg):
     # Ray is imported only when this executor is used (pip install 'volsurf[ray]')
     from pipeline.executors_ray import RayExecutor
 
-    return RayExecutor(runner_cfg)
+    return RayExecutor(runner_cfg, workers=workers)  # workers None: the cluster's own slots
 
 
 _ray.checks_nodes = True  # runs each stage's preflight on every node, not in the driver

@@ -1,8 +1,10 @@
 """The Ray executor: the same ``run(tasks) -> Outcomes`` on a Ray cluster.
 
 CPU stages run as Ray tasks (``runner.ray.num_cpus``, ``task_gpus`` and
-``runner.memory_mb`` as the memory resource), at most as many in flight as
-the cluster has slots for, so a task's clock starts when it can start. A
+``task_memory_mb`` of Ray's memory resource: what a task needs, measured per
+stage, not the cap), at most as many in flight as the cluster has slots for
+(and ``--workers`` allows), so a task's clock starts when it can start. When
+memory is what limits the slots, the executor says so (:attr:`notes`). A
 stage that runs a model (``Stage.accelerated(cfg)``: reconstruct's model
 backends, features) runs in a pool of long-lived actors
 (``runner.ray.actors``, ``gpus_per_actor``, ``max_in_flight``) that load
@@ -47,6 +49,14 @@ QUEUED_PER_SLOT = 1
 ACTOR_START_S = 900.0
 #: How long each warm-up task holds its slot (seconds).
 WARM_HOLD_S = 0.5
+#: Memory a CPU-stage task reserves in Ray's scheduler before any asset of its stage was measured (MiB).
+DEFAULT_TASK_MEMORY_MB = 1024
+#: A measured reservation: this times the largest peak resident memory of the stage's assets so far.
+MEASURED_MARGIN = 1.25
+#: A measured reservation shrinks (and the slots are counted again) only by more than this share; it grows at once.
+REMEASURE_SHARE = 0.1
+#: The memory note suggests a task_memory_mb that lifts the limit only when it is at least this (MiB).
+MIN_SUGGESTED_MB = 256
 INSTALL_HINT = "pip install 'volsurf[ray]' (or pip install ray)"
 #: Names of the facts a node check returns that are about the node, not the stage.
 SHARED_FIX = (
@@ -77,8 +87,9 @@ def ray_version() -> str | None:
         return None
 
 
-def connect(address: str = ""):
-    """Join the cluster at ``address`` (else ``$RAY_ADDRESS``, else start a local one)."""
+def connect(address: str = "", num_cpus: int | None = None):
+    """Join the cluster at ``address`` (else ``$RAY_ADDRESS``, else start a local one
+    with ``num_cpus`` CPUs, None: every core)."""
     ray = require_ray()
     if not ray.is_initialized():
         addr = address or os.environ.get("RAY_ADDRESS") or None
@@ -88,8 +99,9 @@ def connect(address: str = ""):
             # Ray starts its workers at nice 15: on a machine doing anything else they get a
             # fraction of a core each (measured: 2 CPUs ran like 1.1). The process pool runs at 0.
             os.environ.setdefault("RAY_worker_niceness", "0")
+        local = {} if addr or num_cpus is None else {"num_cpus": int(num_cpus)}  # --workers N: N CPUs
         try:
-            ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
         except ConnectionError as exc:
             raise ClusterError(f"cannot reach the Ray cluster at {addr!r} ({exc}): start one with `ray start --head` "
                                "and pass --ray-address host:6379 (or set RAY_ADDRESS)") from exc
@@ -299,16 +311,31 @@ class RayExecutor:
       ``timeout_s``, ``memory_mb`` and the ``ray`` table.
     address : str, optional
       Cluster address; overrides ``runner.ray.address``.
+    workers : int, optional
+      At most this many tasks at a time (``--workers N``); a local instance
+      this executor starts gets N CPUs. None: the cluster's slots.
     """
 
-    def __init__(self, runner_cfg, address: str | None = None):
+    def __init__(self, runner_cfg, address: str | None = None, workers: int | None = None):
         self.cfg = runner_cfg
         self.rcfg = runner_cfg.ray
-        self.ray = connect(address or self.rcfg.address)
+        self.workers = int(workers) if workers else None
+        self.ray = connect(address or self.rcfg.address, self.workers)
         self.timeout_s = float(runner_cfg.timeout_s)
         self.memory_mb = int(runner_cfg.memory_mb)
+        if int(self.rcfg.task_memory_mb) < 0:
+            raise ClusterError(f"runner.ray.task_memory_mb={self.rcfg.task_memory_mb}: must be >= 0 (0: measured)")
+        self.measured_mb: float | None = None  # the largest peak resident memory of this stage's assets so far
+        self.reserve_mb = self._reservation()
+        #: The slots the last stage ran with, and what limited them (cpu, gpu, memory or workers).
+        self.slots: int | None = None
+        self.slots_limited_by: str | None = None
+        #: Things the run should say once (key -> message), e.g. that memory limits the slots.
+        self.notes: dict[str, str] = {}
+        self._memory_limit: tuple | None = None  # (slots, slots without the limit, cluster MiB, MiB that would fit)
         self.actors: list[_Actor] = []
         self.stage_ref: str | None = None
+        self.stage_name = "?"
         self.stage_cfg = None
         self.accelerated = False
         self.token: tuple[str, str] | None = None
@@ -343,10 +370,14 @@ class RayExecutor:
         def most(resource_name: str) -> float:
             return max(n["Resources"].get(resource_name, 0.0) for n in nodes)
 
-        need_mem = self.memory_mb * 2**20
-        if self.memory_mb > 0 and need_mem > most("memory"):
-            raise ClusterError(f"runner.memory_mb={self.memory_mb} is more than any Ray node offers "
-                               f"({most('memory') / 2**20:.0f} MiB): lower runner.memory_mb")
+        if accelerated:  # a model actor reserves its cap
+            need_mem, what = self.memory_mb * 2**20, f"runner.memory_mb={self.memory_mb}"
+        else:
+            need_mem, what = self.reserve_mb * 2**20, f"a task's reservation of {self.reserve_mb:.0f} MiB"
+            what += " (--set runner.ray.task_memory_mb=N)"
+        if need_mem > 0 and need_mem > most("memory"):
+            raise ClusterError(f"{what} is more than any Ray node offers ({most('memory') / 2**20:.0f} MiB of Ray's "
+                               "memory resource): lower it, or start Ray with more memory free")
         cpus = self.rcfg.num_cpus
         if cpus > most("CPU"):
             raise ClusterError(f"runner.ray.num_cpus={cpus:g} is more than any Ray node has ({most('CPU'):g}): "
@@ -356,20 +387,80 @@ class RayExecutor:
             which = "gpus_per_actor" if accelerated else "task_gpus"
             raise ClusterError(f"runner.ray.{which}={gpus:g} is more than any Ray node has ({most('GPU'):g}): lower it")
 
-    def _options(self, gpus: float) -> dict:
+    def _reservation(self) -> float:
+        """MiB a CPU-stage task reserves: ``runner.ray.task_memory_mb``, else the measured need (else
+        the default), never more than the cap ``runner.memory_mb`` the worker enforces."""
+        if self.rcfg.task_memory_mb > 0:
+            return float(self.rcfg.task_memory_mb)
+        mb = DEFAULT_TASK_MEMORY_MB if self.measured_mb is None else math.ceil(self.measured_mb * MEASURED_MARGIN)
+        return float(min(mb, self.memory_mb)) if self.memory_mb > 0 else float(mb)
+
+    def _reservation_source(self) -> str:
+        if self.rcfg.task_memory_mb > 0:
+            return "set by runner.ray.task_memory_mb"
+        if self.measured_mb is None:
+            return "the default before any asset of the stage is measured"
+        return f"{MEASURED_MARGIN:g} x the largest peak measured, {self.measured_mb:.0f} MiB"
+
+    def _measure(self, out: Outcome) -> bool:
+        """Take a finished task's peak memory into the stage's reservation; True when it changed."""
+        if self.rcfg.task_memory_mb > 0 or not out.peak_rss_mb:
+            return False
+        self.measured_mb = max(self.measured_mb or 0.0, float(out.peak_rss_mb))
+        new = self._reservation()
+        if new == self.reserve_mb or self.reserve_mb - REMEASURE_SHARE * self.reserve_mb <= new < self.reserve_mb:
+            return False  # a reservation grows at once, shrinks by steps
+        self.reserve_mb = new
+        return True
+
+    def _options(self, gpus: float, memory_mb: float | None = None) -> dict:
+        """Ray resources of a CPU-stage task (``memory_mb`` None) or a model actor (its cap, as before)."""
         opts = {"num_cpus": self.rcfg.num_cpus, "num_gpus": gpus}
-        if self.memory_mb > 0:
-            opts["memory"] = self.memory_mb * 2**20
+        mb = self.reserve_mb if memory_mb is None else memory_mb
+        if mb > 0:
+            opts["memory"] = int(mb * 2**20)
         return opts
 
     def _capacity(self) -> int:
-        res = self.ray.cluster_resources()
-        slots = res.get("CPU", 1.0) / max(self.rcfg.num_cpus, 1e-9)
-        if self.rcfg.task_gpus > 0:
-            slots = min(slots, res.get("GPU", 0.0) / self.rcfg.task_gpus)
-        if self.memory_mb > 0:
-            slots = min(slots, res.get("memory", 0.0) / (self.memory_mb * 2**20))
-        return max(1, int(slots + 1e-9))
+        """Tasks the cluster runs at once: per node, the fewest of its CPUs, GPUs and memory over a
+        task's reservation, summed, then at most ``--workers``. Says once when memory is the limit."""
+        need = {"CPU": float(self.rcfg.num_cpus), "GPU": float(self.rcfg.task_gpus), "memory": self.reserve_mb * 2**20}
+        by = {"CPU": 0, "GPU": 0, "memory": 0}
+        slots = 0
+        for n in self._nodes():
+            res = n.get("Resources", {})
+            fit = {k: int(res.get(k, 0.0) / v + 1e-9) for k, v in need.items() if v > 0}
+            slots += min(fit.values())
+            for k, v in fit.items():
+                by[k] += v
+        unlimited = min((v for k, v in by.items() if k != "memory" and need[k] > 0), default=by["memory"])
+        limited_by = min((k for k in by if need[k] > 0), key=lambda k: (by[k], k == "memory"))
+        slots = max(1, slots)
+        if self.workers is not None and self.workers < slots:
+            slots, limited_by = self.workers, "workers"
+        self.slots, self.slots_limited_by = slots, limited_by.lower()
+        self._memory_limit = None
+        if limited_by == "memory" and slots < min(unlimited, self.workers or unlimited):
+            want = min(unlimited, self.workers or unlimited)
+            most = min(n["Resources"].get("memory", 0.0) / max(1, int(n["Resources"].get("CPU", 0.0) / need["CPU"]))
+                       for n in self._nodes()) / 2**20 if need["CPU"] > 0 else 0.0
+            self._memory_limit = (slots, want, sum(n["Resources"].get("memory", 0.0) for n in self._nodes()) / 2**20,
+                                  int(most))
+            if self.rcfg.task_memory_mb > 0 or self.measured_mb is not None:
+                self._say_memory()  # else said at the stage's end if measuring does not lift the limit
+        return slots
+
+    def _say_memory(self) -> None:
+        """The note that memory, not CPUs, limits the slots: the numbers and the settings to change."""
+        slots, want, total, fits = self._memory_limit
+        lower = f"--set runner.ray.task_memory_mb={fits} gives {want}" if fits >= MIN_SUGGESTED_MB else \
+            "--set runner.ray.task_memory_mb=N lowers it"
+        self.notes.setdefault("memory_slots", (
+            f"Ray's memory limits stage {self.stage_name} to {slots} task(s) at a time, not {want}: each task "
+            f"reserves {self.reserve_mb:.0f} MiB ({self._reservation_source()}) of the {total:.0f} MiB of memory "
+            f"the cluster offers (Ray counts about 70% of what was free when a node started). {lower} (the "
+            f"per-asset cap runner.memory_mb={self.memory_mb} is enforced in the worker either way); or start "
+            "Ray with more memory free (ray start --memory BYTES)."))
 
     # --------------------------------------------------------------- preflight
     def preflight(self, stage, cfg, folder: Path) -> dict:
@@ -377,7 +468,7 @@ class RayExecutor:
         actor checking itself); returns the facts for the run record."""
         from pipeline.registry import stage_ref
 
-        self.stage_ref, self.stage_cfg = stage_ref(stage), cfg
+        self.stage_ref, self.stage_cfg, self.stage_name = stage_ref(stage), cfg, stage.name
         self.accelerated = bool(stage.accelerated and stage.accelerated(cfg))
         self._check_fits(self.accelerated)
         folder = Path(folder).resolve()
@@ -403,11 +494,17 @@ class RayExecutor:
         missing = [f for f in facts if f.get("unavailable")]
         if missing:
             raise Unavailable(f"on Ray node {missing[0].get('host', '?')}: {missing[0]['unavailable']}")
-        self._info.update(nodes=len(self._nodes()), checks=facts)
+        nodes = self._nodes()
+        self._info.update(nodes=len(nodes), checks=facts, cluster={
+            "CPU": sum(n["Resources"].get("CPU", 0.0) for n in nodes),
+            "GPU": sum(n["Resources"].get("GPU", 0.0) for n in nodes),
+            "memory_mb": round(sum(n["Resources"].get("memory", 0.0) for n in nodes) / 2**20)})
         if self.accelerated:
             self._info.update(actors=len(self.actors), gpus_per_actor=self._actor_gpus())
+            self.slots, self.slots_limited_by = len(self.actors), "actors"
         else:
-            self._info.update(task_slots=self._capacity())
+            self._info.update(task_slots=self._capacity(), slots_limited_by=self.slots_limited_by,
+                              task_memory_mb=round(self.reserve_mb))
         out = dict(facts[0].get("preflight") or {})
         out["ray_nodes"] = [{k: v for k, v in f.items() if k != "preflight"} for f in facts]
         return out
@@ -431,7 +528,7 @@ class RayExecutor:
         return self.ray.get(refs)
 
     def _new_actor(self) -> _Actor:
-        cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus()), max_restarts=0,
+        cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus(), self.memory_mb), max_restarts=0,
                                                   max_task_retries=0)
         handle = cls.remote(self.stage_ref, self.stage_cfg, *self.token, self.memory_mb)
         self._spawned += 1
@@ -452,7 +549,8 @@ class RayExecutor:
                 a.facts = self.ray.get(a.ready_ref, timeout=ACTOR_START_S)
             except self.ray.exceptions.GetTimeoutError:
                 a.facts = {"shared": True, "unavailable": f"no model actor started within {ACTOR_START_S:g} s: the "
-                           f"cluster has no free {self._options(self._actor_gpus())} (lower runner.ray.actors or "
+                           f"cluster has no free {self._options(self._actor_gpus(), self.memory_mb)} (lower "
+                           "runner.ray.actors or "
                            "gpus_per_actor, or free a GPU)"}
             except self.ray.exceptions.RayError as exc:
                 a.facts = {"shared": True, "unavailable": f"the actor died while starting: {exc}"}
@@ -503,7 +601,8 @@ class RayExecutor:
 
     def _run_tasks(self, tasks):
         ray = self.ray
-        remote = ray.remote(run_one).options(**self._options(self.rcfg.task_gpus), max_retries=0)
+        fn = ray.remote(run_one)
+        remote = fn.options(**self._options(self.rcfg.task_gpus), max_retries=0)
         pending = collections.deque(tasks)
         # ref -> [task, started or None]; close() cancels what is left. Up to QUEUED_PER_SLOT assets a
         # slot wait queued in Ray, so a freed worker starts its next one without a round trip to this
@@ -511,7 +610,9 @@ class RayExecutor:
         inflight: dict = self._inflight
         capacity = self._capacity()
         while pending or inflight:
-            while pending and len(inflight) < capacity * (1 + QUEUED_PER_SLOT):
+            # queued tasks wait in Ray only where Ray's resources hold them back; under --workers the driver does
+            depth = capacity * (1 if self.slots_limited_by == "workers" else 1 + QUEUED_PER_SLOT)
+            while pending and len(inflight) < depth:
                 t = pending.popleft()
                 inflight[remote.remote(t, self.memory_mb)] = [t, None]
             self._start_clocks(capacity)
@@ -524,6 +625,9 @@ class RayExecutor:
             for ref in ready:
                 t, started = inflight.pop(ref)
                 outs.append(self._get(t, ref, started if started is not None else time.monotonic()))
+                if self._measure(outs[-1]):  # later tasks reserve what this stage's assets measured
+                    remote = fn.options(**self._options(self.rcfg.task_gpus), max_retries=0)
+                    capacity = self._capacity()
             self._start_clocks(capacity)
             yield from outs
             now = time.monotonic()
@@ -534,6 +638,8 @@ class RayExecutor:
                     out = self._failed(t, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s", started)
                     _drop(t.out_dir + ".stderr")
                     yield out
+        if self._memory_limit is not None:
+            self._say_memory()
 
     def _start_clocks(self, capacity: int) -> None:
         """Start the clocks of the oldest queued assets while fewer than ``capacity`` run."""
@@ -612,7 +718,12 @@ class RayExecutor:
 
     # --------------------------------------------------------------- closing
     def info(self) -> dict:
-        """Facts for the run record: Ray version, cluster, actors and their model loads."""
+        """Facts for the run record: Ray version, cluster, slots, actors and their model loads."""
+        if not self.accelerated and self.slots is not None:
+            if self.slots != self._info.get("task_slots", self.slots):
+                self._info.setdefault("task_slots_at_start", self._info["task_slots"])
+            self._info.update(task_slots=self.slots, slots_limited_by=self.slots_limited_by,
+                              task_memory_mb=round(self.reserve_mb), measured_peak_mb=self.measured_mb)
         return dict(self._info)
 
     def close(self) -> None:

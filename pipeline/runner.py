@@ -96,6 +96,8 @@ class StageCounts:
     reasons: collections.Counter = field(default_factory=collections.Counter)
     seconds: float = 0.0
     bytes: int = 0  # artifacts written by this run's ok assets
+    slots: int | None = None  # tasks the executor ran at a time (None: nothing ran)
+    slots_limited_by: str | None = None  # what set that number, where the executor says (cpu, memory, workers...)
 
     def bytes_per_asset(self) -> float | None:
         return self.bytes / self.counts[STATUS_OK] if self.counts.get(STATUS_OK) else None
@@ -110,6 +112,8 @@ class StageCounts:
             "seconds": round(self.seconds, 3),
             "bytes": self.bytes,
             "bytes_per_asset": self.bytes_per_asset(),
+            "slots": self.slots,
+            "slots_limited_by": self.slots_limited_by,
         }
 
 
@@ -191,6 +195,7 @@ class Runner(Dataset):
         self.started_at = utcnow()
         self._log_handler: logging.Handler | None = None
         self.extra_info: dict = {}
+        self._said: set[str] = set()  # keys of the executor notes this run has said
         self.skipped: dict[str, str] = {}
         self._lock: Path | None = None
         self._current: dict[str, dict] = {}  # each stage's rows as its plan saw them (attempt counts)
@@ -428,7 +433,21 @@ class Runner(Dataset):
         name = self.domain.runner.executor
         if name not in EXECUTORS:
             raise ConfigError(f"runner.executor={name!r} is not registered; registered: {', '.join(EXECUTORS)}")
+        if (getattr(EXECUTORS[name], "checks_nodes", False) and self.opts.workers is None
+                and self.domain.runner.workers == type(self.domain.runner)().workers):
+            workers = None  # a cluster's own slots: the default (this machine's CPU count) caps nothing there
         return make_executor(name, workers if plan.todo else 0, self.domain.runner)
+
+    def _say(self, executor, res: StageCounts) -> None:
+        """Record the executor's slots on the stage; say each of its notes once a run (log, record, stderr)."""
+        res.slots = getattr(executor, "slots", None)
+        res.slots_limited_by = getattr(executor, "slots_limited_by", None)
+        for key, text in getattr(executor, "notes", {}).items():
+            if key not in self._said:
+                self._said.add(key)
+                log.warning("%s", text)
+                self.extra_info.setdefault("notes", []).append(text)
+                print(f"note: {text}", file=sys.stderr, flush=True)
 
     def execute(self, plan: Plan, res: StageCounts, progress=None) -> None:
         """Run the plan's tasks, place each asset's artifacts and buffer its rows,
@@ -444,6 +463,8 @@ class Runner(Dataset):
             except BaseException:
                 executor.close()
                 raise
+        if plan.todo:
+            self._say(executor, res)
         buffer: list[dict] = []
         extra: dict[str, list[dict]] = {name: [] for name in st.tables}
         last_flush = time.monotonic()
@@ -460,6 +481,7 @@ class Runner(Dataset):
                 for name, trows in self._table_rows(stage, item, outcome, row).items():
                     extra[name].extend(trows)
                 buffer.append(row)
+                self._say(executor, res)  # a note the executor came to mid-stage (Ray: measured memory)
                 if row["status"] == STATUS_OK and row["artifacts"]:
                     res.bytes += folder_bytes(self.asset_dir(stage, item.asset_id))
                 res.counts[row["status"]] += 1
@@ -479,6 +501,8 @@ class Runner(Dataset):
                     raise FailFast(f"{stage} failed on {item.asset_id}: {row['reason']}: {row['error']}")
         finally:
             executor.close()
+            if plan.todo:
+                self._say(executor, res)
             if hasattr(executor, "info"):
                 self.extra_info.setdefault("executor", {})[stage] = executor.info()
             self._flush(stage, buffer, extra)

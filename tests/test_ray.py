@@ -233,8 +233,8 @@ def test_killing_the_driver_then_rerunning_resumes(cluster, probe_preset, tmp_pa
 def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_preset, tmp_path):
     from pipeline.executors_ray import ClusterError, node_check
 
-    preset = probe_preset(count=2, runner='memory_mb = 100000000\nexecutor = "ray"\n')
-    with pytest.raises(ClusterError, match="runner.memory_mb"):
+    preset = probe_preset(count=2, runner='executor = "ray"\n[runner.ray]\ntask_memory_mb = 100000000\n')
+    with pytest.raises(ClusterError, match="runner.ray.task_memory_mb"):
         runner(preset, tmp_path / "out", workers=2).run(["ingest"])
     # a node that reads another token at the output path does not share the folder
     token = tmp_path / "token"
@@ -253,3 +253,86 @@ def test_an_unreachable_cluster_is_a_config_error_naming_the_fix(tmp_path):
                          capture_output=True, text=True, env=env, timeout=120, cwd=REPO)
     assert res.returncode == 2, res.stderr
     assert "ray start --head" in res.stderr
+
+
+# ---------------------------------------------------------------- slots (issue 27)
+#: Seconds two tasks' intervals may seem to overlap when they ran one after the other (the driver
+#: stamps finished_at when it files a row, a little after the worker ended).
+OVERLAP_SLACK_S = 0.15
+
+
+def _cluster_memory_mb() -> float:
+    return ray.cluster_resources()["memory"] / 2**20
+
+
+def _intervals(rows) -> list[tuple[float, float]]:
+    ends = [(r["finished_at"].timestamp(), r["duration_s"]) for r in rows]
+    return sorted((end - d, end) for end, d in ends)
+
+
+def _most_at_once(rows) -> int:
+    """The most tasks running at one moment, each task's first OVERLAP_SLACK_S left out."""
+    iv = [(s + OVERLAP_SLACK_S, e) for s, e in _intervals(rows) if s + OVERLAP_SLACK_S < e]
+    return max((sum(1 for s, e in iv if s <= t < e) for t, _ in iv), default=0)
+
+
+def test_slots_come_from_cpus_not_the_memory_cap(cluster, probe_preset, tmp_path):
+    # a cap of 60% of the cluster's memory: reserved per task (as before) it allowed one task at a time
+    cap = int(_cluster_memory_mb() * 0.6)
+    preset = probe_preset(count=4, runner=f'memory_mb = {cap}\nexecutor = "ray"\n', probe="sleep_s = 0.5\n")
+    r = runner(preset, tmp_path / "out", workers=2)
+    r.run(["ingest", "probe"])
+    res = r.results["probe"]
+    assert res.counts["ok"] == 4
+    assert (res.slots, res.slots_limited_by) == (2, "cpu")
+    info = r.extra_info["executor"]["probe"]
+    assert info["task_slots"] == 2 and info["task_memory_mb"] < cap
+    assert info["measured_peak_mb"] > 0 and info["task_memory_mb"] >= info["measured_peak_mb"]
+    assert "notes" not in r.extra_info
+    assert _most_at_once(glob_rows(r.manifest_dir("probe"))) == 2
+
+
+def test_memory_limited_slots_say_so_once(cluster, probe_preset, tmp_path, capfd):
+    reserve = int(_cluster_memory_mb() * 0.6)  # one task fits, two CPUs
+    preset = probe_preset(count=3, runner=f'executor = "ray"\n[runner.ray]\ntask_memory_mb = {reserve}\n')
+    r = runner(preset, tmp_path / "out", workers=2)
+    r.run(["ingest", "probe"])
+    err = capfd.readouterr().err
+    assert err.count("note: ") == 1, err  # two stages limited, said once
+    note = r.extra_info["notes"]
+    assert len(note) == 1 and "stage ingest to 1 task(s) at a time, not 2" in note[0]
+    assert f"each task reserves {reserve} MiB" in note[0] and "runner.ray.task_memory_mb=" in note[0]
+    assert "ray start --memory" in note[0]
+    for stage in ("ingest", "probe"):
+        assert (r.results[stage].slots, r.results[stage].slots_limited_by) == (1, "memory")
+    import json
+
+    run = json.loads((r.root / "runs" / f"{r.run_id}.json").read_text())
+    assert run["stages"]["probe"]["slots"] == 1 and run["notes"] == note
+    assert "runner.ray.task_memory_mb" in (r.root / "runs" / f"{r.run_id}.log").read_text()
+
+
+def test_workers_caps_the_slots_of_a_cluster(cluster, probe_preset, tmp_path):
+    preset = probe_preset(count=4, runner='executor = "ray"\n', probe="sleep_s = 0.4\n")
+    r = runner(preset, tmp_path / "out", workers=1)
+    r.run(["ingest", "probe"])
+    assert (r.results["probe"].slots, r.results["probe"].slots_limited_by) == (1, "workers")
+    assert r.extra_info["executor"]["probe"]["cluster"]["CPU"] == 2
+    assert _most_at_once(glob_rows(r.manifest_dir("probe"))) == 1
+
+
+def test_workers_1_on_a_local_instance_gives_it_one_cpu(tmp_path):
+    import json
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RAY_ADDRESS", None)
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out",
+                          str(tmp_path), "--set", "ingest.count=3", "--executor", "ray", "--workers", "1", "-q"],
+                         capture_output=True, text=True, env=env, timeout=300, cwd=REPO)
+    assert res.returncode == 0, res.stderr
+    assert any(ln.split("│")[7].strip() == "1" for ln in res.stdout.splitlines() if ln.strip().startswith("ingest"))
+    (run,) = (tmp_path / "primitives" / "runs").glob("*.json")
+    info = json.loads(run.read_text())
+    assert info["stages"]["ingest"]["slots"] == 1
+    assert info["executor"]["ingest"]["cluster"]["CPU"] == 1
+    assert _most_at_once(glob_rows(tmp_path / "primitives" / "manifests" / "ingest")) <= 1
