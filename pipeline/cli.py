@@ -50,7 +50,8 @@ WorkersOpt = Annotated[
     typer.Option(
         "--workers",
         "-w",
-        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count).",
+        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count). "
+        "On Ray: at most N tasks at a time (a local instance gets N CPUs); default there: the cluster's slots.",
     ),
 ]
 LimitOpt = Annotated[Optional[int], typer.Option("--limit", help="Process at most this many assets (in id order).")]

@@ -70,7 +70,8 @@ class RunnerConfig:
 
     workers: int = option(
         _default_workers(),
-        "Worker processes (default: CPU count); 0 runs in this process, for debugging.",
+        "Worker processes (default: CPU count); 0 runs in this process, for debugging. On Ray, at most this many "
+        "tasks at a time when set (a local instance gets this many CPUs); the default leaves a cluster's slots.",
         significant=False,
     )
     executor: str = option(

@@ -336,3 +336,28 @@ def test_workers_1_on_a_local_instance_gives_it_one_cpu(tmp_path):
     assert info["stages"]["ingest"]["slots"] == 1
     assert info["executor"]["ingest"]["cluster"]["CPU"] == 1
     assert _most_at_once(glob_rows(tmp_path / "primitives" / "manifests" / "ingest")) <= 1
+
+
+def test_the_cli_on_a_cluster_with_the_default_config_uses_its_cpus(cluster, tmp_path):
+    # the case: a separate cluster process (this test's), its address passed to the CLI, the memory
+    # the machine has free, no runner settings: as many slots as CPUs unless memory is short, and then it says so
+    import json
+
+    from pipeline.executors_ray import DEFAULT_TASK_MEMORY_MB
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RAY_ADDRESS", None)
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out",
+                          str(tmp_path), "--set", "ingest.count=3", "--executor", "ray", "--ray-address", cluster,
+                          "-q"],
+                         capture_output=True, text=True, env=env, timeout=300, cwd=REPO)
+    assert res.returncode == 0, res.stderr
+    (run,) = (tmp_path / "primitives" / "runs").glob("*.json")
+    st = json.loads(run.read_text())["stages"]["ingest"]
+    fits = int(_cluster_memory_mb() / DEFAULT_TASK_MEMORY_MB)
+    if fits >= 2:
+        assert (st["slots"], st["slots_limited_by"]) == (2, "cpu")
+        assert "note: " not in res.stderr
+    else:  # a machine with under 3 GB free
+        assert (st["slots"], st["slots_limited_by"]) == (1, "memory")
+        assert "note: Ray's memory limits stage ingest to 1 task(s) at a time, not 2" in res.stderr
