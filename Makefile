@@ -40,10 +40,13 @@ lint: setup
 # (make fixtures UPDATE=1 rewrites the goldens: review them as a diff)
 fixtures: setup
 	rm -rf $(FIXTURES)
-	$(BIN)/python -m pipeline.fixtures --out $(FIXTURES) $(if $(UPDATE),--update,)
+	$(BIN)/python tests/make_fixtures.py --out $(FIXTURES) $(if $(UPDATE),--update,)
 
+# make bench JSON=1: each writes bench/results/NAME.json, then bench/report.py rewrites docs/benchmarks.md
 bench: setup
-	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	@for b in bench/*.py; do [ "$$b" = bench/report.py ] && continue; echo "== $$b"; \
+	  $(BIN)/python $$b $(if $(JSON),--json bench/results/$$(basename $$b .py).json,) || exit 1; done
+	$(if $(JSON),$(BIN)/python bench/report.py,)
 
 clean:
 	rm -rf build $(OUT)

@@ -21,7 +21,7 @@ in two processes side by side (``ceiling = 2 x solo / pair``). On a shared
 configuration runs ``--reps`` times, interleaved, and the medians are
 compared.
 
-    python bench/scale.py [--count N (96)] [--reps R (2)] [--no-ceiling]
+    python bench/scale.py [--count N (96)] [--reps R (2)] [--no-ceiling] [--json PATH]
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from report import Figures, json_path
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
@@ -207,6 +209,12 @@ def main() -> None:
         print(_solo_run(Path(sys.argv[i + 1]), int(sys.argv[i + 2])))
         return
     count, reps, with_ceiling = _arg("--count", 96), _arg("--reps", 2), "--no-ceiling" not in sys.argv
+    out = json_path()
+    figs = Figures("bench/scale.py", "Scaling: process pool and Ray at 1 and 2 CPUs, through the CLI")
+    figs.note(f"{count} corals, {' -> '.join(WORKLOAD)}: one `volsurf` command a stage, default config but "
+              "`ingest.count`; Ray on a `ray start --head` cluster in its own processes (the memory the machine had "
+              f"free), its address passed; the four commands' wall time, medians of {reps} interleaved runs")
+    slots_seen: dict = {}
     times: dict = {c: [] for c in CONFIGS}
     ceilings = []
     print(f"{count} corals, {' -> '.join(WORKLOAD)} through the CLI, default config; Ray on a `ray start --head` "
@@ -216,6 +224,7 @@ def main() -> None:
             for executor, cpus in CONFIGS:
                 secs, start, slots = run_once(executor, cpus, count, Path(tmp) / f"{executor}{cpus}-{rep}", Path(tmp))
                 times[(executor, cpus)].append(secs)
+                slots_seen[(executor, cpus)] = slots
                 extra = f" (cluster start {start:.1f} s, not counted)" if executor == "ray" else ""
                 print(f"rep {rep}: {executor:8s} {cpus} CPU: {secs:6.1f} s{extra}; slots "
                       + ", ".join(f"{k} {v}" for k, v in slots.items()), flush=True)
@@ -227,16 +236,25 @@ def main() -> None:
     print(f"\nmedians of {reps} runs, {count} corals x {len(WORKLOAD)} stages (CLI wall time):")
     for (executor, cpus), secs in med.items():
         print(f"  {executor:8s} {cpus} CPU: {secs:6.1f} s")
+        figs.add(f"{executor} {cpus} CPU: median of {reps} runs, {count} corals x {len(WORKLOAD)} CLI commands",
+                 secs, "s")
+        figs.add(f"{executor} {cpus} CPU: slots a stage (last run)",
+                 ", ".join(f"{k} {v}" for k, v in slots_seen[(executor, cpus)].items()))
     ray_x, pool_x = med[("ray", 1)] / med[("ray", 2)], med[("process", 1)] / med[("process", 2)]
     print(f"ray 2 CPUs vs ray 1 CPU:        x{ray_x:.2f} (target >= 1.8)")
     print(f"process 2 vs process 1:         x{pool_x:.2f}")
+    figs.add("ray 2 CPUs / ray 1 CPU (target >= 1.8)", ray_x, "x")
+    figs.add("process pool 2 CPUs / 1 CPU", pool_x, "x")
     if ceilings:
         top = statistics.median(ceilings)
         print(f"machine ceiling, no executor:   x{top:.2f} (runs: {', '.join(f'{c:.2f}' for c in ceilings)}); "
               f"ray reaches {ray_x / top:.0%} of it, the pool {pool_x / top:.0%}")
+        figs.add("machine ceiling, no executor (median of the runs)", top, "x")
     for cpus in (1, 2):
         ratio = med[("ray", cpus)] / med[("process", cpus)]
         print(f"ray / process pool, {cpus} CPU:    {ratio:.2f} (target <= 1.10)")
+        figs.add(f"ray / process pool, {cpus} CPU (target <= 1.10)", ratio, "x")
+    figs.write(out)
 
 
 if __name__ == "__main__":

@@ -231,7 +231,7 @@ def test_killing_the_driver_then_rerunning_resumes(cluster, probe_preset, tmp_pa
 
 
 def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_preset, tmp_path):
-    from pipeline.executors_ray import ClusterError, node_check
+    from pipeline.executors.ray import ClusterError, node_check
 
     preset = probe_preset(count=2, runner='executor = "ray"\n[runner.ray]\ntask_memory_mb = 100000000\n')
     with pytest.raises(ClusterError, match="runner.ray.task_memory_mb"):
@@ -343,7 +343,7 @@ def test_the_cli_on_a_cluster_with_the_default_config_uses_its_cpus(cluster, tmp
     # the machine has free, no runner settings: as many slots as CPUs unless memory is short, and then it says so
     import json
 
-    from pipeline.executors_ray import DEFAULT_TASK_MEMORY_MB
+    from pipeline.executors.ray import DEFAULT_TASK_MEMORY_MB
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("RAY_ADDRESS", None)
