@@ -210,7 +210,7 @@ def main() -> None:
         return
     count, reps, with_ceiling = _arg("--count", 96), _arg("--reps", 2), "--no-ceiling" not in sys.argv
     out = json_path()
-    figs = Figures("bench/scale.py", "Scaling: process pool and Ray at 1 and 2 CPUs, through the CLI")
+    figs = Figures("bench/scale.py", "Scaling: process pool and Ray at 1 and 2 CPUs")
     figs.note(f"{count} corals, {' -> '.join(WORKLOAD)}: one `volsurf` command a stage, default config but "
               "`ingest.count`; Ray on a `ray start --head` cluster in its own processes (the memory the machine had "
               f"free), its address passed; the four commands' wall time, medians of {reps} interleaved runs")
