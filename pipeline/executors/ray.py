@@ -176,8 +176,9 @@ class RayExecutor:
         return f"{MEASURED_MARGIN:g} x the largest peak measured, {self.measured_mb:.0f} MiB"
 
     def _measure(self, out: Outcome) -> bool:
-        """Take a finished task's peak memory into the stage's reservation; True when it changed."""
-        if self.rcfg.task_memory_mb > 0 or not out.peak_rss_mb:
+        """Take a finished task's peak memory into the stage's reservation; True when it changed. A failed
+        asset is not measured (one that blew the cap would make every later task reserve the cap)."""
+        if self.rcfg.task_memory_mb > 0 or not out.peak_rss_mb or out.status == "failed":
             return False
         self.measured_mb = max(self.measured_mb or 0.0, float(out.peak_rss_mb))
         new = self._reservation()
@@ -215,10 +216,11 @@ class RayExecutor:
         self._memory_limit = None
         if limited_by == "memory" and slots < min(unlimited, self.workers or unlimited):
             want = min(unlimited, self.workers or unlimited)
-            most = min(n["Resources"].get("memory", 0.0) / max(1, int(n["Resources"].get("CPU", 0.0) / need["CPU"]))
-                       for n in self._nodes()) / 2**20 if need["CPU"] > 0 else 0.0
-            self._memory_limit = (slots, want, sum(n["Resources"].get("memory", 0.0) for n in self._nodes()) / 2**20,
-                                  int(most))
+            nodes = [n["Resources"] for n in self._nodes()]
+            # the reservation at which every node fits a task per CPU
+            fits_mb = min(r.get("memory", 0.0) / max(1, int(r.get("CPU", 0.0) / need["CPU"])) for r in nodes) / 2**20 \
+                if need["CPU"] > 0 else 0.0
+            self._memory_limit = (slots, want, sum(r.get("memory", 0.0) for r in nodes) / 2**20, int(fits_mb))
             if self.rcfg.task_memory_mb > 0 or self.measured_mb is not None:
                 self._say_memory()  # else said at the stage's end if measuring does not lift the limit
         return slots
