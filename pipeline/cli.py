@@ -48,7 +48,8 @@ WorkersOpt = Annotated[
     typer.Option(
         "--workers",
         "-w",
-        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count).",
+        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count). "
+        "On Ray: at most N tasks at a time (a local instance gets N CPUs); default there: the cluster's slots.",
     ),
 ]
 LimitOpt = Annotated[Optional[int], typer.Option("--limit", help="Process at most this many assets (in id order).")]
@@ -146,7 +147,8 @@ def _fail(message: str, code: int) -> None:
 
 def _summary(runner: Runner) -> None:
     table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
-    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "seconds", "MB/asset"):
+    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "slots", "seconds",
+                "MB/asset"):
         table.add_column(col)
     for name, r in runner.results.items():
         reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
@@ -159,6 +161,7 @@ def _summary(runner: Runner) -> None:
             str(r.counts["rejected"]),
             str(r.counts["failed"]),
             reasons,
+            "" if r.slots is None else f"{r.slots}" + (" (memory)" if r.slots_limited_by == "memory" else ""),
             f"{r.seconds:.1f}",
             f"{per / 1e6:.2f}" if per else "",
         )

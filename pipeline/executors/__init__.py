@@ -68,11 +68,11 @@ def make_executor(name: str, workers: int, runner_cfg):
     return EXECUTORS[name](workers, runner_cfg)
 
 
-def _ray(workers: int, runner_cfg):
+def _ray(workers: int | None, runner_cfg):
     # Ray is imported only when this executor is used (pip install 'volsurf[ray]')
     from pipeline.executors.ray import RayExecutor
 
-    return RayExecutor(runner_cfg)
+    return RayExecutor(runner_cfg, workers=workers)  # workers None: the cluster's own slots
 
 
 _ray.checks_nodes = True  # runs each stage's preflight on every node, not in the driver

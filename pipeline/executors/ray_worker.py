@@ -51,8 +51,9 @@ def ray_version() -> str | None:
         return None
 
 
-def connect(address: str = ""):
-    """Join the cluster at ``address`` (else ``$RAY_ADDRESS``, else start a local one)."""
+def connect(address: str = "", num_cpus: int | None = None):
+    """Join the cluster at ``address`` (else ``$RAY_ADDRESS``, else start a local one
+    with ``num_cpus`` CPUs, None: every core)."""
     ray = require_ray()
     if not ray.is_initialized():
         addr = address or os.environ.get("RAY_ADDRESS") or None
@@ -62,8 +63,9 @@ def connect(address: str = ""):
             # Ray starts its workers at nice 15: on a machine doing anything else they get a
             # fraction of a core each (measured: 2 CPUs ran like 1.1). The process pool runs at 0.
             os.environ.setdefault("RAY_worker_niceness", "0")
+        local = {} if addr or num_cpus is None else {"num_cpus": int(num_cpus)}  # --workers N: N CPUs
         try:
-            ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
         except ConnectionError as exc:
             raise ClusterError(f"cannot reach the Ray cluster at {addr!r} ({exc}): start one with `ray start --head` "
                                "and pass --ray-address host:6379 (or set RAY_ADDRESS)") from exc
