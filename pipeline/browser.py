@@ -214,7 +214,7 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]
     for a in ids:
         per = {s: rows[s].get(a) for s in stages}
         by_asset[a] = per
-        status, stage, reason, _ = overall(list(per.items()))
+        status, stage, reason, _ = overall([(s, r) for s, r in per.items() if ds.applies_to(s, a, rows)])
         ing, m, w, r = per.get("ingest"), per.get("metrics"), per.get("watertight"), per.get("render")
         grid.append({
             "id": a, "label": _label(ing, a), "family": (ing or {}).get("family") or (ing or {}).get("shape") or "",

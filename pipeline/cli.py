@@ -21,6 +21,7 @@ from manifests.io import ManifestError, RunConflict
 from pipeline.config import ConfigError, check_out, load_domain
 from pipeline.dataset import Dataset
 from pipeline.progress import StageProgress
+from pipeline.recorded import Basis, as_overrides, basis, describe_changes, reruns
 from pipeline.registry import STAGES
 from pipeline.runner import FailFast, Runner, RunOptions
 from stages.base import ConfigValueError, Unavailable
@@ -82,6 +83,14 @@ RayAddressOpt = Annotated[
 RetryOpt = Annotated[
     bool, typer.Option("--retry-failed", help="Try again assets that gave up (failed runner.max_attempts times).")
 ]
+PresetOpt = Annotated[
+    Optional[str],
+    typer.Option(
+        "--preset",
+        help="A domain preset (name or .toml path) whose keys go on top of the folder's recorded config "
+        "(config.json); the command says what it would re-run.",
+    ),
+]
 OnlyOpt = Annotated[
     Optional[list[str]],
     typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up."),
@@ -135,10 +144,53 @@ def make_runner(
     return Runner(cfg, out, options=opts)
 
 
-def reader(domain, out, source, overrides) -> Dataset:
-    """The domain folder, for the commands that only read it (status, validate, export, card):
-    no run id, no run log."""
-    return Dataset(load_domain(domain, STAGES, tuple(overrides or ()), source), out)
+def reader(domain, out, source, overrides, preset=None) -> Dataset:
+    """The domain folder, for the commands that only read it (status, validate, export, card,
+    failures, view), judged against its recorded config with ``preset`` and ``overrides`` on
+    top: no run id, no run log."""
+    return read_basis(domain, out, source, overrides, preset)[0]
+
+
+def read_basis(domain, out, source, overrides, preset=None) -> tuple[Dataset, Basis]:
+    """The domain folder under its recorded config and layers, and that config's account."""
+    b = basis(domain, out, STAGES, tuple(overrides or ()), source, preset)
+    return Dataset(b.config, out), b
+
+
+def _say_basis(ds: Dataset, b: Basis, always: bool = False) -> None:
+    """What config a read-only command judged the folder by and, under a preset or --set,
+    what that changes ("2 stages would re-run under this config: render 8 assets, ...")."""
+    if b.ignored:
+        console.print(
+            f"config: ignored recorded keys this version does not know: {', '.join(b.ignored)}", highlight=False
+        )
+    if b.recorded is None:
+        if always or b.changes:
+            console.print(f"config: {b.config.preset} (the folder records no config.json yet)", highlight=False)
+        return
+    if not b.changes:
+        if always:
+            console.print(f"config: as built ({b.path})", highlight=False)
+        return
+    again = reruns(Dataset(b.recorded, ds.root.parent), ds)
+    if again:
+        what = ", ".join(f"{k} {v} assets" for k, v in again.items())
+        effect = f"{len(again)} stage{'s' if len(again) > 1 else ''} would re-run under this config: {what}"
+    else:
+        effect = "no stage would re-run under this config"
+    console.print(f"config: as built ({b.path}) with {describe_changes(b.changes)}: {effect}", highlight=False)
+
+
+def _command(stage: str, kw: dict) -> str:
+    """The command line of ``stage`` with this command's domain, folder, source and --set."""
+    import shlex
+
+    parts = ["volsurf", stage, "--domain", str(kw["domain"]), "--out", str(kw["out"])]
+    if kw.get("source"):
+        parts += ["--source", str(kw["source"])]
+    for o in kw.get("overrides") or ():
+        parts += ["--set", o]
+    return shlex.join(parts)
 
 
 def _fail(message: str, code: int) -> None:
@@ -146,7 +198,7 @@ def _fail(message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
-def _summary(runner: Runner) -> None:
+def _summary(runner: Runner, kw: dict | None = None) -> None:
     table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
     for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "seconds", "MB/asset"):
         table.add_column(col)
@@ -165,6 +217,19 @@ def _summary(runner: Runner) -> None:
             f"{per / 1e6:.2f}" if per else "",
         )
     console.print(table)
+    for name, r in runner.results.items():
+        if r.passing:
+            console.print(
+                f"{name}: does not apply to {r.passing} asset{'s' if r.passing > 1 else ''} (they pass it by)",
+                highlight=False,
+            )
+        for up, n in r.waiting.items():
+            console.print(
+                f"[yellow]{name}: {n} asset{'s wait' if n > 1 else ' waits'} on {up}[/] (no current row there: not "
+                f"run on {'them' if n > 1 else 'it'} yet, or run under another config): run "
+                f"{escape(_command(up, kw or {'domain': runner.domain.name, 'out': runner.root.parent}))} first",
+                highlight=False,
+            )
     for name, why in runner.skipped.items():
         console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)
     console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)
@@ -177,11 +242,11 @@ def _execute(stage_names: list[str], **kw) -> None:
         with StageProgress(quiet=kw["quiet"]) as progress:
             runner.run(stage_names, progress)
     except FailFast as exc:
-        _summary(runner)
+        _summary(runner, kw)
         _fail(str(exc), 1)
     except (ConfigError, ConfigValueError, SourceError, ManifestError, RunConflict, Unavailable) as exc:
         _fail(str(exc), 2)
-    _summary(runner)
+    _summary(runner, kw)
 
 
 def _run_command(stage_names: list[str]):
@@ -245,6 +310,7 @@ def export_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
     require: Annotated[
         Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")
     ] = None,
@@ -267,8 +333,9 @@ def export_cmd(
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
         if fmt not in FORMATS:
             raise ConfigError(f"--format {fmt!r}: use one of {', '.join(FORMATS)}")
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         check_out(ds.root)
+        _say_basis(ds, b)
         marks = load_qa(qa, ds.domain.name) if qa is not None else None
         table, path = export(ds, ds.domain.export, require_features="features" in (require or []), qa=marks)
         folder = export_as(ds, table, fmt, ds.domain.export)
@@ -294,14 +361,16 @@ def card_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
 ):
     """Write the dataset card to OUT/<domain>/card/: index.html (browser, QA marks), card.md, plots, contact sheet."""
     from pipeline.card import write_card
     from pipeline.report import status
 
     try:
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         check_out(ds.root)
+        _say_basis(ds, b)
         folder = write_card(ds, status(ds))
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
@@ -319,6 +388,7 @@ def view_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
     rrd: Annotated[
         Optional[Path],
         typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd)."),
@@ -337,7 +407,8 @@ def view_cmd(
 
     try:
         require_rerun()
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
+        _say_basis(ds, b)
         full = resolve_asset(ds, asset_id)
         path = rrd or ds.root / "rerun" / f"{full}.rrd"
         info = write_recording(ds, full, path)
@@ -358,12 +429,13 @@ def status_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
 ):
     """Per stage: ok / rejected / failed / pending counts, the yield (ok share of the decided) and the top reasons."""
     from pipeline.report import status
 
     try:
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         rows = status(ds)
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
@@ -379,6 +451,9 @@ def status_cmd(
     for s in rows:
         if s.note:
             console.print(f"{s.stage}: pending unknown: {s.note}", highlight=False)
+        if s.passing:
+            console.print(f"{s.stage}: does not apply to {s.passing} asset(s) (they pass it by)", highlight=False)
+    _say_basis(ds, b, always=True)
 
 
 @app.command("failures")
@@ -387,16 +462,20 @@ def failures_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
     show: Annotated[int, typer.Option("--show", help="Asset ids listed per reason.")] = 5,
 ):
     """Failed assets grouped by stage and reason, with a stderr tail and the command that reproduces one in-process."""
     from pipeline.report import failures, reproduce_command
 
     try:
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         groups = failures(ds)
+        # the stage command rebuilds the config from the preset: give it what the folder was built with
+        built = as_overrides(load_domain(domain, STAGES), b.config)
     except (ConfigError, SourceError, ManifestError) as exc:
         _fail(str(exc), 2)
+    _say_basis(ds, b)
     if not groups:
         console.print(f"{ds.root}: no failed assets", highlight=False)
         return
@@ -418,7 +497,7 @@ def failures_cmd(
                 markup=False,
             )
         console.print(
-            "  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, source, tuple(set_ or ())),
+            "  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, None, tuple(built)),
             highlight=False,
             markup=False,
         )
@@ -429,15 +508,17 @@ def validate_cmd(
     domain: DomainOpt = DEFAULT_DOMAIN,
     out: OutOpt = Path("data"),
     set_: SetOpt = None,
+    preset: PresetOpt = None,
 ):
     """Check a domain folder: manifests readable, no duplicate rows, every artifact present."""
     from pipeline.report import validate
 
     try:
-        ds = reader(domain, out, None, set_)
+        ds, b = read_basis(domain, out, None, set_, preset)
         problems = validate(ds)
     except (ConfigError, SourceError) as exc:
         _fail(str(exc), 2)
+    _say_basis(ds, b)
     if problems:
         for p in problems:
             err.print(f"[red]invalid:[/] {p}", highlight=False)

@@ -293,13 +293,29 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
       ``--source``: replaces the preset's source.
     """
     path = preset_path(domain)
+    by_name = {s.name: s for s in stages}
+    top, tables = read_preset(path, by_name)
+    top = {"name": path.stem, "source": "", "seed": 42, **top}
+    apply_overrides(top, tables, overrides, by_name)
+    if source is not None:
+        top["source"] = str(source)
+    return resolve_domain(top, tables, path, by_name)
+
+
+def empty_tables(by_name: dict) -> dict[str, dict]:
+    """One empty table per section a preset may hold: runner, export and each stage."""
+    return {"runner": {}, "export": {}, **{n: {} for n in by_name}}
+
+
+def read_preset(path: Path, by_name: dict) -> tuple[dict, dict]:
+    """The keys a preset file sets: (top-level keys, tables by section), checked
+    against the known sections; keys it leaves out are absent."""
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc})") from exc
-    by_name = {s.name: s for s in stages}
-    tables: dict[str, dict] = {"runner": {}, "export": {}, **{n: {} for n in by_name}}
-    top = {"name": path.stem, "source": "", "seed": 42}
+    tables = empty_tables(by_name)
+    top: dict = {}
     for key, value in data.items():
         if key in ("name", "source", "seed"):
             top[key] = value
@@ -310,6 +326,11 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
                 f"{path}: unknown key {key!r}; expected name, source, seed, [runner], [export] or a stage table "
                 f"({', '.join(by_name)})"
             )
+    return top, tables
+
+
+def apply_overrides(top: dict, tables: dict, overrides, by_name: dict) -> None:
+    """Put ``--set`` values into ``top`` and ``tables`` (in place)."""
     for text in overrides:
         parts, value = parse_override(text)
         if len(parts) == 1 and parts[0] in ("source", "seed"):
@@ -323,8 +344,11 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
                 f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, runner.ray.<field>=, "
                 f"export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}"
             )
-    if source is not None:
-        top["source"] = str(source)
+
+
+def resolve_domain(top: dict, tables: dict, path, by_name: dict) -> DomainConfig:
+    """Check the layered values and build the config: a stage's ``preset`` goes under its
+    explicit keys. ``path`` names where the values came from in error messages."""
     if not isinstance(top["seed"], int) or isinstance(top["seed"], bool):
         raise ConfigError(f"{path}: key 'seed' must be an integer, got {top['seed']!r}")
     if not isinstance(top["name"], str) or not PLAIN_NAME.fullmatch(top["name"]):

@@ -2,7 +2,8 @@
 
 Layout of a domain folder (``<out>/<domain>/``)::
 
-    config.json                      resolved config of the latest run
+    config.json                      resolved config the folder was built with: each stage's
+                                     section from the latest run of it (pipeline.recorded)
     manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
     manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
     artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key``
@@ -14,18 +15,20 @@ A row is done when its key is the expected one, its status is ``ok`` or
 a ``.key`` file with that key.
 
 :class:`Dataset` only reads: the read-only commands (``status``,
-``validate``, ``export``, ``card``) use it alone and never create a run id
-or a run log. :class:`pipeline.runner.Runner` schedules and writes on top
+``validate``, ``export``, ``card``, ``failures``, ``view``) use it alone,
+under the folder's recorded config (:mod:`pipeline.recorded`), and never
+create a run id or a run log. :class:`pipeline.runner.Runner` schedules and writes on top
 of it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import collections
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from manifests import io as mio
-from manifests.schemas import DONE_STATUSES, STATUS_OK, table_schema
+from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline.config import ConfigError, DomainConfig
 from pipeline.keys import asset_seed, stage_key
 from pipeline.registry import STAGES, chain, domain_stages
@@ -46,6 +49,27 @@ class Item:
     inp: AssetInput
     base: dict
     parent_key: str = ""
+
+
+@dataclass
+class Survey:
+    """The inputs of one stage, and what holds the other upstream assets back.
+
+    Attributes
+    ----------
+    items : list of Item
+      Assets the stage can run on (after ``--shard`` and ``--limit``).
+    waiting : Counter of str to int
+      Assets without a current done row in an upstream stage, by the first such
+      stage (not run on them yet, or run under another config).
+    passing : int
+      Assets the stage does not apply to (``Stage.applies_to``): they pass it by.
+    """
+
+    stage: str
+    items: list = field(default_factory=list)
+    waiting: collections.Counter = field(default_factory=collections.Counter)
+    passing: int = 0
 
 
 def in_shard(asset_id: str, shard: tuple[int, int] | None) -> bool:
@@ -151,6 +175,44 @@ class Dataset:
             return False
         return all((self.root / a).exists() for a in arts)
 
+    def applies_to(self, stage: str, asset_id: str, rows: dict[str, dict]) -> bool:
+        """Whether ``stage`` applies to an asset (``Stage.applies_to``), judged on the asset's
+        rows of the stages before it in ``rows`` (stage -> asset id -> row)."""
+        test = self.by_name[stage].applies_to
+        if test is None:
+            return True
+        ups = chain(self.stages, stage)[:-1]
+        before = {s.name: rows[s.name][asset_id] for s in ups if asset_id in rows.get(s.name, {})}
+        try:
+            return bool(test(AssetInput(asset_id=asset_id, rows=before)))
+        except KeyError:  # the rows it judges by are not there: count the stage in
+            return True
+
+    def chained_rows(self) -> dict[str, dict[str, dict]]:
+        """Per stage, the ok rows with their artifacts in place that continue their asset's
+        chain: a row's ``parent_key`` is the key of the asset's row so chained in the stage
+        before, or, past a stage that does not apply to the asset, the key that stage would
+        have. A chain made in one piece, whatever ``--set`` flags made it: a stage re-run
+        upstream without its downstream breaks it there."""
+        cur: dict[str, dict] = {}
+        head: dict[str, str] | None = None  # asset -> key of its chain so far
+        for st in self.stages:
+            rows = {a: r for a, r in self.current_rows(st.name).items()
+                    if r["status"] == STATUS_OK and self.row_done(st.name, r, r["key"])}
+            if head is None:
+                cur[st.name], head = rows, {a: r["key"] for a, r in rows.items()}
+                continue
+            kept = {}
+            for a, parent in list(head.items()):
+                if not self.applies_to(st.name, a, cur):
+                    head[a] = stage_key(st, self.cfg(st.name), asset_seed(self.domain.seed, a, st.name), parent)
+                elif a in rows and rows[a].get("parent_key") == parent:
+                    kept[a], head[a] = rows[a], rows[a]["key"]
+                else:
+                    del head[a]
+            cur[st.name] = kept
+        return cur
+
     # ---------------------------------------------------------------- inputs
     def source_items(self):
         from stages.ingest import enumerate_source
@@ -164,36 +226,61 @@ class Dataset:
 
     def inputs(self, stage: str, shard: tuple[int, int] | None = None, limit: int | None = None) -> list[Item]:
         """Assets ``stage`` can run on: for the first stage, the source items;
-        for the others, assets whose every upstream row is current and ok."""
+        for the others, assets whose every upstream row that applies to them
+        is current and ok (see :meth:`survey`)."""
+        return self.survey(stage, shard, limit).items
+
+    def survey(self, stage: str, shard: tuple[int, int] | None = None, limit: int | None = None) -> Survey:
+        """The inputs of ``stage`` and, of the assets upstream holds, why the others are not
+        inputs: waiting on an upstream stage (no current done row there), or passing
+        ``stage`` by (it does not apply to them, ``Stage.applies_to``). An upstream stage
+        that does not apply to an asset is stepped over for it. Assets an upstream stage
+        rejected or failed are neither: they are decided."""
         st = self.by_name[stage]
-        items: list[Item] = []
+        out = Survey(stage)
         if st.needs is None:
             for src in self.source_items():
                 key, seed = self.key_chain(src.asset_id, stage)[stage]
                 inp = AssetInput(asset_id=src.asset_id, source=src.spec)
-                items.append(Item(src.asset_id, key, seed, inp, dict(src.columns), src.asset_id))
+                out.items.append(Item(src.asset_id, key, seed, inp, dict(src.columns), src.asset_id))
         else:
             ups = [s.name for s in chain(self.stages, stage)[:-1]]
             rows = {u: self.current_rows(u) for u in ups}
             tables = {name: self.input_table(u, name) for u in ups for name in self.by_name[u].tables}
             for asset_id in sorted(rows[ups[0]]):
                 keys = self.key_chain(asset_id, stage)
-                upstream = {}
-                for u in ups:
-                    r = rows[u].get(asset_id)
-                    if r is None or r["status"] != STATUS_OK or not self.row_done(u, r, keys[u][0]):
-                        break
-                    upstream[u] = r
-                else:
-                    key, seed = keys[stage]
-                    inp = AssetInput(
-                        asset_id=asset_id,
-                        rows=upstream,
-                        artifact_dirs={u: self.asset_dir(u, asset_id) for u in ups},
-                        tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
-                    )
-                    items.append(Item(asset_id, key, seed, inp, {}, keys[ups[-1]][0]))
-        items = [i for i in items if in_shard(i.asset_id, shard)]
+                upstream = self._upstream(asset_id, ups, rows, keys, out)
+                if upstream is None:
+                    continue
+                if st.applies_to is not None and not st.applies_to(AssetInput(asset_id=asset_id, rows=upstream)):
+                    out.passing += 1
+                    continue
+                key, seed = keys[stage]
+                inp = AssetInput(
+                    asset_id=asset_id,
+                    rows=upstream,
+                    artifact_dirs={u: self.asset_dir(u, asset_id) for u in upstream},
+                    tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
+                )
+                out.items.append(Item(asset_id, key, seed, inp, {}, keys[ups[-1]][0]))
+        out.items = [i for i in out.items if in_shard(i.asset_id, shard)]
         if limit is not None:
-            items = items[:limit]
-        return items
+            out.items = out.items[:limit]
+        return out
+
+    def _upstream(self, asset_id: str, ups: list[str], rows: dict, keys: dict, survey: Survey) -> dict | None:
+        """The asset's upstream rows that apply to it, all current and ok; None (counted in
+        ``survey.waiting`` when not decided) at the first one that is not."""
+        upstream: dict[str, dict] = {}
+        for u in ups:
+            applies_to = self.by_name[u].applies_to
+            if applies_to is not None and not applies_to(AssetInput(asset_id=asset_id, rows=upstream)):
+                continue  # transparent for this asset
+            r = rows[u].get(asset_id)
+            if r is not None and r["key"] == keys[u][0] and r["status"] in (STATUS_REJECTED, STATUS_FAILED):
+                return None  # decided upstream
+            if r is None or r["status"] != STATUS_OK or not self.row_done(u, r, keys[u][0]):
+                survey.waiting[u] += 1
+                return None
+            upstream[u] = r
+        return upstream

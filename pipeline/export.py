@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from manifests.schemas import STATUS_OK
 from pipeline import splits
 from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
@@ -115,16 +114,7 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
     # the key of the latest ok row upstream: a chain made in one piece, whatever
     # --set flags made it (a stage re-run upstream without its downstream breaks
     # the chain, and the asset is left out until the downstream is re-run)
-    cur: dict[str, dict] = {}
-    parent = None
-    for st in ds.stages:
-        rows = {a: r for a, r in ds.current_rows(st.name).items()
-                if r["status"] == STATUS_OK and ds.row_done(st.name, r, r["key"])}
-        if parent is not None:
-            up = cur[parent]
-            rows = {a: r for a, r in rows.items() if a in up and r.get("parent_key") == up[a]["key"]}
-        cur[st.name] = rows
-        parent = st.name
+    cur = ds.chained_rows()
     views: dict[str, list] = {}
     for v in ds.table_rows("render", "views"):
         views.setdefault(v["asset_id"], []).append({k: v[k] for k in VIEW_TYPE.names})

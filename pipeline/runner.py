@@ -37,6 +37,7 @@ from pipeline.config import ConfigError, DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
 from pipeline.keys import config_hash
+from pipeline.recorded import CONFIG_FILE, record
 from pipeline.registry import stage_ref
 from pipeline.report import folder_bytes
 from stages import artifacts as art
@@ -96,6 +97,8 @@ class StageCounts:
     reasons: collections.Counter = field(default_factory=collections.Counter)
     seconds: float = 0.0
     bytes: int = 0  # artifacts written by this run's ok assets
+    waiting: collections.Counter = field(default_factory=collections.Counter)  # upstream stage -> assets held
+    passing: int = 0  # assets the stage does not apply to
 
     def bytes_per_asset(self) -> float | None:
         return self.bytes / self.counts[STATUS_OK] if self.counts.get(STATUS_OK) else None
@@ -110,6 +113,8 @@ class StageCounts:
             "seconds": round(self.seconds, 3),
             "bytes": self.bytes,
             "bytes_per_asset": self.bytes_per_asset(),
+            "waiting_on": dict(self.waiting),
+            "passing": self.passing,
         }
 
 
@@ -194,13 +199,17 @@ class Runner(Dataset):
         self.skipped: dict[str, str] = {}
         self._lock: Path | None = None
         self._current: dict[str, dict] = {}  # each stage's rows as its plan saw them (attempt counts)
+        self.surveys: dict = {}  # stage -> dataset.Survey its plan saw
 
     def inputs(self, stage: str) -> list[Item]:
-        """The dataset's inputs of ``stage``, restricted by ``--only``, ``--shard`` and ``--limit``."""
+        """The dataset's inputs of ``stage``, restricted by ``--only``, ``--shard`` and ``--limit``
+        (the survey, with what holds the other assets back, kept in ``surveys``)."""
+        survey = self.survey(stage, self.opts.shard, None if self.opts.only else self.opts.limit)
+        self.surveys[stage] = survey
         if self.opts.only:
             wanted = set(self.opts.only)
-            return [i for i in super().inputs(stage, self.opts.shard) if i.asset_id in wanted][: self.opts.limit]
-        return super().inputs(stage, self.opts.shard, self.opts.limit)
+            return [i for i in survey.items if i.asset_id in wanted][: self.opts.limit]
+        return survey.items
 
     def gave_up(self, row: dict | None, key: str) -> bool:
         """Whether ``row`` records that ``key`` used up its attempts (and is not to be retried)."""
@@ -209,9 +218,11 @@ class Runner(Dataset):
         return not (self.opts.retry_failed or self.opts.only or self.opts.force)
 
     # -------------------------------------------------------------- running
-    def _open_run(self) -> None:
+    def _open_run(self, stage_names=None) -> None:
         (self.root / "runs").mkdir(parents=True, exist_ok=True)
-        mio.atomic_write_json(self.root / "config.json", self.domain.to_dict())
+        path = self.root / CONFIG_FILE
+        names = [s.name for s in self.stages] if stage_names is None else stage_names
+        mio.atomic_write_json(path, record(path, self.domain.to_dict(), names))
         if self._log_handler is None:
             h = logging.FileHandler(self.root / "runs" / f"{self.run_id}.log")
             h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
@@ -515,6 +526,8 @@ class Runner(Dataset):
         t0 = time.monotonic()
         plan = self.plan(stage)
         res.inputs, res.skipped = plan.inputs, plan.inputs - len(plan.todo)
+        if stage in self.surveys:
+            res.waiting, res.passing = self.surveys[stage].waiting, self.surveys[stage].passing
         try:
             plan, missing = self.preflight(stage, plan)
             self.execute(plan, res, progress)
@@ -534,7 +547,7 @@ class Runner(Dataset):
         """
         self._lock = mio.register_run(self.root, self.run_id, self.opts.shard)
         try:
-            self._open_run()
+            self._open_run(stage_names)
         except BaseException:
             mio.release_run(self._lock)
             raise

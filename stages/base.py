@@ -326,6 +326,14 @@ class Stage:
       pipeline (the photo stages are left out of generator domains); a stage
       that does not apply is skipped over, its dependents taking its input.
       None: every domain.
+    applies_to : callable, optional
+      ``applies_to(inp) -> bool``, cheap, in the main process, on the asset's
+      upstream rows: whether the stage applies to one asset of a domain it is
+      part of (the photo stages to photo scenes, not meshes). For an asset it
+      does not apply to the stage is transparent: no input, no row, and the
+      stages after it read the asset past it (their keys still chain through
+      the key it would have, so folders written with pass-through rows stay
+      current). None: every asset.
     wants : callable, optional
       ``wants(inp) -> bool``, cheap, in the main process: whether an asset
       needs what ``preflight`` checks (a model, say). When the preflight is
@@ -355,6 +363,7 @@ class Stage:
     extra_requires: Callable | None = None
     wants: Callable | None = None
     applies: Callable | None = None
+    applies_to: Callable | None = None
 
     def dependencies(self, cfg) -> list[tuple[str, tuple, str]]:
         """(what, modules, install hint) of the stage and of its configured plugins."""

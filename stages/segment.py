@@ -275,4 +275,5 @@ STAGE = Stage(
     optional=True,
     wants=wants,
     applies=photo_domain,
+    applies_to=is_photo,
 )
