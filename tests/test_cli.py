@@ -51,6 +51,21 @@ def test_run_status_validate(tmp_path):
     assert res.exit_code == 0 and re.search(r"ingest\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0", res.output), res.output
     assert re.search(r"reconstruct\s+│\s+4\s+│", res.output), res.output
     assert re.search(r"metrics\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0\s+│\s+0\s+│\s+100%", res.output), res.output  # yield
+    # read-only commands judge the folder by the config it was built with, not today's preset (21 assets)
+    bare = ["--domain", "primitives", "--out", str(out)]
+    res = cli.invoke(app, ["status", *bare])
+    assert res.exit_code == 0 and "config: as built" in res.output, res.output
+    for stage in ("ingest", "watertight", "normalize", "metrics", "render", "reconstruct"):
+        assert re.search(rf"{stage}\s+│\s+4\s+│\s+0\s+│\s+0\s+│\s+0\s+│\s+0\s+│", res.output), res.output
+    assert snapshot(out / "primitives") == before
+    # a later stage command without the --set keeps the sections of the stages it does not run
+    res = cli.invoke(app, ["metrics", "--quiet", "--workers", "0", *bare])
+    assert res.exit_code == 0, res.output
+    before = snapshot(out / "primitives")
+    res = cli.invoke(app, ["status", *bare, "--set", "render.views=3"])
+    assert res.exit_code == 0, res.output
+    assert re.search(r"render\s+│\s+0\s+│\s+0\s+│\s+0\s+│\s+4\s+│\s+4\s+│", res.output), res.output  # 4 stale
+    assert "render.views 2 → 3: 2 stages would re-run under this config: render 4 assets, reconstruct 4" in res.output
     res = cli.invoke(app, ["export", *args])
     assert res.exit_code == 0 and "4 assets" in res.output, res.output
     res = cli.invoke(app, ["card", *args])

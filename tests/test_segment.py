@@ -208,14 +208,15 @@ def test_generator_domains_leave_the_photo_stages_out(tmp_path):
     r = Runner(cfg, tmp_path / "a", options=RunOptions(workers=0, quiet=True))
     assert "segment" not in r.by_name and "sfm" not in r.by_name
     assert [s.name for s in chain(r.stages, "render")][-2:] == ["metrics", "render"]  # render's keys as before
-    # a folder of meshes: the photo stages pass its assets through
+    # a folder of meshes: the photo stages step aside for its meshes (no rows), render reads past them
     (tmp_path / "src").mkdir()
     trimesh.creation.box().export(tmp_path / "src" / "box.obj")
     cfg = load_domain("generic", STAGES, (), str(tmp_path / "src"))
     r = Runner(cfg, tmp_path / "b", options=RunOptions(workers=0, quiet=True))
     r.run(["ingest", "watertight", "normalize", "metrics", "segment", "sfm"])
-    assert next(iter(r.current_rows("segment").values()))["mask_source"] == "render"
-    assert next(iter(r.current_rows("sfm").values()))["camera_source"] == "render"
+    assert r.current_rows("segment") == {} and r.current_rows("sfm") == {}
+    assert (r.results["segment"].passing, r.results["sfm"].passing) == (1, 1)
+    assert len(r.inputs("render")) == 1
 
 
 def test_mask_qa_flags_empty_and_background_masks():
