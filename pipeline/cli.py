@@ -217,7 +217,14 @@ def _summary(runner: Runner, kw: dict | None = None) -> None:
             f"{per / 1e6:.2f}" if per else "",
         )
     console.print(table)
+    here = kw or {"domain": runner.domain.name, "out": runner.root.parent}
     for name, r in runner.results.items():
+        if r.empty:
+            console.print(
+                f"[yellow]{name}: {r.empty} has no rows in {escape(str(runner.root))} yet[/]: run "
+                f"{escape(_command(r.empty, here))} first",
+                highlight=False,
+            )
         if r.passing:
             console.print(
                 f"{name}: does not apply to {r.passing} asset{'s' if r.passing > 1 else ''} (they pass it by)",
@@ -227,7 +234,7 @@ def _summary(runner: Runner, kw: dict | None = None) -> None:
             console.print(
                 f"[yellow]{name}: {n} asset{'s wait' if n > 1 else ' waits'} on {up}[/] (no current row there: not "
                 f"run on {'them' if n > 1 else 'it'} yet, or run under another config): run "
-                f"{escape(_command(up, kw or {'domain': runner.domain.name, 'out': runner.root.parent}))} first",
+                f"{escape(_command(up, here))} first",
                 highlight=False,
             )
     for name, why in runner.skipped.items():

@@ -64,12 +64,15 @@ class Survey:
       stage (not run on them yet, or run under another config).
     passing : int
       Assets the stage does not apply to (``Stage.applies_to``): they pass it by.
+    empty : str or None
+      The first stage, when it holds no row at all yet (nothing to wait on by asset).
     """
 
     stage: str
     items: list = field(default_factory=list)
     waiting: collections.Counter = field(default_factory=collections.Counter)
     passing: int = 0
+    empty: str | None = None
 
 
 def in_shard(asset_id: str, shard: tuple[int, int] | None) -> bool:
@@ -247,6 +250,7 @@ class Dataset:
             ups = [s.name for s in chain(self.stages, stage)[:-1]]
             rows = {u: self.current_rows(u) for u in ups}
             tables = {name: self.input_table(u, name) for u in ups for name in self.by_name[u].tables}
+            out.empty = None if rows[ups[0]] else ups[0]
             for asset_id in sorted(rows[ups[0]]):
                 keys = self.key_chain(asset_id, stage)
                 upstream = self._upstream(asset_id, ups, rows, keys, out)

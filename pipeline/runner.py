@@ -99,6 +99,7 @@ class StageCounts:
     bytes: int = 0  # artifacts written by this run's ok assets
     waiting: collections.Counter = field(default_factory=collections.Counter)  # upstream stage -> assets held
     passing: int = 0  # assets the stage does not apply to
+    empty: str | None = None  # the first stage, when it has no rows yet
 
     def bytes_per_asset(self) -> float | None:
         return self.bytes / self.counts[STATUS_OK] if self.counts.get(STATUS_OK) else None
@@ -527,7 +528,8 @@ class Runner(Dataset):
         plan = self.plan(stage)
         res.inputs, res.skipped = plan.inputs, plan.inputs - len(plan.todo)
         if stage in self.surveys:
-            res.waiting, res.passing = self.surveys[stage].waiting, self.surveys[stage].passing
+            sv = self.surveys[stage]
+            res.waiting, res.passing, res.empty = sv.waiting, sv.passing, sv.empty
         try:
             plan, missing = self.preflight(stage, plan)
             self.execute(plan, res, progress)

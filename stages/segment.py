@@ -1,9 +1,9 @@
 """Stage ``segment``: object masks for real photos that come without them.
 
-Photo scenes only (the food domain); rendered views have exact masks and
-pass through (``mask_source = "render"``), as do scenes whose every image has
-a user mask (``mask_source = "user"``): user ``masks/`` always win, image by
-image.
+Photo scenes only (the food domain); mesh assets step over the stage
+(``applies_to``: no row, render reads them past it; rendered masks are
+exact), and scenes whose every image has a user mask pass through
+(``mask_source = "user"``): user ``masks/`` always win, image by image.
 
 Backend ``grounded_sam2`` (Grounded-SAM 2, as the paper segmented MetaFood)
 through Hugging Face transformers: ``GroundingDinoForObjectDetection`` with

@@ -4,8 +4,9 @@ Structure from motion with COLMAP through ``pycolmap`` (CPU): SIFT feature
 extraction (one shared pinhole camera), exhaustive matching for small
 scenes (sequential above ``sfm.exhaustive_max`` images), incremental mapping;
 the model with the most registered images is kept. No lens distortion is
-modelled (our camera convention has none). Mesh assets and scenes with
-``cameras.json`` pass through (``camera_source = "render"`` or ``"user"``).
+modelled (our camera convention has none). Mesh assets step over the stage
+(``applies_to``: no row); scenes with ``cameras.json`` pass through
+(``camera_source = "user"``).
 
 Frames. COLMAP's world frame has an arbitrary origin, rotation and scale.
 Its cameras are converted to our convention (OpenCV, ``K`` with the

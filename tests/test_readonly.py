@@ -113,6 +113,8 @@ def test_per_stage_commands_in_readme_order_on_a_folder_of_meshes(tmp_path):
     src.mkdir()
     trimesh.creation.box((1.0, 2.0, 3.0)).export(src / "box.ply")
     sets = ("render.views=3", "reconstruct.view_counts=[3]")
+    said = stage_cmd("watertight", "generic", out, src, *sets)  # before anything: names the first command
+    assert re.search(r"watertight: ingest has no rows in .* yet: run volsurf ingest --domain generic", said), said
     for stage in ("ingest", "watertight", "normalize", "metrics"):
         stage_cmd(stage, "generic", out, src, *sets)
     # a stage whose inputs wait on one that has not run says so, with the command
