@@ -21,8 +21,9 @@ from manifests.io import ManifestError, RunConflict
 from pipeline.config import ConfigError, check_out, load_domain
 from pipeline.dataset import Dataset
 from pipeline.progress import StageProgress
-from pipeline.recorded import Basis, as_overrides, basis, describe_changes, reruns
+from pipeline.recorded import Basis, account, as_overrides, basis
 from pipeline.registry import STAGES
+from pipeline.report import held_back
 from pipeline.runner import FailFast, Runner, RunOptions
 from stages.base import ConfigValueError, Unavailable
 from stages.sources import SourceError
@@ -158,39 +159,9 @@ def read_basis(domain, out, source, overrides, preset=None) -> tuple[Dataset, Ba
 
 
 def _say_basis(ds: Dataset, b: Basis, always: bool = False) -> None:
-    """What config a read-only command judged the folder by and, under a preset or --set,
-    what that changes ("2 stages would re-run under this config: render 8 assets, ...")."""
-    if b.ignored:
-        console.print(
-            f"config: ignored recorded keys this version does not know: {', '.join(b.ignored)}", highlight=False
-        )
-    if b.recorded is None:
-        if always or b.changes:
-            console.print(f"config: {b.config.preset} (the folder records no config.json yet)", highlight=False)
-        return
-    if not b.changes:
-        if always:
-            console.print(f"config: as built ({b.path})", highlight=False)
-        return
-    again = reruns(Dataset(b.recorded, ds.root.parent), ds)
-    if again:
-        what = ", ".join(f"{k} {v} assets" for k, v in again.items())
-        effect = f"{len(again)} stage{'s' if len(again) > 1 else ''} would re-run under this config: {what}"
-    else:
-        effect = "no stage would re-run under this config"
-    console.print(f"config: as built ({b.path}) with {describe_changes(b.changes)}: {effect}", highlight=False)
-
-
-def _command(stage: str, kw: dict) -> str:
-    """The command line of ``stage`` with this command's domain, folder, source and --set."""
-    import shlex
-
-    parts = ["volsurf", stage, "--domain", str(kw["domain"]), "--out", str(kw["out"])]
-    if kw.get("source"):
-        parts += ["--source", str(kw["source"])]
-    for o in kw.get("overrides") or ():
-        parts += ["--set", o]
-    return shlex.join(parts)
+    """What config a read-only command judged the folder by and what a layer would re-run."""
+    for line in account(b, ds, always):
+        console.print(line, highlight=False, markup=False)
 
 
 def _fail(message: str, code: int) -> None:
@@ -217,26 +188,10 @@ def _summary(runner: Runner, kw: dict | None = None) -> None:
             f"{per / 1e6:.2f}" if per else "",
         )
     console.print(table)
-    here = kw or {"domain": runner.domain.name, "out": runner.root.parent}
-    for name, r in runner.results.items():
-        if r.empty:
-            console.print(
-                f"[yellow]{name}: {r.empty} has no rows in {escape(str(runner.root))} yet[/]: run "
-                f"{escape(_command(r.empty, here))} first",
-                highlight=False,
-            )
-        if r.passing:
-            console.print(
-                f"{name}: does not apply to {r.passing} asset{'s' if r.passing > 1 else ''} (they pass it by)",
-                highlight=False,
-            )
-        for up, n in r.waiting.items():
-            console.print(
-                f"[yellow]{name}: {n} asset{'s wait' if n > 1 else ' waits'} on {up}[/] (no current row there: not "
-                f"run on {'them' if n > 1 else 'it'} yet, or run under another config): run "
-                f"{escape(_command(up, here))} first",
-                highlight=False,
-            )
+    kw = kw or {"domain": runner.domain.name, "out": runner.root.parent}
+    args = (kw["domain"], kw["out"], kw.get("source"), kw.get("overrides") or ())
+    for line in held_back(runner.results, runner.root, *args):
+        console.print(line, highlight=False, markup=False)
     for name, why in runner.skipped.items():
         console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)
     console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)

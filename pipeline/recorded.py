@@ -108,7 +108,7 @@ def basis(domain: str, out, stages: list, overrides=(), source: str | None = Non
         if st is not None and "preset" in layer and layer["preset"] != tables[n].get("preset"):
             tables[n] = explicit_keys(st, tables[n])
         tables[n] = merge(tables[n], layer)
-    config = _build(top, tables, path, by_name, data)
+    config = _build(top, tables, path, by_name, data, layered=True)
     return Basis(config, recorded, path, config_changes(base, config), ignored)
 
 
@@ -150,11 +150,15 @@ def _known(config_type, values: dict, where: str, ignored: list) -> dict:
     return out
 
 
-def _build(top: dict, tables: dict, path: Path, by_name: dict, data: dict) -> DomainConfig:
+def _build(top: dict, tables: dict, path: Path, by_name: dict, data: dict, layered: bool = False) -> DomainConfig:
+    """The config of layered values; an error names the recorded file, or the command line's layers."""
     tables = {k: dict(v) for k, v in tables.items()}
+    where = f"--preset/--set on {path}" if layered else path
     try:
-        cfg = resolve_domain(dict(top), tables, path, by_name)
+        cfg = resolve_domain(dict(top), tables, where, by_name)
     except ConfigError as exc:
+        if layered or not path.is_file():
+            raise
         raise ConfigError(f"{exc} (the folder's recorded config; another volsurf version may have written it: "
                           f"pass --set to correct the key, or re-run the stage)") from None
     cfg.preset = str(data.get("preset") or path)  # where the folder's values came from, for messages
@@ -285,3 +289,26 @@ def record(path: Path, config: dict, stage_names) -> dict:
     run = set(stage_names)
     stages = {n: kept[n] if n not in run and isinstance(kept.get(n), dict) else v for n, v in config["stages"].items()}
     return {**config, "stages": stages}
+
+
+def account(b: Basis, ds, always: bool = False) -> list[str]:
+    """Lines saying what config a read-only command judged ``ds`` by and, under a layer,
+    what it changes: ``config: as built (PATH) with render.views 6 → 12: 2 stages would
+    re-run under this config: render 8 assets, reconstruct 8 assets``. Nothing when the
+    folder is read as built, unless ``always``."""
+    from pipeline.dataset import Dataset
+
+    lines = [f"config: ignored recorded keys this version does not know: {', '.join(b.ignored)}"] if b.ignored else []
+    if b.recorded is None:
+        if always or b.changes:
+            lines.append(f"config: {b.config.preset} (the folder records no config.json yet)")
+        return lines
+    if not b.changes:
+        return lines + ([f"config: as built ({b.path})"] if always else [])
+    again = reruns(Dataset(b.recorded, ds.root.parent), ds)
+    if again:
+        what = ", ".join(f"{k} {v} assets" for k, v in again.items())
+        effect = f"{len(again)} stage{'s' if len(again) > 1 else ''} would re-run under this config: {what}"
+    else:
+        effect = "no stage would re-run under this config"
+    return lines + [f"config: as built ({b.path}) with {describe_changes(b.changes)}: {effect}"]

@@ -151,19 +151,42 @@ def failures(ds: Dataset) -> list[FailureGroup]:
     return out
 
 
-def reproduce_command(
-    stage: str, asset_id: str, domain: str, out, source: str | None = None, overrides: tuple = ()
-) -> str:
-    """The command that runs one asset of one stage again, in this process (a debugger works)."""
+def stage_command(stage: str, domain: str, out, source: str | None = None, overrides=(), extra=()) -> str:
+    """The command line of one stage with a domain, folder, source and ``--set`` values."""
     import shlex
 
     parts = ["volsurf", stage, "--domain", str(domain), "--out", str(out)]
     if source:
-        parts += ["--source", source]
+        parts += ["--source", str(source)]
     for o in overrides:
         parts += ["--set", o]
-    parts += ["--only", asset_id, "--workers", "0"]
-    return shlex.join(parts)
+    return shlex.join([*parts, *extra])
+
+
+def reproduce_command(
+    stage: str, asset_id: str, domain: str, out, source: str | None = None, overrides: tuple = ()
+) -> str:
+    """The command that runs one asset of one stage again, in this process (a debugger works)."""
+    return stage_command(stage, domain, out, source, overrides, ["--only", asset_id, "--workers", "0"])
+
+
+def held_back(results: dict, root, domain: str, out, source: str | None = None, overrides=()) -> list[str]:
+    """Lines on what kept a run's stages from assets (``StageCounts.waiting``, ``passing``,
+    ``empty``), each naming the command to run first: never a silent ``inputs 0``."""
+    lines = []
+    for name, r in results.items():
+        if r.empty:
+            lines.append(f"{name}: {r.empty} has no rows in {root} yet: run "
+                         f"{stage_command(r.empty, domain, out, source, overrides)} first")
+        if r.passing:
+            lines.append(f"{name}: does not apply to {r.passing} asset{'s' if r.passing > 1 else ''} (they pass it by)")
+        for up, n in r.waiting.items():
+            lines.append(
+                f"{name}: {n} asset{'s wait' if n > 1 else ' waits'} on {up} (no current row there: not run on "
+                f"{'them' if n > 1 else 'it'} yet, or run under another config): run "
+                f"{stage_command(up, domain, out, source, overrides)} first"
+            )
+    return lines
 
 
 def validate(ds: Dataset) -> list[str]:

@@ -11,7 +11,7 @@ import trimesh
 from typer.testing import CliRunner
 
 from pipeline.cli import app
-from pipeline.config import DOMAINS_DIR, load_domain, parse_override
+from pipeline.config import DOMAINS_DIR, ConfigError, load_domain, parse_override
 from pipeline.dataset import Dataset
 from pipeline.recorded import as_overrides, basis, flat, toml_value
 from pipeline.registry import STAGES
@@ -66,6 +66,8 @@ def test_layers_go_on_top_of_the_recorded_config(tmp_path):
     b = basis("corals", tmp_path, STAGES, preset="primitives")
     assert (b.config.name, b.config.stages["ingest"].count, b.config.stages["render"].views) == ("corals", 21, 6)
     assert b.config.source == "generator:primitives"
+    with pytest.raises(ConfigError, match=r"--preset/--set on .*config.json \[render\]: key 'views' must be int"):
+        basis("corals", tmp_path, STAGES, ("render.views=many",))
 
 
 def test_a_folder_without_a_record_reads_under_its_preset(tmp_path):
