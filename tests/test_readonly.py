@@ -114,7 +114,8 @@ def test_per_stage_commands_in_readme_order_on_a_folder_of_meshes(tmp_path):
     src, out = tmp_path / "meshes", tmp_path / "data"
     src.mkdir()
     trimesh.creation.box((1.0, 2.0, 3.0)).export(src / "box.ply")
-    sets = ("render.views=3", "reconstruct.view_counts=[3]")
+    sets = ("render.views=3", "render.width=160", "render.height=120", "reconstruct.view_counts=[3]",
+            "reconstruct.n_min=1000")
     said = stage_cmd("watertight", "generic", out, src, *sets)  # before anything: names the first command
     assert re.search(r"watertight: ingest has no rows in .* yet: run volsurf ingest --domain generic", said), said
     for stage in ("ingest", "watertight", "normalize", "metrics"):
@@ -144,7 +145,8 @@ def test_per_stage_commands_in_readme_order_on_photos_beside_meshes(tmp_path):
     src, out = tmp_path / "src", tmp_path / "data"
     make_scene(src / "pasta")
     trimesh.creation.box((1.0, 2.0, 3.0)).export(src / "box.ply")
-    sets = ("render.views=4", "reconstruct.view_counts=[4]", "reconstruct.n_min=5000")
+    sets = ("render.views=4", "render.width=160", "render.height=120", "reconstruct.view_counts=[4]",
+            "reconstruct.n_min=1000")
     for stage in ("ingest", "watertight", "normalize", "metrics", "segment", "sfm", "render", "reconstruct"):
         said = stage_cmd(stage, "food", out, src, *sets)
         assert "wait on" not in said and "waits on" not in said, said
