@@ -89,6 +89,7 @@ def basis(domain: str, out, stages: list, overrides=(), source: str | None = Non
     by_name = {s.name: s for s in stages}
     export_type = type(named.export)
     top, tables, ignored = recorded_tables(data, by_name, export_type)
+    top = {"name": named.name, "source": "", "seed": named.seed, **top}  # keys an old record may lack
     base = _build(top, tables, path, by_name, data)
     recorded = base if path.is_file() else None
     layer_top, layer_tables = {}, empty_tables(by_name)

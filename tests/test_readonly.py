@@ -81,6 +81,7 @@ def test_recorded_keys_this_version_does_not_know_are_set_aside(tmp_path):
     d["stages"]["render"]["retired_knob"] = 1
     d["stages"]["retired_stage"] = {"x": 1}
     d["runner"]["ray"]["old"] = 2
+    del d["seed"], d["export"]  # an older record without them: the preset's
     (tmp_path / "primitives").mkdir()
     (tmp_path / "primitives" / "config.json").write_text(json.dumps(d))
     b = basis("primitives", tmp_path, STAGES)
@@ -165,3 +166,18 @@ def test_per_stage_commands_in_readme_order_on_photos_beside_meshes(tmp_path):
     assert "segment: does not apply to 1 asset" in res.output
     res = cli.invoke(app, ["export", "--domain", "food", "--out", str(out)])
     assert res.exit_code == 0 and "of 2 assets" in res.output, res.output
+
+
+def test_failures_reproduce_under_the_config_the_folder_was_built_with(tmp_path):
+    import shlex
+
+    base = ["--domain", "primitives", "--out", str(tmp_path)]
+    built = ["--set", "ingest.count=2", "--set", "watertight.sheets=reject"]
+    res = cli.invoke(app, ["ingest", "-q", "-w", "1", *base, *built, "--set", "runner.timeout_s=0.001",
+                           "--set", "runner.max_attempts=1"])  # every ingest times out in the pool
+    assert res.exit_code == 0, res.output
+    res = cli.invoke(app, ["failures", *base])  # no --set: the folder's record says what it was built with
+    assert res.exit_code == 0 and "ingest: gave_up — 2 asset(s)" in res.output, res.output
+    line = next(ln for ln in res.output.splitlines() if ln.strip().startswith("reproduce: "))
+    cmd = shlex.split(line.split("reproduce: ", 1)[1])
+    assert "ingest.count=2" in cmd and 'watertight.sheets="reject"' in cmd and not any("runner." in c for c in cmd)
