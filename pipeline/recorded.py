@@ -117,8 +117,10 @@ def read_recorded(path: Path) -> dict:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"{path}: unreadable recorded config ({exc}); delete it to judge the folder against "
-                          "the preset, or re-run a stage to write it again") from None
+        raise ConfigError(
+            f"{path}: unreadable recorded config ({exc}); delete it to judge the folder against "
+            "the preset, or re-run a stage to write it again"
+        ) from None
     if not isinstance(data, dict) or not isinstance(data.get("stages"), dict):
         raise ConfigError(f"{path}: not a recorded config (no 'stages' table); delete it or re-run a stage")
     return data
@@ -160,8 +162,10 @@ def _build(top: dict, tables: dict, path: Path, by_name: dict, data: dict, layer
     except ConfigError as exc:
         if layered or not path.is_file():
             raise
-        raise ConfigError(f"{exc} (the folder's recorded config; another volsurf version may have written it: "
-                          f"pass --set to correct the key, or re-run the stage)") from None
+        raise ConfigError(
+            f"{exc} (the folder's recorded config; another volsurf version may have written it: "
+            f"pass --set to correct the key, or re-run the stage)"
+        ) from None
     cfg.preset = str(data.get("preset") or path)  # where the folder's values came from, for messages
     return cfg
 

@@ -176,8 +176,10 @@ def held_back(results: dict, root, domain: str, out, source: str | None = None, 
     lines = []
     for name, r in results.items():
         if r.empty:
-            lines.append(f"{name}: {r.empty} has no rows in {root} yet: run "
-                         f"{stage_command(r.empty, domain, out, source, overrides)} first")
+            lines.append(
+                f"{name}: {r.empty} has no rows in {root} yet: run "
+                f"{stage_command(r.empty, domain, out, source, overrides)} first"
+            )
         if r.passing:
             lines.append(f"{name}: does not apply to {r.passing} asset{'s' if r.passing > 1 else ''} (they pass it by)")
         for up, n in r.waiting.items():

@@ -115,8 +115,13 @@ def test_per_stage_commands_in_readme_order_on_a_folder_of_meshes(tmp_path):
     src, out = tmp_path / "meshes", tmp_path / "data"
     src.mkdir()
     trimesh.creation.box((1.0, 2.0, 3.0)).export(src / "box.ply")
-    sets = ("render.views=3", "render.width=160", "render.height=120", "reconstruct.view_counts=[3]",
-            "reconstruct.n_min=1000")
+    sets = (
+        "render.views=3",
+        "render.width=160",
+        "render.height=120",
+        "reconstruct.view_counts=[3]",
+        "reconstruct.n_min=1000",
+    )
     said = stage_cmd("watertight", "generic", out, src, *sets)  # before anything: names the first command
     assert re.search(r"watertight: ingest has no rows in .* yet: run volsurf ingest --domain generic", said), said
     for stage in ("ingest", "watertight", "normalize", "metrics"):
@@ -146,8 +151,13 @@ def test_per_stage_commands_in_readme_order_on_photos_beside_meshes(tmp_path):
     src, out = tmp_path / "src", tmp_path / "data"
     make_scene(src / "pasta")
     trimesh.creation.box((1.0, 2.0, 3.0)).export(src / "box.ply")
-    sets = ("render.views=4", "render.width=160", "render.height=120", "reconstruct.view_counts=[4]",
-            "reconstruct.n_min=1000")
+    sets = (
+        "render.views=4",
+        "render.width=160",
+        "render.height=120",
+        "reconstruct.view_counts=[4]",
+        "reconstruct.n_min=1000",
+    )
     for stage in ("ingest", "watertight", "normalize", "metrics", "segment", "sfm", "render", "reconstruct"):
         said = stage_cmd(stage, "food", out, src, *sets)
         assert "wait on" not in said and "waits on" not in said, said
@@ -173,8 +183,10 @@ def test_failures_reproduce_under_the_config_the_folder_was_built_with(tmp_path)
 
     base = ["--domain", "primitives", "--out", str(tmp_path)]
     built = ["--set", "ingest.count=2", "--set", "watertight.sheets=reject"]
-    res = cli.invoke(app, ["ingest", "-q", "-w", "1", *base, *built, "--set", "runner.timeout_s=0.001",
-                           "--set", "runner.max_attempts=1"])  # every ingest times out in the pool
+    res = cli.invoke(
+        app,
+        ["ingest", "-q", "-w", "1", *base, *built, "--set", "runner.timeout_s=0.001", "--set", "runner.max_attempts=1"],
+    )  # every ingest times out in the pool
     assert res.exit_code == 0, res.output
     res = cli.invoke(app, ["failures", *base])  # no --set: the folder's record says what it was built with
     assert res.exit_code == 0 and "ingest: gave_up — 2 asset(s)" in res.output, res.output
