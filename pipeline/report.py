@@ -28,7 +28,6 @@ class StageStatus:
     reasons: list = field(default_factory=list)
     note: str = ""
     passing: int = 0  # assets the stage does not apply to (they pass it by)
-    waiting: dict = field(default_factory=dict)  # upstream stage -> assets with no current done row there
 
     @property
     def yield_share(self) -> float | None:
@@ -47,7 +46,7 @@ def status(ds: Dataset) -> list[StageStatus]:
         rows = ds.current_rows(st.name)
         try:
             survey = ds.survey(st.name)
-            items, s.passing, s.waiting = survey.items, survey.passing, dict(survey.waiting)
+            items, s.passing = survey.items, survey.passing
         except (ConfigError, SourceError) as exc:
             items, s.pending, s.note = None, None, str(exc)
         expected = {i.asset_id: i.key for i in items} if items is not None else {}
