@@ -21,7 +21,9 @@ from pipeline.config import check_out, load_domain
 from pipeline.dataset import Dataset
 from pipeline.errors import USER_ERRORS, ConfigError
 from pipeline.progress import StageProgress
+from pipeline.recorded import Basis, account, as_overrides, basis
 from pipeline.registry import STAGES
+from pipeline.report import held_back
 from pipeline.runner import FailFast, Runner, RunOptions
 
 app = typer.Typer(
@@ -81,6 +83,14 @@ RayAddressOpt = Annotated[
 RetryOpt = Annotated[
     bool, typer.Option("--retry-failed", help="Try again assets that gave up (failed runner.max_attempts times).")
 ]
+PresetOpt = Annotated[
+    Optional[str],
+    typer.Option(
+        "--preset",
+        help="A domain preset (name or .toml path) whose keys go on top of the folder's recorded config "
+        "(config.json); the command says what it would re-run.",
+    ),
+]
 OnlyOpt = Annotated[
     Optional[list[str]],
     typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up."),
@@ -134,10 +144,23 @@ def make_runner(
     return Runner(cfg, out, options=opts)
 
 
-def reader(domain, out, source, overrides) -> Dataset:
-    """The domain folder, for the commands that only read it (status, validate, export, card):
-    no run id, no run log."""
-    return Dataset(load_domain(domain, STAGES, tuple(overrides or ()), source), out)
+def reader(domain, out, source, overrides, preset=None) -> Dataset:
+    """The domain folder, for the commands that only read it (status, validate, export, card,
+    failures, view), judged against its recorded config with ``preset`` and ``overrides`` on
+    top: no run id, no run log."""
+    return read_basis(domain, out, source, overrides, preset)[0]
+
+
+def read_basis(domain, out, source, overrides, preset=None) -> tuple[Dataset, Basis]:
+    """The domain folder under its recorded config and layers, and that config's account."""
+    b = basis(domain, out, STAGES, tuple(overrides or ()), source, preset)
+    return Dataset(b.config, out), b
+
+
+def _say_basis(ds: Dataset, b: Basis, always: bool = False) -> None:
+    """What config a read-only command judged the folder by and what a layer would re-run."""
+    for line in account(b, ds, always):
+        console.print(line, highlight=False, markup=False)
 
 
 def _fail(message: str, code: int) -> None:
@@ -145,7 +168,7 @@ def _fail(message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
-def _summary(runner: Runner) -> None:
+def _summary(runner: Runner, kw: dict | None = None) -> None:
     table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
     for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "slots", "seconds",
                 "MB/asset"):
@@ -166,6 +189,10 @@ def _summary(runner: Runner) -> None:
             f"{per / 1e6:.2f}" if per else "",
         )
     console.print(table)
+    kw = kw or {"domain": runner.domain.name, "out": runner.root.parent}
+    args = (kw["domain"], kw["out"], kw.get("source"), kw.get("overrides") or ())
+    for line in held_back(runner.results, runner.root, *args):
+        console.print(line, highlight=False, markup=False)
     for name, why in runner.skipped.items():
         console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)
     console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)
@@ -178,11 +205,11 @@ def _execute(stage_names: list[str], **kw) -> None:
         with StageProgress(quiet=kw["quiet"]) as progress:
             runner.run(stage_names, progress)
     except FailFast as exc:
-        _summary(runner)
+        _summary(runner, kw)
         _fail(str(exc), 1)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
-    _summary(runner)
+    _summary(runner, kw)
 
 
 def _run_command(stage_names: list[str]):
@@ -246,6 +273,7 @@ def export_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
     require: Annotated[
         Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")
     ] = None,
@@ -266,8 +294,9 @@ def export_cmd(
             raise ConfigError(f"--require {bad[0]!r}: only 'features' can be required")
         if fmt not in FORMATS:
             raise ConfigError(f"--format {fmt!r}: use one of {', '.join(FORMATS)}")
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         check_out(ds.root)
+        _say_basis(ds, b)
         marks = load_qa(qa, ds.domain.name) if qa is not None else None
         table, path = export(ds, ds.domain.export, require_features="features" in (require or []), qa=marks)
         folder = export_as(ds, table, fmt, ds.domain.export)
@@ -293,14 +322,16 @@ def card_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
 ):
     """Write the dataset card to OUT/<domain>/card/: index.html (browser, QA marks), card.md, plots, contact sheet."""
     from pipeline.card import write_card
     from pipeline.report import status
 
     try:
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         check_out(ds.root)
+        _say_basis(ds, b)
         folder = write_card(ds, status(ds))
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
@@ -318,6 +349,7 @@ def view_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
     rrd: Annotated[
         Optional[Path],
         typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd)."),
@@ -334,7 +366,8 @@ def view_cmd(
 
     try:
         require_rerun()
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
+        _say_basis(ds, b)
         full = resolve_asset(ds, asset_id)
         path = rrd or ds.root / "rerun" / f"{full}.rrd"
         info = write_recording(ds, full, path)
@@ -355,12 +388,13 @@ def status_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
 ):
     """Per stage: ok / rejected / failed / pending counts, the yield (ok share of the decided) and the top reasons."""
     from pipeline.report import status
 
     try:
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         rows = status(ds)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
@@ -376,6 +410,9 @@ def status_cmd(
     for s in rows:
         if s.note:
             console.print(f"{s.stage}: pending unknown: {s.note}", highlight=False)
+        if s.passing:
+            console.print(f"{s.stage}: does not apply to {s.passing} asset(s) (they pass it by)", highlight=False)
+    _say_basis(ds, b, always=True)
 
 
 @app.command("failures")
@@ -384,16 +421,20 @@ def failures_cmd(
     out: OutOpt = Path("data"),
     source: SourceOpt = None,
     set_: SetOpt = None,
+    preset: PresetOpt = None,
     show: Annotated[int, typer.Option("--show", help="Asset ids listed per reason.")] = 5,
 ):
     """Failed assets grouped by stage and reason, with a stderr tail and the command that reproduces one in-process."""
     from pipeline.report import failures, reproduce_command
 
     try:
-        ds = reader(domain, out, source, set_)
+        ds, b = read_basis(domain, out, source, set_, preset)
         groups = failures(ds)
+        # the stage command rebuilds the config from the preset: give it what the folder was built with
+        built = as_overrides(load_domain(domain, STAGES), b.config)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
+    _say_basis(ds, b)
     if not groups:
         console.print(f"{ds.root}: no failed assets", highlight=False)
         return
@@ -415,7 +456,7 @@ def failures_cmd(
                 markup=False,
             )
         console.print(
-            "  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, source, tuple(set_ or ())),
+            "  reproduce: " + reproduce_command(g.stage, g.assets[0], domain, out, None, tuple(built)),
             highlight=False,
             markup=False,
         )
@@ -426,15 +467,17 @@ def validate_cmd(
     domain: DomainOpt = DEFAULT_DOMAIN,
     out: OutOpt = Path("data"),
     set_: SetOpt = None,
+    preset: PresetOpt = None,
 ):
     """Check a domain folder: manifests readable, no duplicate rows, every artifact present."""
     from pipeline.report import validate
 
     try:
-        ds = reader(domain, out, None, set_)
+        ds, b = read_basis(domain, out, None, set_, preset)
         problems = validate(ds)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
+    _say_basis(ds, b)
     if problems:
         for p in problems:
             err.print(f"[red]invalid:[/] {p}", highlight=False)
