@@ -343,7 +343,7 @@ def test_the_cli_on_a_cluster_with_the_default_config_uses_its_cpus(cluster, tmp
     # the machine has free, no runner settings: as many slots as CPUs unless memory is short, and then it says so
     import json
 
-    from pipeline.executors.ray import DEFAULT_TASK_MEMORY_MB
+    from pipeline.executors.ray_slots import DEFAULT_TASK_MEMORY_MB
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("RAY_ADDRESS", None)
