@@ -49,6 +49,7 @@ from stages.reconstruct.backend import BACKENDS, Backend, Prediction, View, regi
 from stages.reconstruct.depth import predict_depth
 from stages.reconstruct.hull import HULL_HALF_WIDTH, predict_hull
 from stages.reconstruct.mapanything import mapanything_prediction
+from stages.reconstruct.models import DTYPES
 from stages.reconstruct.vggt import vggt_prediction
 
 __all__ = ["ARTIFACT", "BACKENDS", "Backend", "FIELDS", "HULL_HALF_WIDTH", "Prediction", "ReconstructConfig", "STAGE",
@@ -83,6 +84,9 @@ class ReconstructConfig:
     hull_max_level: int = option(9, "hull: finest level (2**level cells per side).")
     hull_min_agreement: float = option(1.0, "hull: a voxel is inside when this share of the views that see it agree.")
     device: str = option("auto", "Model device: auto (GPU when present), cpu or cuda.", significant=False)
+    # not significant, like device (whose default it follows); the row records it (model_dtype)
+    dtype: str = option("auto", "Model precision: auto (fp32 on CPU, bf16 autocast on a GPU, fp16 where bf16 is "
+                        "absent), fp32, bf16 or fp16.", significant=False, choices=DTYPES)
 
     def __post_init__(self):
         # conf_min / conf_percentile = -1: the backend's default
@@ -101,6 +105,7 @@ FIELDS = [
     pa.field("backend", pa.string()),
     pa.field("model", pa.string()),
     pa.field("model_revision", pa.string()),
+    pa.field("model_dtype", pa.string()),
     pa.field("num_points", pa.int64()),
     pa.field("points_raw", pa.int64()),
     pa.field("dropped_background", pa.int64()),
@@ -178,14 +183,15 @@ def load_model(backend: str, model: str, device: str):
     return BACKENDS[backend].load(model, device)
 
 
-def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu", load_images=None) -> Prediction:
+def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu", load_images=None,
+                  dtype: str = "fp32") -> Prediction:
     """Run a loaded model (or any object with the same interface) on the views.
 
     ``load_images(paths)`` is the package's own image loader
     (``mapanything.utils.image.load_images`` or
     ``vggt.utils.load_fn.load_and_preprocess_images``) unless given.
     """
-    return BACKENDS[backend].infer(model_obj, views, device, load_images)
+    return BACKENDS[backend].infer(model_obj, views, device, load_images, dtype=dtype)
 
 
 def load_views(inp, images: bool = True, depths: bool = True) -> list[View]:
@@ -282,6 +288,7 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
     pred, counts, npts, nviews = first
     n_ok = sum(r["status"] == SAMPLE_OK for r in rows)
     cols = {"backend": cfg.backend, "model": cfg.model or None, "model_revision": pred.model_revision or None,
+            "model_dtype": pred.dtype or None,
             "num_points": npts, "views_used": nviews, "hull_level": pred.level, **counts,
             "cloud_scale": cfg.cloud_scale, "conf_min": cmin, "conf_percentile": pct,
             "view_counts": capped_counts(cfg.view_counts, len(ids)), "samples": len(rows), "samples_ok": n_ok}

@@ -42,6 +42,8 @@ class Prediction:
     view : (n,) int
     model_revision : str
       The checkpoint's revision, when the backend is a model.
+    dtype : str
+      The precision a model ran in (fp32, bf16, fp16); empty for the others.
     level : int, optional
       The hull's finest level.
     """
@@ -53,6 +55,7 @@ class Prediction:
     view: np.ndarray
     model_revision: str = ""
     level: int | None = None
+    dtype: str = ""
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,7 @@ class Backend:
       raises :class:`stages.base.Unavailable` with the fix.
     load, infer : callable, optional
       Model backends: ``load(model, device) -> (model, device)`` and
-      ``infer(model_obj, views, device, load_images=None) -> Prediction``.
+      ``infer(model_obj, views, device, load_images=None, dtype="fp32") -> Prediction``.
     conf_min, conf_percentile : float
       The backend's default low-confidence filter (``reconstruct.conf_min`` /
       ``conf_percentile`` = -1): drop points with confidence below

@@ -1,11 +1,19 @@
-"""What the model backends (``mapanything``, ``vggt``) share: loading a checkpoint
-lazily, the masked views as image files, tensor conversion."""
+"""What the model backends (``mapanything``, ``vggt``) share: finding a checkpoint
+offline, loading it once per process, precision, the masked views as image files,
+tensor conversion.
+
+Offline first: ``reconstruct.model`` is a local checkpoint folder (the released
+layout: ``config.json`` + ``model.safetensors``) or a hub id already in the local
+hub cache; nothing is fetched at run time, and a missing checkpoint is
+:class:`Unavailable` naming the fix, never a network time-out.
+"""
 
 from __future__ import annotations
 
-import os
+import hashlib
+import re
 import tempfile
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +25,16 @@ from stages.base import Unavailable, cached_model
 #: low-confidence points without giving the cut; this is volsurf's choice).
 MODEL_CONF_PERCENTILE = 10.0
 
+#: ``reconstruct.dtype`` values. auto: fp32 on CPU; bf16 autocast on a GPU that has
+#: it, else fp16 (what both upstream demos do).
+DTYPES = ("auto", "fp32", "bf16", "fp16")
+#: Files whose bytes make a checkpoint's revision (when it is not a hub snapshot).
+WEIGHT_SUFFIXES = (".safetensors", ".pt", ".pth", ".bin", ".json")
+#: Bytes read at a time when hashing a checkpoint.
+HASH_CHUNK = 1 << 24
+#: Hex digits of the sha256 kept in ``model_revision``.
+REVISION_DIGITS = 16
+
 
 def to_numpy(x) -> np.ndarray:
     if hasattr(x, "detach"):
@@ -24,26 +42,80 @@ def to_numpy(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    from PIL import Image
+def resolve_dtype(requested: str, device: str) -> str:
+    """The precision a model runs in: ``requested`` unless auto; auto is fp32 on
+    CPU (upstream's fp16 fallback there breaks MapAnything's ray-direction encoder)
+    and bf16 (fp16 where the GPU lacks bf16) on CUDA."""
+    if requested not in DTYPES:
+        raise ValueError(f"reconstruct.dtype = {requested!r}: one of {DTYPES}")
+    if requested != "auto":
+        return requested
+    if not str(device).startswith("cuda"):
+        return "fp32"
+    import torch
 
-    if mask.shape == shape:
-        return mask
-    return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize((shape[1], shape[0]), Image.NEAREST)) > 0
+    return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
 
 
-def load_pretrained(backend: str, model: str, device: str, import_class, install: str):
+def autocast(device: str, dtype: str):
+    """Mixed precision for ``dtype`` on ``device`` (none for fp32)."""
+    if dtype == "fp32":
+        return nullcontext()
+    import torch
+
+    return torch.autocast(device_type=str(device).split(":")[0],
+                          dtype={"bf16": torch.bfloat16, "fp16": torch.float16}[dtype])
+
+
+def resolve_checkpoint(backend: str, model: str) -> Path:
+    """The checkpoint folder of ``reconstruct.model``: a local folder, or a hub id
+    found in the local hub cache (``local_files_only``: no network)."""
+    if not model:
+        raise Unavailable(f"reconstruct.backend={backend} needs reconstruct.model: a local checkpoint folder "
+                          "(config.json + model.safetensors) or a hub id in the local hub cache")
+    path = Path(model).expanduser()
+    if path.exists():
+        if not path.is_dir():
+            raise Unavailable(f"reconstruct.model={model!r} is a file: give the checkpoint folder "
+                              "(config.json + model.safetensors)")
+        return path
+    try:
+        from huggingface_hub import snapshot_download
+
+        return Path(snapshot_download(model, local_files_only=True))
+    except ImportError as exc:
+        raise Unavailable(f"reconstruct.model={model!r} is not a local folder, and huggingface_hub (to find a "
+                          f"cached hub id) is not installed: pip install huggingface_hub ({exc})") from exc
+    except Exception as exc:  # huggingface_hub's LocalEntryNotFoundError, HFValidationError: not cached
+        raise Unavailable(f"reconstruct.model={model!r} is neither a local folder nor in the local hub cache, and "
+                          "volsurf never downloads at run time: on a machine with network run "
+                          f"`hf download {model}` (then copy HF_HOME), or set reconstruct.model to the checkpoint "
+                          f"folder ({type(exc).__name__})") from exc
+
+
+def checkpoint_revision(path: Path) -> str:
+    """The checkpoint's revision: a hub snapshot's commit hash, else
+    ``sha256:`` of the weight and config files (names and bytes, in name order)."""
+    path = Path(path)
+    if path.parent.name == "snapshots" and re.fullmatch(r"[0-9a-f]{40}", path.name):
+        return path.name
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.iterdir() if p.is_file() and p.suffix in WEIGHT_SUFFIXES):
+        h.update(f.name.encode())
+        with open(f, "rb") as fh:
+            while chunk := fh.read(HASH_CHUNK):
+                h.update(chunk)
+    return "sha256:" + h.hexdigest()[:REVISION_DIGITS]
+
+
+def load_pretrained(backend: str, model: str, device: str, import_class, install: str, build=None):
     """``import_class()`` → the model class; returns (model on its device, device).
 
-    Raises :class:`Unavailable` naming the fix when no model is configured or the
+    ``build(cls, path)`` builds the model from the checkpoint folder (default
+    ``cls.from_pretrained``). The model carries ``volsurf_revision``. Raises
+    :class:`Unavailable` naming the fix when no checkpoint is found offline or the
     package is not installed."""
-    if not model:
-        raise Unavailable(f"reconstruct.backend={backend} needs reconstruct.model: "
-                          "a local checkpoint folder or a hub id")
-    if Path(model).exists():
-        # a local checkpoint: never reach for the network (MapAnything otherwise
-        # fetches DINOv2 code through torch hub and stalls offline)
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    path = resolve_checkpoint(backend, model)
     try:
         import torch
 
@@ -51,8 +123,14 @@ def load_pretrained(backend: str, model: str, device: str, import_class, install
     except ImportError as exc:
         raise Unavailable(f"reconstruct backend {backend!r} is not installed ({exc}): {install}") from exc
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+
+    def _load():
+        obj = (build or (lambda c, p: c.from_pretrained(str(p))))(cls, path).to(dev).eval()
+        obj.volsurf_revision = checkpoint_revision(path)
+        return obj
+
     # once per process: a worker or a Ray actor serves many assets with one load
-    return cached_model((backend, model, dev), lambda: cls.from_pretrained(model).to(dev).eval()), dev
+    return cached_model((backend, str(path), dev), _load), dev
 
 
 @contextmanager
@@ -69,22 +147,30 @@ def masked_image_files(views):
         yield paths
 
 
+def image_sizes(views) -> list[tuple[int, int]]:
+    """(w, h) of each view's image, the loaders' input."""
+    return [(int(v.mask.shape[1]), int(v.mask.shape[0])) for v in views]
+
+
 _LOADED: dict = {}  # (backend, model, device) -> (model, device): one load per process, reused by every sample
 
 
 def model_predict(backend, cfg, views):
-    """Load the backend's model (``cfg.model``, ``cfg.device``) once and run it; the revision goes in the prediction."""
+    """Load the backend's model (``cfg.model``, ``cfg.device``) once and run it in
+    ``cfg.dtype``; the revision and precision go in the prediction."""
     key = (backend.name, cfg.model, cfg.device)
     if key not in _LOADED:
         _LOADED[key] = backend.load(cfg.model, cfg.device)
     model_obj, dev = _LOADED[key]
-    pred = backend.infer(model_obj, views, dev)
-    revision = str(getattr(getattr(model_obj, "config", None), "_commit_hash", "") or "")
-    pred.model_revision = revision or pred.model_revision
+    dtype = resolve_dtype(cfg.dtype, dev)
+    pred = backend.infer(model_obj, views, dev, None, dtype=dtype)
+    pred.model_revision = getattr(model_obj, "volsurf_revision", "") or pred.model_revision
+    pred.dtype = dtype
     return pred
 
 
 def model_preflight(backend, cfg) -> dict:
-    """Fail before any asset when the model is not installed or configured."""
-    _, dev = backend.load(cfg.model, cfg.device)
-    return {"backend": backend.name, "model": cfg.model, "device": dev}
+    """Fail before any asset when the model is not installed or not found offline."""
+    model_obj, dev = backend.load(cfg.model, cfg.device)
+    return {"backend": backend.name, "model": cfg.model, "device": dev, "dtype": resolve_dtype(cfg.dtype, dev),
+            "model_revision": getattr(model_obj, "volsurf_revision", "")}
