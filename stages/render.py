@@ -363,6 +363,9 @@ class Renderer:
     """
 
     def __init__(self, pieces, lighting: dict, width: int, height: int, opacity: float = 1.0):
+        from stages.native import before_vtk
+
+        before_vtk()  # triton (CUDA torch wheels) must load before VTK's Mesa, or a later model import crashes
         import pyvista as pv
 
         self.w, self.h = width, height
@@ -698,6 +701,9 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
 
 def _selftest() -> dict:
     """Render a tiny sphere here; returns the backend, raises when nothing is drawn."""
+    from stages.native import before_vtk
+
+    before_vtk()  # see Renderer
     import pyvista as pv
     import vtk
 
