@@ -292,5 +292,21 @@ def test_a_file_is_not_a_checkpoint(tmp_path):
 @pytest.mark.parametrize("backend", ["mapanything", "vggt"])
 def test_backends_declare_torchvision(backend):
     b = reconstruct.BACKENDS[backend]
-    assert "torchvision" in b.requires and "torchvision" in b.install and "--no-deps" in b.install
+    assert "torchvision" in b.requires and "--no-deps" in b.install and f"volsurf[{backend}]" in b.install
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert "torchvision" in extras[backend] and not any(d.startswith("numpy") for d in extras[backend])
+
+
+def test_preflight_names_what_upstream_pins_downgraded(monkeypatch):
+    import importlib.metadata as md
+
+    real = md.version
+    fake = {"numpy": "1.26.1", "rerun-sdk": "0.24.1"}
+    monkeypatch.setattr(md, "version", lambda d: fake[d] if d in fake else real(d))
+    got = models.dependency_conflicts()
+    assert len(got) == 2 and "pip install 'numpy>=2'" in got[0] and "volsurf view" in got[1]
+    fake.update({"numpy": "2.4.6", "rerun-sdk": "0.41.0"})
+    assert models.dependency_conflicts() == []
 

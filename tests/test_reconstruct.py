@@ -96,11 +96,6 @@ def test_too_few_points_and_percentile(rendered, tmp_path):
 
 
 # ---------------------------------------------------------------- model adapters
-def _views(r: Runner, asset_id: str):
-    inp = next(i for i in r.inputs("reconstruct") if i.asset_id == asset_id).inp
-    return reconstruct.load_views(inp)
-
-
 # the model adapters against upstream-exact loader fakes: tests/test_model_loaders.py
 
 

@@ -36,7 +36,9 @@ def tiny_detector_processor(folder):
     image_cls = image_cls or transformers.GroundingDinoImageProcessor
     (folder / "vocab.txt").write_text("\n".join(WORDS) + "\n")
     return GroundingDinoProcessor(image_processor=image_cls(size={"shortest_edge": 64, "longest_edge": 96}),
-                                  tokenizer=BertTokenizer(vocab_file=str(folder / "vocab.txt")))
+                                  # the vocab path positionally: transformers 5 ignores vocab_file= and maps
+                                  # every word to [UNK] (4.x takes it as vocab_file, 5 as vocab)
+                                  tokenizer=BertTokenizer(str(folder / "vocab.txt")))
 
 
 @pytest.fixture(scope="module")
@@ -162,6 +164,16 @@ def test_no_model_says_how_to_provide_one():
 
 
 # ------------------------------------------------------------------ the real path on tiny models
+def test_tiny_detector_sees_the_prompt(tiny_models):
+    """The saved processor tokenizes the stage's prompt into its words, none unknown
+    (under transformers 5 the old tokenizer mapped every word to [UNK])."""
+    from transformers import GroundingDinoProcessor
+
+    tok = GroundingDinoProcessor.from_pretrained(tiny_models / "grounding-dino").tokenizer
+    words = tok.convert_ids_to_tokens(tok(segment.detector_text("Pasta, soup"))["input_ids"])
+    assert words == ["[CLS]", "pasta", ".", "soup", ".", "[SEP]"]
+
+
 def test_tiny_models_through_the_pipeline(tmp_path, tiny_models):
     from test_photos import VIEWS, make_scene
 

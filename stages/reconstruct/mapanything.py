@@ -29,10 +29,9 @@ from stages.reconstruct.models import (
 )
 
 # --no-deps: mapanything pins rerun-sdk~=0.24.1 (below what `volsurf view` needs) for its own viewer
-# only; its runtime needs are listed after it. torchvision: its image loader imports it.
-INSTALL = ("pip install --no-deps 'mapanything @ git+https://github.com/facebookresearch/map-anything' && "
-           "pip install torchvision 'uniception==0.1.7' einops huggingface_hub safetensors "
-           "opencv-python-headless hydra-core python-box natsort orjson plyfile")
+# only; the extra holds its runtime needs (torchvision: its image loader imports it).
+INSTALL = ("pip install 'volsurf[mapanything]' && "
+           "pip install --no-deps 'mapanything @ git+https://github.com/facebookresearch/map-anything'")
 #: torch hub repository of the encoder MapAnything asks for.
 DINOV2_HUB = "facebookresearch/dinov2"
 

@@ -169,8 +169,37 @@ def model_predict(backend, cfg, views):
     return pred
 
 
+#: What the upstream packages' own pins break when installed with their dependencies:
+#: (distribution, lowest version volsurf needs, what needs it, the pin that downgrades it).
+PINNED_BELOW = (
+    ("numpy", "2", "volsurf's extras (numpy 2 wheels)", "vggt pins numpy<2"),
+    ("rerun-sdk", "0.41", "volsurf view", "mapanything pins rerun-sdk~=0.24.1"),
+)
+
+
+def _version_tuple(v: str) -> tuple:
+    return tuple(int(x) for x in re.findall(r"\d+", v)[:3])
+
+
+def dependency_conflicts() -> list[str]:
+    """Installed versions that an upstream model package's pins pulled below what
+    volsurf needs (each with the fix); empty when none."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = []
+    for dist, need, who, why in PINNED_BELOW:
+        try:
+            have = version(dist)
+        except PackageNotFoundError:
+            continue
+        if _version_tuple(have) < _version_tuple(need):
+            out.append(f"{dist} {have} < {need}, which {who} needs ({why}): pip install '{dist}>={need}'")
+    return out
+
+
 def model_preflight(backend, cfg) -> dict:
-    """Fail before any asset when the model is not installed or not found offline."""
+    """Fail before any asset when the model is not installed or not found offline;
+    report installed versions an upstream pin downgraded (``conflicts``)."""
     model_obj, dev = backend.load(cfg.model, cfg.device)
     return {"backend": backend.name, "model": cfg.model, "device": dev, "dtype": resolve_dtype(cfg.dtype, dev),
-            "model_revision": getattr(model_obj, "volsurf_revision", "")}
+            "model_revision": getattr(model_obj, "volsurf_revision", ""), "conflicts": dependency_conflicts()}

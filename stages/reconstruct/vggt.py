@@ -18,10 +18,9 @@ from stages.reconstruct.models import (
     to_numpy,
 )
 
-# --no-deps: vggt pins numpy<2 (volsurf and its other extras use numpy 2); its runtime needs follow.
-# torchvision: vggt's image loader imports it and the vggt package does not declare it.
-INSTALL = ("pip install --no-deps 'vggt @ git+https://github.com/facebookresearch/vggt' && "
-           "pip install torchvision einops huggingface_hub safetensors opencv-python-headless")
+# --no-deps: vggt pins numpy<2 (volsurf and its other extras use numpy 2); the extra holds its
+# runtime needs (torchvision: vggt's image loader imports it and the vggt package does not declare it).
+INSTALL = "pip install 'volsurf[vggt]' && pip install --no-deps 'vggt @ git+https://github.com/facebookresearch/vggt'"
 #: The loader mode the adapter uses (upstream's default: width 518, portraits centre-cropped).
 LOADER_MODE = "crop"
 
