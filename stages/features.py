@@ -20,7 +20,6 @@ assets pending (not failed, not faked).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -37,6 +36,7 @@ from stages.base import (
     option,
     require,
 )
+from stages.checkpoints import checkpoint_revision, offline_checkpoint
 
 ARTIFACT = "features.npy"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -100,10 +100,16 @@ def load(model: str, device: str = "auto"):
     """The DINOv3 model (cached per process) and the device it is on."""
     if not model:
         raise Unavailable(f"features: no model configured; {HOW_TO}")
+    path = offline_checkpoint(model, "features.model")  # a folder or a cached hub id: never the network
     torch, cls = _require()
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    kwargs = {"local_files_only": True} if Path(model).exists() else {}
-    return cached_model(("features", model, dev), lambda: cls.from_pretrained(model, **kwargs).to(dev).eval()), dev
+
+    def _load():
+        m = cls.from_pretrained(str(path), local_files_only=True).to(dev).eval()
+        m.volsurf_revision = checkpoint_revision(path)
+        return m
+
+    return cached_model(("features", model, dev), _load), dev
 
 
 def fit(image, size: int, aspect: str = "pad", resample=None):
@@ -188,7 +194,7 @@ def run(inp, cfg: FeaturesConfig, rng) -> StageResult:
     feats = embed(model, dev, preprocess(images, masks, cfg.image_size, cfg.aspect), masks, cfg).astype(np.float16)
     cols = {
         "model": cfg.model,
-        "model_revision": str(getattr(model.config, "_commit_hash", "") or "") or None,
+        "model_revision": getattr(model, "volsurf_revision", "") or None,
         "pooling": cfg.pooling,
         "aspect": cfg.aspect,
         "num_views": len(views),

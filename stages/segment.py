@@ -45,6 +45,7 @@ import pyarrow as pa
 
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
+from stages.checkpoints import checkpoint_revision, offline_checkpoint
 from stages.photos import CAMERAS_FILE, PROMPT_FILE, SEGMENTS, is_photo, photo_domain, scene_dir, scene_images
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -138,17 +139,19 @@ def load(cfg: SegmentConfig):
     for p in (det, sam):
         if Path(p).is_absolute() and not Path(p).exists():
             raise Unavailable(f"segment: model folder {p} not found; {HOW_TO}")
+    # a folder or a cached hub id each: never the network
+    det_path, sam_path = offline_checkpoint(det, "segment.detector"), offline_checkpoint(sam, "segment.sam")
     torch, gd_cls, gd_proc, sam_cls = _require()
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     key = (det, sam, dev)
     if key not in _MODELS:
-        kw = lambda p: {"local_files_only": True} if Path(p).exists() else {}  # noqa: E731
         try:
-            d = gd_cls.from_pretrained(det, **kw(det)).to(dev).eval()
-            proc = gd_proc.from_pretrained(det, **kw(det))
-            s = sam_cls.from_pretrained(sam, **kw(sam)).to(dev).eval()
+            d = gd_cls.from_pretrained(str(det_path), local_files_only=True).to(dev).eval()
+            proc = gd_proc.from_pretrained(str(det_path), local_files_only=True)
+            s = sam_cls.from_pretrained(str(sam_path), local_files_only=True).to(dev).eval()
         except OSError as exc:
             raise Unavailable(f"segment: cannot load the models ({exc}); {HOW_TO}") from exc
+        d.volsurf_revision, s.volsurf_revision = checkpoint_revision(det_path), checkpoint_revision(sam_path)
         _MODELS[key] = (d, proc, s, dev)
     return _MODELS[key]
 
@@ -250,7 +253,7 @@ def run(inp, cfg: SegmentConfig, rng) -> StageResult:
         artifacts[f"masks/{img_path.stem}.png"] = art.writer(art.write_mask, out["mask"])
     artifacts[SEGMENTS] = art.writer(art.write_json, segs)
     det, sam = model_paths(cfg)
-    revision = "/".join(str(getattr(m.config, "_commit_hash", "") or "") for m in (models[0], models[2])).strip("/")
+    revision = " + ".join(getattr(m, "volsurf_revision", "") or "?" for m in (models[0], models[2]))
     cols.update(mask_source=cfg.backend if cols["masks_user"] == 0 else "mixed", prompt=prompt, prompt_source=where,
                 masks_empty=empty, box_score_min=min(s["box_score"] for s in segs.values()),
                 model=f"{det} + {sam}", model_revision=revision or None, device=models[3])

@@ -39,7 +39,8 @@ GREY = 128
 SEEN_LO, SEEN_HI = 0.25, 0.75
 #: DINOv2's normalization, which MapAnything's loader applies.
 DINO_MEAN, DINO_STD = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
-#: The offline failure must come at once, not after a network time-out.
+#: The offline failure must come at once, not after a network time-out (sockets are refused
+#: as well, so no connection is even tried; the bound is loose for a loaded machine).
 OFFLINE_SECONDS = 20.0
 REPO = Path(__file__).resolve().parent.parent
 
@@ -257,27 +258,38 @@ def refuse(*a, **k):
     raise SystemExit("network touched")
 socket.socket.connect = refuse
 socket.create_connection = refuse
-from stages import reconstruct
+from stages import features, reconstruct, segment
 from stages.base import Unavailable
 t = time.perf_counter()
 try:
-    reconstruct.load_model(sys.argv[1], "facebook/map-anything", "cpu")
+    eval(sys.argv[1])
 except Unavailable as exc:
     print("UNAVAILABLE", round(time.perf_counter() - t, 2), exc)
 """
+#: Each model stage asked for a hub id that is not in the (empty) hub cache.
+OFFLINE_CALLS = {
+    "mapanything": ('reconstruct.load_model("mapanything", "facebook/map-anything", "cpu")', "facebook/map-anything"),
+    "vggt": ('reconstruct.load_model("vggt", "facebook/VGGT-1B", "cpu")', "facebook/VGGT-1B"),
+    "features": ('features.load("facebook/dinov3-vits16-pretrain-lvd1689m", "cpu")',
+                 "facebook/dinov3-vits16-pretrain-lvd1689m"),
+    "segment": ('segment.load(segment.SegmentConfig(detector="IDEA-Research/grounding-dino-tiny", '
+                'sam="facebook/sam2.1-hiera-tiny", device="cpu"))', "IDEA-Research/grounding-dino-tiny"),
+}
 
 
-@pytest.mark.parametrize("backend", ["mapanything", "vggt"])
-def test_hub_id_with_an_empty_cache_fails_at_once_naming_the_fix(backend, tmp_path):
+@pytest.mark.parametrize("stage", OFFLINE_CALLS)
+def test_hub_id_with_an_empty_cache_fails_at_once_naming_the_fix(stage, tmp_path):
     """An empty hub cache and no network: a clear Unavailable, no connection attempted."""
+    pytest.importorskip("transformers")
+    call, model = OFFLINE_CALLS[stage]
     env = {**os.environ, "HF_HOME": str(tmp_path / "hf"), "TORCH_HOME": str(tmp_path / "torch"),
            "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "0"}
     t = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", OFFLINE_PROBE, backend], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", OFFLINE_PROBE, call], env=env, capture_output=True, text=True,
                          timeout=120)
     assert "network touched" not in out.stderr + out.stdout
     assert out.stdout.startswith("UNAVAILABLE"), out.stderr[-2000:]
-    assert "hf download facebook/map-anything" in out.stdout and "reconstruct.model" in out.stdout
+    assert f"hf download {model}" in out.stdout and (".model=" in out.stdout or ".detector=" in out.stdout)
     assert float(out.stdout.split()[1]) < OFFLINE_SECONDS, out.stdout
     assert time.perf_counter() - t < OFFLINE_SECONDS + 60
 

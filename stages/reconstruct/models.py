@@ -10,7 +10,6 @@ hub cache; nothing is fetched at run time, and a missing checkpoint is
 
 from __future__ import annotations
 
-import hashlib
 import re
 import tempfile
 from contextlib import contextmanager, nullcontext
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.base import Unavailable, cached_model
+from stages.checkpoints import REVISION_DIGITS, checkpoint_revision, offline_checkpoint  # noqa: F401 (re-exported)
 
 #: Default low-confidence filter of the model backends: the lowest 10 % of a
 #: sample's points by the model's own confidence are dropped (the paper filters
@@ -28,12 +28,6 @@ MODEL_CONF_PERCENTILE = 10.0
 #: ``reconstruct.dtype`` values. auto: fp32 on CPU; bf16 autocast on a GPU that has
 #: it, else fp16 (what both upstream demos do).
 DTYPES = ("auto", "fp32", "bf16", "fp16")
-#: Files whose bytes make a checkpoint's revision (when it is not a hub snapshot).
-WEIGHT_SUFFIXES = (".safetensors", ".pt", ".pth", ".bin", ".json")
-#: Bytes read at a time when hashing a checkpoint.
-HASH_CHUNK = 1 << 24
-#: Hex digits of the sha256 kept in ``model_revision``.
-REVISION_DIGITS = 16
 
 
 def to_numpy(x) -> np.ndarray:
@@ -68,44 +62,11 @@ def autocast(device: str, dtype: str):
 
 
 def resolve_checkpoint(backend: str, model: str) -> Path:
-    """The checkpoint folder of ``reconstruct.model``: a local folder, or a hub id
-    found in the local hub cache (``local_files_only``: no network)."""
+    """The checkpoint folder of ``reconstruct.model`` (:func:`stages.checkpoints.offline_checkpoint`)."""
     if not model:
         raise Unavailable(f"reconstruct.backend={backend} needs reconstruct.model: a local checkpoint folder "
                           "(config.json + model.safetensors) or a hub id in the local hub cache")
-    path = Path(model).expanduser()
-    if path.exists():
-        if not path.is_dir():
-            raise Unavailable(f"reconstruct.model={model!r} is a file: give the checkpoint folder "
-                              "(config.json + model.safetensors)")
-        return path
-    try:
-        from huggingface_hub import snapshot_download
-
-        return Path(snapshot_download(model, local_files_only=True))
-    except ImportError as exc:
-        raise Unavailable(f"reconstruct.model={model!r} is not a local folder, and huggingface_hub (to find a "
-                          f"cached hub id) is not installed: pip install huggingface_hub ({exc})") from exc
-    except Exception as exc:  # huggingface_hub's LocalEntryNotFoundError, HFValidationError: not cached
-        raise Unavailable(f"reconstruct.model={model!r} is neither a local folder nor in the local hub cache, and "
-                          "volsurf never downloads at run time: on a machine with network run "
-                          f"`hf download {model}` (then copy HF_HOME), or set reconstruct.model to the checkpoint "
-                          f"folder ({type(exc).__name__})") from exc
-
-
-def checkpoint_revision(path: Path) -> str:
-    """The checkpoint's revision: a hub snapshot's commit hash, else
-    ``sha256:`` of the weight and config files (names and bytes, in name order)."""
-    path = Path(path)
-    if path.parent.name == "snapshots" and re.fullmatch(r"[0-9a-f]{40}", path.name):
-        return path.name
-    h = hashlib.sha256()
-    for f in sorted(p for p in path.iterdir() if p.is_file() and p.suffix in WEIGHT_SUFFIXES):
-        h.update(f.name.encode())
-        with open(f, "rb") as fh:
-            while chunk := fh.read(HASH_CHUNK):
-                h.update(chunk)
-    return "sha256:" + h.hexdigest()[:REVISION_DIGITS]
+    return offline_checkpoint(model, "reconstruct.model")
 
 
 def load_pretrained(backend: str, model: str, device: str, import_class, install: str, build=None):
