@@ -204,7 +204,7 @@ def test_precision_fp32_on_cpu_and_the_override():
     views = [view(640, 480, 0)]
     m = SeeingMapAnything()
     reconstruct.predict_model("mapanything", m, views, "cpu", load_images=fake_mapanything_load_images)
-    assert m.kw["use_amp"] is False  # upstream's default amp becomes fp16 on CPU and crashes the ray encoder
+    assert m.kw["use_amp"] is False  # upstream's default amp becomes fp16 autocast on CPU
     reconstruct.predict_model("mapanything", m, views, "cpu", load_images=fake_mapanything_load_images,
                               dtype="bf16")
     assert m.kw["use_amp"] is True and m.kw["amp_dtype"] == "bf16"

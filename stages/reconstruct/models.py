@@ -38,8 +38,8 @@ def to_numpy(x) -> np.ndarray:
 
 def resolve_dtype(requested: str, device: str) -> str:
     """The precision a model runs in: ``requested`` unless auto; auto is fp32 on
-    CPU (upstream's fp16 fallback there breaks MapAnything's ray-direction encoder)
-    and bf16 (fp16 where the GPU lacks bf16) on CUDA."""
+    CPU (MapAnything's own default becomes fp16 autocast there, which a review saw
+    break its ray-direction encoder) and bf16 (fp16 where the GPU lacks bf16) on CUDA."""
     if requested not in DTYPES:
         raise ValueError(f"reconstruct.dtype = {requested!r}: one of {DTYPES}")
     if requested != "auto":
