@@ -107,7 +107,7 @@ def tiny_mapanything(tmp_path_factory):
 
 def test_tiny_mapanything_offline_on_cpu(tiny_mapanything, tmp_path, monkeypatch):
     """The released layout loads with an empty torch hub cache and no network, runs
-    in fp32 on CPU (upstream's default amp is fp16 there and fails), and the
+    in fp32 on CPU (upstream's default amp would be fp16 autocast there), and the
     background flags are our masks on the loader's grid."""
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty-torch-home"))
     torch.hub.set_dir(str(tmp_path / "empty-torch-home" / "hub"))
