@@ -217,6 +217,15 @@ def test_precision_fp32_on_cpu_and_the_override():
         reconstruct.ReconstructConfig(dtype="int8")
 
 
+def test_auto_precision_on_gpus(monkeypatch):
+    """auto on CUDA: bf16 where the GPU has it, else fp16 (no GPU here: the capability is faked)."""
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    assert models.resolve_dtype("auto", "cuda") == "bf16" and models.resolve_dtype("auto", "cuda:1") == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
+    assert models.resolve_dtype("auto", "cuda") == "fp16"
+    assert models.resolve_dtype("fp32", "cuda") == "fp32"
+
+
 # ------------------------------------------------------------ offline, revision
 class TinyCheckpointModel(torch.nn.Module):
     """A model class with ``from_pretrained`` reading a released-layout folder."""
