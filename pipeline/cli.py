@@ -373,6 +373,10 @@ def status_cmd(
     for s in rows:
         if s.note:
             console.print(f"{s.stage}: pending unknown: {s.note}", highlight=False)
+    from pipeline.report import census_line
+
+    if census_line(ds):
+        console.print(f"source census: {census_line(ds)}", highlight=False)
 
 
 @app.command("failures")

@@ -3,6 +3,7 @@
 Layout of a domain folder (``<out>/<domain>/``)::
 
     config.json                      resolved config of the latest run
+    census.json                      what the latest ingest made of every entry under the source
     manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
     manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
     artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key``
@@ -21,6 +22,7 @@ of it.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +78,7 @@ class Dataset:
         self.stages = domain_stages(list(stages or STAGES), domain)
         self.by_name = {s.name: s for s in self.stages}
         self.root = Path(out) / domain.name
+        self.census = None  # the census of the latest scan of the source (stages.sources.census)
 
     # ----------------------------------------------------------------- paths
     def manifest_dir(self, stage: str) -> Path:
@@ -162,7 +165,21 @@ class Dataset:
                 f"domain {self.domain.name!r} has no source: pass --source PATH (a folder of meshes) "
                 f"or set source in {self.domain.preset}"
             )
-        return enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed)
+        from stages.sources.census import Census
+
+        census = Census()
+        items = enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census)
+        self.census = census if not self.domain.source.startswith("generator:") else None
+        return items
+
+    def read_census(self) -> dict | None:
+        """The census the latest ingest run recorded (``census.json``), or None."""
+        from stages.sources.census import CENSUS_FILE
+
+        try:
+            return json.loads((self.root / CENSUS_FILE).read_text())
+        except (OSError, ValueError):
+            return None
 
     def inputs(self, stage: str, shard: tuple[int, int] | None = None, limit: int | None = None) -> list[Item]:
         """Assets ``stage`` can run on: for the first stage, the source items;

@@ -71,6 +71,19 @@ def status(ds: Dataset) -> list[StageStatus]:
     return out
 
 
+def census_line(ds: Dataset) -> str | None:
+    """What the latest ingest made of every entry under the source (``census.json``), in one line;
+    else the census of the scan ``status`` just made (no ingest run has recorded one yet); else None."""
+    from stages.sources.census import summary_line
+
+    recorded = ds.read_census()
+    if recorded is not None:
+        return summary_line(recorded)
+    if ds.census is not None:
+        return summary_line(ds.census.to_dict()) + " (scanned now; no ingest run recorded it)"
+    return None
+
+
 def _gave_up(row: dict | None, key: str) -> bool:
     return row is not None and row["key"] == key and row["status"] == STATUS_FAILED and row["reason"] == REASON_GAVE_UP
 

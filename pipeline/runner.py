@@ -377,6 +377,10 @@ class Runner(Dataset):
         for removed in mio.sweep_orphans(art_root) + mio.sweep_orphans(self.manifest_dir(stage)):
             log.info("removed leftover of a crashed run: %s", removed)
         items = self.inputs(stage)
+        if self.by_name[stage].needs is None and self.census is not None:  # what became of each source entry
+            from stages.sources.census import CENSUS_FILE
+
+            mio.atomic_write_json(self.root / CENSUS_FILE, {"source": self.domain.source, **self.census.to_dict()})
         current = self.current_rows(stage)
         self._current[stage] = current
         todo = [

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
+from stages import convert
 from stages.base import Rejected, Stage, StageFailure, StageResult, check_config, option, safe_name
 from stages.generators import GENERATORS
 from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_image: kept for callers)
@@ -70,6 +72,18 @@ class IngestConfig:
         significant=False,
     )
     max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
+    convert_timeout_s: float = option(
+        300.0,
+        "Wall-clock limit of one conversion to GLB (FBX, .blend, DAE, 3DS, USD); past it the row is "
+        "convert_timeout.",
+        significant=False,
+    )
+    convert_memory_mb: int = option(
+        4096,
+        "Memory cap of one conversion's process in MiB (never above runner.memory_mb); past it the row is "
+        "convert_failed. 0: the worker's cap only.",
+        significant=False,
+    )
 
     up_axis: str = option(
         "auto",
@@ -82,7 +96,15 @@ class IngestConfig:
     )
 
     def __post_init__(self):
-        check_config(self, "ingest", count=(0, None), max_faces=(1, None), max_json_depth=(1, 10_000))
+        check_config(
+            self,
+            "ingest",
+            count=(0, None),
+            max_faces=(1, None),
+            max_json_depth=(1, 10_000),
+            convert_timeout_s=(1e-3, None),
+            convert_memory_mb=(0, None),
+        )
 
 
 FIELDS = [
@@ -109,6 +131,8 @@ FIELDS = [
     pa.field("warnings", pa.list_(pa.string())),
     pa.field("up_axis", pa.string()),
     pa.field("up_rotation", pa.list_(pa.float64(), 9)),
+    pa.field("converted_from", pa.string()),
+    pa.field("converter", pa.string()),
 ]
 #: Largest bound of coordinates accepted; beyond it areas and volumes overflow float64.
 MAX_COORD = 1e100
@@ -120,18 +144,21 @@ def resolve_up(spec: dict, cfg: IngestConfig) -> str:
         return cfg.up_axis
     if spec["kind"] == "generator":
         return "z"  # the generators build z-up
+    if spec.get("convert"):
+        return "y"  # converted to GLB: +y up like any glTF
     return "y" if Path(spec["path"]).suffix.lower() in Y_UP_FORMATS else cfg.default_up
 
 
-def enumerate_source(source: str, cfg: IngestConfig, seed: int):
+def enumerate_source(source: str, cfg: IngestConfig, seed: int, census=None):
     """Source items for a domain's ``source`` setting.
 
     ``generator:<name>`` makes ``cfg.count`` generated assets; anything
-    else is a folder of meshes.
+    else is a folder of meshes (every entry counted in ``census``, a
+    :class:`stages.sources.census.Census`, when given).
     """
     if source.startswith("generator:"):
         return generator_items(source.split(":", 1)[1], cfg.count, seed, dict(cfg.families))
-    return scan_folder(Path(source), cfg.follow_symlinks)
+    return scan_folder(Path(source), cfg.follow_symlinks, census)
 
 
 def _texture_kind(geometries) -> str:
@@ -180,6 +207,28 @@ def npz_writer(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | Non
 load_mesh_npz = art.read_mesh
 
 
+def _convert(root: Path, spec: dict, cfg: IngestConfig, cols: dict) -> bytes:
+    """The item's file converted to GLB (a child process, capped; see :mod:`stages.convert`)."""
+    want = spec["convert"]
+    found = convert.converter_for(Path(spec["path"]).suffix.lower())
+    cols["converted_from"] = Path(spec["path"]).suffix.lower().lstrip(".")
+    cols["converter"] = f"{want['converter']} {want['version']}"
+    if found is None or (found[0].name, found[1]) != (want["converter"], want["version"]):
+        have = f"{found[0].name} {found[1]}" if found else "none"
+        raise StageFailure(
+            convert.CONVERT_FAILED, f"scanned for {cols['converter']}, this worker has {have}: install the same", cols
+        )
+    try:
+        glb, report = convert.convert(
+            root, [spec["path"], *spec["sidecars"]], found[0], cfg.convert_timeout_s, cfg.convert_memory_mb
+        )
+    except StageFailure as exc:
+        exc.columns = {**cols, **exc.columns}
+        raise
+    cols["warnings"] += [str(w)[:500] for w in report.get("warnings", [])][:64]
+    return glb
+
+
 def run(inp, cfg: IngestConfig, rng) -> StageResult:
     spec = inp.source
     artifacts = {}
@@ -212,6 +261,8 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             raise Rejected(OUTSIDE_SOURCE, f"{escape_path(spec['path'])} is {spec['refused']}", cols)
         if spec.get("error"):
             raise StageFailure("unreadable", spec["error"], cols)
+        if spec.get("unsupported"):
+            raise Rejected(convert.UNSUPPORTED, spec["unsupported"], cols)
         if spec["kind"] == "photos":
             cols["photos"] = len(spec["photos"])
             if not spec["photos"]:
@@ -221,11 +272,19 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
                     "no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols
                 )
         refused: list[str] = []
+        allowed, glb, tmp = [root / p for p in spec["sidecars"]], None, None
+        if spec.get("convert"):  # parse the GLB the converter made, with no sidecar (its images are inside)
+            glb, allowed = _convert(root, spec, cfg, cols), []
+            tmp = tempfile.TemporaryDirectory(prefix="volsurf-converted-")
+            path = Path(tmp.name) / "converted.glb"
+            path.write_bytes(glb)
         try:
             try:
-                scene, _ = load_contained(path, [root / p for p in spec["sidecars"]], cfg.max_json_depth, refused)
+                scene, _ = load_contained(path, allowed, cfg.max_json_depth, refused)
             finally:
                 warnings += [f"{name!r}: not a sidecar inside the source root, not read" for name in refused]
+                if tmp is not None:
+                    tmp.cleanup()
         except (StageFailure, Rejected) as exc:
             exc.columns = {**cols, **exc.columns}
             raise
@@ -254,6 +313,9 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             name = safe_name(f"{SOURCE_DIR}/{os.path.relpath(rel, base or '.')}")
             artifacts[name] = art.writer(art.write_link, root / rel, str(root))
         cols["source_file"] = safe_name(os.path.relpath(spec["path"], base or "."))
+        if spec.get("convert"):  # render reads the GLB; the original stays beside it
+            cols["source_file"] += convert.CONVERTED_SUFFIX
+            artifacts[safe_name(f"{SOURCE_DIR}/{cols['source_file']}")] = art.writer(art.write_bytes, glb)
     up = resolve_up(spec, cfg)
     R = UP_ROTATIONS[up]
     cols["up_axis"], cols["up_rotation"] = up, R.ravel().tolist()

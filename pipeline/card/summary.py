@@ -147,6 +147,10 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
             f"| {s.stage} | {s.ok} | {s.rejected} | {s.failed} | {'?' if s.pending is None else s.pending} | "
             f"{s.stale} | {reasons} |"
         )
+    from pipeline.report import census_line
+
+    if census_line(ds):
+        lines += ["", f"Source census: {census_line(ds)}."]
     if metrics:
         v = np.array([m["volume"] for m in metrics])
         a = np.array([m["area"] for m in metrics])

@@ -2,84 +2,138 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import stat
 from pathlib import Path
 
-from stages.sources.items import MESH_SUFFIXES, SourceError, SourceItem, escape_path, failed_item, inside
+from stages import convert
+from stages.base import canonical_hash
+from stages.convert.refs import image_refs
+from stages.sources.census import Census, ignored_rule
+from stages.sources.items import ID_HEX, MESH_SUFFIXES, SourceError, SourceItem, escape_path, failed_item, inside
 from stages.sources.scenes import photo_item, photo_scenes
 from stages.sources.sidecars import Refs, file_asset_id, sidecars
 
+#: Deepest folder level the walk enters (deeper folders are counted ``skipped:too_deep``).
+MAX_DEPTH = 256
 
-def _walk(root: str, follow_symlinks: bool):
-    """(relative path, refusal or None) of every mesh file below ``root``, sorted.
+
+def _special(mode: int) -> str | None:
+    """Census reason of an entry that is not a regular file or folder."""
+    if stat.S_ISFIFO(mode):
+        return "fifo"
+    if stat.S_ISSOCK(mode):
+        return "socket"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "device"
+    return None if stat.S_ISREG(mode) or stat.S_ISDIR(mode) else "not_a_file"
+
+
+def _walk(root: str, follow_symlinks: bool, census: Census | None = None):
+    """(relative path, refusal or None) of every regular file below ``root``, sorted.
 
     Never descends into a directory symlink unless ``follow_symlinks``
-    (then each real directory once, so a link loop ends).
+    (then each real directory once, so a link loop ends). Every entry that is
+    not returned is counted in ``census`` with its reason (``skipped:*``).
     """
+    census = census if census is not None else Census()
     seen = {root}
-    stack = [""]
+    stack = [("", 0)]
     found = []
     while stack:
-        rel_dir = stack.pop()
+        rel_dir, depth = stack.pop()
         try:
             entries = sorted(os.scandir(os.path.join(root, rel_dir) if rel_dir else root), key=lambda e: e.name)
-        except OSError:
+        except OSError as exc:
+            why = "path_too_long" if exc.errno == errno.ENAMETOOLONG else "unreadable_folder"
+            census.add(f"skipped:{why}", rel_dir or ".")
             continue
         for e in entries:
             rel = f"{rel_dir}/{e.name}" if rel_dir else e.name
             try:
                 link = e.is_symlink()
-                descend = e.is_dir(follow_symlinks=False) or (link and follow_symlinks and os.path.isdir(e.path))
+                lmode = e.stat(follow_symlinks=False).st_mode
+                descend = stat.S_ISDIR(lmode) or (link and follow_symlinks and os.path.isdir(e.path))
             except OSError:
+                census.add("skipped:unreadable_folder", rel)
+                continue
+            if link and not descend and os.path.isdir(e.path):
+                census.add("skipped:folder_symlink", rel)  # not followed (ingest.follow_symlinks)
                 continue
             if descend:
                 real = os.path.realpath(e.path)
-                if real not in seen:
+                if real in seen:
+                    census.add("skipped:symlink_loop", rel)
+                elif depth + 1 > MAX_DEPTH:
+                    census.add("skipped:too_deep", rel)
+                else:
                     seen.add(real)
-                    stack.append(rel)
+                    stack.append((rel, depth + 1))
                 continue
-            if os.path.splitext(e.name)[1].lower() not in MESH_SUFFIXES:
+            if not link and _special(lmode):
+                census.add(f"skipped:{_special(lmode)}", rel)
                 continue
             refusal = None
             if link:
+                try:
+                    mode = os.stat(e.path).st_mode
+                except OSError as exc:
+                    census.add("skipped:symlink_loop" if exc.errno == errno.ELOOP else "skipped:broken_symlink", rel)
+                    continue
+                if _special(mode):
+                    census.add(f"skipped:{_special(mode)}", rel)
+                    continue
                 real = os.path.realpath(e.path)
                 if not inside(real, root) and not follow_symlinks:
                     refusal = "a symlink leading outside the source root (set ingest.follow_symlinks = true to read it)"
-                elif not os.path.isfile(real):
-                    continue
-            elif not e.is_file(follow_symlinks=False):
-                continue
             found.append((rel, refusal))
     return sorted(found, key=lambda f: f[0].split("/"))  # path order: folder by folder
 
 
-
 def _file_item(root: str, rel: str, refs: Refs) -> SourceItem:
     path = Path(root) / rel
-    extra = sidecars(path, refs)
+    suffix = path.suffix.lower()
+    conv = convert.converter_for(suffix) if suffix in convert.CONVERTED_SUFFIXES else None
+    extra = sidecars(path, refs) if conv is None else image_refs(path, refs)
     asset_id = file_asset_id(path, extra)
     size = sum(os.stat(p).st_size for p in [path, *extra])
+    spec = {
+        "kind": "file",
+        "path": rel,
+        "sidecars": [os.path.relpath(p, root) for p in extra],
+        "warnings": list(refs.warnings),
+    }
+    if conv is not None:  # the converter is part of what the asset is: a new one makes a new asset
+        spec["convert"] = {"converter": conv[0].name, "version": conv[1]}
+        asset_id = canonical_hash({"file": asset_id, "convert": spec["convert"]})[:ID_HEX]
     return SourceItem(
         asset_id=asset_id,
-        spec={
-            "kind": "file",
-            "path": rel,
-            "sidecars": [os.path.relpath(p, root) for p in extra],
-            "warnings": list(refs.warnings),
-        },
-        columns={"source_path": escape_path(rel), "format": path.suffix.lower().lstrip("."), "file_bytes": size},
+        spec=spec,
+        columns={"source_path": escape_path(rel), "format": suffix.lstrip("."), "file_bytes": size},
     )
 
 
-def scan_folder(root: Path, follow_symlinks: bool = False) -> list[SourceItem]:
-    """Every mesh file under ``root`` (recursive), one item per content.
+def _unsupported_item(rel: str, suffix: str) -> SourceItem:
+    """A file whose format nothing here reads: its row says so (``unsupported_format``) without reading it."""
+    item = failed_item(rel, {"unsupported": convert.unsupported_message(suffix)}, suffix.lstrip("."))
+    item.asset_id = canonical_hash({"unsupported": escape_path(rel)})[:ID_HEX]
+    return item
+
+
+def scan_folder(root: Path, follow_symlinks: bool = False, census: Census | None = None) -> list[SourceItem]:
+    """Every file under ``root`` (recursive) that is a row: one item per content.
 
     Files are visited in sorted path order; a file whose content id was
     already seen is listed in the first item's ``duplicates``. One file that
     cannot be listed (unreadable bytes, a name that is not UTF-8, a symlink
     out of the root) still gets its item, which the ingest stage turns into
-    a failed or rejected row with the reason.
+    a failed or rejected row with the reason. A file in a format nothing here
+    reads gets an ``unsupported_format`` item, unless no mesh uses it and it is
+    ignored by design (:func:`stages.sources.census.ignored_rule`). Every entry
+    lands in ``census`` (see :mod:`stages.sources.census`).
     """
+    census = census if census is not None else Census()
     root = Path(root).expanduser()
     if not root.is_dir():
         raise SourceError(
@@ -92,23 +146,48 @@ def scan_folder(root: Path, follow_symlinks: bool = False) -> list[SourceItem]:
         item = photo_item(Path(real_root), scene, follow_symlinks)
         items.setdefault(item.asset_id, item)
     scene_rels = [s.relative_to(real_root).as_posix() + "/" for s in scenes]
-    for rel, refusal in _walk(real_root, follow_symlinks):
+    rest = []
+    for rel, refusal in _walk(real_root, follow_symlinks, census):
         if any(rel.startswith(s) for s in scene_rels):
+            census.add("photo_scene", rel)
             continue
-        fmt = os.path.splitext(rel)[1].lower().lstrip(".")
+        suffix = os.path.splitext(rel)[1].lower()
+        fmt = suffix.lstrip(".")
+        if suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
+            rest.append((rel, refusal))
+            continue
+        category = "read" if suffix in MESH_SUFFIXES else "converted"
         if refusal is not None:
-            item = failed_item(rel, {"refused": refusal}, fmt)
+            item, category = failed_item(rel, {"refused": refusal}, fmt), "refused"
+        elif category == "converted" and convert.converter_for(suffix) is None:
+            item, category = _unsupported_item(rel, suffix), "unsupported"
         else:
             try:
                 item = _file_item(real_root, rel, Refs(real_root, follow_symlinks))
             except Exception as exc:  # noqa: BLE001 - one file's problem is that file's row
-                item = failed_item(rel, {"error": f"{type(exc).__name__}: {exc}"}, fmt)
+                item, category = failed_item(rel, {"error": f"{type(exc).__name__}: {exc}"}, fmt), "refused"
         if item.asset_id in items:
             items[item.asset_id].duplicates.append(escape_path(rel))
+            census.add("duplicate", rel)
             continue
+        census.add(category, rel)
         item.spec["root"] = real_root
         items[item.asset_id] = item
+    used = {
+        os.path.realpath(os.path.join(real_root, p)) for it in items.values() for p in it.spec.get("sidecars") or ()
+    }
+    for rel, _refusal in rest:
+        if os.path.realpath(os.path.join(real_root, rel)) in used:
+            census.add("sidecar", rel)
+            continue
+        rule = ignored_rule(os.path.basename(rel))
+        if rule is not None:
+            census.add(f"ignored:{rule}", rel)
+            continue
+        item = _unsupported_item(rel, os.path.splitext(rel)[1].lower())
+        census.add("unsupported", rel)
+        item.spec["root"] = real_root
+        items.setdefault(item.asset_id, item)
     for item in items.values():
         item.columns["duplicate_paths"] = list(item.duplicates)
     return list(items.values())
-
