@@ -36,6 +36,8 @@ from stages.base import StageFailure, missing_modules
 UNSUPPORTED = "unsupported_format"
 #: Reason codes of a conversion that failed or ran past ``ingest.convert_timeout_s``.
 CONVERT_FAILED, CONVERT_TIMEOUT = "convert_failed", "convert_timeout"
+#: What a converter prints when an allocation failed (its memory cap, or the worker's).
+OOM_MARKS = ("MemoryError", "bad_alloc", "Cannot allocate memory", "failed to map segment", "out of memory")
 #: Most characters of a converter's output kept in a failed row's message.
 ERROR_TAIL = 1500
 #: Name of the converted file in the asset's ``source/`` folder (next to the original).
@@ -274,8 +276,10 @@ def convert(
             how = f"killed by signal {-proc.returncode}" if proc.returncode < 0 else f"exit {proc.returncode}"
             if proc.returncode == 0:
                 how = "no output written"
-            if "MemoryError" in text or "bad_alloc" in text or "Cannot allocate memory" in text:
+            if any(m in text for m in OOM_MARKS):
                 how += f" (out of memory: ingest.convert_memory_mb={memory_mb})"
-            raise StageFailure(CONVERT_FAILED, f"{converter.name}: {how}: {text.strip()[-ERROR_TAIL:]}")
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+            last = lines[-1][:300] if lines else "no output"
+            raise StageFailure(CONVERT_FAILED, f"{converter.name}: {how}: {last}\n{text.strip()[-ERROR_TAIL:]}")
         report = converter.report(text)
         return out.read_bytes(), report
