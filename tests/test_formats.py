@@ -100,8 +100,9 @@ def test_every_entry_is_a_row_part_of_one_or_a_counted_skip(tmp_path, shared_mes
     assert (c["ignored:docs"], c["ignored:metadata"], c["ignored:hidden"], c["ignored:image"]) == (3, 1, 1, 1)
     assert (c["skipped:fifo"], c["skipped:socket"], c["skipped:folder_symlink"]) == (1, 1, 1)
     assert c["skipped:broken_symlink"] == 1 and c["skipped:symlink_loop"] == 1 and c["skipped:too_deep"] == 1
-    # every top-level entry and every file of kit/ counted once (deep/ counts one too_deep, no file)
-    walked = len(os.listdir(s)) - 1 + len(os.listdir(s / "kit"))  # minus the deep/ folder itself
+    # every entry that is not a folder counted once, and the folder below the depth limit once
+    top = [e for e in os.scandir(s) if not e.is_dir(follow_symlinks=False)]
+    walked = len(top) + len(os.listdir(s / "kit")) + 1
     assert census.total == walked, census.to_dict()
     unsupported = {i.columns["source_path"]: i.spec["unsupported"] for i in items if "unsupported" in i.spec}
     assert set(unsupported) == {"scene.max", "model.xyz", "noext"}
