@@ -16,6 +16,7 @@ from helpers import runner
 
 from pipeline.report import census_line
 from stages import convert
+from stages.base import StageFailure
 from stages.sources import scan_folder
 from stages.sources.census import CENSUS_FILE, Census
 
@@ -131,6 +132,15 @@ def test_rows_for_unsupported_formats_and_the_census_in_status(tmp_path, shared_
         capture_output=True, text=True, env={**os.environ, "COLUMNS": "250"}, timeout=120,
     )
     assert "source census: 4 entries; rows: 1 read, 1 unsupported" in out.stdout, out.stdout + out.stderr
+    from pipeline.card import write_card
+    from pipeline.config import load_domain
+    from pipeline.dataset import Dataset
+    from pipeline.registry import STAGES
+    from pipeline.report import status
+
+    full = Dataset(load_domain(str(preset(tmp_path, s)), STAGES), tmp_path / "out", STAGES)  # the card's stages
+    card = write_card(full, status(full))
+    assert "Source census: 4 entries; rows: 1 read, 1 unsupported" in (card / "card.md").read_text()
 
 
 def test_a_convertible_file_without_its_converter_says_what_to_install(tmp_path, monkeypatch):
@@ -243,3 +253,31 @@ def test_broken_hung_and_greedy_conversions_are_rows(kit, tmp_path):
     _, rows = ingest(tmp_path / "m", s2, "convert_memory_mb = 40")
     assert (rows["duck.fbx"]["status"], rows["duck.fbx"]["reason"]) == ("failed", "convert_failed")
     assert "out of memory: ingest.convert_memory_mb=40" in rows["duck.fbx"]["error"]
+
+
+def _child(code: str) -> convert.Converter:
+    """A converter whose child process runs ``code`` (the real capped child of :func:`convert.convert`)."""
+    return convert.Converter(
+        name="child", suffixes=(".x",), requires=(), executables=(), install="", version=lambda: "0",
+        command=lambda src, dst, root: [sys.executable, "-c", code], report=lambda out: {"warnings": []},
+    )
+
+
+@pytest.mark.parametrize(
+    "code, reason, says",
+    [
+        ("import ctypes; ctypes.string_at(0)", "convert_failed", "killed by signal 11"),
+        ("import time, os; open('{tmp}/pid', 'w').write(str(os.getpid())); time.sleep(600)", "convert_timeout", "0.5"),
+        ("b = bytearray(8 << 30)", "convert_failed", "out of memory: ingest.convert_memory_mb=256"),
+        ("print('no file written')", "convert_failed", "no output written"),
+    ],
+    ids=["crash", "hang", "bomb", "silent"],
+)
+def test_a_converter_crash_hang_or_bomb_is_a_failed_conversion(tmp_path, code, reason, says):
+    (tmp_path / "a.x").write_bytes(b"x")
+    with pytest.raises(StageFailure) as err:
+        convert.convert(tmp_path, ["a.x"], _child(code.format(tmp=tmp_path)), timeout_s=0.5, memory_mb=256)
+    assert err.value.reason == reason and says in err.value.message, err.value.message
+    if (tmp_path / "pid").exists():  # the hung child is gone, not left running
+        with pytest.raises(ProcessLookupError):
+            os.kill(int((tmp_path / "pid").read_text()), 0)
