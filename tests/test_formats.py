@@ -281,3 +281,25 @@ def test_a_converter_crash_hang_or_bomb_is_a_failed_conversion(tmp_path, code, r
     if (tmp_path / "pid").exists():  # the hung child is gone, not left running
         with pytest.raises(ProcessLookupError):
             os.kill(int((tmp_path / "pid").read_text()), 0)
+
+
+@needs_assimp
+@needs_blender
+def test_assimp_output_embeds_only_images_inside_the_staging_folder(kit, tmp_path):
+    import io
+
+    import trimesh
+
+    assimp = next(c for c in convert.CONVERTERS if c.name == "assimp")
+    s = tmp_path / "src"
+    s.mkdir()
+    (s / "duck.dae").write_bytes((kit / "duck.dae").read_bytes())
+    (s / "Image_0.png").write_bytes((kit / "Image_0.png").read_bytes())
+    for files, textured in ((["duck.dae", "Image_0.png"], True), (["duck.dae"], False)):
+        glb, _ = convert.convert(s, files, assimp, timeout_s=120, memory_mb=2048)
+        scene = trimesh.load(io.BytesIO(glb), file_type="glb", force="scene", process=False)
+        (mesh,) = scene.geometry.values()
+        assert len(mesh.faces) == DUCK_FACES
+        # the Collada names its image by absolute path; only the staged copy is ever embedded
+        has = getattr(mesh.visual.material, "baseColorTexture", None) is not None
+        assert has is textured, files

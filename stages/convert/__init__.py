@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 from stages.base import StageFailure, missing_modules
+from stages.convert.glb import embed_images
 
 #: Reason code of a file whose format ingest does not read (and no installed converter reads).
 UNSUPPORTED = "unsupported_format"
@@ -282,4 +283,5 @@ def convert(
             last = lines[-1][:300] if lines else "no output"
             raise StageFailure(CONVERT_FAILED, f"{converter.name}: {how}: {last}\n{text.strip()[-ERROR_TAIL:]}")
         report = converter.report(text)
-        return out.read_bytes(), report
+        glb, _ = embed_images(out.read_bytes(), src, stage)  # external images the staging folder holds
+        return glb, report
