@@ -26,8 +26,9 @@ DUCK = "generic/tri_Duck.glb"
 DUCK_FACES = 4212
 HAS_BLENDER = convert.converter_for(".fbx") is not None and convert.converter_for(".fbx")[0].name == "blender"
 HAS_ASSIMP = convert.converter_for(".3ds") is not None
-needs_blender = pytest.mark.skipif(not HAS_BLENDER, reason=f"no Blender module here: {convert.CONVERTERS[0].install}")
-needs_assimp = pytest.mark.skipif(not HAS_ASSIMP, reason=f"no assimp here: {convert.CONVERTERS[1].install}")
+INSTALL = {c.name: c.install for c in convert.CONVERTERS}
+needs_blender = pytest.mark.skipif(not HAS_BLENDER, reason=f"no Blender module here: {INSTALL['blender']}")
+needs_assimp = pytest.mark.skipif(not HAS_ASSIMP, reason=f"no assimp here: {INSTALL['assimp']}")
 
 
 def _shared() -> Path:
@@ -187,9 +188,10 @@ def test_converted_formats_match_their_glb(kit, tmp_path):
         assert row["source_file"] == f"{name}{convert.CONVERTED_SUFFIX}"
         kept = sorted(a.split("/", 4)[-1] for a in row["artifacts"])
         assert name in kept and row["source_file"] in kept, kept
-        if name != "duck.3ds":  # Assimp's 3DS writer drops the image; Blender's formats keep it
+        if name != "duck.3ds":  # Assimp's 3DS writer drops the image; the other files keep it
             assert row["has_texture"], name
-            assert row["converter"].startswith("blender 4.")
+        want = "assimp" if name.endswith((".3ds", ".dae")) and HAS_ASSIMP else "blender"
+        assert row["converter"].split()[0] == want, (name, row["converter"])
     if HAS_BLENDER:
         assert r.read_census()["counts"]["sidecar"] == 1  # the Collada's external Image_0.png
 

@@ -146,8 +146,20 @@ def _assimp_command(src: str, dst: str, root: str) -> list:
     return ["assimp", "export", src, dst, "-fglb2"]
 
 
-#: The converters, in order of preference (see docs/formats.md for the measurements behind the order).
+#: The converters, in order of preference (docs/formats.md has the measurements behind it): Collada by Assimp
+#: (as faithful as Blender on the measured files, 10-20x faster, and Blender 5 drops Collada), by Blender
+#: where Assimp is absent; FBX, .blend and USD by Blender only (Assimp gets FBX units wrong); 3DS by Assimp.
 CONVERTERS = (
+    Converter(
+        name="assimp",
+        suffixes=(".3ds", ".dae"),
+        requires=(),
+        executables=("assimp",),
+        install="apt-get install assimp-utils (the Open Asset Import Library's command line)",
+        version=_assimp_version,
+        command=_assimp_command,
+        report=lambda stdout: {"warnings": []},
+    ),
     Converter(
         name="blender",
         suffixes=(".fbx", ".blend", ".dae", ".usd", ".usda", ".usdc", ".usdz"),
@@ -158,16 +170,6 @@ CONVERTERS = (
         version=_bpy_version,
         command=_blender_command,
         report=_last_json,
-    ),
-    Converter(
-        name="assimp",
-        suffixes=(".3ds", ".dae"),
-        requires=(),
-        executables=("assimp",),
-        install="apt-get install assimp-utils (the Open Asset Import Library's command line)",
-        version=_assimp_version,
-        command=_assimp_command,
-        report=lambda stdout: {"warnings": []},
     ),
 )
 #: Every suffix some converter reads.
