@@ -174,7 +174,24 @@ def kit(tmp_path_factory):
 
 
 def test_converted_formats_match_their_glb(kit, tmp_path):
-    r, rows = ingest(tmp_path, kit)
+    """The issue's mixed folder: GLB, OBJ, FBX, DAE (+ its PNG), USDZ, .blend, 3DS, a .txt and a .max."""
+    s = tmp_path / "mixed"
+    s.mkdir()
+    for f in kit.iterdir():
+        (s / f.name).write_bytes(f.read_bytes())
+    (s / "tri.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (s / "notes.txt").write_text("hi\n")
+    (s / "scene.max").write_bytes(b"max")
+    r, rows = ingest(tmp_path, s)
+    census = r.read_census()
+    assert census["entries"] == len(os.listdir(s))  # one row, part of a row, or a counted skip each
+    converted = sum(1 for f in os.listdir(s) if f.endswith((".fbx", ".dae", ".usdz", ".blend", ".3ds")))
+    assert census["counts"] == {
+        "read": 2, "converted": converted, "unsupported": 1, "ignored:docs": 1,
+        **({"sidecar": 1} if HAS_BLENDER else {}),  # the Collada's external Image_0.png
+    }
+    assert set(rows) == {f for f in os.listdir(s) if not f.endswith((".txt", ".png"))}
+    assert rows["scene.max"]["reason"] == "unsupported_format" and rows["tri.obj"]["status"] == "ok"
     ref = rows["duck.glb"]
     assert ref["status"] == "ok" and ref["faces"] == DUCK_FACES
     for name, row in duck_rows(rows).items():
@@ -192,8 +209,6 @@ def test_converted_formats_match_their_glb(kit, tmp_path):
             assert row["has_texture"], name
         want = "assimp" if name.endswith((".3ds", ".dae")) and HAS_ASSIMP else "blender"
         assert row["converter"].split()[0] == want, (name, row["converter"])
-    if HAS_BLENDER:
-        assert r.read_census()["counts"]["sidecar"] == 1  # the Collada's external Image_0.png
 
 
 @needs_blender
