@@ -412,6 +412,10 @@ def status_cmd(
             console.print(f"{s.stage}: pending unknown: {s.note}", highlight=False)
         if s.passing:
             console.print(f"{s.stage}: does not apply to {s.passing} asset(s) (they pass it by)", highlight=False)
+    from pipeline.report import census_line
+
+    if census_line(ds):
+        console.print(f"source census: {census_line(ds)}", highlight=False)
     _say_basis(ds, b, always=True)
 
 
