@@ -28,7 +28,7 @@ pytestmark = pytest.mark.skipif(
 RENDER_THEN_MODEL = """
 import sys
 if sys.argv[1] == "volsurf":
-    from stages.render import _selftest
+    from stages.render.renderer import _selftest
     print("rendered", _selftest(), flush=True)
 else:  # VTK straight, as any other code in the worker might
     import pyvista as pv

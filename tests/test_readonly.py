@@ -166,7 +166,7 @@ def test_per_stage_commands_in_readme_order_on_photos_beside_meshes(tmp_path):
     photo = next(a for a, r in ds.current_rows("ingest").items() if r["format"] == "photos")
     assert set(ds.current_rows("segment")) == {photo} and set(ds.current_rows("sfm")) == {photo}
     assert ds.current_rows("segment")[photo]["mask_source"] == "user"
-    from pipeline.browser import collect
+    from pipeline.card.browser import collect
 
     _, grid, _, _ = collect(ds)
     assert [g["status"] for g in grid] == ["ok", "ok"]  # the mesh is not pending at segment on the card
