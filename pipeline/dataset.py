@@ -162,7 +162,9 @@ class Dataset:
                 f"domain {self.domain.name!r} has no source: pass --source PATH (a folder of meshes) "
                 f"or set source in {self.domain.preset}"
             )
-        return enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed)
+        # the dataset (this domain's folder and --out) is never read back as source when it lies inside it
+        exclude = (self.root, self.root.parent)
+        return enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, exclude)
 
     def inputs(self, stage: str, shard: tuple[int, int] | None = None, limit: int | None = None) -> list[Item]:
         """Assets ``stage`` can run on: for the first stage, the source items;

@@ -9,18 +9,25 @@ Artifacts per asset:
   assets with vertex colours add ``colors`` (V, 4) uint8.
 * ``source/…`` — the source file and its sidecars, laid out as they are
   relative to one another below their deepest common folder (``source_file``
-  names the mesh file in it), kept for textured rendering. Hard links where
-  the file lies inside the source root and the file system allows, copies
-  otherwise; nothing existing is overwritten.
+  names the mesh file in it), kept for textured rendering. Always a copy of
+  the bytes this stage read and parsed, never a link: an edit of the source
+  after ingest cannot change what render sees. Two names that sanitize alike
+  get a ``~N`` suffix (and a warning), never one file over the other.
 
 The source boundary (see :mod:`stages.sources`) holds here too: a mesh is
 parsed with a resolver that hands out only the sidecar files enumeration
 found inside the source root, so a parser never opens anything else; a name
-it asks for and is refused is recorded in ``warnings``.
+it asks for and is refused is recorded in ``warnings``. Each file is re-checked
+when it is read (:mod:`stages.sources.checked`): a file that changed, moved or
+became a link since the scan fails the asset with reason ``source_changed``.
+A texture whose header declares more than ``max_texture_pixels`` pixels, or
+that does not decode, is left out with a warning (the asset is untextured),
+never decoded or replaced.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from dataclasses import dataclass
@@ -43,6 +50,8 @@ from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_i
     scan_folder,
     texture_image,
 )
+from stages.sources.checked import CheckedFiles
+from stages.sources.sidecars import shown_name
 
 MESH_ARTIFACT = art.MESH_ARTIFACT
 SOURCE_DIR = art.SOURCE_DIR
@@ -70,6 +79,11 @@ class IngestConfig:
         significant=False,
     )
     max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
+    max_texture_pixels: int = option(
+        268_435_456,
+        "Largest texture (width x height, from its header, before decoding) read; a larger one is left out "
+        "with a warning (16384 x 16384 by default).",
+    )
 
     up_axis: str = option(
         "auto",
@@ -82,7 +96,10 @@ class IngestConfig:
     )
 
     def __post_init__(self):
-        check_config(self, "ingest", count=(0, None), max_faces=(1, None), max_json_depth=(1, 10_000))
+        check_config(
+            self, "ingest", count=(0, None), max_faces=(1, None), max_json_depth=(1, 10_000),
+            max_texture_pixels=(1, None),
+        )
 
 
 FIELDS = [
@@ -123,15 +140,88 @@ def resolve_up(spec: dict, cfg: IngestConfig) -> str:
     return "y" if Path(spec["path"]).suffix.lower() in Y_UP_FORMATS else cfg.default_up
 
 
-def enumerate_source(source: str, cfg: IngestConfig, seed: int):
+def enumerate_source(source: str, cfg: IngestConfig, seed: int, exclude=()):
     """Source items for a domain's ``source`` setting.
 
     ``generator:<name>`` makes ``cfg.count`` generated assets; anything
-    else is a folder of meshes.
+    else is a folder of meshes (never looking into the folders in ``exclude``:
+    the dataset's own, when it lies in the source).
     """
     if source.startswith("generator:"):
         return generator_items(source.split(":", 1)[1], cfg.count, seed, dict(cfg.families))
-    return scan_folder(Path(source), cfg.follow_symlinks)
+    return scan_folder(Path(source), cfg.follow_symlinks, exclude)
+
+
+def _image_suffixes() -> set[str]:
+    from PIL import Image
+
+    return set(Image.registered_extensions())
+
+
+class _Reader:
+    """What the parser reads: each file checked against the scan (``source_changed``), each texture's
+    header checked against the pixel budget and decoded once before the parser sees it."""
+
+    def __init__(self, root: Path, spec: dict, cfg: IngestConfig, warnings: list):
+        self.root, self.cfg, self.warnings = root, cfg, warnings
+        self.files = CheckedFiles(str(root), spec.get("scanned") or {}, cfg.follow_symlinks)
+        self.checked = "scanned" in spec
+        self.data: dict[str, bytes] = {}
+        self.changed: list[StageFailure] = []
+        self.dropped: set[str] = set()
+        self.images = _image_suffixes()
+
+    def rel(self, path) -> str:
+        return os.path.relpath(os.fspath(path), self.root)
+
+    def raw(self, rel: str) -> bytes:
+        if rel in self.data:
+            return self.data[rel]
+        if not self.checked:  # an item made by hand (tests, plugins): a plain read
+            return (self.root / rel).read_bytes()
+        try:
+            return self.files.read(rel)
+        except StageFailure as exc:  # parsers swallow errors of sidecar reads: keep it to raise after
+            self.changed.append(exc)
+            raise
+
+    def __call__(self, path) -> bytes:
+        rel = self.rel(path)
+        if rel in self.dropped:
+            raise FileNotFoundError(f"{rel!r} was left out")
+        data = self.raw(rel)
+        if os.path.splitext(rel)[1].lower() in self.images:
+            problem = _texture_problem(data, self.cfg.max_texture_pixels)
+            if problem is not None:
+                self.dropped.add(rel)
+                self.warnings.append(f"texture {shown_name(rel)}: {problem}; left out (the asset is untextured)")
+                raise FileNotFoundError(f"{rel!r}: {problem}")
+        self.data[rel] = data
+        return data
+
+    def keep(self, out: Path, rel: str) -> None:
+        """Write the kept copy of ``rel``: the bytes parsed, else a checked read now."""
+        data = self.data.pop(rel, None)
+        art.write_bytes(out, self.raw(rel) if data is None else data)
+
+
+def _texture_problem(data: bytes, max_pixels: int) -> str | None:
+    """Why an image must not be used (over the pixel budget by its header, or not decodable), or None."""
+    from PIL import Image, ImageFile
+
+    ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated image is an error, not black pixels
+    Image.MAX_IMAGE_PIXELS = None  # the budget below is ours, checked before any pixel is decoded
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+            if w * h > max_pixels:
+                return f"{w} x {h} pixels by its header, over ingest.max_texture_pixels={max_pixels}"
+            im.load()
+    except Exception as exc:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError...
+        return f"cannot be decoded ({type(exc).__name__}: {str(exc)[:200]})"
+    finally:
+        Image.MAX_IMAGE_PIXELS = max_pixels // 2  # PIL refuses at twice this: images decoded elsewhere too
+    return None
 
 
 def _texture_kind(geometries) -> str:
@@ -160,6 +250,17 @@ def _merged(scene: trimesh.Scene):
         faces.append(np.asarray(m.faces, dtype=np.int64) + offset)
         offset += len(m.vertices)
     return np.concatenate(verts), np.concatenate(faces), meshes
+
+
+def _free_name(name: str, taken) -> str:
+    """``name``, or ``stem~N.ext`` with the smallest N that is not in ``taken``."""
+    if name not in taken:
+        return name
+    stem, ext = os.path.splitext(name)
+    n = 2
+    while f"{stem}~{n}{ext}" in taken:
+        n += 1
+    return f"{stem}~{n}{ext}"
 
 
 def count_bodies(vertices: np.ndarray, faces: np.ndarray) -> int:
@@ -209,7 +310,8 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         warnings = list(spec.get("warnings") or [])
         cols["warnings"] = warnings
         if spec.get("refused"):
-            raise Rejected(OUTSIDE_SOURCE, f"{escape_path(spec['path'])} is {spec['refused']}", cols)
+            reason = spec.get("refused_reason", OUTSIDE_SOURCE)
+            raise Rejected(reason, f"{shown_name(spec['path'])} is {spec['refused']}", cols)
         if spec.get("error"):
             raise StageFailure("unreadable", spec["error"], cols)
         if spec["kind"] == "photos":
@@ -221,23 +323,39 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
                     "no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols
                 )
         refused: list[str] = []
+        reader = _Reader(root, spec, cfg, warnings)
         try:
             try:
-                scene, _ = load_contained(path, [root / p for p in spec["sidecars"]], cfg.max_json_depth, refused)
+                scene, _ = load_contained(
+                    path, [root / p for p in spec["sidecars"]], cfg.max_json_depth, refused, reader
+                )
             finally:
-                warnings += [f"{name!r}: not a sidecar inside the source root, not read" for name in refused]
+                warnings += [f"{shown_name(name)}: not a sidecar inside the source root, not read" for name in refused]
+            if reader.changed:
+                raise reader.changed[0]
         except (StageFailure, Rejected) as exc:
-            exc.columns = {**cols, **exc.columns}
-            raise
+            err = reader.changed[0] if reader.changed else exc
+            err.columns = {**cols, **err.columns}
+            raise err from None
         except Exception as exc:  # parsers raise anything; the row keeps it
+            if reader.changed:
+                raise StageFailure(reader.changed[0].reason, reader.changed[0].message, cols) from exc
             raise StageFailure("unreadable", f"{type(exc).__name__}: {exc}"[:2000], cols) from exc
         if len(scene.geometry) == 0:
             raise Rejected("empty", "the file holds no geometry", cols)
-        try:  # decode images now: a truncated or broken image is this file's failure, not render's
-            for g in scene.geometry.values():
-                img = texture_image(getattr(getattr(g, "visual", None), "material", None))
-                if img is not None:
-                    img.load()
+        for g in scene.geometry.values():  # decode images now: a broken one is left out, never invented
+            material = getattr(getattr(g, "visual", None), "material", None)
+            img = texture_image(material)
+            if img is None:
+                continue
+            try:
+                img.load()
+            except Exception as exc:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError...
+                warnings.append(f"a texture cannot be decoded ({type(exc).__name__}: {str(exc)[:200]}); left out")
+                for attr in ("baseColorTexture", "image"):
+                    if getattr(material, attr, None) is not None:
+                        setattr(material, attr, None)
+        try:
             vertices, faces, geometries = _merged(scene)
         except Exception as exc:  # PIL and trimesh raise OSError, SyntaxError, ValueError...
             raise StageFailure("unreadable", f"{type(exc).__name__}: {exc}"[:2000], cols) from exc
@@ -251,9 +369,15 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             else os.path.dirname(spec["path"])
         )
         for rel in files:
-            name = safe_name(f"{SOURCE_DIR}/{os.path.relpath(rel, base or '.')}")
-            artifacts[name] = art.writer(art.write_link, root / rel, str(root))
-        cols["source_file"] = safe_name(os.path.relpath(spec["path"], base or "."))
+            if rel in reader.dropped:
+                continue  # a texture left out is not kept either: render must not decode it
+            wanted = safe_name(f"{SOURCE_DIR}/{os.path.relpath(rel, base or '.')}")
+            name = _free_name(wanted, artifacts)
+            if name != wanted:
+                warnings.append(f"{shown_name(rel)} is kept as {shown_name(name)}: its sanitized name was taken")
+            artifacts[name] = art.writer(reader.keep, rel)
+            if rel == spec["path"]:
+                cols["source_file"] = name[len(SOURCE_DIR) + 1 :]
     up = resolve_up(spec, cfg)
     R = UP_ROTATIONS[up]
     cols["up_axis"], cols["up_rotation"] = up, R.ravel().tolist()

@@ -279,7 +279,10 @@ def test_broken_geometry_and_textures(world):
     got = {k: (v["status"], v["reason"]) for k, v in rows.items()}
     assert got["zero_index.obj"] == ("rejected", "bad_faces")
     assert got["huge.obj"] == ("rejected", "coordinates_out_of_range")
-    assert got["trunc.obj"] == ("failed", "unreadable")
+    # a texture that does not decode is left out with a warning, never replaced by invented pixels
+    assert got["trunc.obj"] == ("ok", None)
+    assert rows["trunc.obj"]["has_texture"] is False
+    assert any("trunc.png" in w and "cannot be decoded" in w for w in rows["trunc.obj"]["warnings"])
     assert got["garbage.ply"] == ("failed", "unreadable")
 
 

@@ -55,26 +55,38 @@ class ContainedResolver:
       Files a parser may read.
     """
 
-    def __init__(self, parent: Path, allowed):
+    def __init__(self, parent: Path, allowed, reader=None):
         self.parent = str(parent)
-        self.allowed = {os.path.realpath(p) for p in allowed}
+        allowed = [os.fspath(p) for p in allowed]
+        # by the name the scan recorded (a swap of it for a link is caught by the reader), then by real path
+        self.lexical = {os.path.normpath(os.path.abspath(p)): p for p in allowed}
+        self.allowed = {os.path.realpath(p): p for p in allowed}
+        self.reader = reader
         self.refused: list[str] = []
+
+    def _read(self, path: str) -> bytes:
+        if self.reader is not None:
+            return self.reader(path)
+        with open(path, "rb") as fh:
+            return fh.read()
 
     def get(self, name: str) -> bytes:
         name = str(name)
         for cand in (name.strip(), os.path.basename(name.strip())):
             if not cand or "\0" in cand:
                 continue
-            real = os.path.realpath(os.path.join(self.parent, cand))
+            joined = os.path.join(self.parent, cand)
+            lexical = os.path.normpath(joined)
+            if lexical in self.lexical:
+                return self._read(self.lexical[lexical])
+            real = os.path.realpath(joined)
             if real in self.allowed:
-                with open(real, "rb") as fh:
-                    return fh.read()
+                return self._read(self.allowed[real])
         # an MTL in a subfolder names its textures relative to itself; trimesh asks relative to the
         # mesh: take the one allowed file of that name
-        same = [p for p in self.allowed if os.path.basename(p) == os.path.basename(name.strip())]
+        same = [p for p in self.lexical.values() if os.path.basename(p) == os.path.basename(name.strip())]
         if len(same) == 1:
-            with open(same[0], "rb") as fh:
-                return fh.read()
+            return self._read(same[0])
         self.refused.append(escape_path(name))
         raise FileNotFoundError(f"{name!r} is not a sidecar inside the source root")
 
@@ -95,15 +107,61 @@ class ContainedResolver:
         return iter(())
 
     def namespaced(self, namespace: str) -> ContainedResolver:
-        r = ContainedResolver(Path(self.parent) / namespace, ())
-        r.allowed, r.refused = self.allowed, self.refused
+        r = ContainedResolver(Path(self.parent) / namespace, (), self.reader)
+        r.allowed, r.lexical, r.refused = self.allowed, self.lexical, self.refused
         return r
 
     def write(self, name, data):
         raise PermissionError("ingest never writes through a resolver")
 
 
-def check_gltf(path: Path, max_depth: int) -> None:
+#: Required glTF extensions the loader honours (trimesh reads them; draco needs a decoder, see below).
+SUPPORTED_EXTENSIONS = ("KHR_materials_pbrSpecularGlossiness", "KHR_texture_transform", "KHR_materials_unlit")
+DRACO = "KHR_draco_mesh_compression"
+#: Reason code of a glTF that requires an extension nothing here decodes.
+UNSUPPORTED_EXTENSION = "unsupported_extension"
+
+
+def _draco_available() -> bool:
+    try:
+        import DracoPy  # noqa: F401  (trimesh's draco handler imports it)
+    except ImportError:
+        return False
+    return True
+
+
+def glb_json(data: bytes) -> bytes | None:
+    """The JSON chunk of a GLB (its first chunk, by the header's length), or None when it has none."""
+    if len(data) < 20 or data[:4] != b"glTF":
+        return None
+    length, kind = int.from_bytes(data[12:16], "little"), data[16:20]
+    return data[20 : 20 + length] if kind == b"JSON" else None
+
+
+def check_extensions(doc: dict) -> None:
+    """Raise ``unsupported_extension`` for an ``extensionsRequired`` entry this install cannot decode.
+
+    Raises
+    ------
+    Rejected
+      ``unsupported_extension``, naming each one (draco: with the install line of its decoder).
+    """
+    required = doc.get("extensionsRequired") or []
+    if not isinstance(required, list):
+        raise StageFailure("unreadable", "glTF extensionsRequired must be a list of names")
+    missing = []
+    for ext in required:
+        name = str(ext)[:100]
+        if name == DRACO:
+            if not _draco_available():
+                missing.append(f"{DRACO} (no decoder here: pip install 'volsurf[draco]')")
+        elif name not in SUPPORTED_EXTENSIONS:
+            missing.append(name)
+    if missing:
+        raise Rejected(UNSUPPORTED_EXTENSION, f"the glTF requires {', '.join(missing)}"[:500])
+
+
+def check_gltf(path: Path, max_depth: int, data: bytes | None = None) -> None:
     """Shape checks of a .gltf's JSON before any parser walks it.
 
     Raises
@@ -112,8 +170,10 @@ def check_gltf(path: Path, max_depth: int) -> None:
       ``unreadable``: not JSON, nested deeper than ``max_depth``, not an
       object, or ``buffers`` / ``images`` that are not lists of objects with
       string ``uri`` values.
+    Rejected
+      ``unsupported_extension`` (:func:`check_extensions`).
     """
-    data = path.read_bytes()
+    data = path.read_bytes() if data is None else data
     # a flat scan (json's own parser recurses once per nesting level): drop
     # strings, then the running sum of opening minus closing brackets
     skeleton = np.frombuffer(_JSON_STRING.sub(b"", data), np.uint8)
@@ -133,10 +193,14 @@ def check_gltf(path: Path, max_depth: int) -> None:
         for e in value if key in ("buffers", "images") else ():
             if "uri" in e and not isinstance(e["uri"], str):
                 raise StageFailure("unreadable", f"glTF {key} uri must be a string, got {e['uri']!r}"[:200])
+    check_extensions(doc)
 
 
-def load_contained(path: Path, allowed, max_json_depth: int = 64, refused: list | None = None):
+def load_contained(path: Path, allowed, max_json_depth: int = 64, refused: list | None = None, reader=None):
     """``trimesh.load`` of ``path`` as a scene, reading only ``allowed`` sidecars.
+
+    ``reader(path) -> bytes`` reads the mesh file and each sidecar (default: plain reads); the ingest
+    stage passes one that checks each file is the one the scan saw (:class:`stages.sources.checked.CheckedFiles`).
 
     Returns
     -------
@@ -147,26 +211,28 @@ def load_contained(path: Path, allowed, max_json_depth: int = 64, refused: list 
     """
     import trimesh  # here, not at import: enumeration in the main process needs no parser
 
-    if path.suffix.lower() == ".gltf":
-        check_gltf(path, max_json_depth)
-    resolver = ContainedResolver(path.parent, allowed)
+    if reader is None:
+        data = path.read_bytes()
+    else:
+        data = reader(os.fspath(path))
+    suffix = path.suffix.lower()
+    if suffix == ".gltf":
+        check_gltf(path, max_json_depth, data)
+    elif suffix == ".glb" and (head := glb_json(data)) is not None:
+        check_gltf(path, max_json_depth, head)
+    resolver = ContainedResolver(path.parent, allowed, reader)
     if refused is not None:
         resolver.refused = refused
-    if path.suffix.lower() == ".obj":
-        with open(path, "rb") as fh:
-            if _OBJ_ZERO_INDEX.search(fh.read()):
-                raise Rejected("bad_faces", "an OBJ face uses index 0 (OBJ indices start at 1)")
+    if suffix == ".obj" and _OBJ_ZERO_INDEX.search(data):
+        raise Rejected("bad_faces", "an OBJ face uses index 0 (OBJ indices start at 1)")
     try:
-        with open(path, "rb") as fh:
-            try:
-                str(path).encode("utf-8")
-                stream = fh
-            except UnicodeEncodeError:  # trimesh names nodes after the file: give it no name to encode
-                stream = io.BytesIO(fh.read())
-            scene = trimesh.load(
-                stream, file_type=path.suffix.lower().lstrip("."), force="scene", process=False, resolver=resolver
-            )
+        stream = io.BytesIO(data)
+        try:
+            str(path).encode("utf-8")
+            stream.name = os.fspath(path)  # trimesh names nodes after the file
+        except UnicodeEncodeError:  # give it no name it cannot encode
+            pass
+        scene = trimesh.load(stream, file_type=suffix.lstrip("."), force="scene", process=False, resolver=resolver)
     except RecursionError as exc:
         raise StageFailure("unreadable", "RecursionError: the file nests too deep") from exc
     return scene, resolver.refused
-

@@ -8,14 +8,12 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from stages.base import canonical_hash
 
 #: Mesh formats the ingest stage reads (lower-case suffixes).
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
 ID_HEX = 20
-_CHUNK = 1 << 20
 #: Reason code of a mesh file that is a symlink leading out of the source root.
 OUTSIDE_SOURCE = "outside_source"
 _ESCAPED = re.compile(r"\\\\|\\x([0-9a-f]{2})")
@@ -84,12 +82,6 @@ def inside(path: str | os.PathLike, root: str) -> bool:
     """Whether ``path`` (already resolved) is ``root`` or lies below it."""
     path = os.fspath(path)
     return path == root or path.startswith(root.rstrip(os.sep) + os.sep)
-
-
-def hash_file(h, path: Path) -> None:
-    with open(path, "rb") as fh:
-        while chunk := fh.read(_CHUNK):
-            h.update(chunk)
 
 
 def failed_item(rel: str, spec_extra: dict, fmt: str) -> SourceItem:

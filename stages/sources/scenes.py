@@ -7,7 +7,8 @@ import os
 from pathlib import Path
 
 from stages import artifacts as art
-from stages.sources.items import ID_HEX, MESH_SUFFIXES, SourceItem, escape_path, failed_item, hash_file, inside
+from stages.sources.checked import hash_path
+from stages.sources.items import ID_HEX, MESH_SUFFIXES, SourceItem, escape_path, failed_item, inside
 from stages.sources.sidecars import Refs, sidecars
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -26,13 +27,27 @@ def _is_photo_scene(folder: Path) -> bool:
     return any(p.is_file() and p.stem == "mesh" and p.suffix.lower() in MESH_SUFFIXES for p in folder.iterdir())
 
 
-def photo_scenes(root: Path) -> list[Path]:
-    """Folders holding real photos (see :func:`_is_photo_scene`); symlinked ``images/`` are not followed."""
+def photo_scenes(root: Path, exclude=()) -> list[Path]:
+    """Folders holding real photos (see :func:`_is_photo_scene`); symlinked ``images/`` are not followed,
+    nor folders in ``exclude`` (resolved paths).
+
+    An explicit stack, not ``os.walk`` (which recurses once per level before Python 3.12: a tree
+    1,100 folders deep raised RecursionError in the main process).
+    """
     out = []
-    for dirpath, dirnames, _ in os.walk(root):
-        d = Path(dirpath)
-        if "images" in dirnames and not (d / "images").is_symlink() and _is_photo_scene(d):
+    skip = {os.fspath(x) for x in exclude}
+    stack = [os.fspath(root)]
+    while stack:
+        folder = stack.pop()
+        try:
+            with os.scandir(folder) as it:
+                subdirs = [e.name for e in it if e.is_dir(follow_symlinks=False)]
+        except OSError:
+            continue  # unreadable or too long a path: the mesh walk gives it its row
+        d = Path(folder)
+        if "images" in subdirs and _is_photo_scene(d):
             out.append(d)
+        stack.extend(p for p in (os.path.join(folder, n) for n in subdirs) if p not in skip)
     return sorted(out)
 
 
@@ -85,10 +100,11 @@ def photo_item(root: Path, scene: Path, follow_symlinks: bool = False) -> Source
         if meshes:
             files += sidecars(main, refs)
         h = hashlib.sha256()
+        scanned: dict = {}
         for f in ([main] if meshes else []) + files:
             h.update(os.fsencode(os.path.relpath(f, scene)) + b"\0")
-            hash_file(h, f)
-        size = sum(f.stat().st_size for f in files)
+            scanned[os.path.relpath(f, root)] = hash_path(h, f)
+        size = sum(scanned[os.path.relpath(f, root)][0] for f in files)
     except Exception as exc:  # noqa: BLE001 - one scene's problem is that scene's row
         item = failed_item(rel, {"error": f"{type(exc).__name__}: {exc}"}, "photos")
         item.spec["root"] = real_root
@@ -106,6 +122,7 @@ def photo_item(root: Path, scene: Path, follow_symlinks: bool = False) -> Source
                 [i.relative_to(scene).as_posix(), m.relative_to(scene).as_posix() if m else None] for i, m in pairs
             ],
             "warnings": list(refs.warnings),
+            "scanned": scanned,
         },
         columns={"source_path": escape_path(rel), "format": "photos", "file_bytes": size, "duplicate_paths": []},
     )

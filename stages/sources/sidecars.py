@@ -10,10 +10,17 @@ import re
 import urllib.parse
 from pathlib import Path
 
-from stages.sources.items import ID_HEX, escape_path, hash_file, inside
+from stages.sources.checked import hash_path, open_regular
+from stages.sources.items import ID_HEX, escape_path, inside
 
 #: Longest line the reference scan of an OBJ or MTL looks at (bytes); longer lines are skipped.
 SCAN_LINE_MAX = 1 << 16
+#: Longest file name a warning quotes (characters); a longer one is cut and says how long it was.
+WARNING_NAME_MAX = 200
+#: Most warnings one item records; the rest are counted in a last one.
+WARNINGS_MAX = 50
+#: Bytes of a .gltf the main process reads at a time while looking for URIs.
+_GLTF_WINDOW = 1 << 22
 #: MTL keywords whose last token names a texture file.
 MTL_MAP_KEYS = ("bump", "disp", "decal", "norm", "refl")
 _MTLLIB = re.compile(rb"(?m)^[ \t]*mtllib[ \t]+([^\r\n]+)")
@@ -22,7 +29,8 @@ _URI = re.compile(rb'"uri"\s*:\s*("[^"\\]*(?:\\.[^"\\]*)*")')
 
 def _lines(path: Path):
     """Lines of a text file as bytes, each at most ``SCAN_LINE_MAX`` (longer ones skipped)."""
-    with open(path, "rb") as fh:
+    fd, _ = open_regular(os.path.realpath(path))  # never blocks on a FIFO, never follows a swapped link
+    with open(fd, "rb") as fh:
         skipping = False
         while line := fh.readline(SCAN_LINE_MAX):
             long = not line.endswith(b"\n") and len(line) == SCAN_LINE_MAX
@@ -46,34 +54,51 @@ class Refs:
     def __init__(self, root: str, follow_symlinks: bool):
         self.root, self.follow = root, follow_symlinks
         self.warnings: list[str] = []
+        self.dropped = 0
+
+    def warn(self, text: str) -> None:
+        """Record a warning, at most ``WARNINGS_MAX`` of them (the rest counted in the last one)."""
+        if len(self.warnings) < WARNINGS_MAX:
+            self.warnings.append(text)
+            return
+        self.dropped += 1
+        self.warnings[-1] = f"... and {self.dropped} more warnings like the ones above"
 
     def resolve(self, base: Path, name: str, what: str) -> Path | None:
         """The file ``name`` (relative to ``base``) names, or None (recorded when refused)."""
-        shown = escape_path(name)
+        shown = shown_name(name)
         if "\0" in name or name.startswith("\\") or re.match(r"^[A-Za-z]:[\\/]", name):
-            self.warnings.append(f"{what} {shown!r}: not a POSIX path, not read")
+            self.warn(f"{what} {shown}: not a POSIX path, not read")
             return None
         # an absolute name counts like a relative one: it must resolve inside the root
         lexical = os.path.normpath(os.path.join(os.path.realpath(base), name))
         real = os.path.realpath(lexical)
         if not inside(real, self.root):
             if not inside(lexical, self.root):
-                self.warnings.append(f"{what} {shown!r}: outside the source root, not read")
+                self.warn(f"{what} {shown}: outside the source root, not read")
                 return None
             if not self.follow:
-                self.warnings.append(
-                    f"{what} {shown!r}: symlink leading outside the source root, not read "
+                self.warn(
+                    f"{what} {shown}: symlink leading outside the source root, not read "
                     "(set ingest.follow_symlinks = true to allow)"
                 )
                 return None
         if not os.path.exists(real):
-            self.warnings.append(f"{what} {shown!r}: not found")
+            self.warn(f"{what} {shown}: not found")
             return None
         if not os.path.isfile(real):
-            self.warnings.append(f"{what} {shown!r}: not a regular file")
+            self.warn(f"{what} {shown}: not a regular file")
             return None
         # keep the name as written (a symlink's own name) when it lies in the root
         return Path(lexical if inside(lexical, self.root) else real)
+
+
+def shown_name(name: str) -> str:
+    """``name`` quoted for a warning, escaped and cut to ``WARNING_NAME_MAX`` characters."""
+    shown = repr(escape_path(name))
+    if len(shown) > WARNING_NAME_MAX:
+        shown = f"{shown[: WARNING_NAME_MAX - 1]}...' ({len(name)} characters)"
+    return shown
 
 
 def _decode(raw: bytes) -> str:
@@ -81,33 +106,59 @@ def _decode(raw: bytes) -> str:
 
 
 def _obj_sidecars(path: Path, refs: Refs) -> list[Path]:
-    """MTL files an OBJ names and the texture files those MTLs name."""
+    """MTL files an OBJ names and the texture files those MTLs name.
+
+    One pass over the OBJ's lines and one over each distinct MTL (an OBJ naming the same MTL on
+    thousands of lines reads it once): linear in the files' sizes, never a whole file in memory.
+    """
     out: list[Path] = []
-    with open(path, "rb") as fh:
-        names = _MTLLIB.findall(fh.read())
-    for raw in names:
-        if len(raw) <= SCAN_LINE_MAX:
-            mtl = refs.resolve(path.parent, _decode(raw.strip()), "mtllib")
-            if mtl is None:
-                continue
-            out.append(mtl)
-            for mline in _lines(mtl):
-                t = mline.split()
-                key = t[0].lower() if t else b""
-                if len(t) >= 2 and (key.startswith(b"map_") or key.decode("latin-1") in MTL_MAP_KEYS):
-                    tex = refs.resolve(mtl.parent, _decode(t[-1]), key.decode("latin-1"))
-                    if tex is not None:
-                        out.append(tex)
+    done: set[str] = set()
+    for line in _lines(path):
+        m = _MTLLIB.match(line)
+        if m is None:
+            continue
+        mtl = refs.resolve(path.parent, _decode(m.group(1).strip()), "mtllib")
+        if mtl is None or os.path.realpath(mtl) in done:
+            continue
+        done.add(os.path.realpath(mtl))
+        out.append(mtl)
+        for mline in _lines(mtl):
+            t = mline.split()
+            key = t[0].lower() if t else b""
+            if len(t) >= 2 and (key.startswith(b"map_") or key.decode("latin-1") in MTL_MAP_KEYS):
+                tex = refs.resolve(mtl.parent, _decode(t[-1]), key.decode("latin-1"))
+                if tex is not None:
+                    out.append(tex)
     return out
+
+
+def _uri_tokens(path: Path):
+    """The raw ``"uri": "..."`` strings of a .gltf, read in windows (bounded memory whatever its size)."""
+    fd, _ = open_regular(os.path.realpath(path))
+    keep = SCAN_LINE_MAX + 64  # a match starting this close to a window's end is looked for in the next
+    with open(fd, "rb") as fh:
+        buf = b""
+        while True:
+            chunk = fh.read(_GLTF_WINDOW)
+            buf += chunk
+            end = len(buf) if not chunk else max(0, len(buf) - keep)
+            for m in _URI.finditer(buf, 0, len(buf)):
+                if m.start() >= end:
+                    break
+                yield m.group(1)
+            if not chunk:
+                return
+            buf = buf[end:]
 
 
 def _gltf_sidecars(path: Path, refs: Refs) -> list[Path]:
     """Buffers and images a .gltf file names by relative URI (a token scan, not a JSON parse)."""
     out = []
-    data = path.read_bytes()
-    for m in _URI.finditer(data):
+    for raw in _uri_tokens(path):
+        if len(raw) > SCAN_LINE_MAX:
+            continue
         try:
-            uri = json.loads(m.group(1))
+            uri = json.loads(raw)
         except ValueError:
             continue
         if not isinstance(uri, str) or uri.startswith("data:") or "base64," in uri:
@@ -140,12 +191,22 @@ def sidecars(path: Path, refs: Refs | None = None) -> list[Path]:
     return sorted(out, key=lambda p: os.path.relpath(p, path.parent))
 
 
-def file_asset_id(path: Path, extra: list[Path]) -> str:
-    """Content id of a mesh file and its sidecars (names relative to it)."""
+def file_asset_id(path: Path, extra: list[Path], scanned: dict | None = None) -> str:
+    """Content id of a mesh file, the format it is parsed as and its sidecars (names relative to it).
+
+    The same bytes under two suffixes are two assets (each parser may read them differently). With
+    ``scanned``, each file's identity (:func:`stages.sources.checked.identity`) is recorded under its
+    path, so the worker can check it reads the very file hashed.
+    """
     h = hashlib.sha256()
-    hash_file(h, path)
+    ident = hash_path(h, path)
+    if scanned is not None:
+        scanned[str(path)] = ident
+    h.update(b"\0format:" + path.suffix.lower().encode("utf-8", "surrogateescape"))
     for p in extra:
         h.update(b"\0" + os.fsencode(os.path.relpath(p, path.parent)) + b"\0")
-        hash_file(h, p)
+        ident = hash_path(h, p)
+        if scanned is not None:
+            scanned[str(p)] = ident
     return h.hexdigest()[:ID_HEX]
 
