@@ -22,7 +22,7 @@ from pipeline.dataset import Dataset
 from pipeline.errors import USER_ERRORS, ConfigError
 from pipeline.progress import StageProgress
 from pipeline.registry import STAGES
-from pipeline.runner import FailFast, Runner, RunOptions
+from pipeline.runner import FailFast, Runner, RunOptions, Terminated
 
 app = typer.Typer(
     help="volsurf: build datasets of scale-normalized volume and surface area from 3D meshes.",
@@ -177,6 +177,9 @@ def _execute(stage_names: list[str], **kw) -> None:
     except FailFast as exc:
         _summary(runner)
         _fail(str(exc), 1)
+    except Terminated as exc:  # SIGTERM: what finished was written and the run record closed
+        _summary(runner)
+        _fail(f"{exc}: finished assets are kept; rerun the same command to go on", exc.exit_code)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
     _summary(runner)

@@ -36,6 +36,10 @@ class ViewUnavailable(UserError):
     """The viewer's optional dependency is not installed."""
 
 
+class OutputUnwritable(UserError):
+    """The output folder is full (ENOSPC, EDQUOT) or read-only (EROFS): the run stops, nothing is charged."""
+
+
 class AssetNotFound(UserError):
     """No asset (or several) match the given id."""
 

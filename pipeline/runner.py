@@ -16,13 +16,17 @@ from __future__ import annotations
 import collections
 import dataclasses
 import datetime as dt
+import errno
+import json
 import logging
 import os
 import platform
 import shutil
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -35,8 +39,9 @@ from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_R
 from pipeline import __version__
 from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, folder_bytes, in_shard  # noqa: F401  (in_shard: re-exported)
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, OutputUnwritable
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
+from pipeline.executors.base import OUTPUT_FULL, OUTPUT_READ_ONLY
 from pipeline.keys import config_hash
 from pipeline.registry import stage_ref
 from stages import artifacts as art
@@ -61,6 +66,38 @@ RECORDED_PACKAGES = (
 
 class FailFast(Exception):
     """Raised by ``--fail-fast`` at the first failed asset."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what Slurm and Kubernetes send): stopped like Ctrl-C, then exit code 143."""
+
+    exit_code = 128 + signal.SIGTERM
+
+
+#: errno of a write that fails because the output is full or read-only (the run stops; no asset is charged).
+OUTPUT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
+#: Outcome reasons of a worker's write that hit a full or read-only output, and their errno.
+OUTPUT_REASONS = {OUTPUT_FULL: errno.ENOSPC, OUTPUT_READ_ONLY: errno.EROFS}
+#: Spaces after the JSON of a run record, so it can be closed in place when the disk has no block left.
+RUN_RECORD_RESERVE = 4096
+
+
+def output_fault(exc: BaseException, folder: Path, hint: str = "") -> OutputUnwritable | None:
+    """The plain error of a write that failed for lack of space or a read-only output, or None."""
+    if not isinstance(exc, OSError) or exc.errno not in OUTPUT_ERRNOS:
+        return None
+    free = ""
+    try:
+        free = f"; {shutil.disk_usage(folder).free / 1e6:.1f} MB free there"
+    except OSError:
+        pass
+    if exc.errno == errno.EROFS:
+        return OutputUnwritable(f"cannot write {folder}: the file system is read-only; pass --out a writable folder")
+    what = "the disk quota is used up" if exc.errno == errno.EDQUOT else "the disk is full"
+    return OutputUnwritable(
+        f"cannot write {folder}: {what}{free}. {hint or 'Free some space'} and rerun: "
+        "what is done is kept and no asset was charged an attempt"
+    )
 
 
 @dataclass
@@ -238,11 +275,29 @@ class Runner(Dataset):
             "skipped_stages": dict(self.skipped),
         }
         info.update(self.extra_info)
-        mio.atomic_write_json(self.root / "runs" / f"{self.run_id}.json", info)
+        data = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
+        path = self.root / "runs" / f"{self.run_id}.json"
+        try:
+            mio.atomic_write_bytes(path, data + b" " * RUN_RECORD_RESERVE)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or status == "running" or not path.exists():
+                raise
+            with open(path, "r+b") as fh:  # no block for a new file: overwrite the old one's, padded
+                old = fh.seek(0, os.SEEK_END)
+                if len(data) > old:
+                    raise
+                fh.seek(0)
+                fh.write(data + b" " * (old - len(data)))
+                fh.flush()
+                os.fsync(fh.fileno())
 
     def close(self, status: str = "finished") -> None:
         try:
             self._write_run_info(status)
+        except OSError as exc:
+            if output_fault(exc, self.root) is None:
+                raise
+            log.error("run record %s could not be closed: %s", self.run_id, exc)
         finally:
             mio.release_run(self._lock)
             self._lock = None
@@ -451,11 +506,16 @@ class Runner(Dataset):
         try:
             for outcome in executor.run(plan.tasks):
                 item, tmp = plan.todo[outcome.task_id], plan.tmps[outcome.task_id]
+                if outcome.reason in OUTPUT_REASONS:  # the worker could not write: stop, charge nothing
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    raise self._full(stage, OSError(OUTPUT_REASONS[outcome.reason], outcome.error), plan, res)
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
-                    outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
                     shutil.rmtree(tmp, ignore_errors=True)
+                    if exc.errno in OUTPUT_ERRNOS:
+                        raise self._full(stage, exc, plan, res) from None
+                    outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
                 row = self._row(stage, item, outcome)
                 for name, trows in self._table_rows(stage, item, outcome, row).items():
                     extra[name].extend(trows)
@@ -473,7 +533,7 @@ class Runner(Dataset):
                     len(buffer) >= self.domain.runner.flush_rows
                     or time.monotonic() - last_flush > self.domain.runner.flush_seconds
                 ):
-                    self._flush(stage, buffer, extra)
+                    self._safe_flush(stage, buffer, extra, plan, res)
                     last_flush = time.monotonic()
                 if self.opts.fail_fast and row["status"] == STATUS_FAILED:
                     raise FailFast(f"{stage} failed on {item.asset_id}: {row['reason']}: {row['error']}")
@@ -481,12 +541,38 @@ class Runner(Dataset):
             executor.close()
             if hasattr(executor, "info"):
                 self.extra_info.setdefault("executor", {})[stage] = executor.info()
-            self._flush(stage, buffer, extra)
-            for tmp in plan.tmps:
-                if tmp.exists():
-                    shutil.rmtree(tmp, ignore_errors=True)
+            try:
+                self._safe_flush(stage, buffer, extra, plan, res)
+            finally:
+                for tmp in plan.tmps:
+                    if tmp.exists():
+                        shutil.rmtree(tmp, ignore_errors=True)
             if bar is not None:
                 progress.stop(bar)
+
+    def _full(self, stage: str, exc: OSError, plan: Plan, res: StageCounts) -> OutputUnwritable:
+        """The stop error of a full or read-only output, with the space the rest of the stage needs."""
+        left = len(plan.todo) - sum(res.counts.values())
+        per = res.bytes_per_asset()
+        hint = (
+            f"Stage {stage} wrote about {per / 1e6:.1f} MB per asset and {left} assets remain: "
+            f"free at least {per * left / 1e6:.0f} MB"
+            if per
+            else ""
+        )
+        log.error("stage %s stopped: %s", stage, exc)
+        return output_fault(exc, self.artifact_root(stage), hint) or OutputUnwritable(str(exc))
+
+    def _safe_flush(self, stage: str, rows: list[dict], extra: dict, plan: Plan, res: StageCounts) -> None:
+        """:meth:`_flush`, a full or read-only disk raised as :class:`OutputUnwritable` (the rows not
+        written are redone by the next run, whose rows are then a clean run's)."""
+        try:
+            self._flush(stage, rows, extra)
+        except OSError as exc:
+            if exc.errno not in OUTPUT_ERRNOS:
+                raise
+            rows.clear()
+            raise self._full(stage, exc, plan, res) from None
 
     def commit(self, stage: str) -> None:
         """Compact the stage's manifest and extra tables to one current row per asset."""
@@ -532,13 +618,21 @@ class Runner(Dataset):
         Raises :class:`manifests.io.RunConflict`, before anything is written,
         when a live run on this folder works on overlapping assets.
         """
-        self._lock = mio.register_run(self.root, self.run_id, self.opts.shard)
+        try:
+            self._lock = mio.register_run(self.root, self.run_id, self.opts.shard)
+        except OSError as exc:
+            raise output_fault(exc, self.root) or exc from None
         try:
             self._open_run()
-        except BaseException:
+        except BaseException as exc:
             mio.release_run(self._lock)
+            fault = output_fault(exc, self.root)
+            if fault is not None:
+                (self.root / "runs" / f"{self.run_id}.json").unlink(missing_ok=True)  # never a record stuck at running
+                raise fault from None
             raise
         status = "failed"
+        previous = _catch_sigterm()
         try:
             if len(stage_names) == 1 and stage_names[0] not in self.by_name:
                 self.skipped[stage_names[0]] = f"not part of domain {self.domain.name!r} (photo scenes only)"
@@ -553,9 +647,33 @@ class Runner(Dataset):
                     self.skipped[name] = str(exc)
                     log.warning("stage %s skipped: %s", name, exc)
             status = "finished"
-        except KeyboardInterrupt:
+        except OSError as exc:
+            fault = output_fault(exc, self.root)
+            if fault is None:
+                raise
+            raise fault from None
+        except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (Terminated): what is done was flushed on the way out
             status = "interrupted"
             raise
         finally:
-            self.close(status)
+            if previous is not None:
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the close short
+            try:
+                self.close(status)
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGTERM, previous)
         return self.results
+
+
+def _catch_sigterm():
+    """Make SIGTERM raise :class:`Terminated` in the main thread (like Ctrl-C's KeyboardInterrupt);
+    the previous handler, or None where signals cannot be set (not the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_term(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the flush and close run to the end
+        raise Terminated("terminated by SIGTERM")
+
+    return signal.signal(signal.SIGTERM, on_term)

@@ -26,7 +26,7 @@ Formats:
 * meshes: ``.npz`` with ``vertices`` (V, 3) float64, ``faces`` (F, 3) int64 and
   optional ``colors`` — :func:`write_mesh` / :func:`read_mesh`
 * JSON — :func:`write_json` / :func:`read_json`
-* a source file kept as is — :func:`write_link` (a hard link, else a copy)
+* a source file kept as is — :func:`write_link` (a reflink or a copy, never a link)
 """
 
 from __future__ import annotations
@@ -259,40 +259,45 @@ def write_json(path: Path, obj) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode("utf-8"))
 
 
-def write_link(path: Path, src: Path, root: str | None = None) -> None:
-    """Keep ``src`` as ``path``: a hard link to the real file (never a symlink
-    out of the dataset), or a durable copy where links are not possible.
+#: ioctl that makes a reflink (a copy sharing blocks until either side is written) on Btrfs, XFS, ...
+_FICLONE = 0x40049409
 
-    With ``root`` (a resolved folder), a hard link is made only when the real
-    file lies inside it: a link to a file outside the source would let an edit
-    of the dataset edit that file. Nothing existing at ``path`` is replaced
-    (FileExistsError).
+
+def _clone_or_copy(src: str, dst: Path) -> None:
+    import fcntl
+
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        try:
+            fcntl.ioctl(fout.fileno(), _FICLONE, fin.fileno())
+        except OSError:  # no reflinks here (another file system, tmpfs, ext4): a plain copy
+            shutil.copyfileobj(fin, fout, 1 << 20)
+    shutil.copystat(src, dst)
+
+
+def write_link(path: Path, src: Path, root: str | None = None) -> None:
+    """Keep ``src`` as ``path``: a reflink or a durable copy of the real file, never a hard link
+    (an edit of the source in place would change the dataset's copy) nor a symlink.
+
+    ``root`` is accepted for callers of the former linking version and not needed. Nothing existing at
+    ``path`` is replaced (FileExistsError).
     """
     real = os.path.realpath(src)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if os.path.lexists(path):
         raise FileExistsError(f"{path} exists; an artifact copy never overwrites")
-    linkable = root is None or real == root or real.startswith(root.rstrip(os.sep) + os.sep)
+    tmp = path.parent / tmp_name(path.name)
+    _clone_or_copy(real, tmp)
+    if getattr(_batch, "paths", None) is None:
+        _sync([tmp])
     try:
-        if not linkable:
-            raise PermissionError("outside the source root: copied, not linked")
-        os.link(real, path)
+        os.link(tmp, path)  # a rename that never replaces what is there
+        os.unlink(tmp)
     except FileExistsError:
+        os.unlink(tmp)
         raise
-    except OSError:
-        tmp = path.parent / tmp_name(path.name)
-        shutil.copy2(real, tmp)
-        if getattr(_batch, "paths", None) is None:
-            _sync([tmp])
-        try:
-            os.link(tmp, path)  # a rename that never replaces what is there
-            os.unlink(tmp)
-        except FileExistsError:
-            os.unlink(tmp)
-            raise
-        except OSError:  # no hard links on this file system
-            os.replace(tmp, path)
+    except OSError:  # no hard links on this file system
+        os.replace(tmp, path)
     if not _batched(path):
         fsync_dir(path.parent)
 

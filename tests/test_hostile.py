@@ -310,7 +310,7 @@ def test_preset_name_that_is_not_a_plain_name(world):
     assert not world.out.exists() and not (world.tmp.parent / "escaped").exists()
 
 
-def test_write_link_never_overwrites_and_never_links_outside_the_root(tmp_path):
+def test_write_link_never_overwrites_and_never_links(tmp_path):
     from stages import artifacts as art
     from stages.base import artifact_path
 
@@ -320,7 +320,10 @@ def test_write_link_never_overwrites_and_never_links_outside_the_root(tmp_path):
     (root / "in.txt").write_text("inside")
     outside.write_text("outside")
     art.write_link(dest / "in.txt", root / "in.txt", str(root.resolve()))
-    assert (dest / "in.txt").stat().st_ino == (root / "in.txt").stat().st_ino  # inside: a hard link
+    assert (dest / "in.txt").stat().st_ino != (root / "in.txt").stat().st_ino  # inside too: a copy
+    assert (dest / "in.txt").stat().st_nlink == 1
+    (root / "in.txt").write_text("edited in place")
+    assert (dest / "in.txt").read_text() == "inside"
     art.write_link(dest / "out.txt", outside, str(root.resolve()))
     assert (dest / "out.txt").stat().st_ino != outside.stat().st_ino  # outside: a copy
     assert (dest / "out.txt").read_text() == "outside"
@@ -335,3 +338,221 @@ def test_write_link_never_overwrites_and_never_links_outside_the_root(tmp_path):
     (dest / "up").symlink_to(tmp_path, target_is_directory=True)
     with pytest.raises(ValueError, match="outside its folder"):
         artifact_path(dest, "up/escaped.txt")
+
+
+# ------------------------------------------------ inputs that change under us (issue 23)
+#: What the scan of 4,000 ``mtllib`` lines may take (seconds; it took 128 s when each line re-read the MTL).
+MTLLIB_SCAN_BUDGET_S = 2.0
+#: Peak resident memory of the process that scans a 2 GB file (MB; it held the whole file before).
+SCAN_RSS_BUDGET_MB = 300
+#: Depth of the folder tree of the recursion test (Python's default recursion limit is 1,000).
+DEEP = 1100
+
+
+def ingest_in_worker(item, tmp: Path, **cfg):
+    """The ingest stage on ``item`` exactly as a worker runs it (artifacts written under ``tmp``)."""
+    from pipeline.executors.base import Task, execute
+    from pipeline.registry import stage_ref
+    from stages import ingest
+    from stages.base import AssetInput
+
+    out = tmp / f"task-{item.asset_id}"
+    task = Task(0, stage_ref(ingest.STAGE), AssetInput(item.asset_id, source=item.spec), ingest.IngestConfig(**cfg),
+                0, str(out))
+    return execute(task), out
+
+
+def scanned(src: Path) -> dict:
+    from stages.sources import scan_folder
+
+    return {unescape_path(i.columns["source_path"]).decode(): i for i in scan_folder(src)}
+
+
+def test_files_swapped_or_edited_after_the_scan_are_source_changed(world, tmp_path):
+    s = world.src
+    (s / "mesh.obj").write_text(obj(tag="mesh swapped for a link"))
+    (s / "tex.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd tex.png\n")
+    png(s / "tex.png")
+    (s / "textured.obj").write_text(obj("mtllib tex.mtl", tag="texture swapped for a link"))
+    (s / "edited.obj").write_text(obj(tag="edited in place"))
+    (s / "good.obj").write_text(obj(tag="untouched"))
+    items = scanned(s)
+    (s / "mesh.obj").unlink()
+    (s / "mesh.obj").symlink_to(world.secret / "mesh.obj")
+    (s / "tex.png").unlink()
+    (s / "tex.png").symlink_to(world.secret / "tex.png")
+    with open(s / "edited.obj", "r+b") as fh:  # same inode, same size, other bytes
+        fh.write(b"#X")
+    for name in ("mesh.obj", "textured.obj", "edited.obj"):
+        outcome, out = ingest_in_worker(items[name], tmp_path)
+        assert (outcome.status, outcome.reason) == ("failed", "source_changed"), (name, outcome)
+        assert not out.exists() or not any(p.is_file() for p in out.rglob("*")), name
+    outcome, out = ingest_in_worker(items["good.obj"], tmp_path)
+    assert outcome.status == "ok"
+
+
+def test_kept_source_is_a_copy_an_edit_after_ingest_does_not_reach_it(world):
+    s = world.src
+    (s / "box.obj").write_text(obj(tag="kept"))
+    world.check(world.run())
+    kept = [p for p in world.out.rglob("source/box.obj")]
+    assert len(kept) == 1
+    before = kept[0].read_bytes()
+    assert kept[0].stat().st_nlink == 1 and kept[0].stat().st_ino != (s / "box.obj").stat().st_ino
+    with open(s / "box.obj", "r+b") as fh:  # in place: what a hard link would share
+        fh.write(b"v 9 9 9\n")
+    assert kept[0].read_bytes() == before
+
+
+def test_a_fifo_made_during_the_scan_never_blocks_it(world):
+    import signal
+
+    from stages.sources import folder
+
+    s = world.src
+    (s / "late.obj").write_text(obj(tag="becomes a fifo"))
+    (s / "good.obj").write_text(obj(tag="good"))
+    os.mkfifo(s / "pipe.mtl")
+    (s / "reader.obj").write_text(obj("mtllib pipe.mtl", tag="names a fifo"))
+    listed = folder._walk(os.path.realpath(s), False)
+    (s / "late.obj").unlink()
+    os.mkfifo(s / "late.obj")  # between the listing and the read
+
+    def hung(*_):
+        raise AssertionError("the scan blocked on a FIFO")
+
+    old = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(20)
+    try:
+        items = scanned(s)
+        with pytest.raises(OSError, match="not a regular file"):
+            folder._file_item(os.path.realpath(s), "late.obj", folder.Refs(os.path.realpath(s), False))
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    assert ("late.obj", None) in listed
+    assert "good.obj" in items and "late.obj" not in items  # a FIFO is not a mesh (the census counts it)
+    assert any("pipe.mtl" in w and "not a regular file" in w for w in items["reader.obj"].spec["warnings"])
+
+
+def test_thousands_of_mtllib_lines_scan_in_linear_time(world):
+    import time
+
+    s = world.src
+    (s / "m.mtl").write_text("newmtl m\nKd 1 0 0\n" + "# padding\n" * 20_000 + "map_Kd t.png\n")
+    png(s / "t.png")
+    long_name = "n" * 60_000
+    (s / "many.obj").write_text(obj(*["mtllib m.mtl"] * 4000, f"mtllib {long_name}.mtl", tag="many"))
+    t0 = time.perf_counter()
+    items = scanned(s)
+    took = time.perf_counter() - t0
+    assert took < MTLLIB_SCAN_BUDGET_S, f"scan took {took:.1f} s"
+    spec = items["many.obj"].spec
+    assert sorted(spec["sidecars"]) == ["m.mtl", "t.png"]
+    from stages.sources.sidecars import WARNING_NAME_MAX
+
+    assert spec["warnings"] and all(len(w) < WARNING_NAME_MAX + 100 for w in spec["warnings"])
+
+
+def test_a_2gb_file_is_never_held_by_the_main_process(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for name, size in (("huge.obj", 2 << 30), ("big.gltf", 512 << 20)):  # the .gltf smaller: test time
+        with open(src / name, "wb") as fh:
+            fh.truncate(size)  # sparse: no disk used
+    code = (
+        "import resource, sys\n"
+        "from stages.sources import scan_folder\n"
+        f"items = scan_folder({str(src)!r})\n"
+        "print(len(items), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 0, proc.stderr
+    n, rss_mb = map(int, proc.stdout.split())
+    assert n == 2 and rss_mb < SCAN_RSS_BUDGET_MB, proc.stdout
+
+
+def test_a_tree_deeper_than_the_recursion_limit_is_scanned(world, tmp_path):
+    s = world.src
+    deep = s
+    for _ in range(DEEP):  # level by level: mkdir(parents=True) recurses once per level itself
+        deep = deep / "d"
+        deep.mkdir()
+    try:
+        (deep / "bottom.obj").write_text(obj(tag="deep"))
+        (deep / "images").mkdir()
+        png(deep / "images" / "a.png")  # the photo-scene walk goes all the way down too
+        items = scanned(s)
+        rel = "d/" * DEEP + "bottom.obj"
+        assert list(items) == [rel]
+        outcome, _ = ingest_in_worker(items[rel], tmp_path)
+        assert outcome.status == "ok", outcome
+    finally:  # pytest's own clean-up (shutil.rmtree) recurses per level: rm does not
+        subprocess.run(["rm", "-rf", str(s / "d")], check=True)
+
+
+def test_a_path_too_long_to_open_is_a_row(world, tmp_path):
+    s = world.src
+    (s / "short.obj").write_text(obj(tag="short"))
+    fd = os.open(s, os.O_RDONLY)
+    try:
+        for _ in range(20):  # 20 x 251 bytes: past PATH_MAX, made relative to an open folder
+            os.mkdir("x" * 250, dir_fd=fd)
+            nfd = os.open("x" * 250, os.O_RDONLY, dir_fd=fd)
+            os.close(fd)
+            fd = nfd
+        with open(os.open("far.obj", os.O_WRONLY | os.O_CREAT, 0o644, dir_fd=fd), "w") as fh:
+            fh.write(obj(tag="far"))
+    finally:
+        os.close(fd)
+    items = scanned(s)
+    assert "short.obj" in items
+    far = [k for k in items if k != "short.obj"]
+    assert len(far) == 1 and len(os.fsencode(str(s / far[0]))) > 4095
+    outcome, _ = ingest_in_worker(items[far[0]], tmp_path)
+    assert (outcome.status, outcome.reason) == ("rejected", "path_too_long")
+    assert len(outcome.error) < 400
+
+
+def test_identity_keeps_every_file(world, tmp_path):
+    import trimesh
+
+    s = world.src
+    trimesh.creation.box().export(s / "box.stl")
+    (s / "box.obj").write_bytes((s / "box.stl").read_bytes())  # an STL misnamed .obj
+    png(s / "a%5Cb.png", (10, 200, 10))
+    png(s / "a\\b.png", (200, 10, 10))
+    (s / "two.mtl").write_text("newmtl m\nmap_Kd a%5Cb.png\nnewmtl n\nmap_Kd a\\b.png\n")
+    (s / "two.obj").write_text(obj("mtllib two.mtl", tag="two textures").replace("usemtl m\n", "usemtl m\n", 1))
+    items = scanned(s)
+    assert items["box.stl"].asset_id != items["box.obj"].asset_id
+    outcome, out = ingest_in_worker(items["box.stl"], tmp_path)
+    assert outcome.status == "ok"
+    outcome, out = ingest_in_worker(items["two.obj"], tmp_path)
+    assert outcome.status == "ok", outcome
+    kept = sorted(p.read_bytes() for p in (out / "source").glob("a*.png"))
+    assert kept == sorted([(s / "a%5Cb.png").read_bytes(), (s / "a\\b.png").read_bytes()])
+    assert any("sanitized name was taken" in w for w in outcome.columns["warnings"])
+
+
+def test_out_inside_source_is_never_scanned(world):
+    from pipeline.config import load_domain
+    from pipeline.dataset import Dataset
+    from pipeline.registry import STAGES
+
+    s = world.src
+    (s / "box.obj").write_text(obj(tag="the only asset"))
+    out = s / "out"
+    kept = out / "generic" / "artifacts" / "ingest" / ("0" * 20) / "source"
+    kept.mkdir(parents=True)
+    (kept / "copy.obj").write_text(obj(tag="the dataset's own copy"))
+    scene = out / "generic" / "artifacts" / "render" / ("1" * 20)
+    (scene / "images").mkdir(parents=True)
+    (scene / "masks").mkdir()
+    png(scene / "images" / "v0.png")
+    (s / "other_out" / "generic").mkdir(parents=True)  # another dataset folder is source like any other
+    (s / "other_out" / "generic" / "x.obj").write_text(obj(tag="a user's file"))
+    ds = Dataset(load_domain("generic", STAGES, (), str(s)), out)
+    paths = sorted(i.columns["source_path"] for i in ds.source_items())
+    assert paths == ["box.obj", "other_out/generic/x.obj"]

@@ -4,6 +4,7 @@ rejected gallery (the page itself is :mod:`pipeline.card.browser`)."""
 from __future__ import annotations
 
 import collections
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -96,13 +97,28 @@ def _sample_lines(samples: list[dict]) -> list[str]:
 
 
 def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
-    """Write the card of a dataset's domain folder; returns its folder."""
+    """Write the card of a dataset's domain folder; returns its folder.
+
+    The card is replaced as one unit (:mod:`pipeline.card.swap`): a kill leaves the old card or the new.
+    """
+    from pipeline.card import swap
+
+    final = ds.root / "card"
+    work = swap.start(final)
+    try:
+        _write_into(ds, work, final, status_rows, max_assets)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    swap.finish(work, final)
+    return final
+
+
+def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets: int) -> None:
     from pipeline.card import plots
     from pipeline.card.browser import write_browser
     from pipeline.card.qa import QA_FILE, load_qa
 
-    folder = ds.root / "card"
-    folder.mkdir(parents=True, exist_ok=True)
     qa = load_qa(folder / QA_FILE, ds.domain.name) if (folder / QA_FILE).exists() else None
     page = write_browser(ds, folder, status_rows, qa, list(plots.PLOT_FILES))
     grid = page["grid"]
@@ -214,7 +230,7 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
             "",
             (
                 f"`qa.json`: {len(ex)} excluded of {len(qa.marks)} marked "
-                f"(`volsurf export --qa {folder / 'qa.json'}` drops them)."
+                f"(`volsurf export --qa {final / 'qa.json'}` drops them)."
             ),
             "",
         ]
@@ -223,7 +239,6 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
             lines += [f"| {a} | {label.get(a, '')} | {n.replace('|', '/')} |" for a, n in ex.items()]
             lines.append("")
     mio.atomic_write_text(folder / "card.md", "\n".join(lines))
-    return folder
 
 
 def _save(img: Image.Image, path: Path) -> None:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import resource
 import time
@@ -70,6 +71,12 @@ def _peak_rss_mb() -> float | None:
         return None
 
 
+#: Reasons of a task that could not write because the output is full or read-only: the runner stops the
+#: run on them and records no row (the asset is not charged an attempt).
+OUTPUT_FULL, OUTPUT_READ_ONLY = "output_full", "output_read_only"
+_OUTPUT_ERRNOS = {errno.ENOSPC: OUTPUT_FULL, errno.EDQUOT: OUTPUT_FULL, errno.EROFS: OUTPUT_READ_ONLY}
+
+
 def execute(task: Task) -> Outcome:
     """Run one task here and now; never raises for a stage's own error."""
     from pipeline.registry import resolve_ref
@@ -97,6 +104,13 @@ def execute(task: Task) -> Outcome:
         out.status, out.reason, out.error, out.columns = "failed", exc.reason, exc.message or None, dict(exc.columns)
     except MemoryError as exc:
         out.status, out.reason, out.error = "failed", "out_of_memory", f"MemoryError: {exc}"
+    except OSError as exc:
+        if exc.errno not in _OUTPUT_ERRNOS:
+            tb = traceback.format_exc(limit=6)
+            out.status, out.reason = "failed", "exception"
+            out.error = f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
+        else:
+            out.status, out.reason, out.error = "failed", _OUTPUT_ERRNOS[exc.errno], str(exc)
     except Exception as exc:  # any other bug or tool error becomes a failed row
         tb = traceback.format_exc(limit=6)
         out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"

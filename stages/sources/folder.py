@@ -33,10 +33,10 @@ def _walk(root: str, follow_symlinks: bool, exclude=()):
     input's, not the interpreter stack's.
     """
     seen = {root, *exclude}
-    stack = [""]
+    stack = [("", root)]  # (relative path, real path): a real folder's real child is its path, no realpath
     found = []
     while stack:
-        rel_dir = stack.pop()
+        rel_dir, real_dir = stack.pop()
         folder = os.path.join(root, rel_dir) if rel_dir else root
         try:
             entries = sorted(os.scandir(folder), key=lambda e: e.name)
@@ -52,10 +52,11 @@ def _walk(root: str, follow_symlinks: bool, exclude=()):
             except OSError:
                 continue
             if descend:
-                real = os.path.realpath(e.path)
+                # realpath costs a path walk per component: cubic in depth on a 1,100-deep tree
+                real = os.path.realpath(e.path) if link else os.path.join(real_dir, e.name)
                 if real not in seen:
                     seen.add(real)
-                    stack.append(rel)
+                    stack.append((rel, real))
                 continue
             if os.path.splitext(e.name)[1].lower() not in MESH_SUFFIXES:
                 continue

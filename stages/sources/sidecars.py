@@ -55,6 +55,7 @@ class Refs:
         self.root, self.follow = root, follow_symlinks
         self.warnings: list[str] = []
         self.dropped = 0
+        self._seen: dict = {}  # (base, name) -> result: a name written on 4,000 lines is resolved once
 
     def warn(self, text: str) -> None:
         """Record a warning, at most ``WARNINGS_MAX`` of them (the rest counted in the last one)."""
@@ -65,7 +66,13 @@ class Refs:
         self.warnings[-1] = f"... and {self.dropped} more warnings like the ones above"
 
     def resolve(self, base: Path, name: str, what: str) -> Path | None:
-        """The file ``name`` (relative to ``base``) names, or None (recorded when refused)."""
+        """The file ``name`` (relative to ``base``) names, or None (recorded when refused, once)."""
+        key = (os.fspath(base), name)
+        if key not in self._seen:
+            self._seen[key] = self._resolve(base, name, what)
+        return self._seen[key]
+
+    def _resolve(self, base: Path, name: str, what: str) -> Path | None:
         shown = shown_name(name)
         if "\0" in name or name.startswith("\\") or re.match(r"^[A-Za-z]:[\\/]", name):
             self.warn(f"{what} {shown}: not a POSIX path, not read")
