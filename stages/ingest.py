@@ -205,6 +205,11 @@ class _Reader:
         art.write_bytes(out, self.raw(rel) if data is None else data)
 
 
+#: Most a compressed image can expand (deflate's limit, 1032:1; JPEG's is lower): a header declaring more
+#: pixel bytes than this times the file's size lies (a truncated file or a decompression bomb).
+MAX_COMPRESSION = 1032
+
+
 def _texture_problem(data: bytes, max_pixels: int) -> str | None:
     """Why an image must not be used (over the pixel budget by its header, or not decodable), or None."""
     from PIL import Image, ImageFile
@@ -216,6 +221,12 @@ def _texture_problem(data: bytes, max_pixels: int) -> str | None:
             w, h = im.size
             if w * h > max_pixels:
                 return f"{w} x {h} pixels by its header, over ingest.max_texture_pixels={max_pixels}"
+            bits = 1 if im.mode == "1" else 8 * len(im.getbands())
+            if w * h * bits / 8 > MAX_COMPRESSION * len(data):
+                return (
+                    f"its header declares {w} x {h} pixels in {len(data)} bytes, more than any compression "
+                    "holds (a truncated file or a decompression bomb)"
+                )
             im.load()
     except Exception as exc:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError...
         return f"cannot be decoded ({type(exc).__name__}: {str(exc)[:200]})"

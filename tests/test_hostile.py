@@ -556,3 +556,72 @@ def test_out_inside_source_is_never_scanned(world):
     ds = Dataset(load_domain("generic", STAGES, (), str(s)), out)
     paths = sorted(i.columns["source_path"] for i in ds.source_items())
     assert paths == ["box.obj", "other_out/generic/x.obj"]
+
+
+def _png_declaring(path: Path, width: int, height: int) -> Path:
+    """A real 1 x 1 PNG whose IHDR says ``width`` x ``height`` (CRC fixed): a bomb's header, cheaply."""
+    import struct
+    import zlib
+
+    png(path)
+    data = path.read_bytes()
+    ihdr = struct.pack(">II", width, height) + data[24:29]
+    chunk = b"IHDR" + ihdr
+    path.write_bytes(data[:8] + struct.pack(">I", 13) + chunk + struct.pack(">I", zlib.crc32(chunk)) + data[33:])
+    return path
+
+
+def _jpeg_declaring(path: Path, width: int, height: int) -> Path:
+    """A real small JPEG (a few hundred bytes) whose SOF0 header says ``width`` x ``height``."""
+    import struct
+
+    from PIL import Image
+
+    Image.new("RGB", (16, 16), (90, 90, 90)).save(path, "JPEG")
+    data = bytearray(path.read_bytes())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5 : sof + 9] = struct.pack(">HH", height, width)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_texture_headers_are_checked_before_decoding(world):
+    s = world.src
+    _png_declaring(s / "bomb.png", 40_000, 40_000)  # 1.6 gigapixels
+    _jpeg_declaring(s / "wide.jpg", 60_000, 60_000)
+    _jpeg_declaring(s / "liar.jpg", 12_000, 12_000)  # ~650 bytes declaring 144 megapixels
+    png(s / "fine.png")
+    for name in ("bomb.png", "wide.jpg", "liar.jpg", "fine.png"):
+        stem = name.split(".")[0]
+        (s / f"{stem}.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {name}\n")
+        (s / f"{stem}.obj").write_text(obj(f"mtllib {stem}.mtl", tag=stem))
+    rows = world.check(world.run())
+    assert rows["fine.obj"]["has_texture"] is True
+    for stem, why in (("bomb", "max_texture_pixels"), ("wide", "max_texture_pixels"), ("liar", "compression")):
+        row = rows[f"{stem}.obj"]
+        assert (row["status"], row["has_texture"]) == ("ok", False), row
+        assert any(stem in w and why in w and "left out" in w for w in row["warnings"]), row["warnings"]
+        assert row["peak_rss_mb"] < SCAN_RSS_BUDGET_MB, row["peak_rss_mb"]
+    kept = {p.name for p in world.out.rglob("source/*")}
+    assert "bomb.png" not in kept and "fine.png" in kept  # render never sees a texture left out
+
+
+def test_gltf_required_extensions_are_honoured(world, tmp_path, monkeypatch):
+    import trimesh
+
+    s = world.src
+    (s / "draco.glb").write_bytes(trimesh.creation.box().export(file_type="glb", extension_draco=True))
+    doc = json.loads(trimesh.creation.box().export(file_type="gltf", embed_buffers=True)["model.gltf"])
+    doc["extensionsRequired"] = doc["extensionsUsed"] = ["EXT_made_up"]
+    (s / "unknown.gltf").write_text(json.dumps(doc))
+    items = scanned(s)
+    outcome, _ = ingest_in_worker(items["unknown.gltf"], tmp_path)
+    assert (outcome.status, outcome.reason) == ("rejected", "unsupported_extension")
+    assert "EXT_made_up" in outcome.error
+    pytest.importorskip("DracoPy")
+    outcome, _ = ingest_in_worker(items["draco.glb"], tmp_path)
+    assert (outcome.status, outcome.columns["faces"]) == ("ok", 12), outcome
+    monkeypatch.setitem(sys.modules, "DracoPy", None)  # an install without the decoder
+    outcome, _ = ingest_in_worker(items["draco.glb"], tmp_path / "no-decoder")
+    assert (outcome.status, outcome.reason) == ("rejected", "unsupported_extension")
+    assert "KHR_draco_mesh_compression" in outcome.error and "pip install" in outcome.error
