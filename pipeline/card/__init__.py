@@ -14,7 +14,8 @@
 
 The package: ``summary`` (card.md, the contact sheet, what :func:`write_card` runs), ``browser`` and its
 ``browser_assets/`` (the page), ``plots`` (matplotlib figures), ``gallery`` (the rejected assets' pictures,
-drawn with :mod:`stages.render.renderer` in a child process), ``qa`` (the QA marks file).
+drawn with :mod:`stages.render.renderer` in a child process), ``qa`` (the QA marks file), ``swap`` (the
+new card is written beside ``card/`` and swapped in as one unit: a kill leaves the old card or the new).
 """
 
 from pipeline.card.summary import write_card

@@ -3,9 +3,10 @@
 Each source yields :class:`SourceItem` objects whose ``asset_id`` is known
 before any mesh is parsed, so the runner can tell what is already done:
 
-* a file's id is the SHA-256 of its bytes and its sidecar files' names and
-  bytes (MTL and textures of an OBJ, buffers and images of a GLTF), so
-  identical files become one asset wherever they sit;
+* a file's id is the SHA-256 of its bytes, the format it is parsed as (its
+  suffix) and its sidecar files' names and bytes (MTL and textures of an OBJ,
+  buffers and images of a GLTF), so identical files of one format become one
+  asset wherever they sit, and the same bytes under two suffixes are two;
 * a generated asset's id hashes the generator, its version, its
   parameters and the domain seed.
 
@@ -20,7 +21,12 @@ file that is a symlink leading out of the root becomes a rejected row
 (``outside_source``) unless ``ingest.follow_symlinks`` is set. A failure while
 listing one file becomes that file's failed row, never a stopped run.
 
-The package, by job: ``items`` (the item, ids, lossless names; the leaf), ``sidecars`` (what a file refers
+Enumeration opens files only through :func:`stages.sources.checked.open_regular` (non-blocking,
+regular files only) and reads them in bounded pieces; the worker re-checks each file against what the
+scan recorded before it reads it (``source_changed`` otherwise).
+
+The package, by job: ``items`` (the item, ids, lossless names; the leaf), ``checked`` (opening a source
+file safely, the scan's record of it, the worker's checked reads), ``sidecars`` (what a file refers
 to, resolved inside the root), ``folder`` (the walk), ``scenes`` (photo scenes), ``contained`` (loading in
 the worker with only the allowed sidecars).
 """
