@@ -74,6 +74,9 @@ class Terminated(KeyboardInterrupt):
     exit_code = 128 + signal.SIGTERM
 
 
+#: SIGTERM state of the running stage: ``filing`` while an asset's folder is placed and its row not yet
+#: buffered (a signal then sets ``pending`` and is raised right after, so no placed asset loses its row).
+_SIGTERM: dict = {"filing": False}
 #: errno of a write that fails because the output is full or read-only (the run stops; no asset is charged).
 OUTPUT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
 #: Outcome reasons of a worker's write that hit a full or read-only output, and their errno.
@@ -509,6 +512,7 @@ class Runner(Dataset):
                 if outcome.reason in OUTPUT_REASONS:  # the worker could not write: stop, charge nothing
                     shutil.rmtree(tmp, ignore_errors=True)
                     raise self._full(stage, OSError(OUTPUT_REASONS[outcome.reason], outcome.error), plan, res)
+                _SIGTERM["filing"] = True  # a SIGTERM now waits until the placed asset's row is buffered
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
@@ -516,10 +520,14 @@ class Runner(Dataset):
                     if exc.errno in OUTPUT_ERRNOS:
                         raise self._full(stage, exc, plan, res) from None
                     outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
+                finally:
+                    _SIGTERM["filing"] = False
                 row = self._row(stage, item, outcome)
                 for name, trows in self._table_rows(stage, item, outcome, row).items():
                     extra[name].extend(trows)
                 buffer.append(row)
+                if _SIGTERM.pop("pending", False):
+                    raise Terminated("terminated by SIGTERM")
                 if row["status"] == STATUS_OK and row["artifacts"]:
                     res.bytes += folder_bytes(self.asset_dir(stage, item.asset_id))
                 res.counts[row["status"]] += 1
@@ -674,6 +682,12 @@ def _catch_sigterm():
 
     def on_term(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the flush and close run to the end
+        if _SIGTERM["filing"]:
+            _SIGTERM["pending"] = True  # raised once the asset being filed has its row
+            return
         raise Terminated("terminated by SIGTERM")
+
+    _SIGTERM.update(filing=False)
+    _SIGTERM.pop("pending", None)
 
     return signal.signal(signal.SIGTERM, on_term)

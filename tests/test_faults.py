@@ -25,9 +25,6 @@ REPO = Path(__file__).resolve().parent.parent
 SMALL_DISK = 1 << 20
 #: Row columns a rerun must reproduce exactly (run ids, times and durations differ by nature).
 SAME = ("asset_id", "status", "reason", "key", "artifacts")
-#: Seconds the driver is given to buffer a placed asset's row (a signal in between loses only the row:
-#: the rerun redoes that asset).
-FILED_S = 1.0
 #: Seconds a stopped command may take to exit after SIGTERM.
 STOP_S = 60
 
@@ -146,7 +143,6 @@ def test_sigterm_mid_render_keeps_finished_renders_and_closes_the_run(tmp_path):
         _wait_for(lambda: proc.poll() is not None or (art.is_dir() and any(
             not p.name.startswith(".") for p in art.iterdir())), 240, "a first finished render")
         assert proc.poll() is None, proc.communicate()
-        time.sleep(FILED_S)  # its row is buffered right after the folder is placed
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=STOP_S)
     finally:
@@ -154,9 +150,10 @@ def test_sigterm_mid_render_keeps_finished_renders_and_closes_the_run(tmp_path):
             proc.kill()
     assert proc.returncode == 143, stderr
     assert "Traceback" not in stderr, stderr
+    placed = {p.name for p in art.iterdir() if not p.name.startswith(".")}
     kept = rows(out, "render")
-    assert kept and all(r[1] == "ok" for r in kept.values()), kept  # the renders finished before the signal
-    assert all((art / a).is_dir() for a in kept)
+    # every render placed before the signal (it came the moment the first one was) has its row
+    assert placed and placed == {a for a, r in kept.items() if r[1] == "ok"}, (placed, kept)
     assert run_records(out)[-1]["status"] == "interrupted"
     assert volsurf("render", *args).returncode == 0
     after = rows(out, "render")
