@@ -53,6 +53,9 @@ from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 MESH_ARTIFACT = "mesh.npz"
 #: ingest: the folder holding the asset's kept copy of its source file(s) (and a photo scene's files).
 SOURCE_DIR = "source"
+#: ingest: SHA-256 of each file of ``source/`` as ingest wrote it (JSON, name -> hex); render checks it.
+#: (Sorts after ``source/...``: artifacts are written in name order, the digests of what came before.)
+SOURCE_DIGESTS = "source_sha256.json"
 #: watertight: the closed mesh the labels are measured on.
 WATERTIGHT_ARTIFACT = "watertight.npz"
 #: sfm: the recovered cameras; also the name of a photo scene's own cameras file.
@@ -300,6 +303,33 @@ def write_link(path: Path, src: Path, root: str | None = None) -> None:
         os.replace(tmp, path)
     if not _batched(path):
         fsync_dir(path.parent)
+
+
+class CopyChanged(ValueError):
+    """A file of an asset's ``source/`` copy is not the one ingest wrote (edited, replaced, missing)."""
+
+
+def check_source_copy(folder: Path, digests: Path) -> None:
+    """Check every file ``digests`` lists under ``folder`` (an asset's ``source/``) has its recorded SHA-256.
+
+    Raises
+    ------
+    CopyChanged
+      A file is missing or its bytes differ from what ingest wrote.
+    """
+    import hashlib
+
+    for name, want in sorted(read_json(digests).items()):
+        path = Path(folder) / name
+        h = hashlib.sha256()
+        try:
+            with open(path, "rb") as fh:
+                while chunk := fh.read(1 << 20):
+                    h.update(chunk)
+        except OSError as exc:
+            raise CopyChanged(f"{SOURCE_DIR}/{name}: {exc.strerror or exc}; rerun ingest with --force") from exc
+        if h.hexdigest() != want:
+            raise CopyChanged(f"{SOURCE_DIR}/{name} was changed after ingest wrote it; rerun ingest with --force")
 
 
 # ------------------------------------------------------------------ reading

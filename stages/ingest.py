@@ -27,6 +27,7 @@ never decoded or replaced.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -170,6 +171,7 @@ class _Reader:
         self.changed: list[StageFailure] = []
         self.dropped: set[str] = set()
         self.images = _image_suffixes()
+        self.digests: dict[str, str] = {}
 
     def rel(self, path) -> str:
         return os.path.relpath(os.fspath(path), self.root)
@@ -199,10 +201,18 @@ class _Reader:
         self.data[rel] = data
         return data
 
-    def keep(self, out: Path, rel: str) -> None:
-        """Write the kept copy of ``rel``: the bytes parsed, else a checked read now."""
+    def keep(self, out: Path, rel: str, name: str) -> None:
+        """Write the kept copy of ``rel`` as ``source/<name>``: the bytes parsed, else a checked read now."""
         data = self.data.pop(rel, None)
-        art.write_bytes(out, self.raw(rel) if data is None else data)
+        data = self.raw(rel) if data is None else data
+        art.write_bytes(out, data)
+        self.digests[name] = hashlib.sha256(data).hexdigest()
+
+    def write_digests(self, out: Path, names: list[str]) -> None:
+        """``source_sha256.json``, written after every kept file (artifacts are written in name order)."""
+        if sorted(self.digests) != sorted(names):
+            raise RuntimeError(f"{art.SOURCE_DIGESTS} written before the files it lists")
+        art.write_json(out, dict(sorted(self.digests.items())))
 
 
 #: Most a compressed image can expand (deflate's limit, 1032:1; JPEG's is lower): a header declaring more
@@ -386,9 +396,11 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             name = _free_name(wanted, artifacts)
             if name != wanted:
                 warnings.append(f"{shown_name(rel)} is kept as {shown_name(name)}: its sanitized name was taken")
-            artifacts[name] = art.writer(reader.keep, rel)
+            artifacts[name] = art.writer(reader.keep, rel, name[len(SOURCE_DIR) + 1 :])
             if rel == spec["path"]:
                 cols["source_file"] = name[len(SOURCE_DIR) + 1 :]
+        kept = [n[len(SOURCE_DIR) + 1 :] for n in artifacts if n.startswith(SOURCE_DIR + "/")]
+        artifacts[art.SOURCE_DIGESTS] = art.writer(reader.write_digests, kept)
     up = resolve_up(spec, cfg)
     R = UP_ROTATIONS[up]
     cols["up_axis"], cols["up_rotation"] = up, R.ravel().tolist()

@@ -625,3 +625,25 @@ def test_gltf_required_extensions_are_honoured(world, tmp_path, monkeypatch):
     outcome, _ = ingest_in_worker(items["draco.glb"], tmp_path / "no-decoder")
     assert (outcome.status, outcome.reason) == ("rejected", "unsupported_extension")
     assert "KHR_draco_mesh_compression" in outcome.error and "pip install" in outcome.error
+
+
+def test_render_reads_only_the_kept_copy_and_checks_its_hash(world, tmp_path):
+    from stages import artifacts as art
+    from stages.base import AssetInput, StageFailure
+    from stages.render import load_pieces
+
+    s = world.src
+    (s / "t.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd t.png\n")
+    png(s / "t.png")
+    (s / "box.obj").write_text(obj("mtllib t.mtl", tag="hashed"))
+    item = scanned(s)["box.obj"]
+    outcome, out = ingest_in_worker(item, tmp_path)
+    assert outcome.status == "ok"
+    assert sorted(art.read_json(out / art.SOURCE_DIGESTS)) == ["box.obj", "t.mtl", "t.png"]
+    row = {**item.columns, **outcome.columns}
+    inp = AssetInput(item.asset_id, rows={"ingest": row}, artifact_dirs={"ingest": out})
+    (s / "t.png").unlink()  # the source is gone: render needs only the copy
+    assert [p[2]["kind"] for p in load_pieces(inp)] == ["image"]
+    png(out / "source" / "t.png", (0, 0, 255))  # the copy edited after ingest
+    with pytest.raises(StageFailure, match="t.png was changed after ingest"):
+        load_pieces(inp)
