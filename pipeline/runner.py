@@ -633,12 +633,20 @@ class Runner(Dataset):
         try:
             self._open_run()
         except BaseException as exc:
-            mio.release_run(self._lock)
             fault = output_fault(exc, self.root)
-            if fault is not None:
-                (self.root / "runs" / f"{self.run_id}.json").unlink(missing_ok=True)  # never a record stuck at running
-                raise fault from None
-            raise
+            if fault is None:
+                mio.release_run(self._lock)
+                raise
+            try:  # never a record stuck at running; the disk may refuse even these
+                (self.root / "runs" / f"{self.run_id}.json").unlink(missing_ok=True)
+                mio.release_run(self._lock)
+            except OSError:
+                pass
+            if self._log_handler is not None:
+                log.removeHandler(self._log_handler)
+                self._log_handler.close()
+                self._log_handler = None
+            raise fault from None
         status = "failed"
         previous = _catch_sigterm()
         try:
