@@ -162,8 +162,9 @@ def test_sidecar_references_escaping_the_root_are_dropped(world):
         row = rows[name]
         assert row["status"] == "ok" and row["has_texture"] is False, row
         assert any("outside the source root" in w for w in row["warnings"]), row["warnings"]
-    assert artifact_names(world, rows["deep/er/up.obj"]) == ["mesh.npz", "source/up.obj"]
-    assert artifact_names(world, rows["tex_up.obj"]) == ["mesh.npz", "source/inside.mtl", "source/tex_up.obj"]
+    assert artifact_names(world, rows["deep/er/up.obj"]) == ["mesh.npz", "source/up.obj", "source_sha256.json"]
+    assert artifact_names(world, rows["tex_up.obj"]) == ["mesh.npz", "source/inside.mtl", "source/tex_up.obj",
+                                                          "source_sha256.json"]
     assert not (world.tmp / "victim").exists()
 
 
@@ -184,7 +185,7 @@ def test_absolute_references(world):
         assert any("outside the source root" in w for w in rows[name]["warnings"]), rows[name]["warnings"]
     assert rows["abs_in.obj"]["has_texture"] is True
     assert artifact_names(world, rows["abs_in.obj"]) == ["mesh.npz", "source/abs_in.obj", "source/good.mtl",
-                                                          "source/good.png"]
+                                                          "source/good.png", "source_sha256.json"]
 
 
 def test_symlinks_leaving_the_root(world):
@@ -282,7 +283,8 @@ def test_broken_geometry_and_textures(world):
     # a texture that does not decode is left out with a warning, never replaced by invented pixels
     assert got["trunc.obj"] == ("ok", None)
     assert rows["trunc.obj"]["has_texture"] is False
-    assert any("trunc.png" in w and "cannot be decoded" in w for w in rows["trunc.obj"]["warnings"])
+    # (its header declares 4000 x 4000 pixels in 2,000 bytes: refused before decoding)
+    assert any("trunc.png" in w and "left out" in w for w in rows["trunc.obj"]["warnings"])
     assert got["garbage.ply"] == ("failed", "unreadable")
 
 
@@ -591,13 +593,18 @@ def test_texture_headers_are_checked_before_decoding(world):
     _jpeg_declaring(s / "wide.jpg", 60_000, 60_000)
     _jpeg_declaring(s / "liar.jpg", 12_000, 12_000)  # ~650 bytes declaring 144 megapixels
     png(s / "fine.png")
-    for name in ("bomb.png", "wide.jpg", "liar.jpg", "fine.png"):
+    from PIL import Image
+
+    Image.effect_noise((64, 64), 60).convert("RGB").save(s / "half.png")  # plausible header, cut data
+    (s / "half.png").write_bytes((s / "half.png").read_bytes()[:3000])
+    for name in ("bomb.png", "wide.jpg", "liar.jpg", "fine.png", "half.png"):
         stem = name.split(".")[0]
         (s / f"{stem}.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {name}\n")
         (s / f"{stem}.obj").write_text(obj(f"mtllib {stem}.mtl", tag=stem))
     rows = world.check(world.run())
     assert rows["fine.obj"]["has_texture"] is True
-    for stem, why in (("bomb", "max_texture_pixels"), ("wide", "max_texture_pixels"), ("liar", "compression")):
+    for stem, why in (("bomb", "max_texture_pixels"), ("wide", "max_texture_pixels"), ("liar", "compression"),
+                      ("half", "cannot be decoded")):
         row = rows[f"{stem}.obj"]
         assert (row["status"], row["has_texture"]) == ("ok", False), row
         assert any(stem in w and why in w and "left out" in w for w in row["warnings"]), row["warnings"]

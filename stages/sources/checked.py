@@ -56,9 +56,11 @@ def identity(st: os.stat_result) -> list[int]:
 
 
 def hash_fd(h, fd: int) -> None:
-    """Feed a file's bytes to ``h`` in bounded chunks (the main process never holds a whole file)."""
-    while chunk := os.read(fd, _CHUNK):
-        h.update(chunk)
+    """Feed a file's bytes to ``h`` through one reused buffer (the main process never holds a whole file)."""
+    buf = bytearray(_CHUNK)
+    view = memoryview(buf)
+    while n := os.readv(fd, [buf]):
+        h.update(view[:n])
 
 
 def hash_path(h, path: str) -> list[int]:

@@ -140,22 +140,26 @@ def _obj_sidecars(path: Path, refs: Refs) -> list[Path]:
 
 
 def _uri_tokens(path: Path):
-    """The raw ``"uri": "..."`` strings of a .gltf, read in windows (bounded memory whatever its size)."""
+    """The raw ``"uri": "..."`` strings of a .gltf, read through one reused window (bounded memory
+    whatever its size)."""
     fd, _ = open_regular(os.path.realpath(path))
     keep = SCAN_LINE_MAX + 64  # a match starting this close to a window's end is looked for in the next
+    window = bytearray(keep + _GLTF_WINDOW)
+    view = memoryview(window)
+    have = 0
     with open(fd, "rb") as fh:
-        buf = b""
         while True:
-            chunk = fh.read(_GLTF_WINDOW)
-            buf += chunk
-            end = len(buf) if not chunk else max(0, len(buf) - keep)
-            for m in _URI.finditer(buf, 0, len(buf)):
+            n = fh.readinto(view[have : have + _GLTF_WINDOW])
+            total = have + n
+            end = total if n == 0 else max(0, total - keep)
+            for m in _URI.finditer(window, 0, total):
                 if m.start() >= end:
                     break
-                yield m.group(1)
-            if not chunk:
+                yield bytes(m.group(1))
+            if n == 0:
                 return
-            buf = buf[end:]
+            have = total - end
+            window[:have] = window[end:total]
 
 
 def _gltf_sidecars(path: Path, refs: Refs) -> list[Path]:
