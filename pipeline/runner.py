@@ -26,7 +26,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -41,7 +40,15 @@ from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, folder_bytes, in_shard  # noqa: F401  (in_shard: re-exported)
 from pipeline.errors import ConfigError, OutputUnwritable
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
-from pipeline.executors.base import OUTPUT_FULL, OUTPUT_READ_ONLY
+from pipeline.faults import (  # noqa: F401  (Terminated: re-exported for the CLI)
+    OUTPUT_ERRNOS,
+    OUTPUT_REASONS,
+    RUN_RECORD_RESERVE,
+    SIGTERM_STATE,
+    Terminated,
+    catch_sigterm,
+    output_fault,
+)
 from pipeline.keys import config_hash
 from pipeline.registry import stage_ref
 from stages import artifacts as art
@@ -66,41 +73,6 @@ RECORDED_PACKAGES = (
 
 class FailFast(Exception):
     """Raised by ``--fail-fast`` at the first failed asset."""
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (what Slurm and Kubernetes send): stopped like Ctrl-C, then exit code 143."""
-
-    exit_code = 128 + signal.SIGTERM
-
-
-#: SIGTERM state of the running stage: ``filing`` while an asset's folder is placed and its row not yet
-#: buffered (a signal then sets ``pending`` and is raised right after, so no placed asset loses its row).
-_SIGTERM: dict = {"filing": False}
-#: errno of a write that fails because the output is full or read-only (the run stops; no asset is charged).
-OUTPUT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
-#: Outcome reasons of a worker's write that hit a full or read-only output, and their errno.
-OUTPUT_REASONS = {OUTPUT_FULL: errno.ENOSPC, OUTPUT_READ_ONLY: errno.EROFS}
-#: Spaces after the JSON of a run record, so it can be closed in place when the disk has no block left.
-RUN_RECORD_RESERVE = 4096
-
-
-def output_fault(exc: BaseException, folder: Path, hint: str = "") -> OutputUnwritable | None:
-    """The plain error of a write that failed for lack of space or a read-only output, or None."""
-    if not isinstance(exc, OSError) or exc.errno not in OUTPUT_ERRNOS:
-        return None
-    free = ""
-    try:
-        free = f"; {shutil.disk_usage(folder).free / 1e6:.1f} MB free there"
-    except OSError:
-        pass
-    if exc.errno == errno.EROFS:
-        return OutputUnwritable(f"cannot write {folder}: the file system is read-only; pass --out a writable folder")
-    what = "the disk quota is used up" if exc.errno == errno.EDQUOT else "the disk is full"
-    return OutputUnwritable(
-        f"cannot write {folder}: {what}{free}. {hint or 'Free some space'} and rerun: "
-        "what is done is kept and no asset was charged an attempt"
-    )
 
 
 @dataclass
@@ -512,7 +484,7 @@ class Runner(Dataset):
                 if outcome.reason in OUTPUT_REASONS:  # the worker could not write: stop, charge nothing
                     shutil.rmtree(tmp, ignore_errors=True)
                     raise self._full(stage, OSError(OUTPUT_REASONS[outcome.reason], outcome.error), plan, res)
-                _SIGTERM["filing"] = True  # a SIGTERM now waits until the placed asset's row is buffered
+                SIGTERM_STATE["filing"] = True  # a SIGTERM now waits until the placed asset's row is buffered
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
@@ -521,12 +493,12 @@ class Runner(Dataset):
                         raise self._full(stage, exc, plan, res) from None
                     outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
                 finally:
-                    _SIGTERM["filing"] = False
+                    SIGTERM_STATE["filing"] = False
                 row = self._row(stage, item, outcome)
                 for name, trows in self._table_rows(stage, item, outcome, row).items():
                     extra[name].extend(trows)
                 buffer.append(row)
-                if _SIGTERM.pop("pending", False):
+                if SIGTERM_STATE.pop("pending", False):
                     raise Terminated("terminated by SIGTERM")
                 if row["status"] == STATUS_OK and row["artifacts"]:
                     res.bytes += folder_bytes(self.asset_dir(stage, item.asset_id))
@@ -648,7 +620,7 @@ class Runner(Dataset):
                 self._log_handler = None
             raise fault from None
         status = "failed"
-        previous = _catch_sigterm()
+        previous = catch_sigterm()
         try:
             if len(stage_names) == 1 and stage_names[0] not in self.by_name:
                 self.skipped[stage_names[0]] = f"not part of domain {self.domain.name!r} (photo scenes only)"
@@ -680,22 +652,3 @@ class Runner(Dataset):
                 if previous is not None:
                     signal.signal(signal.SIGTERM, previous)
         return self.results
-
-
-def _catch_sigterm():
-    """Make SIGTERM raise :class:`Terminated` in the main thread (like Ctrl-C's KeyboardInterrupt);
-    the previous handler, or None where signals cannot be set (not the main thread)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def on_term(signum, frame):
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the flush and close run to the end
-        if _SIGTERM["filing"]:
-            _SIGTERM["pending"] = True  # raised once the asset being filed has its row
-            return
-        raise Terminated("terminated by SIGTERM")
-
-    _SIGTERM.update(filing=False)
-    _SIGTERM.pop("pending", None)
-
-    return signal.signal(signal.SIGTERM, on_term)
