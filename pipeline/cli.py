@@ -24,7 +24,7 @@ from pipeline.progress import StageProgress
 from pipeline.recorded import Basis, account, as_overrides, basis
 from pipeline.registry import STAGES
 from pipeline.report import held_back
-from pipeline.runner import FailFast, Runner, RunOptions
+from pipeline.runner import FailFast, Runner, RunOptions, Terminated
 
 app = typer.Typer(
     help="volsurf: build datasets of scale-normalized volume and surface area from 3D meshes.",
@@ -207,6 +207,9 @@ def _execute(stage_names: list[str], **kw) -> None:
     except FailFast as exc:
         _summary(runner, kw)
         _fail(str(exc), 1)
+    except Terminated as exc:  # SIGTERM: what finished was written and the run record closed
+        _summary(runner)
+        _fail(f"{exc}: finished assets are kept; rerun the same command to go on", exc.exit_code)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
     _summary(runner, kw)

@@ -233,7 +233,11 @@ class Dataset:
         from stages.sources.census import Census
 
         census = Census()
-        items = enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census)
+        # the dataset (this domain's folder and --out) is never read back as source when it lies inside it
+        exclude = (self.root, self.root.parent)
+        items = enumerate_source(
+            self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census, exclude
+        )
         self.census = census if not self.domain.source.startswith("generator:") else None
         return items
 

@@ -26,7 +26,7 @@ Formats:
 * meshes: ``.npz`` with ``vertices`` (V, 3) float64, ``faces`` (F, 3) int64 and
   optional ``colors`` — :func:`write_mesh` / :func:`read_mesh`
 * JSON — :func:`write_json` / :func:`read_json`
-* a source file kept as is — :func:`write_link` (a hard link, else a copy)
+* a source file kept as is — :func:`write_link` (a reflink or a copy, never a link)
 """
 
 from __future__ import annotations
@@ -53,6 +53,9 @@ from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 MESH_ARTIFACT = "mesh.npz"
 #: ingest: the folder holding the asset's kept copy of its source file(s) (and a photo scene's files).
 SOURCE_DIR = "source"
+#: ingest: SHA-256 of each file of ``source/`` as ingest wrote it (JSON, name -> hex); render checks it.
+#: (Sorts after ``source/...``: artifacts are written in name order, the digests of what came before.)
+SOURCE_DIGESTS = "source_sha256.json"
 #: watertight: the closed mesh the labels are measured on.
 WATERTIGHT_ARTIFACT = "watertight.npz"
 #: sfm: the recovered cameras; also the name of a photo scene's own cameras file.
@@ -259,42 +262,74 @@ def write_json(path: Path, obj) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode("utf-8"))
 
 
-def write_link(path: Path, src: Path, root: str | None = None) -> None:
-    """Keep ``src`` as ``path``: a hard link to the real file (never a symlink
-    out of the dataset), or a durable copy where links are not possible.
+#: ioctl that makes a reflink (a copy sharing blocks until either side is written) on Btrfs, XFS, ...
+_FICLONE = 0x40049409
 
-    With ``root`` (a resolved folder), a hard link is made only when the real
-    file lies inside it: a link to a file outside the source would let an edit
-    of the dataset edit that file. Nothing existing at ``path`` is replaced
-    (FileExistsError).
+
+def _clone_or_copy(src: str, dst: Path) -> None:
+    import fcntl
+
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        try:
+            fcntl.ioctl(fout.fileno(), _FICLONE, fin.fileno())
+        except OSError:  # no reflinks here (another file system, tmpfs, ext4): a plain copy
+            shutil.copyfileobj(fin, fout, 1 << 20)
+    shutil.copystat(src, dst)
+
+
+def write_link(path: Path, src: Path, root: str | None = None) -> None:
+    """Keep ``src`` as ``path``: a reflink or a durable copy of the real file, never a hard link
+    (an edit of the source in place would change the dataset's copy) nor a symlink.
+
+    ``root`` is accepted for callers of the former linking version and not needed. Nothing existing at
+    ``path`` is replaced (FileExistsError).
     """
     real = os.path.realpath(src)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if os.path.lexists(path):
         raise FileExistsError(f"{path} exists; an artifact copy never overwrites")
-    linkable = root is None or real == root or real.startswith(root.rstrip(os.sep) + os.sep)
+    tmp = path.parent / tmp_name(path.name)
+    _clone_or_copy(real, tmp)
+    if getattr(_batch, "paths", None) is None:
+        _sync([tmp])
     try:
-        if not linkable:
-            raise PermissionError("outside the source root: copied, not linked")
-        os.link(real, path)
+        os.link(tmp, path)  # a rename that never replaces what is there
+        os.unlink(tmp)
     except FileExistsError:
+        os.unlink(tmp)
         raise
-    except OSError:
-        tmp = path.parent / tmp_name(path.name)
-        shutil.copy2(real, tmp)
-        if getattr(_batch, "paths", None) is None:
-            _sync([tmp])
-        try:
-            os.link(tmp, path)  # a rename that never replaces what is there
-            os.unlink(tmp)
-        except FileExistsError:
-            os.unlink(tmp)
-            raise
-        except OSError:  # no hard links on this file system
-            os.replace(tmp, path)
+    except OSError:  # no hard links on this file system
+        os.replace(tmp, path)
     if not _batched(path):
         fsync_dir(path.parent)
+
+
+class CopyChanged(ValueError):
+    """A file of an asset's ``source/`` copy is not the one ingest wrote (edited, replaced, missing)."""
+
+
+def check_source_copy(folder: Path, digests: Path) -> None:
+    """Check every file ``digests`` lists under ``folder`` (an asset's ``source/``) has its recorded SHA-256.
+
+    Raises
+    ------
+    CopyChanged
+      A file is missing or its bytes differ from what ingest wrote.
+    """
+    import hashlib
+
+    for name, want in sorted(read_json(digests).items()):
+        path = Path(folder) / name
+        h = hashlib.sha256()
+        try:
+            with open(path, "rb") as fh:
+                while chunk := fh.read(1 << 20):
+                    h.update(chunk)
+        except OSError as exc:
+            raise CopyChanged(f"{SOURCE_DIR}/{name}: {exc.strerror or exc}; rerun ingest with --force") from exc
+        if h.hexdigest() != want:
+            raise CopyChanged(f"{SOURCE_DIR}/{name} was changed after ingest wrote it; rerun ingest with --force")
 
 
 # ------------------------------------------------------------------ reading

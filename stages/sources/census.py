@@ -10,7 +10,8 @@ Each directory entry the walk meets lands in exactly one category:
 * ``ignored:<rule>``, counted and not rowed, by the rule in :func:`ignored_rule` (docs/formats.md);
 * ``skipped:<reason>``: an entry that is not a regular file or cannot be walked (``fifo``, ``socket``,
   ``device``, ``broken_symlink``, ``symlink_loop``, ``folder_symlink`` (a folder link not followed),
-  ``too_deep``, ``path_too_long``, ``unreadable_folder``).
+  ``too_deep``, ``path_too_long``, ``unreadable_folder``, ``output_folder`` (the dataset being written,
+  when it lies inside the source)).
 
 The ingest run writes it to ``census.json`` in the domain folder (:data:`CENSUS_FILE`); ``status`` and
 the card read it from there.

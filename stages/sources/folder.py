@@ -15,8 +15,21 @@ from stages.sources.items import ID_HEX, MESH_SUFFIXES, SourceError, SourceItem,
 from stages.sources.scenes import photo_item, photo_scenes
 from stages.sources.sidecars import Refs, file_asset_id, sidecars
 
-#: Deepest folder level the walk enters (deeper folders are counted ``skipped:too_deep``).
-MAX_DEPTH = 256
+#: Deepest folder level the walk enters (deeper folders are counted ``skipped:too_deep``). Every level adds at
+#: least two bytes to a path, so no openable path (``PATH_MAX``) goes deeper: the bound stops a pathological
+#: tree, never a real one (a 1,100-deep tree is scanned, iteratively).
+MAX_DEPTH = 2048
+#: Longest absolute path (bytes) the walk opens; Linux's PATH_MAX is 4096 with the final NUL.
+PATH_MAX = 4095
+#: Reason code of a mesh file or folder whose path is too long to open.
+PATH_TOO_LONG = "path_too_long"
+
+
+def _too_long(rel: str) -> tuple[str, str]:
+    return (
+        PATH_TOO_LONG,
+        f"a path longer than {PATH_MAX} bytes, which cannot be opened; move it closer to the source root",
+    )
 
 
 def _special(mode: int) -> str | None:
@@ -30,24 +43,30 @@ def _special(mode: int) -> str | None:
     return None if stat.S_ISREG(mode) or stat.S_ISDIR(mode) else "not_a_file"
 
 
-def _walk(root: str, follow_symlinks: bool, census: Census | None = None):
+def _walk(root: str, follow_symlinks: bool, census: Census | None = None, exclude=()):
     """(relative path, refusal or None) of every regular file below ``root``, sorted.
 
-    Never descends into a directory symlink unless ``follow_symlinks``
-    (then each real directory once, so a link loop ends). Every entry that is
-    not returned is counted in ``census`` with its reason (``skipped:*``).
+    A refusal is ``(reason, message)``. Never descends into a directory symlink unless
+    ``follow_symlinks`` (then each real directory once, so a link loop ends), nor into a folder in
+    ``exclude`` (resolved paths: the output folder when it lies in the source). A file or folder whose
+    path is too long to open gets a refusal (a row), not silence. Every other entry that is not returned
+    is counted in ``census`` with its reason (``skipped:*``). Iterative: the depth of the tree is the
+    input's, not the interpreter stack's.
     """
     census = census if census is not None else Census()
-    seen = {root}
-    stack = [("", 0)]
+    seen = {root, *exclude}
+    stack = [("", root, 0)]  # (relative path, real path, depth): a real folder's real child is its path
     found = []
     while stack:
-        rel_dir, depth = stack.pop()
+        rel_dir, real_dir, depth = stack.pop()
+        folder = os.path.join(root, rel_dir) if rel_dir else root
         try:
-            entries = sorted(os.scandir(os.path.join(root, rel_dir) if rel_dir else root), key=lambda e: e.name)
+            entries = sorted(os.scandir(folder), key=lambda e: e.name)
         except OSError as exc:
-            why = "path_too_long" if exc.errno == errno.ENAMETOOLONG else "unreadable_folder"
-            census.add(f"skipped:{why}", rel_dir or ".")
+            if exc.errno == errno.ENAMETOOLONG or len(os.fsencode(folder)) > PATH_MAX:
+                found.append((rel_dir, _too_long(rel_dir)))
+            else:
+                census.add("skipped:unreadable_folder", rel_dir or ".")
             continue
         for e in entries:
             rel = f"{rel_dir}/{e.name}" if rel_dir else e.name
@@ -62,17 +81,21 @@ def _walk(root: str, follow_symlinks: bool, census: Census | None = None):
                 census.add("skipped:folder_symlink", rel)  # not followed (ingest.follow_symlinks)
                 continue
             if descend:
-                real = os.path.realpath(e.path)
+                # realpath costs a path walk per component: cubic in depth on a 1,100-deep tree
+                real = os.path.realpath(e.path) if link else os.path.join(real_dir, e.name)
                 if real in seen:
-                    census.add("skipped:symlink_loop", rel)
+                    census.add("skipped:output_folder" if real in exclude else "skipped:symlink_loop", rel)
                 elif depth + 1 > MAX_DEPTH:
                     census.add("skipped:too_deep", rel)
                 else:
                     seen.add(real)
-                    stack.append((rel, depth + 1))
+                    stack.append((rel, real, depth + 1))
                 continue
             if not link and _special(lmode):
                 census.add(f"skipped:{_special(lmode)}", rel)
+                continue
+            if len(os.fsencode(e.path)) > PATH_MAX:
+                found.append((rel, _too_long(rel)))
                 continue
             refusal = None
             if link:
@@ -86,7 +109,10 @@ def _walk(root: str, follow_symlinks: bool, census: Census | None = None):
                     continue
                 real = os.path.realpath(e.path)
                 if not inside(real, root) and not follow_symlinks:
-                    refusal = "a symlink leading outside the source root (set ingest.follow_symlinks = true to read it)"
+                    refusal = (
+                        "outside_source",
+                        "a symlink leading outside the source root (set ingest.follow_symlinks = true to read it)",
+                    )
             found.append((rel, refusal))
     return sorted(found, key=lambda f: f[0].split("/"))  # path order: folder by folder
 
@@ -96,13 +122,16 @@ def _file_item(root: str, rel: str, refs: Refs) -> SourceItem:
     suffix = path.suffix.lower()
     conv = convert.converter_for(suffix) if suffix in convert.CONVERTED_SUFFIXES else None
     extra = sidecars(path, refs) if conv is None else image_refs(path, refs)
-    asset_id = file_asset_id(path, extra)
-    size = sum(os.stat(p).st_size for p in [path, *extra])
+    scanned: dict = {}
+    asset_id = file_asset_id(path, extra, scanned)
+    size = sum(ident[0] for ident in scanned.values())
     spec = {
         "kind": "file",
         "path": rel,
         "sidecars": [os.path.relpath(p, root) for p in extra],
         "warnings": list(refs.warnings),
+        # what the worker checks each file against before it reads it (stages.sources.checked)
+        "scanned": {os.path.relpath(p, root): ident for p, ident in scanned.items()},
     }
     if conv is not None:  # the converter is part of what the asset is: a new one makes a new asset
         spec["convert"] = {"converter": conv[0].name, "version": conv[1]}
@@ -121,7 +150,9 @@ def _unsupported_item(rel: str, suffix: str) -> SourceItem:
     return item
 
 
-def scan_folder(root: Path, follow_symlinks: bool = False, census: Census | None = None) -> list[SourceItem]:
+def scan_folder(
+    root: Path, follow_symlinks: bool = False, census: Census | None = None, exclude=()
+) -> list[SourceItem]:
     """Every file under ``root`` (recursive) that is a row: one item per content.
 
     Files are visited in sorted path order; a file whose content id was
@@ -131,7 +162,8 @@ def scan_folder(root: Path, follow_symlinks: bool = False, census: Census | None
     a failed or rejected row with the reason. A file in a format nothing here
     reads gets an ``unsupported_format`` item, unless no mesh uses it and it is
     ignored by design (:func:`stages.sources.census.ignored_rule`). Every entry
-    lands in ``census`` (see :mod:`stages.sources.census`).
+    lands in ``census`` (see :mod:`stages.sources.census`). Folders in ``exclude`` (the dataset being
+    written, when ``--out`` lies inside ``--source``) are never looked into.
     """
     census = census if census is not None else Census()
     root = Path(root).expanduser()
@@ -140,25 +172,28 @@ def scan_folder(root: Path, follow_symlinks: bool = False, census: Census | None
             f"source folder not found: {escape_path(str(root))} (pass --source PATH to a folder of meshes)"
         )
     real_root = os.path.realpath(root)
+    skip = {os.path.realpath(x) for x in exclude}
+    skip = {x for x in skip if x != real_root and not inside(real_root, x)}  # never the whole source
     items: dict[str, SourceItem] = {}
-    scenes = photo_scenes(Path(real_root))
+    scenes = photo_scenes(Path(real_root), skip)
     for scene in scenes:
         item = photo_item(Path(real_root), scene, follow_symlinks)
         items.setdefault(item.asset_id, item)
     scene_rels = [s.relative_to(real_root).as_posix() + "/" for s in scenes]
     rest = []
-    for rel, refusal in _walk(real_root, follow_symlinks, census):
+    for rel, refusal in _walk(real_root, follow_symlinks, census, skip):
         if any(rel.startswith(s) for s in scene_rels):
             census.add("photo_scene", rel)
             continue
         suffix = os.path.splitext(rel)[1].lower()
         fmt = suffix.lstrip(".")
-        if suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
+        if refusal is None and suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
             rest.append((rel, refusal))
             continue
         category = "read" if suffix in MESH_SUFFIXES else "converted"
         if refusal is not None:
-            item, category = failed_item(rel, {"refused": refusal}, fmt), "refused"
+            item = failed_item(rel, {"refused": refusal[1], "refused_reason": refusal[0]}, fmt)
+            category = "refused"
         elif category == "converted" and convert.converter_for(suffix) is None:
             item, category = _unsupported_item(rel, suffix), "unsupported"
         else:
