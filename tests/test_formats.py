@@ -63,7 +63,10 @@ def duck_rows(rows: dict) -> dict:
 
 
 # ------------------------------------------------------------------ census
-def test_every_entry_is_a_row_part_of_one_or_a_counted_skip(tmp_path, shared_meshes):
+def test_every_entry_is_a_row_part_of_one_or_a_counted_skip(tmp_path, shared_meshes, monkeypatch):
+    from stages.sources import folder
+
+    monkeypatch.setattr(folder, "MAX_DEPTH", 256)  # the real bound (2048) is past any openable path
     s = tmp_path / "src"
     (s / "kit").mkdir(parents=True)
     (s / "duck.glb").write_bytes((shared_meshes / DUCK).read_bytes())

@@ -92,7 +92,7 @@ def test_shared_meshes_one_row_per_file(shared_meshes, tmp_path):
     banana = rows["food/ycb_banana/textured_simple_reoriented.obj"]
     names = sorted(a.split("/", 3)[3] for a in banana["artifacts"])
     assert names == ["mesh.npz", "source/texture_map.png", "source/textured_simple_reoriented.mtl",
-                     "source/textured_simple_reoriented.obj"]
+                     "source/textured_simple_reoriented.obj", "source_sha256.json"]
     assert banana["file_bytes"] > 4_000_000
     # the merged geometry keeps the source's area
     v, f = art.read_mesh(r.root / [a for a in banana["artifacts"] if a.endswith("mesh.npz")][0])

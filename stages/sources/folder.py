@@ -74,8 +74,11 @@ def _walk(root: str, follow_symlinks: bool, census: Census | None = None, exclud
                 link = e.is_symlink()
                 lmode = e.stat(follow_symlinks=False).st_mode
                 descend = stat.S_ISDIR(lmode) or (link and follow_symlinks and os.path.isdir(e.path))
-            except OSError:
-                census.add("skipped:unreadable_folder", rel)
+            except OSError as exc:
+                if exc.errno == errno.ENAMETOOLONG or len(os.fsencode(e.path)) > PATH_MAX:
+                    found.append((rel, _too_long(rel)))
+                else:
+                    census.add("skipped:unreadable_folder", rel)
                 continue
             if link and not descend and os.path.isdir(e.path):
                 census.add("skipped:folder_symlink", rel)  # not followed (ingest.follow_symlinks)
@@ -187,7 +190,8 @@ def scan_folder(
             continue
         suffix = os.path.splitext(rel)[1].lower()
         fmt = suffix.lstrip(".")
-        if refusal is None and suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
+        too_long = refusal is not None and refusal[0] == PATH_TOO_LONG  # a row whatever the file is
+        if not too_long and suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
             rest.append((rel, refusal))
             continue
         category = "read" if suffix in MESH_SUFFIXES else "converted"
