@@ -13,29 +13,17 @@ flight. The folder layout and what "done" means are the dataset's.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
-import datetime as dt
-import errno
-import json
 import logging
-import os
-import platform
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import time
 import uuid
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import pyarrow as pa
-
 from manifests import io as mio
-from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
-from pipeline import __version__
+from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, folder_bytes, in_shard  # noqa: F401  (in_shard: re-exported)
 from pipeline.errors import ConfigError, OutputUnwritable
@@ -49,147 +37,14 @@ from pipeline.faults import (  # noqa: F401  (Terminated: re-exported for the CL
     catch_sigterm,
     output_fault,
 )
-from pipeline.keys import config_hash
-from pipeline.recorded import CONFIG_FILE, record
+from pipeline.plan import FailFast, Plan, RunOptions, StageCounts, expected_cost  # noqa: F401  (re-exported)
 from pipeline.registry import stage_ref
-from stages import artifacts as art
+from pipeline.rows import RowWriter
+from pipeline.run_record import RunRecord, utcnow
 from stages.base import Unavailable, require
 
 log = logging.getLogger("volsurf")
-#: Packages whose versions are recorded in every run's metadata.
-RECORDED_PACKAGES = (
-    "numpy",
-    "scipy",
-    "trimesh",
-    "manifold3d",
-    "pyvista",
-    "vtk",
-    "pymeshlab",
-    "pyarrow",
-    "typer",
-    "embreex",
-    "ray",
-)
-
-
-class FailFast(Exception):
-    """Raised by ``--fail-fast`` at the first failed asset."""
-
-
-@dataclass
-class RunOptions:
-    """Operational flags: they never change a result or a key."""
-
-    workers: int | None = None
-    limit: int | None = None
-    force: bool = False
-    fail_fast: bool = False
-    shard: tuple[int, int] | None = None
-    quiet: bool = False
-    retry_failed: bool = False
-    only: tuple[str, ...] | None = None
-
-    def __post_init__(self):
-        if self.workers is not None and self.workers < 0:
-            raise ConfigError(f"--workers {self.workers}: must be >= 0 (0 runs in this process)")
-        if self.limit is not None and self.limit < 0:
-            raise ConfigError(f"--limit {self.limit}: must be >= 0 (leave it out to process every asset)")
-        if self.shard is not None and not (len(self.shard) == 2 and 0 <= self.shard[0] < self.shard[1]):
-            raise ConfigError(f"--shard {self.shard}: need I/N with 0 <= I < N")
-
-
-@dataclass
-class StageCounts:
-    """What one stage run did."""
-
-    stage: str
-    inputs: int = 0
-    skipped: int = 0
-    counts: collections.Counter = field(default_factory=collections.Counter)
-    reasons: collections.Counter = field(default_factory=collections.Counter)
-    seconds: float = 0.0
-    bytes: int = 0  # artifacts written by this run's ok assets
-    slots: int | None = None  # tasks the executor ran at a time (None: nothing ran)
-    slots_limited_by: str | None = None  # what set that number, where the executor says (cpu, memory, workers...)
-    waiting: collections.Counter = field(default_factory=collections.Counter)  # upstream stage -> assets held
-    passing: int = 0  # assets the stage does not apply to
-    empty: str | None = None  # the first stage, when it has no rows yet
-
-    def bytes_per_asset(self) -> float | None:
-        return self.bytes / self.counts[STATUS_OK] if self.counts.get(STATUS_OK) else None
-
-    def to_dict(self) -> dict:
-        return {
-            "inputs": self.inputs,
-            "skipped_done": self.skipped,
-            "ran": sum(self.counts.values()),
-            **{s: self.counts.get(s, 0) for s in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED)},
-            "reasons": dict(self.reasons),
-            "seconds": round(self.seconds, 3),
-            "bytes": self.bytes,
-            "bytes_per_asset": self.bytes_per_asset(),
-            "slots": self.slots,
-            "slots_limited_by": self.slots_limited_by,
-            "waiting_on": dict(self.waiting),
-            "passing": self.passing,
-        }
-
-
-def expected_cost(item) -> float:
-    """An asset's seconds in the upstream stages (0 for the first stage): the
-    order to submit a stage's assets in, longest first, so that no slot idles
-    at the stage's end behind one late large asset (a sort by size that keeps
-    the given order among equals)."""
-    return float(sum(r.get("duration_s") or 0.0 for r in item.inp.rows.values()))
-
-
-@dataclass
-class Plan:
-    """What a stage run will do: the inputs it saw and, of those, the items to run
-    with their tasks and temporary artifact folders (index-aligned)."""
-
-    stage: str
-    inputs: int
-    todo: list
-    tasks: list
-    tmps: list
-
-
-def utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc)
-
-
-def git_revision() -> str | None:
-    """Git commit of the volsurf checkout, with ``-dirty`` when modified."""
-    here = Path(__file__).resolve().parent.parent
-    try:
-        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        if rev.returncode != 0:
-            return None
-        dirty = subprocess.run(
-            ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def package_versions() -> dict:
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for name in RECORDED_PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-class Runner(Dataset):
+class Runner(RunRecord, RowWriter, Dataset):
     """Runs stages of one domain into ``<out>/<domain>``.
 
     Parameters
@@ -235,188 +90,7 @@ class Runner(Dataset):
             return False
         return not (self.opts.retry_failed or self.opts.only or self.opts.force)
 
-    # -------------------------------------------------------------- running
-    def _open_run(self, stage_names=None) -> None:
-        (self.root / "runs").mkdir(parents=True, exist_ok=True)
-        path = self.root / CONFIG_FILE
-        names = [s.name for s in self.stages] if stage_names is None else stage_names
-        mio.atomic_write_json(path, record(path, self.domain.to_dict(), names))
-        if self._log_handler is None:
-            h = logging.FileHandler(self.root / "runs" / f"{self.run_id}.log")
-            h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-            log.addHandler(h)
-            log.setLevel(logging.INFO)
-            self._log_handler = h
-        self._write_run_info("running")
-
-    def _write_run_info(self, status: str) -> None:
-        info = {
-            "run_id": self.run_id,
-            "status": status,
-            "volsurf_version": __version__,
-            "git_revision": git_revision(),
-            "packages": package_versions(),
-            "command": sys.argv,
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "started_at": self.started_at.isoformat(),
-            "ended_at": utcnow().isoformat() if status != "running" else None,
-            "options": dataclasses.asdict(self.opts),
-            "config": self.domain.to_dict(),
-            "stages": {k: v.to_dict() for k, v in self.results.items()},
-            "skipped_stages": dict(self.skipped),
-        }
-        info.update(self.extra_info)
-        data = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
-        path = self.root / "runs" / f"{self.run_id}.json"
-        try:
-            mio.atomic_write_bytes(path, data + b" " * RUN_RECORD_RESERVE)
-        except OSError as exc:
-            if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or status == "running" or not path.exists():
-                raise
-            with open(path, "r+b") as fh:  # no block for a new file: overwrite the old one's, padded
-                old = fh.seek(0, os.SEEK_END)
-                if len(data) > old:
-                    raise
-                fh.seek(0)
-                fh.write(data + b" " * (old - len(data)))
-                fh.flush()
-                os.fsync(fh.fileno())
-
-    def close(self, status: str = "finished") -> None:
-        try:
-            self._write_run_info(status)
-        except OSError as exc:
-            if output_fault(exc, self.root) is None:
-                raise
-            log.error("run record %s could not be closed: %s", self.run_id, exc)
-        finally:
-            mio.release_run(self._lock)
-            self._lock = None
-            if self._log_handler is not None:
-                log.removeHandler(self._log_handler)
-                self._log_handler.close()
-                self._log_handler = None
-
-    def _place(self, stage: str, item: Item, tmp: Path, outcome: Outcome) -> None:
-        """Move a finished asset's artifacts into place (or clear stale ones)."""
-        final = self.asset_dir(stage, item.asset_id)
-        if outcome.status == STATUS_OK and outcome.artifacts:
-            art.write_bytes(tmp / KEY_FILE, (item.key + "\n").encode())
-            old = None
-            if final.exists():
-                old = final.parent / mio.tmp_name(f"old-{item.asset_id}")
-                os.replace(final, old)
-            os.replace(tmp, final)
-            mio.fsync_dir(final.parent)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
-        else:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if final.exists():
-                shutil.rmtree(final, ignore_errors=True)
-
-    def _attempts(self, stage: str, item: Item, outcome: Outcome) -> int:
-        """Tries under this key: one more than the previous row's when that row failed with the same key."""
-        prev = self._current.get(stage, {}).get(item.asset_id)
-        n = 1
-        if prev is not None and prev["key"] == item.key and prev["status"] == STATUS_FAILED:
-            n = (prev.get("attempts") or 1) + 1
-        if outcome.status == STATUS_FAILED and n >= self.domain.runner.max_attempts:
-            last = f"{outcome.reason}: {outcome.error}" if outcome.error else str(outcome.reason)
-            outcome.reason, outcome.error = REASON_GAVE_UP, f"after {n} attempts (runner.max_attempts), last: {last}"
-        return n
-
-    def _row(self, stage, item: Item, outcome: Outcome) -> dict:
-        st = self.by_name[stage]
-        names = {f.name for f in st.fields}
-        cols = {**item.base, **outcome.columns}
-        unknown = sorted(set(cols) - names)
-        attempts = self._attempts(stage, item, outcome)  # first: a last failed try becomes gave_up
-        row = {
-            "asset_id": item.asset_id,
-            "status": outcome.status,
-            "reason": outcome.reason,
-            "error": outcome.error,
-            "key": item.key,
-            "parent_key": item.parent_key,
-            "stage_version": st.version,
-            "config_hash": config_hash(self.cfg(stage)),
-            "seed": item.seed,
-            "duration_s": outcome.duration_s,
-            "peak_rss_mb": outcome.peak_rss_mb,
-            "attempts": attempts,
-            "artifacts": [f"artifacts/{stage}/{item.asset_id}/{a}" for a in outcome.artifacts],
-            "run_id": self.run_id,
-            "finished_at": utcnow(),
-        }
-        if unknown:
-            return {
-                **row,
-                "status": STATUS_FAILED,
-                "reason": "bad_columns",
-                "artifacts": [],
-                "error": f"stage {stage} returned undeclared columns {unknown}",
-            }
-        try:
-            pa.Table.from_pylist([{**row, **cols}], schema=st.schema)
-        except (pa.ArrowException, TypeError, ValueError) as exc:
-            return {
-                **row,
-                **item.base,
-                "status": STATUS_FAILED,
-                "reason": "bad_columns",
-                "artifacts": [],
-                "error": f"stage {stage} returned columns that do not fit its schema: {exc}",
-            }
-        return {**row, **cols}
-
-    def _flush(self, stage: str, rows: list[dict], extra: dict[str, list[dict]]) -> None:
-        """Write buffered rows: extra tables first, then the main manifest, so
-        a crash between the two leaves extra rows without a current key
-        (dropped at compaction), never a main row without its extra rows."""
-        st = self.by_name[stage]
-        for name, trows in extra.items():
-            if trows:
-                self._seq += 1
-                table = pa.Table.from_pylist(trows, schema=table_schema(st.tables[name]))
-                mio.write_part(self.table_dir(name), table, f"{self.run_id}-{self._seq:05d}")
-                trows.clear()
-        if not rows:
-            return
-        table = pa.Table.from_pylist(rows, schema=st.schema)
-        self._seq += 1
-        mio.write_part(self.manifest_dir(stage), table, f"{self.run_id}-{self._seq:05d}")
-        rows.clear()
-        mio.touch_run(self._lock)
-
-    def _table_rows(self, stage: str, item: Item, outcome: Outcome, row: dict) -> dict[str, list[dict]]:
-        """Extra-table rows of an ok outcome, with paths made domain-relative."""
-        st = self.by_name[stage]
-        out: dict[str, list[dict]] = {}
-        if row["status"] != STATUS_OK:
-            return out
-        prefix = f"artifacts/{stage}/{item.asset_id}/"
-        for name, trows in (outcome.tables or {}).items():
-            if name not in st.tables:
-                continue
-            fixed = []
-            for r in trows:
-                r = {
-                    **r,
-                    "asset_id": item.asset_id,
-                    "key": item.key,
-                    "run_id": self.run_id,
-                    "finished_at": row["finished_at"],
-                }
-                for c in st.path_columns:
-                    if r.get(c):
-                        r[c] = prefix + r[c]
-                fixed.append(r)
-            out[name] = fixed
-        return out
-
-    # ------------------------------------------------------------ a stage
+    # -------------------------------------------------------------- stages
     def plan(self, stage: str) -> Plan:
         """Sweep what a crashed run left behind and pick the inputs that are not done."""
         art_root = self.artifact_root(stage)

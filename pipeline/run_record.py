@@ -1,0 +1,142 @@
+"""The run record ``runs/<run_id>.json`` (and its log): opened when a run starts, closed with its status,
+written even on a full disk (a padded record keeps its blocks). A mixin of :class:`pipeline.runner.Runner`."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import errno
+import json
+import logging
+import os
+import platform
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+from manifests import io as mio
+from pipeline import __version__
+from pipeline.faults import (
+    RUN_RECORD_RESERVE,
+    output_fault,
+)
+from pipeline.recorded import CONFIG_FILE, record
+
+#: Packages whose versions are recorded in every run's metadata.
+RECORDED_PACKAGES = (
+    "numpy",
+    "scipy",
+    "trimesh",
+    "manifold3d",
+    "pyvista",
+    "vtk",
+    "pymeshlab",
+    "pyarrow",
+    "typer",
+    "embreex",
+    "ray",
+)
+
+log = logging.getLogger("volsurf")
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+def git_revision() -> str | None:
+    """Git commit of the volsurf checkout, with ``-dirty`` when modified."""
+    here = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if rev.returncode != 0:
+            return None
+        dirty = subprocess.run(
+            ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def package_versions() -> dict:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for name in RECORDED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+class RunRecord:
+    """Opening, writing and closing the run record (reads the runner's ``root``, ``run_id``, options,
+    results and lock)."""
+
+    def _open_run(self, stage_names=None) -> None:
+        (self.root / "runs").mkdir(parents=True, exist_ok=True)
+        path = self.root / CONFIG_FILE
+        names = [s.name for s in self.stages] if stage_names is None else stage_names
+        mio.atomic_write_json(path, record(path, self.domain.to_dict(), names))
+        if self._log_handler is None:
+            h = logging.FileHandler(self.root / "runs" / f"{self.run_id}.log")
+            h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+            log.addHandler(h)
+            log.setLevel(logging.INFO)
+            self._log_handler = h
+        self._write_run_info("running")
+
+    def _write_run_info(self, status: str) -> None:
+        info = {
+            "run_id": self.run_id,
+            "status": status,
+            "volsurf_version": __version__,
+            "git_revision": git_revision(),
+            "packages": package_versions(),
+            "command": sys.argv,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "started_at": self.started_at.isoformat(),
+            "ended_at": utcnow().isoformat() if status != "running" else None,
+            "options": dataclasses.asdict(self.opts),
+            "config": self.domain.to_dict(),
+            "stages": {k: v.to_dict() for k, v in self.results.items()},
+            "skipped_stages": dict(self.skipped),
+        }
+        info.update(self.extra_info)
+        data = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
+        path = self.root / "runs" / f"{self.run_id}.json"
+        try:
+            mio.atomic_write_bytes(path, data + b" " * RUN_RECORD_RESERVE)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or status == "running" or not path.exists():
+                raise
+            with open(path, "r+b") as fh:  # no block for a new file: overwrite the old one's, padded
+                old = fh.seek(0, os.SEEK_END)
+                if len(data) > old:
+                    raise
+                fh.seek(0)
+                fh.write(data + b" " * (old - len(data)))
+                fh.flush()
+                os.fsync(fh.fileno())
+
+    def close(self, status: str = "finished") -> None:
+        try:
+            self._write_run_info(status)
+        except OSError as exc:
+            if output_fault(exc, self.root) is None:
+                raise
+            log.error("run record %s could not be closed: %s", self.run_id, exc)
+        finally:
+            mio.release_run(self._lock)
+            self._lock = None
+            if self._log_handler is not None:
+                log.removeHandler(self._log_handler)
+                self._log_handler.close()
+                self._log_handler = None
