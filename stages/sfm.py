@@ -31,6 +31,7 @@ registered.
 from __future__ import annotations
 
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,7 +58,21 @@ class SfmConfig:
     backend: str = option("colmap", "Camera recovery: colmap (pycolmap, incremental SfM).", choices=("colmap",))
     max_image_size: int = option(1600, "Images are downscaled for feature extraction to this longest side, pixels.")
     max_features: int = option(8192, "SIFT features per image at most.")
-    exhaustive_max: int = option(200, "Match every pair up to this many images; sequential matching above.")
+    exhaustive_max: int = option(60, "Match every pair up to this many photos; above, each photo with its "
+                                     "sfm.match_window next and its sfm.match_neighbours most similar (retrieval).")
+    match_window: int = option(8, "Retrieval matching: photos next in file-name order each photo is matched with.")
+    match_neighbours: int = option(12, "Retrieval matching: most similar photos (bag of visual words) each photo "
+                                       "is matched with.")
+    camera_model: str = option("auto", "Lens model: auto (SIMPLE_RADIAL, then principal point and OPENCV kept where "
+                                       "they lower the reprojection error), or a fixed COLMAP model.",
+                               choices=("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"))
+    opencv_min_images: int = option(40, "auto: OPENCV is tried where every camera has this many registered photos.")
+    model_min_gain: float = option(0.05, "auto: a richer lens model is kept when it lowers the mean reprojection "
+                                         "error by this share.")
+    budget_base_s: float = option(60.0, "COLMAP's time budget per scene: this, plus sfm.budget_per_photo_s per "
+                                        "photo; past it the scene is rejected sfm_timeout.", significant=False)
+    budget_per_photo_s: float = option(3.5, "COLMAP's time budget per photo (see sfm.budget_base_s).",
+                                       significant=False)
     use_masks: bool = option(False, "Extract features inside the masks only (turntable captures; the default keeps "
                                     "the static background, which helps hand-held scenes register).")
     min_registered_share: float = option(0.8, "Fewer registered images than this share: rejected sfm_failed.")
@@ -76,6 +91,16 @@ FIELDS = [
     pa.field("sfm_scale", pa.float64()),
     pa.field("sfm_center", vec3()),
     pa.field("colmap_version", pa.string()),
+    pa.field("unregistered", pa.int32()),
+    pa.field("unregistered_photos", pa.list_(pa.string())),
+    pa.field("photos_rotated", pa.int32()),
+    pa.field("cameras", pa.int32()),
+    pa.field("camera_model", pa.string()),
+    pa.field("principal_point_refined", pa.bool_()),
+    pa.field("camera_params", pa.list_(pa.list_(pa.float64()))),
+    pa.field("model_trials", pa.list_(pa.string())),
+    pa.field("matching", pa.string()),
+    pa.field("sfm_budget_s", pa.float64()),
 ]
 
 
@@ -92,62 +117,322 @@ def wants(inp) -> bool:
 
 
 # ------------------------------------------------------------------ COLMAP
+#: COLMAP camera models ``sfm.camera_model`` may name, and the OpenCV coefficients their extra parameters fill.
+MODEL_COEFFS = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (0,), "RADIAL": (0, 1),
+                "OPENCV": (0, 1, 2, 3), "FULL_OPENCV": tuple(range(8))}
+#: A principal point the refinement moves further than this share of the image size from the centre is not kept.
+PP_MAX_OFFSET = 0.1
+#: Photos with fewer SIFT keypoints than this are reported ``few_features``.
+FEW_FEATURES = 100
+#: Retrieval vocabulary: visual words, and descriptors per image used to build and describe with it.
+VOCAB_WORDS = 256
+VOCAB_DESCRIPTORS = 1500
+
+
+def colmap_name(img: Path) -> str:
+    """The name COLMAP sees a photo under: its own, or a PNG copy's for a photo turned by its EXIF orientation."""
+    from stages.photos import orientation
+
+    return img.name if orientation(img) == 1 else f"{img.name}.upright.png"
+
+
+def _stage_images(images: list[Path], tmp: Path) -> tuple[Path, dict[str, str], dict[str, tuple[int, int]]]:
+    """A folder COLMAP reads: the photos upright (EXIF orientation applied, a PNG copy of each turned one, a link
+    to the others). Returns (folder, COLMAP name -> photo name, photo name -> upright (width, height))."""
+    from PIL import Image, ImageOps
+
+    folder = tmp / "images"
+    folder.mkdir()
+    names, sizes = {}, {}
+    for img in images:
+        name = colmap_name(img)
+        if name != img.name:
+            with Image.open(img) as im:
+                up = ImageOps.exif_transpose(im).convert("RGB")
+            up.save(folder / name, compress_level=1)
+            sizes[img.name] = up.size
+        else:
+            (folder / name).symlink_to(img.resolve())
+            with Image.open(img) as im:
+                sizes[img.name] = im.size
+        names[name] = img.name
+    return folder, names, sizes
+
+
+def _retrieval_pairs(db, window: int, neighbours: int, seed: int) -> list[tuple[str, str]]:
+    """Image pairs to match in a large scene: each photo with the ``window`` next in file-name order (a capture
+    walks around the object) and with its ``neighbours`` most similar photos by a bag of visual words (tf-idf over
+    a k-means vocabulary of the scene's own SIFT descriptors; it closes loops and joins passes)."""
+    from scipy.cluster.vq import kmeans2, vq
+
+    images = sorted(db.read_all_images(), key=lambda im: im.name)
+    names = [im.name for im in images]
+    n = len(images)
+    pairs = {(names[i], names[j]) for i in range(n) for j in range(i + 1, min(n, i + 1 + window))}
+    desc = [np.asarray(db.read_descriptors(im.image_id), np.float32)[:VOCAB_DESCRIPTORS] for im in images]
+    pool = np.concatenate([d for d in desc if len(d)])
+    rng = np.random.default_rng(seed)
+    sample = pool[rng.choice(len(pool), min(len(pool), 30 * VOCAB_WORDS), replace=False)]
+    words, _ = kmeans2(sample, VOCAB_WORDS, iter=8, minit="++", seed=seed)
+    hist = np.zeros((n, VOCAB_WORDS))
+    for i, d in enumerate(desc):
+        if len(d):
+            np.add.at(hist[i], vq(d, words)[0], 1.0)
+    idf = np.log(n / np.maximum(1.0, (hist > 0).sum(0)))
+    tfidf = hist * idf
+    tfidf /= np.maximum(1e-12, np.linalg.norm(tfidf, axis=1, keepdims=True))
+    sim = tfidf @ tfidf.T
+    np.fill_diagonal(sim, -1)
+    for i in range(n):
+        for j in np.argsort(-sim[i])[:neighbours]:
+            pairs.add((names[min(i, j)], names[max(i, j)]))
+    return sorted(pairs)
+
+
+def _causes(db_path: Path, rec, models: dict, names: dict[str, str], min_inliers: int) -> dict[str, str]:
+    """Per photo COLMAP did not register in the kept model: why, from what COLMAP recorded.
+
+    ``not_extracted`` (COLMAP could not read it), ``few_features (n keypoints)``, ``no_matches`` (no pair with
+    ``min_inliers`` geometrically verified matches), ``other_model (k images)`` (registered in a second,
+    disconnected model), ``not_registered (best pair n inliers)`` (matched, but the mapper found too few 2D-3D
+    correspondences to place it)."""
+    import pycolmap
+
+    registered = {im.name for im in rec.images.values() if im.has_pose}
+    elsewhere = {}
+    for m in models.values():
+        if m is rec:
+            continue
+        for im in m.images.values():
+            if im.has_pose:
+                elsewhere[im.name] = m.num_reg_images()
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        by_id = {im.image_id: im.name for im in db.read_all_images()}
+        keypoints = {name: db.num_keypoints_for_image(i) for i, name in by_id.items()}
+        best = dict.fromkeys(by_id.values(), 0)
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            k = len(g.inlier_matches)
+            for i in (a, b):
+                best[by_id[i]] = max(best[by_id[i]], k)
+    finally:
+        db.close()
+    out = {}
+    for cname, name in names.items():
+        if cname in registered:
+            continue
+        if cname not in keypoints:
+            out[name] = "not_extracted"
+        elif keypoints[cname] < FEW_FEATURES:
+            out[name] = f"few_features ({keypoints[cname]} keypoints)"
+        elif best[cname] < min_inliers:
+            out[name] = f"no_matches (best pair {best[cname]} verified matches)"
+        elif cname in elsewhere:
+            out[name] = f"other_model ({elsewhere[cname]} images)"
+        else:
+            out[name] = f"not_registered (best pair {best[cname]} verified matches)"
+    return out
+
+
+def camera_distortion(camera) -> tuple[np.ndarray, list[float] | None]:
+    """A COLMAP camera as (K ours (3, 3), OpenCV distortion coefficients (8) or None for a pinhole)."""
+    name = camera.model.name
+    if name not in MODEL_COEFFS:
+        raise ValueError(f"COLMAP camera model {name} has no OpenCV equivalent here")
+    K = np.array(camera.calibration_matrix(), float)
+    K[0, 2] -= 0.5  # COLMAP: the top-left pixel's centre is (0.5, 0.5); ours: (0, 0)
+    K[1, 2] -= 0.5
+    extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
+    coeffs = [0.0] * 8
+    for slot, value in zip(MODEL_COEFFS[name], extra):
+        coeffs[slot] = value
+    return K, (coeffs if any(coeffs) else None)
+
+
+def _bundle(rec, focal: bool, principal: bool, extra: bool, threads: int) -> float:
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = focal, principal, extra
+    ba.print_summary = False
+    try:
+        ba.ceres.solver_options.num_threads = threads
+    except AttributeError:
+        pass
+    pycolmap.bundle_adjustment(rec, ba)
+    return float(rec.compute_mean_reprojection_error())
+
+
+def _pp_ok(rec) -> bool:
+    return all(abs(c.principal_point_x - c.width / 2) <= PP_MAX_OFFSET * c.width
+               and abs(c.principal_point_y - c.height / 2) <= PP_MAX_OFFSET * c.height for c in rec.cameras.values())
+
+
+def choose_model(rec, cfg: SfmConfig) -> tuple[object, list[dict]]:
+    """The lens model by measurement: from the mapper's model (``sfm.camera_model``), bundle adjustment tries the
+    principal point refined, then OPENCV (k1 k2 p1 p2) where every camera has ``sfm.opencv_min_images`` photos;
+    a trial is kept when it lowers the mean reprojection error by ``sfm.model_min_gain`` (and the principal point
+    stays within ``PP_MAX_OFFSET`` of the centre). Returns (reconstruction, trials [{model, principal_point,
+    error_px, kept}])."""
+    import pycolmap
+
+    base_model = next(iter(rec.cameras.values())).model.name
+    err = _bundle(rec, True, False, True, cfg.threads)
+    trials = [{"model": base_model, "principal_point": False, "error_px": err, "kept": True}]
+    if cfg.camera_model != "auto":
+        return rec, trials
+    pp = False
+    trial = pycolmap.Reconstruction(rec)
+    e = _bundle(trial, True, True, True, cfg.threads)
+    keep = e <= err * (1 - cfg.model_min_gain) and _pp_ok(trial)
+    trials.append({"model": base_model, "principal_point": True, "error_px": e, "kept": keep})
+    if keep:
+        rec, err, pp = trial, e, True
+    per_camera = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            per_camera[im.camera_id] = per_camera.get(im.camera_id, 0) + 1
+    if min(per_camera.values()) >= cfg.opencv_min_images:
+        trial = pycolmap.Reconstruction(rec)
+        for cid, cam in trial.cameras.items():
+            K, coeffs = camera_distortion(cam)
+            k = coeffs or [0.0] * 8
+            new = pycolmap.Camera.create_from_model_name(cid, "OPENCV", float(K[0, 0]), cam.width, cam.height)
+            new.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, k[0], k[1], k[2], k[3]]
+            trial.cameras[cid] = new
+        e = _bundle(trial, True, pp, True, cfg.threads)
+        keep = e <= err * (1 - cfg.model_min_gain) and _pp_ok(trial)
+        trials.append({"model": "OPENCV", "principal_point": pp, "error_px": e, "kept": keep})
+        if keep:
+            rec, err = trial, e
+    return rec, trials
+
+
+def budget_s(cfg: SfmConfig, n: int) -> float:
+    """Seconds the stage gives COLMAP for ``n`` photos (``sfm.budget_base_s`` + ``sfm.budget_per_photo_s`` * n)."""
+    return cfg.budget_base_s + cfg.budget_per_photo_s * n
+
+
 def colmap(image_dir: Path, names: list[str], cfg: SfmConfig, seed: int, mask_dir: Path | None = None) -> dict:
     """Run COLMAP on ``names`` in ``image_dir``.
 
-    Returns {"cameras": {name: (K (3, 3) ours, c2w (4, 4) SfM frame)},
-    "points": (n, 3), "error": mean reprojection error px, "models": count}.
-    """
+    Returns {"cameras": {name: (K (3, 3) ours, c2w (4, 4) SfM frame, distortion (8) or None)},
+    "points": (n, 3), "error": mean reprojection error px, "models": count, "unregistered": {name: cause},
+    "cameras_model": [{camera, model, params, width, height, images}], "trials": [...], "matching": str,
+    "timings": {step: s}}."""
+    import threading
+    import time
+
     pycolmap = _require()
     pycolmap.set_random_seed(int(seed) % (2**31))
-    with tempfile.TemporaryDirectory(prefix="volsurf-sfm-") as tmp:
-        db = Path(tmp) / "database.db"
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "SIMPLE_PINHOLE"
-        if mask_dir is not None:
-            reader.mask_path = str(mask_dir)
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.num_threads, ext.use_gpu, ext.max_image_size = cfg.threads, False, cfg.max_image_size
-        ext.sift.max_num_features = cfg.max_features
-        pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
-        match = pycolmap.FeatureMatchingOptions()
-        match.num_threads, match.use_gpu = cfg.threads, False
-        if len(names) <= cfg.exhaustive_max:
-            pycolmap.match_exhaustive(db, matching_options=match, device=pycolmap.Device.cpu)
-        else:
-            pycolmap.match_sequential(db, matching_options=match, device=pycolmap.Device.cpu)
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads, opts.random_seed = cfg.threads, int(seed) % (2**31)
-        (Path(tmp) / "sparse").mkdir()
-        models = pycolmap.incremental_mapping(db, image_dir, Path(tmp) / "sparse", options=opts)
-    if not models:
-        return {"cameras": {}, "points": np.zeros((0, 3)), "error": None, "models": 0}
-    rec = max(models.values(), key=lambda r: r.num_reg_images())
-    cams = {}
+    try:
+        pycolmap.logging.minloglevel = 1  # warnings and errors only: they reach the row's ``warnings``
+    except AttributeError:
+        pass
+    token = pycolmap.CancellationToken()
+    timer = threading.Timer(budget_s(cfg, len(names)), token.cancel)
+    timer.daemon = True
+    timer.start()
+    timings = {}
+    try:
+        with tempfile.TemporaryDirectory(prefix="volsurf-sfm-") as tmp:
+            t0 = time.perf_counter()
+            folder, cnames, sizes = _stage_images([image_dir / n for n in names], Path(tmp))
+            db = Path(tmp) / "database.db"
+            ext = pycolmap.FeatureExtractionOptions()
+            ext.num_threads, ext.use_gpu, ext.max_image_size = cfg.threads, False, cfg.max_image_size
+            ext.sift.max_num_features = cfg.max_features
+            groups: dict[tuple[int, int], list[str]] = {}
+            for cname, name in cnames.items():
+                groups.setdefault(sizes[name], []).append(cname)
+            model = "SIMPLE_RADIAL" if cfg.camera_model == "auto" else cfg.camera_model
+            for size, group in sorted(groups.items()):  # one camera per distinct (upright) image size
+                reader = pycolmap.ImageReaderOptions()
+                reader.camera_model = model
+                if mask_dir is not None:
+                    reader.mask_path = str(mask_dir)
+                pycolmap.extract_features(db, folder, image_names=sorted(group), camera_mode=pycolmap.CameraMode.SINGLE,
+                                          reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu,
+                                          cancellation_token=token)
+            timings["extract_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            match = pycolmap.FeatureMatchingOptions()
+            match.num_threads, match.use_gpu = cfg.threads, False
+            if len(names) <= cfg.exhaustive_max:
+                matching = "exhaustive"
+                pycolmap.match_exhaustive(db, matching_options=match, device=pycolmap.Device.cpu,
+                                          cancellation_token=token)
+            else:
+                matching = f"retrieval (window {cfg.match_window}, {cfg.match_neighbours} neighbours)"
+                d = pycolmap.Database.open(str(db))
+                try:
+                    pairs = _retrieval_pairs(d, cfg.match_window, cfg.match_neighbours, int(seed) % (2**31))
+                finally:
+                    d.close()
+                pair_file = Path(tmp) / "pairs.txt"
+                pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+                imported = pycolmap.ImportedPairingOptions()
+                imported.match_list_path = pair_file
+                pycolmap.match_image_pairs(db, matching_options=match, pairing_options=imported,
+                                           device=pycolmap.Device.cpu, cancellation_token=token)
+                matching += f": {len(pairs)} pairs"
+            timings["match_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.num_threads, opts.random_seed = cfg.threads, int(seed) % (2**31)
+            (Path(tmp) / "sparse").mkdir()
+            models = pycolmap.incremental_mapping(db, folder, Path(tmp) / "sparse", options=opts,
+                                                  cancellation_token=token)
+            timings["map_s"] = time.perf_counter() - t0
+            if token.is_cancelled:
+                raise TimeoutError
+            if not models:
+                unreg = _causes(db, pycolmap.Reconstruction(), {}, cnames, opts.min_num_matches)
+                return {"cameras": {}, "points": np.zeros((0, 3)), "error": None, "models": 0,
+                        "unregistered": unreg, "cameras_model": [], "trials": [], "matching": matching,
+                        "timings": timings}
+            rec = max(models.values(), key=lambda r: r.num_reg_images())
+            unreg = _causes(db, rec, models, cnames, opts.min_num_matches)
+    finally:
+        timer.cancel()
+    t0 = time.perf_counter()
+    rec, trials = choose_model(rec, cfg)
+    timings["model_s"] = time.perf_counter() - t0
+    cams, per_camera = {}, {}
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        K = np.array(image.camera.calibration_matrix(), float)
-        K[0, 2] -= 0.5  # COLMAP: the top-left pixel's centre is (0.5, 0.5); ours: (0, 0)
-        K[1, 2] -= 0.5
+        K, coeffs = camera_distortion(image.camera)
         w2c = np.eye(4)
         w2c[:3] = np.array(image.cam_from_world().matrix(), float)
-        cams[image.name] = (K, np.linalg.inv(w2c))
+        cams[cnames[image.name]] = (K, np.linalg.inv(w2c), coeffs)
+        per_camera[image.camera_id] = per_camera.get(image.camera_id, 0) + 1
+    described = [{"camera": int(cid), "model": c.model.name, "params": [float(x) for x in c.params],
+                  "width": int(c.width), "height": int(c.height), "images": per_camera.get(cid, 0)}
+                 for cid, c in sorted(rec.cameras.items())]
     pts = np.array([p.xyz for p in rec.points3D.values()], float).reshape(-1, 3)
     error = float(rec.compute_mean_reprojection_error())
-    return {"cameras": cams, "points": pts, "error": error, "models": len(models)}
+    return {"cameras": cams, "points": pts, "error": error, "models": len(models), "unregistered": unreg,
+            "cameras_model": described, "trials": trials, "matching": matching, "timings": timings}
 
 
 # ------------------------------------------------------------------ frame
 def _inside(points: np.ndarray, views: list) -> tuple[np.ndarray, np.ndarray]:
-    """Per point: views that see it, and of those, views whose mask holds it (views: (K, c2w, mask) each)."""
+    """Per point: views that see it, and of those, views whose mask holds it (views: (K, c2w, mask) or
+    (K, c2w, mask, OpenCV distortion coefficients or None) each)."""
     from stages.geometry import cameras
+    from stages.photos import distort
 
     seen = np.zeros(len(points), np.int32)
     inside = np.zeros(len(points), np.int32)
-    for K, c2w, mask in views:
+    for view in views:
+        K, c2w, mask = view[:3]
         uv, z = cameras.project(points, K, c2w)
+        if len(view) > 3 and view[3] is not None:
+            f, c = np.array([K[0, 0], K[1, 1]]), np.array([K[0, 2], K[1, 2]])
+            uv = distort((uv - c) / f, view[3]) * f + c
         u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
         h, w = mask.shape
         ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
@@ -197,38 +482,87 @@ def to_views_frame(c2w: np.ndarray, centre: np.ndarray, scale: float) -> np.ndar
 
 
 # ------------------------------------------------------------------ stage
+#: Advice per cause of an unregistered photo, for ``sfm_failed``'s message.
+ADVICE = {
+    "not_extracted": "COLMAP could not read those photos (check the files)",
+    "few_features": "those photos show too little texture (light, focus, or a textured surface under the object)",
+    "no_matches": "those photos overlap no other photo enough (take photos between them)",
+    "other_model": "the photos fall into disconnected groups (take photos that join the passes)",
+    "not_registered": "those photos matched but could not be placed (more overlap between neighbouring photos)",
+}
+
+
+def failure_message(reg: int, n: int, cfg: SfmConfig, causes: dict[str, str]) -> str:
+    """``sfm_failed``'s message: the registered count, the causes COLMAP gave by count, the fix for the main one."""
+    counts: dict[str, int] = {}
+    for cause in causes.values():
+        key = cause.split(" ", 1)[0]
+        counts[key] = counts.get(key, 0) + 1
+    ranked = sorted(counts.items(), key=lambda kv: -kv[1])
+    parts = ", ".join(f"{k} {v}" for k, v in ranked) or "no cause recorded"
+    advice = ADVICE.get(ranked[0][0], "") if ranked else ""
+    return (f"{reg} of {n} images registered (< sfm.min_registered_share={cfg.min_registered_share}); unregistered: "
+            f"{parts}: {advice}; or give the scene cameras.json")
+
+
 def run(inp, cfg: SfmConfig, rng) -> StageResult:
 
     if not is_photo(inp):
         return StageResult(columns={"camera_source": "render"})
     if has_cameras(scene_dir(inp)):
         return StageResult(columns={"camera_source": "user"})
+    from stages.photos import orientation, read_photo_mask
+
     pycolmap = _require()
     per_image = view_masks(inp)
     images = [img for img, mask, _, _ in per_image if mask is not None]
-    masks = {img.name: art.read_mask(m) for img, m, _, _ in per_image if m is not None}
-    cols = {"camera_source": "sfm", "images": len(images), "colmap_version": str(getattr(pycolmap, "__version__", ""))}
+    rotated = sum(orientation(p) != 1 for p in images)
+    cols = {"camera_source": "sfm", "images": len(images), "photos_rotated": rotated,
+            "colmap_version": str(getattr(pycolmap, "__version__", "")), "sfm_budget_s": budget_s(cfg, len(images))}
     if len(images) < 2:
         raise Rejected("sfm_failed", f"{len(images)} masked images: structure from motion needs several",
                        {**cols, "registered": 0})
+    from PIL import Image, ImageOps
+
+    masks = {}
+    for img, m, _, _ in per_image:
+        if m is not None:
+            with Image.open(img) as im:
+                size = ImageOps.exif_transpose(im).size
+            masks[img.name] = read_photo_mask(m, img, (size[1], size[0]))
     image_dir = images[0].parent
     seed = int(rng.integers(0, 2**31 - 1))
     with tempfile.TemporaryDirectory(prefix="volsurf-sfm-masks-") as tmp:
         mask_dir = None
         if cfg.use_masks:
             mask_dir = Path(tmp)
-            for name, m in masks.items():
-                art.write_mask(mask_dir / f"{name}.png", m)
-        res = colmap(image_dir, [p.name for p in images], cfg, seed, mask_dir)
+            for img in images:
+                art.write_mask(mask_dir / f"{colmap_name(img)}.png", masks[img.name])
+        try:
+            res = colmap(image_dir, [p.name for p in images], cfg, seed, mask_dir)
+        except TimeoutError:
+            raise Rejected("sfm_timeout", f"COLMAP used its budget of {budget_s(cfg, len(images)):.0f} s for "
+                           f"{len(images)} photos: raise sfm.budget_per_photo_s (and runner.timeout_s), or lower "
+                           "sfm.max_features / sfm.exhaustive_max", {**cols, "registered": 0}) from None
     reg = len(res["cameras"])
+    unreg = res["unregistered"]
+    cams_model = res["cameras_model"]
+    kept = [t for t in res["trials"] if t["kept"]]
     cols.update(registered=reg, registered_share=reg / len(images), reprojection_error_px=res["error"],
-                points3d=len(res["points"]), models=res["models"])
+                points3d=len(res["points"]), models=res["models"], unregistered=len(unreg),
+                unregistered_photos=[f"{n}: {c}" for n, c in sorted(unreg.items())], cameras=len(cams_model),
+                camera_model=cams_model[0]["model"] if cams_model else None,
+                principal_point_refined=bool(kept and kept[-1]["principal_point"]),
+                camera_params=[c["params"] for c in cams_model],
+                model_trials=[f"{t['model']}{' +pp' if t['principal_point'] else ''}: {t['error_px']:.3f} px"
+                              f"{' (kept)' if t['kept'] else ''}" for t in res["trials"]],
+                matching=res["matching"])
     if reg < cfg.min_registered_share * len(images) or reg < 2:
-        raise Rejected("sfm_failed", f"{reg} of {len(images)} images registered (< sfm.min_registered_share="
-                       f"{cfg.min_registered_share}): give the scene cameras.json, or more overlapping, "
-                       "textured photos",
-                       cols)
-    views = [(K, c2w, masks[name]) for name, (K, c2w) in res["cameras"].items()]
+        raise Rejected("sfm_failed", failure_message(reg, len(images), cfg, unreg), cols)
+    if unreg:
+        warnings.warn(f"sfm: {len(unreg)} of {len(images)} photos not registered, left out of the views: "
+                      + "; ".join(f"{n}: {c}" for n, c in sorted(unreg.items())), stacklevel=1)
+    views = [(K, c2w, masks[name], coeffs) for name, (K, c2w, coeffs) in res["cameras"].items()]
     try:
         centre, scale, n_obj = views_frame(res["points"], views)
     except Rejected as exc:
@@ -240,9 +574,11 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
         if cam is None:
             out[img.name] = None
             continue
-        K, c2w = cam
+        K, c2w, coeffs = cam
         out[img.name] = {"K": K.ravel().tolist(), "c2w": to_views_frame(c2w, centre, scale).ravel().tolist(),
-                         "c2w_sfm": c2w.ravel().tolist()}
+                         "c2w_sfm": c2w.ravel().tolist(), "orientation": orientation(img)}
+        if coeffs is not None:
+            out[img.name]["distortion"] = coeffs
     return StageResult(columns=cols, artifacts={ARTIFACT: art.writer(art.write_json, out)})
 
 
