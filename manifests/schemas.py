@@ -25,6 +25,7 @@ COMMON_FIELDS = [
     pa.field("status", pa.string(), nullable=False),
     pa.field("reason", pa.string()),
     pa.field("error", pa.string()),
+    pa.field("warnings", pa.list_(pa.string())),
     pa.field("key", pa.string(), nullable=False),
     pa.field("parent_key", pa.string()),
     pa.field("stage_version", pa.int32(), nullable=False),

@@ -185,6 +185,7 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
             + f"; all stages {sum(t / n for t, n in sizes.values()) / 1e6:.2f} MB",
         ]
     lines += _sample_lines(samples)
+    lines += warning_lines(ds)
     lines += [
         "",
         "Browse every asset: open `index.html` in this folder (a static page, no server).",
@@ -244,3 +245,34 @@ def _save(img: Image.Image, path: Path) -> None:
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     mio.atomic_write_bytes(path, buf.getvalue())
+
+
+#: Rows whose warnings the card quotes (the first line of each), the rest counted.
+WARNINGS_QUOTED = 10
+
+
+def warning_lines(ds: Dataset) -> list[str]:
+    """The card's ``## Warnings`` section: rows with ``warnings`` per stage and status, the first few quoted."""
+    counts: collections.Counter = collections.Counter()
+    quoted = []
+    for st in ds.stages:
+        for a, r in sorted(ds.current_rows(st.name).items()):
+            if r.get("warnings"):
+                counts[(st.name, r["status"])] += 1
+                if len(quoted) < WARNINGS_QUOTED:
+                    first = r["warnings"].splitlines()[0][:160].replace("|", "/")
+                    quoted.append(f"| {st.name} | {a[:12]} | {r['status']} | {first} |")
+    if not counts:
+        return []
+    return [
+        "",
+        "## Warnings",
+        "",
+        "Rows with warnings (the `warnings` column): "
+        + ", ".join(f"{s} {status} {n}" for (s, status), n in sorted(counts.items())),
+        "",
+        "| stage | asset | status | first warning |",
+        "|---|---|---|---|",
+        *quoted,
+        "",
+    ]

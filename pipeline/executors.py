@@ -16,12 +16,14 @@ from __future__ import annotations
 import ctypes
 import multiprocessing as mp
 import os
+import re
 import resource
 import shutil
 import signal
 import tempfile
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -34,8 +36,11 @@ from stages.base import AssetInput, Rejected, StageFailure, artifact_path
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
 POLL_S = 0.05
-#: Characters of a worker's stderr kept on a failed row.
+#: Characters of a worker's stderr kept on a failed row, and of warnings (the stage's, then the stderr tail) on
+#: every row (``warnings``).
 STDERR_TAIL = 2000
+#: stderr lines not kept as warnings: glog INFO lines (COLMAP's progress), ``I[yyyy]mmdd hh:mm:ss ...``.
+_INFO_LINE = re.compile(r"^I\d{4,8} \d")
 
 
 @dataclass
@@ -63,6 +68,7 @@ class Outcome:
     tables: dict = field(default_factory=dict)
     duration_s: float = 0.0
     peak_rss_mb: float | None = None
+    warnings: list[str] | None = None
 
 
 def _reset_peak_rss() -> None:
@@ -95,6 +101,9 @@ def execute(task: Task) -> Outcome:
     _reset_peak_rss()
     t0 = time.perf_counter()
     out = Outcome(task_id=task.task_id, status="ok")
+    caught = warnings.catch_warnings(record=True)
+    seen = caught.__enter__()
+    warnings.simplefilter("always")
     try:
         stage = resolve_ref(task.stage_ref)
         result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
@@ -118,6 +127,11 @@ def execute(task: Task) -> Outcome:
     except Exception as exc:  # any other bug or tool error becomes a failed row
         tb = traceback.format_exc(limit=6)
         out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
+    finally:
+        caught.__exit__(None, None, None)
+    # a stage's own ``warnings`` column (ingest's) joins the common column, with what it warned
+    own = out.columns.pop("warnings", None) or []
+    out.warnings = add_warnings(list(own), [f"{w.category.__name__}: {w.message}" for w in seen])
     out.duration_s = time.perf_counter() - t0
     out.peak_rss_mb = _peak_rss_mb()
     return out
@@ -191,6 +205,24 @@ def _rss_mb(pid: int) -> float:
     except OSError:
         pass
     return 0.0
+
+
+def add_warnings(current: list[str] | None, more) -> list[str] | None:
+    """``current`` and ``more`` warnings (repeats once), at most ``STDERR_TAIL`` characters in all; None when none."""
+    items, size, cut = [], 0, 0
+    for w in dict.fromkeys([*(current or []), *(str(m) for m in more if m)]):
+        if size + len(w) > STDERR_TAIL:
+            cut += 1
+            continue
+        items.append(w)
+        size += len(w)
+    return items + ([f"... ({cut} more warnings cut)"] if cut else []) or None
+
+
+def stderr_warning(tail: str) -> list[str]:
+    """A worker's stderr tail as a warning (``stderr: ...``), glog INFO lines dropped; [] when nothing is left."""
+    lines = [line for line in tail.splitlines() if line.strip() and not _INFO_LINE.match(line)]
+    return ["stderr: " + "\n".join(lines)[-(STDERR_TAIL - 8):]] if lines else []
 
 
 def _tail(path: Path, offset: int) -> str:
@@ -281,8 +313,10 @@ class ProcessPool:
         tail = _tail(w.stderr, w.offset)
         if tail:
             error = f"{error}\nstderr tail:\n{tail}"
+        took = time.monotonic() - w.started
         return Outcome(
-            task_id=w.task.task_id, status="failed", reason=reason, error=error, duration_s=time.monotonic() - w.started
+            task_id=w.task.task_id, status="failed", reason=reason, error=error, duration_s=took,
+            warnings=add_warnings(None, stderr_warning(tail)),
         )
 
     def run(self, tasks):
@@ -306,6 +340,7 @@ class ProcessPool:
                         except (EOFError, OSError):
                             outcome = None
                         if outcome is not None:
+                            outcome.warnings = add_warnings(outcome.warnings, stderr_warning(_tail(w.stderr, w.offset)))
                             w.task, w.done = None, w.done + 1
                             replace = w.done >= self.max_tasks
                     if outcome is None and not w.proc.is_alive():

@@ -291,6 +291,7 @@ class Runner(Dataset):
             "status": outcome.status,
             "reason": outcome.reason,
             "error": outcome.error,
+            "warnings": outcome.warnings,
             "key": item.key,
             "parent_key": item.parent_key,
             "stage_version": st.version,

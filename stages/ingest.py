@@ -106,7 +106,6 @@ FIELDS = [
     pa.field("has_texture", pa.bool_()),
     pa.field("photos", pa.int32()),
     pa.field("source_file", pa.string()),
-    pa.field("warnings", pa.list_(pa.string())),
     pa.field("up_axis", pa.string()),
     pa.field("up_rotation", pa.list_(pa.float64(), 9)),
 ]

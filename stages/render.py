@@ -199,6 +199,8 @@ FIELDS = [
     pa.field("frame", pa.string()),
     pa.field("views_unregistered", pa.int32()),
     pa.field("views_mask_qa", pa.int32()),
+    pa.field("views_rotated", pa.int32()),
+    pa.field("views_undistorted", pa.int32()),
 ]
 
 VIEW_FIELDS = [
@@ -524,7 +526,7 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
     (position (p - center) * scale; K unchanged); cameras the sfm stage
     recovered are already in the scene's views frame (``stages.sfm``).
     Images without a camera (not registered by SfM) are left out."""
-    from stages.photos import has_cameras, scene_dir, view_masks
+    from stages.photos import adopt_view, has_cameras, scene_dir, view_masks
 
     src = scene_dir(inp)
     norm = inp.rows["normalize"]
@@ -536,7 +538,7 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
         cams, frame, camera_source = art.read_json(inp.path("sfm", "cameras.json")), FRAME_SFM, "sfm"
     else:
         cams, frame, camera_source = {}, None, None
-    artifacts, rows, bad, unregistered, sources = {}, [], 0, 0, set()
+    artifacts, rows, bad, unregistered, sources, turned = {}, [], 0, 0, set(), {"rotated": 0, "undistorted": 0}
     for i, (img_path, mask_path, mask_source, seg) in enumerate(view_masks(inp)):
         if mask_path is None:
             continue
@@ -544,8 +546,9 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
         if frame == FRAME_SFM and cam is None:
             unregistered += 1
             continue
-        img = art.read_image(img_path)
-        mask = art.read_mask(mask_path)
+        img, mask, photo = adopt_view(img_path, mask_path, cam)  # upright (EXIF); undistorted to pinhole K
+        turned["rotated"] += photo["orientation"] != 1
+        turned["undistorted"] += photo["undistorted"]
         name = f"{i:03d}"
         artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(img, cfg.png_compression))
         artifacts[f"masks/{name}.png"] = art.encoded(art.encode_mask(mask, cfg.png_compression))
@@ -599,6 +602,8 @@ def adopt_photos(inp, cfg: RenderConfig) -> StageResult:
         "frame": frame,
         "views_unregistered": unregistered,
         "views_mask_qa": sum(r["mask_qa"] is not None for r in rows),
+        "views_rotated": turned["rotated"],
+        "views_undistorted": turned["undistorted"],
     }
     if not rows:
         raise Rejected("no_photos", "no image has both a mask (masks/ or a segment.model) and a camera", cols)

@@ -45,7 +45,16 @@ import pyarrow as pa
 
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
-from stages.photos import CAMERAS_FILE, PROMPT_FILE, SEGMENTS, is_photo, photo_domain, scene_dir, scene_images
+from stages.photos import (
+    CAMERAS_FILE,
+    PROMPT_FILE,
+    SEGMENTS,
+    is_photo,
+    photo_domain,
+    read_photo,
+    scene_dir,
+    scene_images,
+)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -240,7 +249,7 @@ def run(inp, cfg: SegmentConfig, rng) -> StageResult:
     text = detector_text(prompt)
     artifacts, segs, empty = {}, {}, 0
     for img_path in todo:
-        image = art.read_image(img_path)
+        image = read_photo(img_path)  # upright (EXIF orientation): masks live in that frame
         out = segment_image(models, image, text, cfg.box_threshold)
         area = int(out["mask"].sum())
         empty += area == 0

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +30,7 @@ class ProbeConfig:
     crash: tuple = option((), "Ingest indices whose process dies.", significant=False)
     raise_: tuple = option((), "Ingest indices that raise.", significant=False)
     reject: tuple = option((), "Ingest indices that are rejected.", significant=False)
+    warn: tuple = option((), "Ingest indices that warn (warnings.warn) and write a line to stderr.", significant=False)
     views: int = option(3, "Rows of the probe_views table per asset.")
     actor: bool = option(False, "Declare the stage accelerated: a Ray run serves it from actors.", significant=False)
 
@@ -40,6 +43,9 @@ def run(inp, cfg: ProbeConfig, rng) -> StageResult:
     i = _index(inp)
     if cfg.sleep_s:
         time.sleep(cfg.sleep_s)
+    if i in cfg.warn:
+        warnings.warn(f"probe warns about asset {i}", stacklevel=1)
+        print(f"probe stderr line of asset {i}", file=sys.stderr, flush=True)
     if i in cfg.hang:
         while True:
             time.sleep(1)
