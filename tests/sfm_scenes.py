@@ -22,8 +22,9 @@ def noise_texture(size: int = 512, seed: int = 0) -> np.ndarray:
     return (out * 255).astype(np.uint8)
 
 
-def textured_object(seed: int = 0) -> list:
-    """Render pieces of a bumpy ellipsoid (diameter about 2) with a noise texture on spherical UVs."""
+def textured_object(seed: int = 0, mesh_file=None) -> list:
+    """Render pieces of a bumpy ellipsoid (diameter about 2) with a noise texture on spherical UVs; the mesh is
+    also written to ``mesh_file`` when given (the scene's ground truth)."""
     import trimesh
 
     m = trimesh.creation.icosphere(5)
@@ -33,6 +34,8 @@ def textured_object(seed: int = 0) -> list:
     v = d * (1 + bumps)[:, None] * np.array([1.0, 0.75, 0.6])
     uv = np.stack([np.arctan2(d[:, 1], d[:, 0]) / (2 * np.pi) + 0.5, np.arccos(np.clip(d[:, 2], -1, 1)) / np.pi], 1)
     mesh = trimesh.Trimesh(v, m.faces, process=False)
+    if mesh_file is not None:
+        mesh.export(mesh_file)
     return [(v, m.faces, {"kind": "image", "uv": uv, "image": noise_texture(1024, seed)}, mesh.vertex_normals)]
 
 
@@ -57,13 +60,15 @@ def distort_image(img: np.ndarray, mask: np.ndarray, K: np.ndarray, k1: float, p
 
 def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov: float = 40.0, distance: float = 2.6,
                k1: float = 0.0, portrait: tuple[int, ...] = (), exif_rotated: tuple[int, ...] = (),
-               seed: int = 0) -> dict:
-    """Write ``images/`` and ``masks/`` of a scene into ``folder``; returns {name: {"K", "c2w", "size"}} (true).
+               seed: int = 0, with_mesh: bool = False) -> dict:
+    """Write ``images/`` and ``masks/`` of a scene into ``folder`` (and ``mesh.obj`` with ``with_mesh``); returns
+    {name: {"K", "c2w", "size", "pinhole_mask"}}: the true cameras, and the mask a pinhole lens would give.
 
     ``size`` (width, height) of the landscape photos; the views in ``portrait`` are (height, width), and those in
     ``exif_rotated`` (portrait ones) are stored sideways as JPEG with EXIF orientation 6 (turn 90° clockwise to
     show), as phones do. ``fov`` is vertical for landscape photos (the portrait ones keep the same focal)."""
-    pieces = textured_object(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    pieces = textured_object(seed, folder / "mesh.obj" if with_mesh else None)
     light = render.sample_lighting(render.RenderConfig(), np.random.default_rng(0))
     w, h = size
     f = (h / 2) / np.tan(np.radians(fov) / 2)
@@ -87,6 +92,7 @@ def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov:
             cam = dict(position=pos, focal=np.zeros(3), c2w=c2w, fov_deg=fov_big, distance=distance, shift=(0, 0))
             rgb, mask, _ = renderers[key].render(cam, extent=2.5)
             K = np.array([[f, 0, (vw - 1) / 2], [0, f, (vh - 1) / 2], [0, 0, 1.0]])
+            pinhole_mask = mask[pad:pad + vh, pad:pad + vw]
             if k1:
                 rgb, mask = distort_image(rgb, mask, K, k1, pad)
             name = f"IMG_{i:03d}.jpg" if i in exif_rotated else f"IMG_{i:03d}.png"
@@ -99,7 +105,7 @@ def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov:
             else:
                 Image.fromarray(rgb).save(folder / "images" / name)
             mask_img.save(folder / "masks" / f"IMG_{i:03d}.png")
-            true[name] = {"K": K, "c2w": c2w, "size": (vw, vh)}
+            true[name] = {"K": K, "c2w": c2w, "size": (vw, vh), "pinhole_mask": pinhole_mask}
     finally:
         for r in renderers.values():
             r.close()

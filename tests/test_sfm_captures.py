@@ -1,0 +1,141 @@
+"""Photo scenes as people shoot them (issue 24): lens distortion, portrait and landscape photos in one scene,
+photos stored sideways with an EXIF orientation. The scenes are rendered here (``sfm_scenes``): a bumpy,
+noise-textured ellipsoid seen through a lens with radial distortion k1 = -0.15 (COLMAP's SIMPLE_RADIAL, OpenCV's
+k1), 400x300 photos, vertical field of view 40°."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import sfm_scenes
+from PIL import Image
+
+from stages import photos, sfm
+
+K1 = -0.15
+#: The issue's acceptance bounds: focal length within 1 %, mean reprojection error below 0.7 px.
+FOCAL_TOL = 0.01
+REPROJECTION_MAX_PX = 0.7
+#: Without a lens model the focal comes out this much off at least (measured: 8.1 %).
+PINHOLE_FOCAL_ERROR_MIN = 0.03
+#: Undistorted masks against the pinhole lens's: intersection over union at least this (distorted: below).
+MASK_IOU_MIN = 0.99
+#: SIFT features per photo in these tests (400x300 photos: a quarter of the default keeps matching fast).
+FEATURES = 2048
+STAGES_TO_RENDER = ("ingest", "watertight", "normalize", "metrics", "segment", "sfm", "render")
+
+
+def run_to_render(source, out, *overrides):
+    from pipeline.config import load_domain
+    from pipeline.registry import STAGES
+    from pipeline.runner import Runner, RunOptions
+
+    cfg = load_domain("food", STAGES, (f"sfm.max_features={FEATURES}", *overrides), str(source))
+    r = Runner(cfg, out, options=RunOptions(workers=0, quiet=True))
+    r.run([s.name for s in STAGES if s.name in STAGES_TO_RENDER])
+    return r
+
+
+def iou(a, b) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_lens_model_matches_colmap():
+    """photos.distort (numpy, what adoption resamples with) is COLMAP's OPENCV / FULL_OPENCV model."""
+    pycolmap = pytest.importorskip("pycolmap")
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.6, 0.6, (500, 2))
+    for model, coeffs in (("OPENCV", [-0.15, 0.03, 0.001, -0.002]),
+                          ("FULL_OPENCV", [-0.15, 0.03, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005])):
+        cam = pycolmap.Camera.create_from_model_name(1, model, 400.0, 400, 300)
+        cam.params = [410.0, 405.0, 200.5, 150.5, *coeffs]
+        ref = cam.img_from_cam(np.concatenate([xy, np.ones((len(xy), 1))], 1))
+        K = np.array([[410.0, 0, 200.0], [0, 405.0, 150.0], [0, 0, 1]])  # ours: COLMAP's centre minus 0.5
+        d = photos.distort(xy, photos.distortion_coeffs(coeffs))
+        ours = d * [410.0, 405.0] + [200.0, 150.0]
+        assert np.abs(ours + 0.5 - ref).max() < 1e-6
+
+
+def test_user_cameras_with_distortion_become_pinhole_views(tmp_path):
+    """cameras.json with ``distortion`` (OpenCV order): adoption undistorts photo and mask to the pinhole K, so
+    K + c2w describe the view; the masks then match the pinhole lens's."""
+    scene = tmp_path / "src" / "lens"
+    true = sfm_scenes.photograph(scene, views=8, k1=K1, with_mesh=True)
+    cams = {n: {"K": t["K"].ravel().tolist(), "c2w": t["c2w"].ravel().tolist(), "distortion": [K1]}
+            for n, t in true.items()}
+    (scene / "cameras.json").write_text(json.dumps(cams))
+    r = run_to_render(tmp_path / "src", tmp_path / "out")
+    row = next(iter(r.current_rows("render").values()))
+    assert (row["status"], row["views"], row["views_undistorted"]) == ("ok", 8, 8), row
+    for v in r.table_rows("render", "views"):
+        name = f"IMG_{v['view']:03d}.png"
+        adopted = np.asarray(Image.open(r.root / v["mask"])) > 0
+        given = np.asarray(Image.open(scene / "masks" / name)) > 0
+        assert iou(adopted, true[name]["pinhole_mask"]) >= MASK_IOU_MIN > iou(given, true[name]["pinhole_mask"])
+        assert np.allclose(v["K"], true[name]["K"].ravel())
+
+
+def test_undistortion_restores_the_pinhole_photo(tmp_path):
+    true = sfm_scenes.photograph(tmp_path, views=2, k1=K1)
+    for name, t in true.items():
+        img = photos.read_photo(tmp_path / "images" / name)
+        mask = np.asarray(Image.open(tmp_path / "masks" / name)) > 0
+        out, m = photos.undistort(img, mask, t["K"], photos.distortion_coeffs([K1]))
+        pin = t["pinhole_mask"]
+        assert iou(m, pin) >= MASK_IOU_MIN > iou(mask, pin)
+
+
+@pytest.fixture(scope="module")
+def distorted(tmp_path_factory):
+    pytest.importorskip("pycolmap")
+    folder = tmp_path_factory.mktemp("distorted")
+    return folder, sfm_scenes.photograph(folder, views=24, k1=K1)
+
+
+def test_distorted_scene_recovers_focal_and_reprojects_below_0_7_px(distorted):
+    folder, true = distorted
+    f_true = next(iter(true.values()))["K"][0, 0]
+    after = sfm.colmap(folder / "images", sorted(true), sfm.SfmConfig(max_features=FEATURES), 1)
+    before = sfm.colmap(folder / "images", sorted(true), sfm.SfmConfig(max_features=FEATURES, camera_model="SIMPLE_PINHOLE"),
+                        1)
+    figures = {}
+    for label, res in (("after", after), ("before", before)):
+        assert len(res["cameras"]) == len(true), (label, res["unregistered"])
+        f = np.mean([K[0, 0] for K, _, _ in res["cameras"].values()])
+        figures[label] = (f / f_true - 1, res["error"], res["cameras_model"][0]["model"])
+    print(f"distorted scene (k1={K1}): focal error and reprojection px, after {figures['after']}, "
+          f"before {figures['before']}")
+    assert abs(figures["after"][0]) <= FOCAL_TOL and figures["after"][1] < REPROJECTION_MAX_PX, figures
+    assert abs(figures["before"][0]) >= PINHOLE_FOCAL_ERROR_MIN and figures["before"][1] > figures["after"][1]
+    k = after["cameras_model"][0]["params"][3]
+    assert k == pytest.approx(K1, abs=0.02)  # the lens itself is recovered
+    assert next(iter(after["cameras"].values()))[2][0] == pytest.approx(k)  # and exported as OpenCV k1
+
+
+def test_mixed_orientations_and_exif_register_every_photo(tmp_path):
+    """20 photos, 4 of them portrait (2 of those stored sideways as JPEG with EXIF orientation 6): every photo
+    registers (one COLMAP camera per upright size), the views come out upright and undistorted, and no warning
+    about unregistered photos is raised. Through the runner: segment (user masks), sfm, render."""
+    pytest.importorskip("pycolmap")
+    portrait, rotated = (0, 5, 10, 15), (5, 15)
+    scene = tmp_path / "src" / "phone"
+    true = sfm_scenes.photograph(scene, views=20, k1=K1, portrait=portrait, exif_rotated=rotated, with_mesh=True)
+    with Image.open(scene / "images" / "IMG_005.jpg") as im:
+        assert im.size == (400, 300) and im.getexif()[photos.EXIF_ORIENTATION] == 6  # stored sideways
+    r = run_to_render(tmp_path / "src", tmp_path / "out")
+    row = next(iter(r.current_rows("sfm").values()))
+    assert row["status"] == "ok", row
+    assert (row["registered"], row["unregistered"], row["cameras"], row["photos_rotated"]) == (20, 0, 2, 2), row
+    assert row["unregistered_photos"] == [] and row["camera_model"] == "SIMPLE_RADIAL"
+    assert row["reprojection_error_px"] < REPROJECTION_MAX_PX
+    assert not any("not registered" in w for w in row["warnings"] or [])
+    ren = next(iter(r.current_rows("render").values()))
+    assert (ren["status"], ren["views"], ren["views_rotated"], ren["views_undistorted"]) == ("ok", 20, 2, 20), ren
+    views = {v["view"]: v for v in r.table_rows("render", "views")}
+    for i, v in views.items():
+        name = f"IMG_{i:03d}.jpg" if i in rotated else f"IMG_{i:03d}.png"
+        assert (v["width"], v["height"]) == true[name]["size"]  # upright
+        adopted = np.asarray(Image.open(r.root / v["mask"])) > 0
+        assert iou(adopted, true[name]["pinhole_mask"]) >= MASK_IOU_MIN - 0.01, name
