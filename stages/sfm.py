@@ -127,6 +127,12 @@ FEW_FEATURES = 100
 #: Retrieval vocabulary: visual words, and descriptors per image used to build and describe with it.
 VOCAB_WORDS = 256
 VOCAB_DESCRIPTORS = 1500
+VOCAB_ITERATIONS = 8
+
+
+def _nearest(x: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """Index of the nearest word per row of ``x`` (squared distances as |x|^2 - 2 x.w + |w|^2)."""
+    return np.argmin((words * words).sum(1)[None, :] - 2.0 * x @ words.T, axis=1)
 
 
 def colmap_name(img: Path) -> str:
@@ -163,21 +169,26 @@ def _retrieval_pairs(db, window: int, neighbours: int, seed: int) -> list[tuple[
     """Image pairs to match in a large scene: each photo with the ``window`` next in file-name order (a capture
     walks around the object) and with its ``neighbours`` most similar photos by a bag of visual words (tf-idf over
     a k-means vocabulary of the scene's own SIFT descriptors; it closes loops and joins passes)."""
-    from scipy.cluster.vq import kmeans2, vq
-
     images = sorted(db.read_all_images(), key=lambda im: im.name)
     names = [im.name for im in images]
     n = len(images)
     pairs = {(names[i], names[j]) for i in range(n) for j in range(i + 1, min(n, i + 1 + window))}
-    desc = [np.asarray(db.read_descriptors(im.image_id), np.float32)[:VOCAB_DESCRIPTORS] for im in images]
+    desc = [np.asarray(getattr(d, "data", d), np.float32)[:VOCAB_DESCRIPTORS]  # pycolmap 4: FeatureDescriptors
+            for d in (db.read_descriptors(im.image_id) for im in images)]
     pool = np.concatenate([d for d in desc if len(d)])
     rng = np.random.default_rng(seed)
+    words = pool[rng.choice(len(pool), min(len(pool), VOCAB_WORDS), replace=False)]
     sample = pool[rng.choice(len(pool), min(len(pool), 30 * VOCAB_WORDS), replace=False)]
-    words, _ = kmeans2(sample, VOCAB_WORDS, iter=8, minit="++", seed=seed)
-    hist = np.zeros((n, VOCAB_WORDS))
+    for _ in range(VOCAB_ITERATIONS):  # Lloyd's k-means on a sample, distances by matrix products
+        label = _nearest(sample, words)
+        for k in range(len(words)):
+            members = sample[label == k]
+            if len(members):
+                words[k] = members.mean(0)
+    hist = np.zeros((n, len(words)))
     for i, d in enumerate(desc):
         if len(d):
-            np.add.at(hist[i], vq(d, words)[0], 1.0)
+            np.add.at(hist[i], _nearest(d, words), 1.0)
     idf = np.log(n / np.maximum(1.0, (hist > 0).sum(0)))
     tfidf = hist * idf
     tfidf /= np.maximum(1e-12, np.linalg.norm(tfidf, axis=1, keepdims=True))
@@ -338,7 +349,7 @@ def colmap(image_dir: Path, names: list[str], cfg: SfmConfig, seed: int, mask_di
     timings = {}
     try:
         with tempfile.TemporaryDirectory(prefix="volsurf-sfm-") as tmp:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             folder, cnames, sizes = _stage_images([image_dir / n for n in names], Path(tmp))
             db = Path(tmp) / "database.db"
             ext = pycolmap.FeatureExtractionOptions()
@@ -356,8 +367,8 @@ def colmap(image_dir: Path, names: list[str], cfg: SfmConfig, seed: int, mask_di
                 pycolmap.extract_features(db, folder, image_names=sorted(group), camera_mode=pycolmap.CameraMode.SINGLE,
                                           reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu,
                                           cancellation_token=token)
-            timings["extract_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            timings["extract_s"], timings["extract_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
+            t0, c0 = time.perf_counter(), time.process_time()
             match = pycolmap.FeatureMatchingOptions()
             match.num_threads, match.use_gpu = cfg.threads, False
             if len(names) <= cfg.exhaustive_max:
@@ -378,14 +389,14 @@ def colmap(image_dir: Path, names: list[str], cfg: SfmConfig, seed: int, mask_di
                 pycolmap.match_image_pairs(db, matching_options=match, pairing_options=imported,
                                            device=pycolmap.Device.cpu, cancellation_token=token)
                 matching += f": {len(pairs)} pairs"
-            timings["match_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            timings["match_s"], timings["match_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
+            t0, c0 = time.perf_counter(), time.process_time()
             opts = pycolmap.IncrementalPipelineOptions()
             opts.num_threads, opts.random_seed = cfg.threads, int(seed) % (2**31)
             (Path(tmp) / "sparse").mkdir()
             models = pycolmap.incremental_mapping(db, folder, Path(tmp) / "sparse", options=opts,
                                                   cancellation_token=token)
-            timings["map_s"] = time.perf_counter() - t0
+            timings["map_s"], timings["map_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
             if token.is_cancelled:
                 raise TimeoutError
             if not models:
@@ -397,9 +408,9 @@ def colmap(image_dir: Path, names: list[str], cfg: SfmConfig, seed: int, mask_di
             unreg = _causes(db, rec, models, cnames, opts.min_num_matches)
     finally:
         timer.cancel()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rec, trials = choose_model(rec, cfg)
-    timings["model_s"] = time.perf_counter() - t0
+    timings["model_s"], timings["model_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     cams, per_camera = {}, {}
     for image in rec.images.values():
         if not image.has_pose:

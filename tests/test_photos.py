@@ -84,6 +84,7 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
 
 def test_photos_without_cameras_that_sfm_cannot_register_are_rejected(tmp_path):
     pytest.importorskip("pycolmap")
+    from stages import sfm
     make_scene(tmp_path / "src" / "soup", with_cameras=False)  # one flat colour: no features to match
     r = run(tmp_path / "src", tmp_path / "out", "reconstruct.n_min=5000")
     seg = next(iter(r.current_rows("segment").values()))
@@ -91,6 +92,10 @@ def test_photos_without_cameras_that_sfm_cannot_register_are_rejected(tmp_path):
     row = next(iter(r.current_rows("sfm").values()))
     assert (row["status"], row["reason"], row["images"]) == ("rejected", "sfm_failed", VIEWS)
     assert f"of {VIEWS} images registered" in row["error"] and "cameras.json" in row["error"]
+    # every photo accounted for, with COLMAP's cause, and the message names the main one and its fix
+    assert row["unregistered"] == VIEWS - row["registered"] == len(row["unregistered_photos"])
+    cause = row["unregistered_photos"][0].split(": ", 1)[1].split(" ")[0]
+    assert cause in sfm.ADVICE and f"unregistered: {cause}" in row["error"] and sfm.ADVICE[cause] in row["error"]
     assert r.current_rows("render") == {}
 
 

@@ -1,0 +1,92 @@
+"""Structure from motion at 50, 100 and 200 photos: does a scene fit the per-asset time limit?
+
+Renders a noise-textured object through a k1 = -0.15 lens (``tests/sfm_scenes.py``; 1280x960 photos by
+default, walking around it at two heights) and runs the sfm stage's COLMAP (``stages.sfm.colmap``, the default
+``SfmConfig``: 2 threads, 8192 SIFT features) on the first N photos, with the matching the stage picks (exhaustive
+up to ``sfm.exhaustive_max``, retrieval above) or a forced one. Prints wall and CPU seconds per step, the
+registered share, the reprojection error and the focal error, one JSON line per run and a table at the end.
+CPU seconds do not depend on what else loads the machine; wall seconds do (say the load with the figures).
+
+    python bench/sfm.py [--photos 50 100 200] [--size 1280x960] [--matching auto exhaustive retrieval]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import sfm_scenes  # noqa: E402
+
+from stages import sfm  # noqa: E402
+
+
+def cpu_s() -> float:
+    u = resource.getrusage(resource.RUSAGE_SELF)
+    return u.ru_utime + u.ru_stime
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--photos", type=int, nargs="+", default=[50, 100, 200])
+    ap.add_argument("--size", default="1280x960")
+    ap.add_argument("--matching", nargs="+", default=["auto"], choices=("auto", "exhaustive", "retrieval"))
+    ap.add_argument("--out", default=None, help="append the JSON lines here too")
+    args = ap.parse_args()
+    w, h = map(int, args.size.split("x"))
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="volsurf-bench-sfm-") as tmp:
+        folder = Path(tmp) / "scene"
+        t0 = time.perf_counter()
+        true = sfm_scenes.photograph(folder, views=max(args.photos), size=(w, h), k1=-0.15, distance=2.8)
+        print(f"rendered {len(true)} photos {w}x{h} in {time.perf_counter() - t0:.0f} s", flush=True)
+        names = sorted(true)
+        f_true = next(iter(true.values()))["K"][0, 0]
+        for n in args.photos:
+            # every n-th of the walk, so each subset goes round the object once
+            pick = [names[int(i)] for i in np.linspace(0, len(names), n, endpoint=False)]
+            for mode in args.matching:
+                cfg = sfm.SfmConfig()
+                if mode == "exhaustive":
+                    cfg = replace(cfg, exhaustive_max=10**6)
+                elif mode == "retrieval":
+                    cfg = replace(cfg, exhaustive_max=0)
+                load = os.getloadavg()[0]
+                c0, t0 = cpu_s(), time.perf_counter()
+                res = sfm.colmap(folder / "images", pick, cfg, 1)
+                wall, cpu = time.perf_counter() - t0, cpu_s() - c0
+                f = np.mean([K[0, 0] for K, _, _ in res["cameras"].values()]) if res["cameras"] else float("nan")
+                row = {"photos": n, "matching": res["matching"], "registered": len(res["cameras"]),
+                       "error_px": res["error"], "focal_error": float(f / f_true - 1), "wall_s": wall, "cpu_s": cpu,
+                       "budget_s": sfm.budget_s(cfg, n), "load_1min": load,
+                       "model": [t for t in res["trials"] if t["kept"]][-1]["model"] if res["trials"] else None,
+                       **{k: round(v, 1) for k, v in res["timings"].items()}}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                if args.out:
+                    with open(args.out, "a") as fh:
+                        fh.write(json.dumps(row) + "\n")
+    print("\n| photos | matching | registered | reprojection px | focal error | wall s | CPU s | budget s | "
+          "extract / match / map / model s | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['photos']} | {r['matching']} | {r['registered']}/{r['photos']} | {r['error_px']:.3f} | "
+              f"{r['focal_error']:+.2%} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['budget_s']:.0f} | "
+              f"{r.get('extract_s')} / {r.get('match_s')} / {r.get('map_s')} / {r.get('model_s')} | "
+              f"{r['load_1min']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
