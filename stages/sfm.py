@@ -1,11 +1,28 @@
 """Stage ``sfm``: cameras for photo scenes that come without ``cameras.json``.
 
-Structure from motion with COLMAP through ``pycolmap`` (CPU): SIFT feature
-extraction (one shared pinhole camera), exhaustive matching for small
-scenes (sequential above ``sfm.exhaustive_max`` images), incremental mapping;
-the model with the most registered images is kept. No lens distortion is
-modelled (our camera convention has none). Mesh assets and scenes with
-``cameras.json`` pass through (``camera_source = "render"`` or ``"user"``).
+Structure from motion with COLMAP through ``pycolmap`` (CPU), every photo
+accounted for (``docs/photos.md``):
+
+- photos are seen upright (EXIF orientation applied: a PNG copy of each
+  turned photo) and features are extracted with one camera per distinct
+  upright image size, so portrait and landscape photos of one phone both
+  register;
+- matching is exhaustive up to ``sfm.exhaustive_max`` photos; above, each
+  photo is matched with the ``sfm.match_window`` next in file-name order and
+  its ``sfm.match_neighbours`` most similar by a bag of visual words built
+  from the scene's own descriptors (retrieval), so pairs grow as n, not n²;
+- incremental mapping keeps the model with the most registered photos, all
+  within a time budget that follows the photo count (``sfm_timeout``);
+- the lens model is chosen by measurement (:func:`choose_model`):
+  ``SIMPLE_RADIAL``, then the principal point refined, then ``OPENCV``, each
+  kept when bundle adjustment lowers the reprojection error enough;
+- each photo that did not register gets the cause COLMAP's database and
+  models give (:func:`_causes`), in the row and in ``sfm_failed``'s message.
+
+Our camera convention (``K`` + ``c2w``) has no distortion: ``cameras.json``
+carries the lens as OpenCV coefficients (``distortion``) and the ``render``
+stage resamples each photo and its mask to the pinhole ``K``
+(``stages.photos.adopt_view``), so ``K`` + ``c2w`` describe the views exactly.
 
 Frames. COLMAP's world frame has an arbitrary origin, rotation and scale.
 Its cameras are converted to our convention (OpenCV, ``K`` with the
@@ -23,9 +40,10 @@ Rejection ``sfm_failed`` (with the registered count) when fewer than
 nothing. Images that do not register get no camera and are left out of the
 views (``render`` counts them).
 
-Artifact ``cameras.json``: per image file name ``K`` (9), ``c2w`` (16) in the
-views frame, ``c2w_sfm`` (16) in COLMAP's frame, or ``null`` when not
-registered.
+Artifact ``cameras.json``: per image file name ``K`` (9, the upright photo),
+``c2w`` (16) in the views frame, ``c2w_sfm`` (16) in COLMAP's frame,
+``orientation`` (EXIF), ``distortion`` (8 OpenCV coefficients; absent for a
+pinhole), or ``null`` when not registered.
 """
 
 from __future__ import annotations
@@ -67,7 +85,7 @@ class SfmConfig:
                                        "they lower the reprojection error), or a fixed COLMAP model.",
                                choices=("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"))
     opencv_min_images: int = option(40, "auto: OPENCV is tried where every camera has this many registered photos.")
-    model_min_gain: float = option(0.05, "auto: a richer lens model is kept when it lowers the mean reprojection "
+    model_min_gain: float = option(0.03, "auto: a richer lens model is kept when it lowers the mean reprojection "
                                          "error by this share.")
     budget_base_s: float = option(60.0, "COLMAP's time budget per scene: this, plus sfm.budget_per_photo_s per "
                                         "photo; past it the scene is rejected sfm_timeout.", significant=False)

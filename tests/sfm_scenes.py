@@ -60,13 +60,14 @@ def distort_image(img: np.ndarray, mask: np.ndarray, K: np.ndarray, k1: float, p
 
 def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov: float = 40.0, distance: float = 2.6,
                k1: float = 0.0, portrait: tuple[int, ...] = (), exif_rotated: tuple[int, ...] = (),
-               seed: int = 0, with_mesh: bool = False) -> dict:
+               seed: int = 0, with_mesh: bool = False, shift: tuple[int, int] = (0, 0)) -> dict:
     """Write ``images/`` and ``masks/`` of a scene into ``folder`` (and ``mesh.obj`` with ``with_mesh``); returns
     {name: {"K", "c2w", "size", "pinhole_mask"}}: the true cameras, and the mask a pinhole lens would give.
 
     ``size`` (width, height) of the landscape photos; the views in ``portrait`` are (height, width), and those in
     ``exif_rotated`` (portrait ones) are stored sideways as JPEG with EXIF orientation 6 (turn 90° clockwise to
-    show), as phones do. ``fov`` is vertical for landscape photos (the portrait ones keep the same focal)."""
+    show), as phones do. ``fov`` is vertical for landscape photos (the portrait ones keep the same focal).
+    ``shift`` (pixels, right and down) moves the principal point off the centre of every photo."""
     folder.mkdir(parents=True, exist_ok=True)
     pieces = textured_object(seed, folder / "mesh.obj" if with_mesh else None)
     light = render.sample_lighting(render.RenderConfig(), np.random.default_rng(0))
@@ -89,9 +90,9 @@ def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov:
             pos = distance * cameras.direction(az[i], el[i])
             c2w = cameras.look_at(pos, np.zeros(3), np.array([0, 0, 1.0]))
             fov_big = 2 * np.degrees(np.arctan((key[1] / 2) / f))
-            cam = dict(position=pos, focal=np.zeros(3), c2w=c2w, fov_deg=fov_big, distance=distance, shift=(0, 0))
+            cam = dict(position=pos, focal=np.zeros(3), c2w=c2w, fov_deg=fov_big, distance=distance, shift=shift)
             rgb, mask, _ = renderers[key].render(cam, extent=2.5)
-            K = np.array([[f, 0, (vw - 1) / 2], [0, f, (vh - 1) / 2], [0, 0, 1.0]])
+            K = np.array([[f, 0, (vw - 1) / 2 + shift[0]], [0, f, (vh - 1) / 2 + shift[1]], [0, 0, 1.0]])
             pinhole_mask = mask[pad:pad + vh, pad:pad + vw]
             if k1:
                 rgb, mask = distort_image(rgb, mask, K, k1, pad)

@@ -18,7 +18,7 @@ K1 = -0.15
 #: The issue's acceptance bounds: focal length within 1 %, mean reprojection error below 0.7 px.
 FOCAL_TOL = 0.01
 REPROJECTION_MAX_PX = 0.7
-#: Without a lens model the focal comes out this much off at least (measured: 8.1 %).
+#: Without a lens model the focal comes out this much off at least (measured: 9.0 %).
 PINHOLE_FOCAL_ERROR_MIN = 0.03
 #: Undistorted masks against the pinhole lens's: intersection over union at least this (distorted: below).
 MASK_IOU_MIN = 0.99
@@ -52,9 +52,8 @@ def test_lens_model_matches_colmap():
         cam = pycolmap.Camera.create_from_model_name(1, model, 400.0, 400, 300)
         cam.params = [410.0, 405.0, 200.5, 150.5, *coeffs]
         ref = cam.img_from_cam(np.concatenate([xy, np.ones((len(xy), 1))], 1))
-        K = np.array([[410.0, 0, 200.0], [0, 405.0, 150.0], [0, 0, 1]])  # ours: COLMAP's centre minus 0.5
         d = photos.distort(xy, photos.distortion_coeffs(coeffs))
-        ours = d * [410.0, 405.0] + [200.0, 150.0]
+        ours = d * [410.0, 405.0] + [200.0, 150.0]  # our K: COLMAP's principal point minus 0.5
         assert np.abs(ours + 0.5 - ref).max() < 1e-6
 
 
@@ -87,19 +86,25 @@ def test_undistortion_restores_the_pinhole_photo(tmp_path):
         assert iou(m, pin) >= MASK_IOU_MIN > iou(mask, pin)
 
 
-@pytest.fixture(scope="module")
-def distorted(tmp_path_factory):
+#: The distorted scene's principal point, pixels right and down of the centre (the issue's figurine had one).
+PP_SHIFT = (12, -9)
+#: Principal point recovered within this, pixels.
+PP_TOL_PX = 1.0
+
+
+def test_distorted_scene_recovers_focal_and_reprojects_below_0_7_px(tmp_path):
+    """24 photos through a k1 = -0.15 lens with an off-centre principal point: the lens model chosen by
+    measurement (SIMPLE_RADIAL, principal point refined, OPENCV tried and not kept: the lens has one coefficient)
+    recovers focal, k1 and principal point; without a lens model (before) the focal is 9 % off."""
     pytest.importorskip("pycolmap")
-    folder = tmp_path_factory.mktemp("distorted")
-    return folder, sfm_scenes.photograph(folder, views=24, k1=K1)
-
-
-def test_distorted_scene_recovers_focal_and_reprojects_below_0_7_px(distorted):
-    folder, true = distorted
-    f_true = next(iter(true.values()))["K"][0, 0]
-    after = sfm.colmap(folder / "images", sorted(true), sfm.SfmConfig(max_features=FEATURES), 1)
-    before = sfm.colmap(folder / "images", sorted(true), sfm.SfmConfig(max_features=FEATURES, camera_model="SIMPLE_PINHOLE"),
-                        1)
+    true = sfm_scenes.photograph(tmp_path, views=24, k1=K1, shift=PP_SHIFT)
+    folder = tmp_path
+    Kt = next(iter(true.values()))["K"]
+    f_true = Kt[0, 0]
+    names = sorted(true)
+    after = sfm.colmap(folder / "images", names, sfm.SfmConfig(max_features=FEATURES, opencv_min_images=20), 1)
+    pinhole = sfm.SfmConfig(max_features=FEATURES, camera_model="SIMPLE_PINHOLE")
+    before = sfm.colmap(folder / "images", names, pinhole, 1)
     figures = {}
     for label, res in (("after", after), ("before", before)):
         assert len(res["cameras"]) == len(true), (label, res["unregistered"])
@@ -111,7 +116,11 @@ def test_distorted_scene_recovers_focal_and_reprojects_below_0_7_px(distorted):
     assert abs(figures["before"][0]) >= PINHOLE_FOCAL_ERROR_MIN and figures["before"][1] > figures["after"][1]
     k = after["cameras_model"][0]["params"][3]
     assert k == pytest.approx(K1, abs=0.02)  # the lens itself is recovered
-    assert next(iter(after["cameras"].values()))[2][0] == pytest.approx(k)  # and exported as OpenCV k1
+    K, _, coeffs = next(iter(after["cameras"].values()))
+    assert coeffs[0] == pytest.approx(k) and not any(coeffs[1:])  # and exported as OpenCV k1
+    assert np.abs(K[:2, 2] - Kt[:2, 2]).max() <= PP_TOL_PX, (K, Kt)
+    trials = {(t["model"], t["principal_point"]): t["kept"] for t in after["trials"]}
+    assert trials == {("SIMPLE_RADIAL", False): True, ("SIMPLE_RADIAL", True): True, ("OPENCV", True): False}
 
 
 def test_mixed_orientations_and_exif_register_every_photo(tmp_path):
