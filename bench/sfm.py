@@ -32,6 +32,9 @@ import sfm_scenes  # noqa: E402
 
 from stages import sfm  # noqa: E402
 
+#: Vertical field of view of the photos, degrees.
+FOV = 40.0
+
 
 def cpu_s() -> float:
     u = resource.getrusage(resource.RUSAGE_SELF)
@@ -44,16 +47,20 @@ def main() -> None:
     ap.add_argument("--size", default="1280x960")
     ap.add_argument("--matching", nargs="+", default=["auto"], choices=("auto", "exhaustive", "retrieval"))
     ap.add_argument("--out", default=None, help="append the JSON lines here too")
+    ap.add_argument("--scene", default=None, help="render the photos here once and reuse them (else a temporary "
+                                                  "folder)")
     args = ap.parse_args()
     w, h = map(int, args.size.split("x"))
     rows = []
     with tempfile.TemporaryDirectory(prefix="volsurf-bench-sfm-") as tmp:
-        folder = Path(tmp) / "scene"
-        t0 = time.perf_counter()
-        true = sfm_scenes.photograph(folder, views=max(args.photos), size=(w, h), k1=-0.15, distance=2.8)
-        print(f"rendered {len(true)} photos {w}x{h} in {time.perf_counter() - t0:.0f} s", flush=True)
-        names = sorted(true)
-        f_true = next(iter(true.values()))["K"][0, 0]
+        folder = Path(args.scene or Path(tmp) / "scene")
+        views = max(args.photos)
+        f_true = (h / 2) / np.tan(np.radians(FOV) / 2)
+        if not (folder / "images").is_dir() or len(list((folder / "images").iterdir())) != views:
+            t0 = time.perf_counter()
+            sfm_scenes.photograph(folder, views=views, size=(w, h), fov=FOV, k1=-0.15, distance=2.8)
+            print(f"rendered {views} photos {w}x{h} in {time.perf_counter() - t0:.0f} s", flush=True)
+        names = sorted(p.name for p in (folder / "images").iterdir())
         for n in args.photos:
             # every n-th of the walk, so each subset goes round the object once
             pick = [names[int(i)] for i in np.linspace(0, len(names), n, endpoint=False)]

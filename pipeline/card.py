@@ -260,7 +260,7 @@ def warning_lines(ds: Dataset) -> list[str]:
             if r.get("warnings"):
                 counts[(st.name, r["status"])] += 1
                 if len(quoted) < WARNINGS_QUOTED:
-                    first = r["warnings"].splitlines()[0][:160].replace("|", "/")
+                    first = r["warnings"][0].splitlines()[0][:160].replace("|", "/")
                     quoted.append(f"| {st.name} | {a[:12]} | {r['status']} | {first} |")
     if not counts:
         return []

@@ -28,6 +28,11 @@ def test_ok_and_rejected_rows_carry_their_warnings(probe_preset, tmp_path, worke
         assert rows[0]["warnings"][1:] == ["stderr: probe stderr line of asset 0"], rows[0]  # its own task's only
     # the ingest rows, which warned nothing, have the column and no warnings
     assert all(row["warnings"] is None for row in r.current_rows("ingest").values())
+    # the card shows them
+    from pipeline.card import warning_lines
+
+    text = "\n".join(warning_lines(r))
+    assert "## Warnings" in text and "probe ok 1, probe rejected 1" in text and "probe warns about asset 2" in text
 
 
 def test_warnings_are_bounded_and_drop_glog_info_lines():
