@@ -65,7 +65,8 @@ def main() -> None:
             # every n-th of the walk, so each subset goes round the object once
             pick = [names[int(i)] for i in np.linspace(0, len(names), n, endpoint=False)]
             for mode in args.matching:
-                cfg = sfm.SfmConfig()
+                # no budget here: the figures say how long a scene takes; the budget it would get is printed
+                cfg = replace(sfm.SfmConfig(), budget_base_s=1e6)
                 if mode == "exhaustive":
                     cfg = replace(cfg, exhaustive_max=10**6)
                 elif mode == "retrieval":
@@ -77,7 +78,7 @@ def main() -> None:
                 f = np.mean([K[0, 0] for K, _, _ in res["cameras"].values()]) if res["cameras"] else float("nan")
                 row = {"photos": n, "matching": res["matching"], "registered": len(res["cameras"]),
                        "error_px": res["error"], "focal_error": float(f / f_true - 1), "wall_s": wall, "cpu_s": cpu,
-                       "budget_s": sfm.budget_s(cfg, n), "load_1min": load,
+                       "budget_s": sfm.budget_s(sfm.SfmConfig(), n), "load_1min": load,
                        "model": [t for t in res["trials"] if t["kept"]][-1]["model"] if res["trials"] else None,
                        **{k: round(v, 1) for k, v in res["timings"].items()}}
                 rows.append(row)

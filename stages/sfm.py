@@ -424,6 +424,8 @@ def colmap(image_dir: Path, names: list[str], cfg: SfmConfig, seed: int, mask_di
                         "timings": timings}
             rec = max(models.values(), key=lambda r: r.num_reg_images())
             unreg = _causes(db, rec, models, cnames, opts.min_num_matches)
+    except InterruptedError as exc:  # pycolmap raises this when the token cancels a step
+        raise TimeoutError(str(exc)) from exc
     finally:
         timer.cancel()
     t0, c0 = time.perf_counter(), time.process_time()
@@ -618,7 +620,7 @@ def preflight(cfg: SfmConfig) -> dict:
 
 STAGE = Stage(
     name="sfm",
-    version=1,
+    version=2,
     needs="segment",
     config=SfmConfig,
     fields=FIELDS,

@@ -148,3 +148,18 @@ def test_mixed_orientations_and_exif_register_every_photo(tmp_path):
         assert (v["width"], v["height"]) == true[name]["size"]  # upright
         adopted = np.asarray(Image.open(r.root / v["mask"])) > 0
         assert iou(adopted, true[name]["pinhole_mask"]) >= MASK_IOU_MIN - 0.01, name
+
+
+def test_a_scene_past_its_budget_stops(tmp_path):
+    """COLMAP is cancelled at the scene's budget (the stage rejects it ``sfm_timeout``), not left to the runner's
+    kill."""
+    import time
+
+    pytest.importorskip("pycolmap")
+    true = sfm_scenes.photograph(tmp_path, views=12)
+    cfg = sfm.SfmConfig(budget_base_s=0.2, budget_per_photo_s=0.0)
+    t0 = time.perf_counter()
+    with pytest.raises(TimeoutError):
+        sfm.colmap(tmp_path / "images", sorted(true), cfg, 1)
+    assert time.perf_counter() - t0 < 30
+    assert sfm.budget_s(sfm.SfmConfig(), 200) < 900  # 200 photos fit the default runner.timeout_s
