@@ -184,13 +184,19 @@ def adopt_view(image: Path, mask: Path, cam: dict | None):
     """A photo and its mask as a view: upright (EXIF), undistorted when ``cam`` brings ``distortion``.
 
     Returns (image (H, W, 3) uint8, mask (H, W) bool, record) with record
-    {"orientation": EXIF value, "undistorted": bool}."""
+    {"orientation": EXIF value, "undistorted": bool}. A mask of another size or a bad ``distortion`` field:
+    rejected ``bad_photo``."""
+    from stages.base import Rejected
+
     img = read_photo(image)
     m = read_photo_mask(mask, image, img.shape[:2])
     if m.shape != img.shape[:2]:
-        raise ValueError(f"mask {mask.name} is {m.shape[1]}x{m.shape[0]}, photo {image.name} "
-                         f"{img.shape[1]}x{img.shape[0]} (upright): give masks the photo's size")
-    coeffs = distortion_coeffs(cam.get("distortion")) if isinstance(cam, dict) and "K" in cam else None
+        raise Rejected("bad_photo", f"mask {mask.name} is {m.shape[1]}x{m.shape[0]}, photo {image.name} "
+                       f"{img.shape[1]}x{img.shape[0]} (upright): give masks the photo's size")
+    try:
+        coeffs = distortion_coeffs(cam.get("distortion")) if isinstance(cam, dict) and "K" in cam else None
+    except (TypeError, ValueError) as exc:
+        raise Rejected("bad_photo", f"cameras.json {image.name}: {exc}") from None
     if coeffs is not None:
         img, m = undistort(img, m, cam["K"], coeffs)
     return img, m, {"orientation": orientation(image), "undistorted": coeffs is not None}
