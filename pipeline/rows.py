@@ -64,6 +64,7 @@ class RowWriter:
             "status": outcome.status,
             "reason": outcome.reason,
             "error": outcome.error,
+            "warnings": outcome.warnings,
             "key": item.key,
             "parent_key": item.parent_key,
             "stage_version": st.version,

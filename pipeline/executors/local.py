@@ -16,7 +16,7 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-from pipeline.executors.base import STDERR_TAIL, Outcome, Task, execute, share_threads
+from pipeline.executors.base import STDERR_TAIL, Outcome, Task, add_warnings, execute, share_threads, stderr_warning
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
 POLL_S = 0.05
@@ -172,8 +172,14 @@ class ProcessPool:
         tail = _tail(w.stderr, w.offset)
         if tail:
             error = f"{error}\nstderr tail:\n{tail}"
+        took = time.monotonic() - w.started
         return Outcome(
-            task_id=w.task.task_id, status="failed", reason=reason, error=error, duration_s=time.monotonic() - w.started
+            task_id=w.task.task_id,
+            status="failed",
+            reason=reason,
+            error=error,
+            duration_s=took,
+            warnings=add_warnings(None, stderr_warning(tail)),
         )
 
     def run(self, tasks):
@@ -199,6 +205,7 @@ class ProcessPool:
                         except (EOFError, OSError):
                             outcome = None
                         if outcome is not None:
+                            outcome.warnings = add_warnings(outcome.warnings, stderr_warning(_tail(w.stderr, w.offset)))
                             w.task, w.done = None, w.done + 1
                             replace = w.done >= self.max_tasks
                     if outcome is None and not w.proc.is_alive():

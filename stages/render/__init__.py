@@ -211,6 +211,8 @@ FIELDS = [
     pa.field("frame", pa.string()),
     pa.field("views_unregistered", pa.int32()),
     pa.field("views_mask_qa", pa.int32()),
+    pa.field("views_rotated", pa.int32()),
+    pa.field("views_undistorted", pa.int32()),
 ]
 
 VIEW_FIELDS = [

@@ -8,7 +8,7 @@ import numpy as np
 from stages import artifacts as art
 from stages.base import Rejected, StageResult
 from stages.geometry import cameras
-from stages.photos import has_cameras, scene_dir, view_masks
+from stages.photos import adopt_view, has_cameras, scene_dir, view_masks
 from stages.render.renderer import up_rotation
 from stages.render.views import mask_qa, view_flags
 
@@ -34,7 +34,7 @@ def adopt_photos(inp, cfg) -> StageResult:
         cams, frame, camera_source = art.read_json(inp.path("sfm", art.CAMERAS_FILE)), FRAME_SFM, "sfm"
     else:
         cams, frame, camera_source = {}, None, None
-    artifacts, rows, bad, unregistered, sources = {}, [], 0, 0, set()
+    artifacts, rows, bad, unregistered, sources, turned = {}, [], 0, 0, set(), {"rotated": 0, "undistorted": 0}
     for i, (img_path, mask_path, mask_source, seg) in enumerate(view_masks(inp)):
         if mask_path is None:
             continue
@@ -42,8 +42,9 @@ def adopt_photos(inp, cfg) -> StageResult:
         if frame == FRAME_SFM and cam is None:
             unregistered += 1
             continue
-        img = art.read_image(img_path)
-        mask = art.read_mask(mask_path)
+        img, mask, photo = adopt_view(img_path, mask_path, cam)  # upright (EXIF); undistorted to pinhole K
+        turned["rotated"] += photo["orientation"] != 1
+        turned["undistorted"] += photo["undistorted"]
         name = f"{i:03d}"
         artifacts[f"images/{name}.png"] = art.encoded(art.encode_png(img, cfg.png_compression))
         artifacts[f"masks/{name}.png"] = art.encoded(art.encode_mask(mask, cfg.png_compression))
@@ -97,6 +98,8 @@ def adopt_photos(inp, cfg) -> StageResult:
         "frame": frame,
         "views_unregistered": unregistered,
         "views_mask_qa": sum(r["mask_qa"] is not None for r in rows),
+        "views_rotated": turned["rotated"],
+        "views_undistorted": turned["undistorted"],
     }
     if not rows:
         raise Rejected("no_photos", "no image has both a mask (masks/ or a segment.model) and a camera", cols)
