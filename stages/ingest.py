@@ -28,7 +28,6 @@ never decoded or replaced.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import tempfile
@@ -55,6 +54,7 @@ from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_i
 )
 from stages.sources.checked import CheckedFiles
 from stages.sources.sidecars import shown_name
+from stages.sources.textures import texture_problem
 
 MESH_ARTIFACT = art.MESH_ARTIFACT
 SOURCE_DIR = art.SOURCE_DIR
@@ -217,7 +217,7 @@ class _Reader:
             raise FileNotFoundError(f"{rel!r} was left out")
         data = self.raw(rel)
         if os.path.splitext(rel)[1].lower() in self.images:
-            problem = _texture_problem(data, self.cfg.max_texture_pixels)
+            problem = texture_problem(data, self.cfg.max_texture_pixels)
             if problem is not None:
                 self.dropped.add(rel)
                 self.warnings.append(f"texture {shown_name(rel)}: {problem}; left out (the asset is untextured)")
@@ -237,36 +237,6 @@ class _Reader:
         if sorted(self.digests) != sorted(names):
             raise RuntimeError(f"{art.SOURCE_DIGESTS} written before the files it lists")
         art.write_json(out, dict(sorted(self.digests.items())))
-
-
-#: Most a compressed image can expand (deflate's limit, 1032:1; JPEG's is lower): a header declaring more
-#: pixel bytes than this times the file's size lies (a truncated file or a decompression bomb).
-MAX_COMPRESSION = 1032
-
-
-def _texture_problem(data: bytes, max_pixels: int) -> str | None:
-    """Why an image must not be used (over the pixel budget by its header, or not decodable), or None."""
-    from PIL import Image, ImageFile
-
-    ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated image is an error, not black pixels
-    Image.MAX_IMAGE_PIXELS = None  # the budget below is ours, checked before any pixel is decoded
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            w, h = im.size
-            if w * h > max_pixels:
-                return f"{w} x {h} pixels by its header, over ingest.max_texture_pixels={max_pixels}"
-            bits = 1 if im.mode == "1" else 8 * len(im.getbands())
-            if w * h * bits / 8 > MAX_COMPRESSION * len(data):
-                return (
-                    f"its header declares {w} x {h} pixels in {len(data)} bytes, more than any compression "
-                    "holds (a truncated file or a decompression bomb)"
-                )
-            im.load()
-    except Exception as exc:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError...
-        return f"cannot be decoded ({type(exc).__name__}: {str(exc)[:200]})"
-    finally:
-        Image.MAX_IMAGE_PIXELS = max_pixels // 2  # PIL refuses at twice this: images decoded elsewhere too
-    return None
 
 
 def _texture_kind(geometries) -> str:
