@@ -16,6 +16,18 @@ Baselines run in the same command:
   $MANIFOLDPLUS) on the same meshes, with its volume error, when present.
 
     python bench/geometry.py [--quick] [--acceptance]
+    python bench/geometry.py --kits [--mc2m] [--cached] [--peers [--peers-sample N]]
+
+``--kits`` (issue 20): per kit (``gameassets/`` and each folder of
+``objaverse_like/``) the yield, reasons, label error against the
+definition's Monte-Carlo volume, calibration of ``volume_uncertainty`` and
+seconds, then the leave-one-kit-out table of every threshold and the list of
+still-rejected assets with the measured property behind each reason
+(``bench/kits.py``). ``--mc2m`` adds the plain 2M-point reference per ok
+asset (slow: minutes per kit); ``--cached`` re-reports the last run's rows
+whatever the code; ``--peers`` runs point-cloud-utils' Manifold, mesh2sdf +
+marching cubes and pymeshfix on the same assets (bench-only extras: ``pip
+install point-cloud-utils mesh2sdf pymeshfix``).
 
 ``--acceptance``: each game asset labelled ok against the issue's plain
 Monte-Carlo estimate (2M uniform points over the bounding box, libigl's
@@ -175,7 +187,37 @@ def acceptance(meshes: dict, tmp: Path, n: int = 2_000_000) -> None:
     print(f"  largest |V/MC - 1|: {worst:.3%}")
 
 
+def kits_main() -> None:
+    from bench import kits as K
+    from stages.metrics import MetricsConfig
+
+    found = K.kits()
+    if not found:
+        print(f"(no kits under {K.SHARED}: set VOLSURF_SHARED_MESHES)")
+        return
+    defaults = {
+        "max_sheet_share": watertight.WatertightConfig().max_sheet_share,
+        "max_rel_diff": MetricsConfig().max_rel_diff,
+    }
+    print(f"kits: {', '.join(f'{k} ({len(v)})' for k, v in found.items())}")
+    t0 = time.perf_counter()
+    rs = K.rows(found, with_reference="--mc2m" in sys.argv, any_key="--cached" in sys.argv)
+    print(f"rows in {time.perf_counter() - t0:.0f} s (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    K.report(rs, defaults)
+    K.rejected(rs, defaults)
+    if "--peers" in sys.argv:
+        # --peers-sample N: the first N assets of each kit (by name) for a bounded run
+        n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
+        sample = {k: v[:n] for k, v in found.items()} if n else found
+        print(f"\npeers on {sum(len(v) for v in sample.values())} assets")
+        prs = K.peer_rows(sample)
+        K.peer_table(prs, rs, defaults)
+
+
 def main() -> None:
+    if "--kits" in sys.argv:
+        kits_main()
+        return
     quick = "--quick" in sys.argv
     meshes: dict[str, trimesh.Trimesh] = {}
     if SHARED.is_dir():

@@ -36,9 +36,12 @@ class ExportConfig:
     group_by: str = option("", "Trainer-table column whose values never straddle splits (e.g. family); "
                            "empty: per asset.")
     shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
+    max_label_uncertainty: float = option(
+        1.0, "Leave out assets whose volume_uncertainty or area_uncertainty (relative) exceeds this; 1: keep all."
+    )
 
     def __post_init__(self):
-        check_config(self, "export", shard_mb=(1e-3, None))
+        check_config(self, "export", shard_mb=(1e-3, None), max_label_uncertainty=(0.0, None))
         try:
             splits.check_shares(self.shares)
         except splits.SplitError as exc:
@@ -61,6 +64,7 @@ FROM_STAGES = (
     ("metrics", "ray_method", "ray_method"), ("metrics", "watertight_tier", "watertight_tier"),
     ("metrics", "bodies", "bodies"), ("metrics", "overlapping", "overlapping"), ("metrics", "thin_shell", "thin_shell"),
     ("metrics", "source_winding_consistent", "source_winding_consistent"), ("metrics", "sphericity", "sphericity"),
+    ("metrics", "volume_uncertainty", "volume_uncertainty"), ("metrics", "area_uncertainty", "area_uncertainty"),
 )
 _FIELDS = {st.name: {f.name: f for f in st.fields} for st in STAGES}
 
@@ -93,6 +97,14 @@ SCHEMA = pa.schema(
 )
 _STAGE_OF = {name: stage for stage, _, name in FROM_STAGES}
 _COLUMN_OF = {name: col for _, col, name in FROM_STAGES}
+
+
+def _too_uncertain(metrics_row: dict, limit: float) -> bool:
+    """A label whose stated uncertainty exceeds ``limit`` (rows without one pass only at the default 1)."""
+    u = [metrics_row.get("volume_uncertainty"), metrics_row.get("area_uncertainty")]
+    if any(x is None for x in u):
+        return limit < 1.0
+    return max(u) > limit
 
 
 def assign_splits(rows: list[dict], cfg: ExportConfig) -> None:
@@ -140,6 +152,8 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
         rc = cur["reconstruct"][asset_id]
         f = cur.get("features", {}).get(asset_id)
         if require_features and f is None:
+            continue
+        if _too_uncertain(m, cfg.max_label_uncertainty):
             continue
         vs = sorted(views.get(asset_id, []), key=lambda x: x["view"])
         rows = {"ingest": i, "metrics": m, "normalize": n}

@@ -21,14 +21,20 @@ asset is rejected ``crosscheck_mismatch``; ``crosscheck_undefined`` remains
 for a source with no ray estimate and no winding-number estimate.
 
 Area: the label is the area of the closed solid's boundary, closing
-surfaces (filled holes, floors) included. Rays do not check area; what can
-go wrong is output surface *on* the source that is larger than the source
-faces it stands for (a sheet doubled into a slab, a bumpy remesh). So the
-output area farther than ``closing_distance`` from the source is set aside
-as closing, and the rest is compared with the source area less its sheets
-and internal faces: above ``1 + max_area_gain`` the asset is rejected
-``area_mismatch``. United parts (internal faces removed) and closed floors
-are never rejected by it.
+surfaces (filled holes, floors) included. The output area farther than
+``closing_distance`` from the source is set aside as closing, and the rest
+is compared with the source area less its sheets and internal faces.
+
+Uncertainty (relative, columns ``volume_uncertainty`` and
+``area_uncertainty``): 0 for the ``closed`` tier (the input's own solid is
+the definition). Otherwise the volume's is the Monte-Carlo check against the
+definition, ``(|V_gwn - V| + 2 se) / V`` (after the ``repair`` tier too, beside
+the rays), and the area's is the on-source excess ``max(0, A (1 - closing) -
+A_bounding) / A`` (a sheet doubled into a slab, a bumpy remesh) plus two
+standard errors of the sampled closing share. The former
+``area_mismatch`` rejection is retired: that excess is the area's stated
+uncertainty, which the export can filter
+(``export.max_label_uncertainty``).
 """
 
 from __future__ import annotations
@@ -52,6 +58,8 @@ from stages.watertight import ARTIFACT as WATERTIGHT_ARTIFACT
 MAX_INVALID_SHARE = 0.5
 #: Mean thickness 2V/A (normalized units) under which a mesh is flagged thin.
 THIN_SHELL_THICKNESS = 0.02
+#: Standard errors of the Monte-Carlo check added to its measured difference in the stated uncertainty.
+UNCERTAINTY_SIGMAS = 2.0
 
 
 @dataclass(frozen=True)
@@ -64,23 +72,19 @@ class MetricsConfig:
         significant=False,
         choices=("auto", "embree", "triangle"),
     )
-    max_area_gain: float = option(
-        0.10,
-        "Reject area_mismatch when the watertight area on the source exceeds "
-        "the source's bounding faces by more than this share.",
-    )
     gwn_points: int = option(
-        50_000, "Points of the Monte-Carlo winding-number cross-check (solid_method winding, or no ray estimate)."
+        50_000, "Points of the Monte-Carlo winding-number check against the definition (every tier but closed, "
+        "or no ray estimate)."
     )
     closing_distance: float = option(
         0.01,
         "Output surface farther than this (normalized units) from the source "
-        "is closing surface, left out of area_mismatch.",
+        "is closing surface, left out of the area check (area_uncertainty).",
     )
     area_samples: int = option(20_000, "Output surface points sampled to measure its closing share.")
 
     def __post_init__(self):
-        check_config(self, "metrics", max_rel_diff=(0.0, None), ray_grid=(2, 10_000), max_area_gain=(0.0, None))
+        check_config(self, "metrics", max_rel_diff=(0.0, None), ray_grid=(2, 10_000))
 
 
 FIELDS = [
@@ -114,6 +118,8 @@ FIELDS = [
     pa.field("watertight_tier", pa.string()),
     pa.field("solid_method", pa.string()),
     pa.field("surface_distance", pa.float64()),
+    pa.field("volume_uncertainty", pa.float64()),
+    pa.field("area_uncertainty", pa.float64()),
 ]
 
 
@@ -182,26 +188,33 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
             ray_invalid_share=invalid,
             volume_ray=vray,
         )
-    if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
+    checked = wt.get("solid_method") == "winding" or wt.get("tier") == "repair"
+    if checked and wt.get("definition_volume") is not None:
+        # the watertight stage checked its output against the definition: the same estimate, normalized
+        vg, se = wt["definition_volume"] * scale**3, wt["definition_stderr"] * scale**3
+        cols.update(volume_gwn=vg, volume_gwn_stderr=se)
+        if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
+            cols.update(ray_method="gwn", volume_ray=vg)
+            vray = vg
+    elif checked or vray is None or naxes < 2:
         ref = trimesh.Trimesh(vn, f, process=False)
-        # the watertight row says whether any open part was flipped or any face is a sheet
+        # the watertight row says whether any open part was flipped or any face is a sheet (the remesh
+        # tier measured both; after the repair tier the whole definition is applied)
+        rep = wt.get("tier") == "repair"
         osrc, _ = winding.oriented_source(
-            src.vertices, src.faces, sheets=bool(wt.get("sheet_area")), orient=wt.get("parts_flipped") != 0
+            src.vertices,
+            src.faces,
+            sheets=rep or bool(wt.get("sheet_area")),
+            orient=rep or wt.get("parts_flipped") != 0,
         )
         vg, se = winding.monte_carlo_volume(osrc.vertices, osrc.faces, cfg.gwn_points, rng, reference=ref)
-        cols.update(volume_gwn=vg, volume_gwn_stderr=se, ray_method="gwn", volume_ray=vg)
-        vray = vg
+        cols.update(volume_gwn=vg, volume_gwn_stderr=se)
+        if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
+            cols.update(ray_method="gwn", volume_ray=vg)
+            vray = vg
     if vray is None:
         raise Rejected(
             "crosscheck_undefined", f"{3 - naxes} of 3 axes have most rays through holes ({method} count)", cols
-        )
-    cols["volume_rel_diff"] = abs(vray - volume) / volume
-    if cols["volume_rel_diff"] > cfg.max_rel_diff:
-        raise Rejected(
-            "crosscheck_mismatch",
-            f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} "
-            f"({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})",
-            cols,
         )
     # area: closing surface (far from the source) aside, the rest against the source's bounding faces
     pts, _ = trimesh.sample.sample_surface(
@@ -216,11 +229,31 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
         area_source_bounding=bounding,
         area_on_source_ratio=area * (1.0 - closing) / bounding if bounding > 0 else None,
     )
-    if cols["area_on_source_ratio"] is not None and cols["area_on_source_ratio"] > 1.0 + cfg.max_area_gain:
+    closed = wt.get("tier") == "closed"
+    # the stated uncertainty (relative): the closed tier is the definition itself (the input's own solid,
+    # united); otherwise the check against the definition, its difference plus its sampling error
+    if closed:
+        cols["volume_uncertainty"] = 0.0
+    elif cols.get("volume_gwn") is not None:
+        gap = abs(cols["volume_gwn"] - volume)
+        cols["volume_uncertainty"] = (gap + UNCERTAINTY_SIGMAS * cols["volume_gwn_stderr"]) / volume
+    else:
+        cols["volume_uncertainty"] = abs(vray - volume) / volume
+    # area: the output surface on the source in excess of the source faces it stands for, plus the sampling
+    # error of the closing share (the closing surface itself has no independent reference)
+    if closed or bounding <= 0:
+        cols["area_uncertainty"] = 0.0 if closed else None
+    else:
+        # only an excess counts: faces of the source inside the solid (united parts) are rightly not on it
+        cols["area_uncertainty"] = max(0.0, area * (1.0 - closing) - bounding) / area + UNCERTAINTY_SIGMAS * math.sqrt(
+            max(closing * (1.0 - closing), 1.0 / cfg.area_samples) / cfg.area_samples
+        )
+    cols["volume_rel_diff"] = abs(vray - volume) / volume
+    if cols["volume_rel_diff"] > cfg.max_rel_diff:
         raise Rejected(
-            "area_mismatch",
-            f"watertight area on the source {area * (1 - closing):.6g} is "
-            f"{cols['area_on_source_ratio']:.3f}x the source's bounding faces",
+            "crosscheck_mismatch",
+            f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} "
+            f"({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})",
             cols,
         )
     return StageResult(columns=cols)

@@ -18,8 +18,10 @@ wins:
     each open part is oriented, faces are classified by the winding number
     on their two sides (bounding, sheet, internal), sheets follow
     ``watertight.sheets`` (``drop``: no volume, recorded as ``sheet_area``;
-    ``reject``), and marching cubes of the ``w > 1/2`` region, its level on
-    the bounding faces, is united with the closed bodies. ``remesh_sign =
+    ``reject``; with ``drop``, an asset whose sheets carry more than
+    ``watertight.max_sheet_share`` of the area is rejected ``sheets``), and
+    marching cubes of the ``w > 1/2`` region, its level on the bounding
+    faces, is united with the closed bodies. ``remesh_sign =
     "parity"`` is the earlier ray-parity vote (``stages.geometry.remesh``),
     kept for comparison.
 ``manifoldplus``
@@ -68,6 +70,13 @@ LOST_SHARE = 0.01
 SHEET_REJECT_SHARE = 0.01
 #: Surface points sampled each way for the two-sided input/output distance.
 DISTANCE_SAMPLES = 20_000
+#: Tiers whose output is checked against the definition (the winding-number solid of the oriented
+#: source, sheets aside): ``closed`` is the definition itself.
+DEFINITION_CHECKED = ("repair", "remesh")
+#: Standard errors of the check allowed before its difference counts.
+DEFINITION_SIGMAS = 3.0
+#: Seed of the check's own generator.
+DEFINITION_SEED = 20
 
 
 @dataclass(frozen=True)
@@ -105,6 +114,20 @@ class WatertightConfig:
         "'drop' (no volume, area recorded) or 'reject'.",
         choices=("drop", "reject"),
     )
+    max_definition_error: float = option(
+        0.005,
+        "A repair or remesh output farther than this (relative, beyond 3 standard errors) from the definition's "
+        "Monte-Carlo volume fails: repair falls to the next tier, remesh is refined.",
+    )
+    definition_points: int = option(50_000, "Monte-Carlo points of the check against the definition.")
+    remesh_refine_resolution: int = option(
+        384, "Finest grid a refinement may reach (the bound on the work of refining a remesh that misses the solid)."
+    )
+    max_sheet_share: float = option(
+        0.5,
+        "Reject 'sheets' when single-sided sheets carry more than this share of the source area (the solid is "
+        "then a minor part of what the images show); default chosen leave-one-kit-out (docs/geometry.md).",
+    )
     manifoldplus_bin: str = option("manifold", "ManifoldPlus executable (tier 'manifoldplus').", significant=False)
     manifoldplus_depth: int = option(8, "ManifoldPlus octree depth.")
     ray_backend: str = option(
@@ -123,6 +146,10 @@ class WatertightConfig:
             remesh_max_resolution=(8, 4096),
             remesh_min_cells_across=(0.0, None),
             max_surface_distance=(0.0, 1.0),
+            max_sheet_share=(0.0, 1.0),
+            max_definition_error=(0.0, 1.0),
+            definition_points=(100, 100_000_000),
+            remesh_refine_resolution=(8, 4096),
             manifoldplus_depth=(1, 16),
         )
         unknown = [t for t in self.tiers if t not in TIERS]
@@ -159,6 +186,9 @@ FIELDS = [
     pa.field("surface_distance_src", pa.float64()),
     pa.field("surface_distance_max_src", pa.float64()),
     pa.field("remesh_resolution", pa.int32()),
+    pa.field("refinements", pa.int32()),
+    pa.field("definition_volume", pa.float64()),
+    pa.field("definition_stderr", pa.float64()),
     pa.field("tier_seconds", pa.float64()),
 ]
 
@@ -217,12 +247,13 @@ class NoSolid(TierFailed):
     """The input bounds no volume at all (no point has winding number above 1/2)."""
 
 
-def tier_remesh(v, f, cfg, rng):
+def tier_remesh(v, f, cfg, rng, fill: bool = True):
     if cfg.remesh_sign == "parity":
         return _remesh_parity(v, f, cfg, rng)
     # no debris dropped: small open parts are classified like the rest (a
-    # decal is a sheet, a small open box still bounds its volume)
-    asm = repair.assemble(v, f, repair=True, debris_area_share=0.0)
+    # decal is a sheet, a small open box still bounds its volume); ``fill``
+    # False: no hole fan-filled, every open part left to the winding field
+    asm = repair.assemble(v, f, repair=True, debris_area_share=0.0, fill=fill)
     closed = [b.mesh for b in asm.solids] + ([b.mesh for b in asm.cavities] if cfg.cavities == "keep" else [])
     info = {
         "solid_method": "winding",
@@ -230,6 +261,7 @@ def tier_remesh(v, f, cfg, rng):
         "parts_flipped": 0,
         "sheet_area": 0.0,
         "internal_area": 0.0,
+        "fan_filled": bool(asm.holes_filled),
     }
     if not asm.open:
         out, base = _finish(asm, cfg)
@@ -379,6 +411,67 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, rng, tol: float, n:
     return float(d.mean()), float(d.max()), lost, float(np.median(db))
 
 
+def _attempt(name, v, f, cfg, rng, src, diag, fill=True):
+    """One tier on the source: (output, info, problem or "", distances, TierFailed or None)."""
+    try:
+        out, info = tier_remesh(v, f, cfg, rng, fill=fill) if name == "remesh" else TIER_FUNCS[name](v, f, cfg, rng)
+    except TierFailed as exc:
+        return None, None, "", None, exc
+    problem = verify(out)
+    dist = None
+    if not problem:
+        # sheets bound nothing: only the faces that should bound the solid can be lost
+        check = info.pop("check_surface", None)
+        if check is None or len(check.faces) == 0:
+            check = src
+        dist = surface_distance(check, out, rng, cfg.max_surface_distance * diag)
+        lost, stray = dist[2], dist[3]
+        if lost > LOST_SHARE:
+            problem = (
+                f"misses {lost:.1%} of the input surface (farther than "
+                "watertight.max_surface_distance, outside the output)"
+            )
+        elif stray > cfg.max_surface_distance * diag:
+            problem = f"strays from the input (median output-to-input distance {stray / diag:.2%} of the diagonal)"
+    return out, info, problem, dist, None
+
+
+def _refined(cfg):
+    """The remesh settings one refinement finer (twice the cells), or None past
+    ``watertight.remesh_refine_resolution`` (the bound on the work)."""
+    from dataclasses import replace
+
+    if cfg.remesh_max_resolution >= cfg.remesh_refine_resolution:
+        return None
+    return replace(
+        cfg,
+        remesh_resolution=min(2 * cfg.remesh_resolution, cfg.remesh_refine_resolution),
+        remesh_max_resolution=min(2 * cfg.remesh_max_resolution, cfg.remesh_refine_resolution),
+    )
+
+
+def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int) -> tuple[float, float]:
+    """The definition's volume with ``out`` as control variate, and its standard error (source units).
+
+    The definition is the solid where the generalized winding number of the
+    oriented source, sheets set aside, exceeds 1/2 (``winding.oriented_source``);
+    ``n`` uniform points over the union of the two boxes, from a generator of
+    its own (``DEFINITION_SEED``: the stage's stream is not moved). The remesh
+    tier's row says whether any part was flipped or any face is a sheet; after
+    the repair tier the whole definition is applied. ``defs`` caches the oriented
+    source per such choice.
+    """
+    if "sheet_area" in info:
+        key = (bool(info.get("sheet_area")), info.get("parts_flipped") != 0)
+    else:
+        key = (True, True)
+    if key not in defs:
+        defs[key] = winding.oriented_source(v, f, sheets=key[0], orient=key[1])[0]
+    osrc = defs[key]
+    gen = np.random.default_rng(DEFINITION_SEED)
+    return winding.monte_carlo_volume(osrc.vertices, osrc.faces, n, gen, reference=out)
+
+
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:
     v, f = art.read_mesh(inp.artifact("ingest", MESH_ARTIFACT))
     for t in cfg.tiers:
@@ -399,36 +492,51 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
     out = info = dist = None
     no_solid = False
     diag = float(np.linalg.norm(src.extents)) or 1.0
+    defs: dict = {}
+    refinements = 0
     for name in cfg.tiers:
         tried.append(name)
         t0 = time.perf_counter()
-        try:
-            out, info = TIER_FUNCS[name](v, f, cfg, rng)
-        except TierFailed as exc:
-            reasons.append(f"{name}: {exc}")
-            no_solid = no_solid or isinstance(exc, NoSolid)
+        tcfg, fill = cfg, True
+        while True:
+            out, info, problem, dist, failed = _attempt(name, v, f, tcfg, rng, src, diag, fill)
+            if failed is not None:
+                reasons.append(f"{name}: {failed}")
+                no_solid = no_solid or isinstance(failed, NoSolid)
+                break
+            if not problem and name in DEFINITION_CHECKED:
+                dv, dse = definition_check(v, f, out, info, defs, tcfg.definition_points)
+                info["definition"] = (dv, dse)
+                gap = abs(dv - float(out.volume)) - DEFINITION_SIGMAS * dse
+                if gap > cfg.max_definition_error * float(out.volume):
+                    if name == "remesh" and fill and info.get("fan_filled"):
+                        # a fan over a hole made a solid the winding number does not see (a sheet's
+                        # whole rim, a warped loop): the next method leaves every hole to the field
+                        fill = False
+                        refinements += 1
+                        continue
+                    finer = _refined(tcfg) if name == "remesh" else None
+                    if finer is not None:  # the grid failed to represent the solid: refine within the bound
+                        tcfg = finer
+                        refinements += 1
+                        continue
+                    if name != "remesh":  # a closing that is not the definition's solid: the next tier
+                        vo_ = float(out.volume)
+                        problem = (
+                            f"differs from the winding-number solid by {(dv - vo_) / vo_:+.2%} "
+                            f"(+- {dse / vo_:.2%}, watertight.max_definition_error = "
+                            f"{cfg.max_definition_error:.1%})"
+                        )
+            break
+        if failed is not None:
             continue
-        problem = verify(out)
-        if not problem:
-            # sheets bound nothing: only the faces that should bound the solid can be lost
-            check = info.pop("check_surface", None)
-            if check is None or len(check.faces) == 0:
-                check = src
-            dist = surface_distance(check, out, rng, cfg.max_surface_distance * diag)
-            lost, stray = dist[2], dist[3]
-            if lost > LOST_SHARE:
-                problem = (
-                    f"misses {lost:.1%} of the input surface (farther than "
-                    "watertight.max_surface_distance, outside the output)"
-                )
-            elif stray > cfg.max_surface_distance * diag:
-                problem = f"strays from the input (median output-to-input distance {stray / diag:.2%} of the diagonal)"
         if problem:
             reasons.append(f"{name}: output {problem}")
             out = None
             continue
         cols["tier_seconds"] = time.perf_counter() - t0
         break
+    cols["refinements"] = refinements
     cols["tiers_tried"] = tried
     if out is None:
         if _flat(probe):
@@ -451,6 +559,14 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
             "no volume (watertight.sheets = 'reject')",
             cols,
         )
+    if cols["sheet_area_share"] > cfg.max_sheet_share:
+        raise Rejected(
+            "sheets",
+            f"sheet_area_share {cols['sheet_area_share']:.1%}: single-sided sheets carry more of the surface "
+            f"than watertight.max_sheet_share = {cfg.max_sheet_share:.0%}, so the solid is a minor part of what "
+            "the images show (raise watertight.max_sheet_share to label it anyway)",
+            cols,
+        )
     if _flat(out):
         raise Rejected("flat", f"mean thickness 2V/A below {FLAT_REL} of the diagonal", cols)
     mean_d, max_d = dist[0], dist[1]
@@ -467,6 +583,8 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
         surface_distance_src=mean_d,
         surface_distance_max_src=max_d,
         remesh_resolution=info.get("remesh_resolution"),
+        definition_volume=info["definition"][0] if "definition" in info else None,
+        definition_stderr=info["definition"][1] if "definition" in info else None,
     )
     vo = np.asarray(out.vertices, np.float64)
     fo = np.asarray(out.faces, np.int64)

@@ -276,12 +276,14 @@ def _copy_assembly(asm: Assembly) -> Assembly:
     return replace(asm, solids=bodies(asm.solids), cavities=bodies(asm.cavities), open=bodies(asm.open))
 
 
-def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01) -> Assembly:
+def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01,
+             fill: bool = True) -> Assembly:
     """``_assemble``, cached for ``repair`` True: a repaired assembly that dropped
     no debris at share ``s`` is the one at any share up to ``s`` (no open body is
-    smaller). The caller gets copies of the bodies, free to modify."""
-    if not repair:
-        return _assemble(vertices, faces, repair, debris_area_share)
+    smaller). The caller gets copies of the bodies, free to modify. ``fill``
+    False: no hole is fan-filled (open bodies stay open)."""
+    if not repair or not fill:
+        return _assemble(vertices, faces, repair, debris_area_share, fill)
     key = _content_key(vertices, faces)
     hit = _assemble_cache.get(key)
     share, cached = hit if hit is not None else (None, None)
@@ -292,7 +294,8 @@ def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_
     return asm
 
 
-def _assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01) -> Assembly:
+def _assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01,
+              fill: bool = True) -> Assembly:
     """Split into bodies and classify them as solids, cavities or open.
 
     Parameters
@@ -319,7 +322,7 @@ def _assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area
         for b in parts:
             if not b.is_winding_consistent:
                 trimesh.repair.fix_winding(b)
-        if parts and not all(b.is_watertight for b in parts):
+        if fill and parts and not all(b.is_watertight for b in parts):
             joined = trimesh.util.concatenate(parts)
             joined.merge_vertices()
             # a rim through a pinched vertex can chain into an open path, whose

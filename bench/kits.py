@@ -1,0 +1,508 @@
+"""Per-kit yield, reasons and label error; leave-one-kit-out threshold choice (issue 20).
+
+A *kit* is a folder of the shared meshes: ``gameassets/`` and each
+subfolder of ``objaverse_like/``. Every asset runs watertight -> normalize ->
+metrics once, with the rejections that a threshold decides *measured but not
+applied* (the thresholds are set wide open), so every threshold can then be
+swept offline on the recorded rows. Each ok label is compared with the
+definition's own Monte-Carlo estimate: 2M uniform points over the bounding
+box, libigl's winding number of the ingest mesh, oriented and less its
+sheets (``winding.oriented_source``), with its standard error.
+
+Leave-one-kit-out: for each kit, a threshold is chosen on the *other* kits
+(the most permissive value whose ok labels all lie within 1% of the
+reference), and the yield that value gives on the held-out kit is reported.
+
+Used by ``bench/geometry.py --kits``; ``rows()`` is cached in ``out/`` keyed
+by the code's content, so a re-run only re-sweeps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from stages import artifacts as art  # noqa: E402
+from stages import metrics, normalize, watertight  # noqa: E402
+from stages.base import AssetInput, Rejected  # noqa: E402
+from stages.geometry import winding  # noqa: E402
+from stages.ingest import MESH_ARTIFACT  # noqa: E402
+
+#: The shared meshes: ../shared/meshes beside the repository, or $VOLSURF_SHARED_MESHES.
+SHARED = Path(os.environ.get("VOLSURF_SHARED_MESHES", ROOT.parent / "shared" / "meshes"))
+KIT_ROOTS = ("gameassets", "objaverse_like")
+SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+#: Monte-Carlo points of the reference (the issue's 2M), in chunks.
+MC_POINTS = 2_000_000
+MC_CHUNK = 250_000
+#: Points of the control-variate reference computed for every ok asset (fast; the 2M plain one is --mc2m).
+CV_POINTS = 50_000
+#: The label-error bound of the acceptance: an ok label more than this off the reference is wrong.
+LABEL_TOL = 0.01
+CACHE = ROOT / "out" / "bench_kits.json"
+#: The references, keyed by the asset's bytes and REFERENCE_VERSION (bump it when
+#: ``winding.oriented_source`` or the sheet classification changes).
+REFERENCE_VERSION = 1
+REF_CACHE = ROOT / "out" / "bench_kits_reference.json"
+
+
+def kits(shared: Path = SHARED) -> dict[str, list[Path]]:
+    """{kit: asset paths}: a kit root's own files form one kit, each subfolder another."""
+    out: dict[str, list[Path]] = {}
+    for root in KIT_ROOTS:
+        base = shared / root
+        if not base.is_dir():
+            continue
+        own = sorted(p for p in base.iterdir() if p.is_file() and p.suffix.lower() in SUFFIXES)
+        if own:
+            out[root] = own
+        for sub in sorted(p for p in base.iterdir() if p.is_dir()):
+            files = sorted(p for p in sub.rglob("*") if p.suffix.lower() in SUFFIXES)
+            if files:
+                out[f"{root}/{sub.name}"] = files
+    return out
+
+
+def load(path: Path) -> trimesh.Trimesh | None:
+    """The ingest stage's merge: every triangle geometry in world frame, concatenated."""
+    scene = trimesh.load(path, force="scene", process=False)
+    meshes = [g for g in scene.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)]
+    return trimesh.util.concatenate(meshes) if meshes else None
+
+
+def open_configs():
+    """The stage configs with every threshold-decided rejection measured but not applied."""
+    return (
+        watertight.WatertightConfig(**_open_wt()),
+        normalize.NormalizeConfig(),
+        metrics.MetricsConfig(**_open_metrics()),
+    )
+
+
+def _open_wt() -> dict:
+    names = {f for f in watertight.WatertightConfig.__dataclass_fields__}
+    return {"max_sheet_share": 1.0} if "max_sheet_share" in names else {}
+
+
+def _open_metrics() -> dict:
+    names = {f for f in metrics.MetricsConfig.__dataclass_fields__}
+    return {"max_rel_diff": 1e9} if "max_rel_diff" in names else {}
+
+
+def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
+    """watertight -> normalize -> metrics on ``mesh``: seconds per stage, outcome, the rows."""
+    rng = np.random.default_rng(seed)
+    d = {"ingest": tmp / "ingest"}
+    d["ingest"].mkdir(parents=True, exist_ok=True)
+    art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+    rows: dict = {"ingest": {"bodies": None}}
+    cfgs = cfgs or (watertight.WatertightConfig(), normalize.NormalizeConfig(), metrics.MetricsConfig())
+    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}}
+    for name, mod, cfg in (("watertight", watertight, cfgs[0]), ("normalize", normalize, cfgs[1]),
+                           ("metrics", metrics, cfgs[2])):
+        t0 = time.perf_counter()
+        try:
+            res = mod.run(AssetInput("b", dict(rows), dict(d)), cfg, rng)
+        except Rejected as exc:
+            out["seconds"][name] = time.perf_counter() - t0
+            out["outcome"] = f"{name}: {exc.reason}"
+            out["reason"] = exc.reason
+            out["message"] = exc.message
+            out[name] = _plain(exc.columns)
+            return out
+        out["seconds"][name] = time.perf_counter() - t0
+        d[name] = tmp / name
+        d[name].mkdir(exist_ok=True)
+        for fname, writer in res.artifacts.items():
+            writer(d[name] / fname)
+        rows[name] = res.columns
+        out[name] = _plain(res.columns)
+    v, f = art.read_mesh(d["watertight"] / watertight.ARTIFACT)
+    out.update(reference_cv(mesh, trimesh.Trimesh(v, f, process=False)))
+    return out
+
+
+def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS, seed: int = 3) -> dict:
+    """The definition's volume with the output as control variate: the output's
+    volume plus the sampled difference of the two indicators (``n`` uniform
+    points over the union of the boxes), so its standard error is that of the
+    (small) region where they disagree; at the same points, the difference with
+    the source's sheets kept (how much the label depends on setting them aside)."""
+    osrc, _ = winding.oriented_source(mesh.vertices, mesh.faces, sheets=True)
+    full, _ = winding.oriented_source(mesh.vertices, mesh.faces, sheets=False)
+    lo = np.minimum(full.bounds[0], out.bounds[0])
+    hi = np.maximum(full.bounds[1], out.bounds[1])
+    box = float(np.prod(hi - lo))
+    q = np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
+    w_out = winding.gwn(out.vertices, out.faces, q) > winding.INSIDE
+    x = (winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).astype(float) - w_out
+    res = {"cv_volume": float(out.volume) + box * float(x.mean()),
+           "cv_stderr": box * float(x.std(ddof=1)) / np.sqrt(n)}
+    if len(full.faces) != len(osrc.faces):
+        y = (winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).astype(float) - w_out
+        res["cv_volume_with_sheets"] = float(out.volume) + box * float(y.mean())
+    else:
+        res["cv_volume_with_sheets"] = res["cv_volume"]
+    return res
+
+
+def _plain(cols: dict) -> dict:
+    out = {}
+    for k, v in cols.items():
+        if isinstance(v, (np.floating, np.integer, np.bool_)):
+            v = v.item()
+        elif isinstance(v, np.ndarray):
+            v = v.tolist()
+        if isinstance(v, (int, float, str, bool, list, tuple)) or v is None:
+            out[k] = v
+    return out
+
+
+def reference(mesh: trimesh.Trimesh, n: int = MC_POINTS, seed: int = 2) -> dict:
+    """The definition's volume by plain Monte Carlo: ``n`` uniform points over
+    the bounding box, the winding number of the oriented source less its
+    sheets (and, at the same points, with its sheets kept: how much the label
+    depends on setting them aside)."""
+    osrc, _ = winding.oriented_source(mesh.vertices, mesh.faces, sheets=True)
+    full, _ = winding.oriented_source(mesh.vertices, mesh.faces, sheets=False)
+    lo, hi = full.bounds
+    box = float(np.prod(hi - lo))
+    rng = np.random.default_rng(seed)
+    k_def = k_all = 0
+    t0 = time.perf_counter()
+    for a in range(0, n, MC_CHUNK):
+        q = rng.uniform(lo, hi, size=(min(MC_CHUNK, n - a), 3))
+        k_def += int((winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).sum())
+        if len(osrc.faces) != len(full.faces):
+            k_all += int((winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).sum())
+    if len(osrc.faces) == len(full.faces):
+        k_all = k_def
+    p, pa_ = k_def / n, k_all / n
+    return {
+        "mc_volume": box * p,
+        "mc_stderr": box * float(np.sqrt(max(p * (1 - p), 1.0 / n) / n)),
+        "mc_volume_with_sheets": box * pa_,
+        "mc_seconds": time.perf_counter() - t0,
+    }
+
+
+def _code_key() -> str:
+    h = hashlib.blake2b(digest_size=8)
+    for p in sorted((ROOT / "stages").rglob("*.py")):
+        h.update(p.read_bytes())
+    h.update(f"{CV_POINTS}".encode())
+    return h.hexdigest()
+
+
+def _ref_key(path: Path) -> str:
+    h = hashlib.blake2b(path.read_bytes(), digest_size=8)
+    h.update(f"{MC_POINTS} {REFERENCE_VERSION}".encode())
+    return h.hexdigest()
+
+
+def rows(
+    kit_paths: dict[str, list[Path]], with_reference: bool = False, log=print, any_key: bool = False
+) -> list[dict]:
+    """One row per asset (open thresholds, reference volume), cached by the code's content (``any_key``:
+    the cached rows whatever the code)."""
+    key = _code_key()
+    cache = {}
+    if CACHE.exists():
+        try:
+            cache = json.loads(CACHE.read_text())
+        except ValueError:
+            cache = {}
+    if any_key and cache.get("rows"):
+        key = cache["key"]
+    if cache.get("key") != key:
+        cache = {"key": key, "rows": {}}
+    refs = json.loads(REF_CACHE.read_text()) if REF_CACHE.exists() else {}
+    out = []
+    cfgs = open_configs()
+    with tempfile.TemporaryDirectory() as tmp:
+        for kit, paths in kit_paths.items():
+            for i, p in enumerate(paths):
+                name = f"{kit}/{p.name}"
+                row = cache["rows"].get(name)
+                rkey = _ref_key(p)
+                ref_ = refs.get(rkey)
+                if row is None or (with_reference and ref_ is None):
+                    mesh = load(p)
+                    if row is None:
+                        if mesh is None:
+                            row = {"outcome": "ingest: no_triangles", "reason": "no_triangles", "faces": 0,
+                                   "seconds": {}}
+                        else:
+                            row = chain(mesh, Path(tmp) / f"{kit.replace('/', '_')}{i}", cfgs)
+                        row.update(kit=kit, asset=p.name)
+                        cache["rows"][name] = row
+                    if with_reference and ref_ is None and mesh is not None and row["outcome"] == "ok":
+                        ref_ = refs[rkey] = reference(mesh)
+                    CACHE.parent.mkdir(exist_ok=True)
+                    CACHE.write_text(json.dumps(cache))
+                    REF_CACHE.write_text(json.dumps(refs))
+                    log(f"  {name[:60]:60s} {row['outcome']:34s} {sum(row['seconds'].values()):6.2f}s")
+                out.append({**row, **((ref_ or {}) if with_reference else {})})
+    return out
+
+
+# ---- thresholds, swept offline on the rows -------------------------------------------------------------
+
+
+def ref(row: dict) -> tuple[float, float] | None:
+    """(reference volume, its standard error): the 2M-point plain Monte Carlo where computed, else the
+    control-variate one."""
+    if row.get("mc_volume"):
+        return row["mc_volume"], row["mc_stderr"]
+    if row.get("cv_volume"):
+        return row["cv_volume"], row["cv_stderr"]
+    return None
+
+
+def label_error(row: dict) -> float | None:
+    """|V / V_ref - 1| of a row that reached metrics (None without a reference)."""
+    m = row.get("metrics") or {}
+    r = ref(row)
+    if r is None or not m.get("volume_raw"):
+        return None
+    return abs(m["volume_raw"] / r[0] - 1.0)
+
+
+def sheet_dependence(row: dict) -> float:
+    """|V_def / V_with_sheets - 1|: how much the label moves when the sheets are kept in the field."""
+    if not row.get("cv_volume_with_sheets") or not row.get("cv_volume"):
+        return 0.0
+    return abs(row["cv_volume"] / row["cv_volume_with_sheets"] - 1.0)
+
+
+def decide(row: dict, th: dict) -> str:
+    """The outcome of a row under thresholds ``th`` (the open run's outcome when it was rejected)."""
+    if row["outcome"] != "ok":
+        return row.get("reason") or row["outcome"]
+    wt, m = row.get("watertight") or {}, row.get("metrics") or {}
+    if "max_sheet_share" in th and (wt.get("sheet_area_share") or 0.0) > th["max_sheet_share"]:
+        return "sheets"
+    if "max_rel_diff" in th and (m.get("volume_rel_diff") or 0.0) > th["max_rel_diff"]:
+        return "crosscheck_mismatch"
+    if "max_label_uncertainty" in th and (m.get("volume_uncertainty") or 0.0) > th["max_label_uncertainty"]:
+        return "uncertain"
+    return "ok"
+
+
+def is_bad(row: dict) -> bool:
+    """An ok label that is wrong (more than LABEL_TOL off the reference) or fragile (moves by more than
+    LABEL_TOL when the sheets stay in the field: it rests on how they are set aside)."""
+    return (label_error(row) or 0.0) > LABEL_TOL or sheet_dependence(row) > LABEL_TOL
+
+
+def score(rs: list[dict], th: dict) -> tuple[float, int, int]:
+    """(yield, ok labels, ok labels that are wrong or fragile: ``is_bad``)."""
+    ok = [r for r in rs if decide(r, th) == "ok"]
+    bad = sum(is_bad(r) for r in ok)
+    return (len(ok) / len(rs) if rs else 0.0), len(ok), bad
+
+
+def choose(rs: list[dict], name: str, grid, fixed: dict) -> float:
+    """The most permissive value of ``name`` in ``grid`` (ascending = stricter first is not assumed:
+    the value with the highest yield among those with no ok label off by more than LABEL_TOL; ties go to
+    the stricter value)."""
+    best, best_y = grid[0], -1.0
+    for g in grid:
+        y, _, bad = score(rs, {**fixed, name: g})
+        if bad == 0 and y > best_y + 1e-12:
+            best, best_y = g, y
+    return best
+
+
+#: Thresholds swept by leave-one-kit-out, with their grids and the shipped default's config path.
+SWEEPS = {
+    "max_sheet_share": ([0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], "watertight.max_sheet_share"),
+    "max_rel_diff": ([0.005, 0.01, 0.02, 0.03, 0.05, 0.1, 1e9], "metrics.max_rel_diff"),
+}
+
+
+def loko(rs: list[dict], defaults: dict) -> tuple[list[tuple], dict]:
+    """Leave-one-kit-out: per kit, each threshold chosen on the other kits (the others at their defaults).
+
+    Returns (rows: kit, assets, chosen thresholds, held-out yield, yield at the defaults) and the
+    thresholds chosen on all kits together."""
+    names = sorted({r["kit"] for r in rs})
+    table = []
+    for k in names:
+        train = [r for r in rs if r["kit"] != k]
+        test = [r for r in rs if r["kit"] == k]
+        th = dict(defaults)
+        for name, (grid, _) in SWEEPS.items():
+            th[name] = choose(train, name, grid, {**defaults, **{n: v for n, v in th.items() if n != name}})
+        y, ok, bad = score(test, th)
+        yd, _, badd = score(test, defaults)
+        table.append((k, len(test), {n: th[n] for n in SWEEPS}, y, bad, yd, badd))
+    th_all = dict(defaults)
+    for name, (grid, _) in SWEEPS.items():
+        th_all[name] = choose(rs, name, grid, {n: v for n, v in th_all.items() if n != name})
+    return table, th_all
+
+
+def report(rs: list[dict], defaults: dict, log=print) -> None:
+    """Per kit: yield, reasons, label error; then the leave-one-kit-out table."""
+    from collections import Counter
+
+    log(f"\nper kit at the shipped defaults {defaults} (label error: |V/V_MC - 1|, 2M-point reference)")
+    log(f"  {'kit':32s} {'n':>3s} {'ok':>4s} {'yield':>6s} {'err med':>8s} {'err max':>8s} {'>1%':>4s}"
+        f" {'frag':>4s} {'cal':>5s} {'s med':>6s} {'s max':>6s}  reasons")
+    for k in sorted({r["kit"] for r in rs}):
+        xs = [r for r in rs if r["kit"] == k]
+        outs = [decide(r, defaults) for r in xs]
+        ok = [r for r, o in zip(xs, outs) if o == "ok"]
+        errs = [e for e in (label_error(r) for r in ok) if e is not None]
+        cal = [calibrated(r) for r in ok]
+        cal = [c for c in cal if c is not None]
+        secs = [sum(r["seconds"].values()) for r in xs if r["seconds"]]
+        reasons = Counter(o for o in outs if o != "ok")
+        log(f"  {k:32s} {len(xs):3d} {len(ok):4d} {len(ok) / len(xs):6.0%} "
+            f"{np.median(errs) if errs else float('nan'):8.3%} {max(errs) if errs else float('nan'):8.3%} "
+            f"{sum(e > LABEL_TOL for e in errs):4d} {sum(sheet_dependence(r) > LABEL_TOL for r in ok):4d} "
+            f"{np.mean(cal) if cal else float('nan'):5.0%} "
+            f"{np.median(secs):6.2f} {max(secs):6.2f}  {dict(reasons)}")
+    table, th_all = loko(rs, defaults)
+    log("\nleave-one-kit-out: thresholds chosen on the other kits (highest yield with no ok label wrong or "
+        "fragile, is_bad)")
+    log(f"  {'held-out kit':32s} {'n':>3s} {'chosen':40s} {'yield':>6s} {'>1%':>4s} | at defaults {'yield':>6s} "
+        f"{'>1%':>4s}")
+    for k, n, th, y, bad, yd, badd in table:
+        ths = ", ".join(f"{a}={b:g}" for a, b in th.items())
+        log(f"  {k:32s} {n:3d} {ths:40s} {y:6.0%} {bad:4d} |             {yd:6.0%} {badd:4d}")
+    log(f"  chosen on all kits together: {', '.join(f'{a}={th_all[a]:g}' for a in SWEEPS)}")
+
+
+def calibrated(row: dict) -> bool | None:
+    """The label's error against the reference within its stated uncertainty (plus the reference's
+    two standard errors); None without a reference or an uncertainty."""
+    m = row.get("metrics") or {}
+    u = m.get("volume_uncertainty")
+    r = ref(row)
+    if u is None or r is None:
+        return None
+    err = abs(m["volume_raw"] - r[0])
+    return bool(err <= u * abs(m["volume_raw"]) + 2.0 * r[1])
+
+
+def rejected(rs: list[dict], defaults: dict, log=print) -> None:
+    """Every asset not ok at the defaults, with its reason and the measured property behind it."""
+    log("\nstill rejected at the defaults, with the measured property")
+    for r in rs:
+        o = decide(r, defaults)
+        if o == "ok":
+            continue
+        wt, m = r.get("watertight") or {}, r.get("metrics") or {}
+        prop = {
+            "sheets": f"sheet_area_share {wt.get('sheet_area_share', float('nan')):.3f}",
+            "crosscheck_mismatch": f"volume_rel_diff {m.get('volume_rel_diff', float('nan')):.4f}",
+        }.get(o, (r.get("message") or "")[:150])
+        log(f"  {r['kit'] + '/' + r['asset']:70s} {o:22s} {prop}")
+
+
+# ---- peers (bench-only extras: pip install point-cloud-utils mesh2sdf pymeshfix) ------------------------
+
+#: A peer's volume within this of the definition counts as labelled right; past PEER_WRONG it is silently wrong.
+PEER_RIGHT = 0.01
+PEER_WRONG = 0.03
+#: mesh2sdf recipe (its README's): the mesh scaled into [-0.8, 0.8], a 128^3 grid, level 2/size.
+MESH2SDF_SIZE = 128
+MESH2SDF_SCALE = 0.8
+
+
+def _pcu(v, f):
+    import point_cloud_utils as pcu
+
+    vw, fw = pcu.make_mesh_watertight(np.asarray(v, np.float64), np.asarray(f, np.int32), resolution=20_000, seed=0)
+    return vw, fw
+
+
+def _mesh2sdf(v, f):
+    import mesh2sdf
+    from skimage.measure import marching_cubes
+
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    center, half = (lo + hi) / 2, float((hi - lo).max()) / 2 or 1.0
+    s = MESH2SDF_SCALE / half
+    sdf = mesh2sdf.compute((v - center) * s, f, MESH2SDF_SIZE, fix=True, level=2.0 / MESH2SDF_SIZE)
+    verts, faces, _, _ = marching_cubes(sdf, 0.0)
+    verts = verts * (2.0 / MESH2SDF_SIZE) - 1.0  # grid index -> [-1, 1]
+    return verts / s + center, faces
+
+
+def _pymeshfix(v, f):
+    import pymeshfix
+
+    vv, ff = pymeshfix.clean_from_arrays(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int32))
+    return vv, ff
+
+
+PEERS = {"pcu Manifold": _pcu, "mesh2sdf+MC": _mesh2sdf, "pymeshfix": _pymeshfix}
+
+
+def peer_rows(kit_paths: dict[str, list[Path]], log=print) -> list[dict]:
+    """Each peer on each asset: its volume against the definition (control-variate reference), seconds."""
+    out = []
+    for kit, paths in kit_paths.items():
+        for p in paths:
+            mesh = load(p)
+            if mesh is None:
+                continue
+            row = {"kit": kit, "asset": p.name}
+            for name, fn in PEERS.items():
+                t0 = time.perf_counter()
+                try:
+                    vv, ff = fn(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+                    pm = trimesh.Trimesh(vv, ff, process=True)
+                    vol = float(pm.volume) if len(pm.faces) else 0.0
+                except Exception as exc:  # a peer that raises has no output
+                    row[name] = {"seconds": time.perf_counter() - t0, "error": repr(exc)[:120]}
+                    continue
+                dt = time.perf_counter() - t0
+                if not len(pm.faces) or not vol > 0:
+                    row[name] = {"seconds": dt, "error": "no closed output"}
+                    continue
+                r = reference_cv(mesh, pm)
+                row[name] = {"seconds": dt, "volume": vol, "ref": r["cv_volume"], "watertight": bool(pm.is_watertight),
+                             "error_rel": abs(vol / r["cv_volume"] - 1.0) if r["cv_volume"] > 0 else float("inf")}
+            out.append(row)
+            log(f"  {kit + '/' + p.name:64s} " + "  ".join(
+                f"{n}: {row[n].get('error_rel', float('nan')):7.2%} {row[n]['seconds']:5.2f}s" for n in PEERS))
+    return out
+
+
+def peer_table(prs: list[dict], ours: list[dict], defaults: dict, log=print) -> None:
+    """Labelled within PEER_RIGHT, silently wrong past PEER_WRONG, no output, median/max seconds."""
+    log(f"\npeers against the same winding-number reference ({len(prs)} assets): right = within {PEER_RIGHT:.0%}, "
+        f"wrong = ok but more than {PEER_WRONG:.0%} off")
+    log(f"  {'method':16s} {'right':>7s} {'wrong':>7s} {'no out':>7s} {'s med':>6s} {'s max':>6s}")
+    n = len(prs)
+    for name in PEERS:
+        xs = [r[name] for r in prs]
+        right = sum(x.get("error_rel", 1e9) <= PEER_RIGHT for x in xs)
+        wrong = sum(x.get("error_rel", 0.0) > PEER_WRONG for x in xs)
+        none = sum("error" in x for x in xs)
+        t = [x["seconds"] for x in xs]
+        log(f"  {name:16s} {right / n:7.0%} {wrong / n:7.0%} {none / n:7.0%} {np.median(t):6.2f} {max(t):6.2f}")
+    keyed = {(r["kit"], r["asset"]): r for r in ours}
+    mine = [keyed[(p["kit"], p["asset"])] for p in prs if (p["kit"], p["asset"]) in keyed]
+    if mine:
+        ok = [r for r in mine if decide(r, defaults) == "ok"]
+        right = sum((label_error(r) or 0.0) <= PEER_RIGHT for r in ok)
+        wrong = sum((label_error(r) or 0.0) > PEER_WRONG for r in ok)
+        t = [sum(r["seconds"].values()) for r in mine]
+        log(f"  {'volsurf':16s} {right / len(mine):7.0%} {wrong / len(mine):7.0%} {1 - len(ok) / len(mine):7.0%} "
+            f"{np.median(t):6.2f} {max(t):6.2f}  (no out = rejected; seconds: watertight+normalize+metrics)")
