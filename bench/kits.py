@@ -48,6 +48,8 @@ MC_POINTS = 2_000_000
 MC_CHUNK = 250_000
 #: Points of the control-variate reference computed for every ok asset (fast; the 2M plain one is --mc2m).
 CV_POINTS = 50_000
+#: Relative round-off allowed on top of a stated uncertainty (a closed tier's 0 is exact to this).
+ROUNDOFF = 1e-9
 #: The label-error bound of the acceptance: an ok label more than this off the reference is wrong.
 LABEL_TOL = 0.01
 CACHE = ROOT / "out" / "bench_kits.json"
@@ -313,15 +315,19 @@ def score(rs: list[dict], th: dict) -> tuple[float, int, int]:
     return (len(ok) / len(rs) if rs else 0.0), len(ok), bad
 
 
-def choose(rs: list[dict], name: str, grid, fixed: dict) -> float:
-    """The most permissive value of ``name`` in ``grid`` (ascending = stricter first is not assumed:
-    the value with the highest yield among those with no ok label off by more than LABEL_TOL; ties go to
-    the stricter value)."""
-    best, best_y = grid[0], -1.0
-    for g in grid:
-        y, _, bad = score(rs, {**fixed, name: g})
-        if bad == 0 and y > best_y + 1e-12:
-            best, best_y = g, y
+def choose(rs: list[dict], fixed: dict) -> dict:
+    """The thresholds of SWEEPS, jointly over their grids (ascending: strictest first): the fewest wrong
+    or fragile labels (``is_bad``) first, then the highest yield; ties go to the more permissive values."""
+    import itertools
+
+    names = list(SWEEPS)
+    best, best_key = None, None
+    for combo in itertools.product(*(SWEEPS[n][0] for n in names)):
+        th = {**fixed, **dict(zip(names, combo))}
+        y, _, bad = score(rs, th)
+        key = (-bad, round(y, 12))
+        if best_key is None or key >= best_key:
+            best, best_key = th, key
     return best
 
 
@@ -342,15 +348,11 @@ def loko(rs: list[dict], defaults: dict) -> tuple[list[tuple], dict]:
     for k in names:
         train = [r for r in rs if r["kit"] != k]
         test = [r for r in rs if r["kit"] == k]
-        th = dict(defaults)
-        for name, (grid, _) in SWEEPS.items():
-            th[name] = choose(train, name, grid, {**defaults, **{n: v for n, v in th.items() if n != name}})
+        th = choose(train, defaults)
         y, ok, bad = score(test, th)
         yd, _, badd = score(test, defaults)
         table.append((k, len(test), {n: th[n] for n in SWEEPS}, y, bad, yd, badd))
-    th_all = dict(defaults)
-    for name, (grid, _) in SWEEPS.items():
-        th_all[name] = choose(rs, name, grid, {n: v for n, v in th_all.items() if n != name})
+    th_all = choose(rs, defaults)
     return table, th_all
 
 
@@ -376,8 +378,8 @@ def report(rs: list[dict], defaults: dict, log=print) -> None:
             f"{np.mean(cal) if cal else float('nan'):5.0%} "
             f"{np.median(secs):6.2f} {max(secs):6.2f}  {dict(reasons)}")
     table, th_all = loko(rs, defaults)
-    log("\nleave-one-kit-out: thresholds chosen on the other kits (highest yield with no ok label wrong or "
-        "fragile, is_bad)")
+    log("\nleave-one-kit-out: thresholds chosen on the other kits (fewest wrong or fragile ok labels, then "
+        "the highest yield)")
     log(f"  {'held-out kit':32s} {'n':>3s} {'chosen':40s} {'yield':>6s} {'>1%':>4s} | at defaults {'yield':>6s} "
         f"{'>1%':>4s}")
     for k, n, th, y, bad, yd, badd in table:
@@ -395,7 +397,7 @@ def calibrated(row: dict) -> bool | None:
     if u is None or r is None:
         return None
     err = abs(m["volume_raw"] - r[0])
-    return bool(err <= u * abs(m["volume_raw"]) + 2.0 * r[1])
+    return bool(err <= (u + ROUNDOFF) * abs(m["volume_raw"]) + 2.0 * r[1])
 
 
 def rejected(rs: list[dict], defaults: dict, log=print) -> None:

@@ -504,6 +504,11 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
                 reasons.append(f"{name}: {failed}")
                 no_solid = no_solid or isinstance(failed, NoSolid)
                 break
+            if problem.startswith(("misses", "strays")) and name == "remesh" and _refined(tcfg) is not None:
+                # surface lost or strayed: parts thinner than the cells fell between them; finer cells
+                tcfg = _refined(tcfg)
+                refinements += 1
+                continue
             if not problem and name in DEFINITION_CHECKED:
                 dv, dse = definition_check(v, f, out, info, defs, tcfg.definition_points)
                 info["definition"] = (dv, dse)

@@ -22,6 +22,10 @@ integer ``W`` alone decides ``w > 1/2``. Rays whose crossings do not sum to
 zero (an edge hit, coplanar faces) are replaced by another axis's count, and
 points with no valid count get ``w`` directly.
 
+The solid is clipped to the input's bounding box: ``w`` can exceed 1/2 past
+it (before the mouth of nested open boxes), and the Monte-Carlo references
+sample that box.
+
 The surface is marching cubes of a signed field: the sign from ``w``, the
 magnitude the exact distance to the faces that bound the solid (so the level
 sits on the input faces), or ``(w - 1/2) / |grad w|`` where the boundary is
@@ -572,6 +576,14 @@ def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int 
     n = np.ceil((soup.bounds[1] + PAD_VOXELS * h - lo) / h).astype(int) + 1
     axes = [lo[k] + np.arange(n[k]) * h for k in range(3)]
     inside, w, stats = winding_grid(soup, axes, backend)
+    # the solid ends at the input's bounding box (w can exceed 1/2 past it, before the mouth of
+    # nested open boxes; the Monte-Carlo references sample that box)
+    blo, bhi = soup.bounds
+    for k in range(3):
+        out_k = (axes[k] < blo[k]) | (axes[k] > bhi[k])
+        sl = [slice(None)] * 3
+        sl[k] = out_k
+        inside[tuple(sl)] = False
     info = {"resolution": int(round(ext / h)), "voxel": float(h), "thickness": thickness, **stats}
     if not inside.any():
         return None, info
@@ -603,13 +615,24 @@ def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int 
     mag = np.maximum(mag, 1e-6 * h)  # no exact zeros: marching cubes needs a strict sign
     sdf = np.where(inside, cap, -cap).astype(np.float32)
     sdf[tuple(idx.T)] = np.where(inside[tuple(idx.T)], mag, -mag)
+    border = _touches_border(inside)
+    if border:
+        # the solid reaches the grid's edge (w > 1/2 beyond the padding, e.g. before the mouth of
+        # nested open boxes): an outside layer closes it there; the definition check measures the cut
+        sdf = np.pad(sdf, 1, constant_values=-cap)
     verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(h, h, h), gradient_direction="descent")
-    out = trimesh.Trimesh(verts + lo, faces, process=True)
+    out = trimesh.Trimesh(verts + lo - (h if border else 0.0), faces, process=True)
+    info["border_closed"] = border
     if out.volume < 0:
         out.invert()
     info["crossing_points"] = int(len(idx))
     info["level_points"] = int(level.sum())
     return out, info
+
+
+def _touches_border(inside: np.ndarray) -> bool:
+    """Any inside grid point on the grid's outer faces."""
+    return bool(inside[[0, -1]].any() or inside[:, [0, -1]].any() or inside[:, :, [0, -1]].any())
 
 
 def monte_carlo_volume(vertices: np.ndarray, faces: np.ndarray, n: int, rng, reference: trimesh.Trimesh | None = None):
