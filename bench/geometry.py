@@ -198,6 +198,7 @@ def kits_main() -> None:
     defaults = {
         "max_sheet_share": watertight.WatertightConfig().max_sheet_share,
         "max_rel_diff": MetricsConfig().max_rel_diff,
+        "max_volume_uncertainty": MetricsConfig().max_volume_uncertainty,
     }
     print(f"kits: {', '.join(f'{k} ({len(v)})' for k, v in found.items())}")
     t0 = time.perf_counter()

@@ -99,7 +99,7 @@ def _open_wt() -> dict:
 
 def _open_metrics() -> dict:
     names = {f for f in metrics.MetricsConfig.__dataclass_fields__}
-    return {"max_rel_diff": 1e9} if "max_rel_diff" in names else {}
+    return {n: 1e9 for n in ("max_rel_diff", "max_volume_uncertainty") if n in names}
 
 
 def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
@@ -297,8 +297,8 @@ def decide(row: dict, th: dict) -> str:
         return "sheets"
     if "max_rel_diff" in th and (m.get("volume_rel_diff") or 0.0) > th["max_rel_diff"]:
         return "crosscheck_mismatch"
-    if "max_label_uncertainty" in th and (m.get("volume_uncertainty") or 0.0) > th["max_label_uncertainty"]:
-        return "uncertain"
+    if "max_volume_uncertainty" in th and (m.get("volume_uncertainty") or 0.0) > th["max_volume_uncertainty"]:
+        return "crosscheck_mismatch"
     return "ok"
 
 
@@ -333,7 +333,10 @@ def choose(rs: list[dict], fixed: dict) -> dict:
 
 #: Thresholds swept by leave-one-kit-out, with their grids and the shipped default's config path.
 SWEEPS = {
-    "max_sheet_share": ([0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], "watertight.max_sheet_share"),
+    "max_sheet_share": (
+        [0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
+        "watertight.max_sheet_share",
+    ),
     "max_rel_diff": ([0.005, 0.01, 0.02, 0.03, 0.05, 0.1, 1e9], "metrics.max_rel_diff"),
 }
 
@@ -410,7 +413,8 @@ def rejected(rs: list[dict], defaults: dict, log=print) -> None:
         wt, m = r.get("watertight") or {}, r.get("metrics") or {}
         prop = {
             "sheets": f"sheet_area_share {wt.get('sheet_area_share', float('nan')):.3f}",
-            "crosscheck_mismatch": f"volume_rel_diff {m.get('volume_rel_diff', float('nan')):.4f}",
+            "crosscheck_mismatch": f"volume_rel_diff {m.get('volume_rel_diff', float('nan')):.4f}, "
+            f"volume_uncertainty {m.get('volume_uncertainty', float('nan')):.4f}",
         }.get(o, (r.get("message") or "")[:150])
         log(f"  {r['kit'] + '/' + r['asset']:70s} {o:22s} {prop}")
 

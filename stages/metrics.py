@@ -82,9 +82,16 @@ class MetricsConfig:
         "is closing surface, left out of the area check (area_uncertainty).",
     )
     area_samples: int = option(20_000, "Output surface points sampled to measure its closing share.")
+    max_volume_uncertainty: float = option(
+        0.01,
+        "Reject crosscheck_mismatch when volume_uncertainty exceeds this: the mesh still misses the definition "
+        "after the watertight stage's refinements (1%: the label tolerance itself, not tuned).",
+    )
 
     def __post_init__(self):
-        check_config(self, "metrics", max_rel_diff=(0.0, None), ray_grid=(2, 10_000))
+        check_config(
+            self, "metrics", max_rel_diff=(0.0, None), ray_grid=(2, 10_000), max_volume_uncertainty=(0.0, None)
+        )
 
 
 FIELDS = [
@@ -254,6 +261,14 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
             "crosscheck_mismatch",
             f"{cols['ray_method']} estimate {vray:.6g} vs watertight {volume:.6g} "
             f"({cols['volume_rel_diff']:.2%} > {cfg.max_rel_diff:.0%})",
+            cols,
+        )
+    if cols["volume_uncertainty"] > cfg.max_volume_uncertainty:
+        raise Rejected(
+            "crosscheck_mismatch",
+            f"volume_uncertainty {cols['volume_uncertainty']:.2%} > metrics.max_volume_uncertainty "
+            f"{cfg.max_volume_uncertainty:.0%}: the watertight mesh misses the winding-number solid "
+            f"({cols.get('ray_method')} estimate {vray:.6g} vs {volume:.6g}) after its refinements",
             cols,
         )
     return StageResult(columns=cols)

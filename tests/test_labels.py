@@ -176,3 +176,16 @@ def test_export_keeps_and_filters_the_uncertainty():
     assert ex._too_uncertain({"volume_uncertainty": 0.004, "area_uncertainty": 0.02}, 0.01)
     assert not ex._too_uncertain({"volume_uncertainty": 0.004, "area_uncertainty": 0.009}, 0.01)
     assert ex._too_uncertain({}, 0.01) and not ex._too_uncertain({}, cfg.max_label_uncertainty)
+
+
+def test_a_label_less_sure_than_one_percent_is_rejected(tmp_path):
+    """The cut sphere's stated uncertainty is real: a bound below it rejects crosscheck_mismatch."""
+    s = CASES["sphere"]["mesh"]
+    c = s.triangles_center
+    cut = s.copy()
+    cut.update_faces(~((c[:, 0] > 0.55) & (c[:, 2] > 0.55)))
+    cut.remove_unreferenced_vertices()
+    u = run_chain(cut, tmp_path / "a")["metrics"]["volume_uncertainty"]
+    with pytest.raises(Rejected) as exc:
+        run_chain(cut, tmp_path / "b", metrics=metrics.MetricsConfig(max_volume_uncertainty=u / 2))
+    assert exc.value.reason == "crosscheck_mismatch" and exc.value.columns["volume_uncertainty"] == pytest.approx(u)
