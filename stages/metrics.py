@@ -30,7 +30,8 @@ Uncertainty (relative, columns ``volume_uncertainty`` and
 the definition). Otherwise the volume's is the Monte-Carlo check against the
 definition, ``(|V_gwn - V| + 2 se) / V`` (after the ``repair`` tier too, beside
 the rays), and the area's is the on-source excess ``max(0, A (1 - closing) -
-A_bounding) / A`` (a sheet doubled into a slab, a bumpy remesh) plus two
+A_bounding) / A`` (a sheet doubled into a slab, a bumpy remesh), plus the
+bounding surface the output missed (``watertight.surface_lost_share``), plus two
 standard errors of the sampled closing share. The former
 ``area_mismatch`` rejection is retired: that excess is the area's stated
 uncertainty, which the export can filter
@@ -251,9 +252,11 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
     if closed or bounding <= 0:
         cols["area_uncertainty"] = 0.0 if closed else None
     else:
-        # only an excess counts: faces of the source inside the solid (united parts) are rightly not on it
-        cols["area_uncertainty"] = max(0.0, area * (1.0 - closing) - bounding) / area + UNCERTAINTY_SIGMAS * math.sqrt(
-            max(closing * (1.0 - closing), 1.0 / cfg.area_samples) / cfg.area_samples
+        # only an excess counts: faces of the source inside the solid (united parts) are rightly not on it;
+        # bounding surface the output missed (watertight.surface_lost_share) is a deficit it did not label
+        lost = (wt.get("surface_lost_share") or 0.0) * bounding
+        cols["area_uncertainty"] = (max(0.0, area * (1.0 - closing) - bounding) + lost) / area + UNCERTAINTY_SIGMAS * (
+            math.sqrt(max(closing * (1.0 - closing), 1.0 / cfg.area_samples) / cfg.area_samples)
         )
     cols["volume_rel_diff"] = abs(vray - volume) / volume
     if cols["volume_rel_diff"] > cfg.max_rel_diff:

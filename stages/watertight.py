@@ -187,6 +187,7 @@ FIELDS = [
     pa.field("surface_distance_max_src", pa.float64()),
     pa.field("remesh_resolution", pa.int32()),
     pa.field("refinements", pa.int32()),
+    pa.field("surface_lost_share", pa.float64()),
     pa.field("definition_volume", pa.float64()),
     pa.field("definition_stderr", pa.float64()),
     pa.field("tier_seconds", pa.float64()),
@@ -509,11 +510,22 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
                 tcfg = _refined(tcfg)
                 refinements += 1
                 continue
+            if problem.startswith("misses") and name == "remesh":
+                # finest grid and still surface the solid does not bound: the label stands if the
+                # volume is the definition's (checked below); the missed area goes to the row
+                info["surface_lost_share"] = dist[2]
+                problem = ""
             if not problem and name in DEFINITION_CHECKED:
                 dv, dse = definition_check(v, f, out, info, defs, tcfg.definition_points)
                 info["definition"] = (dv, dse)
                 gap = abs(dv - float(out.volume)) - DEFINITION_SIGMAS * dse
-                if gap > cfg.max_definition_error * float(out.volume):
+                if gap > cfg.max_definition_error * float(out.volume) and "surface_lost_share" in info:
+                    vo_ = float(out.volume)
+                    problem = (  # lost surface and a volume off the definition: nothing left to refine
+                        f"misses {info['surface_lost_share']:.1%} of the input surface at the finest grid and "
+                        f"differs from the winding-number solid by {(dv - vo_) / vo_:+.2%}"
+                    )
+                elif gap > cfg.max_definition_error * float(out.volume):
                     if name == "remesh" and fill and info.get("fan_filled"):
                         # a fan over a hole made a solid the winding number does not see (a sheet's
                         # whole rim, a warped loop): the next method leaves every hole to the field
@@ -588,6 +600,7 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
         surface_distance_src=mean_d,
         surface_distance_max_src=max_d,
         remesh_resolution=info.get("remesh_resolution"),
+        surface_lost_share=info.get("surface_lost_share", dist[2]),
         definition_volume=info["definition"][0] if "definition" in info else None,
         definition_stderr=info["definition"][1] if "definition" in info else None,
     )
