@@ -48,6 +48,9 @@ MC_POINTS = 2_000_000
 MC_CHUNK = 250_000
 #: Points of the control-variate reference computed for every ok asset (fast; the 2M plain one is --mc2m).
 CV_POINTS = 50_000
+#: A label that moves by more than this when the sheets stay in the winding field rests on how they are
+#: set aside (the issue's decoration set moved 10.4%; sub-percent shifts are the sheets' own near field).
+FRAGILE_TOL = 0.05
 #: Relative round-off allowed on top of a stated uncertainty (a closed tier's 0 is exact to this).
 ROUNDOFF = 1e-9
 #: The label-error bound of the acceptance: an ok label more than this off the reference is wrong.
@@ -304,8 +307,8 @@ def decide(row: dict, th: dict) -> str:
 
 def is_bad(row: dict) -> bool:
     """An ok label that is wrong (more than LABEL_TOL off the reference) or fragile (moves by more than
-    LABEL_TOL when the sheets stay in the field: it rests on how they are set aside)."""
-    return (label_error(row) or 0.0) > LABEL_TOL or sheet_dependence(row) > LABEL_TOL
+    FRAGILE_TOL when the sheets stay in the field: it rests on how they are set aside)."""
+    return (label_error(row) or 0.0) > LABEL_TOL or sheet_dependence(row) > FRAGILE_TOL
 
 
 def score(rs: list[dict], th: dict) -> tuple[float, int, int]:
@@ -377,7 +380,7 @@ def report(rs: list[dict], defaults: dict, log=print) -> None:
         reasons = Counter(o for o in outs if o != "ok")
         log(f"  {k:32s} {len(xs):3d} {len(ok):4d} {len(ok) / len(xs):6.0%} "
             f"{np.median(errs) if errs else float('nan'):8.3%} {max(errs) if errs else float('nan'):8.3%} "
-            f"{sum(e > LABEL_TOL for e in errs):4d} {sum(sheet_dependence(r) > LABEL_TOL for r in ok):4d} "
+            f"{sum(e > LABEL_TOL for e in errs):4d} {sum(sheet_dependence(r) > FRAGILE_TOL for r in ok):4d} "
             f"{np.mean(cal) if cal else float('nan'):5.0%} "
             f"{np.median(secs):6.2f} {max(secs):6.2f}  {dict(reasons)}")
     table, th_all = loko(rs, defaults)

@@ -124,7 +124,7 @@ class WatertightConfig:
         384, "Finest grid a refinement may reach (the bound on the work of refining a remesh that misses the solid)."
     )
     max_sheet_share: float = option(
-        0.5,
+        0.2,
         "Reject 'sheets' when single-sided sheets carry more than this share of the source area (the solid is "
         "then a minor part of what the images show); default chosen leave-one-kit-out (docs/geometry.md).",
     )

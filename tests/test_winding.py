@@ -32,7 +32,12 @@ GAME_MC_POINTS = 200_000
 GAME_MC_MAX_POINTS = 3_200_000
 GAME_MC_MAX_STDERR = 0.0033  # 1% is then three standard errors
 #: The game assets still rejected, with the reason we defend (issue 11 note).
-GAME_REJECTED = {"3d-platformer-coin.glb": "watertight_failed"}
+GAME_REJECTED = {
+    "3d-platformer-coin.glb": "watertight_failed",
+    # sheets carry 22.8% of its area (> watertight.max_sheet_share) and keeping them in the field moves
+    # the label 8.6%: it rests on how they are set aside (issue 20)
+    "3d-platformer-flag.glb": "sheets",
+}
 
 CASES = cases()
 
@@ -152,7 +157,9 @@ def test_flag_on_a_pole_keeps_the_pole_and_records_the_sheet(tmp_path):
                            [[0, 1, 2], [0, 2, 3]])
     flag.vertices[2, 1] = 0.08  # not planar: no fan fill makes it a solid
     mesh = trimesh.util.concatenate([pole, flag])
-    cols = run_chain(mesh, tmp_path, upto="watertight")["watertight"]
+    cols = run_chain(mesh, tmp_path, upto="watertight", watertight=watertight.WatertightConfig(max_sheet_share=1.0))[
+        "watertight"
+    ]
     assert cols["tier"] == "remesh" and cols["solid_method"] == "winding"
     assert cols["volume_out"] == pytest.approx(pole.volume, rel=1e-6)  # no grid needed: the pole is exact
     assert cols["sheet_area"] == pytest.approx(flag.area, rel=1e-9)
