@@ -455,7 +455,13 @@ def _mesh2sdf(v, f):
 def _pymeshfix(v, f):
     import pymeshfix
 
-    vv, ff = pymeshfix.clean_from_arrays(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int32))
+    # coincident vertices merged first (as our stages do): a GLB's per-face vertices make every
+    # triangle its own component, all of which MeshFix drops as small
+    m = trimesh.Trimesh(v, f, process=False)
+    m.merge_vertices()
+    vv, ff = pymeshfix.clean_from_arrays(
+        np.ascontiguousarray(m.vertices, np.float64), np.ascontiguousarray(m.faces, np.int32)
+    )
     return vv, ff
 
 
