@@ -374,7 +374,8 @@ def test_shared_meshes_are_verified_or_rejected(shared_meshes, tmp_path):
 
     src = tmp_path / "src"
     for sub in sorted(shared_meshes.iterdir()):
-        if sub.is_dir() and sub.name != "gameassets":  # the game assets have their own test (test_winding.py)
+        # the game assets and the objaverse_like kits have their own tests (test_winding.py, test_labels.py)
+        if sub.is_dir() and sub.name not in ("gameassets", "objaverse_like"):
             shutil.copytree(sub, src / sub.name)
     cfg = load_domain("generic", STAGES, source=str(src))
     r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=2, quiet=True))
