@@ -117,9 +117,12 @@ class ExportConfig:
     group_by: str = option("", "Trainer-table column whose values never straddle splits (e.g. family); "
                            "empty: per asset.")
     shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
+    max_label_uncertainty: float = option(
+        1.0, "Leave out assets whose volume_uncertainty or area_uncertainty (relative) exceeds this; 1: keep all."
+    )
 
     def __post_init__(self):
-        check_config(self, "export", shard_mb=(1e-3, None))
+        check_config(self, "export", shard_mb=(1e-3, None), max_label_uncertainty=(0.0, None))
         try:
             splits.check_shares(self.shares)
         except SplitError as exc:

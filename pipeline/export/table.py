@@ -41,6 +41,7 @@ FROM_STAGES = (
     ("metrics", "ray_method", "ray_method"), ("metrics", "watertight_tier", "watertight_tier"),
     ("metrics", "bodies", "bodies"), ("metrics", "overlapping", "overlapping"), ("metrics", "thin_shell", "thin_shell"),
     ("metrics", "source_winding_consistent", "source_winding_consistent"), ("metrics", "sphericity", "sphericity"),
+    ("metrics", "volume_uncertainty", "volume_uncertainty"), ("metrics", "area_uncertainty", "area_uncertainty"),
 )
 _FIELDS = {st.name: {f.name: f for f in st.fields} for st in STAGES}
 
@@ -73,6 +74,14 @@ SCHEMA = pa.schema(
 )
 _STAGE_OF = {name: stage for stage, _, name in FROM_STAGES}
 _COLUMN_OF = {name: col for _, col, name in FROM_STAGES}
+
+
+def _too_uncertain(metrics_row: dict, limit: float) -> bool:
+    """A label whose stated uncertainty exceeds ``limit`` (rows without one pass only at the default 1)."""
+    u = [metrics_row.get("volume_uncertainty"), metrics_row.get("area_uncertainty")]
+    if any(x is None for x in u):
+        return limit < 1.0
+    return max(u) > limit
 
 
 def assign_splits(rows: list[dict], cfg: ExportConfig) -> None:
@@ -111,6 +120,8 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
         rc = cur["reconstruct"][asset_id]
         f = cur.get("features", {}).get(asset_id)
         if require_features and f is None:
+            continue
+        if _too_uncertain(m, cfg.max_label_uncertainty):
             continue
         vs = sorted(views.get(asset_id, []), key=lambda x: x["view"])
         rows = {"ingest": i, "metrics": m, "normalize": n}
