@@ -50,7 +50,7 @@ import trimesh
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, check_config, option
-from stages.geometry import winding
+from stages.geometry import winding, winding_grid
 from stages.geometry.raycast import ray_volume
 
 #: An axis with more than this share of invalid rays is left out of the median.
@@ -226,7 +226,7 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
     pts, _ = trimesh.sample.sample_surface(
         trimesh.Trimesh(vn, f, process=False), cfg.area_samples, seed=int(rng.integers(1 << 31))
     )
-    d = winding.point_distance(pts, src.vertices, src.faces)
+    d = winding_grid.point_distance(pts, src.vertices, src.faces)
     closing = float(np.mean(d > cfg.closing_distance))
     s2 = scale**2
     bounding = cols["area_source"] - ((wt.get("sheet_area") or 0.0) + (wt.get("internal_area") or 0.0)) * s2

@@ -16,7 +16,7 @@ from geom_helpers import run_chain  # noqa: E402
 
 from stages import metrics, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
-from stages.geometry import winding  # noqa: E402
+from stages.geometry import winding, winding_grid  # noqa: E402
 from stages.ingest import MESH_ARTIFACT, npz_writer  # noqa: E402  (kept writer alias of stages.artifacts)
 
 #: Stated accuracies (issue 11).
@@ -80,7 +80,7 @@ def _remesh(mesh, **kw):
     m.merge_vertices()
     eps = winding.OFFSET_REL * float(np.linalg.norm(m.extents))
     wb, wf = winding.side_winding(m, eps)
-    return winding.winding_remesh(m, winding.classify_faces(wb, wf) == winding.BOUNDARY, **kw)
+    return winding_grid.winding_remesh(m, winding.classify_faces(wb, wf) == winding.BOUNDARY, **kw)
 
 
 # ------------------------------------------------------------------ building blocks
@@ -89,7 +89,7 @@ def test_caps_close_the_soup(name):
     """Soup plus cap is a closed cycle: its winding number is an integer everywhere."""
     m = CASES[name]["mesh"].copy()
     m.merge_vertices()
-    cv, cf, cones = winding.caps(m.vertices, m.faces)
+    cv, cf, cones = winding_grid.caps(m.vertices, m.faces)
     assert cones
     allf = np.concatenate([m.faces, cf])
     e = np.concatenate([allf[:, [0, 1]], allf[:, [1, 2]], allf[:, [2, 0]]])
@@ -116,7 +116,7 @@ def test_winding_grid_matches_direct_evaluation():
     lo = soup.bounds[0] - (3 + np.array(winding.LATTICE_JITTER)) * h
     n = np.ceil((soup.bounds[1] + 3 * h - lo) / h).astype(int) + 1
     axes = [lo[k] + np.arange(n[k]) * h for k in range(3)]
-    inside, _, stats = winding.winding_grid(soup, axes)
+    inside, _, stats = winding_grid.winding_grid(soup, axes)
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     wd = winding.gwn(soup.vertices, soup.faces, grid).reshape(inside.shape)
     clear = np.abs(wd - winding.INSIDE) > winding.FWN_ERROR  # fast winding numbers are approximate
