@@ -29,7 +29,7 @@ def test_ok_and_rejected_rows_carry_their_warnings(probe_preset, tmp_path, worke
     # the ingest rows, which warned nothing, have the column and no warnings
     assert all(row["warnings"] is None for row in r.current_rows("ingest").values())
     # the card shows them
-    from pipeline.card import warning_lines
+    from pipeline.card.summary import warning_lines
 
     text = "\n".join(warning_lines(r))
     assert "## Warnings" in text and "probe ok 1, probe rejected 1" in text and "probe warns about asset 2" in text

@@ -18,7 +18,17 @@ from __future__ import annotations
 
 from typing import Callable
 
-from pipeline.executors.base import STDERR_TAIL, THREAD_VARS, Executor, Outcome, Task, execute, share_threads
+from pipeline.executors.base import (
+    STDERR_TAIL,
+    THREAD_VARS,
+    Executor,
+    Outcome,
+    Task,
+    add_warnings,
+    execute,
+    share_threads,
+    stderr_warning,
+)
 from pipeline.executors.local import POLL_S, WORKER_DIR_PREFIX, InProcess, ProcessPool, sweep_worker_dirs
 
 __all__ = [
@@ -32,10 +42,12 @@ __all__ = [
     "Outcome",
     "ProcessPool",
     "Task",
+    "add_warnings",
     "execute",
     "make_executor",
     "register_executor",
     "share_threads",
+    "stderr_warning",
     "sweep_worker_dirs",
 ]
 
