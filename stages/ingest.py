@@ -96,6 +96,10 @@ FIELDS = [
     pa.field("params", pa.string()),
     pa.field("analytic_volume", pa.float64()),
     pa.field("analytic_area", pa.float64()),
+    pa.field("color_base_hue", pa.float64()),
+    pa.field("colors_hsv", pa.list_(pa.float64(), 9)),
+    pa.field("colors_rgb", pa.list_(pa.float64(), 9)),
+    pa.field("appearance", pa.string()),
     pa.field("geometries", pa.int32()),
     pa.field("vertices", pa.int64()),
     pa.field("faces", pa.int64()),
@@ -198,6 +202,8 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             analytic_volume=vol,
             analytic_area=area,
         )
+        if hasattr(gen, "row_columns"):
+            cols.update(gen.row_columns(mesh))
         geometries = [mesh]
         vertices = np.asarray(mesh.vertices, np.float64)
         faces = np.asarray(mesh.faces, np.int64)

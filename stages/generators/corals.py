@@ -39,7 +39,10 @@ import numpy as np
 import trimesh
 from scipy import ndimage, sparse
 
-GENERATOR_VERSION = 1
+from stages.generators import coral_colors
+
+#: 2: colours after Infinigen's coral shader (coral_colors); the geometry of every (family, seed) is as in 1.
+GENERATOR_VERSION = 2
 #: Infinigen's family mixing weights (diff-growth -> table/leather here; fan on request).
 DEFAULT_WEIGHTS = {
     "brain": 0.1,
@@ -54,20 +57,10 @@ DEFAULT_WEIGHTS = {
     "fan": 0.0,
 }
 FAMILIES = tuple(DEFAULT_WEIGHTS)
+#: The appearance's random stream, apart from the geometry's (``default_rng([seed, this])``).
+APPEARANCE_STREAM = 0xC01025
 #: Grid cells along the longest side for field families.
 GRID = 88
-PALETTES = {
-    "brain": [(196, 160, 90), (150, 110, 60)],
-    "honeycomb": [(210, 180, 120), (160, 120, 80)],
-    "cauliflower": [(230, 200, 170), (200, 150, 130)],
-    "tube": [(220, 120, 60), (240, 180, 90)],
-    "tree": [(180, 80, 140), (230, 150, 200)],
-    "elkhorn": [(200, 170, 110), (240, 220, 160)],
-    "fan": [(170, 40, 60), (230, 90, 80)],
-    "star": [(120, 170, 110), (170, 210, 140)],
-    "table": [(150, 120, 160), (210, 180, 210)],
-    "leather": [(190, 170, 120), (120, 150, 110)],
-}
 
 
 def draw_params(seed: int, index: int, weights: dict | None = None) -> dict:
@@ -83,6 +76,11 @@ def draw_params(seed: int, index: int, weights: dict | None = None) -> dict:
         "scale": float(rng.uniform(0.5, 2.0)),
         "stretch": [float(x) for x in rng.uniform(0.8, 1.25, size=3)],
     }
+
+
+def row_columns(mesh: trimesh.Trimesh) -> dict:
+    """The ingest row's record of the coral's drawn colours (:func:`coral_colors.columns`)."""
+    return coral_colors.columns(mesh.metadata["appearance"])
 
 
 def analytic(params: dict) -> tuple[float, float]:
@@ -358,15 +356,6 @@ def leather(rng) -> trimesh.Trimesh:
     return f.mesh()
 
 
-def _colors(mesh: trimesh.Trimesh, family: str, rng) -> np.ndarray:
-    a, b = (np.array(c, float) for c in PALETTES[family])
-    z = mesh.vertices[:, 2]
-    t = (z - z.min()) / max(np.ptp(z), 1e-9)
-    t = np.clip(t + rng.normal(scale=0.08, size=len(t)), 0, 1)
-    rgb = a[None] * (1 - t[:, None]) + b[None] * t[:, None]
-    return np.c_[np.clip(rgb, 0, 255), np.full(len(t), 255)].astype(np.uint8)
-
-
 BUILDERS = {
     "brain": lambda rng: reaction_diffusion(rng, 0.055, 0.062),
     "honeycomb": lambda rng: reaction_diffusion(rng, 0.070, 0.065),
@@ -382,9 +371,15 @@ BUILDERS = {
 
 
 def build(params: dict) -> trimesh.Trimesh:
-    """The coral of ``params``: watertight, outward, vertex-coloured."""
+    """The coral of ``params``: watertight, outward, vertex-coloured.
+
+    Its appearance (drawn from its own stream of the seed, so the geometry's draws are untouched) is in
+    ``mesh.metadata["appearance"]``; see :mod:`stages.generators.coral_colors`.
+    """
     rng = np.random.default_rng(params["seed"])
     mesh = BUILDERS[params["family"]](rng)
     mesh.apply_transform(np.diag([*(params["scale"] * np.asarray(params["stretch"])), 1.0]))
-    mesh.visual.vertex_colors = _colors(mesh, params["family"], rng)
+    app = coral_colors.draw(np.random.default_rng([int(params["seed"]), APPEARANCE_STREAM]))
+    mesh.visual.vertex_colors = coral_colors.vertex_colors(mesh.vertices, app)
+    mesh.metadata["appearance"] = app
     return mesh
