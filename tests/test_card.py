@@ -190,3 +190,21 @@ def test_gallery_renders_the_good_meshes_when_one_cannot_be_drawn(tiny_dataset, 
     assert (tmp_path / "0.png").exists() and (tmp_path / "2.png").exists() and not (tmp_path / "1.png").exists()
     assert res["rendered"] == 3 and res["given_up"] == []  # a drawing error costs its picture, not the child
     assert _nonblank(tmp_path / "0.png")
+
+
+def test_card_states_the_saturated_share_per_family_or_kit(tiny_dataset, tiny_card):
+    from pipeline.card.summary import group_of
+
+    runner = tiny_dataset[0]
+    views = [v for v in runner.table_rows("render", "views")]
+    n_sat = sum(bool(v["saturated"]) for v in views)
+    md = (tiny_card / "card.md").read_text()
+    assert f"Saturated views (more than 5% of the object's pixels white): {n_sat} of {len(views)}" in md
+    # the tiny dataset's files sit at the source root: one row, for the domain, with the paper's exposure
+    row = next(line for line in md.splitlines() if line.startswith("| generic |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1:4] == [str(len(GOOD)), str(len(views)), f"{n_sat} ({n_sat / len(views):.1%})"]
+    assert cells[-1] == "paper"
+    assert group_of({"family": "brain", "source_path": "corals:3", "format": "generated"}, "corals") == "brain"
+    assert group_of({"source_path": "kenney-furniture/desk.glb", "format": "glb"}, "generic") == "kenney-furniture"
+    assert group_of({"source_path": "box.obj", "format": "obj"}, "generic") == "generic"

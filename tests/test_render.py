@@ -229,3 +229,75 @@ def test_preflight_reports_a_missing_backend():
     )
     assert "UNAVAILABLE" in out.stdout and "apt-get install" in out.stdout, out.stdout + out.stderr
     assert render.preflight(render.RenderConfig())["backend"].startswith("vtk")
+
+
+#: Exposure: a halved light scale halves every unclipped pixel within this many 8-bit levels.
+LINEAR_LSB_TOL = 1.0
+#: ``auto`` keeps a view's saturated share below this (the 99th percentile of luminance is below 1).
+AUTO_SAT_MAX = 0.01
+
+
+def _sphere_pieces(color):
+    s = trimesh.creation.icosphere(4, radius=0.5)
+    mat = {"kind": "color", "color": color}
+    return [(np.asarray(s.vertices), np.asarray(s.faces), mat, np.asarray(s.vertex_normals))]
+
+
+def test_exposure_scale_is_linear_in_the_lights():
+    from stages.render import exposure
+
+    cfg = render.RenderConfig(views=2, width=96, height=72)
+    rng = np.random.default_rng(3)
+    cams, light = render.sample_cameras(cfg, rng), render.sample_lighting(cfg, rng)
+    pieces = _sphere_pieces((0.3, 0.2, 0.1))  # dark: nothing clips at the paper's lights
+    imgs = {}
+    for k in (1.0, 0.5):
+        r = render.Renderer(pieces, exposure.scaled(light, k), cfg.width, cfg.height)
+        imgs[k] = [r.render(c) for c in cams]
+        r.close()
+    for (full, mask, _), (half, mask2, _) in zip(imgs[1.0], imgs[0.5]):
+        assert np.array_equal(mask, mask2) and full[mask].max() < 255
+        err = np.abs(full[mask].astype(float) / 2 - half[mask].astype(float))
+        assert err.max() <= LINEAR_LSB_TOL + 0.5  # rounding of each image
+    scaled = exposure.scaled(light, 0.5)
+    assert scaled["ambient"] == light["ambient"] / 2 and scaled["intensity"][0] == light["intensity"][0] / 2
+    assert scaled["specular"] == light["specular"] and scaled["diffuse"] == light["diffuse"]
+
+
+def test_auto_exposure_stops_clipping_and_keeps_unclipped_assets(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for name, rgb in (("white", (255, 255, 255)), ("dark", (40, 30, 20))):
+        sphere = trimesh.creation.icosphere(3)
+        sphere.visual.vertex_colors = np.tile([*rgb, 255], (len(sphere.vertices), 1))
+        sphere.export(src / f"{name}.ply")
+    common = ("render.preset=corals", "render.views=3", "render.width=160", "render.height=120")
+    runs = {mode: run_domain(tmp_path / mode, src, (*common, f"render.exposure={mode}")) for mode in ("paper", "auto")}
+    got = {}
+    for mode, r in runs.items():
+        ing = {a: row["source_path"] for a, row in r.current_rows("ingest").items()}
+        rows = {ing[a]: row for a, row in r.current_rows("render").items()}
+        views = {ing[a]: vs for a, vs in views_by_asset(r).items()}
+        got[mode] = (rows, views, r)
+    paper, auto = got["paper"][0], got["auto"][0]
+    # the paper's coral lights blow a white sphere out; auto scales them down, records it, and it no longer clips
+    assert paper["white.ply"]["views_saturated"] == 3 and paper["white.ply"]["exposure_scale"] == 1.0
+    assert paper["white.ply"]["exposure"] == "paper" and paper["white.ply"]["exposure_p99"] is None
+    w = auto["white.ply"]
+    assert w["exposure"] == "auto" and w["exposure_scale"] < 0.5 and w["exposure_p99"] > 1.0
+    assert w["views_saturated"] == 0
+    assert all(v["exposure_scale"] == w["exposure_scale"] for v in got["auto"][1]["white.ply"])
+    assert all(v["saturated_share"] < AUTO_SAT_MAX for v in got["auto"][1]["white.ply"])
+    # a dark asset the paper's lights do not clip keeps them exactly: the same pixels
+    d = auto["dark.ply"]
+    assert d["exposure_scale"] == 1.0 and d["exposure_p99"] < exposure_target()
+    for va, vp in zip(got["auto"][1]["dark.ply"], got["paper"][1]["dark.ply"]):
+        a = art.read_image(got["auto"][2].root / va["image"])
+        p = art.read_image(got["paper"][2].root / vp["image"])
+        assert np.array_equal(a, p)
+
+
+def exposure_target() -> float:
+    from stages.render import exposure
+
+    return exposure.AUTO_P99_TARGET

@@ -274,7 +274,8 @@ def asset_detail(asset_id: str, label: str, per: dict, views: list[dict], pictur
     for v in views:
         vs.append({k: v.get(k) for k in ("view", "K", "c2w", "position", "quaternion", "distance", "azimuth_deg",
                                           "elevation_deg", "fov_deg", "width", "height", "shift_px", "coverage",
-                                          "empty", "clipped", "black", "saturated_share", "black_share", "saturated")}
+                                          "empty", "clipped", "black", "saturated_share", "black_share", "saturated",
+                                          "exposure_scale")}
                   | {"image": _rel(v.get("image")), "mask": _rel(v.get("mask")), "depth": _rel(v.get("depth"))})
     return {"id": asset_id, "label": label, "status": status, "stage": stage, "reason": reason, "error": error,
             "rows": {s: r for s, r in per.items()}, "views": vs, **pictures}

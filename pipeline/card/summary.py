@@ -95,6 +95,50 @@ def _sample_lines(samples: list[dict]) -> list[str]:
     return lines
 
 
+def group_of(ingest_row: dict, domain: str) -> str:
+    """An asset's family (generated corals), else its kit (the source path's first folder), else the domain."""
+    if ingest_row.get("family"):
+        return ingest_row["family"]
+    path = ingest_row.get("source_path") or ""
+    return path.split("/", 1)[0] if "/" in path and ingest_row.get("format") != "generated" else domain
+
+
+def _exposure_lines(ds: Dataset, ingest: dict) -> list[str]:
+    """The card's table of saturated views per family/kit (``render.saturated_flag_share`` flags a view)."""
+    if "render" not in ds.by_name:
+        return []
+    rows = {a: r for a, r in ds.current_rows("render").items() if r["status"] == "ok" and r.get("views")}
+    if not rows:
+        return []
+    by = collections.defaultdict(list)
+    for v in ds.table_rows("render", "views"):
+        if v["asset_id"] in rows and v.get("saturated_share") is not None:
+            by[group_of(ingest.get(v["asset_id"], {}), ds.domain.name)].append(v)
+    if not by:
+        return []
+    total = sum(len(vs) for vs in by.values())
+    sat = sum(bool(v["saturated"]) for vs in by.values() for v in vs)
+    lines = [
+        "",
+        f"Saturated views (more than {ds.domain.stages['render'].saturated_flag_share:.0%} of the object's pixels "
+        f"white): {sat} of {total} ({sat / total:.1%}).",
+        "",
+        "| family / kit | assets | views | saturated views | median saturated share | black views | exposure |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for g, vs in sorted(by.items()):
+        assets = sorted({v["asset_id"] for v in vs})
+        modes = sorted({rows[a].get("exposure") or "paper" for a in assets})
+        scales = [rows[a]["exposure_scale"] for a in assets if rows[a].get("exposure_scale") is not None]
+        expo = "/".join(modes) + (f" (median scale {np.median(scales):.2f})" if "auto" in modes and scales else "")
+        n_sat = sum(bool(v["saturated"]) for v in vs)
+        lines.append(
+            f"| {g} | {len(assets)} | {len(vs)} | {n_sat} ({n_sat / len(vs):.1%}) | "
+            f"{np.median([v['saturated_share'] for v in vs]):.1%} | {sum(bool(v['black']) for v in vs)} | {expo} |"
+        )
+    return lines
+
+
 def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     """Write the card of a dataset's domain folder; returns its folder."""
     from pipeline.card import plots
@@ -172,6 +216,7 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
             + ", ".join(f"{k} {t / n / 1e6:.2f} MB" for k, (t, n) in sizes.items())
             + f"; all stages {sum(t / n for t, n in sizes.values()) / 1e6:.2f} MB",
         ]
+    lines += _exposure_lines(ds, ingest)
     lines += _sample_lines(samples)
     lines += [
         "",

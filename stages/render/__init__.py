@@ -35,6 +35,7 @@ import pyarrow as pa
 from stages import artifacts as art
 from stages.base import ConfigValueError, Rejected, Stage, StageResult, check_config, option
 from stages.geometry import cameras
+from stages.render import exposure as expo
 from stages.render.adopt import FRAME_MESH, FRAME_SFM, adopt_photos
 from stages.render.renderer import (
     INSTALL_HINT,
@@ -93,6 +94,12 @@ class RenderConfig:
     specular_range: tuple = option((0.15, 0.3), "Specular coefficient range.")
     specular_power_range: tuple = option((5.0, 10.0), "Specular power range.")
     opacity: float = option(1.0, "Surface opacity.")
+    exposure: str = option(
+        "paper",
+        "paper: the lights as drawn from the ranges above; auto: the ambient and every light scaled per asset "
+        "(never up) so the 99th percentile of object luminance sits at 0.95 (render.exposure module).",
+        choices=expo.EXPOSURES,
+    )
     min_coverage: float = option(
         DEFAULT_MIN_COVERAGE, "A view whose mask covers less than this share of the image is empty."
     )
@@ -204,6 +211,9 @@ FIELDS = [
     pa.field("specular", pa.float64()),
     pa.field("specular_power", pa.float64()),
     pa.field("opacity", pa.float64()),
+    pa.field("exposure", pa.string()),
+    pa.field("exposure_scale", pa.float64()),
+    pa.field("exposure_p99", pa.float64()),
     pa.field("backend", pa.string()),
     pa.field("seconds_per_view", pa.float64()),
     pa.field("mask_source", pa.string()),
@@ -239,6 +249,7 @@ VIEW_FIELDS = [
     pa.field("saturated_share", pa.float64()),
     pa.field("black_share", pa.float64()),
     pa.field("saturated", pa.bool_()),
+    pa.field("exposure_scale", pa.float64()),
     pa.field("mask_source", pa.string()),
     pa.field("mask_area", pa.int64()),
     pa.field("mask_border_share", pa.float64()),
@@ -334,7 +345,8 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
     pieces = normalized_pieces(inp)
     if not pieces:
         raise Rejected("no_faces", "nothing to render")
-    r = Renderer(pieces, light, cfg.width, cfg.height, cfg.opacity)
+    scale, p99 = expo.choose(cfg.exposure, Renderer, pieces, light, cams, cfg)
+    r = Renderer(pieces, expo.scaled(light, scale), cfg.width, cfg.height, cfg.opacity)
     artifacts, rows = {}, []
     counts = {"empty": 0, "clipped": 0, "black": 0}
     saturated = 0
@@ -377,6 +389,7 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
                     "height": cfg.height,
                     "shift_px": list(cam["shift"]),
                     **flags,
+                    "exposure_scale": scale,
                     "mask_source": "render",
                     "mask_area": int(mask.sum()),
                 }
@@ -404,6 +417,9 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
         "specular": light["specular"],
         "specular_power": light["specular_power"],
         "opacity": cfg.opacity,
+        "exposure": cfg.exposure,
+        "exposure_scale": scale,
+        "exposure_p99": p99,
         "backend": backend,
         "seconds_per_view": (time.perf_counter() - t0) / max(len(cams), 1),
         "mask_source": "render",
