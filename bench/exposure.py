@@ -3,8 +3,8 @@
 Renders, with each domain's own render config (``pipeline/domains/<domain>.toml``, so the preset and
 its paper numbers), the inputs that preset is for:
 
-* ``corals``: the first ``--corals`` corals of the default ``make dataset`` (domain seed 42, default
-  family weights), one kit per family;
+* ``corals``: ``--corals`` corals of the default ``make dataset`` (domain seed 42, default family
+  weights, so no ``fan``), taken round-robin over its families so each is present; one kit per family;
 * ``generic``: the shared game assets (``gameassets/``) and each ``objaverse_like/`` kit;
 * ``human``: the shared human scans (``human/``).
 
@@ -66,6 +66,25 @@ def file_pieces(path: Path, default_up: str) -> list:
     return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in render.pieces_from_source(path, path.parent)]
 
 
+#: The default ``make dataset``'s coral count (pipeline/domains/corals.toml).
+DATASET_CORALS = 160
+
+
+def coral_indices(n: int) -> list[int]:
+    """``n`` corals of the default dataset, every family represented: its indices taken in order,
+    round-robin over the families (the first corals alone can miss a rare family)."""
+    by: dict[str, list[int]] = {}
+    for i in range(DATASET_CORALS):
+        by.setdefault(corals.draw_params(42, i)["family"], []).append(i)
+    out, k = [], 0
+    while len(out) < min(n, DATASET_CORALS):
+        for fam in sorted(by):
+            if k < len(by[fam]) and len(out) < n:
+                out.append(by[fam][k])
+        k += 1
+    return sorted(out)
+
+
 def coral_pieces(index: int) -> tuple[str, list]:
     p = corals.draw_params(42, index)
     m = corals.build(p)
@@ -123,7 +142,7 @@ def kits(args) -> list[tuple[str, str, list]]:
     out = []
     only = set(args.only.split(","))
     if "corals" in only:
-        out.append(("corals", "corals", [(f"coral {i}", (lambda i=i: coral_pieces(i))) for i in range(args.corals)]))
+        out.append(("corals", "corals", [(f"coral {i}", (lambda i=i: coral_pieces(i))) for i in coral_indices(args.corals)]))
     if "generic" in only:
         folders = [MESHES / "gameassets"] + sorted(p for p in (MESHES / "objaverse_like").iterdir() if p.is_dir())
         for folder in folders:
