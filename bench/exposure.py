@@ -14,7 +14,9 @@ renderer and per-view flags (``stages.render.views.view_flags``). Printed per ki
 share of views flagged saturated (more than ``render.saturated_flag_share`` of the object's pixels at
 255 in every channel), the median saturated share of a view, the share of views with any pixel
 saturated, the median black share (object pixels at 0 in every channel) and the 99th percentile of
-object luminance (Rec. 709 weights, 0-1; its median over views).
+object luminance (Rec. 709 weights, 0-1; its median over views), the median and smallest light
+factor of ``render.exposure`` (1 for ``paper``), and the seconds of the ``auto`` probe over the seconds
+of the renders, both timed in this process (a ratio, so machine load cancels).
 
     python bench/exposure.py [--corals 32] [--views 40] [--generic-views 8] [--human-views 40]
         [--set render.exposure=auto] [--only corals,generic,human] [--json PATH] [--sheet PNG]
@@ -98,7 +100,9 @@ def measure(pieces: list, cfg: render.RenderConfig, seed: int, keep_first: bool 
     cams = render.sample_cameras(cfg, rng)
     light = render.sample_lighting(cfg, rng)
     pieces = normalized(pieces)
+    t0 = time.perf_counter()
     scale, _ = expo.choose(cfg.exposure, render.Renderer, pieces, light, cams, cfg)
+    t_probe = time.perf_counter() - t0
     light = expo.scaled(light, scale)
     r = render.Renderer(pieces, light, cfg.width, cfg.height, cfg.opacity)
     out = {"sat": [], "blk": [], "flag": [], "black": [], "any": [], "p99": [], "first": None}
@@ -118,6 +122,7 @@ def measure(pieces: list, cfg: render.RenderConfig, seed: int, keep_first: bool 
     finally:
         r.close()
     out["exposure"] = scale
+    out["probe_s"], out["render_s"] = t_probe, time.perf_counter() - t0 - t_probe
     return out
 
 
@@ -134,6 +139,8 @@ def summary(per_asset: list[dict]) -> dict:
         "median_black_share": float(np.median(cat("blk"))) if sat.size else 0.0,
         "median_p99_luminance": float(np.median(cat("p99"))) if sat.size else 0.0,
         "median_exposure": float(np.median([a["exposure"] for a in per_asset])) if per_asset else 1.0,
+        "min_exposure": float(min(a["exposure"] for a in per_asset)) if per_asset else 1.0,
+        "probe_time_ratio": sum(a["probe_s"] for a in per_asset) / max(sum(a["render_s"] for a in per_asset), 1e-9),
     }
 
 
@@ -142,7 +149,8 @@ def kits(args) -> list[tuple[str, str, list]]:
     out = []
     only = set(args.only.split(","))
     if "corals" in only:
-        out.append(("corals", "corals", [(f"coral {i}", (lambda i=i: coral_pieces(i))) for i in coral_indices(args.corals)]))
+        loaders = [(f"coral {i}", (lambda i=i: coral_pieces(i))) for i in coral_indices(args.corals)]
+        out.append(("corals", "corals", loaders))
     if "generic" in only:
         folders = [MESHES / "gameassets"] + sorted(p for p in (MESHES / "objaverse_like").iterdir() if p.is_dir())
         for folder in folders:
@@ -194,7 +202,8 @@ def main() -> None:
     results, firsts = [], {}
     t0 = time.perf_counter()
     head = (f"{'preset':8s} {'kit':22s} {'assets':>6s} {'views':>6s} {'sat views':>9s} {'med sat':>8s} "
-            f"{'any sat':>8s} {'black v':>8s} {'med blk':>8s} {'p99 lum':>8s} {'exposure':>8s}")
+            f"{'any sat':>8s} {'black v':>8s} {'med blk':>8s} {'p99 lum':>8s} {'exposure':>8s} {'min exp':>8s} "
+            f"{'probe/render':>12s}")
     print(f"render overrides: {args.set or 'none'}; backend {render.preflight()['backend']}")
     print(head)
     for domain, kit, loaders in kits(args):
@@ -215,7 +224,7 @@ def main() -> None:
             print(f"{domain:8s} {name:22s} {s['assets']:6d} {s['views']:6d} {s['saturated_view_share']:9.1%} "
                   f"{s['median_saturated_share']:8.1%} {s['any_saturated_view_share']:8.1%} "
                   f"{s['black_view_share']:8.1%} {s['median_black_share']:8.1%} {s['median_p99_luminance']:8.3f} "
-                  f"{s['median_exposure']:8.3f}", flush=True)
+                  f"{s['median_exposure']:8.3f} {s['min_exposure']:8.3f} {s['probe_time_ratio']:12.2f}", flush=True)
     print(f"{time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.write_text(json.dumps({"overrides": args.set, "kits": results}, indent=1))
