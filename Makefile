@@ -31,12 +31,14 @@ dataset: setup
 	$(BIN)/volsurf card --domain $(DOMAIN) --out $(OUT) $(ARGS)
 	$(BIN)/volsurf status --domain $(DOMAIN) --out $(OUT) $(ARGS)
 
-# lint (ruff: pyflakes, pycodestyle, import order; config in pyproject.toml), then the suite
+# lint (ruff check: pyflakes, pycodestyle, imports, bugbear, pyupgrade, ruff, blind excepts; ruff format
+# --check; config in pyproject.toml), then the suite
 test: setup lint
 	$(BIN)/python -m pytest
 
 lint: setup
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # regenerate the tiny fixture dataset, validate it, compare with tests/golden/
 # (make fixtures UPDATE=1 rewrites the goldens: review them as a diff)

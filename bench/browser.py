@@ -70,7 +70,7 @@ def main(argv=None) -> int:
         rows = browser.CHUNK_ROWS
         try:  # baseline: one data file holding every row
             browser.CHUNK_ROWS = args.n
-            grid = [dict(zip([c[0] for c in browser.GRID_COLUMNS], r)) for r in _rows(chunked)]
+            grid = [dict(zip([c[0] for c in browser.GRID_COLUMNS], r, strict=False)) for r in _rows(chunked)]
             browser.write_rows(single, grid)
             _, _, summary = _payload(single / "data" / "summary.js")
             own = {k: v for k, v in summary.items() if k not in ("columns", "page_size", "chunk_rows")}
@@ -80,14 +80,18 @@ def main(argv=None) -> int:
         with sync_playwright() as pw:
             a = measure(pw, chromium, chunked, args.repeat)
             b = measure(pw, chromium, single, args.repeat)
-    print(f"synthetic card: {args.n} assets written in {made:.1f} s ({browser.CHUNK_ROWS} rows per chunk, "
-          f"{browser.PAGE_SIZE} per page), headless Chromium, median of {args.repeat}")
+    print(
+        f"synthetic card: {args.n} assets written in {made:.1f} s ({browser.CHUNK_ROWS} rows per chunk, "
+        f"{browser.PAGE_SIZE} per page), headless Chromium, median of {args.repeat}"
+    )
     print(f"{'variant':<22}{'first page (page clock)':>26}{'first page (wall)':>20}{'all rows':>12}")
     for name, m in (("chunked (shipped)", a), ("one data file", b)):
         print(f"{name:<22}{m['first']:>25.2f}s{m['wall']:>19.2f}s{m['all']:>11.2f}s")
     met = "met" if a["first"] <= TARGET_S else "MISSED"
-    print(f"first grid page: {a['first']:.2f} s (target <= {TARGET_S} s: {met}); "
-          f"one-file baseline / chunked = x{b['first'] / max(a['first'], 1e-9):.1f}")
+    print(
+        f"first grid page: {a['first']:.2f} s (target <= {TARGET_S} s: {met}); "
+        f"one-file baseline / chunked = x{b['first'] / max(a['first'], 1e-9):.1f}"
+    )
     from report import Figures
 
     figs = Figures("bench/browser.py", "Card page in headless Chromium")

@@ -91,7 +91,7 @@ def main(argv=None) -> int:
             stem = glb.stem
             (src / f"{stem}.glb").write_bytes(glb.read_bytes())
             make(src / f"{stem}.glb", [src / f"{stem}.fbx", src / f"{stem}.dae"])
-            base_s, (faces, box, tex) = _timed(lambda: _stats(src / f"{stem}.glb"), args.repeat)
+            base_s, (faces, box, tex) = _timed(lambda stem=stem: _stats(src / f"{stem}.glb"), args.repeat)
             rows.append((stem, "glb", "trimesh (baseline)", base_s, faces, 0.0, tex))
             for fmt in ("fbx", "dae"):
                 cands = [(blender, None), (assimp, None)] + ([("trimesh", _trimesh_dae)] if fmt == "dae" else [])
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
                         continue
                     out = Path(tmp) / f"{stem}.{fmt}.{name}.glb"
 
-                    def run(conv=conv, fn=fn, fmt=fmt, out=out):
+                    def run(conv=conv, fn=fn, fmt=fmt, out=out, stem=stem):
                         if fn is not None:
                             fn(src / f"{stem}.{fmt}", out)
                         else:

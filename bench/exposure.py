@@ -152,7 +152,7 @@ def kits(args) -> list[tuple[str, str, list]]:
         loaders = [(f"coral {i}", (lambda i=i: coral_pieces(i))) for i in coral_indices(args.corals)]
         out.append(("corals", "corals", loaders))
     if "generic" in only:
-        folders = [MESHES / "gameassets"] + sorted(p for p in (MESHES / "objaverse_like").iterdir() if p.is_dir())
+        folders = [MESHES / "gameassets", *sorted(p for p in (MESHES / "objaverse_like").iterdir() if p.is_dir())]
         for folder in folders:
             files = sorted(folder.glob("*.glb"))
             loaders = [(f.name, (lambda f=f: (None, file_pieces(f, "y")))) for f in files]
@@ -193,23 +193,26 @@ def main() -> None:
     ap.add_argument("--generic-views", type=int, default=8, help="views per generic asset")
     ap.add_argument("--human-views", type=int, default=40, help="views per human scan")
     ap.add_argument("--only", default="corals,generic,human", help="comma-separated presets to run")
-    ap.add_argument("--set", action="append", default=[], help="a render override for every preset, e.g. "
-                    "render.exposure=auto")
+    ap.add_argument(
+        "--set", action="append", default=[], help="a render override for every preset, e.g. render.exposure=auto"
+    )
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--sheet", type=Path, help="write a contact sheet of the corals' view 0 here")
     args = ap.parse_args()
     views = {"corals": args.views, "generic": args.generic_views, "human": args.human_views}
     results, firsts = [], {}
     t0 = time.perf_counter()
-    head = (f"{'preset':8s} {'kit':22s} {'assets':>6s} {'views':>6s} {'sat views':>9s} {'med sat':>8s} "
-            f"{'any sat':>8s} {'black v':>8s} {'med blk':>8s} {'p99 lum':>8s} {'exposure':>8s} {'min exp':>8s} "
-            f"{'probe/render':>12s}")
+    head = (
+        f"{'preset':8s} {'kit':22s} {'assets':>6s} {'views':>6s} {'sat views':>9s} {'med sat':>8s} "
+        f"{'any sat':>8s} {'black v':>8s} {'med blk':>8s} {'p99 lum':>8s} {'exposure':>8s} {'min exp':>8s} "
+        f"{'probe/render':>12s}"
+    )
     print(f"render overrides: {args.set or 'none'}; backend {render.preflight()['backend']}")
     print(head)
     for domain, kit, loaders in kits(args):
         cfg = render_config(domain, views[domain], tuple(args.set))
         groups: dict[str, list] = {}
-        for i, (name, load) in enumerate(loaders):
+        for i, (_name, load) in enumerate(loaders):
             family, pieces = load()
             m = measure(pieces, cfg, seed=1000 + i, keep_first=bool(args.sheet) and family is not None)
             groups.setdefault(family or kit, []).append(m)
@@ -221,10 +224,13 @@ def main() -> None:
         for name, per in rows:
             s = {"preset": domain, "kit": name, **summary(per)}
             results.append(s)
-            print(f"{domain:8s} {name:22s} {s['assets']:6d} {s['views']:6d} {s['saturated_view_share']:9.1%} "
-                  f"{s['median_saturated_share']:8.1%} {s['any_saturated_view_share']:8.1%} "
-                  f"{s['black_view_share']:8.1%} {s['median_black_share']:8.1%} {s['median_p99_luminance']:8.3f} "
-                  f"{s['median_exposure']:8.3f} {s['min_exposure']:8.3f} {s['probe_time_ratio']:12.2f}", flush=True)
+            print(
+                f"{domain:8s} {name:22s} {s['assets']:6d} {s['views']:6d} {s['saturated_view_share']:9.1%} "
+                f"{s['median_saturated_share']:8.1%} {s['any_saturated_view_share']:8.1%} "
+                f"{s['black_view_share']:8.1%} {s['median_black_share']:8.1%} {s['median_p99_luminance']:8.3f} "
+                f"{s['median_exposure']:8.3f} {s['min_exposure']:8.3f} {s['probe_time_ratio']:12.2f}",
+                flush=True,
+            )
     print(f"{time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.write_text(json.dumps({"overrides": args.set, "kits": results}, indent=1))

@@ -136,7 +136,7 @@ def sphere_baseline(mesh: trimesh.Trimesh) -> tuple[float, float, float, float]:
     t0 = time.perf_counter()
     try:
         _, rt = trimesh.nsphere.minimum_nsphere(v)
-    except Exception:  # trimesh raises on exactly planar input
+    except Exception:  # noqa: BLE001 - trimesh raises on exactly planar input
         rt = float("nan")
     return ours, time.perf_counter() - t0, r, float(rt)
 
@@ -289,8 +289,10 @@ def main() -> None:
                 figs.add(f"{label}: max s per asset", float(t.max()), "s")
             print(" | ".join(line))
         if "--acceptance" in sys.argv:
-            figs.add("acceptance: largest |V / plain Monte Carlo - 1| of the ok game assets",
-                     f"{acceptance(meshes, Path(tmp)):.3%}")
+            figs.add(
+                "acceptance: largest |V / plain Monte Carlo - 1| of the ok game assets",
+                f"{acceptance(meshes, Path(tmp)):.3%}",
+            )
     print(
         f"\nmedian seconds: watertight {np.median(totals['watertight']):.3f}, normalize+metrics "
         f"{np.median(totals['nm']):.3f}"

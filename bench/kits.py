@@ -114,8 +114,11 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
     rows: dict = {"ingest": {"bodies": None}}
     cfgs = cfgs or (watertight.WatertightConfig(), normalize.NormalizeConfig(), metrics.MetricsConfig())
     out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}}
-    for name, mod, cfg in (("watertight", watertight, cfgs[0]), ("normalize", normalize, cfgs[1]),
-                           ("metrics", metrics, cfgs[2])):
+    for name, mod, cfg in (
+        ("watertight", watertight, cfgs[0]),
+        ("normalize", normalize, cfgs[1]),
+        ("metrics", metrics, cfgs[2]),
+    ):
         t0 = time.perf_counter()
         try:
             res = mod.run(AssetInput("b", dict(rows), dict(d)), cfg, rng)
@@ -152,8 +155,7 @@ def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS
     q = np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
     w_out = winding.gwn(out.vertices, out.faces, q) > winding.INSIDE
     x = (winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).astype(float) - w_out
-    res = {"cv_volume": float(out.volume) + box * float(x.mean()),
-           "cv_stderr": box * float(x.std(ddof=1)) / np.sqrt(n)}
+    res = {"cv_volume": float(out.volume) + box * float(x.mean()), "cv_stderr": box * float(x.std(ddof=1)) / np.sqrt(n)}
     if len(full.faces) != len(osrc.faces):
         y = (winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).astype(float) - w_out
         res["cv_volume_with_sheets"] = float(out.volume) + box * float(y.mean())
@@ -246,8 +248,12 @@ def rows(
                     mesh = load(p)
                     if row is None:
                         if mesh is None:
-                            row = {"outcome": "ingest: no_triangles", "reason": "no_triangles", "faces": 0,
-                                   "seconds": {}}
+                            row = {
+                                "outcome": "ingest: no_triangles",
+                                "reason": "no_triangles",
+                                "faces": 0,
+                                "seconds": {},
+                            }
                         else:
                             row = chain(mesh, Path(tmp) / f"{kit.replace('/', '_')}{i}", cfgs)
                         row.update(kit=kit, asset=p.name)
@@ -326,7 +332,7 @@ def choose(rs: list[dict], fixed: dict) -> dict:
     names = list(SWEEPS)
     best, best_key = None, None
     for combo in itertools.product(*(SWEEPS[n][0] for n in names)):
-        th = {**fixed, **dict(zip(names, combo))}
+        th = {**fixed, **dict(zip(names, combo, strict=False))}
         y, _, bad = score(rs, th)
         key = (-bad, round(y, 12))
         if best_key is None or key >= best_key:
@@ -355,7 +361,7 @@ def loko(rs: list[dict], defaults: dict) -> tuple[list[tuple], dict]:
         train = [r for r in rs if r["kit"] != k]
         test = [r for r in rs if r["kit"] == k]
         th = choose(train, defaults)
-        y, ok, bad = score(test, th)
+        y, _ok, bad = score(test, th)
         yd, _, badd = score(test, defaults)
         table.append((k, len(test), {n: th[n] for n in SWEEPS}, y, bad, yd, badd))
     th_all = choose(rs, defaults)
@@ -367,27 +373,35 @@ def report(rs: list[dict], defaults: dict, log=print) -> None:
     from collections import Counter
 
     log(f"\nper kit at the shipped defaults {defaults} (label error: |V/V_MC - 1|, 2M-point reference)")
-    log(f"  {'kit':32s} {'n':>3s} {'ok':>4s} {'yield':>6s} {'err med':>8s} {'err max':>8s} {'>1%':>4s}"
-        f" {'frag':>4s} {'cal':>5s} {'s med':>6s} {'s max':>6s}  reasons")
+    log(
+        f"  {'kit':32s} {'n':>3s} {'ok':>4s} {'yield':>6s} {'err med':>8s} {'err max':>8s} {'>1%':>4s}"
+        f" {'frag':>4s} {'cal':>5s} {'s med':>6s} {'s max':>6s}  reasons"
+    )
     for k in sorted({r["kit"] for r in rs}):
         xs = [r for r in rs if r["kit"] == k]
         outs = [decide(r, defaults) for r in xs]
-        ok = [r for r, o in zip(xs, outs) if o == "ok"]
+        ok = [r for r, o in zip(xs, outs, strict=False) if o == "ok"]
         errs = [e for e in (label_error(r) for r in ok) if e is not None]
         cal = [calibrated(r) for r in ok]
         cal = [c for c in cal if c is not None]
         secs = [sum(r["seconds"].values()) for r in xs if r["seconds"]]
         reasons = Counter(o for o in outs if o != "ok")
-        log(f"  {k:32s} {len(xs):3d} {len(ok):4d} {len(ok) / len(xs):6.0%} "
+        log(
+            f"  {k:32s} {len(xs):3d} {len(ok):4d} {len(ok) / len(xs):6.0%} "
             f"{np.median(errs) if errs else float('nan'):8.3%} {max(errs) if errs else float('nan'):8.3%} "
             f"{sum(e > LABEL_TOL for e in errs):4d} {sum(sheet_dependence(r) > FRAGILE_TOL for r in ok):4d} "
             f"{np.mean(cal) if cal else float('nan'):5.0%} "
-            f"{np.median(secs):6.2f} {max(secs):6.2f}  {dict(reasons)}")
+            f"{np.median(secs):6.2f} {max(secs):6.2f}  {dict(reasons)}"
+        )
     table, th_all = loko(rs, defaults)
-    log("\nleave-one-kit-out: thresholds chosen on the other kits (fewest wrong or fragile ok labels, then "
-        "the highest yield)")
-    log(f"  {'held-out kit':32s} {'n':>3s} {'chosen':40s} {'yield':>6s} {'>1%':>4s} | at defaults {'yield':>6s} "
-        f"{'>1%':>4s}")
+    log(
+        "\nleave-one-kit-out: thresholds chosen on the other kits (fewest wrong or fragile ok labels, then "
+        "the highest yield)"
+    )
+    log(
+        f"  {'held-out kit':32s} {'n':>3s} {'chosen':40s} {'yield':>6s} {'>1%':>4s} | at defaults {'yield':>6s} "
+        f"{'>1%':>4s}"
+    )
     for k, n, th, y, bad, yd, badd in table:
         ths = ", ".join(f"{a}={b:g}" for a, b in th.items())
         log(f"  {k:32s} {n:3d} {ths:40s} {y:6.0%} {bad:4d} |             {yd:6.0%} {badd:4d}")
@@ -483,7 +497,7 @@ def peer_rows(kit_paths: dict[str, list[Path]], log=print) -> list[dict]:
                     vv, ff = fn(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
                     pm = trimesh.Trimesh(vv, ff, process=True)
                     vol = float(pm.volume) if len(pm.faces) else 0.0
-                except Exception as exc:  # a peer that raises has no output
+                except Exception as exc:  # noqa: BLE001 - a peer that raises has no output
                     row[name] = {"seconds": time.perf_counter() - t0, "error": repr(exc)[:120]}
                     continue
                 dt = time.perf_counter() - t0
@@ -491,18 +505,29 @@ def peer_rows(kit_paths: dict[str, list[Path]], log=print) -> list[dict]:
                     row[name] = {"seconds": dt, "error": "no closed output"}
                     continue
                 r = reference_cv(mesh, pm)
-                row[name] = {"seconds": dt, "volume": vol, "ref": r["cv_volume"], "watertight": bool(pm.is_watertight),
-                             "error_rel": abs(vol / r["cv_volume"] - 1.0) if r["cv_volume"] > 0 else float("inf")}
+                row[name] = {
+                    "seconds": dt,
+                    "volume": vol,
+                    "ref": r["cv_volume"],
+                    "watertight": bool(pm.is_watertight),
+                    "error_rel": abs(vol / r["cv_volume"] - 1.0) if r["cv_volume"] > 0 else float("inf"),
+                }
             out.append(row)
-            log(f"  {kit + '/' + p.name:64s} " + "  ".join(
-                f"{n}: {row[n].get('error_rel', float('nan')):7.2%} {row[n]['seconds']:5.2f}s" for n in PEERS))
+            log(
+                f"  {kit + '/' + p.name:64s} "
+                + "  ".join(
+                    f"{n}: {row[n].get('error_rel', float('nan')):7.2%} {row[n]['seconds']:5.2f}s" for n in PEERS
+                )
+            )
     return out
 
 
 def peer_table(prs: list[dict], ours: list[dict], defaults: dict, log=print) -> None:
     """Labelled within PEER_RIGHT, silently wrong past PEER_WRONG, no output, median/max seconds."""
-    log(f"\npeers against the same winding-number reference ({len(prs)} assets): right = within {PEER_RIGHT:.0%}, "
-        f"wrong = ok but more than {PEER_WRONG:.0%} off")
+    log(
+        f"\npeers against the same winding-number reference ({len(prs)} assets): right = within {PEER_RIGHT:.0%}, "
+        f"wrong = ok but more than {PEER_WRONG:.0%} off"
+    )
     log(f"  {'method':16s} {'right':>7s} {'wrong':>7s} {'no out':>7s} {'s med':>6s} {'s max':>6s}")
     n = len(prs)
     for name in PEERS:
@@ -519,5 +544,7 @@ def peer_table(prs: list[dict], ours: list[dict], defaults: dict, log=print) -> 
         right = sum((label_error(r) or 0.0) <= PEER_RIGHT for r in ok)
         wrong = sum((label_error(r) or 0.0) > PEER_WRONG for r in ok)
         t = [sum(r["seconds"].values()) for r in mine]
-        log(f"  {'volsurf':16s} {right / len(mine):7.0%} {wrong / len(mine):7.0%} {1 - len(ok) / len(mine):7.0%} "
-            f"{np.median(t):6.2f} {max(t):6.2f}  (no out = rejected; seconds: watertight+normalize+metrics)")
+        log(
+            f"  {'volsurf':16s} {right / len(mine):7.0%} {wrong / len(mine):7.0%} {1 - len(ok) / len(mine):7.0%} "
+            f"{np.median(t):6.2f} {max(t):6.2f}  (no out = rejected; seconds: watertight+normalize+metrics)"
+        )

@@ -42,7 +42,7 @@ def close_holes(mesh: trimesh.Trimesh):
     ms.meshing_remove_duplicate_faces()
     try:
         ms.meshing_close_holes(maxholesize=100_000, selfintersection=False)
-    except Exception as exc:  # MeshLab refuses non-manifold input
+    except Exception as exc:  # noqa: BLE001 - MeshLab refuses non-manifold input
         return None, time.perf_counter() - t0, type(exc).__name__
     dt = time.perf_counter() - t0
     m = ms.current_mesh()
@@ -88,10 +88,14 @@ def main() -> None:
             stats["ml_closed"] += closed
             ratio = abs(out.volume) / v_ours if closed and v_ours else float("nan")
             stats["ml_within_1pct"] += bool(np.isfinite(ratio) and abs(ratio - 1) < 0.01)
-            print(f"{name[:44]:44s} {('yes' if closed else 'no ' + err)[:8]:>8s} {ratio:11.4f} {dt:6.2f} "
-                  f"{r['watertight']:6.2f} {r['outcome']}")
-    print(f"open meshes {stats['open']}: MeshLab closed {stats['ml_closed']}, of which volume within 1% of "
-          f"ours {stats['ml_within_1pct']}; ours labelled {stats['ours_ok']}")
+            print(
+                f"{name[:44]:44s} {('yes' if closed else 'no ' + err)[:8]:>8s} {ratio:11.4f} {dt:6.2f} "
+                f"{r['watertight']:6.2f} {r['outcome']}"
+            )
+    print(
+        f"open meshes {stats['open']}: MeshLab closed {stats['ml_closed']}, of which volume within 1% of "
+        f"ours {stats['ml_within_1pct']}; ours labelled {stats['ours_ok']}"
+    )
     figs.add("open meshes", stats["open"])
     figs.add("closed by MeshLab meshing_close_holes", stats["ml_closed"])
     figs.add("of those, volume within 1% of ours", stats["ml_within_1pct"])
@@ -106,8 +110,10 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             r = B.chain(mesh, Path(tmp))
         vo = (r.get("watertight_cols") or {}).get("volume_out")
-        print(f"  {name}: Poisson V={out.volume:.6g} watertight={out.is_watertight} in {dt:.2f}s | winding tier "
-              f"V={vo} in {r['watertight']:.2f}s | Monte-Carlo w>1/2 V={v:.6g} ± {se:.2g}")
+        print(
+            f"  {name}: Poisson V={out.volume:.6g} watertight={out.is_watertight} in {dt:.2f}s | winding tier "
+            f"V={vo} in {r['watertight']:.2f}s | Monte-Carlo w>1/2 V={v:.6g} ± {se:.2g}"
+        )
         figs.add(f"{name}: screened Poisson watertight", bool(out.is_watertight))
         figs.add(f"{name}: screened Poisson V / Monte Carlo", float(out.volume / v), "x")
         figs.add(f"{name}: screened Poisson", dt, "s")

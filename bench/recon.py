@@ -49,8 +49,11 @@ def main() -> None:
                     f"  {backend:6s} {shapes[it.asset_id]:10s} {times[-1]:6.2f} s  {res.columns['num_points']} points"
                 )
             print(f"{backend}: median {np.median(times):.2f} s per asset")
-            figs.add(f"{backend}: median s per asset ({len(items)} primitives, 40 views, 682x512)",
-                     float(np.median(times)), "s")
+            figs.add(
+                f"{backend}: median s per asset ({len(items)} primitives, 40 views, 682x512)",
+                float(np.median(times)),
+                "s",
+            )
     figs.write(out)
 
 

@@ -83,7 +83,7 @@ def naive(mesh, cfg, out: Path) -> float:
             specular=light["specular"],
             specular_power=light["specular_power"],
         )
-        for az, el, inten in zip(light["azimuth"], light["elevation"], light["intensity"]):
+        for az, el, inten in zip(light["azimuth"], light["elevation"], light["intensity"], strict=False):
             d = render.cameras.direction(az, el)
             pl.add_light(
                 pv.Light(position=tuple(d * 10), focal_point=(0, 0, 0), intensity=inten, light_type="scene light")

@@ -78,7 +78,7 @@ class Figures:
             "bench": self.bench,
             "title": self.title,
             "command": "python " + " ".join([self.bench, *_without_json(sys.argv[1:])]),
-            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d"),
+            "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d"),
             "machine": machine(),
             "notes": self.notes,
             "figures": self.figures,

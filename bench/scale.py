@@ -48,8 +48,10 @@ HEAD_START_S = 120.0
 #: Seconds a head has to stop its processes before what is left of its session is killed.
 STOP_S = 20.0
 #: The CLI and the Ray workers import this checkout.
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]]
-                                                                   if os.environ.get("PYTHONPATH") else []))}
+ENV = {
+    **os.environ,
+    "PYTHONPATH": os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])),
+}
 ENV.pop("RAY_ADDRESS", None)
 
 
@@ -70,25 +72,52 @@ class Head:
 
     def __init__(self, cpus: int, tmp: Path):
         self.port = _free_port()
-        ports = {f"--{k}": str(_free_port()) for k in (
-            "dashboard-agent-listen-port", "dashboard-agent-grpc-port",
-            "runtime-env-agent-port", "metrics-export-port", "node-manager-port", "object-manager-port")}
+        ports = {
+            f"--{k}": str(_free_port())
+            for k in (
+                "dashboard-agent-listen-port",
+                "dashboard-agent-grpc-port",
+                "runtime-env-agent-port",
+                "metrics-export-port",
+                "node-manager-port",
+                "object-manager-port",
+            )
+        }
         self.temp = Path(tempfile.mkdtemp(prefix="rb", dir="/tmp"))  # short: Ray's socket paths have a limit
         ray = BIN / "ray" if (BIN / "ray").exists() else "ray"
-        cmd = [str(ray), "start", "--head", "--port", str(self.port), "--num-cpus", str(cpus), "--block",
-               "--include-dashboard=false", "--disable-usage-stats", "--temp-dir", str(self.temp),
-               *[x for kv in ports.items() for x in kv]]
+        cmd = [
+            str(ray),
+            "start",
+            "--head",
+            "--port",
+            str(self.port),
+            "--num-cpus",
+            str(cpus),
+            "--block",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            "--temp-dir",
+            str(self.temp),
+            *[x for kv in ports.items() for x in kv],
+        ]
         self.log = open(tmp / f"head-{self.port}.log", "w")
         t = time.perf_counter()
-        self.proc = subprocess.Popen(cmd, env={**ENV, "RAY_worker_niceness": "0"}, stdout=self.log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd,
+            env={**ENV, "RAY_worker_niceness": "0"},
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         self.address = f"127.0.0.1:{self.port}"
         self._wait()
         self.start_s = time.perf_counter() - t
 
     def _wait(self) -> None:
-        code = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False, configure_logging=False); "
-                "print(int(ray.cluster_resources().get('CPU', 0)))")
+        code = (
+            "import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False, configure_logging=False); "
+            "print(int(ray.cluster_resources().get('CPU', 0)))"
+        )
         deadline = time.monotonic() + HEAD_START_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -123,7 +152,7 @@ class Head:
 def volsurf(stage: str, out: Path, count: int, *extra: str) -> float:
     """One CLI command, as a user types it; returns its wall time."""
     exe = [str(BIN / "volsurf")] if (BIN / "volsurf").exists() else [sys.executable, "-m", "pipeline.cli"]
-    cmd = exe + [stage, "--domain", "corals", "--out", str(out), "--set", f"ingest.count={count}", "-q", *extra]
+    cmd = [*exe, stage, "--domain", "corals", "--out", str(out), "--set", f"ingest.count={count}", "-q", *extra]
     t = time.perf_counter()
     res = subprocess.run(cmd, env=ENV, capture_output=True, text=True, cwd=out.parent)
     secs = time.perf_counter() - t
@@ -186,8 +215,13 @@ def ceiling(count: int, tmp: Path, rep: int) -> float:
     one_cpu = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "IGL_NUM_THREADS")}
 
     def solo(tag: str) -> subprocess.Popen:
-        p = subprocess.Popen([sys.executable, __file__, "--solo", str(tmp / f"solo{rep}{tag}"), str(count)],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env={**ENV, **one_cpu})
+        p = subprocess.Popen(
+            [sys.executable, __file__, "--solo", str(tmp / f"solo{rep}{tag}"), str(count)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**ENV, **one_cpu},
+        )
         assert p.stdout.readline().strip() == "ready"
         return p
 
@@ -211,14 +245,19 @@ def main() -> None:
     count, reps, with_ceiling = _arg("--count", 96), _arg("--reps", 2), "--no-ceiling" not in sys.argv
     out = json_path()
     figs = Figures("bench/scale.py", "Scaling: process pool and Ray at 1 and 2 CPUs")
-    figs.note(f"{count} corals, {' -> '.join(WORKLOAD)}: one `volsurf` command a stage, default config but "
-              "`ingest.count`; Ray on a `ray start --head` cluster in its own processes (the memory the machine had "
-              f"free), its address passed; the four commands' wall time, medians of {reps} interleaved runs")
+    figs.note(
+        f"{count} corals, {' -> '.join(WORKLOAD)}: one `volsurf` command a stage, default config but "
+        "`ingest.count`; Ray on a `ray start --head` cluster in its own processes (the memory the machine had "
+        f"free), its address passed; the four commands' wall time, medians of {reps} interleaved runs"
+    )
     slots_seen: dict = {}
     times: dict = {c: [] for c in CONFIGS}
     ceilings = []
-    print(f"{count} corals, {' -> '.join(WORKLOAD)} through the CLI, default config; Ray on a `ray start --head` "
-          f"cluster (RAY_worker_niceness=0) with the memory this machine has free; {reps} rep(s)", flush=True)
+    print(
+        f"{count} corals, {' -> '.join(WORKLOAD)} through the CLI, default config; Ray on a `ray start --head` "
+        f"cluster (RAY_worker_niceness=0) with the memory this machine has free; {reps} rep(s)",
+        flush=True,
+    )
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(reps):
             for executor, cpus in CONFIGS:
@@ -226,20 +265,29 @@ def main() -> None:
                 times[(executor, cpus)].append(secs)
                 slots_seen[(executor, cpus)] = slots
                 extra = f" (cluster start {start:.1f} s, not counted)" if executor == "ray" else ""
-                print(f"rep {rep}: {executor:8s} {cpus} CPU: {secs:6.1f} s{extra}; slots "
-                      + ", ".join(f"{k} {v}" for k, v in slots.items()), flush=True)
+                print(
+                    f"rep {rep}: {executor:8s} {cpus} CPU: {secs:6.1f} s{extra}; slots "
+                    + ", ".join(f"{k} {v}" for k, v in slots.items()),
+                    flush=True,
+                )
             if with_ceiling:
                 ceilings.append(ceiling(count // 2, Path(tmp), rep))
-                print(f"rep {rep}: machine ceiling (2 in-process runs of {count // 2} corals side by side): "
-                      f"x{ceilings[-1]:.2f}", flush=True)
+                print(
+                    f"rep {rep}: machine ceiling (2 in-process runs of {count // 2} corals side by side): "
+                    f"x{ceilings[-1]:.2f}",
+                    flush=True,
+                )
     med = {c: statistics.median(v) for c, v in times.items()}
     print(f"\nmedians of {reps} runs, {count} corals x {len(WORKLOAD)} stages (CLI wall time):")
     for (executor, cpus), secs in med.items():
         print(f"  {executor:8s} {cpus} CPU: {secs:6.1f} s")
-        figs.add(f"{executor} {cpus} CPU: median of {reps} runs, {count} corals x {len(WORKLOAD)} CLI commands",
-                 secs, "s")
-        figs.add(f"{executor} {cpus} CPU: slots a stage (last run)",
-                 ", ".join(f"{k} {v}" for k, v in slots_seen[(executor, cpus)].items()))
+        figs.add(
+            f"{executor} {cpus} CPU: median of {reps} runs, {count} corals x {len(WORKLOAD)} CLI commands", secs, "s"
+        )
+        figs.add(
+            f"{executor} {cpus} CPU: slots a stage (last run)",
+            ", ".join(f"{k} {v}" for k, v in slots_seen[(executor, cpus)].items()),
+        )
     ray_x, pool_x = med[("ray", 1)] / med[("ray", 2)], med[("process", 1)] / med[("process", 2)]
     print(f"ray 2 CPUs vs ray 1 CPU:        x{ray_x:.2f} (target >= 1.8)")
     print(f"process 2 vs process 1:         x{pool_x:.2f}")
@@ -247,8 +295,10 @@ def main() -> None:
     figs.add("process pool 2 CPUs / 1 CPU", pool_x, "x")
     if ceilings:
         top = statistics.median(ceilings)
-        print(f"machine ceiling, no executor:   x{top:.2f} (runs: {', '.join(f'{c:.2f}' for c in ceilings)}); "
-              f"ray reaches {ray_x / top:.0%} of it, the pool {pool_x / top:.0%}")
+        print(
+            f"machine ceiling, no executor:   x{top:.2f} (runs: {', '.join(f'{c:.2f}' for c in ceilings)}); "
+            f"ray reaches {ray_x / top:.0%} of it, the pool {pool_x / top:.0%}"
+        )
         figs.add("machine ceiling, no executor (median of the runs)", top, "x")
     for cpus in (1, 2):
         ratio = med[("ray", cpus)] / med[("process", cpus)]

@@ -47,8 +47,9 @@ def main() -> None:
     ap.add_argument("--size", default="1280x960")
     ap.add_argument("--matching", nargs="+", default=["auto"], choices=("auto", "exhaustive", "retrieval"))
     ap.add_argument("--out", default=None, help="append the JSON lines here too")
-    ap.add_argument("--scene", default=None, help="render the photos here once and reuse them (else a temporary "
-                                                  "folder)")
+    ap.add_argument(
+        "--scene", default=None, help="render the photos here once and reuse them (else a temporary folder)"
+    )
     args = ap.parse_args()
     w, h = map(int, args.size.split("x"))
     rows = []
@@ -76,24 +77,36 @@ def main() -> None:
                 res = sfm.colmap(folder / "images", pick, cfg, 1)
                 wall, cpu = time.perf_counter() - t0, cpu_s() - c0
                 f = np.mean([K[0, 0] for K, _, _ in res["cameras"].values()]) if res["cameras"] else float("nan")
-                row = {"photos": n, "matching": res["matching"], "registered": len(res["cameras"]),
-                       "error_px": res["error"], "focal_error": float(f / f_true - 1), "wall_s": wall, "cpu_s": cpu,
-                       "budget_s": sfm.budget_s(sfm.SfmConfig(), n), "load_1min": load,
-                       "model": [t for t in res["trials"] if t["kept"]][-1]["model"] if res["trials"] else None,
-                       **{k: round(v, 1) for k, v in res["timings"].items()}}
+                row = {
+                    "photos": n,
+                    "matching": res["matching"],
+                    "registered": len(res["cameras"]),
+                    "error_px": res["error"],
+                    "focal_error": float(f / f_true - 1),
+                    "wall_s": wall,
+                    "cpu_s": cpu,
+                    "budget_s": sfm.budget_s(sfm.SfmConfig(), n),
+                    "load_1min": load,
+                    "model": [t for t in res["trials"] if t["kept"]][-1]["model"] if res["trials"] else None,
+                    **{k: round(v, 1) for k, v in res["timings"].items()},
+                }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
                 if args.out:
                     with open(args.out, "a") as fh:
                         fh.write(json.dumps(row) + "\n")
-    print("\n| photos | matching | registered | reprojection px | focal error | wall s | CPU s | budget s | "
-          "extract / match / map / model s | load |")
+    print(
+        "\n| photos | matching | registered | reprojection px | focal error | wall s | CPU s | budget s | "
+        "extract / match / map / model s | load |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['photos']} | {r['matching']} | {r['registered']}/{r['photos']} | {r['error_px']:.3f} | "
-              f"{r['focal_error']:+.2%} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['budget_s']:.0f} | "
-              f"{r.get('extract_s')} / {r.get('match_s')} / {r.get('map_s')} / {r.get('model_s')} | "
-              f"{r['load_1min']:.1f} |")
+        print(
+            f"| {r['photos']} | {r['matching']} | {r['registered']}/{r['photos']} | {r['error_px']:.3f} | "
+            f"{r['focal_error']:+.2%} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['budget_s']:.0f} | "
+            f"{r.get('extract_s')} / {r.get('match_s')} / {r.get('map_s')} / {r.get('model_s')} | "
+            f"{r['load_1min']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -31,13 +31,19 @@ from stages import render  # noqa: E402
 
 
 def old_files(rgb, mask, depth, level_rgb: int) -> dict[str, bytes]:
-    return {"rgb.png": art.encode_png(rgb, 1), "mask.png": art.encode_png(mask.astype(np.uint8) * 255, 1),
-            "depth.npy": art.npy_bytes(depth.astype(np.float32))}
+    return {
+        "rgb.png": art.encode_png(rgb, 1),
+        "mask.png": art.encode_png(mask.astype(np.uint8) * 255, 1),
+        "depth.npy": art.npy_bytes(depth.astype(np.float32)),
+    }
 
 
 def new_files(rgb, mask, depth, level_rgb: int) -> dict[str, bytes]:
-    return {"rgb.png": art.encode_png(rgb, level_rgb), "mask.png": art.encode_mask(mask, level_rgb),
-            "depth.png": art.encode_depth(depth)[0]}
+    return {
+        "rgb.png": art.encode_png(rgb, level_rgb),
+        "mask.png": art.encode_mask(mask, level_rgb),
+        "depth.png": art.encode_depth(depth)[0],
+    }
 
 
 def main() -> None:
@@ -45,8 +51,11 @@ def main() -> None:
     out = json_path()
     figs = Figures("bench/sizes.py", "Render outputs: bytes and write time per asset")
     with tempfile.TemporaryDirectory() as tmp:
-        r = Runner(load_domain("corals", STAGES, (f"ingest.count={count}",)), Path(tmp),
-                   options=RunOptions(workers=0, quiet=True))
+        r = Runner(
+            load_domain("corals", STAGES, (f"ingest.count={count}",)),
+            Path(tmp),
+            options=RunOptions(workers=0, quiet=True),
+        )
         r.run(["ingest", "watertight", "normalize", "metrics"])
         cfg = r.cfg("render")
         totals = {"old": [0, 0.0], "new": [0, 0.0]}
@@ -74,14 +83,21 @@ def main() -> None:
                 rend.close()
         assets = len(r.inputs("render"))
         for name, (nbytes, secs) in totals.items():
-            print(f"{name}: {nbytes / assets / 1e6:6.2f} MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views), "
-                  f"{secs / views * 1e3:5.1f} ms encode + write per view")
-            figs.add(f"{name} encoding: MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views)",
-                     nbytes / assets / 1e6, "MB")
+            print(
+                f"{name}: {nbytes / assets / 1e6:6.2f} MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views), "
+                f"{secs / views * 1e3:5.1f} ms encode + write per view"
+            )
+            figs.add(
+                f"{name} encoding: MB per asset ({cfg.width}x{cfg.height}, {cfg.views} views)",
+                nbytes / assets / 1e6,
+                "MB",
+            )
             figs.add(f"{name} encoding: encode + write per view", secs / views * 1e3, "ms")
         ratio_b, ratio_t = totals["new"][0] / totals["old"][0], totals["new"][1] / totals["old"][1]
-        print(f"new / old bytes: {ratio_b:.3f}; time: {ratio_t:.2f}; "
-              f"max depth error {err:.2e} normalized units (budget 1e-4)")
+        print(
+            f"new / old bytes: {ratio_b:.3f}; time: {ratio_t:.2f}; "
+            f"max depth error {err:.2e} normalized units (budget 1e-4)"
+        )
         figs.add("new / old bytes", ratio_b, "x")
         figs.add("new / old encode + write time", ratio_t, "x")
         figs.add("max depth error (budget 1e-4)", err, "normalized units")

@@ -70,7 +70,7 @@ def tmp_name(name: str) -> str:
 
 
 def _owner_dead(name: str) -> bool:
-    parts = name[len(TMP_PREFIX):].split("~")
+    parts = name[len(TMP_PREFIX) :].split("~")
     if len(parts) < 4 or parts[0] != socket.gethostname():
         return False
     try:
@@ -248,7 +248,7 @@ def latest_per_key(table: pa.Table, key: tuple = ("asset_id",)) -> pa.Table:
         sort_keys=[*((k, "ascending") for k in cols), ("t", "descending"), ("p", "descending"), ("i", "descending")],
     )
     table = table.take(order)
-    ids = list(zip(*(table.column(c).to_pylist() for c in key)))
+    ids = list(zip(*(table.column(c).to_pylist() for c in key), strict=False))
     keep = [i for i in range(len(ids)) if i == 0 or ids[i] != ids[i - 1]]
     return table.take(pa.array(keep, pa.int64()))
 
@@ -276,7 +276,7 @@ def current_table(raw: pa.Table, keys: dict[str, str], natural_key: tuple = (), 
     """
     ids, ks, runs = (raw.column(c).to_pylist() for c in ("asset_id", "key", "run_id"))
     keep_runs = set(keep_runs)
-    keep = [i for i, (a, k, r) in enumerate(zip(ids, ks, runs)) if keys.get(a) == k or r in keep_runs]
+    keep = [i for i, (a, k, r) in enumerate(zip(ids, ks, runs, strict=False)) if keys.get(a) == k or r in keep_runs]
     return latest_per_key(raw.take(pa.array(keep, pa.int64())), ("asset_id", "key", *natural_key))
 
 
@@ -375,8 +375,7 @@ def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
     return _rewrite(stage_dir, schema, tag, lambda merged, nparts: latest_per_asset(merged))
 
 
-def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (),
-                  keep_runs=()) -> bool:
+def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (), keep_runs=()) -> bool:
     """Fold an extra table to one row per natural key for each asset's current key.
 
     ``keys`` maps asset id to the key of its current ok row in the stage's
@@ -466,8 +465,13 @@ def register_run(root: Path, run_id: str, shard) -> Path:
     folder = Path(root) / RUN_LOCKS
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"run-{run_id}.json"
-    info = {"run_id": run_id, "pid": os.getpid(), "host": socket.gethostname(), "time": time.time(),
-            "shard": list(shard) if shard is not None else None}
+    info = {
+        "run_id": run_id,
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "time": time.time(),
+        "shard": list(shard) if shard is not None else None,
+    }
     atomic_write_json(path, info)
     me = (info["time"], run_id)
     for other, o in live_runs(root, exclude=run_id).items():

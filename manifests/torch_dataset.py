@@ -43,8 +43,15 @@ class VolsurfDataset:
       Keep only rows with features.
     """
 
-    def __init__(self, root, split: str | None = None, images: bool = False, masks: bool = False,
-                 require_features: bool = False, table: str = TABLE_FILE):
+    def __init__(
+        self,
+        root,
+        split: str | None = None,
+        images: bool = False,
+        masks: bool = False,
+        require_features: bool = False,
+        table: str = TABLE_FILE,
+    ):
         self.root = Path(root)
         rows = read_rows(self.root, split, table)
         self.rows = [r for r in rows if r["has_features"] or not require_features]

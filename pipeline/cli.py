@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -43,10 +43,10 @@ DomainOpt = Annotated[
 ]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Dataset root; the domain writes to OUT/<domain>/.")]
 SourceOpt = Annotated[
-    Optional[str], typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")
+    str | None, typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")
 ]
 WorkersOpt = Annotated[
-    Optional[int],
+    int | None,
     typer.Option(
         "--workers",
         "-w",
@@ -54,26 +54,26 @@ WorkersOpt = Annotated[
         "On Ray: at most N tasks at a time (a local instance gets N CPUs); default there: the cluster's slots.",
     ),
 ]
-LimitOpt = Annotated[Optional[int], typer.Option("--limit", help="Process at most this many assets (in id order).")]
+LimitOpt = Annotated[int | None, typer.Option("--limit", help="Process at most this many assets (in id order).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Re-run assets even when they are done.")]
 FailFastOpt = Annotated[bool, typer.Option("--fail-fast", help="Stop at the first failed asset (exit code 1).")]
 ShardOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--shard", help="Run only shard I of N, written I/N with 0 <= I < N (assets split by id hash)."),
 ]
 SetOpt = Annotated[
-    Optional[list[str]],
+    list[str] | None,
     typer.Option(
         "--set", help="Override a config value: stage.field=value (TOML value), runner.field=value, seed=N. Repeatable."
     ),
 ]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar; print only the summary.")]
 ExecutorOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--executor", help="Where assets run: process (default), ray or inprocess; sets runner.executor."),
 ]
 RayAddressOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option(
         "--ray-address",
         help="Ray cluster to join (host:6379 or ray://host:10001); default $RAY_ADDRESS, else a local cluster. "
@@ -84,7 +84,7 @@ RetryOpt = Annotated[
     bool, typer.Option("--retry-failed", help="Try again assets that gave up (failed runner.max_attempts times).")
 ]
 PresetOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option(
         "--preset",
         help="A domain preset (name or .toml path) whose keys go on top of the folder's recorded config "
@@ -92,7 +92,7 @@ PresetOpt = Annotated[
     ),
 ]
 OnlyOpt = Annotated[
-    Optional[list[str]],
+    list[str] | None,
     typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up."),
 ]
 
@@ -170,8 +170,18 @@ def _fail(message: str, code: int) -> None:
 
 def _summary(runner: Runner, kw: dict | None = None) -> None:
     table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
-    for col in ("stage", "inputs", "done before", "ok", "rejected", "failed", "top reasons", "slots", "seconds",
-                "MB/asset"):
+    for col in (
+        "stage",
+        "inputs",
+        "done before",
+        "ok",
+        "rejected",
+        "failed",
+        "top reasons",
+        "slots",
+        "seconds",
+        "MB/asset",
+    ):
         table.add_column(col)
     for name, r in runner.results.items():
         reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
@@ -278,10 +288,10 @@ def export_cmd(
     set_: SetOpt = None,
     preset: PresetOpt = None,
     require: Annotated[
-        Optional[list[str]], typer.Option("--require", help="Keep only complete rows: --require features.")
+        list[str] | None, typer.Option("--require", help="Keep only complete rows: --require features.")
     ] = None,
     qa: Annotated[
-        Optional[Path],
+        Path | None,
         typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude."),
     ] = None,
     fmt: Annotated[str, typer.Option("--format", "-f", help=FORMAT_HELP)] = "parquet",
@@ -354,7 +364,7 @@ def view_cmd(
     set_: SetOpt = None,
     preset: PresetOpt = None,
     rrd: Annotated[
-        Optional[Path],
+        Path | None,
         typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd)."),
     ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,

@@ -112,10 +112,12 @@ class ExportConfig:
     """``volsurf export``'s settings (``[export]``): the split and the shard size."""
 
     split_seed: int = option(42, "Seed of the split (the paper's 42).")
-    shares: dict = option(dict(splits.DEFAULT_SHARES), "Share of assets per split, summing to 1 "
-                          "(the paper's 80/20, no test).")
-    group_by: str = option("", "Trainer-table column whose values never straddle splits (e.g. family); "
-                           "empty: per asset.")
+    shares: dict = option(
+        dict(splits.DEFAULT_SHARES), "Share of assets per split, summing to 1 (the paper's 80/20, no test)."
+    )
+    group_by: str = option(
+        "", "Trainer-table column whose values never straddle splits (e.g. family); empty: per asset."
+    )
     shard_mb: float = option(256.0, "hf and webdataset exports: largest shard, MiB (a larger sample gets its own).")
     max_label_uncertainty: float = option(
         1.0, "Leave out assets whose volume_uncertainty or area_uncertainty (relative) exceeds this; 1: keep all."

@@ -164,7 +164,7 @@ class Dataset:
             prefix = f"artifacts/{stage}/{r['asset_id']}/"
             for c in cols:
                 if isinstance(r.get(c), str) and r[c].startswith(prefix):
-                    r[c] = r[c][len(prefix):]
+                    r[c] = r[c][len(prefix) :]
             grouped.setdefault(r["asset_id"], []).append(r)
         return grouped
 
@@ -205,8 +205,11 @@ class Dataset:
         cur: dict[str, dict] = {}
         head: dict[str, str] | None = None  # asset -> key of its chain so far
         for st in self.stages:
-            rows = {a: r for a, r in self.current_rows(st.name).items()
-                    if r["status"] == STATUS_OK and self.row_done(st.name, r, r["key"])}
+            rows = {
+                a: r
+                for a, r in self.current_rows(st.name).items()
+                if r["status"] == STATUS_OK and self.row_done(st.name, r, r["key"])
+            }
             if head is None:
                 cur[st.name], head = rows, {a: r["key"] for a, r in rows.items()}
                 continue
@@ -235,9 +238,7 @@ class Dataset:
         census = Census()
         # the dataset (this domain's folder and --out) is never read back as source when it lies inside it
         exclude = (self.root, self.root.parent)
-        items = enumerate_source(
-            self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census, exclude
-        )
+        items = enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census, exclude)
         self.census = census if not self.domain.source.startswith("generator:") else None
         return items
 

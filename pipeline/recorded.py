@@ -187,7 +187,7 @@ def merge(base: dict, layer: dict) -> dict:
 
 def _same(a, b) -> bool:
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=False))
     if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
         return True
     return a == b
@@ -316,4 +316,4 @@ def account(b: Basis, ds, always: bool = False) -> list[str]:
         effect = f"{len(again)} stage{'s' if len(again) > 1 else ''} would re-run under this config: {what}"
     else:
         effect = "no stage would re-run under this config"
-    return lines + [f"config: as built ({b.path}) with {describe_changes(b.changes)}: {effect}"]
+    return [*lines, f"config: as built ({b.path}) with {describe_changes(b.changes)}: {effect}"]

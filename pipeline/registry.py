@@ -8,8 +8,17 @@ from __future__ import annotations
 
 from stages import features, ingest, metrics, normalize, reconstruct, render, segment, sfm, watertight
 
-STAGES = [ingest.STAGE, watertight.STAGE, normalize.STAGE, metrics.STAGE, segment.STAGE, sfm.STAGE, render.STAGE,
-          reconstruct.STAGE, features.STAGE]
+STAGES = [
+    ingest.STAGE,
+    watertight.STAGE,
+    normalize.STAGE,
+    metrics.STAGE,
+    segment.STAGE,
+    sfm.STAGE,
+    render.STAGE,
+    reconstruct.STAGE,
+    features.STAGE,
+]
 
 
 def stage_ref(stage) -> str:

@@ -273,7 +273,7 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
     seen = collections.Counter((r["asset_id"], r["key"], *(r[c] for c in natural)) for r in rows)
     for k, n in sorted(seen.items(), key=lambda kv: tuple(map(str, kv[0]))):
         if n > 1:
-            what = ", ".join(f"{c} {v}" for c, v in zip(natural, k[2:]))
+            what = ", ".join(f"{c} {v}" for c, v in zip(natural, k[2:], strict=False))
             problems.append(
                 f"table {name}: asset {k[0]} {what} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)"
             )

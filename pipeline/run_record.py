@@ -42,7 +42,7 @@ log = logging.getLogger("volsurf")
 
 
 def utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc)
+    return dt.datetime.now(dt.UTC)
 
 
 def git_revision() -> str | None:

@@ -37,13 +37,15 @@ from pipeline.faults import (  # noqa: F401  (Terminated: re-exported for the CL
     catch_sigterm,
     output_fault,
 )
-from pipeline.plan import FailFast, Plan, RunOptions, StageCounts, expected_cost  # noqa: F401  (re-exported)
+from pipeline.plan import FailFast, Plan, RunOptions, StageCounts, expected_cost
 from pipeline.registry import stage_ref
 from pipeline.rows import RowWriter
 from pipeline.run_record import RunRecord, utcnow
 from stages.base import Unavailable, require
 
 log = logging.getLogger("volsurf")
+
+
 class Runner(RunRecord, RowWriter, Dataset):
     """Runs stages of one domain into ``<out>/<domain>``.
 
@@ -115,7 +117,10 @@ class Runner(RunRecord, RowWriter, Dataset):
         todo.sort(key=expected_cost, reverse=True)  # longest first: the stage's last asset ends soonest
         ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
         tmps = [art_root / mio.tmp_name(item.asset_id) for item in todo]
-        tasks = [Task(n, ref, item.inp, cfg, item.seed, str(tmp)) for n, (item, tmp) in enumerate(zip(todo, tmps))]
+        tasks = [
+            Task(n, ref, item.inp, cfg, item.seed, str(tmp))
+            for n, (item, tmp) in enumerate(zip(todo, tmps, strict=False))
+        ]
         log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
         return Plan(stage, len(items), todo, tasks, tmps)
 
@@ -153,8 +158,11 @@ class Runner(RunRecord, RowWriter, Dataset):
         name = self.domain.runner.executor
         if name not in EXECUTORS:
             raise ConfigError(f"runner.executor={name!r} is not registered; registered: {', '.join(EXECUTORS)}")
-        if (getattr(EXECUTORS[name], "checks_nodes", False) and self.opts.workers is None
-                and self.domain.runner.workers == type(self.domain.runner)().workers):
+        if (
+            getattr(EXECUTORS[name], "checks_nodes", False)
+            and self.opts.workers is None
+            and self.domain.runner.workers == type(self.domain.runner)().workers
+        ):
             workers = None  # a cluster's own slots: the default (this machine's CPU count) caps nothing there
         return make_executor(name, workers if plan.todo else 0, self.domain.runner)
 

@@ -94,24 +94,37 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
 
         vn = (v - center) * scale
         normals = np.asarray(trimesh.Trimesh(vn, f, process=False).vertex_normals)
-        mesh = rr.Mesh3D(vertex_positions=vn.astype(np.float32), triangle_indices=f.astype(np.uint32),
-                         vertex_normals=normals.astype(np.float32), albedo_factor=[0.75, 0.75, 0.78, 1.0])
+        mesh = rr.Mesh3D(
+            vertex_positions=vn.astype(np.float32),
+            triangle_indices=f.astype(np.uint32),
+            vertex_normals=normals.astype(np.float32),
+            albedo_factor=[0.75, 0.75, 0.78, 1.0],
+        )
         rec.log("world/mesh", mesh, static=True)
         info["mesh"] = True
     if _ok(rows.get("render", {}), asset_id) is not None:
         classes = [(0, "background", (0, 0, 0, 0)), (1, "object", (255, 64, 160, 110))]
         rec.log("world/cameras", rr.AnnotationContext(classes), static=True)
-        views = sorted((v for v in ds.table_rows("render", "views") if v["asset_id"] == asset_id),
-                       key=lambda v: v["view"])
+        views = sorted(
+            (v for v in ds.table_rows("render", "views") if v["asset_id"] == asset_id), key=lambda v: v["view"]
+        )
         for v in views:
             if v.get("K") is None or v.get("c2w") is None:
                 continue
             ent = f"world/cameras/{v['view']:03d}"
             c2w = np.asarray(v["c2w"], float).reshape(4, 4)
             rec.log(ent, rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]), static=True)
-            rec.log(ent, rr.Pinhole(image_from_camera=np.asarray(v["K"], float).reshape(3, 3), width=v["width"],
-                                    height=v["height"], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3),
-                    static=True)
+            rec.log(
+                ent,
+                rr.Pinhole(
+                    image_from_camera=np.asarray(v["K"], float).reshape(3, 3),
+                    width=v["width"],
+                    height=v["height"],
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    image_plane_distance=0.3,
+                ),
+                static=True,
+            )
             info["cameras"] += 1
             if v.get("image"):
                 rec.log(f"{ent}/image", rr.Image(art.read_image(root / v["image"])), static=True)

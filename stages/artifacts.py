@@ -38,9 +38,9 @@ import shutil
 import struct
 import threading
 import zlib
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -165,8 +165,15 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-def png_bytes(rows: np.ndarray, width: int, bit_depth: int, color_type: int, level: int, row_filter: int = 0,
-              text: dict | None = None) -> bytes:
+def png_bytes(
+    rows: np.ndarray,
+    width: int,
+    bit_depth: int,
+    color_type: int,
+    level: int,
+    row_filter: int = 0,
+    text: dict | None = None,
+) -> bytes:
     """A PNG from its packed scanlines ``rows`` ((H, row bytes) uint8, big-endian
     samples) with one filter for every row (0 none, 2 up) and zlib ``level``;
     ``text``: tEXt chunks (keyword -> Latin-1 text). Any PNG reader decodes it."""
@@ -176,8 +183,10 @@ def png_bytes(rows: np.ndarray, width: int, bit_depth: int, color_type: int, lev
     elif row_filter not in (0, 2):
         raise ValueError(f"row filter {row_filter}: 0 (none) or 2 (up)")
     data = np.concatenate([np.full((len(rows), 1), row_filter, np.uint8), rows], axis=1).tobytes()
-    out = [b"\x89PNG\r\n\x1a\n",
-           _chunk(b"IHDR", struct.pack(">IIBBBBB", width, len(rows), bit_depth, color_type, 0, 0, 0))]
+    out = [
+        b"\x89PNG\r\n\x1a\n",
+        _chunk(b"IHDR", struct.pack(">IIBBBBB", width, len(rows), bit_depth, color_type, 0, 0, 0)),
+    ]
     for key, value in (text or {}).items():
         out.append(_chunk(b"tEXt", key.encode("latin-1") + b"\0" + value.encode("latin-1")))
     out += [_chunk(b"IDAT", zlib.compress(data, level)), _chunk(b"IEND", b"")]

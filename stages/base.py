@@ -22,9 +22,10 @@ import json
 import math
 import os
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pyarrow as pa
 
@@ -371,6 +372,7 @@ class Stage:
         if self.extra_requires is not None:
             out += list(self.extra_requires(cfg))
         return out
+
     accelerated: Callable | None = None
 
     @property
@@ -407,8 +409,4 @@ def config_fields(config_type: type) -> list[dataclasses.Field]:
 
 def significant_config(cfg: Any) -> dict:
     """The fields of ``cfg`` that enter the identity key."""
-    return {
-        f.name: getattr(cfg, f.name)
-        for f in dataclasses.fields(cfg)
-        if f.metadata.get("significant", True)
-    }
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.metadata.get("significant", True)}

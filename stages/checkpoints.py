@@ -29,21 +29,26 @@ def offline_checkpoint(model: str, field: str) -> Path:
     path = Path(model).expanduser()
     if path.exists():
         if not path.is_dir():
-            raise Unavailable(f"{field}={model!r} is a file: give the checkpoint folder "
-                              "(config.json + model.safetensors)")
+            raise Unavailable(
+                f"{field}={model!r} is a file: give the checkpoint folder (config.json + model.safetensors)"
+            )
         return path
     try:
         from huggingface_hub import snapshot_download
 
         return Path(snapshot_download(model, local_files_only=True))
     except ImportError as exc:
-        raise Unavailable(f"{field}={model!r} is not a local folder, and huggingface_hub (to find a "
-                          f"cached hub id) is not installed: pip install huggingface_hub ({exc})") from exc
+        raise Unavailable(
+            f"{field}={model!r} is not a local folder, and huggingface_hub (to find a "
+            f"cached hub id) is not installed: pip install huggingface_hub ({exc})"
+        ) from exc
     except Exception as exc:  # huggingface_hub's LocalEntryNotFoundError, HFValidationError: not cached
-        raise Unavailable(f"{field}={model!r} is neither a local folder nor in the local hub cache, and "
-                          "volsurf never downloads at run time: on a machine with network run "
-                          f"`hf download {model}` (then copy HF_HOME), or set {field} to the checkpoint "
-                          f"folder ({type(exc).__name__})") from exc
+        raise Unavailable(
+            f"{field}={model!r} is neither a local folder nor in the local hub cache, and "
+            "volsurf never downloads at run time: on a machine with network run "
+            f"`hf download {model}` (then copy HF_HOME), or set {field} to the checkpoint "
+            f"folder ({type(exc).__name__})"
+        ) from exc
 
 
 def checkpoint_revision(path: Path) -> str:

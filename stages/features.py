@@ -135,7 +135,7 @@ def preprocess(images: list[np.ndarray], masks: list[np.ndarray], size: int, asp
 
     out = np.empty((len(images), 3, size, size), np.float32)
     mean, std = np.array(IMAGENET_MEAN, np.float32), np.array(IMAGENET_STD, np.float32)
-    for i, (img, m) in enumerate(zip(images, masks)):
+    for i, (img, m) in enumerate(zip(images, masks, strict=False)):
         rgb = np.where(m[..., None], img, 0).astype(np.uint8)
         x = np.asarray(fit(Image.fromarray(rgb), size, aspect), np.float32) / 255.0
         out[i] = ((x - mean) / std).transpose(2, 0, 1)

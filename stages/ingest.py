@@ -84,8 +84,7 @@ class IngestConfig:
     max_json_depth: int = option(64, "Deepest nesting of a .gltf's JSON accepted; deeper files are unreadable.")
     convert_timeout_s: float = option(
         300.0,
-        "Wall-clock limit of one conversion to GLB (FBX, .blend, DAE, 3DS, USD); past it the row is "
-        "convert_timeout.",
+        "Wall-clock limit of one conversion to GLB (FBX, .blend, DAE, 3DS, USD); past it the row is convert_timeout.",
         significant=False,
     )
     convert_memory_mb: int = option(

@@ -72,8 +72,9 @@ class MetricsConfig:
         choices=("auto", "embree", "triangle"),
     )
     gwn_points: int = option(
-        50_000, "Points of the Monte-Carlo winding-number check against the definition (every tier but closed, "
-        "or no ray estimate)."
+        50_000,
+        "Points of the Monte-Carlo winding-number check against the definition (every tier but closed, "
+        "or no ray estimate).",
     )
     closing_distance: float = option(
         0.01,
@@ -142,7 +143,7 @@ def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def _median_valid(values: list[float], invalid: list[float]) -> tuple[float | None, int]:
-    ok = [v for v, b in zip(values, invalid) if b <= MAX_INVALID_SHARE]
+    ok = [v for v, b in zip(values, invalid, strict=False) if b <= MAX_INVALID_SHARE]
     return (float(np.median(ok)) if ok else None), len(ok)
 
 

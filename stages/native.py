@@ -27,5 +27,5 @@ def before_vtk() -> None:
         if importlib.util.find_spec("triton") is None:
             return
         import triton  # noqa: F401
-    except Exception:  # a broken triton install: a model stage reports it when it needs it
+    except Exception:  # noqa: BLE001 - a broken triton install: a model stage reports it when it needs it
         return

@@ -139,8 +139,10 @@ def distortion_coeffs(values) -> list[float] | None:
         return None
     vals = [float(v) for v in values]
     if not 1 <= len(vals) <= DISTORTION_COEFFS:
-        raise ValueError(f"distortion has {len(vals)} coefficients; give 1 to {DISTORTION_COEFFS} in OpenCV order "
-                         "(k1 k2 p1 p2 k3 k4 k5 k6)")
+        raise ValueError(
+            f"distortion has {len(vals)} coefficients; give 1 to {DISTORTION_COEFFS} in OpenCV order "
+            "(k1 k2 p1 p2 k3 k4 k5 k6)"
+        )
     vals += [0.0] * (DISTORTION_COEFFS - len(vals))
     return vals if any(vals) else None
 
@@ -175,8 +177,9 @@ def undistort(image, mask, K, coeffs):
     src = np.stack([K[1, 1] * d[..., 1] + K[1, 2], K[0, 0] * d[..., 0] + K[0, 1] * d[..., 1] + K[0, 2]])
     out = np.empty_like(image)
     for c in range(image.shape[2]):
-        out[..., c] = np.clip(ndimage.map_coordinates(image[..., c].astype(np.float32), src, order=1, cval=0.0)
-                              + 0.5, 0, 255).astype(np.uint8)
+        out[..., c] = np.clip(
+            ndimage.map_coordinates(image[..., c].astype(np.float32), src, order=1, cval=0.0) + 0.5, 0, 255
+        ).astype(np.uint8)
     m = ndimage.map_coordinates(mask.astype(np.float32), src, order=1, cval=0.0) >= 0.5
     return out, m
 
@@ -192,8 +195,11 @@ def adopt_view(image: Path, mask: Path, cam: dict | None):
     img = read_photo(image)
     m = read_photo_mask(mask, image, img.shape[:2])
     if m.shape != img.shape[:2]:
-        raise Rejected("bad_photo", f"mask {mask.name} is {m.shape[1]}x{m.shape[0]}, photo {image.name} "
-                       f"{img.shape[1]}x{img.shape[0]} (upright): give masks the photo's size")
+        raise Rejected(
+            "bad_photo",
+            f"mask {mask.name} is {m.shape[1]}x{m.shape[0]}, photo {image.name} "
+            f"{img.shape[1]}x{img.shape[0]} (upright): give masks the photo's size",
+        )
     try:
         coeffs = distortion_coeffs(cam.get("distortion")) if isinstance(cam, dict) and "K" in cam else None
     except (TypeError, ValueError) as exc:

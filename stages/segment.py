@@ -71,8 +71,9 @@ _MODELS: dict = {}  # (detector, sam, device) -> loaded models, one load per wor
 
 @dataclass(frozen=True)
 class SegmentConfig:
-    backend: str = option("grounded_sam2", "Segmenter: grounded_sam2 (Grounding DINO box, SAM 2 mask).",
-                          choices=("grounded_sam2",))
+    backend: str = option(
+        "grounded_sam2", "Segmenter: grounded_sam2 (Grounding DINO box, SAM 2 mask).", choices=("grounded_sam2",)
+    )
     model: str = option("", "Local folder with grounding-dino/ and sam2/ (empty: scenes without masks stay pending).")
     detector: str = option("", "Grounding DINO folder or hub id (overrides model/grounding-dino).")
     sam: str = option("", "SAM 2 folder or hub id (overrides model/sam2).")
@@ -135,8 +136,9 @@ def _require():
         import torch
         from transformers import GroundingDinoForObjectDetection, GroundingDinoProcessor, Sam2Model
     except ImportError as exc:
-        raise Unavailable(f"segment stage needs torch and transformers>=4.56 ({exc}): "
-                          "pip install 'volsurf[segment]'") from exc
+        raise Unavailable(
+            f"segment stage needs torch and transformers>=4.56 ({exc}): pip install 'volsurf[segment]'"
+        ) from exc
     return torch, GroundingDinoForObjectDetection, GroundingDinoProcessor, Sam2Model
 
 
@@ -246,8 +248,12 @@ def run(inp, cfg: SegmentConfig, rng) -> StageResult:
         return StageResult(columns={**cols, "mask_source": "user"})
     prompt, where = scene_prompt(scene, cfg.prompt)
     if not prompt:
-        raise Rejected("no_prompt", "no text prompt: write the object's class in the scene's prompt.txt, a \"class\" "
-                       "in cameras.json, or --set segment.prompt=...; or give the scene masks/", cols)
+        raise Rejected(
+            "no_prompt",
+            "no text prompt: write the object's class in the scene's prompt.txt, a \"class\" "
+            "in cameras.json, or --set segment.prompt=...; or give the scene masks/",
+            cols,
+        )
     models = load(cfg)
     text = detector_text(prompt)
     artifacts, segs, empty = {}, {}, 0
@@ -256,16 +262,28 @@ def run(inp, cfg: SegmentConfig, rng) -> StageResult:
         out = segment_image(models, image, text, cfg.box_threshold)
         area = int(out["mask"].sum())
         empty += area == 0
-        segs[img_path.stem] = {"backend": cfg.backend, "box": out["box"], "box_score": out["box_score"],
-                               "iou": out["iou"], "mask_area": area,
-                               "mask": f"masks/{img_path.stem}.png"}
+        segs[img_path.stem] = {
+            "backend": cfg.backend,
+            "box": out["box"],
+            "box_score": out["box_score"],
+            "iou": out["iou"],
+            "mask_area": area,
+            "mask": f"masks/{img_path.stem}.png",
+        }
         artifacts[f"masks/{img_path.stem}.png"] = art.writer(art.write_mask, out["mask"])
     artifacts[SEGMENTS] = art.writer(art.write_json, segs)
     det, sam = model_paths(cfg)
     revision = " + ".join(getattr(m, "volsurf_revision", "") or "?" for m in (models[0], models[2]))
-    cols.update(mask_source=cfg.backend if cols["masks_user"] == 0 else "mixed", prompt=prompt, prompt_source=where,
-                masks_empty=empty, box_score_min=min(s["box_score"] for s in segs.values()),
-                model=f"{det} + {sam}", model_revision=revision or None, device=models[3])
+    cols.update(
+        mask_source=cfg.backend if cols["masks_user"] == 0 else "mixed",
+        prompt=prompt,
+        prompt_source=where,
+        masks_empty=empty,
+        box_score_min=min(s["box_score"] for s in segs.values()),
+        model=f"{det} + {sam}",
+        model_revision=revision or None,
+        device=models[3],
+    )
     return StageResult(columns=cols, artifacts=artifacts)
 
 

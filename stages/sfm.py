@@ -87,23 +87,39 @@ class SfmConfig:
     backend: str = option("colmap", "Camera recovery: colmap (pycolmap, incremental SfM).", choices=("colmap",))
     max_image_size: int = option(1600, "Images are downscaled for feature extraction to this longest side, pixels.")
     max_features: int = option(8192, "SIFT features per image at most.")
-    exhaustive_max: int = option(60, "Match every pair up to this many photos; above, each photo with its "
-                                     "sfm.match_window next and its sfm.match_neighbours most similar (retrieval).")
+    exhaustive_max: int = option(
+        60,
+        "Match every pair up to this many photos; above, each photo with its "
+        "sfm.match_window next and its sfm.match_neighbours most similar (retrieval).",
+    )
     match_window: int = option(8, "Retrieval matching: photos next in file-name order each photo is matched with.")
-    match_neighbours: int = option(12, "Retrieval matching: most similar photos (bag of visual words) each photo "
-                                       "is matched with.")
-    camera_model: str = option("auto", "Lens model: auto (SIMPLE_RADIAL, then principal point and OPENCV kept where "
-                                       "they lower the reprojection error), or a fixed COLMAP model.",
-                               choices=("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"))
+    match_neighbours: int = option(
+        12, "Retrieval matching: most similar photos (bag of visual words) each photo is matched with."
+    )
+    camera_model: str = option(
+        "auto",
+        "Lens model: auto (SIMPLE_RADIAL, then principal point and OPENCV kept where "
+        "they lower the reprojection error), or a fixed COLMAP model.",
+        choices=("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"),
+    )
     opencv_min_images: int = option(40, "auto: OPENCV is tried where every camera has this many registered photos.")
-    model_min_gain: float = option(0.03, "auto: a richer lens model is kept when it lowers the mean reprojection "
-                                         "error by this share.")
-    budget_base_s: float = option(60.0, "COLMAP's time budget per scene: this, plus sfm.budget_per_photo_s per "
-                                        "photo; past it the scene is rejected sfm_timeout.", significant=False)
-    budget_per_photo_s: float = option(3.5, "COLMAP's time budget per photo (see sfm.budget_base_s).",
-                                       significant=False)
-    use_masks: bool = option(False, "Extract features inside the masks only (turntable captures; the default keeps "
-                                    "the static background, which helps hand-held scenes register).")
+    model_min_gain: float = option(
+        0.03, "auto: a richer lens model is kept when it lowers the mean reprojection error by this share."
+    )
+    budget_base_s: float = option(
+        60.0,
+        "COLMAP's time budget per scene: this, plus sfm.budget_per_photo_s per "
+        "photo; past it the scene is rejected sfm_timeout.",
+        significant=False,
+    )
+    budget_per_photo_s: float = option(
+        3.5, "COLMAP's time budget per photo (see sfm.budget_base_s).", significant=False
+    )
+    use_masks: bool = option(
+        False,
+        "Extract features inside the masks only (turntable captures; the default keeps "
+        "the static background, which helps hand-held scenes register).",
+    )
     min_registered_share: float = option(0.8, "Fewer registered images than this share: rejected sfm_failed.")
     threads: int = option(2, "COLMAP threads per asset.", significant=False)
 
@@ -220,8 +236,10 @@ def failure_message(reg: int, n: int, cfg: SfmConfig, causes: dict[str, str]) ->
     ranked = sorted(counts.items(), key=lambda kv: -kv[1])
     parts = ", ".join(f"{k} {v}" for k, v in ranked) or "no cause recorded"
     advice = ADVICE.get(ranked[0][0], "") if ranked else ""
-    return (f"{reg} of {n} images registered (< sfm.min_registered_share={cfg.min_registered_share}); unregistered: "
-            f"{parts}: {advice}; or give the scene cameras.json")
+    return (
+        f"{reg} of {n} images registered (< sfm.min_registered_share={cfg.min_registered_share}); unregistered: "
+        f"{parts}: {advice}; or give the scene cameras.json"
+    )
 
 
 def run(inp, cfg: SfmConfig, rng) -> StageResult:
@@ -236,11 +254,17 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
     per_image = view_masks(inp)
     images = [img for img, mask, _, _ in per_image if mask is not None]
     rotated = sum(orientation(p) != 1 for p in images)
-    cols = {"camera_source": "sfm", "images": len(images), "photos_rotated": rotated,
-            "colmap_version": str(getattr(pycolmap, "__version__", "")), "sfm_budget_s": budget_s(cfg, len(images))}
+    cols = {
+        "camera_source": "sfm",
+        "images": len(images),
+        "photos_rotated": rotated,
+        "colmap_version": str(getattr(pycolmap, "__version__", "")),
+        "sfm_budget_s": budget_s(cfg, len(images)),
+    }
     if len(images) < 2:
-        raise Rejected("sfm_failed", f"{len(images)} masked images: structure from motion needs several",
-                       {**cols, "registered": 0})
+        raise Rejected(
+            "sfm_failed", f"{len(images)} masked images: structure from motion needs several", {**cols, "registered": 0}
+        )
     from PIL import Image, ImageOps
 
     masks = {}
@@ -260,27 +284,44 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
         try:
             res = colmap(image_dir, [p.name for p in images], cfg, seed, mask_dir)
         except TimeoutError:
-            raise Rejected("sfm_timeout", f"COLMAP used its budget of {budget_s(cfg, len(images)):.0f} s for "
-                           f"{len(images)} photos: raise sfm.budget_per_photo_s (and runner.timeout_s), or lower "
-                           "sfm.max_features / sfm.exhaustive_max", {**cols, "registered": 0}) from None
+            raise Rejected(
+                "sfm_timeout",
+                f"COLMAP used its budget of {budget_s(cfg, len(images)):.0f} s for "
+                f"{len(images)} photos: raise sfm.budget_per_photo_s (and runner.timeout_s), or lower "
+                "sfm.max_features / sfm.exhaustive_max",
+                {**cols, "registered": 0},
+            ) from None
     reg = len(res["cameras"])
     unreg = res["unregistered"]
     cams_model = res["cameras_model"]
     kept = [t for t in res["trials"] if t["kept"]]
-    cols.update(registered=reg, registered_share=reg / len(images), reprojection_error_px=res["error"],
-                points3d=len(res["points"]), models=res["models"], unregistered=len(unreg),
-                unregistered_photos=[f"{n}: {c}" for n, c in sorted(unreg.items())], cameras=len(cams_model),
-                camera_model=cams_model[0]["model"] if cams_model else None,
-                principal_point_refined=bool(kept and kept[-1]["principal_point"]),
-                camera_params=[c["params"] for c in cams_model],
-                model_trials=[f"{t['model']}{' +pp' if t['principal_point'] else ''}: {t['error_px']:.3f} px"
-                              f"{' (kept)' if t['kept'] else ''}" for t in res["trials"]],
-                matching=res["matching"])
+    cols.update(
+        registered=reg,
+        registered_share=reg / len(images),
+        reprojection_error_px=res["error"],
+        points3d=len(res["points"]),
+        models=res["models"],
+        unregistered=len(unreg),
+        unregistered_photos=[f"{n}: {c}" for n, c in sorted(unreg.items())],
+        cameras=len(cams_model),
+        camera_model=cams_model[0]["model"] if cams_model else None,
+        principal_point_refined=bool(kept and kept[-1]["principal_point"]),
+        camera_params=[c["params"] for c in cams_model],
+        model_trials=[
+            f"{t['model']}{' +pp' if t['principal_point'] else ''}: {t['error_px']:.3f} px"
+            f"{' (kept)' if t['kept'] else ''}"
+            for t in res["trials"]
+        ],
+        matching=res["matching"],
+    )
     if reg < cfg.min_registered_share * len(images) or reg < 2:
         raise Rejected("sfm_failed", failure_message(reg, len(images), cfg, unreg), cols)
     if unreg:
-        warnings.warn(f"sfm: {len(unreg)} of {len(images)} photos not registered, left out of the views: "
-                      + "; ".join(f"{n}: {c}" for n, c in sorted(unreg.items())), stacklevel=1)
+        warnings.warn(
+            f"sfm: {len(unreg)} of {len(images)} photos not registered, left out of the views: "
+            + "; ".join(f"{n}: {c}" for n, c in sorted(unreg.items())),
+            stacklevel=1,
+        )
     views = [(K, c2w, masks[name], coeffs) for name, (K, c2w, coeffs) in res["cameras"].items()]
     try:
         centre, scale, n_obj = views_frame(res["points"], views)
@@ -294,8 +335,12 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
             out[img.name] = None
             continue
         K, c2w, coeffs = cam
-        out[img.name] = {"K": K.ravel().tolist(), "c2w": to_views_frame(c2w, centre, scale).ravel().tolist(),
-                         "c2w_sfm": c2w.ravel().tolist(), "orientation": orientation(img)}
+        out[img.name] = {
+            "K": K.ravel().tolist(),
+            "c2w": to_views_frame(c2w, centre, scale).ravel().tolist(),
+            "c2w_sfm": c2w.ravel().tolist(),
+            "orientation": orientation(img),
+        }
         if coeffs is not None:
             out[img.name]["distortion"] = coeffs
     return StageResult(columns=cols, artifacts={ARTIFACT: art.writer(art.write_json, out)})

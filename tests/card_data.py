@@ -19,8 +19,14 @@ from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
 from pipeline.runner import Runner, RunOptions
 
-OVERRIDES = ("render.views=3", "render.width=160", "render.height=120", "reconstruct.backend=depth",
-             "reconstruct.n_min=500", "reconstruct.n_max=4000")
+OVERRIDES = (
+    "render.views=3",
+    "render.width=160",
+    "render.height=120",
+    "reconstruct.backend=depth",
+    "reconstruct.n_min=500",
+    "reconstruct.n_max=4000",
+)
 GOOD = ("box.obj", "ball.ply", "capsule.stl")
 
 

@@ -82,5 +82,5 @@ def _blender(src: str, outs: list[str], options: dict) -> None:
 
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    opts = dict((a[2:].split("=", 1) + [""])[:2] for a in sys.argv[1:] if a.startswith("--"))
+    opts = dict(([*a[2:].split("=", 1), ""])[:2] for a in sys.argv[1:] if a.startswith("--"))
     _blender(args[0], args[1:], opts)

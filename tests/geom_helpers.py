@@ -32,8 +32,11 @@ def run_chain(mesh: trimesh.Trimesh, tmp: Path, upto: str = "metrics", seed: int
     art.write_mesh(dirs["ingest"] / MESH_ARTIFACT, v, f)
     rows = {"ingest": {"bodies": None}}
     out = {}
-    for st, default in (("watertight", watertight.WatertightConfig()), ("normalize", normalize.NormalizeConfig()),
-                        ("metrics", metrics.MetricsConfig())):
+    for st, default in (
+        ("watertight", watertight.WatertightConfig()),
+        ("normalize", normalize.NormalizeConfig()),
+        ("metrics", metrics.MetricsConfig()),
+    ):
         module = {"watertight": watertight, "normalize": normalize, "metrics": metrics}[st]
         inp = AssetInput(asset_id="t", rows=dict(rows), artifact_dirs=dict(dirs))
         res = module.run(inp, cfgs.get(st, default), rng)

@@ -82,8 +82,9 @@ STAGE = Stage(
     fields=[pa.field("value", pa.float64()), pa.field("draw", pa.float64())],
     run=run,
     doc="Test stage.",
-    tables={"probe_views": [pa.field("view", pa.int32()), pa.field("value", pa.float64()),
-                            pa.field("file", pa.string())]},
+    tables={
+        "probe_views": [pa.field("view", pa.int32()), pa.field("value", pa.float64()), pa.field("file", pa.string())]
+    },
     path_columns=("file",),
     table_keys={"probe_views": ("view",)},
     accelerated=lambda cfg: cfg.actor,

@@ -5,11 +5,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from probe_stage import STAGE as PROBE  # noqa: E402
+from probe_stage import STAGE as PROBE
 
-from pipeline.config import load_domain  # noqa: E402
-from pipeline.runner import Runner, RunOptions  # noqa: E402
-from stages.ingest import STAGE as INGEST  # noqa: E402
+from pipeline.config import load_domain
+from pipeline.runner import Runner, RunOptions
+from stages.ingest import STAGE as INGEST
 
 if __name__ == "__main__":
     preset, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])

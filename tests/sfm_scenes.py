@@ -58,9 +58,19 @@ def distort_image(img: np.ndarray, mask: np.ndarray, K: np.ndarray, k1: float, p
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), m
 
 
-def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov: float = 40.0, distance: float = 2.6,
-               k1: float = 0.0, portrait: tuple[int, ...] = (), exif_rotated: tuple[int, ...] = (),
-               seed: int = 0, with_mesh: bool = False, shift: tuple[int, int] = (0, 0)) -> dict:
+def photograph(
+    folder,
+    views: int = 30,
+    size: tuple[int, int] = (400, 300),
+    fov: float = 40.0,
+    distance: float = 2.6,
+    k1: float = 0.0,
+    portrait: tuple[int, ...] = (),
+    exif_rotated: tuple[int, ...] = (),
+    seed: int = 0,
+    with_mesh: bool = False,
+    shift: tuple[int, int] = (0, 0),
+) -> dict:
     """Write ``images/`` and ``masks/`` of a scene into ``folder`` (and ``mesh.obj`` with ``with_mesh``); returns
     {name: {"K", "c2w", "size", "pinhole_mask"}}: the true cameras, and the mask a pinhole lens would give.
 
@@ -93,7 +103,7 @@ def photograph(folder, views: int = 30, size: tuple[int, int] = (400, 300), fov:
             cam = dict(position=pos, focal=np.zeros(3), c2w=c2w, fov_deg=fov_big, distance=distance, shift=shift)
             rgb, mask, _ = renderers[key].render(cam, extent=2.5)
             K = np.array([[f, 0, (vw - 1) / 2 + shift[0]], [0, f, (vh - 1) / 2 + shift[1]], [0, 0, 1.0]])
-            pinhole_mask = mask[pad:pad + vh, pad:pad + vw]
+            pinhole_mask = mask[pad : pad + vh, pad : pad + vw]
             if k1:
                 rgb, mask = distort_image(rgb, mask, K, k1, pad)
             name = f"IMG_{i:03d}.jpg" if i in exif_rotated else f"IMG_{i:03d}.png"

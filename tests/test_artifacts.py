@@ -56,7 +56,7 @@ def test_a_failed_write_leaves_the_old_file(tmp_path):
         def __array__(self, *a, **k):
             raise RuntimeError("boom")
 
-    with pytest.raises(Exception):
+    with pytest.raises(RuntimeError, match="boom"):
         art.write_npz(path, a=Boom())
     assert np.array_equal(art.read_npy(path), np.arange(3))
     assert [p.name for p in tmp_path.iterdir()] == ["x.npy"]
@@ -67,8 +67,12 @@ def test_stages_write_artifacts_through_the_module():
     pattern = re.compile(r"np\.save|(?<!art)\.write_bytes\(|\.write_text\(|os\.replace|Image\.open|np\.load")
     files = [p for p in sorted((REPO / "stages").rglob("*.py")) if p.name != "artifacts.py"]
     files.append(REPO / "pipeline" / "export" / "table.py")
-    hits = [f"{p.relative_to(REPO)}:{n}: {line.strip()}" for p in files
-            for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    hits = [
+        f"{p.relative_to(REPO)}:{n}: {line.strip()}"
+        for p in files
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
     assert hits == [], hits
 
 
@@ -106,6 +110,6 @@ def test_png_writer_round_trips_through_pil():
     im = Image.open(io.BytesIO(art.encode_mask(mask)))
     assert im.mode == "1" and np.array_equal(np.asarray(im), mask)
     depth = np.where(mask, rng.uniform(2.0, 4.0, mask.shape), 0.0).astype(np.float32)
-    data, offset, step = art.encode_depth(depth)
+    data, _offset, step = art.encode_depth(depth)
     back = art.read_depth_bytes(data)
     assert np.array_equal(back > 0, mask) and np.abs(back - depth).max() <= step / 2 + 1e-6

@@ -21,10 +21,13 @@ from pipeline.cli import app
 from pipeline.export import QA_METADATA_KEY
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-sync_api = pytest.importorskip("playwright.sync_api",
-                               reason="needs Playwright for Python: pip install 'volsurf[browser]'")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="needs a system Chromium: apt-get install chromium "
-                                                          "(no browser download: .ci/run installs it)")
+sync_api = pytest.importorskip(
+    "playwright.sync_api", reason="needs Playwright for Python: pip install 'volsurf[browser]'"
+)
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="needs a system Chromium: apt-get install chromium (no browser download: .ci/run installs it)",
+)
 #: A screenshot whose pixels have a standard deviation below this is blank.
 MIN_SCREENSHOT_STD = 10.0
 #: Milliseconds the page may take for a step (generous: a loaded 2-core machine).

@@ -51,8 +51,10 @@ def _nonblank(path, min_std=8.0):
 
 
 def test_plots_are_drawn_with_axes(tmp_path):
-    rows = [{"family": f, "volume": v, "area": 3 * v ** (2 / 3) + 0.2, "volume_rel_diff": e}
-            for f, v, e in zip("aabbc", (0.1, 0.2, 0.3, 0.4, 0.5), (0.0, 1e-5, 1e-4, 1e-3, 2e-2))]
+    rows = [
+        {"family": f, "volume": v, "area": 3 * v ** (2 / 3) + 0.2, "volume_rel_diff": e}
+        for f, v, e in zip("aabbc", (0.1, 0.2, 0.3, 0.4, 0.5), (0.0, 1e-5, 1e-4, 1e-3, 2e-2), strict=False)
+    ]
     plots.histograms(rows, tmp_path / "h.png")
     plots.volume_area(rows, tmp_path / "va.png")
     plots.reasons([("watertight", "flat", 3), ("ingest", "no_faces", 1)], tmp_path / "r.png")
@@ -77,7 +79,7 @@ def test_card_writes_page_data_and_pictures(tiny_dataset, tiny_card):
     assert summary["n_assets"] == len(ingest) == 6
     _, key, rows = data_payload(folder / "data" / "rows-0000.js")
     cols = [c["key"] for c in summary["columns"]]
-    by = {r[cols.index("id")]: dict(zip(cols, r)) for r in rows}
+    by = {r[cols.index("id")]: dict(zip(cols, r, strict=False)) for r in rows}
     assert key == 0 and set(by) == set(ingest)
     reasons = {(r["stage"], r["reason"]) for r in by.values() if r["status"] != "ok"}
     assert reasons == {("ingest", "no_faces"), ("ingest", "unreadable"), ("watertight", "flat")}
@@ -136,25 +138,34 @@ def test_export_qa_drops_excluded_and_records_notes(tiny_dataset, tmp_path):
     ids = pq.read_table(out / "generic" / "dataset.parquet").column("asset_id").to_pylist()
     assert len(ids) == len(GOOD)
     flat = next(a for a, r in runner.current_rows("watertight").items() if r["reason"] == "flat")
-    marks = {ids[0]: {"exclude": True, "note": "mask off"}, ids[1]: {"exclude": False, "note": "ok"},
-             flat: {"exclude": True}}
+    marks = {
+        ids[0]: {"exclude": True, "note": "mask off"},
+        ids[1]: {"exclude": False, "note": "ok"},
+        flat: {"exclude": True},
+    }
     qa = _qa(tmp_path / "qa.json", marks)
     res = cli.invoke(app, ["export", *args, "--qa", str(qa)])
     assert res.exit_code == 0 and "2 excluded by QA marks" in res.output, res.output
     t = pq.read_table(out / "generic" / "dataset.parquet")
     assert sorted(t.column("asset_id").to_pylist()) == sorted(ids[1:])
     meta = json.loads(t.schema.metadata[QA_METADATA_KEY])
-    assert meta["qa_excluded"] == sorted([{"asset_id": ids[0], "note": "mask off"}, {"asset_id": flat, "note": ""}],
-                                         key=lambda m: m["asset_id"])
+    assert meta["qa_excluded"] == sorted(
+        [{"asset_id": ids[0], "note": "mask off"}, {"asset_id": flat, "note": ""}], key=lambda m: m["asset_id"]
+    )
     assert meta["qa_dropped"] == 1 and meta["qa_file"] == str(qa)
     res = cli.invoke(app, ["export", *args])  # without --qa: everything again, no QA metadata
     t = pq.read_table(out / "generic" / "dataset.parquet")
     assert t.num_rows == len(GOOD) and QA_METADATA_KEY not in (t.schema.metadata or {})
 
 
-@pytest.mark.parametrize("text, why", [
-    ("{", "not JSON"), ('{"marks": {}}', "not a volsurf QA file"),
-    ('{"format": "volsurf-qa", "domain": "corals", "marks": {}}', "domain 'corals'")])
+@pytest.mark.parametrize(
+    "text, why",
+    [
+        ("{", "not JSON"),
+        ('{"marks": {}}', "not a volsurf QA file"),
+        ('{"format": "volsurf-qa", "domain": "corals", "marks": {}}', "domain 'corals'"),
+    ],
+)
 def test_bad_qa_file_is_an_input_error(tiny_dataset, tmp_path, text, why):
     _, src, out = tiny_dataset
     (tmp_path / "qa.json").write_text(text)
@@ -181,8 +192,11 @@ def test_gallery_renders_the_good_meshes_when_one_cannot_be_drawn(tiny_dataset, 
     from pipeline.card.gallery import render_many
 
     ds = tiny_dataset[0]
-    good = [ds.asset_dir("ingest", a) / "mesh.npz" for a, r in sorted(ds.current_rows("ingest").items())
-            if r["status"] == "ok"][:2]
+    good = [
+        ds.asset_dir("ingest", a) / "mesh.npz"
+        for a, r in sorted(ds.current_rows("ingest").items())
+        if r["status"] == "ok"
+    ][:2]
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a mesh")
     jobs = [{"mesh": str(m), "out": str(tmp_path / f"{i}.png")} for i, m in enumerate([good[0], bad, good[1]])]

@@ -32,8 +32,14 @@ def test_depth_back_projection_is_unchanged_by_the_encoding():
     import pyvista as pv
 
     sphere = pv.Sphere(radius=0.5, theta_resolution=120, phi_resolution=120)
-    pieces = [(np.asarray(sphere.points, float), sphere.faces.reshape(-1, 4)[:, 1:], {"kind": "neutral"},
-               np.asarray(sphere.point_normals))]
+    pieces = [
+        (
+            np.asarray(sphere.points, float),
+            sphere.faces.reshape(-1, 4)[:, 1:],
+            {"kind": "neutral"},
+            np.asarray(sphere.point_normals),
+        )
+    ]
     cfg = render.RenderConfig(**{**render.PRESETS["corals"], "views": 3})
     rng = np.random.default_rng(3)
     r = render.Renderer(pieces, render.sample_lighting(cfg, rng), cfg.width, cfg.height)
@@ -76,15 +82,23 @@ def test_stored_views_and_the_one_loader(tmp_path):
 
 
 def test_render_outputs_chooses_what_is_written(tmp_path):
-    r = _run(tmp_path, "primitives", "ingest.count=1", "render.views=2", "render.width=96", "render.height=72",
-             'render.outputs=["rgb", "mask"]', "reconstruct.backend=depth",
-             stages=("ingest", "watertight", "normalize", "metrics", "render", "reconstruct"))
+    r = _run(
+        tmp_path,
+        "primitives",
+        "ingest.count=1",
+        "render.views=2",
+        "render.width=96",
+        "render.height=72",
+        'render.outputs=["rgb", "mask"]',
+        "reconstruct.backend=depth",
+        stages=("ingest", "watertight", "normalize", "metrics", "render", "reconstruct"),
+    )
     (row,) = r.current_rows("render").values()
     assert row["status"] == "ok" and not [a for a in row["artifacts"] if "/depth/" in a]
     assert all(v["depth"] is None and v["depth_step"] is None for v in r.table_rows("render", "views"))
     (rec,) = r.current_rows("reconstruct").values()
     assert (rec["status"], rec["reason"]) == ("rejected", "no_depth")
-    with pytest.raises(ConfigError, match="render.outputs"):
+    with pytest.raises(ConfigError, match=r"render\.outputs"):
         load_domain("primitives", STAGES, ('render.outputs=["rgb", "normals"]',))
 
 

@@ -50,7 +50,7 @@ def test_precedence_defaults_preset_set(tmp_path):
 
 
 def test_bad_overrides():
-    with pytest.raises(ConfigError, match="stage.field=value"):
+    with pytest.raises(ConfigError, match=r"stage\.field=value"):
         load_domain("primitives", STAGES, ("ingest.max_faces",))
     with pytest.raises(ConfigError, match="unknown key"):
         load_domain("primitives", STAGES, ("nosuchstage.x=1",))

@@ -20,7 +20,7 @@ def build(family: str, seed: int):
     return corals.build({"family": family, "seed": seed, "scale": 1.0, "stretch": [1.0, 1.0, 1.0]})
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def built(family: str, seed: int):
     """:func:`build`, once per (family, seed) for the tests that only read the mesh."""
     return build(family, seed)

@@ -18,11 +18,13 @@ import sys
 import unicodedata
 from pathlib import Path
 
+import click
 import pytest
 import typer
 
 from pipeline.cli import app, parse_shard
 from pipeline.config import load_domain
+from pipeline.errors import ConfigError
 from pipeline.registry import STAGES
 
 REPO = Path(__file__).resolve().parent.parent
@@ -209,9 +211,9 @@ def test_code_blocks_run(page, tmp_path, monkeypatch):
 
 
 def test_a_wrong_command_in_a_block_fails():
-    with pytest.raises(Exception, match="nope"):
+    with pytest.raises(ConfigError, match="nope"):
         check_volsurf(["run", "--domain", "corals", "--set", "nope.count=3"], "here")
-    with pytest.raises(Exception):
+    with pytest.raises(click.exceptions.NoSuchOption):
         check_volsurf(["status", "--workers", "2"], "here")  # status takes no --workers
     with pytest.raises(AssertionError, match="no Makefile target"):
         check_make(["datasets"], "here")

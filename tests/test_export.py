@@ -17,8 +17,14 @@ from pipeline.runner import Runner, RunOptions
 
 COUNT = 5
 VIEWS = 3
-BASE = (f"ingest.count={COUNT}", f"render.views={VIEWS}", "render.width=160", "render.height=120",
-        "reconstruct.backend=depth", "reconstruct.n_min=500")
+BASE = (
+    f"ingest.count={COUNT}",
+    f"render.views={VIEWS}",
+    "render.width=160",
+    "render.height=120",
+    "reconstruct.backend=depth",
+    "reconstruct.n_min=500",
+)
 
 
 def runner(out: Path, *overrides) -> Runner:
@@ -169,7 +175,7 @@ def test_readme_loading_examples_run(built, tmp_path, monkeypatch):
     monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
     monkeypatch.setenv("HF_DATASETS_CACHE", str(tmp_path / "cache"))
     text = (Path(__file__).resolve().parent.parent / "manifests" / "README.md").read_text()
-    section = text[text.index("## Exports: PyTorch, Hugging Face, WebDataset"):]
+    section = text[text.index("## Exports: PyTorch, Hugging Face, WebDataset") :]
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)
     assert len(blocks) == 3
     scopes = []

@@ -18,7 +18,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 import trimesh
-from card_data import OVERRIDES, card_copy, cli_args, make_runner, write_sources  # noqa: F401
+from card_data import OVERRIDES, card_copy, cli_args, make_runner, write_sources
 
 REPO = Path(__file__).resolve().parent.parent
 #: Size of the tmpfs the full-disk test writes to (bytes): room for about two of its assets.
@@ -31,8 +31,9 @@ STOP_S = 60
 
 def volsurf(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True,
-                          env=env, timeout=timeout, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True, env=env, timeout=timeout, **kw
+    )
 
 
 def rows(out: Path, stage: str = "ingest") -> dict[str, tuple]:
@@ -50,8 +51,9 @@ def tmpfs(tmp_path):
     """A mounted tmpfs of ``SMALL_DISK`` bytes (skipped where mounting is not allowed)."""
     mnt = tmp_path / "mnt"
     mnt.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={SMALL_DISK}", "tmpfs", str(mnt)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={SMALL_DISK}", "tmpfs", str(mnt)], capture_output=True, text=True
+    )
     if proc.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here (needs root, as in CI): {proc.stderr.strip()}")
     try:
@@ -75,8 +77,9 @@ def meshes(src: Path, n: int = 6) -> Path:
 
 
 def ingest(src: Path, out: Path) -> subprocess.CompletedProcess:
-    return volsurf("ingest", "--domain", "generic", "--source", str(src), "--out", str(out), "--workers", "1",
-                   "--quiet")
+    return volsurf(
+        "ingest", "--domain", "generic", "--source", str(src), "--out", str(out), "--workers", "1", "--quiet"
+    )
 
 
 def test_full_disk_stops_the_run_charges_nothing_and_a_rerun_is_clean(tmpfs, tmp_path):
@@ -109,8 +112,19 @@ def test_read_only_output_is_a_plain_message_and_a_rerun_is_clean(tmpfs, tmp_pat
     records = run_records(tmpfs)
     remount(tmpfs, "ro")
     try:
-        proc = volsurf("ingest", "--domain", "generic", "--source", str(src), "--out", str(tmpfs), "--workers",
-                       "1", "--quiet", "--force")
+        proc = volsurf(
+            "ingest",
+            "--domain",
+            "generic",
+            "--source",
+            str(src),
+            "--out",
+            str(tmpfs),
+            "--workers",
+            "1",
+            "--quiet",
+            "--force",
+        )
     finally:
         remount(tmpfs, "rw")
     terminal = proc.stdout + proc.stderr
@@ -136,15 +150,25 @@ def test_sigterm_mid_render_keeps_finished_renders_and_closes_the_run(tmp_path):
     make_runner(out, src).run(["ingest", "watertight", "normalize", "metrics", "segment", "sfm"])
     args = [*cli_args(out, src), "--set", "render.views=12", "--workers", "1", "--quiet"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "render", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "render", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     art = out / "generic" / "artifacts" / "render"
     try:
-        _wait_for(lambda: proc.poll() is not None or (art.is_dir() and any(
-            not p.name.startswith(".") for p in art.iterdir())), 240, "a first finished render")
+        _wait_for(
+            lambda: (
+                proc.poll() is not None or (art.is_dir() and any(not p.name.startswith(".") for p in art.iterdir()))
+            ),
+            240,
+            "a first finished render",
+        )
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=STOP_S)
+        _stdout, stderr = proc.communicate(timeout=STOP_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -178,10 +202,13 @@ def test_kill_during_card_leaves_the_old_card_or_the_new(tiny_dataset, tmp_path)
     old = _card_state(card)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     for delay in (0.0, 0.5, 2.0):  # killed at different moments of the write
-        proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.cli", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         try:
-            _wait_for(lambda: any(ds.root.glob(".card-new-*")) or proc.poll() is not None, 120, "the new card")
+            _wait_for(
+                lambda proc=proc: any(ds.root.glob(".card-new-*")) or proc.poll() is not None, 120, "the new card"
+            )
             time.sleep(delay)
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=30)

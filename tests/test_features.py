@@ -41,10 +41,10 @@ def test_a_disc_stays_a_disc(size):
 
 
 def test_patch_mask_follows_the_padded_geometry():
-    img, mask = disc_view()
+    _img, mask = disc_view()
     pm = features.patch_masks([mask], 224, 16, "pad").reshape(14, 14)
     rows, cols = np.nonzero(pm)
     assert abs((rows.max() - rows.min()) - (cols.max() - cols.min())) <= 1
     # the top and bottom padding rows hold no object
     pad_rows = int((224 - round(512 * 224 / 682)) / 2) // 16
-    assert not pm[:pad_rows].any() and not pm[14 - pad_rows:].any()
+    assert not pm[:pad_rows].any() and not pm[14 - pad_rows :].any()

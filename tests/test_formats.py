@@ -133,7 +133,10 @@ def test_rows_for_unsupported_formats_and_the_census_in_status(tmp_path, shared_
     cli = [sys.executable, "-c", "from pipeline.cli import main; main()"]
     out = subprocess.run(
         [*cli, "status", "--out", str(tmp_path / "out"), "-d", str(preset(tmp_path, s))],
-        capture_output=True, text=True, env={**os.environ, "COLUMNS": "250"}, timeout=120,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "250"},
+        timeout=120,
     )
     assert "source census: 4 entries; rows: 1 read, 1 unsupported" in out.stdout, out.stdout + out.stderr
     from pipeline.card import write_card
@@ -190,7 +193,10 @@ def test_converted_formats_match_their_glb(kit, tmp_path):
     assert census["entries"] == len(os.listdir(s))  # one row, part of a row, or a counted skip each
     converted = sum(1 for f in os.listdir(s) if f.endswith((".fbx", ".dae", ".usdz", ".blend", ".3ds")))
     assert census["counts"] == {
-        "read": 2, "converted": converted, "unsupported": 1, "ignored:docs": 1,
+        "read": 2,
+        "converted": converted,
+        "unsupported": 1,
+        "ignored:docs": 1,
         **({"sidecar": 1} if HAS_BLENDER else {}),  # the Collada's external Image_0.png
     }
     assert set(rows) == {f for f in os.listdir(s) if not f.endswith((".txt", ".png"))}
@@ -278,8 +284,14 @@ def test_broken_hung_and_greedy_conversions_are_rows(kit, tmp_path):
 def _child(code: str) -> convert.Converter:
     """A converter whose child process runs ``code`` (the real capped child of :func:`convert.convert`)."""
     return convert.Converter(
-        name="child", suffixes=(".x",), requires=(), executables=(), install="", version=lambda: "0",
-        command=lambda src, dst, root: [sys.executable, "-c", code], report=lambda out: {"warnings": []},
+        name="child",
+        suffixes=(".x",),
+        requires=(),
+        executables=(),
+        install="",
+        version=lambda: "0",
+        command=lambda src, dst, root: [sys.executable, "-c", code],
+        report=lambda out: {"warnings": []},
     )
 
 

@@ -55,7 +55,7 @@ def test_min_sphere_core_matches_the_whole_set():
     for t in range(4):
         pts = rng.normal(size=(8 * CORE_POINTS, 3)) * rng.uniform(0.2, 2.0, size=3)
         pts = np.vstack([pts, rng.normal(size=(3, 3)) * 10.0])
-        c, r, support = minimum_sphere(pts, seed=t)
+        c, r, _support = minimum_sphere(pts, seed=t)
         c0, r0 = _exact(pts, np.random.default_rng(t))
         assert r == pytest.approx(r0, rel=1e-12) and np.allclose(c, c0, atol=1e-9 * r0)
         assert np.linalg.norm(pts - c, axis=1).max() <= r * (1 + SPHERE_REL_TOL)
@@ -91,7 +91,7 @@ def test_min_sphere_hard_inputs(shape):
     from scipy.optimize import nnls
 
     A = np.vstack([support.T, np.ones(len(support))])
-    w, resid = nnls(A, np.r_[c, 1.0])
+    _w, resid = nnls(A, np.r_[c, 1.0])
     assert resid < 1e-6 * max(1.0, r)
 
 
@@ -264,7 +264,7 @@ def test_manifoldplus_tier_runs_the_binary_contract(tmp_path):
     stand-in executable that copies its input; the real binary is opt-in."""
     exe = tmp_path / "fake-manifold"
     exe.write_text(
-        '#!/bin/sh\nwhile [ $# -gt 0 ]; do case $1 in --input) i=$2;; --output) o=$2;; esac; shift; done\ncp '
+        "#!/bin/sh\nwhile [ $# -gt 0 ]; do case $1 in --input) i=$2;; --output) o=$2;; esac; shift; done\ncp "
         '"$i" "$o"\n'
     )
     exe.chmod(0o755)

@@ -68,12 +68,27 @@ class World:
         self.before: dict = {}
 
     def run(self, *args: str, cwd: Path | None = None, source: str | None = None) -> subprocess.CompletedProcess:
-        cmd = [sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "generic", "--source",
-               source or str(self.src), "--out", str(self.out), "--workers", "1", "--quiet", *args]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "ingest",
+            "--domain",
+            "generic",
+            "--source",
+            source or str(self.src),
+            "--out",
+            str(self.out),
+            "--workers",
+            "1",
+            "--quiet",
+            *args,
+        ]
         env = {**os.environ, "PYTHONPATH": str(REPO)}
         self.before = snapshot(self.tmp)
-        return subprocess.run(cmd, check=False, capture_output=True, text=True, env=env, cwd=cwd or self.tmp,
-                              timeout=300)
+        return subprocess.run(
+            cmd, check=False, capture_output=True, text=True, env=env, cwd=cwd or self.tmp, timeout=300
+        )
 
     def rows(self) -> dict[str, dict]:
         parts = sorted((self.out / "generic" / "manifests" / "ingest").glob("part-*.parquet"))
@@ -134,8 +149,12 @@ def snapshot(top: Path) -> dict:
 
 
 def mesh_files(src: Path) -> set[str]:
-    return {os.path.relpath(os.path.join(d, f), src) for d, _, fs in os.walk(src) for f in fs
-            if os.path.splitext(f)[1].lower() in (".obj", ".gltf", ".glb", ".ply", ".stl", ".off")}
+    return {
+        os.path.relpath(os.path.join(d, f), src)
+        for d, _, fs in os.walk(src)
+        for f in fs
+        if os.path.splitext(f)[1].lower() in (".obj", ".gltf", ".glb", ".ply", ".stl", ".off")
+    }
 
 
 def artifact_names(w: World, row: dict) -> list[str]:
@@ -163,8 +182,12 @@ def test_sidecar_references_escaping_the_root_are_dropped(world):
         assert row["status"] == "ok" and row["has_texture"] is False, row
         assert any("outside the source root" in w for w in row["warnings"]), row["warnings"]
     assert artifact_names(world, rows["deep/er/up.obj"]) == ["mesh.npz", "source/up.obj", "source_sha256.json"]
-    assert artifact_names(world, rows["tex_up.obj"]) == ["mesh.npz", "source/inside.mtl", "source/tex_up.obj",
-                                                          "source_sha256.json"]
+    assert artifact_names(world, rows["tex_up.obj"]) == [
+        "mesh.npz",
+        "source/inside.mtl",
+        "source/tex_up.obj",
+        "source_sha256.json",
+    ]
     assert not (world.tmp / "victim").exists()
 
 
@@ -184,8 +207,13 @@ def test_absolute_references(world):
         assert rows[name]["status"] == "ok" and rows[name]["has_texture"] is False
         assert any("outside the source root" in w for w in rows[name]["warnings"]), rows[name]["warnings"]
     assert rows["abs_in.obj"]["has_texture"] is True
-    assert artifact_names(world, rows["abs_in.obj"]) == ["mesh.npz", "source/abs_in.obj", "source/good.mtl",
-                                                          "source/good.png", "source_sha256.json"]
+    assert artifact_names(world, rows["abs_in.obj"]) == [
+        "mesh.npz",
+        "source/abs_in.obj",
+        "source/good.mtl",
+        "source/good.png",
+        "source_sha256.json",
+    ]
 
 
 def test_symlinks_leaving_the_root(world):
@@ -270,7 +298,7 @@ def test_broken_geometry_and_textures(world):
     from PIL import Image
 
     Image.new("RGB", (4000, 4000), (9, 9, 9)).save(big)
-    (s / "trunc.png").write_bytes(big.read_bytes()[: 2000])
+    (s / "trunc.png").write_bytes(big.read_bytes()[:2000])
     big.unlink()
     (s / "trunc.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd trunc.png\n")
     (s / "trunc.obj").write_text(obj("mtllib trunc.mtl", tag="trunc"))
@@ -359,8 +387,9 @@ def ingest_in_worker(item, tmp: Path, **cfg):
     from stages.base import AssetInput
 
     out = tmp / f"task-{item.asset_id}"
-    task = Task(0, stage_ref(ingest.STAGE), AssetInput(item.asset_id, source=item.spec), ingest.IngestConfig(**cfg),
-                0, str(out))
+    task = Task(
+        0, stage_ref(ingest.STAGE), AssetInput(item.asset_id, source=item.spec), ingest.IngestConfig(**cfg), 0, str(out)
+    )
     return execute(task), out
 
 
@@ -468,8 +497,13 @@ def test_a_2gb_file_is_never_held_by_the_main_process(tmp_path):
         f"items = scan_folder({str(src)!r})\n"
         "print(len(items), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     assert proc.returncode == 0, proc.stderr
     n, rss_mb = map(int, proc.stdout.split())
     assert n == 2 and rss_mb < SCAN_RSS_BUDGET_MB, proc.stdout
@@ -603,8 +637,12 @@ def test_texture_headers_are_checked_before_decoding(world):
         (s / f"{stem}.obj").write_text(obj(f"mtllib {stem}.mtl", tag=stem))
     rows = world.check(world.run())
     assert rows["fine.obj"]["has_texture"] is True
-    for stem, why in (("bomb", "max_texture_pixels"), ("wide", "max_texture_pixels"), ("liar", "compression"),
-                      ("half", "cannot be decoded")):
+    for stem, why in (
+        ("bomb", "max_texture_pixels"),
+        ("wide", "max_texture_pixels"),
+        ("liar", "compression"),
+        ("half", "cannot be decoded"),
+    ):
         row = rows[f"{stem}.obj"]
         assert (row["status"], row["has_texture"]) == ("ok", False), row
         assert any(stem in w and why in w and "left out" in w for w in row["warnings"]), row["warnings"]
@@ -652,5 +690,5 @@ def test_render_reads_only_the_kept_copy_and_checks_its_hash(world, tmp_path):
     (s / "t.png").unlink()  # the source is gone: render needs only the copy
     assert [p[2]["kind"] for p in load_pieces(inp)] == ["image"]
     png(out / "source" / "t.png", (0, 0, 255))  # the copy edited after ingest
-    with pytest.raises(StageFailure, match="t.png was changed after ingest"):
+    with pytest.raises(StageFailure, match=r"t\.png was changed after ingest"):
         load_pieces(inp)

@@ -76,10 +76,13 @@ def test_generated_ids_are_stable_and_distinct(probe_preset, tmp_path):
 
 def test_shared_meshes_one_row_per_file(shared_meshes, tmp_path):
     r, rows = ingest_rows(tmp_path, shared_meshes)
-    files = sorted(p.relative_to(shared_meshes).as_posix() for p in shared_meshes.rglob("*")
-                   if p.suffix.lower() in (".obj", ".glb", ".gltf", ".ply", ".stl", ".off"))
+    files = sorted(
+        p.relative_to(shared_meshes).as_posix()
+        for p in shared_meshes.rglob("*")
+        if p.suffix.lower() in (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+    )
     assert sorted(rows) == files
-    for path, row in rows.items():
+    for _path, row in rows.items():
         assert row["status"] in ("ok", "rejected", "failed")
         if row["status"] != "ok":
             assert row["reason"]
@@ -91,11 +94,16 @@ def test_shared_meshes_one_row_per_file(shared_meshes, tmp_path):
     assert rows["generic/tri_soup.stl"]["bodies"] == 100
     banana = rows["food/ycb_banana/textured_simple_reoriented.obj"]
     names = sorted(a.split("/", 3)[3] for a in banana["artifacts"])
-    assert names == ["mesh.npz", "source/texture_map.png", "source/textured_simple_reoriented.mtl",
-                     "source/textured_simple_reoriented.obj", "source_sha256.json"]
+    assert names == [
+        "mesh.npz",
+        "source/texture_map.png",
+        "source/textured_simple_reoriented.mtl",
+        "source/textured_simple_reoriented.obj",
+        "source_sha256.json",
+    ]
     assert banana["file_bytes"] > 4_000_000
     # the merged geometry keeps the source's area
-    v, f = art.read_mesh(r.root / [a for a in banana["artifacts"] if a.endswith("mesh.npz")][0])
+    v, f = art.read_mesh(r.root / next(a for a in banana["artifacts"] if a.endswith("mesh.npz")))
     assert trimesh.Trimesh(v, f, process=False).area == pytest.approx(0.0216482, rel=1e-4)
 
 
@@ -107,7 +115,7 @@ def test_scene_transforms_are_applied(tmp_path):
     src = tmp_path / "src"
     src.mkdir()
     scene.export(src / "two.glb")
-    r, rows = ingest_rows(tmp_path, src)
+    _r, rows = ingest_rows(tmp_path, src)
     row = rows["two.glb"]
     assert row["geometries"] == 2 and row["bodies"] == 2
     assert row["bbox_min"] == pytest.approx([-1, -1, -1]) and row["bbox_max"] == pytest.approx([10.5, 1, 1])

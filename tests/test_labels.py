@@ -13,12 +13,12 @@ import trimesh
 
 pytest.importorskip("igl", reason="libigl (pip install libigl) computes the generalized winding number")
 
-from cases import cases  # noqa: E402
-from geom_helpers import run_chain  # noqa: E402
+from cases import cases
+from geom_helpers import run_chain
 
-from stages import metrics, watertight  # noqa: E402
-from stages.base import Rejected  # noqa: E402
-from stages.geometry import winding  # noqa: E402
+from stages import metrics, watertight
+from stages.base import Rejected
+from stages.geometry import winding
 
 CASES = cases()
 #: An ok label may be at most this far from the definition's Monte-Carlo volume (the issue's 1%).
@@ -74,8 +74,10 @@ def test_repair_tier_is_checked_against_the_definition(tmp_path):
 
 def _flag_on_box(flag_size: float) -> trimesh.Trimesh:
     box = trimesh.creation.box([0.2, 0.2, 0.2])
-    flag = trimesh.Trimesh([[0.1, 0, 0], [0.1 + flag_size, 0.0, 0.0], [0.1 + flag_size, 0.05, flag_size],
-                            [0.1, 0, flag_size]], [[0, 1, 2], [0, 2, 3]])
+    flag = trimesh.Trimesh(
+        [[0.1, 0, 0], [0.1 + flag_size, 0.0, 0.0], [0.1 + flag_size, 0.05, flag_size], [0.1, 0, flag_size]],
+        [[0, 1, 2], [0, 2, 3]],
+    )
     return trimesh.util.concatenate([box, flag])
 
 
@@ -89,8 +91,9 @@ def test_sheet_share_policy(tmp_path):
         run_chain(big, tmp_path / "b", upto="watertight")
     assert exc.value.reason == "sheets"
     assert exc.value.columns["sheet_area_share"] > watertight.WatertightConfig().max_sheet_share
-    cols = run_chain(big, tmp_path / "b2", upto="watertight",
-                     watertight=watertight.WatertightConfig(max_sheet_share=1.0))["watertight"]
+    cols = run_chain(
+        big, tmp_path / "b2", upto="watertight", watertight=watertight.WatertightConfig(max_sheet_share=1.0)
+    )["watertight"]
     assert cols["volume_out"] == pytest.approx(0.008, rel=1e-6)
 
 

@@ -56,7 +56,7 @@ def _table(ids, t0=0):
             "config_hash": "c",
             "seed": 1,
             "run_id": "r",
-            "finished_at": dt.datetime(2026, 1, 1, 0, 0, t0, tzinfo=dt.timezone.utc),
+            "finished_at": dt.datetime(2026, 1, 1, 0, 0, t0, tzinfo=dt.UTC),
         }
         for a in ids
     ]

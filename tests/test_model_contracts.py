@@ -36,8 +36,10 @@ def _import_or_skip(module: str, what: str):
     try:
         return __import__(module, fromlist=["_"])
     except ImportError as exc:
-        pytest.skip(f"{what} is not importable ({exc}): install it (docs/models.md) or set VOLSURF_UPSTREAM "
-                    "to its source checkout")
+        pytest.skip(
+            f"{what} is not importable ({exc}): install it (docs/models.md) or set VOLSURF_UPSTREAM "
+            "to its source checkout"
+        )
 
 
 def _vggt_load_fn():
@@ -72,10 +74,11 @@ def test_mapanything_geometry_is_upstreams(scene):
         loaded = image.load_images(paths)
     loaders.check_grid("mapanything", tuple(loaded[0]["img"].shape[-2:]), placements)
     tw, th = placements[0].out
-    for v, p in zip(views, placements):
+    for v, p in zip(views, placements, strict=False):
         # upstream's own path for per-pixel quantities: nearest resize then the same crop
-        _, (theirs,) = crop_resize_if_necessary(Image.fromarray(v.image), resolution=(tw, th),
-                                                additional_quantities=[v.mask.astype(np.uint8)])
+        _, (theirs,) = crop_resize_if_necessary(
+            Image.fromarray(v.image), resolution=(tw, th), additional_quantities=[v.mask.astype(np.uint8)]
+        )
         ours = loaders.place_mask(v.mask, p)
         assert theirs.shape == ours.shape
         assert np.sum(ours != (theirs > 0)) / max(1, ours.sum()) < ALIGN_TOL
@@ -92,7 +95,7 @@ def test_vggt_geometry_is_upstreams(scene, mode):
     images = images[0] if isinstance(images, tuple) else images
     loaders.check_grid("vggt", tuple(images.shape[-2:]), placements)
     x = images.numpy().transpose(0, 2, 3, 1)
-    for v, p, xi in zip(views, placements, x):
+    for v, p, xi in zip(views, placements, x, strict=False):
         ours = loaders.place_mask(v.mask, p)
         grey = (xi.mean(-1) > 0.25) & (xi.mean(-1) < 0.75)  # the grey object as the loader resampled it
         assert np.sum(ours != grey) / max(1, grey.sum()) < ALIGN_TOL
@@ -123,7 +126,7 @@ def test_tiny_mapanything_offline_on_cpu(tiny_mapanything, tmp_path, monkeypatch
     assert pred.dtype == "fp32"
     assert pred.model_revision == models.checkpoint_revision(tiny_mapanything)
     placements = loaders.mapanything_placements(models.image_sizes(views))
-    want = np.concatenate([~loaders.place_mask(v.mask, p).reshape(-1) for v, p in zip(views, placements)])
+    want = np.concatenate([~loaders.place_mask(v.mask, p).reshape(-1) for v, p in zip(views, placements, strict=False)])
     assert np.array_equal(pred.background, want)
     assert np.isfinite(pred.points[pred.valid]).all() and len(pred.points) == len(want)
     assert not list(Path(tmp_path / "empty-torch-home").rglob("*.pth"))  # no encoder weights fetched
@@ -148,8 +151,10 @@ def _real(backend: str, env: str):
         torch.cuda.synchronize()
     dt = time.perf_counter() - t
     peak = torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available() else float("nan")
-    print(f"\n{backend}: {REAL_VIEWS} views in {dt:.2f} s ({REAL_VIEWS / dt:.1f} views/s), dtype {pred.dtype}, "
-          f"peak {peak:.1f} GiB, revision {pred.model_revision}")
+    print(
+        f"\n{backend}: {REAL_VIEWS} views in {dt:.2f} s ({REAL_VIEWS / dt:.1f} views/s), dtype {pred.dtype}, "
+        f"peak {peak:.1f} GiB, revision {pred.model_revision}"
+    )
     assert pred.model_revision and np.isfinite(pred.points[pred.valid]).all()
     return pred
 

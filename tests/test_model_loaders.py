@@ -45,8 +45,18 @@ OFFLINE_SECONDS = 20.0
 REPO = Path(__file__).resolve().parent.parent
 
 # ------------------------------------------------------------ upstream-exact fakes
-MAPA_518 = {1.000: (518, 518), 1.321: (518, 392), 1.542: (518, 336), 1.762: (518, 294), 2.056: (518, 252),
-            3.083: (518, 168), 0.757: (392, 518), 0.649: (336, 518), 0.567: (294, 518), 0.486: (252, 518)}
+MAPA_518 = {
+    1.000: (518, 518),
+    1.321: (518, 392),
+    1.542: (518, 336),
+    1.762: (518, 294),
+    2.056: (518, 252),
+    3.083: (518, 168),
+    0.757: (392, 518),
+    0.649: (336, 518),
+    0.567: (294, 518),
+    0.486: (252, 518),
+}
 
 
 def fake_mapanything_load_images(paths):
@@ -63,8 +73,13 @@ def fake_mapanything_load_images(paths):
         left, top = (img.size[0] - tw) // 2, (img.size[1] - th) // 2
         img = img.crop((left, top, left + tw, top + th))
         x = (np.asarray(img, np.float32) / 255 - DINO_MEAN) / DINO_STD
-        out.append({"img": torch.from_numpy(x.transpose(2, 0, 1)).float()[None], "data_norm_type": ["dinov2"],
-                    "true_shape": np.int32([img.size[::-1]])})
+        out.append(
+            {
+                "img": torch.from_numpy(x.transpose(2, 0, 1)).float()[None],
+                "data_norm_type": ["dinov2"],
+                "true_shape": np.int32([img.size[::-1]]),
+            }
+        )
     return out
 
 
@@ -84,15 +99,25 @@ def fake_vggt_load(paths, mode="crop", as_tuple=False):
         t = t.permute(2, 0, 1)
         if mode == "crop" and nh > 518:
             y = (nh - 518) // 2
-            t = t[:, y:y + 518]
+            t = t[:, y : y + 518]
         if mode == "pad":
             hp, wp = 518 - t.shape[1], 518 - t.shape[2]
             t = torch.nn.functional.pad(t, (wp // 2, wp - wp // 2, hp // 2, hp - hp // 2), value=1.0)
         ims.append(t)
     mh, mw = max(t.shape[1] for t in ims), max(t.shape[2] for t in ims)
-    ims = [torch.nn.functional.pad(t, ((mw - t.shape[2]) // 2, mw - t.shape[2] - (mw - t.shape[2]) // 2,
-                                       (mh - t.shape[1]) // 2, mh - t.shape[1] - (mh - t.shape[1]) // 2), value=1.0)
-           for t in ims]
+    ims = [
+        torch.nn.functional.pad(
+            t,
+            (
+                (mw - t.shape[2]) // 2,
+                mw - t.shape[2] - (mw - t.shape[2]) // 2,
+                (mh - t.shape[1]) // 2,
+                mh - t.shape[1] - (mh - t.shape[1]) // 2,
+            ),
+            value=1.0,
+        )
+        for t in ims
+    ]
     images = torch.stack(ims)
     return (images, torch.ones(len(ims), 1, mh, mw)) if as_tuple else images
 
@@ -113,10 +138,15 @@ class SeeingMapAnything:
         for d in inputs:
             x = d["img"][0].numpy().transpose(1, 2, 0) * DINO_STD + DINO_MEAN
             s = seen(x)
-            vv, uu = np.mgrid[0:s.shape[0], 0:s.shape[1]]
+            vv, uu = np.mgrid[0 : s.shape[0], 0 : s.shape[1]]
             p = np.stack([uu, vv, s], -1).astype(np.float32)
-            out.append({"pts3d": torch.from_numpy(p[None]), "conf": torch.from_numpy(1 + s[None].astype(np.float32)),
-                        "mask": torch.ones(1, *s.shape, 1)})
+            out.append(
+                {
+                    "pts3d": torch.from_numpy(p[None]),
+                    "conf": torch.from_numpy(1 + s[None].astype(np.float32)),
+                    "mask": torch.ones(1, *s.shape, 1),
+                }
+            )
         return out
 
 
@@ -144,8 +174,8 @@ def view(w: int, h: int, seed: int) -> View:
 
 
 SETS = {
-    "landscape": [(640, 480)] * 3,                        # rendered views (4:3)
-    "portrait": [(480, 640)] * 3,                         # phone photos held upright
+    "landscape": [(640, 480)] * 3,  # rendered views (4:3)
+    "portrait": [(480, 640)] * 3,  # phone photos held upright
     "mixed": [(640, 480), (480, 640), (480, 640), (400, 300), (300, 400)],  # a phone set, both orientations
 }
 
@@ -159,8 +189,9 @@ def disagreement(pred) -> float:
 @pytest.mark.parametrize("scene", SETS)
 def test_mapanything_masks_follow_the_loader(scene):
     views = [view(w, h, i) for i, (w, h) in enumerate(SETS[scene])]
-    pred = reconstruct.predict_model("mapanything", SeeingMapAnything(), views, "cpu",
-                                     load_images=fake_mapanything_load_images)
+    pred = reconstruct.predict_model(
+        "mapanything", SeeingMapAnything(), views, "cpu", load_images=fake_mapanything_load_images
+    )
     assert disagreement(pred) < ALIGN_TOL
 
 
@@ -168,8 +199,13 @@ def test_mapanything_masks_follow_the_loader(scene):
 @pytest.mark.parametrize("scene", SETS)
 def test_vggt_masks_follow_the_loader(scene, mode_tuple):
     views = [view(w, h, i) for i, (w, h) in enumerate(SETS[scene])]
-    pred = reconstruct.predict_model("vggt", SeeingVGGT(), views, "cpu",
-                                     load_images=lambda paths, mode="crop": fake_vggt_load(paths, mode, mode_tuple))
+    pred = reconstruct.predict_model(
+        "vggt",
+        SeeingVGGT(),
+        views,
+        "cpu",
+        load_images=lambda paths, mode="crop": fake_vggt_load(paths, mode, mode_tuple),
+    )
     assert disagreement(pred) < ALIGN_TOL
 
 
@@ -181,7 +217,7 @@ def test_vggt_placements_match_the_loader_in_both_modes(mode):
     views = [view(w, h, i) for i, (w, h) in enumerate(SETS["mixed"])]
     with models.masked_image_files(views) as paths:
         images = fake_vggt_load(paths, mode).numpy().transpose(0, 2, 3, 1)
-    for v, p, x in zip(views, vggt_placements(models.image_sizes(views), mode), images):
+    for v, p, x in zip(views, vggt_placements(models.image_sizes(views), mode), images, strict=False):
         ours = place_mask(v.mask, p)
         assert ours.shape == x.shape[:2]
         s = seen(x)
@@ -193,8 +229,9 @@ def test_vggt_placements_match_the_loader_in_both_modes(mode):
 def test_loader_geometry_change_fails_loudly():
     views = [view(640, 480, 0)]
     with pytest.raises(RuntimeError, match="loader changed"):
-        reconstruct.predict_model("vggt", SeeingVGGT(), views, "cpu",
-                                  load_images=lambda paths, mode="crop": torch.zeros(1, 3, 280, 518))
+        reconstruct.predict_model(
+            "vggt", SeeingVGGT(), views, "cpu", load_images=lambda paths, mode="crop": torch.zeros(1, 3, 280, 518)
+        )
 
 
 # ------------------------------------------------------------ precision
@@ -205,15 +242,14 @@ def test_precision_fp32_on_cpu_and_the_override():
     m = SeeingMapAnything()
     reconstruct.predict_model("mapanything", m, views, "cpu", load_images=fake_mapanything_load_images)
     assert m.kw["use_amp"] is False  # upstream's default amp becomes fp16 autocast on CPU
-    reconstruct.predict_model("mapanything", m, views, "cpu", load_images=fake_mapanything_load_images,
-                              dtype="bf16")
+    reconstruct.predict_model("mapanything", m, views, "cpu", load_images=fake_mapanything_load_images, dtype="bf16")
     assert m.kw["use_amp"] is True and m.kw["amp_dtype"] == "bf16"
     g = SeeingVGGT()
     reconstruct.predict_model("vggt", g, views, "cpu", load_images=fake_vggt_load)
     assert g.autocast[0] is False
     reconstruct.predict_model("vggt", g, views, "cpu", load_images=fake_vggt_load, dtype="bf16")
     assert g.autocast == (True, torch.bfloat16)
-    with pytest.raises(Exception, match="reconstruct.dtype"):
+    with pytest.raises(Exception, match=r"reconstruct\.dtype"):
         reconstruct.ReconstructConfig(dtype="int8")
 
 
@@ -279,10 +315,15 @@ except Unavailable as exc:
 OFFLINE_CALLS = {
     "mapanything": ('reconstruct.load_model("mapanything", "facebook/map-anything", "cpu")', "facebook/map-anything"),
     "vggt": ('reconstruct.load_model("vggt", "facebook/VGGT-1B", "cpu")', "facebook/VGGT-1B"),
-    "features": ('features.load("facebook/dinov3-vits16-pretrain-lvd1689m", "cpu")',
-                 "facebook/dinov3-vits16-pretrain-lvd1689m"),
-    "segment": ('segment.load(segment.SegmentConfig(detector="IDEA-Research/grounding-dino-tiny", '
-                'sam="facebook/sam2.1-hiera-tiny", device="cpu"))', "IDEA-Research/grounding-dino-tiny"),
+    "features": (
+        'features.load("facebook/dinov3-vits16-pretrain-lvd1689m", "cpu")',
+        "facebook/dinov3-vits16-pretrain-lvd1689m",
+    ),
+    "segment": (
+        'segment.load(segment.SegmentConfig(detector="IDEA-Research/grounding-dino-tiny", '
+        'sam="facebook/sam2.1-hiera-tiny", device="cpu"))',
+        "IDEA-Research/grounding-dino-tiny",
+    ),
 }
 
 
@@ -291,11 +332,17 @@ def test_hub_id_with_an_empty_cache_fails_at_once_naming_the_fix(stage, tmp_path
     """An empty hub cache and no network: a clear Unavailable, no connection attempted."""
     pytest.importorskip("transformers")
     call, model = OFFLINE_CALLS[stage]
-    env = {**os.environ, "HF_HOME": str(tmp_path / "hf"), "TORCH_HOME": str(tmp_path / "torch"),
-           "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "0"}
+    env = {
+        **os.environ,
+        "HF_HOME": str(tmp_path / "hf"),
+        "TORCH_HOME": str(tmp_path / "torch"),
+        "PYTHONPATH": str(REPO),
+        "HF_HUB_OFFLINE": "0",
+    }
     t = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", OFFLINE_PROBE, call], env=env, capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", OFFLINE_PROBE, call], env=env, capture_output=True, text=True, timeout=120
+    )
     assert "network touched" not in out.stderr + out.stdout
     assert out.stdout.startswith("UNAVAILABLE"), out.stderr[-2000:]
     assert f"hf download {model}" in out.stdout and (".model=" in out.stdout or ".detector=" in out.stdout)
@@ -330,4 +377,3 @@ def test_preflight_names_what_upstream_pins_downgraded(monkeypatch):
     assert len(got) == 2 and "pip install 'numpy>=2'" in got[0] and "volsurf view" in got[1]
     fake.update({"numpy": "2.4.6", "rerun-sdk": "0.41.0"})
     assert models.dependency_conflicts() == []
-

@@ -23,7 +23,8 @@ CHILD_TIMEOUT = 300
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("triton") is None,
     reason="needs triton, i.e. a CUDA torch wheel (this venv has the CPU build, which cannot clash): "
-           "pip install torch torchvision (PyPI, x86-64) in a separate venv to run it")
+    "pip install torch torchvision (PyPI, x86-64) in a separate venv to run it",
+)
 
 RENDER_THEN_MODEL = """
 import sys
@@ -44,8 +45,9 @@ print("model ok", tuple(m(torch.zeros(1, 3, 64, 64)).last_hidden_state.shape), f
 
 def child(how: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    return subprocess.run([sys.executable, "-c", RENDER_THEN_MODEL, how], env=env, capture_output=True, text=True,
-                          timeout=CHILD_TIMEOUT)
+    return subprocess.run(
+        [sys.executable, "-c", RENDER_THEN_MODEL, how], env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
 
 
 def test_render_then_model_in_one_process():

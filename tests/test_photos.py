@@ -85,6 +85,7 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
 def test_photos_without_cameras_that_sfm_cannot_register_are_rejected(tmp_path):
     pytest.importorskip("pycolmap")
     from stages import sfm
+
     make_scene(tmp_path / "src" / "soup", with_cameras=False)  # one flat colour: no features to match
     r = run(tmp_path / "src", tmp_path / "out", "reconstruct.n_min=5000")
     seg = next(iter(r.current_rows("segment").values()))

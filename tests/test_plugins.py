@@ -5,6 +5,7 @@ or stages/reconstruct/."""
 from __future__ import annotations
 
 import threading
+import typing
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
 import numpy as np
@@ -41,8 +42,15 @@ def _toy_predict(views, cfg, rng) -> Prediction:
 def test_a_toy_reconstruct_backend_plugs_in_by_registration(tmp_path, monkeypatch):
     monkeypatch.setitem(BACKENDS, "toy", None)  # restored after the test
     register_backend(Backend(name="toy", predict=_toy_predict, needs_cameras=True))
-    sets = ("ingest.count=2", "render.views=3", "render.width=96", "render.height=72",
-            "reconstruct.backend=toy", f"reconstruct.n_min={TOY_POINTS}", f"reconstruct.n_max={TOY_POINTS}")
+    sets = (
+        "ingest.count=2",
+        "render.views=3",
+        "render.width=96",
+        "render.height=72",
+        "reconstruct.backend=toy",
+        f"reconstruct.n_min={TOY_POINTS}",
+        f"reconstruct.n_max={TOY_POINTS}",
+    )
     cfg = load_domain("primitives", STAGES, sets)
     r = Runner(cfg, tmp_path, options=RunOptions(workers=0, quiet=True))  # a backend registered here runs here
     r.run(["ingest", "watertight", "normalize", "metrics", "render", "reconstruct"])
@@ -64,7 +72,7 @@ def test_a_toy_reconstruct_backend_plugs_in_by_registration(tmp_path, monkeypatc
 class ToyThreads:
     """Runs tasks on a thread pool, recording the threads that ran them."""
 
-    instances: list = []
+    instances: typing.ClassVar[list] = []
 
     def __init__(self, workers: int):
         self.pool = ThreadPoolExecutor(max_workers=workers)
@@ -111,8 +119,9 @@ def test_declared_requirements_are_checked_before_any_asset(probe_preset, tmp_pa
     from stages.base import Unavailable
     from stages.ingest import STAGE as INGEST
 
-    needy = dataclasses.replace(PROBE, requires=("volsurf_no_such_module",), install="pip install volsurf-no-such",
-                                optional=True)
+    needy = dataclasses.replace(
+        PROBE, requires=("volsurf_no_such_module",), install="pip install volsurf-no-such", optional=True
+    )
     cfg = load_domain(str(probe_preset(count=2)), [INGEST, needy], ())
     r = Runner(cfg, tmp_path / "out", [INGEST, needy], RunOptions(workers=0, quiet=True))
     r.run(["ingest", "probe"])  # several stages: the optional one is skipped with the fix, its assets pending
@@ -128,8 +137,14 @@ def test_a_backend_declares_what_it_imports(monkeypatch):
     from stages.base import Unavailable, require
 
     monkeypatch.setitem(BACKENDS, "toy_needy", None)
-    register_backend(Backend(name="toy_needy", predict=_toy_predict, requires=("numpy", "volsurf_no_such_module"),
-                             install="pip install volsurf-no-such"))
+    register_backend(
+        Backend(
+            name="toy_needy",
+            predict=_toy_predict,
+            requires=("numpy", "volsurf_no_such_module"),
+            install="pip install volsurf-no-such",
+        )
+    )
     cfg = reconstruct.ReconstructConfig(backend="toy_needy")
     deps = reconstruct.STAGE.dependencies(cfg)
     want = ("reconstruct backend 'toy_needy'", ("numpy", "volsurf_no_such_module"), "pip install volsurf-no-such")
@@ -138,4 +153,5 @@ def test_a_backend_declares_what_it_imports(monkeypatch):
         for what, modules, install in deps:
             require(what, modules, install)
     assert reconstruct.STAGE.dependencies(reconstruct.ReconstructConfig(backend="hull")) == [
-        ("reconstruct backend 'hull'", (), "")]
+        ("reconstruct backend 'hull'", (), "")
+    ]

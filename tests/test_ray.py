@@ -29,12 +29,25 @@ REPO = HERE.parent
 #: Columns that measure time or place, not results.
 TIMING = ("duration_s", "peak_rss_mb", "run_id", "finished_at", "seconds_per_view", "tier_seconds")
 SMALL = {
-    "primitives": ("ingest.count=3", "render.views=3", "render.width=96", "render.height=72",
-                   "reconstruct.backend=depth", "reconstruct.n_min=100"),
-    "corals": ("ingest.count=2", "render.views=3", "render.width=96", "render.height=72",
-               "reconstruct.backend=hull", "reconstruct.n_min=100", "reconstruct.hull_max_level=6"),
+    "primitives": (
+        "ingest.count=3",
+        "render.views=3",
+        "render.width=96",
+        "render.height=72",
+        "reconstruct.backend=depth",
+        "reconstruct.n_min=100",
+    ),
+    "corals": (
+        "ingest.count=2",
+        "render.views=3",
+        "render.width=96",
+        "render.height=72",
+        "reconstruct.backend=hull",
+        "reconstruct.n_min=100",
+        "reconstruct.hull_max_level=6",
+    ),
 }
-BAD = ("hang = [1]\nhog = [2]\ncrash = [3]\nraise_ = [4]\nreject = [5]\n")
+BAD = "hang = [1]\nhog = [2]\ncrash = [3]\nraise_ = [4]\nreject = [5]\n"
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +70,10 @@ def _nan_free(v):
 
 def _stable(rows):
     """Rows without timing columns (NaN made comparable), sorted by asset and view."""
-    return sorted(({k: _nan_free(v) for k, v in r.items() if k not in TIMING} for r in rows),
-                  key=lambda r: (r["asset_id"], r.get("view")))
+    return sorted(
+        ({k: _nan_free(v) for k, v in r.items() if k not in TIMING} for r in rows),
+        key=lambda r: (r["asset_id"], r.get("view")),
+    )
 
 
 def _domain_runner(domain, out, executor, *extra):
@@ -82,7 +97,7 @@ def both(cluster, tmp_path_factory):
 
 
 def test_same_manifests_as_the_process_pool(both):
-    for pool, rayr in zip(both["process"], both["ray"]):
+    for pool, rayr in zip(both["process"], both["ray"], strict=False):
         for st in [s.name for s in STAGES if s.name != "features"]:
             a, b = _stable(glob_rows(pool.manifest_dir(st))), _stable(glob_rows(rayr.manifest_dir(st)))
             assert a == b, (pool.domain.name, st)
@@ -106,9 +121,11 @@ def _by_index(r):
 
 @pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
 def test_bad_assets_give_the_process_pool_reasons(cluster, probe_preset, tmp_path, actor):
-    preset = probe_preset(count=8,
-                          runner='timeout_s = 8.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
-                          probe=BAD + f"actor = {str(actor).lower()}\n")
+    preset = probe_preset(
+        count=8,
+        runner='timeout_s = 8.0\nmemory_mb = 600\nexecutor = "ray"\n[runner.ray]\nactors = 1\n',
+        probe=BAD + f"actor = {str(actor).lower()}\n",
+    )
     r = runner(preset, tmp_path / "out", workers=2)
     r.run(["ingest", "probe"])
     rows = _by_index(r)
@@ -133,8 +150,15 @@ def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
     transformers = pytest.importorskip("transformers")
     torch = pytest.importorskip("torch")
     torch.manual_seed(0)
-    cfg = transformers.DINOv3ViTConfig(hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=96,
-                                       patch_size=16, image_size=64, num_register_tokens=2)
+    cfg = transformers.DINOv3ViTConfig(
+        hidden_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=96,
+        patch_size=16,
+        image_size=64,
+        num_register_tokens=2,
+    )
     model = tmp_path_factory.mktemp("tiny-dinov3")
     transformers.DINOv3ViTModel(cfg).save_pretrained(model)
     args = (f"features.model={model}", "features.image_size=64", "runner.ray.actors=1", "features.device=cpu")
@@ -234,7 +258,7 @@ def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_prese
     from pipeline.executors.ray import ClusterError, node_check
 
     preset = probe_preset(count=2, runner='executor = "ray"\n[runner.ray]\ntask_memory_mb = 100000000\n')
-    with pytest.raises(ClusterError, match="runner.ray.task_memory_mb"):
+    with pytest.raises(ClusterError, match=r"runner\.ray\.task_memory_mb"):
         runner(preset, tmp_path / "out", workers=2).run(["ingest"])
     # a node that reads another token at the output path does not share the folder
     token = tmp_path / "token"
@@ -248,9 +272,28 @@ def test_a_task_more_than_any_node_offers_is_a_config_error(cluster, probe_prese
 def test_an_unreachable_cluster_is_a_config_error_naming_the_fix(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("RAY_ADDRESS", None)
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives",
-                          "--out", str(tmp_path), "--executor", "ray", "--ray-address", "127.0.0.1:1", "-q"],
-                         capture_output=True, text=True, env=env, timeout=120, cwd=REPO)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "ingest",
+            "--domain",
+            "primitives",
+            "--out",
+            str(tmp_path),
+            "--executor",
+            "ray",
+            "--ray-address",
+            "127.0.0.1:1",
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        cwd=REPO,
+    )
     assert res.returncode == 2, res.stderr
     assert "ray start --head" in res.stderr
 
@@ -326,9 +369,30 @@ def test_workers_1_on_a_local_instance_gives_it_one_cpu(tmp_path):
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("RAY_ADDRESS", None)
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out",
-                          str(tmp_path), "--set", "ingest.count=3", "--executor", "ray", "--workers", "1", "-q"],
-                         capture_output=True, text=True, env=env, timeout=300, cwd=REPO)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "ingest",
+            "--domain",
+            "primitives",
+            "--out",
+            str(tmp_path),
+            "--set",
+            "ingest.count=3",
+            "--executor",
+            "ray",
+            "--workers",
+            "1",
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=REPO,
+    )
     assert res.returncode == 0, res.stderr
     assert any(ln.split("│")[7].strip() == "1" for ln in res.stdout.splitlines() if ln.strip().startswith("ingest"))
     (run,) = (tmp_path / "primitives" / "runs").glob("*.json")
@@ -347,10 +411,30 @@ def test_the_cli_on_a_cluster_with_the_default_config_uses_its_cpus(cluster, tmp
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("RAY_ADDRESS", None)
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out",
-                          str(tmp_path), "--set", "ingest.count=3", "--executor", "ray", "--ray-address", cluster,
-                          "-q"],
-                         capture_output=True, text=True, env=env, timeout=300, cwd=REPO)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "ingest",
+            "--domain",
+            "primitives",
+            "--out",
+            str(tmp_path),
+            "--set",
+            "ingest.count=3",
+            "--executor",
+            "ray",
+            "--ray-address",
+            cluster,
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=REPO,
+    )
     assert res.returncode == 0, res.stderr
     (run,) = (tmp_path / "primitives" / "runs").glob("*.json")
     st = json.loads(run.read_text())["stages"]["ingest"]

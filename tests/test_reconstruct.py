@@ -103,7 +103,7 @@ def test_too_few_points_and_percentile(rendered, tmp_path):
 def test_model_backends_say_how_to_install(backend, tmp_path):
     with pytest.raises(Unavailable, match="pip install"):
         reconstruct.load_model(backend, str(tmp_path), "cpu")
-    with pytest.raises(Unavailable, match="reconstruct.model"):
+    with pytest.raises(Unavailable, match=r"reconstruct\.model"):
         reconstruct.load_model(backend, "", "cpu")
 
 

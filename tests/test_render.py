@@ -187,7 +187,7 @@ def test_renders_are_reproducible(tmp_path):
     va = sorted(a.table_rows("render", "views"), key=lambda v: (v["asset_id"], v["view"]))
     vb = sorted(b.table_rows("render", "views"), key=lambda v: (v["asset_id"], v["view"]))
     assert [v["c2w"] for v in va] == [v["c2w"] for v in vb]
-    for x, y in zip(va, vb):
+    for x, y in zip(va, vb, strict=False):
         assert np.array_equal(art.read_image(a.root / x["image"]), art.read_image(b.root / y["image"]))
     # a changed render setting re-keys the stage
     c = run_domain(
@@ -255,7 +255,7 @@ def test_exposure_scale_is_linear_in_the_lights():
         r = render.Renderer(pieces, exposure.scaled(light, k), cfg.width, cfg.height)
         imgs[k] = [r.render(c) for c in cams]
         r.close()
-    for (full, mask, _), (half, mask2, _) in zip(imgs[1.0], imgs[0.5]):
+    for (full, mask, _), (half, mask2, _) in zip(imgs[1.0], imgs[0.5], strict=False):
         assert np.array_equal(mask, mask2) and full[mask].max() < 255
         err = np.abs(full[mask].astype(float) / 2 - half[mask].astype(float))
         assert err.max() <= LINEAR_LSB_TOL + 0.5  # rounding of each image
@@ -291,7 +291,7 @@ def test_auto_exposure_stops_clipping_and_keeps_unclipped_assets(tmp_path):
     # a dark asset the paper's lights do not clip keeps them exactly: the same pixels
     d = auto["dark.ply"]
     assert d["exposure_scale"] == 1.0 and d["exposure_p99"] < exposure_target()
-    for va, vp in zip(got["auto"][1]["dark.ply"], got["paper"][1]["dark.ply"]):
+    for va, vp in zip(got["auto"][1]["dark.ply"], got["paper"][1]["dark.ply"], strict=False):
         a = art.read_image(got["auto"][2].root / va["image"])
         p = art.read_image(got["paper"][2].root / vp["image"])
         assert np.array_equal(a, p)

@@ -54,8 +54,9 @@ def test_failures_command_and_its_reproducing_command(tmp_path):
     cli = CliRunner()
     base = ["--domain", "primitives", "--out", str(tmp_path), "--set", "ingest.count=3"]
     # a 1 ms budget: every ingest times out in the worker pool
-    res = cli.invoke(app, ["ingest", "-q", "-w", "1", *base, "--set", "runner.timeout_s=0.001",
-                           "--set", "runner.max_attempts=1"])
+    res = cli.invoke(
+        app, ["ingest", "-q", "-w", "1", *base, "--set", "runner.timeout_s=0.001", "--set", "runner.max_attempts=1"]
+    )
     assert res.exit_code == 0, res.output
     res = cli.invoke(app, ["failures", *base])
     assert res.exit_code == 0, res.output

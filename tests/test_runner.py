@@ -203,7 +203,7 @@ def test_plan_submits_the_longest_upstream_assets_first(probe_preset, tmp_path):
     r.run(["ingest"])
     items = r.inputs("probe")
     secs = [0.1, 3.0, 1.0, 2.0, 0.5]
-    for item, s in zip(items, secs):
+    for item, s in zip(items, secs, strict=False):
         item.inp.rows["ingest"]["duration_s"] = s
     r.inputs = lambda stage: items
     plan = r.plan("probe")

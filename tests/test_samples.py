@@ -23,8 +23,15 @@ PER_COUNT = 2
 RESCALE_ATOL = 1e-5
 #: Labels agree to float32 tolerance (the PLY stores float32 vertices, rounded differently at 10x).
 LABEL_RTOL = 1e-6
-BASE = (f"render.views={VIEWS}", "render.width=96", "render.height=72", f"reconstruct.view_counts={list(COUNTS)}",
-        f"reconstruct.samples_per_count={PER_COUNT}", "reconstruct.n_min=200", "reconstruct.hull_max_level=7")
+BASE = (
+    f"render.views={VIEWS}",
+    "render.width=96",
+    "render.height=72",
+    f"reconstruct.view_counts={list(COUNTS)}",
+    f"reconstruct.samples_per_count={PER_COUNT}",
+    "reconstruct.n_min=200",
+    "reconstruct.hull_max_level=7",
+)
 
 
 # ---------------------------------------------------------------- view sets
@@ -85,8 +92,9 @@ def test_clouds_from_1_5_30_views_are_recorded_with_counts(pair):
         assert x["status"] == "ok" and len(x["views"]) == x["n_views"]
         pts = np.load(r.root / x["points"])
         assert len(pts) == x["num_points"] and x["num_points"] >= 200
-        assert x["points_raw"] - x["dropped_low_conf"] - x["dropped_subsample"] - x["dropped_background"] \
-            - x["dropped_invalid"] == len(pts)
+        assert x["points_raw"] - x["dropped_low_conf"] - x["dropped_subsample"] - x["dropped_background"] - x[
+            "dropped_invalid"
+        ] == len(pts)
         assert x["surface_error_median"] is not None
     err = {c: np.mean([x["surface_error_p90"] for x in rows if x["n_views"] == c]) for c in COUNTS}
     # few-view hulls are coarse, and the rows say how coarse
@@ -110,7 +118,7 @@ def test_rescaled_source_gives_the_same_clouds_and_labels(pair):
     a, b = pair
     sa, sb = _samples(a), _samples(b)
     assert [x["views"] for x in sa] == [x["views"] for x in sb]
-    for x, y in zip(sa, sb):
+    for x, y in zip(sa, sb, strict=False):
         pa_, pb_ = np.load(a.root / x["points"]), np.load(b.root / y["points"])
         assert pa_.shape == pb_.shape and np.allclose(pa_, pb_, atol=RESCALE_ATOL)
     ta, _ = export(a, a.domain.export)
@@ -127,14 +135,24 @@ def test_rescaled_source_gives_the_same_features(pair, tmp_path):
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
     torch.manual_seed(0)
-    cfg = DINOv3ViTConfig(hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=96,
-                          patch_size=16, image_size=64, num_register_tokens=2)
+    cfg = DINOv3ViTConfig(
+        hidden_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=96,
+        patch_size=16,
+        image_size=64,
+        num_register_tokens=2,
+    )
     DINOv3ViTModel(cfg).save_pretrained(tmp_path / "dino")
     feats = []
     for r in pair:
-        sets = BASE + (f"features.model={tmp_path / 'dino'}", "features.image_size=64")
-        r2 = Runner(load_domain("generic", STAGES, sets, source=r.domain.source), r.root.parent,
-                    options=RunOptions(workers=0, quiet=True))
+        sets = (*BASE, f"features.model={tmp_path / 'dino'}", "features.image_size=64")
+        r2 = Runner(
+            load_domain("generic", STAGES, sets, source=r.domain.source),
+            r.root.parent,
+            options=RunOptions(workers=0, quiet=True),
+        )
         r2.run(["features"])
         row = next(iter(r2.current_rows("features").values()))
         feats.append(np.load(r2.root / row["artifacts"][0]).astype(np.float32))
@@ -145,8 +163,11 @@ def test_confidence_is_not_constant_on_a_concave_shape(pair, tmp_path):
     r = pair[0]
     hull = np.load(r.root / _samples(r)[0]["points"])[:, 3]
     assert hull.std() > 0.05 and 0 < hull.min() and hull.max() <= 1
-    d = Runner(load_domain("generic", STAGES, BASE + ("reconstruct.backend=depth",), source=r.domain.source),
-               r.root.parent, options=RunOptions(workers=0, quiet=True))
+    d = Runner(
+        load_domain("generic", STAGES, (*BASE, "reconstruct.backend=depth"), source=r.domain.source),
+        r.root.parent,
+        options=RunOptions(workers=0, quiet=True),
+    )
     d.run(["reconstruct"])
     x = _samples(d)[0]
     conf = np.load(d.root / x["points"])[:, 3]

@@ -35,10 +35,12 @@ def tiny_detector_processor(folder):
     image_cls = getattr(transformers, "GroundingDinoImageProcessorPil", None)  # transformers 5 without torchvision
     image_cls = image_cls or transformers.GroundingDinoImageProcessor
     (folder / "vocab.txt").write_text("\n".join(WORDS) + "\n")
-    return GroundingDinoProcessor(image_processor=image_cls(size={"shortest_edge": 64, "longest_edge": 96}),
-                                  # the vocab path positionally: transformers 5 ignores vocab_file= and maps
-                                  # every word to [UNK] (4.x takes it as vocab_file, 5 as vocab)
-                                  tokenizer=BertTokenizer(str(folder / "vocab.txt")))
+    return GroundingDinoProcessor(
+        image_processor=image_cls(size={"shortest_edge": 64, "longest_edge": 96}),
+        # the vocab path positionally: transformers 5 ignores vocab_file= and maps
+        # every word to [UNK] (4.x takes it as vocab_file, 5 as vocab)
+        tokenizer=BertTokenizer(str(folder / "vocab.txt")),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -61,26 +63,61 @@ def tiny_models(tmp_path_factory):
     root = tmp_path_factory.mktemp("gsam2")
     det = root / "grounding-dino"
     det.mkdir()
-    swin = SwinConfig(embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 2, 2], window_size=4, image_size=64,
-                      out_features=["stage2", "stage3", "stage4"])
-    bert = BertConfig(vocab_size=len(WORDS), hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                      intermediate_size=37, max_position_embeddings=64)
-    cfg = GroundingDinoConfig(backbone_config=swin, text_config=bert, num_queries=20, encoder_layers=1,
-                              decoder_layers=2, encoder_ffn_dim=32, decoder_ffn_dim=32, encoder_attention_heads=2,
-                              decoder_attention_heads=2,
-                              d_model=32, num_feature_levels=3, encoder_n_points=2, decoder_n_points=2, max_text_len=32)
+    swin = SwinConfig(
+        embed_dim=16,
+        depths=[1, 1, 1, 1],
+        num_heads=[1, 1, 2, 2],
+        window_size=4,
+        image_size=64,
+        out_features=["stage2", "stage3", "stage4"],
+    )
+    bert = BertConfig(
+        vocab_size=len(WORDS),
+        hidden_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=37,
+        max_position_embeddings=64,
+    )
+    cfg = GroundingDinoConfig(
+        backbone_config=swin,
+        text_config=bert,
+        num_queries=20,
+        encoder_layers=1,
+        decoder_layers=2,
+        encoder_ffn_dim=32,
+        decoder_ffn_dim=32,
+        encoder_attention_heads=2,
+        decoder_attention_heads=2,
+        d_model=32,
+        num_feature_levels=3,
+        encoder_n_points=2,
+        decoder_n_points=2,
+        max_text_len=32,
+    )
     GroundingDinoForObjectDetection(cfg).save_pretrained(det)
     tiny_detector_processor(root).save_pretrained(det)
-    hiera = Sam2HieraDetConfig(hidden_size=12, embed_dim_per_stage=[12, 24, 48, 96],
-                               num_attention_heads_per_stage=[1, 2, 4, 8],
-                               image_size=[128, 128])
-    vision = Sam2VisionConfig(backbone_config=hiera, backbone_channel_list=[96, 48, 24, 12],
-                              backbone_feature_sizes=[[32, 32], [16, 16], [8, 8]], fpn_hidden_size=32)
-    sam_cfg = Sam2Config(vision_config=vision,
-                         prompt_encoder_config=Sam2PromptEncoderConfig(hidden_size=32, image_size=128, patch_size=16,
-                                                                       mask_input_channels=8),
-                         mask_decoder_config=Sam2MaskDecoderConfig(hidden_size=32, mlp_dim=64, num_attention_heads=2,
-                                                                   iou_head_hidden_dim=32))
+    hiera = Sam2HieraDetConfig(
+        hidden_size=12,
+        embed_dim_per_stage=[12, 24, 48, 96],
+        num_attention_heads_per_stage=[1, 2, 4, 8],
+        image_size=[128, 128],
+    )
+    vision = Sam2VisionConfig(
+        backbone_config=hiera,
+        backbone_channel_list=[96, 48, 24, 12],
+        backbone_feature_sizes=[[32, 32], [16, 16], [8, 8]],
+        fpn_hidden_size=32,
+    )
+    sam_cfg = Sam2Config(
+        vision_config=vision,
+        prompt_encoder_config=Sam2PromptEncoderConfig(
+            hidden_size=32, image_size=128, patch_size=16, mask_input_channels=8
+        ),
+        mask_decoder_config=Sam2MaskDecoderConfig(
+            hidden_size=32, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32
+        ),
+    )
     Sam2Model(sam_cfg).save_pretrained(root / "sam2")
     return root
 
@@ -131,8 +168,12 @@ def test_box_to_mask_on_a_disc(tmp_path):
     img, disc = disc_image()
     h, w = disc.shape
     true_box = [(100 - 30) / w, (50 - 30) / h, (100 + 30) / w, (50 + 30) / h]
-    cxcywh = [(true_box[0] + true_box[2]) / 2, (true_box[1] + true_box[3]) / 2, true_box[2] - true_box[0],
-              true_box[3] - true_box[1]]
+    cxcywh = [
+        (true_box[0] + true_box[2]) / 2,
+        (true_box[1] + true_box[3]) / 2,
+        true_box[2] - true_box[0],
+        true_box[3] - true_box[1],
+    ]
     decoy = [0.2, 0.7, 0.2, 0.2]
     models = (FakeDetector([(decoy, 0.4), (cxcywh, 0.8)]), tiny_detector_processor(tmp_path), FakeSam(), "cpu")
     out = segment.segment_image(models, img, segment.detector_text("Disc"), threshold=0.25)
@@ -157,7 +198,7 @@ def test_prompt_sources(tmp_path):
 
 
 def test_no_model_says_how_to_provide_one():
-    with pytest.raises(Unavailable, match="segment.model"):
+    with pytest.raises(Unavailable, match=r"segment\.model"):
         segment.load(segment.SegmentConfig())
     with pytest.raises(Unavailable, match="not found"):
         segment.load(segment.SegmentConfig(model="/nonexistent/gsam2"))

@@ -48,8 +48,10 @@ def noise_texture(size: int = 512, seed: int = 0) -> np.ndarray:
 
 def photograph(mesh_file, folder, with_cameras: bool, with_masks: bool = True, with_mesh: bool = True) -> dict:
     """30 views around the mesh in its own units, as a photo scene; returns the true cameras."""
-    pieces = [(v, f, {**m, "image": noise_texture()} if m["kind"] == "image" else m, n)
-              for v, f, m, n in render.pieces_from_source(mesh_file)]
+    pieces = [
+        (v, f, {**m, "image": noise_texture()} if m["kind"] == "image" else m, n)
+        for v, f, m, n in render.pieces_from_source(mesh_file)
+    ]
     allv = np.concatenate([p[0] for p in pieces])
     center, diam = (allv.min(0) + allv.max(0)) / 2, float(np.linalg.norm(allv.max(0) - allv.min(0)))
     light = render.sample_lighting(render.RenderConfig(), np.random.default_rng(0))
@@ -98,8 +100,10 @@ def carved_volume(views: list[dict], root) -> float:
     h = 1.1 / cells
     idx = np.stack(np.meshgrid(*[np.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
     centres = -0.55 + (idx + 0.5) * h
-    vs = [(np.reshape(v["K"], (3, 3)), np.reshape(v["c2w"], (4, 4)), np.asarray(Image.open(root / v["mask"])) > 0)
-          for v in views]
+    vs = [
+        (np.reshape(v["K"], (3, 3)), np.reshape(v["c2w"], (4, 4)), np.asarray(Image.open(root / v["mask"])) > 0)
+        for v in views
+    ]
     seen, inside = sfm._inside(centres, vs)
     occ = centres[(seen == len(vs)) & (inside == len(vs))]
     _, radius, _ = minimum_sphere(occ)
@@ -221,15 +225,19 @@ def test_photos_only_run_without_models(scenes, tmp_path_factory):
     from pipeline.export import build
 
     table = {x["asset_id"]: x for x in build(r, r.domain.export).to_pylist()}
-    assert (table[ids["cow_sfm"]]["camera_frame"], table[ids["cow_cameras"]]["camera_frame"]) == ("sfm_views",
-                                                                                                  "mesh_normalized")
+    assert (table[ids["cow_sfm"]]["camera_frame"], table[ids["cow_cameras"]]["camera_frame"]) == (
+        "sfm_views",
+        "mesh_normalized",
+    )
     for col in ("volume", "area"):
         assert table[ids["cow_sfm"]][col] == pytest.approx(table[ids["cow_cameras"]][col], rel=1e-9)
-    print(f"sfm: {row['registered']}/{VIEWS} registered, reprojection {row['reprojection_error_px']:.3f} px, "
-          f"centres max {err.max() / size:.4f} mean {err.mean() / size:.4f} of the scene size; hull normalized volume "
-          f"true cameras {vols['cow_cameras']:.4f}, sfm {vols['cow_sfm']:.4f}, hull error vs mesh {hull_error:.4f}; "
-          f"median surface distance {dists}; "
-          f"views-frame scale against the mesh frame {s2:.4f}")
+    print(
+        f"sfm: {row['registered']}/{VIEWS} registered, reprojection {row['reprojection_error_px']:.3f} px, "
+        f"centres max {err.max() / size:.4f} mean {err.mean() / size:.4f} of the scene size; hull normalized volume "
+        f"true cameras {vols['cow_cameras']:.4f}, sfm {vols['cow_sfm']:.4f}, hull error vs mesh {hull_error:.4f}; "
+        f"median surface distance {dists}; "
+        f"views-frame scale against the mesh frame {s2:.4f}"
+    )
 
 
 def _sphere_views(scale: float):
@@ -239,7 +247,7 @@ def _sphere_views(scale: float):
     views = []
     K = cameras.intrinsics(160, 120, 40.0)
     v, u = np.mgrid[0:120, 0:160]
-    for a, e in zip(az, el):
+    for a, e in zip(az, el, strict=False):
         c2w = cameras.look_at(3.0 * scale * cameras.direction(a, e), np.zeros(3), np.array([0, 0, 1.0]))
         rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
         d = rays @ c2w[:3, :3].T
@@ -259,7 +267,7 @@ def test_views_frame_does_not_depend_on_the_sfm_scale():
     c1, s1, _ = sfm.views_frame(pts1, v1)
     c2, s2, _ = sfm.views_frame(pts2, v2)
     assert s1 == pytest.approx(37.0 * s2, rel=1e-6)
-    for (_, a, _), (_, b, _) in zip(v1, v2):
+    for (_, a, _), (_, b, _) in zip(v1, v2, strict=False):
         assert np.allclose(sfm.to_views_frame(a, c1, s1), sfm.to_views_frame(b, c2, s2), atol=1e-6)
     # the carved sphere gets diameter about 1 (the carve is coarse: a few cells of slack)
     assert 1 / (2 * 0.3 * s1) == pytest.approx(1.0, abs=0.1)

@@ -47,8 +47,10 @@ def test_lens_model_matches_colmap():
     pycolmap = pytest.importorskip("pycolmap")
     rng = np.random.default_rng(0)
     xy = rng.uniform(-0.6, 0.6, (500, 2))
-    for model, coeffs in (("OPENCV", [-0.15, 0.03, 0.001, -0.002]),
-                          ("FULL_OPENCV", [-0.15, 0.03, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005])):
+    for model, coeffs in (
+        ("OPENCV", [-0.15, 0.03, 0.001, -0.002]),
+        ("FULL_OPENCV", [-0.15, 0.03, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005]),
+    ):
         cam = pycolmap.Camera.create_from_model_name(1, model, 400.0, 400, 300)
         cam.params = [410.0, 405.0, 200.5, 150.5, *coeffs]
         ref = cam.img_from_cam(np.concatenate([xy, np.ones((len(xy), 1))], 1))
@@ -62,8 +64,9 @@ def test_user_cameras_with_distortion_become_pinhole_views(tmp_path):
     K + c2w describe the view; the masks then match the pinhole lens's."""
     scene = tmp_path / "src" / "lens"
     true = sfm_scenes.photograph(scene, views=8, k1=K1, with_mesh=True)
-    cams = {n: {"K": t["K"].ravel().tolist(), "c2w": t["c2w"].ravel().tolist(), "distortion": [K1]}
-            for n, t in true.items()}
+    cams = {
+        n: {"K": t["K"].ravel().tolist(), "c2w": t["c2w"].ravel().tolist(), "distortion": [K1]} for n, t in true.items()
+    }
     (scene / "cameras.json").write_text(json.dumps(cams))
     r = run_to_render(tmp_path / "src", tmp_path / "out")
     row = next(iter(r.current_rows("render").values()))
@@ -81,7 +84,7 @@ def test_undistortion_restores_the_pinhole_photo(tmp_path):
     for name, t in true.items():
         img = photos.read_photo(tmp_path / "images" / name)
         mask = np.asarray(Image.open(tmp_path / "masks" / name)) > 0
-        out, m = photos.undistort(img, mask, t["K"], photos.distortion_coeffs([K1]))
+        _out, m = photos.undistort(img, mask, t["K"], photos.distortion_coeffs([K1]))
         pin = t["pinhole_mask"]
         assert iou(m, pin) >= MASK_IOU_MIN > iou(mask, pin)
 
@@ -110,8 +113,10 @@ def test_distorted_scene_recovers_focal_and_reprojects_below_0_7_px(tmp_path):
         assert len(res["cameras"]) == len(true), (label, res["unregistered"])
         f = np.mean([K[0, 0] for K, _, _ in res["cameras"].values()])
         figures[label] = (f / f_true - 1, res["error"], res["cameras_model"][0]["model"])
-    print(f"distorted scene (k1={K1}): focal error and reprojection px, after {figures['after']}, "
-          f"before {figures['before']}")
+    print(
+        f"distorted scene (k1={K1}): focal error and reprojection px, after {figures['after']}, "
+        f"before {figures['before']}"
+    )
     assert abs(figures["after"][0]) <= FOCAL_TOL and figures["after"][1] < REPROJECTION_MAX_PX, figures
     assert abs(figures["before"][0]) >= PINHOLE_FOCAL_ERROR_MIN and figures["before"][1] > figures["after"][1]
     k = after["cameras_model"][0]["params"][3]

@@ -58,7 +58,7 @@ def test_kill_between_table_part_and_main_part(probe_preset, tmp_path):
     preset = probe_preset(count=3)
     r = runner(preset, tmp_path / "out", workers=0)
     r.run(["ingest", "probe"])
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     again = [{**row, "run_id": "killed", "finished_at": now} for row in r.table_rows("probe", TABLE)]
     schema = table_schema(r.by_name["probe"].tables[TABLE])
     mio.write_part(r.table_dir(TABLE), pa.Table.from_pylist(again, schema=schema), "killed-00001")
@@ -102,7 +102,7 @@ def _run_child(preset, out, shard, conn):
         conn.send(("ok", ""))
     except mio.RunConflict as exc:
         conn.send(("conflict", str(exc)))
-    except BaseException:  # the test reports it
+    except BaseException:  # noqa: BLE001 - the child reports whatever it met to the test
         conn.send(("error", traceback.format_exc()))
 
 
@@ -129,20 +129,32 @@ def single(probe_preset, tmp_path):
     preset = probe_preset(count=8, runner="flush_rows = 1\n")
     r = runner(preset, tmp_path / "single", workers=0)
     r.run(["ingest", "probe"])
-    return preset, {name: stable(glob_rows(d)) for name, d in
-                    (("ingest", r.manifest_dir("ingest")), ("probe", r.manifest_dir("probe")),
-                     (TABLE, r.table_dir(TABLE)))}
+    return preset, {
+        name: stable(glob_rows(d))
+        for name, d in (
+            ("ingest", r.manifest_dir("ingest")),
+            ("probe", r.manifest_dir("probe")),
+            (TABLE, r.table_dir(TABLE)),
+        )
+    }
 
 
 def _tables(r):
-    return {name: stable(glob_rows(d)) for name, d in
-            (("ingest", r.manifest_dir("ingest")), ("probe", r.manifest_dir("probe")), (TABLE, r.table_dir(TABLE)))}
+    return {
+        name: stable(glob_rows(d))
+        for name, d in (
+            ("ingest", r.manifest_dir("ingest")),
+            ("probe", r.manifest_dir("probe")),
+            (TABLE, r.table_dir(TABLE)),
+        )
+    }
 
 
 def _strip(rows_by_table):
     # the union of two shard runs differs from one run only in run ids and timings
-    return {k: [{c: v for c, v in r.items() if c not in ("run_id",)} for r in rows]
-            for k, rows in rows_by_table.items()}
+    return {
+        k: [{c: v for c, v in r.items() if c not in ("run_id",)} for r in rows] for k, rows in rows_by_table.items()
+    }
 
 
 def test_two_concurrent_shards_twenty_times(single, tmp_path):
@@ -231,8 +243,9 @@ def test_cli_refuses_a_run_overlapping_a_live_one(probe_preset, tmp_path):
     out = tmp_path / "out"
     held = mio.register_run(out / "primitives", "20000101T000000Z-bbbbbb", None)
     try:
-        res = CliRunner().invoke(app, ["ingest", "--domain", "primitives", "--out", str(out), "-q",
-                                       "--set", "ingest.count=1"])
+        res = CliRunner().invoke(
+            app, ["ingest", "--domain", "primitives", "--out", str(out), "-q", "--set", "ingest.count=1"]
+        )
     finally:
         mio.release_run(held)
     assert res.exit_code == 2 and "already working on the whole folder" in res.output, res.output
@@ -245,8 +258,14 @@ def test_render_force_keeps_one_views_row_per_view(tmp_path):
     from pipeline.registry import STAGES
     from pipeline.runner import Runner, RunOptions
 
-    sets = ("ingest.count=1", "render.views=2", "render.width=64", "render.height=48", "reconstruct.backend=depth",
-            "reconstruct.n_min=10")
+    sets = (
+        "ingest.count=1",
+        "render.views=2",
+        "render.width=64",
+        "render.height=48",
+        "reconstruct.backend=depth",
+        "reconstruct.n_min=10",
+    )
     cfg = load_domain("primitives", STAGES, sets)
     names = [s.name for s in STAGES]
     first = Runner(cfg, tmp_path / "out", options=RunOptions(workers=0, quiet=True))

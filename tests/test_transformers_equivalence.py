@@ -21,7 +21,8 @@ transformers = pytest.importorskip("transformers")
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("torchvision") is None,
     reason=f"transformers {transformers.__version__}'s Sam2 / DINOv3 image processors need torchvision, which this "
-           "venv lacks (the CPU torch pin has no matching torchvision wheel): run where torchvision is installed")
+    "venv lacks (the CPU torch pin has no matching torchvision wheel): run where torchvision is installed",
+)
 
 #: Mean absolute difference allowed between our and the official pixel values, in
 #: ImageNet-normalized units (about 0.5 % of the 0-255 range): PIL's and
@@ -51,7 +52,7 @@ def test_sam2_inputs_and_masks_are_the_official_processors(tiny_models):  # noqa
 
     sam = Sam2Model.from_pretrained(tiny_models / "sam2").eval()
     size = segment.sam_size(sam)
-    img, disc = disc_image(w=160, h=120)
+    img, _disc = disc_image(w=160, h=120)
     box = np.array([60.0, 10.0, 140.0, 90.0])
     proc = Sam2Processor(image_processor=Sam2ImageProcessor(size={"height": size, "width": size}))
     inputs = proc(images=img, input_boxes=[[box.tolist()]], return_tensors="pt")
@@ -63,9 +64,11 @@ def test_sam2_inputs_and_masks_are_the_official_processors(tiny_models):  # noqa
     # the mask: the official post-processing of the same model output
     mask, _ = segment.mask_from_box(sam, img, box, "cpu")
     with torch.inference_mode():
-        out = sam(pixel_values=torch.from_numpy(ours), input_boxes=torch.tensor(scaled[None, None],
-                                                                                dtype=torch.float32),
-                  multimask_output=False)
+        out = sam(
+            pixel_values=torch.from_numpy(ours),
+            input_boxes=torch.tensor(scaled[None, None], dtype=torch.float32),
+            multimask_output=False,
+        )
     theirs = proc.post_process_masks(out.pred_masks, inputs["original_sizes"], binarize=True)[0][0, 0].numpy()
     assert theirs.shape == mask.shape
     assert np.mean(theirs != mask) < MASK_TOL
@@ -84,8 +87,9 @@ def test_best_box_is_the_official_post_processing(tiny_models):  # noqa: F811
     inputs = proc(images=Image.fromarray(img), text=text, return_tensors="pt")
     with torch.inference_mode():
         out = det(**inputs)
-    res = proc.post_process_grounded_object_detection(out, input_ids=inputs["input_ids"], threshold=0.0,
-                                                      text_threshold=0.0, target_sizes=[(120, 160)])[0]
+    res = proc.post_process_grounded_object_detection(
+        out, input_ids=inputs["input_ids"], threshold=0.0, text_threshold=0.0, target_sizes=[(120, 160)]
+    )[0]
     k = int(torch.argmax(res["scores"]))
     theirs = np.clip(res["boxes"][k].numpy(), 0, [160, 120, 160, 120])
     assert score == pytest.approx(float(res["scores"][k]), rel=1e-5)

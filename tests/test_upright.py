@@ -15,8 +15,14 @@ from stages.ingest import UP_ROTATIONS
 #: A standing figure's mask at elevation 0 is at least this many times taller than wide.
 UPRIGHT_MIN_ASPECT = 1.8
 LABEL_RTOL = 1e-9
-SETS = ("render.views=4", "render.width=96", "render.height=96", "render.min_elevation_deg=-3.0",
-        "render.max_elevation_deg=3.0", "render.max_bad_view_share=1.0")
+SETS = (
+    "render.views=4",
+    "render.width=96",
+    "render.height=96",
+    "render.min_elevation_deg=-3.0",
+    "render.max_elevation_deg=3.0",
+    "render.max_bad_view_share=1.0",
+)
 
 
 @pytest.fixture(scope="module")

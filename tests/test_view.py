@@ -84,10 +84,13 @@ def test_recording_holds_mesh_cameras_images_points(tiny_dataset, tmp_path):
 
 def test_view_without_rerun_exits_2_with_the_install_command(tiny_dataset):
     _, src, out = tiny_dataset
-    code = ("import sys; sys.modules['rerun'] = None; from pipeline.cli import main; "
-            f"sys.argv = ['volsurf', 'view', 'x', *{cli_args(out, src)!r}]; main()")
-    proc = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, cwd=REPO,
-                          timeout=120)
+    code = (
+        "import sys; sys.modules['rerun'] = None; from pipeline.cli import main; "
+        f"sys.argv = ['volsurf', 'view', 'x', *{cli_args(out, src)!r}]; main()"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], check=False, capture_output=True, text=True, cwd=REPO, timeout=120
+    )
     assert proc.returncode == 2, proc.stderr
     assert "pip install 'volsurf[view]'" in proc.stderr
 

@@ -38,8 +38,10 @@ def test_ok_and_rejected_rows_carry_their_warnings(probe_preset, tmp_path, worke
 def test_warnings_are_bounded_and_drop_glog_info_lines():
     info = "I20261216 16:30:49.764822 139907551529856 bundle_adjustment.cc:46] === Global bundle adjustment ==="
     tail = stderr_warning(f"{info}\nW20261216 16:30:49.8 1 x.cc:1] a real warning\n")
-    assert add_warnings(["UserWarning: one"], tail + ["UserWarning: one"]) == [
-        "UserWarning: one", "stderr: W20261216 16:30:49.8 1 x.cc:1] a real warning"]
+    assert add_warnings(["UserWarning: one"], [*tail, "UserWarning: one"]) == [
+        "UserWarning: one",
+        "stderr: W20261216 16:30:49.8 1 x.cc:1] a real warning",
+    ]
     assert stderr_warning(f"{info}\n") == [] and add_warnings(None, []) is None
     many = add_warnings(None, [f"warning {i} " + "x" * 100 for i in range(100)])
     assert sum(map(len, many)) <= STDERR_TAIL + 40 and many[-1] == "... (82 more warnings cut)"

@@ -11,13 +11,13 @@ import trimesh
 
 pytest.importorskip("igl", reason="libigl (pip install libigl) computes the generalized winding number")
 
-from cases import cases  # noqa: E402
-from geom_helpers import run_chain  # noqa: E402
+from cases import cases
+from geom_helpers import run_chain
 
-from stages import metrics, watertight  # noqa: E402
-from stages.base import AssetInput, Rejected  # noqa: E402
-from stages.geometry import winding, winding_grid  # noqa: E402
-from stages.ingest import MESH_ARTIFACT, npz_writer  # noqa: E402  (kept writer alias of stages.artifacts)
+from stages import metrics, watertight
+from stages.base import AssetInput, Rejected
+from stages.geometry import winding, winding_grid
+from stages.ingest import MESH_ARTIFACT, npz_writer
 
 #: Stated accuracies (issue 11).
 AREA_REL_TOL = 0.01  # winding remesh area vs analytic, synthetic cases
@@ -127,7 +127,7 @@ def test_winding_grid_matches_direct_evaluation():
 @pytest.mark.parametrize("name", ["box_open_top", "cup_open_top", "sphere_holes_1pct", "sphere_cap_removed", "torus"])
 def test_winding_remesh_area_within_1pct_of_analytic(name):
     mesh, vol, area = _analytic()[name]
-    out, info = _remesh(mesh, resolution=watertight.WatertightConfig().remesh_resolution)
+    out, _info = _remesh(mesh, resolution=watertight.WatertightConfig().remesh_resolution)
     assert watertight.verify(out) == ""
     if vol is None:  # a cap of 3% of the area cut by a plane: the solid is the sphere less the cap
         hcap = 0.06
@@ -153,8 +153,7 @@ def test_thin_plate_refines_the_grid():
 # ------------------------------------------------------------------ the stage
 def test_flag_on_a_pole_keeps_the_pole_and_records_the_sheet(tmp_path):
     pole = trimesh.creation.cylinder(radius=0.03, height=1.2, sections=64)
-    flag = trimesh.Trimesh([[0.03, 0, 0.6], [0.5, 0.0, 0.6], [0.5, 0.05, 0.3], [0.03, 0, 0.3]],
-                           [[0, 1, 2], [0, 2, 3]])
+    flag = trimesh.Trimesh([[0.03, 0, 0.6], [0.5, 0.0, 0.6], [0.5, 0.05, 0.3], [0.03, 0, 0.3]], [[0, 1, 2], [0, 2, 3]])
     flag.vertices[2, 1] = 0.08  # not planar: no fan fill makes it a solid
     mesh = trimesh.util.concatenate([pole, flag])
     cols = run_chain(mesh, tmp_path, upto="watertight", watertight=watertight.WatertightConfig(max_sheet_share=1.0))[

@@ -22,11 +22,16 @@ UPSTREAM_ENV = "VOLSURF_UPSTREAM"
 #: The smallest MapAnything the released config shapes allow: the DINOv2 encoder's
 #: smallest size (ViT-S/14), 4 alternating-attention layers of width 64, thin heads.
 TINY_MAPANYTHING_OVERRIDES = [
-    "model=mapanything", "machine=default",
-    "model/encoder=dinov2_large", "model.encoder.size=small",
-    "model/info_sharing=aat_ifr_24_layers", "model.info_sharing.module_args.size=null",
-    "model.info_sharing.module_args.depth=4", "+model.info_sharing.module_args.dim=64",
-    "+model.info_sharing.module_args.num_heads=2", "model.info_sharing.module_args.indices=[1,2]",
+    "model=mapanything",
+    "machine=default",
+    "model/encoder=dinov2_large",
+    "model.encoder.size=small",
+    "model/info_sharing=aat_ifr_24_layers",
+    "model.info_sharing.module_args.size=null",
+    "model.info_sharing.module_args.depth=4",
+    "+model.info_sharing.module_args.dim=64",
+    "+model.info_sharing.module_args.num_heads=2",
+    "model.info_sharing.module_args.indices=[1,2]",
     "model.pred_head.feature_head.feature_dim=32",
     "+model.task.ray_dirs_encoder_config.intermediate_dims=[32,32,32]",
     "+model.task.depth_encoder_config.intermediate_dims=[32,32,32]",

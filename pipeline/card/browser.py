@@ -57,11 +57,22 @@ GALLERY_MAX_PER_RUN = 1000
 
 #: The grid's columns: (key, title, kind); kind "num" sorts numerically.
 GRID_COLUMNS = [
-    ("id", "asset", "str"), ("label", "name", "str"), ("family", "family", "str"), ("domain", "domain", "str"),
-    ("status", "status", "str"), ("stage", "stopped at", "str"), ("reason", "reason", "str"),
-    ("volume", "volume", "num"), ("area", "area", "num"), ("xerr", "cross-check", "num"),
-    ("tier", "tier", "str"), ("sheet", "sheets", "num"), ("views", "views", "num"),
-    ("bad", "bad", "num"), ("saturated", "saturated", "num"), ("thumb", "thumbnail", "str"),
+    ("id", "asset", "str"),
+    ("label", "name", "str"),
+    ("family", "family", "str"),
+    ("domain", "domain", "str"),
+    ("status", "status", "str"),
+    ("stage", "stopped at", "str"),
+    ("reason", "reason", "str"),
+    ("volume", "volume", "num"),
+    ("area", "area", "num"),
+    ("xerr", "cross-check", "num"),
+    ("tier", "tier", "str"),
+    ("sheet", "sheets", "num"),
+    ("views", "views", "num"),
+    ("bad", "bad", "num"),
+    ("saturated", "saturated", "num"),
+    ("thumb", "thumbnail", "str"),
     ("stages", "stages", "list"),
 ]
 
@@ -96,7 +107,7 @@ def read_data(path: Path) -> tuple:
     head = "VOLSURF_DATA("
     if not (text.startswith(head) and text.endswith(");")):
         raise ValueError(f"{path}: not a card data file")
-    body = text[len(head):-2]
+    body = text[len(head) : -2]
     dec = json.JSONDecoder()
     kind, i = dec.raw_decode(body)
     key, j = dec.raw_decode(body, i + 1)
@@ -216,19 +227,30 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]
         by_asset[a] = per
         status, stage, reason, _ = overall([(s, r) for s, r in per.items() if ds.applies_to(s, a, rows)])
         ing, m, w, r = per.get("ingest"), per.get("metrics"), per.get("watertight"), per.get("render")
-        grid.append({
-            "id": a, "label": _label(ing, a), "family": (ing or {}).get("family") or (ing or {}).get("shape") or "",
-            "domain": ds.domain.name, "status": status, "stage": stage, "reason": reason,
-            "volume": m.get("volume") if _ok(m) else None, "area": m.get("area") if _ok(m) else None,
-            "xerr": m.get("volume_rel_diff") if _ok(m) else None,
-            "tier": (w or {}).get("tier") or (m or {}).get("watertight_tier"),
-            "sheet": (w or {}).get("sheet_area_share"),
-            "views": len(views.get(a, [])) if _ok(r) else None,
-            "bad": r.get("views_bad") if _ok(r) else None, "saturated": r.get("views_saturated") if _ok(r) else None,
-            "thumb": None,
-            "stages": [[(per[s] or {}).get("status", "pending")[:1] if per[s] else "-", (per[s] or {}).get("reason")]
-                       for s in stages],
-        })
+        grid.append(
+            {
+                "id": a,
+                "label": _label(ing, a),
+                "family": (ing or {}).get("family") or (ing or {}).get("shape") or "",
+                "domain": ds.domain.name,
+                "status": status,
+                "stage": stage,
+                "reason": reason,
+                "volume": m.get("volume") if _ok(m) else None,
+                "area": m.get("area") if _ok(m) else None,
+                "xerr": m.get("volume_rel_diff") if _ok(m) else None,
+                "tier": (w or {}).get("tier") or (m or {}).get("watertight_tier"),
+                "sheet": (w or {}).get("sheet_area_share"),
+                "views": len(views.get(a, [])) if _ok(r) else None,
+                "bad": r.get("views_bad") if _ok(r) else None,
+                "saturated": r.get("views_saturated") if _ok(r) else None,
+                "thumb": None,
+                "stages": [
+                    [(per[s] or {}).get("status", "pending")[:1] if per[s] else "-", (per[s] or {}).get("reason")]
+                    for s in stages
+                ],
+            }
+        )
     return stages, grid, by_asset, views
 
 
@@ -248,7 +270,7 @@ def write_rows(folder: Path, grid: list[dict]) -> int:
     keys = [c[0] for c in GRID_COLUMNS]
     chunks = max(1, math.ceil(len(grid) / CHUNK_ROWS))
     for i in range(chunks):
-        part = [[r.get(k) for k in keys] for r in grid[i * CHUNK_ROWS:(i + 1) * CHUNK_ROWS]]
+        part = [[r.get(k) for k in keys] for r in grid[i * CHUNK_ROWS : (i + 1) * CHUNK_ROWS]]
         write_data(folder, f"rows-{i:04d}.js", "rows", i, part)
     for old in (folder / "data").glob("rows-*.js"):
         if int(old.stem.split("-")[1]) >= chunks:
@@ -257,8 +279,11 @@ def write_rows(folder: Path, grid: list[dict]) -> int:
 
 
 def write_summary(folder: Path, summary: dict) -> None:
-    base = {"columns": [{"key": k, "title": t, "kind": kind} for k, t, kind in GRID_COLUMNS],
-            "page_size": PAGE_SIZE, "chunk_rows": CHUNK_ROWS}
+    base = {
+        "columns": [{"key": k, "title": t, "kind": kind} for k, t, kind in GRID_COLUMNS],
+        "page_size": PAGE_SIZE,
+        "chunk_rows": CHUNK_ROWS,
+    }
     write_data(folder, "summary.js", "summary", None, base | summary)
 
 
@@ -272,13 +297,45 @@ def asset_detail(asset_id: str, label: str, per: dict, views: list[dict], pictur
     status, stage, reason, error = overall(list(per.items()))
     vs = []
     for v in views:
-        vs.append({k: v.get(k) for k in ("view", "K", "c2w", "position", "quaternion", "distance", "azimuth_deg",
-                                          "elevation_deg", "fov_deg", "width", "height", "shift_px", "coverage",
-                                          "empty", "clipped", "black", "saturated_share", "black_share", "saturated",
-                                          "exposure_scale")}
-                  | {"image": _rel(v.get("image")), "mask": _rel(v.get("mask")), "depth": _rel(v.get("depth"))})
-    return {"id": asset_id, "label": label, "status": status, "stage": stage, "reason": reason, "error": error,
-            "rows": {s: r for s, r in per.items()}, "views": vs, **pictures}
+        vs.append(
+            {
+                k: v.get(k)
+                for k in (
+                    "view",
+                    "K",
+                    "c2w",
+                    "position",
+                    "quaternion",
+                    "distance",
+                    "azimuth_deg",
+                    "elevation_deg",
+                    "fov_deg",
+                    "width",
+                    "height",
+                    "shift_px",
+                    "coverage",
+                    "empty",
+                    "clipped",
+                    "black",
+                    "saturated_share",
+                    "black_share",
+                    "saturated",
+                    "exposure_scale",
+                )
+            }
+            | {"image": _rel(v.get("image")), "mask": _rel(v.get("mask")), "depth": _rel(v.get("depth"))}
+        )
+    return {
+        "id": asset_id,
+        "label": label,
+        "status": status,
+        "stage": stage,
+        "reason": reason,
+        "error": error,
+        "rows": {s: r for s, r in per.items()},
+        "views": vs,
+        **pictures,
+    }
 
 
 class Pictures:
@@ -345,8 +402,9 @@ class Pictures:
             if len(self.gallery_jobs) >= GALLERY_MAX_PER_RUN:
                 self.gallery_deferred += 1
                 return None
-            self.gallery_jobs.append({"mesh": str(mesh), "out": str(self.folder / rel), "id": asset_id,
-                                      "key": ingest_row["key"]})
+            self.gallery_jobs.append(
+                {"mesh": str(mesh), "out": str(self.folder / rel), "id": asset_id, "key": ingest_row["key"]}
+            )
         return rel
 
     def render_gallery(self) -> dict:
@@ -391,8 +449,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
             pictures["gallery"] = g["thumb"]
         if rc is not None and rc["status"] == STATUS_OK:
             pictures["points"] = pics.points(a, rc)
-        write_data(folder, f"asset/{a}.js", "asset", a,
-                   asset_detail(a, g["label"], per, views.get(a, []), pictures))
+        write_data(folder, f"asset/{a}.js", "asset", a, asset_detail(a, g["label"], per, views.get(a, []), pictures))
     pics.save()
     thumbs = {g["id"]: g["thumb"] for g in grid}
     chunks = write_rows(folder, grid)
@@ -402,23 +459,44 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
             if g["stage"] == s and g["status"] in (STATUS_REJECTED, STATUS_FAILED):
                 k = f"{s}: {g['reason'] or g['status']}"  # the page's reason filter matches on this
                 reasons[k] = reasons.get(k, 0) + 1
-    now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+    now = dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
     summary = {
-        "domain": ds.domain.name, "root": str(ds.root), "generated_at": now,
-        "n_assets": len(grid), "chunks": chunks, "stages": stages,
-        "status": [{"stage": s.stage, "ok": s.ok, "rejected": s.rejected, "failed": s.failed, "pending": s.pending,
-                    "stale": s.stale, "reasons": s.reasons} for s in status_rows],
+        "domain": ds.domain.name,
+        "root": str(ds.root),
+        "generated_at": now,
+        "n_assets": len(grid),
+        "chunks": chunks,
+        "stages": stages,
+        "status": [
+            {
+                "stage": s.stage,
+                "ok": s.ok,
+                "rejected": s.rejected,
+                "failed": s.failed,
+                "pending": s.pending,
+                "stale": s.stale,
+                "reasons": s.reasons,
+            }
+            for s in status_rows
+        ],
         "reasons": sorted(reasons.items(), key=lambda kv: -kv[1]),
         "families": sorted({g["family"] for g in grid if g["family"]}),
         "statuses": sorted({g["status"] for g in grid}),
-        "plots": plots, "gallery": [[a, thumbs[a]] for a in gallery_ids if thumbs[a]],
+        "plots": plots,
+        "gallery": [[a, thumbs[a]] for a in gallery_ids if thumbs[a]],
         "qa": qa.to_json() if qa is not None else None,
     } | (extra or {})
     write_summary(folder, summary)
     copy_assets(folder)
-    return {"assets": len(grid), "chunks": chunks, "gallery": summary["gallery"], "gallery_given_up": gal["given_up"],
-            "gallery_deferred": pics.gallery_deferred,
-            "problems": pics.problems, "grid": grid}
+    return {
+        "assets": len(grid),
+        "chunks": chunks,
+        "gallery": summary["gallery"],
+        "gallery_given_up": gal["given_up"],
+        "gallery_deferred": pics.gallery_deferred,
+        "problems": pics.problems,
+        "grid": grid,
+    }
 
 
 def write_synthetic(folder: Path, n: int, seed: int = 0) -> None:
@@ -436,16 +514,43 @@ def write_synthetic(folder: Path, n: int, seed: int = 0) -> None:
         c = tuple(int(x) for x in rng.integers(0, 255, 3))
         (folder / rel).write_bytes(_png(Image.new("RGB", (32, 24), c), "JPEG", quality=60))
         reason = reasons[int(rng.integers(len(reasons)))]
-        grid.append({"id": a, "label": fams[i % 5], "family": fams[i % 5], "domain": "synthetic",
-                     "status": "rejected" if reason else "ok", "stage": "watertight" if reason else "reconstruct",
-                     "reason": reason, "volume": float(rng.uniform(0.01, 0.5)), "area": float(rng.uniform(0.5, 3)),
-                     "xerr": float(10 ** rng.uniform(-5, -1)), "tier": "closed", "sheet": 0.0, "views": 40,
-                     "bad": 0, "saturated": int(rng.integers(0, 3)), "thumb": rel,
-                     "stages": [["o", None]] * 6})
+        grid.append(
+            {
+                "id": a,
+                "label": fams[i % 5],
+                "family": fams[i % 5],
+                "domain": "synthetic",
+                "status": "rejected" if reason else "ok",
+                "stage": "watertight" if reason else "reconstruct",
+                "reason": reason,
+                "volume": float(rng.uniform(0.01, 0.5)),
+                "area": float(rng.uniform(0.5, 3)),
+                "xerr": float(10 ** rng.uniform(-5, -1)),
+                "tier": "closed",
+                "sheet": 0.0,
+                "views": 40,
+                "bad": 0,
+                "saturated": int(rng.integers(0, 3)),
+                "thumb": rel,
+                "stages": [["o", None]] * 6,
+            }
+        )
     chunks = write_rows(folder, grid)
-    write_summary(folder, {"domain": "synthetic", "root": str(folder), "n_assets": n, "chunks": chunks,
-                           "stages": ["ingest", "watertight", "normalize", "metrics", "render", "reconstruct"],
-                           "status": [], "reasons": [], "families": fams, "statuses": ["ok", "rejected"],
-                           "plots": [], "gallery": [], "qa": None})
+    write_summary(
+        folder,
+        {
+            "domain": "synthetic",
+            "root": str(folder),
+            "n_assets": n,
+            "chunks": chunks,
+            "stages": ["ingest", "watertight", "normalize", "metrics", "render", "reconstruct"],
+            "status": [],
+            "reasons": [],
+            "families": fams,
+            "statuses": ["ok", "rejected"],
+            "plots": [],
+            "gallery": [],
+            "qa": None,
+        },
+    )
     copy_assets(folder)
-

@@ -58,9 +58,15 @@ def render_one(mesh_path: Path, out: Path) -> None:
     if not pieces:
         return
     w, h = GALLERY_SIZE
-    light = {"azimuth": [0.0, 120.0, 240.0, 60.0], "elevation": [45.0, 30.0, 30.0, -40.0],
-             "intensity": [0.5, 0.35, 0.35, 0.2], "ambient": 0.25, "diffuse": 0.8, "specular": 0.1,
-             "specular_power": 5.0}
+    light = {
+        "azimuth": [0.0, 120.0, 240.0, 60.0],
+        "elevation": [45.0, 30.0, 30.0, -40.0],
+        "intensity": [0.5, 0.35, 0.35, 0.2],
+        "ambient": 0.25,
+        "diffuse": 0.8,
+        "specular": 0.1,
+        "specular_power": 5.0,
+    }
     r = Renderer(pieces, light, w, h)
     try:
         az, el, dist, fov = CAMERA
@@ -84,8 +90,14 @@ def render_many(jobs: list[dict], root: Path) -> dict:
         spec.write_text(json.dumps([jobs[i] for i in todo]))
         finished = 0
         try:
-            proc = subprocess.run([sys.executable, "-m", "pipeline.card.gallery", str(spec)], check=False,
-                                  capture_output=True, text=True, timeout=JOB_TIMEOUT_S * len(todo) + 30, cwd=code_root)
+            proc = subprocess.run(
+                [sys.executable, "-m", "pipeline.card.gallery", str(spec)],
+                check=False,
+                capture_output=True,
+                text=True,
+                timeout=JOB_TIMEOUT_S * len(todo) + 30,
+                cwd=code_root,
+            )
             out = proc.stdout
         except subprocess.TimeoutExpired as exc:
             out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")

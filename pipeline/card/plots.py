@@ -80,10 +80,13 @@ def histograms(rows: list[dict], path: Path) -> None:
     """
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), layout="constrained")
-    specs = (("volume", "normalized volume V / D³", False), ("area", "normalized area A / D²", False),
-             ("volume_rel_diff", "cross-check |V_ray − V| / V", True))
+    specs = (
+        ("volume", "normalized volume V / D³", False),
+        ("area", "normalized area A / D²", False),
+        ("volume_rel_diff", "cross-check |V_ray − V| / V", True),
+    )
     colors = family_colors(r.get("family") or "?" for r in rows)
-    for ax, (key, label, log) in zip(axes, specs):
+    for ax, (key, label, log) in zip(axes, specs, strict=False):
         groups = _group(rows, key)
         vals = np.concatenate(list(groups.values())) if groups else np.zeros(0)
         ax.set_xlabel(label)
@@ -101,8 +104,13 @@ def histograms(rows: list[dict], path: Path) -> None:
             pad = max(hi - lo, abs(hi) * 1e-3, 1e-9) * 0.03
             edges = np.linspace(lo - pad, hi + pad, BINS + 1)
         names = list(groups)
-        ax.hist([groups[g] for g in names], bins=edges, stacked=True, label=names,
-                color=[colors.get(g, "0.5") for g in names])
+        ax.hist(
+            [groups[g] for g in names],
+            bins=edges,
+            stacked=True,
+            label=names,
+            color=[colors.get(g, "0.5") for g in names],
+        )
         ax.set_title(f"{label.split(' ')[1] if not log else 'cross-check error'} (n={len(vals)})", fontsize=10)
         ax.yaxis.get_major_locator().set_params(integer=True)
     handles, names = axes[0].get_legend_handles_labels()
@@ -169,7 +177,7 @@ def reasons(counts: list[tuple[str, str, int]], path: Path) -> None:
         y = np.arange(len(counts))[::-1]
         ax.barh(y, [c[2] for c in counts], color=[col[c[0]] for c in counts])
         ax.set_yticks(y, [f"{c[0]}: {c[1]}" for c in counts], fontsize=8)
-        for yi, c in zip(y, counts):
+        for yi, c in zip(y, counts, strict=False):
             ax.text(c[2], yi, f" {c[2]}", va="center", fontsize=8)
         ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlim(right=max(c[2] for c in counts) * 1.15 + 0.5)

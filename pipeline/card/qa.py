@@ -57,7 +57,7 @@ def load_qa(path: Path, domain: str | None = None) -> QaMarks:
     except ValueError as exc:
         raise QaError(f"--qa {path}: not JSON ({exc}); save it again from the card's page") from None
     if not isinstance(data, dict) or data.get("format") != QA_FORMAT or not isinstance(data.get("marks"), dict):
-        raise QaError(f"--qa {path}: not a volsurf QA file (expected \"format\": \"{QA_FORMAT}\" and \"marks\")")
+        raise QaError(f'--qa {path}: not a volsurf QA file (expected "format": "{QA_FORMAT}" and "marks")')
     if data.get("version", QA_VERSION) > QA_VERSION:
         raise QaError(f"--qa {path}: version {data['version']} is newer than this volsurf reads ({QA_VERSION})")
     if domain is not None and data.get("domain") not in (None, domain):

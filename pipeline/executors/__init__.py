@@ -16,7 +16,7 @@ and the process pool), ``ray`` (the Ray engine, imported only when used); here t
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from pipeline.executors.base import (
     STDERR_TAIL,

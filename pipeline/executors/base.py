@@ -10,9 +10,10 @@ import resource
 import time
 import traceback
 import warnings
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -120,7 +121,7 @@ def execute(task: Task) -> Outcome:
             out.error = f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
         else:
             out.status, out.reason, out.error = "failed", _OUTPUT_ERRNOS[exc.errno], str(exc)
-    except Exception as exc:  # any other bug or tool error becomes a failed row
+    except Exception as exc:  # noqa: BLE001 - any other bug or tool error becomes a failed row
         tb = traceback.format_exc(limit=6)
         out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
     finally:

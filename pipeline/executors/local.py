@@ -44,7 +44,6 @@ def _die_with_parent() -> None:
         pass
 
 
-
 def _worker_main(conn, memory_mb: int, stderr_path: str, threads: int = 1) -> None:
     _die_with_parent()
     share_threads(threads)

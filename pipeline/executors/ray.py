@@ -56,6 +56,7 @@ from stages.base import Unavailable
 
 __all__ = ["ClusterError", "RayExecutor"]
 
+
 class _Actor:
     def __init__(self, handle, index: int):
         self.handle, self.index = handle, index
@@ -149,16 +150,24 @@ class RayExecutor(RaySlots):
         if missing:
             raise Unavailable(f"on Ray node {missing[0].get('host', '?')}: {missing[0]['unavailable']}")
         nodes = self._nodes()
-        self._info.update(nodes=len(nodes), checks=facts, cluster={
-            "CPU": sum(n["Resources"].get("CPU", 0.0) for n in nodes),
-            "GPU": sum(n["Resources"].get("GPU", 0.0) for n in nodes),
-            "memory_mb": round(sum(n["Resources"].get("memory", 0.0) for n in nodes) / 2**20)})
+        self._info.update(
+            nodes=len(nodes),
+            checks=facts,
+            cluster={
+                "CPU": sum(n["Resources"].get("CPU", 0.0) for n in nodes),
+                "GPU": sum(n["Resources"].get("GPU", 0.0) for n in nodes),
+                "memory_mb": round(sum(n["Resources"].get("memory", 0.0) for n in nodes) / 2**20),
+            },
+        )
         if self.accelerated:
             self._info.update(actors=len(self.actors), gpus_per_actor=self._actor_gpus())
             self.slots, self.slots_limited_by = len(self.actors), "actors"
         else:
-            self._info.update(task_slots=self._capacity(), slots_limited_by=self.slots_limited_by,
-                              task_memory_mb=round(self.reserve_mb))
+            self._info.update(
+                task_slots=self._capacity(),
+                slots_limited_by=self.slots_limited_by,
+                task_memory_mb=round(self.reserve_mb),
+            )
         out = dict(facts[0].get("preflight") or {})
         out["ray_nodes"] = [{k: v for k, v in f.items() if k != "preflight"} for f in facts]
         return out
@@ -177,13 +186,18 @@ class RayExecutor(RaySlots):
         pids = self.ray.get([warm.remote(self.stage_ref, hold) for _ in range(capacity)])
         _WARMED[job] = max(_WARMED.get(job, 0), len(set(pids)))
         check = self.ray.remote(node_check)
-        refs = [check.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
-                .remote(self.stage_ref, self.stage_cfg, *self.token, True) for n in self._nodes()]
+        refs = [
+            check.options(
+                num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
+            ).remote(self.stage_ref, self.stage_cfg, *self.token, True)
+            for n in self._nodes()
+        ]
         return self.ray.get(refs)
 
     def _new_actor(self) -> _Actor:
-        cls = self.ray.remote(StageActor).options(**self._options(self._actor_gpus(), self.memory_mb), max_restarts=0,
-                                                  max_task_retries=0)
+        cls = self.ray.remote(StageActor).options(
+            **self._options(self._actor_gpus(), self.memory_mb), max_restarts=0, max_task_retries=0
+        )
         handle = cls.remote(self.stage_ref, self.stage_cfg, *self.token, self.memory_mb)
         self._spawned += 1
         return _Actor(handle, self._spawned - 1)
@@ -202,10 +216,13 @@ class RayExecutor(RaySlots):
             try:
                 a.facts = self.ray.get(a.ready_ref, timeout=ACTOR_START_S)
             except self.ray.exceptions.GetTimeoutError:
-                a.facts = {"shared": True, "unavailable": f"no model actor started within {ACTOR_START_S:g} s: the "
-                           f"cluster has no free {self._options(self._actor_gpus(), self.memory_mb)} (lower "
-                           "runner.ray.actors or "
-                           "gpus_per_actor, or free a GPU)"}
+                a.facts = {
+                    "shared": True,
+                    "unavailable": f"no model actor started within {ACTOR_START_S:g} s: the "
+                    f"cluster has no free {self._options(self._actor_gpus(), self.memory_mb)} (lower "
+                    "runner.ray.actors or "
+                    "gpus_per_actor, or free a GPU)",
+                }
             except self.ray.exceptions.RayError as exc:
                 a.facts = {"shared": True, "unavailable": f"the actor died while starting: {exc}"}
             facts.append(a.facts)
@@ -230,8 +247,9 @@ class RayExecutor(RaySlots):
         tail = _tail(task.out_dir + ".stderr")
         if tail:
             error = f"{error}\nstderr tail:\n{tail}"
-        return Outcome(task_id=task.task_id, status="failed", reason=reason, error=error,
-                       duration_s=time.monotonic() - started)
+        return Outcome(
+            task_id=task.task_id, status="failed", reason=reason, error=error, duration_s=time.monotonic() - started
+        )
 
     def _get(self, task: Task, ref, started: float) -> Outcome:
         try:
@@ -309,7 +327,7 @@ class RayExecutor(RaySlots):
     def _replace(self, a: _Actor, pending: collections.deque, head_done: bool) -> None:
         """Kill an actor, put its queued (not started) assets back, start another.
         ``head_done``: the running asset's outcome is already taken off the queue."""
-        for t, _ in reversed(list(a.queue)[0 if head_done else 1:]):
+        for t, _ in reversed(list(a.queue)[0 if head_done else 1 :]):
             pending.appendleft(t)
         a.queue.clear()
         try:
@@ -376,8 +394,12 @@ class RayExecutor(RaySlots):
         if not self.accelerated and self.slots is not None:
             if self.slots != self._info.get("task_slots", self.slots):
                 self._info.setdefault("task_slots_at_start", self._info["task_slots"])
-            self._info.update(task_slots=self.slots, slots_limited_by=self.slots_limited_by,
-                              task_memory_mb=round(self.reserve_mb), measured_peak_mb=self.measured_mb)
+            self._info.update(
+                task_slots=self.slots,
+                slots_limited_by=self.slots_limited_by,
+                task_memory_mb=round(self.reserve_mb),
+                measured_peak_mb=self.measured_mb,
+            )
         return dict(self._info)
 
     def close(self) -> None:

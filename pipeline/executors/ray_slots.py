@@ -33,8 +33,9 @@ class RaySlots:
     def _check_fits(self, accelerated: bool) -> None:
         nodes = self._nodes()
         if not nodes:
-            raise ClusterError("the Ray cluster has no alive node with CPUs: start workers with "
-                               "`ray start --address HEAD:6379`")
+            raise ClusterError(
+                "the Ray cluster has no alive node with CPUs: start workers with `ray start --address HEAD:6379`"
+            )
 
         def most(resource_name: str) -> float:
             return max(n["Resources"].get(resource_name, 0.0) for n in nodes)
@@ -45,12 +46,15 @@ class RaySlots:
             need_mem, what = self.reserve_mb * 2**20, f"a task's reservation of {self.reserve_mb:.0f} MiB"
             what += " (--set runner.ray.task_memory_mb=N)"
         if need_mem > 0 and need_mem > most("memory"):
-            raise ClusterError(f"{what} is more than any Ray node offers ({most('memory') / 2**20:.0f} MiB of Ray's "
-                               "memory resource): lower it, or start Ray with more memory free")
+            raise ClusterError(
+                f"{what} is more than any Ray node offers ({most('memory') / 2**20:.0f} MiB of Ray's "
+                "memory resource): lower it, or start Ray with more memory free"
+            )
         cpus = self.rcfg.num_cpus
         if cpus > most("CPU"):
-            raise ClusterError(f"runner.ray.num_cpus={cpus:g} is more than any Ray node has ({most('CPU'):g}): "
-                               "lower it")
+            raise ClusterError(
+                f"runner.ray.num_cpus={cpus:g} is more than any Ray node has ({most('CPU'):g}): lower it"
+            )
         gpus = self._actor_gpus() if accelerated else self.rcfg.task_gpus
         if gpus > most("GPU") and (not accelerated or gpus > 0):
             which = "gpus_per_actor" if accelerated else "task_gpus"
@@ -114,8 +118,11 @@ class RaySlots:
             want = min(unlimited, self.workers or unlimited)
             nodes = [n["Resources"] for n in self._nodes()]
             # the reservation at which every node fits a task per CPU
-            fits_mb = min(r.get("memory", 0.0) / max(1, int(r.get("CPU", 0.0) / need["CPU"])) for r in nodes) / 2**20 \
-                if need["CPU"] > 0 else 0.0
+            fits_mb = (
+                min(r.get("memory", 0.0) / max(1, int(r.get("CPU", 0.0) / need["CPU"])) for r in nodes) / 2**20
+                if need["CPU"] > 0
+                else 0.0
+            )
             self._memory_limit = (slots, want, sum(r.get("memory", 0.0) for r in nodes) / 2**20, int(fits_mb))
             if self.rcfg.task_memory_mb > 0 or self.measured_mb is not None:
                 self._say_memory()  # else said at the stage's end if measuring does not lift the limit
@@ -124,11 +131,18 @@ class RaySlots:
     def _say_memory(self) -> None:
         """The note that memory, not CPUs, limits the slots: the numbers and the settings to change."""
         slots, want, total, fits = self._memory_limit
-        lower = f"--set runner.ray.task_memory_mb={fits} gives {want}" if fits >= MIN_SUGGESTED_MB else \
-            "--set runner.ray.task_memory_mb=N lowers it"
-        self.notes.setdefault("memory_slots", (
-            f"Ray's memory limits stage {self.stage_name} to {slots} task(s) at a time, not {want}: each task "
-            f"reserves {self.reserve_mb:.0f} MiB ({self._reservation_source()}) of the {total:.0f} MiB of memory "
-            f"the cluster offers (Ray counts about 70% of what was free when a node started). {lower} (the "
-            f"per-asset cap runner.memory_mb={self.memory_mb} is enforced in the worker either way); or start "
-            "Ray with more memory free (ray start --memory BYTES)."))
+        lower = (
+            f"--set runner.ray.task_memory_mb={fits} gives {want}"
+            if fits >= MIN_SUGGESTED_MB
+            else "--set runner.ray.task_memory_mb=N lowers it"
+        )
+        self.notes.setdefault(
+            "memory_slots",
+            (
+                f"Ray's memory limits stage {self.stage_name} to {slots} task(s) at a time, not {want}: each task "
+                f"reserves {self.reserve_mb:.0f} MiB ({self._reservation_source()}) of the {total:.0f} MiB of memory "
+                f"the cluster offers (Ray counts about 70% of what was free when a node started). {lower} (the "
+                f"per-asset cap runner.memory_mb={self.memory_mb} is enforced in the worker either way); or start "
+                "Ray with more memory free (ray start --memory BYTES)."
+            ),
+        )

@@ -38,7 +38,7 @@ def require_ray():
     try:
         import ray
     except ImportError as exc:
-        raise Unavailable(f"runner.executor = \"ray\" needs Ray ({exc}): {INSTALL_HINT}") from exc
+        raise Unavailable(f'runner.executor = "ray" needs Ray ({exc}): {INSTALL_HINT}') from exc
     return ray
 
 
@@ -67,8 +67,10 @@ def connect(address: str = "", num_cpus: int | None = None):
         try:
             ray.init(address=addr, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
         except ConnectionError as exc:
-            raise ClusterError(f"cannot reach the Ray cluster at {addr!r} ({exc}): start one with `ray start --head` "
-                               "and pass --ray-address host:6379 (or set RAY_ADDRESS)") from exc
+            raise ClusterError(
+                f"cannot reach the Ray cluster at {addr!r} ({exc}): start one with `ray start --head` "
+                "and pass --ray-address host:6379 (or set RAY_ADDRESS)"
+            ) from exc
     return ray
 
 
@@ -85,9 +87,11 @@ def _reachable(addr: str) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=CONNECT_S).close()
     except (OSError, ValueError) as exc:
-        raise ClusterError(f"no Ray cluster at {addr!r} ({exc}): start one with `ray start --head --port 6379` and "
-                           "pass --ray-address HOST:6379 (or set RAY_ADDRESS), or leave both unset for a local "
-                           "cluster") from exc
+        raise ClusterError(
+            f"no Ray cluster at {addr!r} ({exc}): start one with `ray start --head --port 6379` and "
+            "pass --ray-address HOST:6379 (or set RAY_ADDRESS), or leave both unset for a local "
+            "cluster"
+        ) from exc
 
 
 # ------------------------------------------------------------------ worker side
@@ -241,8 +245,13 @@ def _tail(path: str) -> str:
 
 def _fatal(tail: str) -> str | None:
     """faulthandler's ``Fatal Python error: Aborted`` line, with the signal's name."""
-    names = {"Aborted": "SIGABRT", "Segmentation fault": "SIGSEGV", "Bus error": "SIGBUS",
-             "Floating-point exception": "SIGFPE", "Illegal instruction": "SIGILL"}
+    names = {
+        "Aborted": "SIGABRT",
+        "Segmentation fault": "SIGSEGV",
+        "Bus error": "SIGBUS",
+        "Floating-point exception": "SIGFPE",
+        "Illegal instruction": "SIGILL",
+    }
     for ln in tail.splitlines():
         if ln.startswith("Fatal Python error:"):
             what = ln.split(":", 1)[1].strip()
@@ -255,5 +264,3 @@ def _drop(path: str) -> None:
         os.unlink(path)
     except OSError:
         pass
-
-

@@ -31,6 +31,7 @@ def replace_dir(tmp: Path, final: Path) -> None:
 def shard_bytes(shard_mb: float) -> int:
     return max(1, int(shard_mb * 2**20))
 
+
 #: Trainer-table columns that hold paths or per-view lists; the exports carry
 #: their contents (images, masks, arrays, cameras) instead.
 PAYLOAD_COLUMNS = ("views", "points", "features", "features_rows", "features_shape", "split")

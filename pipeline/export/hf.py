@@ -63,8 +63,14 @@ def features_of(schema: pa.Schema, dim: int | None):
 def example(root: Path, row: dict, names: list[str], dim: int | None) -> tuple[dict, int]:
     p = payload(root, row)
     ex = {k: row[k] for k in names}
-    ex.update(view=p["view"].tolist(), images=[{"bytes": b, "path": None} for b in p["image_png"]],
-              masks=[{"bytes": b, "path": None} for b in p["mask_png"]], K=p["K"], c2w=p["c2w"], points=p["points"])
+    ex.update(
+        view=p["view"].tolist(),
+        images=[{"bytes": b, "path": None} for b in p["image_png"]],
+        masks=[{"bytes": b, "path": None} for b in p["mask_png"]],
+        K=p["K"],
+        c2w=p["c2w"],
+        points=p["points"],
+    )
     if dim is not None:
         import numpy as np
 
@@ -74,17 +80,22 @@ def example(root: Path, row: dict, names: list[str], dim: int | None) -> tuple[d
 
 def _card(domain: str, features, counts: dict[str, int], files: dict[str, list[str]], nbytes: dict[str, int]) -> str:
     yaml = {
-        "configs": [{"config_name": "default",
-                     "data_files": [{"split": s, "path": f"data/{s}-*.parquet"} for s in files]}],
-        "dataset_info": {"features": features._to_yaml_list(),
-                         "splits": [{"name": s, "num_bytes": nbytes[s], "num_examples": counts[s]} for s in files]},
+        "configs": [
+            {"config_name": "default", "data_files": [{"split": s, "path": f"data/{s}-*.parquet"} for s in files]}
+        ],
+        "dataset_info": {
+            "features": features._to_yaml_list(),
+            "splits": [{"name": s, "num_bytes": nbytes[s], "num_examples": counts[s]} for s in files],
+        },
         "tags": ["volsurf", "3d", "multi-view", "volume-estimation"],
     }
     import yaml as pyyaml  # a dependency of datasets
 
     header = "---\n" + pyyaml.safe_dump(yaml, sort_keys=False) + "---\n"
     rows = "\n".join(f"| {s} | {counts[s]} | {len(files[s])} |" for s in files)
-    return header + f"""
+    return (
+        header
+        + f"""
 # volsurf — {domain}
 
 Samples of scale-normalized volume and surface area: per sample an object's
@@ -104,6 +115,7 @@ ds = load_dataset("PATH/TO/THIS/FOLDER")   # or the hub id after push_to_hub
 ds["train"][0]["images"][0]                # PIL image
 ```
 """
+    )
 
 
 def write(ds, table: pa.Table, cfg) -> Path:

@@ -32,16 +32,28 @@ VIEW_TYPE = pa.struct([f for f in VIEW_FIELDS if f.name in VIEW_KEYS])
 #: Columns taken from a stage's row, typed as that stage's schema declares them:
 #: (stage, column in the stage's row, column in the trainer table).
 FROM_STAGES = (
-    ("ingest", "source_path", "source_path"), ("ingest", "format", "format"), ("ingest", "generator", "generator"),
-    ("ingest", "shape", "shape"), ("ingest", "family", "family"),
-    ("metrics", "volume", "volume"), ("metrics", "area", "area"), ("metrics", "volume_raw", "volume_raw"),
+    ("ingest", "source_path", "source_path"),
+    ("ingest", "format", "format"),
+    ("ingest", "generator", "generator"),
+    ("ingest", "shape", "shape"),
+    ("ingest", "family", "family"),
+    ("metrics", "volume", "volume"),
+    ("metrics", "area", "area"),
+    ("metrics", "volume_raw", "volume_raw"),
     ("metrics", "area_raw", "area_raw"),
-    ("normalize", "scale", "scale"), ("normalize", "center", "center"),
-    ("metrics", "volume_ray", "volume_ray"), ("metrics", "volume_rel_diff", "volume_rel_diff"),
-    ("metrics", "ray_method", "ray_method"), ("metrics", "watertight_tier", "watertight_tier"),
-    ("metrics", "bodies", "bodies"), ("metrics", "overlapping", "overlapping"), ("metrics", "thin_shell", "thin_shell"),
-    ("metrics", "source_winding_consistent", "source_winding_consistent"), ("metrics", "sphericity", "sphericity"),
-    ("metrics", "volume_uncertainty", "volume_uncertainty"), ("metrics", "area_uncertainty", "area_uncertainty"),
+    ("normalize", "scale", "scale"),
+    ("normalize", "center", "center"),
+    ("metrics", "volume_ray", "volume_ray"),
+    ("metrics", "volume_rel_diff", "volume_rel_diff"),
+    ("metrics", "ray_method", "ray_method"),
+    ("metrics", "watertight_tier", "watertight_tier"),
+    ("metrics", "bodies", "bodies"),
+    ("metrics", "overlapping", "overlapping"),
+    ("metrics", "thin_shell", "thin_shell"),
+    ("metrics", "source_winding_consistent", "source_winding_consistent"),
+    ("metrics", "sphericity", "sphericity"),
+    ("metrics", "volume_uncertainty", "volume_uncertainty"),
+    ("metrics", "area_uncertainty", "area_uncertainty"),
 )
 _FIELDS = {st.name: {f.name: f for f in st.fields} for st in STAGES}
 
@@ -87,8 +99,9 @@ def _too_uncertain(metrics_row: dict, limit: float) -> bool:
 def assign_splits(rows: list[dict], cfg: ExportConfig) -> None:
     """Set every row's ``split`` (per asset, or per ``cfg.group_by`` value)."""
     if cfg.group_by and cfg.group_by not in SCHEMA.names:
-        raise splits.SplitError(f"export.group_by = {cfg.group_by!r} is not a trainer-table column: "
-                                f"{', '.join(SCHEMA.names)}")
+        raise splits.SplitError(
+            f"export.group_by = {cfg.group_by!r} is not a trainer-table column: {', '.join(SCHEMA.names)}"
+        )
     groups: dict[str, str | None] = {}
     for r in rows:
         g = r.get(cfg.group_by) if cfg.group_by else None
@@ -127,20 +140,33 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
         rows = {"ingest": i, "metrics": m, "normalize": n}
         rank = {v["view"]: k for k, v in enumerate(vs)}
         base = {
-            "asset_id": asset_id, "domain": ds.domain.name,
+            "asset_id": asset_id,
+            "domain": ds.domain.name,
             **{name: rows[_STAGE_OF[name]].get(_COLUMN_OF[name]) for name in _STAGE_OF},
             "camera_convention": "opencv_c2w",
             "camera_frame": cur["render"][asset_id].get("frame") or "mesh_normalized",
-            "points_backend": rc["backend"], "cloud_scale": rc.get("cloud_scale"),
-            "features": f["artifacts"][0] if f else None, "features_shape": [f["num_views"], f["dim"]] if f else None,
-            "features_pooling": f["pooling"] if f else None, "has_features": f is not None,
+            "points_backend": rc["backend"],
+            "cloud_scale": rc.get("cloud_scale"),
+            "features": f["artifacts"][0] if f else None,
+            "features_shape": [f["num_views"], f["dim"]] if f else None,
+            "features_pooling": f["pooling"] if f else None,
+            "has_features": f is not None,
         }
         for smp in sorted(samples.get(asset_id, []), key=lambda x: x["sample"]):
             sv = [vs[rank[v]] for v in smp["views"] if v in rank]
-            out.append({**base, "sample": smp["sample"], "views": sv, "num_views": len(sv), "points": smp["points"],
-                        "num_points": smp["num_points"], "cloud_scale_factor": smp["cloud_scale_factor"],
-                        "conf_threshold": smp["conf_threshold"],
-                        "features_rows": [rank[v["view"]] for v in sv] if f else None})
+            out.append(
+                {
+                    **base,
+                    "sample": smp["sample"],
+                    "views": sv,
+                    "num_views": len(sv),
+                    "points": smp["points"],
+                    "num_points": smp["num_points"],
+                    "cloud_scale_factor": smp["cloud_scale_factor"],
+                    "conf_threshold": smp["conf_threshold"],
+                    "features_rows": [rank[v["view"]] for v in sv] if f else None,
+                }
+            )
     assign_splits(out, cfg)
     return pa.Table.from_pylist(out, schema=SCHEMA)
 
@@ -161,8 +187,11 @@ def apply_qa(table: pa.Table, qa) -> pa.Table:
     keep = pc.invert(pc.is_in(table.column("asset_id"), value_set=pa.array(sorted(excluded), pa.string())))
     dropped = sorted(set(table.column("asset_id").to_pylist()) & set(excluded))
     out = table.filter(keep)
-    meta = {"qa_file": qa.path, "qa_excluded": [{"asset_id": a, "note": n} for a, n in excluded.items()],
-            "qa_dropped": len(dropped)}
+    meta = {
+        "qa_file": qa.path,
+        "qa_excluded": [{"asset_id": a, "note": n} for a, n in excluded.items()],
+        "qa_dropped": len(dropped),
+    }
     return out.replace_schema_metadata({**(out.schema.metadata or {}), QA_METADATA_KEY: json.dumps(meta).encode()})
 
 

@@ -54,7 +54,7 @@ def members(root: Path, row: dict, names: list[str]) -> list[tuple[str, bytes]]:
     out.append((f"{key}.points.npy", _npy(p["points"])))
     if p["features"] is not None:
         out.append((f"{key}.features.npy", _npy(p["features"])))
-    for i, (img, msk) in enumerate(zip(p["image_png"], p["mask_png"])):
+    for i, (img, msk) in enumerate(zip(p["image_png"], p["mask_png"], strict=False)):
         out.append((f"{key}.view{i:03d}.png", img))
         out.append((f"{key}.mask{i:03d}.png", msk))
     return out

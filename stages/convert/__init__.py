@@ -26,9 +26,9 @@ import signal
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from stages.base import StageFailure, missing_modules
 from stages.convert.glb import embed_images
@@ -220,9 +220,7 @@ def _child_setup(memory_mb: int) -> Callable[[], None]:
     return setup
 
 
-def convert(
-    root: Path, files: list[str], converter: Converter, timeout_s: float, memory_mb: int
-) -> tuple[bytes, dict]:
+def convert(root: Path, files: list[str], converter: Converter, timeout_s: float, memory_mb: int) -> tuple[bytes, dict]:
     """Convert ``files[0]`` (relative to ``root``; ``files[1:]`` its allowed sidecars) to GLB bytes.
 
     The files are copied into a fresh staging folder with their relative layout, so the converter

@@ -102,7 +102,7 @@ class Field:
     def _box(self, lo, hi):
         a = np.clip(np.floor((np.asarray(lo) - self.lo) / self.h).astype(int), 0, np.array(self.shape) - 1)
         b = np.clip(np.ceil((np.asarray(hi) - self.lo) / self.h).astype(int) + 1, 0, np.array(self.shape))
-        sl = tuple(slice(int(x), int(y)) for x, y in zip(a, b))
+        sl = tuple(slice(int(x), int(y)) for x, y in zip(a, b, strict=False))
         axes = [self.lo[k] + np.arange(a[k], b[k]) * self.h for k in range(3)]
         return sl, np.meshgrid(*axes, indexing="ij")
 
@@ -197,7 +197,7 @@ def cauliflower(rng) -> trimesh.Trimesh:
     occ = (X**2 + Y**2 + (Z - 0.1) ** 2) < 0.35**2
     noise = ndimage.gaussian_filter(rng.normal(size=f.shape).astype(np.float32), 3.0)
     ball = ndimage.generate_binary_structure(3, 1)
-    for step in range(14):
+    for _step in range(14):
         front = ndimage.binary_dilation(occ, ball) & ~occ
         up = np.clip(Z, -0.2, None) + 0.3
         grow = front & (noise + 0.02 * up * rng.uniform(0.5, 1.5) > np.quantile(noise[front], 0.35))
@@ -310,7 +310,7 @@ def fan(rng) -> trimesh.Trimesh:
         r = 0.02 + 0.012 * np.sqrt(tips[i])
         a, b = nodes[parent[i]], nodes[i]
         ya, yb = 0.08 * np.sin(4 * a[0]) * np.sin(3 * a[2]), 0.08 * np.sin(4 * b[0]) * np.sin(3 * b[2])
-        f.capsule(a + [0, ya, 0], b + [0, yb, 0], r)
+        f.capsule([*a, 0, ya, 0], [*b, 0, yb, 0], r)
     f.capsule((0, 0, -0.15), (0, 0, 0.1), 0.08)
     return f.mesh()
 

@@ -13,8 +13,14 @@ import numpy as np
 from stages.base import Unavailable
 
 #: COLMAP camera models ``sfm.camera_model`` may name, and the OpenCV coefficients their extra parameters fill.
-MODEL_COEFFS = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (0,), "RADIAL": (0, 1),
-                "OPENCV": (0, 1, 2, 3), "FULL_OPENCV": tuple(range(8))}
+MODEL_COEFFS = {
+    "SIMPLE_PINHOLE": (),
+    "PINHOLE": (),
+    "SIMPLE_RADIAL": (0,),
+    "RADIAL": (0, 1),
+    "OPENCV": (0, 1, 2, 3),
+    "FULL_OPENCV": tuple(range(8)),
+}
 #: A principal point the refinement moves further than this share of the image size from the centre is not kept.
 PP_MAX_OFFSET = 0.1
 #: Photos with fewer SIFT keypoints than this are reported ``few_features``.
@@ -79,8 +85,10 @@ def _retrieval_pairs(db, window: int, neighbours: int, seed: int) -> list[tuple[
     names = [im.name for im in images]
     n = len(images)
     pairs = {(names[i], names[j]) for i in range(n) for j in range(i + 1, min(n, i + 1 + window))}
-    desc = [np.asarray(getattr(d, "data", d), np.float32)[:VOCAB_DESCRIPTORS]  # pycolmap 4: FeatureDescriptors
-            for d in (db.read_descriptors(im.image_id) for im in images)]
+    desc = [
+        np.asarray(getattr(d, "data", d), np.float32)[:VOCAB_DESCRIPTORS]  # pycolmap 4: FeatureDescriptors
+        for d in (db.read_descriptors(im.image_id) for im in images)
+    ]
     pool = np.concatenate([d for d in desc if len(d)])
     rng = np.random.default_rng(seed)
     words = pool[rng.choice(len(pool), min(len(pool), VOCAB_WORDS), replace=False)]
@@ -129,7 +137,7 @@ def _causes(db_path: Path, rec, models: dict, names: dict[str, str], min_inliers
         keypoints = {name: db.num_keypoints_for_image(i) for i, name in by_id.items()}
         best = dict.fromkeys(by_id.values(), 0)
         pair_ids, geoms = db.read_two_view_geometries()
-        for pid, g in zip(pair_ids, geoms):
+        for pid, g in zip(pair_ids, geoms, strict=False):
             a, b = pycolmap.pair_id_to_image_pair(pid)
             k = len(g.inlier_matches)
             for i in (a, b):
@@ -163,7 +171,7 @@ def camera_distortion(camera) -> tuple[np.ndarray, list[float] | None]:
     K[1, 2] -= 0.5
     extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
     coeffs = [0.0] * 8
-    for slot, value in zip(MODEL_COEFFS[name], extra):
+    for slot, value in zip(MODEL_COEFFS[name], extra, strict=False):
         coeffs[slot] = value
     return K, (coeffs if any(coeffs) else None)
 
@@ -183,8 +191,11 @@ def _bundle(rec, focal: bool, principal: bool, extra: bool, threads: int) -> flo
 
 
 def _pp_ok(rec) -> bool:
-    return all(abs(c.principal_point_x - c.width / 2) <= PP_MAX_OFFSET * c.width
-               and abs(c.principal_point_y - c.height / 2) <= PP_MAX_OFFSET * c.height for c in rec.cameras.values())
+    return all(
+        abs(c.principal_point_x - c.width / 2) <= PP_MAX_OFFSET * c.width
+        and abs(c.principal_point_y - c.height / 2) <= PP_MAX_OFFSET * c.height
+        for c in rec.cameras.values()
+    )
 
 
 def choose_model(rec, cfg) -> tuple[object, list[dict]]:
@@ -265,22 +276,30 @@ def colmap(image_dir: Path, names: list[str], cfg, seed: int, mask_dir: Path | N
             for cname, name in cnames.items():
                 groups.setdefault(sizes[name], []).append(cname)
             model = "SIMPLE_RADIAL" if cfg.camera_model == "auto" else cfg.camera_model
-            for size, group in sorted(groups.items()):  # one camera per distinct (upright) image size
+            for _size, group in sorted(groups.items()):  # one camera per distinct (upright) image size
                 reader = pycolmap.ImageReaderOptions()
                 reader.camera_model = model
                 if mask_dir is not None:
                     reader.mask_path = str(mask_dir)
-                pycolmap.extract_features(db, folder, image_names=sorted(group), camera_mode=pycolmap.CameraMode.SINGLE,
-                                          reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu,
-                                          cancellation_token=token)
+                pycolmap.extract_features(
+                    db,
+                    folder,
+                    image_names=sorted(group),
+                    camera_mode=pycolmap.CameraMode.SINGLE,
+                    reader_options=reader,
+                    extraction_options=ext,
+                    device=pycolmap.Device.cpu,
+                    cancellation_token=token,
+                )
             timings["extract_s"], timings["extract_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
             t0, c0 = time.perf_counter(), time.process_time()
             match = pycolmap.FeatureMatchingOptions()
             match.num_threads, match.use_gpu = cfg.threads, False
             if len(names) <= cfg.exhaustive_max:
                 matching = "exhaustive"
-                pycolmap.match_exhaustive(db, matching_options=match, device=pycolmap.Device.cpu,
-                                          cancellation_token=token)
+                pycolmap.match_exhaustive(
+                    db, matching_options=match, device=pycolmap.Device.cpu, cancellation_token=token
+                )
             else:
                 matching = f"retrieval (window {cfg.match_window}, {cfg.match_neighbours} neighbours)"
                 d = pycolmap.Database.open(str(db))
@@ -292,24 +311,38 @@ def colmap(image_dir: Path, names: list[str], cfg, seed: int, mask_dir: Path | N
                 pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
                 imported = pycolmap.ImportedPairingOptions()
                 imported.match_list_path = pair_file
-                pycolmap.match_image_pairs(db, matching_options=match, pairing_options=imported,
-                                           device=pycolmap.Device.cpu, cancellation_token=token)
+                pycolmap.match_image_pairs(
+                    db,
+                    matching_options=match,
+                    pairing_options=imported,
+                    device=pycolmap.Device.cpu,
+                    cancellation_token=token,
+                )
                 matching += f": {len(pairs)} pairs"
             timings["match_s"], timings["match_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
             t0, c0 = time.perf_counter(), time.process_time()
             opts = pycolmap.IncrementalPipelineOptions()
             opts.num_threads, opts.random_seed = cfg.threads, int(seed) % (2**31)
             (Path(tmp) / "sparse").mkdir()
-            models = pycolmap.incremental_mapping(db, folder, Path(tmp) / "sparse", options=opts,
-                                                  cancellation_token=token)
+            models = pycolmap.incremental_mapping(
+                db, folder, Path(tmp) / "sparse", options=opts, cancellation_token=token
+            )
             timings["map_s"], timings["map_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
             if token.is_cancelled:
                 raise TimeoutError
             if not models:
                 unreg = _causes(db, pycolmap.Reconstruction(), {}, cnames, opts.min_num_matches)
-                return {"cameras": {}, "points": np.zeros((0, 3)), "error": None, "models": 0,
-                        "unregistered": unreg, "cameras_model": [], "trials": [], "matching": matching,
-                        "timings": timings}
+                return {
+                    "cameras": {},
+                    "points": np.zeros((0, 3)),
+                    "error": None,
+                    "models": 0,
+                    "unregistered": unreg,
+                    "cameras_model": [],
+                    "trials": [],
+                    "matching": matching,
+                    "timings": timings,
+                }
             rec = max(models.values(), key=lambda r: r.num_reg_images())
             unreg = _causes(db, rec, models, cnames, opts.min_num_matches)
     except InterruptedError as exc:  # pycolmap raises this when the token cancels a step
@@ -328,10 +361,27 @@ def colmap(image_dir: Path, names: list[str], cfg, seed: int, mask_dir: Path | N
         w2c[:3] = np.array(image.cam_from_world().matrix(), float)
         cams[cnames[image.name]] = (K, np.linalg.inv(w2c), coeffs)
         per_camera[image.camera_id] = per_camera.get(image.camera_id, 0) + 1
-    described = [{"camera": int(cid), "model": c.model.name, "params": [float(x) for x in c.params],
-                  "width": int(c.width), "height": int(c.height), "images": per_camera.get(cid, 0)}
-                 for cid, c in sorted(rec.cameras.items())]
+    described = [
+        {
+            "camera": int(cid),
+            "model": c.model.name,
+            "params": [float(x) for x in c.params],
+            "width": int(c.width),
+            "height": int(c.height),
+            "images": per_camera.get(cid, 0),
+        }
+        for cid, c in sorted(rec.cameras.items())
+    ]
     pts = np.array([p.xyz for p in rec.points3D.values()], float).reshape(-1, 3)
     error = float(rec.compute_mean_reprojection_error())
-    return {"cameras": cams, "points": pts, "error": error, "models": len(models), "unregistered": unreg,
-            "cameras_model": described, "trials": trials, "matching": matching, "timings": timings}
+    return {
+        "cameras": cams,
+        "points": pts,
+        "error": error,
+        "models": len(models),
+        "unregistered": unreg,
+        "cameras_model": described,
+        "trials": trials,
+        "matching": matching,
+        "timings": timings,
+    }

@@ -110,7 +110,7 @@ def sorted_hits(
     )
     if len(tri) == 0:
         empty = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
-        return empty + (np.zeros(0, np.int64),) if return_faces else empty
+        return (*empty, np.zeros(0, np.int64)) if return_faces else empty
     t = np.einsum("ij,j->i", loc - origins[ray_idx], d)
     facing = np.sign(mesh.face_normals[tri] @ d)  # +1 leaving, -1 entering
     order = np.lexsort((t, ray_idx))

@@ -88,8 +88,14 @@ def _occupancy(mesh: trimesh.Trimesh, axes: list[np.ndarray], ray) -> np.ndarray
     return occ
 
 
-def remesh(mesh: trimesh.Trimesh, resolution: int = 128, max_resolution: int = 256, min_cells_across: float = 4.0,
-           seed: int = 0, backend: str = "auto") -> tuple[trimesh.Trimesh, dict]:
+def remesh(
+    mesh: trimesh.Trimesh,
+    resolution: int = 128,
+    max_resolution: int = 256,
+    min_cells_across: float = 4.0,
+    seed: int = 0,
+    backend: str = "auto",
+) -> tuple[trimesh.Trimesh, dict]:
     """Watertight remesh of ``mesh`` (any soup) by signed distance + marching cubes.
 
     Returns
@@ -140,4 +146,4 @@ def remesh(mesh: trimesh.Trimesh, resolution: int = 128, max_resolution: int = 2
     out = trimesh.Trimesh(verts + lo, faces, process=True)
     if out.volume < 0:
         out.invert()
-    return out, {"resolution": int(round(ext / h)), "voxel": float(h)}
+    return out, {"resolution": round(ext / h), "voxel": float(h)}

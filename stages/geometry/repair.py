@@ -63,8 +63,12 @@ class Assembly:
 def _content_key(vertices: np.ndarray, faces: np.ndarray) -> tuple:
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    return (v.shape, f.shape, hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
-            hashlib.blake2b(f.tobytes(), digest_size=16).digest())
+    return (
+        v.shape,
+        f.shape,
+        hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
+        hashlib.blake2b(f.tobytes(), digest_size=16).digest(),
+    )
 
 
 def _remember(cache: dict, size: int, key, value) -> None:
@@ -233,8 +237,12 @@ def to_manifold(mesh: trimesh.Trimesh) -> m3.Manifold | None:
 
 def _to_manifold(mesh: trimesh.Trimesh) -> m3.Manifold | None:
     # copies: nanobind refuses read-only arrays, and trimesh's may be read-only
-    m = m3.Manifold(m3.Mesh64(vert_properties=np.array(mesh.vertices, np.float64, order="C"),
-                              tri_verts=np.array(mesh.faces, np.uint64, order="C")))
+    m = m3.Manifold(
+        m3.Mesh64(
+            vert_properties=np.array(mesh.vertices, np.float64, order="C"),
+            tri_verts=np.array(mesh.faces, np.uint64, order="C"),
+        )
+    )
     if m.status() != m3.Error.NoError or m.is_empty():
         return None
     return m
@@ -276,8 +284,9 @@ def _copy_assembly(asm: Assembly) -> Assembly:
     return replace(asm, solids=bodies(asm.solids), cavities=bodies(asm.cavities), open=bodies(asm.open))
 
 
-def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01,
-             fill: bool = True) -> Assembly:
+def assemble(
+    vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01, fill: bool = True
+) -> Assembly:
     """``_assemble``, cached for ``repair`` True: a repaired assembly that dropped
     no debris at share ``s`` is the one at any share up to ``s`` (no open body is
     smaller). The caller gets copies of the bodies, free to modify. ``fill``
@@ -294,8 +303,9 @@ def assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_
     return asm
 
 
-def _assemble(vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01,
-              fill: bool = True) -> Assembly:
+def _assemble(
+    vertices: np.ndarray, faces: np.ndarray, repair: bool, debris_area_share: float = 0.01, fill: bool = True
+) -> Assembly:
     """Split into bodies and classify them as solids, cavities or open.
 
     Parameters

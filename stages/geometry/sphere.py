@@ -63,7 +63,7 @@ def _mtf(pts: np.ndarray, end: int, support: list[np.ndarray]) -> tuple[np.ndarr
             break
         j = i + int(out[0])
         p = pts[j].copy()
-        center, radius = _mtf(pts, j, support + [p])
+        center, radius = _mtf(pts, j, [*support, p])
         # move to front: the point that forced the update is tried first later
         pts[1 : j + 1] = pts[0:j].copy()
         pts[0] = p

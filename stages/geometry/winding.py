@@ -112,8 +112,12 @@ def gwn(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarr
         return np.zeros(len(points))
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    key = (v.shape, f.shape, hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
-           hashlib.blake2b(f.tobytes(), digest_size=16).digest())
+    key = (
+        v.shape,
+        f.shape,
+        hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
+        hashlib.blake2b(f.tobytes(), digest_size=16).digest(),
+    )
     bvh = _fwn_cache.get(key)
     if bvh is None:
         bvh = igl.FastWindingNumberBVH()
@@ -135,9 +139,13 @@ def gwn_exact(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
-    return np.asarray(igl.winding_number(np.ascontiguousarray(vertices[used], np.float64),
-                                         np.ascontiguousarray(remap[faces], np.int64),
-                                         np.ascontiguousarray(points, np.float64)))
+    return np.asarray(
+        igl.winding_number(
+            np.ascontiguousarray(vertices[used], np.float64),
+            np.ascontiguousarray(remap[faces], np.int64),
+            np.ascontiguousarray(points, np.float64),
+        )
+    )
 
 
 def face_samples(mesh: trimesh.Trimesh, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -206,8 +214,9 @@ def orient_parts(parts: list[trimesh.Trimesh], eps: float, sides: list | None = 
     return flipped
 
 
-def oriented_source(vertices: np.ndarray, faces: np.ndarray, sheets: bool = True,
-                    orient: bool = True) -> tuple[trimesh.Trimesh, int]:
+def oriented_source(
+    vertices: np.ndarray, faces: np.ndarray, sheets: bool = True, orient: bool = True
+) -> tuple[trimesh.Trimesh, int]:
     """The source as the winding number sees it: coincident vertices merged,
     duplicate and degenerate faces dropped, each part consistently wound,
     closed parts outward (an inward part inside another stays: a cavity),
@@ -245,8 +254,9 @@ def monte_carlo_volume(vertices: np.ndarray, faces: np.ndarray, n: int, rng, ref
     its volume plus the sampled difference of the two indicators, which has
     far lower variance. Returns (volume, standard error).
     """
-    boxes = ([(vertices.min(axis=0), vertices.max(axis=0))] if len(faces) else []) + \
-        ([tuple(reference.bounds)] if reference is not None else [])
+    boxes = ([(vertices.min(axis=0), vertices.max(axis=0))] if len(faces) else []) + (
+        [tuple(reference.bounds)] if reference is not None else []
+    )
     if not boxes:
         return 0.0, 0.0
     lo, hi = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)

@@ -140,7 +140,7 @@ def _cells_any(nodes: np.ndarray) -> np.ndarray:
     for a in (0, 1):
         for b in (0, 1):
             for d in (0, 1):
-                c |= nodes[a:a + c.shape[0], b:b + c.shape[1], d:d + c.shape[2]]
+                c |= nodes[a : a + c.shape[0], b : b + c.shape[1], d : d + c.shape[2]]
     return c
 
 
@@ -181,7 +181,7 @@ def coplanar_overlaps(mesh: trimesh.Trimesh, labels: np.ndarray) -> np.ndarray:
         return flagged
     tb = mesh.triangles
     bmin, bmax = tb.min(axis=1), tb.max(axis=1)
-    for a, b in zip(starts[mixed], ends[mixed]):
+    for a, b in zip(starts[mixed], ends[mixed], strict=False):
         fs = cand[a:b]
         if len(fs) > 2000:
             flagged[fs] = True
@@ -200,8 +200,8 @@ def _signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str
     """
     ray, _ = intersector(closed, backend)
     shape = tuple(len(a) for a in axes)
-    W = np.zeros((3,) + shape, np.int16)
-    valid = np.zeros((3,) + shape, bool)
+    W = np.zeros((3, *shape), np.int16)
+    valid = np.zeros((3, *shape), bool)
     lo = closed.bounds[0] - 1.0
     for k in range(3):
         i, j = [x for x in range(3) if x != k]
@@ -239,8 +239,9 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
     """
     cv, cf, cones = caps(soup.vertices, soup.faces)
     closed = trimesh.Trimesh(cv, np.concatenate([soup.faces, cf]), process=False)
-    labels = np.concatenate([trimesh.graph.connected_component_labels(soup.face_adjacency, len(soup.faces)),
-                             -1 - np.arange(len(cf))])
+    labels = np.concatenate(
+        [trimesh.graph.connected_component_labels(soup.face_adjacency, len(soup.faces)), -1 - np.arange(len(cf))]
+    )
     W, valid = _signed_counts(closed, axes, backend, coplanar_overlaps(closed, labels))
     # per point: the count of any valid axis (the median of three when all agree in number)
     nvalid = valid.sum(axis=0)
@@ -298,11 +299,14 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
         wv = gwn(soup.vertices, soup.faces, pts)
         w[need] = wv
         inside[need] = wv > INSIDE
-    stats = {"cones": len(cones), "cap_evaluations": int(n_cap), "cap_interpolated": n_interp,
-             "direct_evaluations": int(len(idx)),
-             "invalid_ray_share": float(1.0 - valid.mean())}
+    stats = {
+        "cones": len(cones),
+        "cap_evaluations": int(n_cap),
+        "cap_interpolated": n_interp,
+        "direct_evaluations": len(idx),
+        "invalid_ray_share": float(1.0 - valid.mean()),
+    }
     return inside, w, stats
-
 
 
 def local_thickness(soup: trimesh.Trimesh, faces_mask: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -332,14 +336,23 @@ def point_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
 
     if len(faces) == 0:
         return np.full(len(points), np.inf)
-    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64),
-                                               np.ascontiguousarray(vertices, np.float64),
-                                               np.ascontiguousarray(faces, np.int64))
+    d2, _, _ = igl.point_mesh_squared_distance(
+        np.ascontiguousarray(points, np.float64),
+        np.ascontiguousarray(vertices, np.float64),
+        np.ascontiguousarray(faces, np.int64),
+    )
     return np.sqrt(np.asarray(d2))
 
 
-def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int = 128, max_resolution: int = 256,
-                   min_cells_across: float = 4.0, seed: int = 0, backend: str = "auto"):
+def winding_remesh(
+    soup: trimesh.Trimesh,
+    boundary: np.ndarray,
+    resolution: int = 128,
+    max_resolution: int = 256,
+    min_cells_across: float = 4.0,
+    seed: int = 0,
+    backend: str = "auto",
+):
     """Marching cubes of the winding-number solid of an oriented soup.
 
     ``boundary`` marks the faces that bound the solid (``classify_faces``);
@@ -375,13 +388,14 @@ def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int 
         sl = [slice(None)] * 3
         sl[k] = out_k
         inside[tuple(sl)] = False
-    info = {"resolution": int(round(ext / h)), "voxel": float(h), "thickness": thickness, **stats}
+    info = {"resolution": round(ext / h), "voxel": float(h), "thickness": thickness, **stats}
     if not inside.any():
         return None, info
     # crossing points: a 6-neighbour on the other side
     st = ndimage.generate_binary_structure(3, 1)
-    cross = (ndimage.binary_dilation(inside, st) & ~inside) | \
-        (inside & ~ndimage.binary_erosion(inside, st, border_value=0))
+    cross = (ndimage.binary_dilation(inside, st) & ~inside) | (
+        inside & ~ndimage.binary_erosion(inside, st, border_value=0)
+    )
     idx = np.argwhere(cross)
     pts = np.stack([axes[k][idx[:, k]] for k in range(3)], axis=1)
     d = point_distance(pts, soup.vertices, soup.faces[boundary])
@@ -416,7 +430,7 @@ def winding_remesh(soup: trimesh.Trimesh, boundary: np.ndarray, resolution: int 
     info["border_closed"] = border
     if out.volume < 0:
         out.invert()
-    info["crossing_points"] = int(len(idx))
+    info["crossing_points"] = len(idx)
     info["level_points"] = int(level.sum())
     return out, info
 

@@ -52,9 +52,30 @@ from stages.reconstruct.mapanything import mapanything_prediction
 from stages.reconstruct.models import DTYPES
 from stages.reconstruct.vggt import vggt_prediction
 
-__all__ = ["ARTIFACT", "BACKENDS", "Backend", "FIELDS", "HULL_HALF_WIDTH", "Prediction", "ReconstructConfig", "STAGE",
-           "SAMPLE_FIELDS", "View", "aggregate", "draw_view_sets", "load_model", "load_views", "mapanything_prediction",
-           "predict_depth", "predict_hull", "predict_model", "preflight", "register_backend", "run", "vggt_prediction"]
+__all__ = [
+    "ARTIFACT",
+    "BACKENDS",
+    "FIELDS",
+    "HULL_HALF_WIDTH",
+    "SAMPLE_FIELDS",
+    "STAGE",
+    "Backend",
+    "Prediction",
+    "ReconstructConfig",
+    "View",
+    "aggregate",
+    "draw_view_sets",
+    "load_model",
+    "load_views",
+    "mapanything_prediction",
+    "predict_depth",
+    "predict_hull",
+    "predict_model",
+    "preflight",
+    "register_backend",
+    "run",
+    "vggt_prediction",
+]
 
 ARTIFACT = art.POINTS_ARTIFACT
 #: Attempts at drawing a view set not drawn before for the same count.
@@ -65,40 +86,65 @@ SURFACE_ERROR_POINTS = 1000
 
 @dataclass(frozen=True)
 class ReconstructConfig:
-    backend: str = option("hull", "Reconstructor: hull (weight-free), depth (renderer depth), mapanything or vggt.",
-                          choices=BACKENDS)
+    backend: str = option(
+        "hull", "Reconstructor: hull (weight-free), depth (renderer depth), mapanything or vggt.", choices=BACKENDS
+    )
     model: str = option("", "Local checkpoint folder or hub id for mapanything / vggt.")
     n_max: int = option(50_000, "Keep at most this many points (seeded subsample without replacement).")
     n_min: int = option(20_000, "Fewer points than this: rejected too_few_points.")
-    view_counts: list = option([40], "Views per sample, one or more counts (capped at the views rendered); "
-                               "the paper's N_img.")
+    view_counts: list = option(
+        [40], "Views per sample, one or more counts (capped at the views rendered); the paper's N_img."
+    )
     samples_per_count: int = option(1, "View sets drawn per count (distinct; all views make one set).")
-    cloud_scale: str = option("own_sphere", "Cloud frame: own_sphere (scaled so the cloud's own minimum sphere has "
-                              "diameter 1) or none (the backend's units).", choices=CLOUD_SCALES)
-    conf_min: float = option(-1.0, "Drop points with confidence below this; -1: the backend's default "
-                             "(hull 1e-6, depth 0.5).")
-    conf_percentile: float = option(-1.0, "Drop points below this percentile of the sample's confidences; "
-                                    "-1: the backend's default (models 10, else 0).")
+    cloud_scale: str = option(
+        "own_sphere",
+        "Cloud frame: own_sphere (scaled so the cloud's own minimum sphere has "
+        "diameter 1) or none (the backend's units).",
+        choices=CLOUD_SCALES,
+    )
+    conf_min: float = option(
+        -1.0, "Drop points with confidence below this; -1: the backend's default (hull 1e-6, depth 0.5)."
+    )
+    conf_percentile: float = option(
+        -1.0,
+        "Drop points below this percentile of the sample's confidences; -1: the backend's default (models 10, else 0).",
+    )
     depth_noise: float = option(0.0, "depth backend: Gaussian noise along the ray, normalized units.")
     hull_start_level: int = option(5, "hull: root grid is 2**level cells per side.")
     hull_max_level: int = option(9, "hull: finest level (2**level cells per side).")
     hull_min_agreement: float = option(1.0, "hull: a voxel is inside when this share of the views that see it agree.")
     device: str = option("auto", "Model device: auto (GPU when present), cpu or cuda.", significant=False)
     # not significant, like device (whose default it follows); the row records it (model_dtype)
-    dtype: str = option("auto", "Model precision: auto (fp32 on CPU, bf16 autocast on a GPU, fp16 where bf16 is "
-                        "absent), fp32, bf16 or fp16.", significant=False, choices=DTYPES)
+    dtype: str = option(
+        "auto",
+        "Model precision: auto (fp32 on CPU, bf16 autocast on a GPU, fp16 where bf16 is absent), fp32, bf16 or fp16.",
+        significant=False,
+        choices=DTYPES,
+    )
 
     def __post_init__(self):
         # conf_min / conf_percentile = -1: the backend's default
-        check_config(self, "reconstruct", n_max=(1, None), n_min=(0, None), conf_percentile=(-1.0, 100.0),
-                     conf_min=(-1.0, None), view_counts=(1, None), samples_per_count=(1, None),
-                     depth_noise=(0.0, None), hull_start_level=(1, 12), hull_max_level=(1, 12),
-                     hull_min_agreement=(0.0, 1.0))
+        check_config(
+            self,
+            "reconstruct",
+            n_max=(1, None),
+            n_min=(0, None),
+            conf_percentile=(-1.0, 100.0),
+            conf_min=(-1.0, None),
+            view_counts=(1, None),
+            samples_per_count=(1, None),
+            depth_noise=(0.0, None),
+            hull_start_level=(1, 12),
+            hull_max_level=(1, 12),
+            hull_min_agreement=(0.0, 1.0),
+        )
         if self.n_min > self.n_max:
             raise ConfigValueError(f"reconstruct.n_min = {self.n_min}: must be <= reconstruct.n_max = {self.n_max}")
         if self.hull_start_level > self.hull_max_level:
-            raise ConfigValueError(f"reconstruct.hull_start_level = {self.hull_start_level}: must be <= "
-                                   f"reconstruct.hull_max_level = {self.hull_max_level}")
+            raise ConfigValueError(
+                f"reconstruct.hull_start_level = {self.hull_start_level}: must be <= "
+                f"reconstruct.hull_max_level = {self.hull_max_level}"
+            )
 
 
 FIELDS = [
@@ -183,8 +229,9 @@ def load_model(backend: str, model: str, device: str):
     return BACKENDS[backend].load(model, device)
 
 
-def predict_model(backend: str, model_obj, views: list[View], device: str = "cpu", load_images=None,
-                  dtype: str = "fp32") -> Prediction:
+def predict_model(
+    backend: str, model_obj, views: list[View], device: str = "cpu", load_images=None, dtype: str = "fp32"
+) -> Prediction:
     """Run a loaded model (or any object with the same interface) on the views.
 
     ``load_images(paths)`` is the package's own image loader
@@ -254,13 +301,18 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
     if images and any(not v.get("image") for v in table):
         raise Rejected("no_images", f"the {cfg.backend} backend needs the views' images: keep rgb in render.outputs")
     if backend.needs_depth and any(not v.get("depth") for v in table):
-        raise Rejected("no_depth", f"the {cfg.backend} backend needs rendered depth maps "
-                       "(real photos have none: use hull or a model)")
+        raise Rejected(
+            "no_depth",
+            f"the {cfg.backend} backend needs rendered depth maps (real photos have none: use hull or a model)",
+        )
     views = load_views(inp, images=images, depths=backend.needs_depth)
     if backend.needs_cameras and any(v.K is None or v.c2w is None for v in views):
-        raise Rejected("no_cameras", f"the {cfg.backend} backend needs every view's camera "
-                       "(a photo scene's cameras.json must name every image; without one the sfm stage "
-                       "recovers them; or use mapanything or vggt)")
+        raise Rejected(
+            "no_cameras",
+            f"the {cfg.backend} backend needs every view's camera "
+            "(a photo scene's cameras.json must name every image; without one the sfm stage "
+            "recovers them; or use mapanything or vggt)",
+        )
     ids = sorted(int(v["view"]) for v in inp.tables["views"])
     pos = {vid: i for i, vid in enumerate(ids)}
     sets = draw_view_sets(ids, cfg.view_counts, cfg.samples_per_count, rng)
@@ -276,23 +328,46 @@ def run(inp, cfg: ReconstructConfig, rng) -> StageResult:
         name = f"points/{k:03d}.npy"
         if ok:
             artifacts[name] = art.writer(art.write_npy, pts)
-        row = {"sample": k, "n_views": len(vset), "views": vset, "points": name if ok else None,
-               "status": SAMPLE_OK if ok else SAMPLE_TOO_FEW, "num_points": len(pts), "hull_level": pred.level,
-               "surface_error_median": err[0], "surface_error_p90": err[1],
-               "seconds": time.perf_counter() - t0, **counts}
+        row = {
+            "sample": k,
+            "n_views": len(vset),
+            "views": vset,
+            "points": name if ok else None,
+            "status": SAMPLE_OK if ok else SAMPLE_TOO_FEW,
+            "num_points": len(pts),
+            "hull_level": pred.level,
+            "surface_error_median": err[0],
+            "surface_error_p90": err[1],
+            "seconds": time.perf_counter() - t0,
+            **counts,
+        }
         rows.append(row)
         if first is None:
             first = (pred, counts, len(pts), len(vset))
     pred, counts, npts, nviews = first
     n_ok = sum(r["status"] == SAMPLE_OK for r in rows)
-    cols = {"backend": cfg.backend, "model": cfg.model or None, "model_revision": pred.model_revision or None,
-            "model_dtype": pred.dtype or None,
-            "num_points": npts, "views_used": nviews, "hull_level": pred.level, **counts,
-            "cloud_scale": cfg.cloud_scale, "conf_min": cmin, "conf_percentile": pct,
-            "view_counts": capped_counts(cfg.view_counts, len(ids)), "samples": len(rows), "samples_ok": n_ok}
+    cols = {
+        "backend": cfg.backend,
+        "model": cfg.model or None,
+        "model_revision": pred.model_revision or None,
+        "model_dtype": pred.dtype or None,
+        "num_points": npts,
+        "views_used": nviews,
+        "hull_level": pred.level,
+        **counts,
+        "cloud_scale": cfg.cloud_scale,
+        "conf_min": cmin,
+        "conf_percentile": pct,
+        "view_counts": capped_counts(cfg.view_counts, len(ids)),
+        "samples": len(rows),
+        "samples_ok": n_ok,
+    }
     if n_ok == 0:
-        raise Rejected("too_few_points", f"no sample reached reconstruct.n_min={cfg.n_min} points "
-                       f"(sample 0: {npts} from {nviews} views)", cols)
+        raise Rejected(
+            "too_few_points",
+            f"no sample reached reconstruct.n_min={cfg.n_min} points (sample 0: {npts} from {nviews} views)",
+            cols,
+        )
     return StageResult(columns=cols, artifacts=artifacts, tables={"samples": rows})
 
 
@@ -313,8 +388,9 @@ STAGE = Stage(
     run=run,
     doc="Point clouds (x, y, z, conf), one per view-subset sample: visual hull, depth, MapAnything or VGGT.",
     preflight=preflight,
-    extra_requires=lambda cfg: [(f"reconstruct backend {cfg.backend!r}", BACKENDS[cfg.backend].requires,
-                                 BACKENDS[cfg.backend].install)],
+    extra_requires=lambda cfg: [
+        (f"reconstruct backend {cfg.backend!r}", BACKENDS[cfg.backend].requires, BACKENDS[cfg.backend].install)
+    ],
     accelerated=lambda cfg: BACKENDS[cfg.backend].load is not None,  # the model backends
     tables={"samples": SAMPLE_FIELDS},
     path_columns=("points",),

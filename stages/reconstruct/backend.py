@@ -8,8 +8,8 @@ this registry, read when the config is loaded).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

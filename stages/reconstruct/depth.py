@@ -70,10 +70,12 @@ def predict_depth(views: list[View], noise: float, rng) -> Prediction:
     return Prediction(p, agreement(p, vid, views), np.ones(n, bool), np.zeros(n, bool), vid)
 
 
-BACKEND = register_backend(Backend(
-    name="depth",
-    predict=lambda views, cfg, rng: predict_depth(views, cfg.depth_noise, rng),
-    needs_cameras=True,
-    needs_depth=True,
-    conf_min=DEPTH_CONF_MIN,
-))
+BACKEND = register_backend(
+    Backend(
+        name="depth",
+        predict=lambda views, cfg, rng: predict_depth(views, cfg.depth_noise, rng),
+        needs_cameras=True,
+        needs_depth=True,
+        conf_min=DEPTH_CONF_MIN,
+    )
+)

@@ -133,9 +133,11 @@ def predict_hull(views: list[View], cfg) -> Prediction:
         h /= 2
 
 
-BACKEND = register_backend(Backend(
-    name="hull",
-    predict=lambda views, cfg, rng: predict_hull(views, cfg),
-    needs_cameras=True,
-    conf_min=HULL_CONF_MIN,
-))
+BACKEND = register_backend(
+    Backend(
+        name="hull",
+        predict=lambda views, cfg, rng: predict_hull(views, cfg),
+        needs_cameras=True,
+        conf_min=HULL_CONF_MIN,
+    )
+)

@@ -35,8 +35,16 @@ VGGT_MODES = ("crop", "pad")
 #: aspect picks one size for all views. (Data from ``mapanything.utils.image.RESOLUTION_MAPPINGS``;
 #: the contract test checks it against upstream.)
 MAPANYTHING_SIZES_518 = {
-    1.000: (518, 518), 1.321: (518, 392), 1.542: (518, 336), 1.762: (518, 294), 2.056: (518, 252),
-    3.083: (518, 168), 0.757: (392, 518), 0.649: (336, 518), 0.567: (294, 518), 0.486: (252, 518),
+    1.000: (518, 518),
+    1.321: (518, 392),
+    1.542: (518, 336),
+    1.762: (518, 294),
+    2.056: (518, 252),
+    3.083: (518, 168),
+    0.757: (392, 518),
+    0.649: (336, 518),
+    0.567: (294, 518),
+    0.486: (252, 518),
 }
 #: MapAnything's rescale factor is ``max(target / size) + 1e-8`` (so the floor never falls short).
 MAPANYTHING_SCALE_EPS = 1e-8
@@ -90,8 +98,7 @@ def vggt_placements(sizes: list[tuple[int, int]], mode: str = "crop") -> list[Pl
         first.append(((w, h), (nw, nh), (x0, y0), (ow, oh)))
     mw, mh = max(p[3][0] for p in first), max(p[3][1] for p in first)
     # the shared pad to the largest shape: centred (the left/top share is the floor half)
-    return [Placement(s, r, (x0 - (mw - ow) // 2, y0 - (mh - oh) // 2), (mw, mh))
-            for s, r, (x0, y0), (ow, oh) in first]
+    return [Placement(s, r, (x0 - (mw - ow) // 2, y0 - (mh - oh) // 2), (mw, mh)) for s, r, (x0, y0), (ow, oh) in first]
 
 
 def mapanything_target(sizes: list[tuple[int, int]]) -> tuple[int, int]:
@@ -149,6 +156,8 @@ def check_grid(backend: str, got: tuple[int, int], placements: list[Placement]) 
     upstream geometry changed and the masks would not line up."""
     want = (placements[0].out[1], placements[0].out[0])
     if tuple(got) != want:
-        raise RuntimeError(f"{backend}: the image loader gave a {got[1]}x{got[0]} grid where volsurf's copy of "
-                           f"its geometry gives {want[1]}x{want[0]}: the upstream loader changed; update "
-                           "stages/reconstruct/loaders.py (tests/test_model_contracts.py checks it)")
+        raise RuntimeError(
+            f"{backend}: the image loader gave a {got[1]}x{got[0]} grid where volsurf's copy of "
+            f"its geometry gives {want[1]}x{want[0]}: the upstream loader changed; update "
+            "stages/reconstruct/loaders.py (tests/test_model_contracts.py checks it)"
+        )

@@ -30,8 +30,10 @@ from stages.reconstruct.models import (
 
 # --no-deps: mapanything pins rerun-sdk~=0.24.1 (below what `volsurf view` needs) for its own viewer
 # only; the extra holds its runtime needs (torchvision: its image loader imports it).
-INSTALL = ("pip install 'volsurf[mapanything]' && "
-           "pip install --no-deps 'mapanything @ git+https://github.com/facebookresearch/map-anything'")
+INSTALL = (
+    "pip install 'volsurf[mapanything]' && "
+    "pip install --no-deps 'mapanything @ git+https://github.com/facebookresearch/map-anything'"
+)
 #: torch hub repository of the encoder MapAnything asks for.
 DINOV2_HUB = "facebookresearch/dinov2"
 
@@ -47,7 +49,7 @@ def mapanything_prediction(outputs: list[dict], views: list[View], placements=No
     """
     placements = placements or mapanything_placements(image_sizes(views))
     pts, conf, valid, bg, vid = [], [], [], [], []
-    for i, (out, v) in enumerate(zip(outputs, views)):
+    for i, (out, v) in enumerate(zip(outputs, views, strict=False)):
         p = to_numpy(out["pts3d"])[0]
         c = to_numpy(out["conf"])[0]
         m = to_numpy(out["mask"])[0].reshape(p.shape[:2]) > 0.5 if "mask" in out else np.ones(p.shape[:2], bool)
@@ -57,8 +59,9 @@ def mapanything_prediction(outputs: list[dict], views: list[View], placements=No
         valid.append(m.reshape(-1))
         bg.append(~ours.reshape(-1))
         vid.append(np.full(p.shape[0] * p.shape[1], i))
-    return Prediction(np.concatenate(pts), np.concatenate(conf), np.concatenate(valid), np.concatenate(bg),
-                      np.concatenate(vid))
+    return Prediction(
+        np.concatenate(pts), np.concatenate(conf), np.concatenate(valid), np.concatenate(bg), np.concatenate(vid)
+    )
 
 
 def _import_class():
@@ -81,9 +84,11 @@ def hub_free_encoder():
     def load(repo_or_dir, model, *args, **kwargs):
         if str(repo_or_dir).split(":")[0].rstrip("/") == DINOV2_HUB and hasattr(backbones, model):
             return getattr(backbones, model)(pretrained=False)
-        raise Unavailable(f"the MapAnything checkpoint asks torch hub for {repo_or_dir}:{model}, which volsurf "
-                          "does not fetch at run time; use a checkpoint whose encoder is DINOv2 (the released "
-                          "facebook/map-anything and facebook/map-anything-apache are)")
+        raise Unavailable(
+            f"the MapAnything checkpoint asks torch hub for {repo_or_dir}:{model}, which volsurf "
+            "does not fetch at run time; use a checkpoint whose encoder is DINOv2 (the released "
+            "facebook/map-anything and facebook/map-anything-apache are)"
+        )
 
     torch.hub.load = load
     try:
@@ -111,18 +116,26 @@ def infer(model_obj, views: list[View], device: str = "cpu", load_images=None, d
             from mapanything.utils.image import load_images
         inputs = load_images(paths)
         check_grid("mapanything", tuple(inputs[0]["img"].shape[-2:]), placements)
-        out = model_obj.infer(inputs, apply_mask=True, mask_edges=True, apply_confidence_mask=False,
-                              use_amp=dtype != "fp32", amp_dtype=dtype)
+        out = model_obj.infer(
+            inputs,
+            apply_mask=True,
+            mask_edges=True,
+            apply_confidence_mask=False,
+            use_amp=dtype != "fp32",
+            amp_dtype=dtype,
+        )
         return mapanything_prediction(out, views, placements)
 
 
-BACKEND = register_backend(Backend(
-    name="mapanything",
-    predict=lambda views, cfg, rng: model_predict(BACKEND, cfg, views),
-    requires=("torch", "torchvision", "mapanything", "uniception"),
-    install=INSTALL,
-    preflight=lambda cfg: model_preflight(BACKEND, cfg),
-    load=load,
-    infer=infer,
-    conf_percentile=MODEL_CONF_PERCENTILE,
-))
+BACKEND = register_backend(
+    Backend(
+        name="mapanything",
+        predict=lambda views, cfg, rng: model_predict(BACKEND, cfg, views),
+        requires=("torch", "torchvision", "mapanything", "uniception"),
+        install=INSTALL,
+        preflight=lambda cfg: model_preflight(BACKEND, cfg),
+        load=load,
+        infer=infer,
+        conf_percentile=MODEL_CONF_PERCENTILE,
+    )
+)

@@ -57,15 +57,18 @@ def autocast(device: str, dtype: str):
         return nullcontext()
     import torch
 
-    return torch.autocast(device_type=str(device).split(":")[0],
-                          dtype={"bf16": torch.bfloat16, "fp16": torch.float16}[dtype])
+    return torch.autocast(
+        device_type=str(device).split(":")[0], dtype={"bf16": torch.bfloat16, "fp16": torch.float16}[dtype]
+    )
 
 
 def resolve_checkpoint(backend: str, model: str) -> Path:
     """The checkpoint folder of ``reconstruct.model`` (:func:`stages.checkpoints.offline_checkpoint`)."""
     if not model:
-        raise Unavailable(f"reconstruct.backend={backend} needs reconstruct.model: a local checkpoint folder "
-                          "(config.json + model.safetensors) or a hub id in the local hub cache")
+        raise Unavailable(
+            f"reconstruct.backend={backend} needs reconstruct.model: a local checkpoint folder "
+            "(config.json + model.safetensors) or a hub id in the local hub cache"
+        )
     return offline_checkpoint(model, "reconstruct.model")
 
 
@@ -162,5 +165,11 @@ def model_preflight(backend, cfg) -> dict:
     """Fail before any asset when the model is not installed or not found offline;
     report installed versions an upstream pin downgraded (``conflicts``)."""
     model_obj, dev = backend.load(cfg.model, cfg.device)
-    return {"backend": backend.name, "model": cfg.model, "device": dev, "dtype": resolve_dtype(cfg.dtype, dev),
-            "model_revision": getattr(model_obj, "volsurf_revision", ""), "conflicts": dependency_conflicts()}
+    return {
+        "backend": backend.name,
+        "model": cfg.model,
+        "device": dev,
+        "dtype": resolve_dtype(cfg.dtype, dev),
+        "model_revision": getattr(model_obj, "volsurf_revision", ""),
+        "conflicts": dependency_conflicts(),
+    }

@@ -78,13 +78,15 @@ def infer(model_obj, views: list[View], device: str = "cpu", load_images=None, d
         return vggt_prediction(pred, views, placements)
 
 
-BACKEND = register_backend(Backend(
-    name="vggt",
-    predict=lambda views, cfg, rng: model_predict(BACKEND, cfg, views),
-    requires=("torch", "torchvision", "vggt"),
-    install=INSTALL,
-    preflight=lambda cfg: model_preflight(BACKEND, cfg),
-    load=load,
-    infer=infer,
-    conf_percentile=MODEL_CONF_PERCENTILE,
-))
+BACKEND = register_backend(
+    Backend(
+        name="vggt",
+        predict=lambda views, cfg, rng: model_predict(BACKEND, cfg, views),
+        requires=("torch", "torchvision", "vggt"),
+        install=INSTALL,
+        preflight=lambda cfg: model_preflight(BACKEND, cfg),
+        load=load,
+        infer=infer,
+        conf_percentile=MODEL_CONF_PERCENTILE,
+    )
+)

@@ -54,8 +54,8 @@ __all__ = [
     "INSTALL_HINT",
     "NEUTRAL_COLOR",
     "SELFTEST_TIMEOUT_S",
-    "mask_qa",
     "adopt_photos",
+    "mask_qa",
 ]
 
 #: What ``render.outputs`` can name (each view's RGB image, mask and depth map).
@@ -336,13 +336,10 @@ def load_pieces(inp) -> list:
     return [(v, f, mat, np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals))]
 
 
-
-
 def normalized_pieces(inp) -> list:
     norm = inp.rows["normalize"]
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
     return [((v - c) * s, f, mat, nrm) for v, f, mat, nrm in load_pieces(inp)]
-
 
 
 def run(inp, cfg: RenderConfig, rng) -> StageResult:
@@ -437,7 +434,6 @@ def run(inp, cfg: RenderConfig, rng) -> StageResult:
     if bad > cfg.max_bad_view_share * len(cams):
         raise Rejected("bad_views", f"{bad} of {len(cams)} views empty, clipped or black ({json.dumps(counts)})", cols)
     return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
-
 
 
 STAGE = Stage(

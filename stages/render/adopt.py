@@ -106,4 +106,3 @@ def adopt_photos(inp, cfg) -> StageResult:
     if bad > cfg.max_bad_view_share * len(rows):
         raise Rejected("bad_views", f"{bad} of {len(rows)} photos have an empty mask or are black", cols)
     return StageResult(columns=cols, artifacts=artifacts, tables={"views": rows})
-

@@ -70,7 +70,6 @@ def up_rotation(ingest_row: dict) -> np.ndarray:
     return np.eye(3) if r is None else np.asarray(r, float).reshape(3, 3)
 
 
-
 class Renderer:
     """One off-screen window reused for every view of an asset.
 
@@ -122,7 +121,7 @@ class Renderer:
             else:
                 self.pl.add_mesh(poly, color=mat.get("color", NEUTRAL_COLOR), **kw)
             self.kinds.add(kind)
-        for az, el, inten in zip(lighting["azimuth"], lighting["elevation"], lighting["intensity"]):
+        for az, el, inten in zip(lighting["azimuth"], lighting["elevation"], lighting["intensity"], strict=False):
             d = cameras.direction(az, el)
             self.pl.add_light(
                 pv.Light(position=tuple(d * 10.0), focal_point=(0, 0, 0), intensity=inten, light_type="scene light")
@@ -189,7 +188,6 @@ def _shift(a: np.ndarray, sx: int, sy: int) -> np.ndarray:
     xs, xd = (slice(0, w - sx), slice(sx, w)) if sx >= 0 else (slice(-sx, w), slice(0, w + sx))
     out[yd, xd] = a[ys, xs]
     return out
-
 
 
 def _selftest() -> dict:
@@ -265,4 +263,3 @@ def preflight(cfg=None) -> dict:
             return json.loads(line.split(" ", 1)[1])
     tail = "\n".join((proc.stderr or "").strip().splitlines()[-5:])
     raise Unavailable(f"render self-test failed (exit code {proc.returncode}): {INSTALL_HINT}\n{tail}")
-

@@ -37,7 +37,6 @@ def view_flags(
     }
 
 
-
 def mask_qa(mask: np.ndarray, min_coverage: float, max_border_share: float) -> tuple[float, str | None]:
     """(share of the image border inside the mask, QA flag): ``empty`` below
     ``min_coverage``, ``border`` when the mask holds most of the border (a
@@ -47,5 +46,3 @@ def mask_qa(mask: np.ndarray, min_coverage: float, max_border_share: float) -> t
     if mask.mean() < min_coverage:
         return share, "empty"
     return share, "border" if share > max_border_share else None
-
-

@@ -39,7 +39,19 @@ DOC_SUFFIXES = (".txt", ".md", ".rst", ".pdf", ".html", ".htm", ".rtf", ".doc", 
 META_SUFFIXES = (".json", ".yaml", ".yml", ".toml", ".csv", ".tsv", ".xml", ".ini", ".cfg", ".url", ".log")
 #: Image suffixes: a texture when a mesh names it, else a thumbnail or preview (ignored by design).
 IMAGE_SUFFIXES = (
-    ".png", ".jpg", ".jpeg", ".tga", ".bmp", ".tif", ".tiff", ".exr", ".hdr", ".webp", ".dds", ".gif", ".psd",
+    ".png",
+    ".jpg",
+    ".jpeg",
+    ".tga",
+    ".bmp",
+    ".tif",
+    ".tiff",
+    ".exr",
+    ".hdr",
+    ".webp",
+    ".dds",
+    ".gif",
+    ".psd",
 )
 #: Sidecar suffixes of the formats read: used when a mesh names them, else ignored.
 SIDECAR_SUFFIXES = (".mtl", ".bin")

@@ -32,7 +32,6 @@ def texture_image(material):
     return img
 
 
-
 # per-asset isolation) and render (on the asset's own copy) call it.
 _JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
 #: A face line of an OBJ with an index 0 (vertex, texture or normal).

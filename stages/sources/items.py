@@ -45,7 +45,6 @@ class SourceItem:
     duplicates: list = field(default_factory=list)
 
 
-
 # ---------------------------------------------------------------- names
 def escape_path(name: str) -> str:
     """A file name as stored in manifests: lossless and valid UTF-8.

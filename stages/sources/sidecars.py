@@ -220,4 +220,3 @@ def file_asset_id(path: Path, extra: list[Path], scanned: dict | None = None) ->
         if scanned is not None:
             scanned[str(p)] = ident
     return h.hexdigest()[:ID_HEX]
-
