@@ -23,7 +23,7 @@ from pipeline.errors import USER_ERRORS, ConfigError
 from pipeline.progress import StageProgress
 from pipeline.recorded import Basis, account, as_overrides, basis
 from pipeline.registry import STAGES
-from pipeline.report import held_back
+from pipeline.run_summary import print_summary
 from pipeline.runner import FailFast, Runner, RunOptions, Terminated
 
 app = typer.Typer(
@@ -168,46 +168,6 @@ def _fail(message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
-def _summary(runner: Runner, kw: dict | None = None) -> None:
-    table = Table(title=f"{runner.domain.name}: this run", show_edge=False)
-    for col in (
-        "stage",
-        "inputs",
-        "done before",
-        "ok",
-        "rejected",
-        "failed",
-        "top reasons",
-        "slots",
-        "seconds",
-        "MB/asset",
-    ):
-        table.add_column(col)
-    for name, r in runner.results.items():
-        reasons = ", ".join(f"{k} {v}" for k, v in r.reasons.most_common(3))
-        per = r.bytes_per_asset()
-        table.add_row(
-            name,
-            str(r.inputs),
-            str(r.skipped),
-            str(r.counts["ok"]),
-            str(r.counts["rejected"]),
-            str(r.counts["failed"]),
-            reasons,
-            "" if r.slots is None else f"{r.slots}" + (" (memory)" if r.slots_limited_by == "memory" else ""),
-            f"{r.seconds:.1f}",
-            f"{per / 1e6:.2f}" if per else "",
-        )
-    console.print(table)
-    kw = kw or {"domain": runner.domain.name, "out": runner.root.parent}
-    args = (kw["domain"], kw["out"], kw.get("source"), kw.get("overrides") or ())
-    for line in held_back(runner.results, runner.root, *args):
-        console.print(line, highlight=False, markup=False)
-    for name, why in runner.skipped.items():
-        console.print(f"[yellow]skipped {name}:[/] {escape(why)}", highlight=False)
-    console.print(f"wrote {runner.root} (run {runner.run_id}; log runs/{runner.run_id}.log)", highlight=False)
-
-
 def _execute(stage_names: list[str], **kw) -> None:
     try:
         runner = make_runner(**kw)
@@ -215,14 +175,14 @@ def _execute(stage_names: list[str], **kw) -> None:
         with StageProgress(quiet=kw["quiet"]) as progress:
             runner.run(stage_names, progress)
     except FailFast as exc:
-        _summary(runner, kw)
+        print_summary(console, runner, kw)
         _fail(str(exc), 1)
     except Terminated as exc:  # SIGTERM: what finished was written and the run record closed
-        _summary(runner)
+        print_summary(console, runner)
         _fail(f"{exc}: finished assets are kept; rerun the same command to go on", exc.exit_code)
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
-    _summary(runner, kw)
+    print_summary(console, runner, kw)
 
 
 def _run_command(stage_names: list[str]):

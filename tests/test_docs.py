@@ -18,7 +18,6 @@ import sys
 import unicodedata
 from pathlib import Path
 
-import click
 import pytest
 import typer
 
@@ -213,7 +212,7 @@ def test_code_blocks_run(page, tmp_path, monkeypatch):
 def test_a_wrong_command_in_a_block_fails():
     with pytest.raises(ConfigError, match="nope"):
         check_volsurf(["run", "--domain", "corals", "--set", "nope.count=3"], "here")
-    with pytest.raises(click.exceptions.NoSuchOption):
+    with pytest.raises(Exception, match="No such option"):  # typer vendors its own click
         check_volsurf(["status", "--workers", "2"], "here")  # status takes no --workers
     with pytest.raises(AssertionError, match="no Makefile target"):
         check_make(["datasets"], "here")
@@ -221,7 +220,11 @@ def test_a_wrong_command_in_a_block_fails():
 
 def test_benchmarks_page_is_written_from_the_results():
     results = report.load_results()
-    benches = {f"bench/{p.name}" for p in (REPO / "bench").glob("*.py") if p.name != "report.py"}
+    benches = {  # the scripts (a module a bench imports, e.g. bench/kits.py, has no __main__)
+        f"bench/{p.name}"
+        for p in (REPO / "bench").glob("*.py")
+        if p.name != "report.py" and "__main__" in p.read_text()
+    }
     named = {r["bench"] for r in results}
     assert benches <= named, f"no bench/results/*.json for {sorted(benches - named)}"
     for r in results:
