@@ -373,7 +373,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             glb, allowed = _convert(root, spec, cfg, cols), []
             tmp = tempfile.TemporaryDirectory(prefix="volsurf-converted-")
             path = Path(tmp.name) / "converted.glb"
-            path.write_bytes(glb)
+            path.write_bytes(glb)  # not an artifact: the converter's GLB, in a temporary folder
             parse_with = None  # our own file, outside the source: a plain read
         try:
             try:

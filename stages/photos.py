@@ -93,7 +93,7 @@ def orientation(path: Path) -> int:
     """A photo's EXIF orientation (1 when it has none)."""
     from PIL import Image
 
-    with Image.open(path) as im:
+    with Image.open(path) as im:  # not an artifact: source photo
         value = im.getexif().get(EXIF_ORIENTATION, 1)
     return int(value) if value in range(1, 9) else 1
 
@@ -106,7 +106,7 @@ def read_photo(path: Path):
     import numpy as np
     from PIL import Image, ImageOps
 
-    with Image.open(path) as im:
+    with Image.open(path) as im:  # not an artifact: source photo
         return np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
 
 
@@ -120,7 +120,7 @@ def read_photo_mask(path: Path, image: Path, shape: tuple[int, int]):
     import numpy as np
     from PIL import Image, ImageOps
 
-    with Image.open(path) as im:
+    with Image.open(path) as im:  # not an artifact: source photo
         m = ImageOps.exif_transpose(im)
         turn = orientation(image)
         if (m.height, m.width) != tuple(shape) and (m.width, m.height) == tuple(shape) and turn != 1:

@@ -270,7 +270,7 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
     masks = {}
     for img, m, _, _ in per_image:
         if m is not None:
-            with Image.open(img) as im:
+            with Image.open(img) as im:  # not an artifact: source photo
                 size = ImageOps.exif_transpose(im).size
             masks[img.name] = read_photo_mask(m, img, (size[1], size[0]))
     image_dir = images[0].parent

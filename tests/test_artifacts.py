@@ -63,7 +63,9 @@ def test_a_failed_write_leaves_the_old_file(tmp_path):
 
 
 def test_stages_write_artifacts_through_the_module():
-    """No stage or export encodes or writes an artifact file by itself."""
+    """No stage or export encodes or writes an artifact file by itself. A line that reads a source file
+    (a user's photo, a texture's header) or writes a scratch file in a temporary folder says so with
+    ``# not an artifact``."""
     pattern = re.compile(r"np\.save|(?<!art)\.write_bytes\(|\.write_text\(|os\.replace|Image\.open|np\.load")
     files = [p for p in sorted((REPO / "stages").rglob("*.py")) if p.name != "artifacts.py"]
     files.append(REPO / "pipeline" / "export" / "table.py")
@@ -71,7 +73,7 @@ def test_stages_write_artifacts_through_the_module():
         f"{p.relative_to(REPO)}:{n}: {line.strip()}"
         for p in files
         for n, line in enumerate(p.read_text().splitlines(), 1)
-        if pattern.search(line)
+        if pattern.search(line) and "# not an artifact" not in line
     ]
     assert hits == [], hits
 

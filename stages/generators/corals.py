@@ -310,7 +310,7 @@ def fan(rng) -> trimesh.Trimesh:
         r = 0.02 + 0.012 * np.sqrt(tips[i])
         a, b = nodes[parent[i]], nodes[i]
         ya, yb = 0.08 * np.sin(4 * a[0]) * np.sin(3 * a[2]), 0.08 * np.sin(4 * b[0]) * np.sin(3 * b[2])
-        f.capsule([*a, 0, ya, 0], [*b, 0, yb, 0], r)
+        f.capsule(a + np.array([0.0, ya, 0.0]), b + np.array([0.0, yb, 0.0]), r)
     f.capsule((0, 0, -0.15), (0, 0, 0.1), 0.08)
     return f.mesh()
 

@@ -65,13 +65,13 @@ def _stage_images(images: list[Path], tmp: Path) -> tuple[Path, dict[str, str], 
     for img in images:
         name = colmap_name(img)
         if name != img.name:
-            with Image.open(img) as im:
+            with Image.open(img) as im:  # not an artifact: source photo
                 up = ImageOps.exif_transpose(im).convert("RGB")
             up.save(folder / name, compress_level=1)
             sizes[img.name] = up.size
         else:
             (folder / name).symlink_to(img.resolve())
-            with Image.open(img) as im:
+            with Image.open(img) as im:  # not an artifact: source photo
                 sizes[img.name] = im.size
         names[name] = img.name
     return folder, names, sizes
@@ -308,7 +308,9 @@ def colmap(image_dir: Path, names: list[str], cfg, seed: int, mask_dir: Path | N
                 finally:
                     d.close()
                 pair_file = Path(tmp) / "pairs.txt"
-                pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+                pair_file.write_text(
+                    "".join(f"{a} {b}\n" for a, b in pairs)
+                )  # not an artifact: COLMAP's scratch pair list
                 imported = pycolmap.ImportedPairingOptions()
                 imported.match_list_path = pair_file
                 pycolmap.match_image_pairs(

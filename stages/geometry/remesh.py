@@ -146,4 +146,4 @@ def remesh(
     out = trimesh.Trimesh(verts + lo, faces, process=True)
     if out.volume < 0:
         out.invert()
-    return out, {"resolution": round(ext / h), "voxel": float(h)}
+    return out, {"resolution": int(round(ext / h)), "voxel": float(h)}

@@ -388,7 +388,7 @@ def winding_remesh(
         sl = [slice(None)] * 3
         sl[k] = out_k
         inside[tuple(sl)] = False
-    info = {"resolution": round(ext / h), "voxel": float(h), "thickness": thickness, **stats}
+    info = {"resolution": int(round(ext / h)), "voxel": float(h), "thickness": thickness, **stats}
     if not inside.any():
         return None, info
     # crossing points: a 6-neighbour on the other side

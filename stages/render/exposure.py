@@ -40,8 +40,8 @@ def scaled(light: dict, factor: float) -> dict:
 
 def p99_luminance(renderer_cls, pieces, light: dict, cams: list[dict], cfg) -> float:
     """Estimated 99th percentile of object luminance of the asset's views under ``light`` (may exceed 1)."""
-    w = max(PROBE_MIN_PX, round(cfg.width * PROBE_SHARE))
-    h = max(1, round(w * cfg.height / cfg.width))
+    w = max(PROBE_MIN_PX, int(round(cfg.width * PROBE_SHARE)))
+    h = max(1, int(round(w * cfg.height / cfg.width)))
     scale = PROBE_SCALE
     for _ in range(PROBE_TRIES):
         r = renderer_cls(pieces, scaled(light, scale), w, h, cfg.opacity)

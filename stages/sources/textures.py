@@ -17,7 +17,7 @@ def texture_problem(data: bytes, max_pixels: int) -> str | None:
     ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated image is an error, not black pixels
     Image.MAX_IMAGE_PIXELS = None  # the budget below is ours, checked before any pixel is decoded
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with Image.open(io.BytesIO(data)) as im:  # not an artifact: a texture's header
             w, h = im.size
             if w * h > max_pixels:
                 return f"{w} x {h} pixels by its header, over ingest.max_texture_pixels={max_pixels}"
