@@ -97,8 +97,10 @@ class Runner(RunRecord, RowWriter, Dataset):
         """Sweep what a crashed run left behind and pick the inputs that are not done."""
         art_root = self.artifact_root(stage)
         art_root.mkdir(parents=True, exist_ok=True)
-        for removed in mio.sweep_orphans(art_root) + mio.sweep_orphans(self.manifest_dir(stage)):
-            log.info("removed leftover of a crashed run: %s", removed)
+        folders = [art_root, self.manifest_dir(stage)] + [self.table_dir(t) for t in self.by_name[stage].tables or {}]
+        for folder in folders:  # a killed run may leave a part in any of the stage's manifests
+            for removed in mio.sweep_orphans(folder):
+                log.info("removed leftover of a crashed run: %s", removed)
         items = self.inputs(stage)
         if self.by_name[stage].needs is None and self.census is not None:  # what became of each source entry
             from stages.sources.census import CENSUS_FILE

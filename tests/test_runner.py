@@ -223,3 +223,24 @@ def test_workers_size_native_threads_to_their_cpu_share(monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "7")
     share_threads(3)
     assert os.environ["IGL_NUM_THREADS"] == "3" and os.environ["OMP_NUM_THREADS"] == "7"
+
+
+def test_a_crashed_writers_leftover_in_an_extra_table_is_swept(probe_preset, tmp_path):
+    """A run killed while writing a part of a stage's extra table (``probe_views``) leaves a temporary that
+    the next run of that stage removes, as it does in the stage's own manifest and artifact folders."""
+    import socket
+
+    from manifests import io as mio
+
+    preset = probe_preset(count=2)
+    r = runner(preset, tmp_path / "out", workers=0)
+    r.run(["ingest", "probe"])
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid that no longer runs
+    views = r.table_dir("probe_views")
+    leftover = views / f"{mio.TMP_PREFIX}{socket.gethostname()}~{dead.pid}~deadbeef~part-x.parquet"
+    leftover.write_bytes(b"half a part")
+    r2 = runner(preset, tmp_path / "out", workers=0, force=True)
+    r2.run(["probe"])
+    assert not leftover.exists()
+    assert validate(r2) == []
