@@ -569,7 +569,7 @@ def test_identity_keeps_every_file(world, tmp_path):
     assert outcome.status == "ok", outcome
     kept = sorted(p.read_bytes() for p in (out / "source").glob("a*.png"))
     assert kept == sorted([(s / "a%5Cb.png").read_bytes(), (s / "a\\b.png").read_bytes()])
-    assert any("sanitized name was taken" in w for w in outcome.columns["warnings"])
+    assert any("sanitized name was taken" in w for w in outcome.warnings or [])
 
 
 def test_out_inside_source_is_never_scanned(world):
