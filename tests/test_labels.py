@@ -171,10 +171,11 @@ def test_kit_labels_within_one_percent_of_the_definition(kit_root, tmp_path):
 
 
 def test_export_keeps_and_filters_the_uncertainty():
-    from pipeline import export as ex
+    from pipeline.config import ExportConfig
+    from pipeline.export import table as ex
 
     assert {"volume_uncertainty", "area_uncertainty"} <= set(ex.SCHEMA.names)
-    cfg = ex.ExportConfig()
+    cfg = ExportConfig()
     assert not ex._too_uncertain({"volume_uncertainty": 0.2, "area_uncertainty": 0.0}, cfg.max_label_uncertainty)
     assert ex._too_uncertain({"volume_uncertainty": 0.004, "area_uncertainty": 0.02}, 0.01)
     assert not ex._too_uncertain({"volume_uncertainty": 0.004, "area_uncertainty": 0.009}, 0.01)

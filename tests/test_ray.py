@@ -68,10 +68,15 @@ def _nan_free(v):
     return "NaN" if isinstance(v, float) and v != v else v
 
 
+#: Columns that depend on the executor, not the result: timings, and ``warnings`` (the process pool adds
+#: each worker's stderr tail; Ray's workers log theirs to Ray).
+EXECUTOR_COLUMNS = (*TIMING, "warnings")
+
+
 def _stable(rows):
-    """Rows without timing columns (NaN made comparable), sorted by asset and view."""
+    """Rows without timing and warning columns (NaN made comparable), sorted by asset and view."""
     return sorted(
-        ({k: _nan_free(v) for k, v in r.items() if k not in TIMING} for r in rows),
+        ({k: _nan_free(v) for k, v in r.items() if k not in EXECUTOR_COLUMNS} for r in rows),
         key=lambda r: (r["asset_id"], r.get("view")),
     )
 
