@@ -491,11 +491,14 @@ def test_a_2gb_file_is_never_held_by_the_main_process(tmp_path):
     for name, size in (("huge.obj", 2 << 30), ("big.gltf", 512 << 20)):  # the .gltf smaller: test time
         with open(src / name, "wb") as fh:
             fh.truncate(size)  # sparse: no disk used
+    # the peak of this process's own memory (VmHWM): ru_maxrss would carry the forking parent's peak across
+    # exec on Linux (a full suite's pytest process is past 1.5 GB)
     code = (
-        "import resource, sys\n"
+        "import re\n"
         "from stages.sources import scan_folder\n"
         f"items = scan_folder({str(src)!r})\n"
-        "print(len(items), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\n"
+        "hwm = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1))\n"
+        "print(len(items), hwm // 1024)\n"
     )
     proc = subprocess.run(
         [sys.executable, "-c", code],
