@@ -308,9 +308,8 @@ def colmap(image_dir: Path, names: list[str], cfg, seed: int, mask_dir: Path | N
                 finally:
                     d.close()
                 pair_file = Path(tmp) / "pairs.txt"
-                pair_file.write_text(
-                    "".join(f"{a} {b}\n" for a, b in pairs)
-                )  # not an artifact: COLMAP's scratch pair list
+                pair_lines = "".join(f"{a} {b}\n" for a, b in pairs)
+                pair_file.write_text(pair_lines)  # not an artifact: COLMAP's scratch pair list
                 imported = pycolmap.ImportedPairingOptions()
                 imported.match_list_path = pair_file
                 pycolmap.match_image_pairs(
