@@ -40,3 +40,23 @@ def probe_preset(tmp_path):
         )
 
     return make
+
+
+#: Set to run the long acceptance tests too (``VOLSURF_LONG=1 make test``); the default suite stays under
+#: 12 minutes on the project's 2-core machine.
+LONG_ENV = "VOLSURF_LONG"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", f"long: a long acceptance run, skipped unless {LONG_ENV}=1")
+
+
+def pytest_collection_modifyitems(config, items):
+    import os
+
+    if os.environ.get(LONG_ENV):
+        return
+    skip = pytest.mark.skip(reason=f"long acceptance run: {LONG_ENV}=1 make test runs it")
+    for item in items:
+        if "long" in item.keywords:
+            item.add_marker(skip)

@@ -161,8 +161,10 @@ def test_raycast_matches_signed_volume_on_closed_inputs(backend, name):
         assert np.median([getattr(a, est) for a in axes]) == pytest.approx(m.volume, rel=RAY_REL_TOL)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_raycast_pitfalls(backend):
+@pytest.mark.parametrize(
+    "backend", [pytest.param(b, marks=pytest.mark.long) if b == "triangle" else b for b in BACKENDS]
+)
+def test_raycast_pitfalls(backend):  # the numpy triangle backend takes 17 s here: a long run
     holed = CASES["sphere_holes_5pct"]["mesh"]
     axes, _ = raycast.ray_volume(holed, backend=backend)
     assert all(a.invalid_parity > 0.05 for a in axes)  # odd rays are seen...
@@ -363,6 +365,7 @@ SHARED_OK_NOW = SHARED_OK_BEFORE | {
 }
 
 
+@pytest.mark.long
 def test_shared_meshes_are_verified_or_rejected(shared_meshes, tmp_path):
     import shutil
 

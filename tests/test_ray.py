@@ -233,6 +233,7 @@ def _parts(folder: Path) -> int:
     return len(list(folder.glob("part-*.parquet"))) if folder.is_dir() else 0
 
 
+@pytest.mark.long
 def test_killing_the_driver_then_rerunning_resumes(cluster, probe_preset, tmp_path):
     preset = probe_preset(count=10, runner='flush_rows = 1\nexecutor = "ray"\n', probe="sleep_s = 0.4\n")
     script = HERE / "run_probe.py"

@@ -157,6 +157,7 @@ def _strip(rows_by_table):
     }
 
 
+@pytest.mark.long
 def test_two_concurrent_shards_twenty_times(single, tmp_path):
     preset, expected = single
     for trial in range(SHARD_TRIALS):

@@ -239,6 +239,7 @@ def test_open_quarter_shell_gets_its_winding_solid(tmp_path):
 
 
 # ------------------------------------------------------------------ acceptance: game assets
+@pytest.mark.long
 def test_game_assets_yield_and_independent_volumes(shared_meshes, tmp_path):
     """>= 90% metrics ok; each ok raw volume within 1% of a Monte-Carlo
     estimate of {w > 1/2} of the ingest mesh (libigl directly, no grid; the
