@@ -8,6 +8,10 @@ registered share, the reprojection error and the focal error, one JSON line per 
 CPU seconds do not depend on what else loads the machine; wall seconds do (say the load with the figures).
 
     python bench/sfm.py [--photos 50 100 200] [--size 1280x960] [--matching auto exhaustive retrieval]
+        [--out rows.jsonl] [--json bench/results/sfm.json]
+
+``--json`` writes the figures (``bench/report.py``) of every row of ``--out`` (earlier runs on the same
+scene appended there too, each with its load) or, without ``--out``, of this run.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 import sfm_scenes  # noqa: E402
+from report import Figures  # noqa: E402
 
 from stages import sfm  # noqa: E402
 
@@ -47,6 +52,7 @@ def main() -> None:
     ap.add_argument("--size", default="1280x960")
     ap.add_argument("--matching", nargs="+", default=["auto"], choices=("auto", "exhaustive", "retrieval"))
     ap.add_argument("--out", default=None, help="append the JSON lines here too")
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here (bench/report.py)")
     ap.add_argument(
         "--scene", default=None, help="render the photos here once and reuse them (else a temporary folder)"
     )
@@ -57,7 +63,7 @@ def main() -> None:
         folder = Path(args.scene or Path(tmp) / "scene")
         views = max(args.photos)
         f_true = (h / 2) / np.tan(np.radians(FOV) / 2)
-        if not (folder / "images").is_dir() or len(list((folder / "images").iterdir())) != views:
+        if not (folder / "images").is_dir() or len(list((folder / "images").iterdir())) < views:
             t0 = time.perf_counter()
             sfm_scenes.photograph(folder, views=views, size=(w, h), fov=FOV, k1=-0.15, distance=2.8)
             print(f"rendered {views} photos {w}x{h} in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -95,6 +101,8 @@ def main() -> None:
                 if args.out:
                     with open(args.out, "a") as fh:
                         fh.write(json.dumps(row) + "\n")
+    if args.out and Path(args.out).exists():  # every run on this scene, this one included
+        rows = [json.loads(line) for line in Path(args.out).read_text().splitlines() if line.strip()]
     print(
         "\n| photos | matching | registered | reprojection px | focal error | wall s | CPU s | budget s | "
         "extract / match / map / model s | load |"
@@ -107,6 +115,31 @@ def main() -> None:
             f"{r.get('extract_s')} / {r.get('match_s')} / {r.get('map_s')} / {r.get('model_s')} | "
             f"{r['load_1min']:.1f} |"
         )
+    figures(rows, args.size).write(args.json)
+
+
+def figures(rows: list[dict], size: str) -> Figures:
+    """The rows as figures: per photo count the registered share, errors, wall and CPU seconds, the budget."""
+    figs = Figures("bench/sfm.py", "SfM on a rendered scene: 50, 100 and 200 photos")
+    figs.note(
+        f"A noise-textured object rendered through a k1 = -0.15 lens, {size} photos, default SfmConfig (2 threads, "
+        "8192 SIFT features), the matching the stage picks; wall seconds with the 1-minute load average at the "
+        "start of each scene (CPU seconds carry over between machines)"
+    )
+    for r in sorted(rows, key=lambda r: r["photos"]):
+        n = r["photos"]
+        figs.add(f"{n} photos ({r['matching']}): registered", f"{r['registered']}/{n}")
+        figs.add(f"{n} photos: reprojection error", r["error_px"], "px")
+        figs.add(f"{n} photos: focal error", 100 * r["focal_error"], "%")
+        figs.add(
+            f"{n} photos: wall seconds at load {r['load_1min']:.1f} (budget {r['budget_s']:.0f} s)", r["wall_s"], "s"
+        )
+        figs.add(f"{n} photos: CPU seconds", r["cpu_s"], "s")
+        figs.add(
+            f"{n} photos: wall seconds extract / match / map / lens model",
+            " / ".join(f"{r.get(k, float('nan')):.0f}" for k in ("extract_s", "match_s", "map_s", "model_s")),
+        )
+    return figs
 
 
 if __name__ == "__main__":

@@ -154,6 +154,14 @@ class Runner(RunRecord, RowWriter, Dataset):
             return Plan(stage, plan.inputs, [plan.todo[n] for n in keep], tasks, [plan.tmps[n] for n in keep]), exc
         return plan, None
 
+    def prestart(self) -> None:
+        """Let the executor start what its workers need (a fork server, a cluster's workers) while this
+        process plans: an executor factory's optional ``prestart(runner_cfg)``."""
+        workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
+        start = getattr(EXECUTORS.get(self.domain.runner.executor), "prestart", None)
+        if start is not None and workers != 0:
+            start(self.domain.runner)
+
     def executor_for(self, plan: Plan):
         """The executor ``runner.executor`` names (in-process for ``--workers 0`` or no work)."""
         workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
@@ -325,6 +333,7 @@ class Runner(RunRecord, RowWriter, Dataset):
         Raises :class:`manifests.io.RunConflict`, before anything is written,
         when a live run on this folder works on overlapping assets.
         """
+        self.prestart()
         try:
             self._lock = mio.register_run(self.root, self.run_id, self.opts.shard)
         except OSError as exc:

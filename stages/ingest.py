@@ -36,13 +36,13 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages import convert
 from stages.base import Rejected, Stage, StageFailure, StageResult, check_config, option, safe_name
 from stages.generators import GENERATORS
+from stages.lazy import lazy
 from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_image: kept for callers)
     OUTSIDE_SOURCE,
     PLACEHOLDER_TEXTURE_SIZE,
@@ -55,6 +55,8 @@ from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_i
 from stages.sources.checked import CheckedFiles
 from stages.sources.sidecars import shown_name
 from stages.sources.textures import texture_problem
+
+trimesh = lazy("trimesh")
 
 MESH_ARTIFACT = art.MESH_ARTIFACT
 SOURCE_DIR = art.SOURCE_DIR

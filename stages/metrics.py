@@ -45,13 +45,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, check_config, option
 from stages.geometry import winding, winding_grid
 from stages.geometry.raycast import ray_volume
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
 
 #: An axis with more than this share of invalid rays is left out of the median.
 MAX_INVALID_SHARE = 0.5

@@ -12,9 +12,24 @@ wheel) it does nothing.
 
 from __future__ import annotations
 
+import ctypes.util
 import importlib.util
+import os
 
 _DONE = False
+
+
+def headless_window() -> None:
+    """Without a display, have VTK open its EGL window first (when libEGL is there) instead of trying X.
+
+    VTK's runtime window selection tries X first and prints "bad X server connection" on stderr before it
+    falls back to EGL; that line then lands in every render row's ``warnings``. A user's own
+    ``VTK_DEFAULT_OPENGL_WINDOW`` is kept; without libEGL VTK's own fallback (OSMesa) stays in charge.
+    """
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("VTK_DEFAULT_OPENGL_WINDOW"):
+        return
+    if ctypes.util.find_library("EGL"):
+        os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkEGLRenderWindow"
 
 
 def before_vtk() -> None:
@@ -23,6 +38,7 @@ def before_vtk() -> None:
     if _DONE:
         return
     _DONE = True
+    headless_window()
     try:
         if importlib.util.find_spec("triton") is None:
             return

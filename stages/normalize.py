@@ -25,12 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import trimesh
 
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, check_config, option
 from stages.geometry.sphere import minimum_sphere
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
 
 METHODS = ("sphere", "aabb", "pca_obb", "min_obb")
 

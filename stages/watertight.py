@@ -44,7 +44,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import trimesh
 
 from stages import artifacts as art
 from stages.base import ConfigValueError, Rejected, Stage, StageFailure, StageResult, check_config, option
@@ -66,6 +65,9 @@ from stages.geometry.tiers import (  # noqa: F401  (tiers and their constants: r
     tier_repair,
     verify,
 )
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
 
 ARTIFACT = art.WATERTIGHT_ARTIFACT
 TIERS = ("closed", "repair", "remesh", "manifoldplus")

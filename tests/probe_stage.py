@@ -32,6 +32,12 @@ class ProbeConfig:
     reject: tuple = option((), "Ingest indices that are rejected.", significant=False)
     warn: tuple = option((), "Ingest indices that warn (warnings.warn) and write a line to stderr.", significant=False)
     views: int = option(3, "Rows of the probe_views table per asset.")
+    report: bool = option(
+        False,
+        "Warn what the worker started with: $VOLSURF_PROBE_ENV, its working directory, its parent's pid and "
+        "whether trimesh was imported before the asset (tests/test_pool_start.py).",
+        significant=False,
+    )
     actor: bool = option(False, "Declare the stage accelerated: a Ray run serves it from actors.", significant=False)
 
 
@@ -41,6 +47,12 @@ def _index(inp) -> int:
 
 def run(inp, cfg: ProbeConfig, rng) -> StageResult:
     i = _index(inp)
+    if cfg.report:
+        loaded = type(sys.modules.get("trimesh")).__name__ == "module"
+        warnings.warn(
+            f"env={os.environ.get('VOLSURF_PROBE_ENV')}|cwd={os.getcwd()}|ppid={os.getppid()}|trimesh={loaded}",
+            stacklevel=1,
+        )
     if cfg.sleep_s:
         time.sleep(cfg.sleep_s)
     if i in cfg.warn:

@@ -301,3 +301,16 @@ def exposure_target() -> float:
     from stages.render import exposure
 
     return exposure.AUTO_P99_TARGET
+
+
+def test_headless_render_rows_carry_no_display_noise(tmp_path, monkeypatch):
+    # without a display VTK would try X first and print "bad X server connection" into every row's warnings
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("VTK_DEFAULT_OPENGL_WINDOW", raising=False)
+    cfg = load_domain("primitives", STAGES, ("ingest.count=1", "render.views=2"))
+    r = Runner(cfg, tmp_path / "out", options=RunOptions(workers=1, quiet=True))
+    names = [s.name for s in STAGES]
+    r.run(names[: names.index("render") + 1])
+    (row,) = r.current_rows("render").values()
+    assert row["status"] == "ok", row
+    assert not any("X server" in w for w in row["warnings"] or []), row["warnings"]

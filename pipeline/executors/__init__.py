@@ -29,7 +29,14 @@ from pipeline.executors.base import (
     share_threads,
     stderr_warning,
 )
-from pipeline.executors.local import POLL_S, WORKER_DIR_PREFIX, InProcess, ProcessPool, sweep_worker_dirs
+from pipeline.executors.local import (
+    POLL_S,
+    WORKER_DIR_PREFIX,
+    InProcess,
+    ProcessPool,
+    prestart,
+    sweep_worker_dirs,
+)
 
 __all__ = [
     "EXECUTORS",
@@ -63,12 +70,14 @@ def register_executor(name: str, factory: Callable) -> Callable:
 
 
 register_executor("inprocess", lambda workers, runner_cfg: InProcess())
-register_executor(
-    "process",
-    lambda workers, runner_cfg: ProcessPool(
-        workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker
-    ),
-)
+
+
+def _process(workers: int, runner_cfg):
+    return ProcessPool(workers, runner_cfg.timeout_s, runner_cfg.memory_mb, runner_cfg.max_tasks_per_worker)
+
+
+_process.prestart = prestart  # the runner starts the fork server before it plans (see ProcessPool)
+register_executor("process", _process)
 
 
 def make_executor(name: str, workers: int, runner_cfg):

@@ -138,6 +138,29 @@ def execute(task: Task) -> Outcome:
 THREAD_VARS = ("IGL_NUM_THREADS", "OMP_NUM_THREADS")
 
 
+#: What a worker imports before its first asset, so no asset's clock pays for it: numpy, pyarrow, trimesh
+#: with scipy (deferred in the driver by ``stages.lazy``) and every stage module. The pool's fork server
+#: imports them once and forks each worker with them loaded (a spawned worker took about a second a worker
+#: and a command on the project's 2-core machine, ``bench/scale.py``); a Ray worker warms up with them.
+PRELOAD = (
+    "numpy",
+    "pyarrow",
+    "trimesh",
+    "scipy.ndimage",
+    "scipy.sparse.csgraph",
+    "pipeline.executors.base",
+    "pipeline.registry",
+)
+
+
+def preload() -> None:
+    """Import :data:`PRELOAD` now, deferred imports included."""
+    from stages.lazy import load
+
+    for name in PRELOAD:
+        load(name)
+
+
 def share_threads(threads: int) -> None:
     """Size this worker's native thread pools to its share of the CPUs, unless the user set them:
     N workers on N cores each running libigl on every core would spend CPU switching (measured:

@@ -11,12 +11,22 @@ import os
 import resource
 import shutil
 import signal
+import sys
 import tempfile
 import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-from pipeline.executors.base import STDERR_TAIL, Outcome, Task, add_warnings, execute, share_threads, stderr_warning
+from pipeline.executors.base import (
+    PRELOAD,
+    STDERR_TAIL,
+    Outcome,
+    Task,
+    add_warnings,
+    execute,
+    share_threads,
+    stderr_warning,
+)
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
 POLL_S = 0.05
@@ -44,8 +54,13 @@ def _die_with_parent() -> None:
         pass
 
 
-def _worker_main(conn, memory_mb: int, stderr_path: str, threads: int = 1) -> None:
+def _worker_main(conn, memory_mb: int, stderr_path: str, threads: int = 1, driver: dict | None = None) -> None:
     _die_with_parent()
+    if driver is not None:  # a fork of the fork server: run in the driver's world as it is now, not the server's
+        os.environ.clear()
+        os.environ.update(driver["env"])
+        sys.path[:] = driver["path"]
+        os.chdir(driver["cwd"])
     share_threads(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     fd = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
@@ -91,12 +106,36 @@ def _tail(path: Path, offset: int) -> str:
         return ""
 
 
+def context():
+    """The multiprocessing context of the pool: a fork server that preloads :data:`PRELOAD`.
+
+    A fork server is a fresh, single-threaded interpreter (so forking it is safe, unlike forking the
+    driver, whose pyarrow and progress threads run); it lives as long as this process and serves every
+    pool it makes. Its children take the driver's environment, ``sys.path`` and working directory at the
+    moment they start (``_worker_main``), as spawned workers did."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(PRELOAD))
+    return ctx
+
+
+def prestart(runner_cfg=None) -> None:
+    """Start the fork server now: it imports :data:`PRELOAD` while this process loads its config and
+    plans, so the first worker forks at once (``Runner.run`` calls it first thing)."""
+    from multiprocessing import forkserver
+
+    context()
+    forkserver.ensure_running()
+
+
 class _Worker:
     def __init__(self, ctx, index: int, memory_mb: int, log_dir: Path, threads: int = 1):
         self.stderr = log_dir / f"worker-{index}.stderr"
         parent, child = ctx.Pipe()
         self.conn = parent
-        self.proc = ctx.Process(target=_worker_main, args=(child, memory_mb, str(self.stderr), threads), daemon=True)
+        driver = {"env": dict(os.environ), "path": list(sys.path), "cwd": os.getcwd()}
+        self.proc = ctx.Process(
+            target=_worker_main, args=(child, memory_mb, str(self.stderr), threads, driver), daemon=True
+        )
         self.proc.start()
         child.close()
         self.task: Task | None = None
@@ -155,7 +194,7 @@ class ProcessPool:
         self.timeout_s = float(timeout_s)
         self.memory_mb = int(memory_mb)
         self.max_tasks = max(1, int(max_tasks_per_worker))
-        self.ctx = mp.get_context("spawn")
+        self.ctx = context()
         sweep_worker_dirs()
         self.log_dir = Path(tempfile.mkdtemp(prefix=f"{WORKER_DIR_PREFIX}{os.getpid()}-"))
         self.workers: list[_Worker] = []
@@ -203,7 +242,13 @@ class ProcessPool:
                             outcome = w.conn.recv()
                         except (EOFError, OSError):
                             outcome = None
-                        if outcome is not None:
+                        if outcome is not None and now - w.started > self.timeout_s:
+                            # past the limit by the time it came back: a timeout, whatever the poll's timing
+                            outcome = self._failed(
+                                w, "timeout", f"result after runner.timeout_s={self.timeout_s:g} s came too late"
+                            )
+                            w.task, w.done = None, w.done + 1
+                        elif outcome is not None:
                             outcome.warnings = add_warnings(outcome.warnings, stderr_warning(_tail(w.stderr, w.offset)))
                             w.task, w.done = None, w.done + 1
                             replace = w.done >= self.max_tasks

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from pipeline.errors import ClusterError
-from pipeline.executors.base import STDERR_TAIL, Outcome, Task, execute, share_threads
+from pipeline.executors.base import STDERR_TAIL, Outcome, Task, execute, preload, share_threads
 from stages.base import Unavailable
 
 POLL_S = 0.2
@@ -219,6 +219,7 @@ def _warm(stage_ref: str, hold_s: float) -> int:
 
     t0 = time.monotonic()
     try:
+        preload()
         resolve_ref(stage_ref)
     except Exception:  # noqa: BLE001 - the node check that follows reports what is missing
         pass

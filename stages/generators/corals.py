@@ -36,10 +36,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import trimesh
-from scipy import ndimage, sparse
 
 from stages.generators import coral_colors
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
+ndimage = lazy("scipy.ndimage")
+sparse = lazy("scipy.sparse")
 
 #: 2: colours after Infinigen's coral shader (coral_colors); the geometry of every (family, seed) is as in 1.
 GENERATOR_VERSION = 2

@@ -12,8 +12,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import trimesh
-from scipy.special import ellipeinc, ellipkinc
+
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
+special = lazy("scipy.special")
 
 SHAPES = ("sphere", "box", "cylinder", "capsule", "cone", "torus", "ellipsoid")
 #: Bump when the parameters drawn for an index, or the tessellation, change.
@@ -71,7 +74,7 @@ def ellipsoid_area(a: float, b: float, c: float) -> float:
     m = (a * a * (b * b - c * c)) / (b * b * (a * a - c * c))
     s = math.sin(phi)
     return 2.0 * math.pi * c * c + 2.0 * math.pi * a * b / s * (
-        ellipeinc(phi, m) * s * s + ellipkinc(phi, m) * math.cos(phi) ** 2
+        special.ellipeinc(phi, m) * s * s + special.ellipkinc(phi, m) * math.cos(phi) ** 2
     )
 
 

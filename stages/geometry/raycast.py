@@ -26,8 +26,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
-from scipy import ndimage
+
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
+ndimage = lazy("scipy.ndimage")
 
 BACKENDS = ("auto", "embree", "triangle")
 #: Offset of the ray grid inside its cells, in cells: keeps rays off the

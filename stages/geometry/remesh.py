@@ -21,11 +21,13 @@ Marching cubes is scikit-image's; the result is verified by the caller.
 from __future__ import annotations
 
 import numpy as np
-import trimesh
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from stages.geometry.raycast import intersector, sorted_hits
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
+ndimage = lazy("scipy.ndimage")
+spatial = lazy("scipy.spatial")
 
 #: Grid points per voxel edge of surface samples (sample spacing = h / this).
 SAMPLES_PER_VOXEL = 3
@@ -130,7 +132,7 @@ def remesh(
     count = int(min(MAX_SAMPLES, max(10_000, mesh.area / spacing**2)))
     samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
     samples = np.concatenate([samples, mesh.vertices])
-    tree = cKDTree(samples)
+    tree = spatial.cKDTree(samples)
     cap = (BAND_VOXELS + 1) * h
     dist = np.full(occ.shape, cap)
     idx = np.argwhere(band)

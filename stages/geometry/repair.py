@@ -15,7 +15,10 @@ from dataclasses import dataclass, field, replace
 
 import manifold3d as m3
 import numpy as np
-import trimesh
+
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
 
 #: A hole is "small" when its loop's extent is below this share of the
 #: body's bounding-box diagonal; small holes are filled whatever their shape.

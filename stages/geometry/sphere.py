@@ -18,7 +18,10 @@ smallest one with its support points (2 to 4) on its boundary.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
+
+from stages.lazy import lazy
+
+spatial = lazy("scipy.spatial")
 
 #: Relative slack when testing whether a point is inside the ball.
 SPHERE_REL_TOL = 1e-12
@@ -81,10 +84,10 @@ def hull_points(points: np.ndarray) -> np.ndarray:
     rank = int(np.sum(sv > FLAT_REL_TOL * max(sv[0], 1e-300)))
     try:
         if rank == 3:
-            return pts[ConvexHull(pts).vertices]
+            return pts[spatial.ConvexHull(pts).vertices]
         if rank == 2:
-            return pts[ConvexHull(centered @ vt[:2].T).vertices]
-    except QhullError:
+            return pts[spatial.ConvexHull(centered @ vt[:2].T).vertices]
+    except spatial.QhullError:
         return pts
     t = centered @ vt[0]
     return pts[[int(np.argmin(t)), int(np.argmax(t))]]

@@ -11,11 +11,13 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from stages.base import StageFailure
 from stages.geometry import repair, winding, winding_grid
 from stages.geometry.remesh import remesh
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
 
 #: Mean thickness 2V/A below this share of the bounding-box diagonal: a
 #: zero-volume sheet, rejected ``flat``.

@@ -39,7 +39,10 @@ and ``MAX_GRID_POINTS`` grid points (the bound on the work).
 from __future__ import annotations
 
 import numpy as np
-import trimesh
+
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
 
 #: A point is inside the solid where its winding number exceeds this.
 INSIDE = 0.5

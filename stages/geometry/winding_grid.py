@@ -5,10 +5,6 @@ definition and the per-point queries are :mod:`stages.geometry.winding`."""
 from __future__ import annotations
 
 import numpy as np
-import trimesh
-from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from stages.geometry.raycast import intersector, sorted_hits
 from stages.geometry.winding import (
@@ -32,6 +28,12 @@ from stages.geometry.winding import (
     gwn,
     gwn_exact,
 )
+from stages.lazy import lazy
+
+trimesh = lazy("trimesh")
+ndimage = lazy("scipy.ndimage")
+sparse = lazy("scipy.sparse")
+csgraph = lazy("scipy.sparse.csgraph")
 
 
 def caps(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, list]:
@@ -58,8 +60,8 @@ def caps(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarra
     t = np.where(n > 0, b, a)
     reps = np.abs(n)
     s, t = np.repeat(s, reps), np.repeat(t, reps)
-    g = coo_matrix((np.ones(len(s)), (s, t)), shape=(nv, nv))
-    _, label = connected_components(g, directed=False)
+    g = sparse.coo_matrix((np.ones(len(s)), (s, t)), shape=(nv, nv))
+    _, label = csgraph.connected_components(g, directed=False)
     comp = label[s]
     verts = [np.asarray(vertices, np.float64)]
     cap_faces, cones = [], []

@@ -1,0 +1,45 @@
+"""Starting work fast: a command imports no geometry library it does not run (``stages.lazy``), and the
+process pool's workers fork from a server that imported them once, yet run in the driver's world as it is
+when they start (``pipeline.executors.local``). The speed itself is measured in ``bench/scale.py``."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from helpers import runner
+
+from pipeline.executors import local
+
+
+def test_the_cli_imports_no_geometry_library_until_a_stage_runs():
+    code = (
+        "import sys, pipeline.cli\n"
+        "real = lambda n: type(sys.modules.get(n)).__name__ == 'module'\n"
+        "print(real('trimesh'), 'networkx' in sys.modules, real('scipy.spatial'))\n"
+        "from stages.geometry.sphere import minimum_sphere\n"
+        "import numpy as np\n"
+        "minimum_sphere(np.random.default_rng(0).normal(size=(50, 3)))\n"  # first use loads scipy.spatial
+        "print(real('scipy.spatial'))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False", "False", "True"], out
+
+
+def test_pool_workers_fork_preloaded_with_the_drivers_environment(probe_preset, tmp_path, monkeypatch):
+    local.prestart()  # the fork server runs from here on (it may have been started by an earlier test)
+    server = local.context()
+    monkeypatch.setenv("VOLSURF_PROBE_ENV", "set after the server started")
+    monkeypatch.chdir(tmp_path)
+    r = runner(probe_preset(count=2, probe="report = true\nviews = 0"), tmp_path / "out", workers=1)
+    r.run(["ingest", "probe"])
+    reports = [row["warnings"][0] for row in r.current_rows("probe").values()]
+    assert len(reports) == 2
+    for text in reports:
+        fields = dict(kv.split("=", 1) for kv in text.removeprefix("UserWarning: ").split("|"))
+        assert fields["trimesh"] == "True", text  # imported before the asset: no asset pays for it
+        assert fields["env"] == "set after the server started", text
+        assert fields["cwd"] == str(tmp_path), text
+        assert int(fields["ppid"]) not in (os.getpid(), 1), text  # a child of the fork server, not of the driver
+    assert server.get_start_method() == "forkserver"
