@@ -187,6 +187,25 @@ def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
         assert np.array_equal(got["process"][a], got["ray"][a])
 
 
+@pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
+def test_rows_carry_the_task_warnings_and_stderr(cluster, probe_preset, tmp_path, actor):
+    preset = probe_preset(
+        count=3,
+        runner='executor = "ray"\n[runner.ray]\nactors = 1\n',
+        probe=f"warn = [0, 2]\nreject = [2]\nactor = {str(actor).lower()}\n",
+    )
+    r = runner(preset, tmp_path / "out", workers=2)
+    r.run(["ingest", "probe"])
+    rows = _by_index(r)
+    assert rows[0]["status"] == "ok" and rows[2]["status"] == "rejected"
+    for i in (0, 2):  # the stage's own warning, then its worker's stderr during that task only
+        assert rows[i]["warnings"] == [
+            f"UserWarning: probe warns about asset {i}",
+            f"stderr: probe stderr line of asset {i}",
+        ], rows[i]
+    assert rows[1]["warnings"] is None
+
+
 def _ray_workers_running(name: str) -> list[int]:
     pids = []
     for d in Path("/proc").iterdir():

@@ -15,7 +15,16 @@ import time
 from pathlib import Path
 
 from pipeline.errors import ClusterError
-from pipeline.executors.base import STDERR_TAIL, Outcome, Task, execute, preload, share_threads
+from pipeline.executors.base import (
+    STDERR_TAIL,
+    Outcome,
+    Task,
+    add_warnings,
+    execute,
+    preload,
+    share_threads,
+    stderr_warning,
+)
 from stages.base import Unavailable
 
 POLL_S = 0.2
@@ -158,7 +167,7 @@ def run_one(task: Task, memory_mb: int) -> Outcome:
                 resource.setrlimit(resource.RLIMIT_DATA, (cap, hard))
         _map_gpu()
         share_threads(math.ceil(float(ray_cpus())))
-        return execute(task)
+        out = execute(task)
     finally:
         try:
             resource.setrlimit(resource.RLIMIT_DATA, old)
@@ -166,6 +175,9 @@ def run_one(task: Task, memory_mb: int) -> Outcome:
             pass
         os.dup2(saved, 2)
         os.close(saved)
+    # what the task wrote to stderr lands in the row's warnings for every status, as on the process pool
+    out.warnings = add_warnings(out.warnings, stderr_warning(_tail(stderr_path)))
+    return out
 
 
 def node_check(stage_ref: str, cfg, token_path: str, token: str, run_preflight: bool) -> dict:
