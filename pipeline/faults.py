@@ -48,7 +48,11 @@ def output_fault(exc: BaseException, folder: Path, hint: str = "") -> OutputUnwr
     except OSError:
         pass
     if exc.errno == errno.EROFS:
-        return OutputUnwritable(f"cannot write {folder}: the file system is read-only; pass --out a writable folder")
+        return OutputUnwritable(
+            f"cannot write {folder}: the file system is read-only. Make it writable (or pass --out a writable "
+            "folder) and rerun: what is done is kept, no asset was charged an attempt, and the rerun closes "
+            "this run's record as failed"
+        )
     what = "the disk quota is used up" if exc.errno == errno.EDQUOT else "the disk is full"
     return OutputUnwritable(
         f"cannot write {folder}: {what}{free}. {hint or 'Free some space'} and rerun: "

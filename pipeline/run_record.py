@@ -1,5 +1,7 @@
 """The run record ``runs/<run_id>.json`` (and its log): opened when a run starts, closed with its status,
-written even on a full disk (a padded record keeps its blocks). A mixin of :class:`pipeline.runner.Runner`."""
+written even on a full disk (a padded record keeps its blocks). A record nothing could close (the output
+became read-only, the run was killed) is closed ``failed`` by the next run on the folder. A mixin of
+:class:`pipeline.runner.Runner`."""
 
 from __future__ import annotations
 
@@ -23,6 +25,11 @@ from pipeline.faults import (
 )
 from pipeline.recorded import CONFIG_FILE, record
 
+#: Why a run record was closed by a later run (its ``closed_because``).
+ORPHAN_NOTE = (
+    "the run ended without closing its record (its output became read-only, or it was killed); "
+    "closed by the next run on this folder"
+)
 #: Packages whose versions are recorded in every run's metadata.
 RECORDED_PACKAGES = (
     "numpy",
@@ -91,6 +98,25 @@ class RunRecord:
             log.setLevel(logging.INFO)
             self._log_handler = h
         self._write_run_info("running")
+        self._close_orphans()
+
+    def _close_orphans(self) -> None:
+        """Close as ``failed`` the records left at ``running`` by runs that are gone (no live lock): a run
+        whose output turned read-only could not close its own, nor could one killed with SIGKILL."""
+        live = set(mio.live_runs(self.root))
+        for path in sorted((self.root / "runs").glob("*.json")):
+            if path.stem == self.run_id or path.stem in live:
+                continue
+            try:
+                info = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            if info.get("status") != "running" or info.get("run_id") in live:
+                continue
+            info.update(status="failed", closed_by=self.run_id, closed_because=ORPHAN_NOTE)
+            data = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
+            mio.atomic_write_bytes(path, data + b" " * RUN_RECORD_RESERVE)
+            log.warning("run record %s was left at running; closed as failed", path.stem)
 
     def _write_run_info(self, status: str) -> None:
         info = {
@@ -134,7 +160,11 @@ class RunRecord:
                 raise
             log.error("run record %s could not be closed: %s", self.run_id, exc)
         finally:
-            mio.release_run(self._lock)
+            try:
+                mio.release_run(self._lock)
+            except OSError as exc:  # a read-only output keeps the lock: the next run sees its pid is gone
+                if output_fault(exc, self.root) is None:
+                    raise
             self._lock = None
             if self._log_handler is not None:
                 log.removeHandler(self._log_handler)

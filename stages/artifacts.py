@@ -56,6 +56,8 @@ SOURCE_DIR = "source"
 #: ingest: SHA-256 of each file of ``source/`` as ingest wrote it (JSON, name -> hex); render checks it.
 #: (Sorts after ``source/...``: artifacts are written in name order, the digests of what came before.)
 SOURCE_DIGESTS = "source_sha256.json"
+#: ingest: each kept file's name in the source -> its name in ``source/`` (render resolves references through it).
+SOURCE_NAMES = "source_names.json"
 #: watertight: the closed mesh the labels are measured on.
 WATERTIGHT_ARTIFACT = "watertight.npz"
 #: sfm: the recovered cameras; also the name of a photo scene's own cameras file.

@@ -13,6 +13,10 @@ Artifacts per asset:
   the bytes this stage read and parsed, never a link: an edit of the source
   after ingest cannot change what render sees. Two names that sanitize alike
   get a ``~N`` suffix (and a warning), never one file over the other.
+* ``source_sha256.json`` — each kept file's SHA-256 (render checks the copy against it).
+* ``source_names.json`` — each kept file's name in the source (relative, as the mesh and its MTL refer
+  to it) -> its name in ``source/``: render resolves every reference through it, so a renamed file
+  (``~N``, percent-encoded) is still the one drawn.
 
 The source boundary (see :mod:`stages.sources`) holds here too: a mesh is
 parsed with a resolver that hands out only the sidecar files enumeration
@@ -228,6 +232,15 @@ class _Reader:
         self.data[rel] = data
         return data
 
+    def staged(self, rel: str) -> bytes | None:
+        """The checked bytes of ``rel`` for a converter's staging folder; None for a texture left out."""
+        try:
+            return self(self.root / rel)
+        except FileNotFoundError:
+            if rel in self.dropped:
+                return None
+            raise
+
     def keep(self, out: Path, rel: str, name: str) -> None:
         """Write the kept copy of ``rel`` as ``source/<name>``: the bytes parsed, else a checked read now."""
         data = self.data.pop(rel, None)
@@ -299,8 +312,9 @@ def npz_writer(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | Non
 load_mesh_npz = art.read_mesh
 
 
-def _convert(root: Path, spec: dict, cfg: IngestConfig, cols: dict) -> bytes:
-    """The item's file converted to GLB (a child process, capped; see :mod:`stages.convert`)."""
+def _convert(root: Path, spec: dict, cfg: IngestConfig, cols: dict, read) -> bytes:
+    """The item's file converted to GLB (a child process, capped; see :mod:`stages.convert`), its files
+    staged through ``read`` (the checked reader: the converter never opens a source file itself)."""
     want = spec["convert"]
     found = convert.converter_for(Path(spec["path"]).suffix.lower())
     cols["converted_from"] = Path(spec["path"]).suffix.lower().lstrip(".")
@@ -312,7 +326,7 @@ def _convert(root: Path, spec: dict, cfg: IngestConfig, cols: dict) -> bytes:
         )
     try:
         glb, report = convert.convert(
-            root, [spec["path"], *spec["sidecars"]], found[0], cfg.convert_timeout_s, cfg.convert_memory_mb
+            root, [spec["path"], *spec["sidecars"]], found[0], cfg.convert_timeout_s, cfg.convert_memory_mb, read
         )
     except StageFailure as exc:
         exc.columns = {**cols, **exc.columns}
@@ -370,7 +384,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         reader = _Reader(root, spec, cfg, warnings)
         allowed, glb, tmp, parse_with = [root / p for p in spec["sidecars"]], None, None, reader
         if spec.get("convert"):  # parse the GLB the converter made, with no sidecar (its images are inside)
-            glb, allowed = _convert(root, spec, cfg, cols), []
+            glb, allowed = _convert(root, spec, cfg, cols, reader.staged), []
             tmp = tempfile.TemporaryDirectory(prefix="volsurf-converted-")
             path = Path(tmp.name) / "converted.glb"
             path.write_bytes(glb)  # not an artifact: the converter's GLB, in a temporary folder
@@ -419,6 +433,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             if len(files) > 1
             else os.path.dirname(spec["path"])
         )
+        names: dict[str, str] = {}  # the name a file has in the source (and in the files that refer to it) -> kept
         for rel in files:
             if rel in reader.dropped:
                 continue  # a texture left out is not kept either: render must not decode it
@@ -427,6 +442,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             if name != wanted:
                 warnings.append(f"{shown_name(rel)} is kept as {shown_name(name)}: its sanitized name was taken")
             artifacts[name] = art.writer(reader.keep, rel, name[len(SOURCE_DIR) + 1 :])
+            names[os.path.relpath(rel, base or ".")] = name[len(SOURCE_DIR) + 1 :]  # as the files name it
             if rel == spec["path"]:
                 cols["source_file"] = name[len(SOURCE_DIR) + 1 :]
         if spec.get("convert"):  # render reads the GLB; the original stays beside it
@@ -436,6 +452,7 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
             reader.digests[name[len(SOURCE_DIR) + 1 :]] = hashlib.sha256(glb).hexdigest()
         kept = [n[len(SOURCE_DIR) + 1 :] for n in artifacts if n.startswith(SOURCE_DIR + "/")]
         artifacts[art.SOURCE_DIGESTS] = art.writer(reader.write_digests, kept)
+        artifacts[art.SOURCE_NAMES] = art.writer(art.write_json, names)  # render resolves references through it
     up = resolve_up(spec, cfg)
     R = UP_ROTATIONS[up]
     cols["up_axis"], cols["up_rotation"] = up, R.ravel().tolist()

@@ -20,6 +20,8 @@ SEGMENTS = art.SEGMENTS_FILE
 SUFFIXES = (".png", ".jpg", ".jpeg")  # stages.sources.PHOTO_SUFFIXES
 CAMERAS_FILE = art.CAMERAS_FILE
 PROMPT_FILE = art.PROMPT_FILE
+#: Reason code of an asset whose kept source copy was changed after ingest wrote it.
+SOURCE_COPY_CHANGED = "source_copy_changed"
 
 
 def photo_domain(domain) -> bool:
@@ -34,6 +36,26 @@ def is_photo(inp) -> bool:
 def scene_dir(inp) -> Path:
     """The ingest stage's copy of the photo scene."""
     return inp.path("ingest", SOURCE_DIR)
+
+
+def check_copy(inp) -> Path:
+    """The ingest stage's copy of the asset's source (``source/``), its files checked against ingest's
+    ``source_sha256.json`` (datasets ingested before the digests were recorded have none).
+
+    Raises
+    ------
+    StageFailure
+      ``source_copy_changed``: a file is missing or was changed after ingest wrote it.
+    """
+    from stages.base import StageFailure
+
+    folder, digests = scene_dir(inp), inp.path("ingest", art.SOURCE_DIGESTS)
+    if digests.exists():
+        try:
+            art.check_source_copy(folder, digests)
+        except art.CopyChanged as exc:
+            raise StageFailure(SOURCE_COPY_CHANGED, str(exc)) from exc
+    return folder
 
 
 def _stems(folder: Path) -> dict[str, Path]:

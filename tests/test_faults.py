@@ -135,6 +135,56 @@ def test_read_only_output_is_a_plain_message_and_a_rerun_is_clean(tmpfs, tmp_pat
     assert rows(tmpfs) == before
 
 
+def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tmpfs, tmp_path):
+    """The output becomes read-only once the first asset is placed: the worker's next write (or the
+    runner's rename or flush) gets EROFS; the run stops with the plain message, no asset gets a row for
+    it, and the record it could not close is closed ``failed`` by the rerun, whose rows are a clean run's."""
+    src = meshes(tmp_path / "src", 8)
+    clean = tmp_path / "clean"
+    assert ingest(src, clean).returncode == 0
+    remount(tmpfs, "size=64m")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = ["ingest", "--domain", "generic", "--source", str(src), "--out", str(tmpfs), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *cmd], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    art = tmpfs / "generic" / "artifacts" / "ingest"
+    stacked = False
+    try:
+        placed = lambda: art.is_dir() and any(not p.name.startswith(".") for p in art.iterdir())  # noqa: E731
+        _wait_for(lambda: proc.poll() is not None or placed(), 240, "a first placed asset")
+        assert proc.poll() is None, proc.communicate()
+        # a read-only mount over the output: every write from now on gets EROFS (a plain remount,ro is
+        # refused while the run holds its log open, so the same tree is mounted again, read-only, on top)
+        subprocess.run(["mount", "--bind", str(tmpfs), str(tmpfs)], check=True)
+        stacked = True
+        subprocess.run(["mount", "-o", "remount,bind,ro", str(tmpfs)], check=True)
+        stdout, stderr = proc.communicate(timeout=STOP_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if stacked:
+            subprocess.run(["umount", str(tmpfs)], check=True)  # the top mount: writable again
+    terminal = stdout + stderr
+    assert proc.returncode == 2, terminal
+    assert "Traceback" not in terminal, terminal
+    assert "read-only" in terminal and str(tmpfs) in terminal and "no asset was charged" in terminal, terminal
+    got = rows(tmpfs)
+    assert 0 < len(got) < len(rows(clean)), got  # stopped mid-run
+    assert set(got.items()) <= set(rows(clean).items())  # only finished assets, no failed row
+    log = next((tmpfs / "generic" / "runs").glob("*.log")).read_text()
+    assert "stopped" in log and "Read-only file system" in log, log
+    (stuck,) = run_records(tmpfs)
+    assert stuck["status"] == "running"  # nothing could close it on a read-only output
+    assert ingest(src, tmpfs).returncode == 0
+    assert rows(tmpfs) == rows(clean)
+    parts = sorted((tmpfs / "generic" / "manifests" / "ingest").glob("part-*.parquet"))
+    assert {r["attempts"] for p in parts for r in pq.read_table(p).to_pylist()} == {1}  # no attempt charged
+    first, second = run_records(tmpfs)
+    assert (first["run_id"], first["status"], first["closed_by"]) == (stuck["run_id"], "failed", second["run_id"])
+    assert second["status"] == "finished"
+
+
 def _wait_for(cond, timeout: float, what: str):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:

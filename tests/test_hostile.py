@@ -22,6 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -695,3 +696,127 @@ def test_render_reads_only_the_kept_copy_and_checks_its_hash(world, tmp_path):
     png(out / "source" / "t.png", (0, 0, 255))  # the copy edited after ingest
     with pytest.raises(StageFailure, match=r"t\.png was changed after ingest"):
         load_pieces(inp)
+
+
+def _two_boxes(mtl: str) -> str:
+    """Two unit boxes side by side along x (the second at x = 2..3), drawn with materials ``m`` and ``n``."""
+    out = [f"mtllib {mtl}"]
+    for dx in (0, 2):
+        out += [f"v {x + dx} {y} {z}" for x, y, z in [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]]
+        out += [f"v {x + dx} {y} {z}" for x, y, z in [(0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]]
+    out += ["vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1"]
+    faces = [f for f in BOX.splitlines() if f.startswith("f ")]
+    for k, mat in enumerate(("m", "n")):
+        out.append(f"usemtl {mat}")
+        for f in faces:
+            idx = [c.split("/") for c in f.split()[1:]]
+            out.append("f " + " ".join(f"{int(v) + 8 * k}/{t}" for v, t in idx))
+    return "\n".join(out) + "\n"
+
+
+#: Least margin by which a texture's own channel beats the other one where its box is drawn (0-255 levels).
+COLOUR_MARGIN = 60
+
+
+def test_textures_kept_under_a_suffix_are_drawn_from_their_own_files(world, tmp_path):
+    """``a\\b.png`` and ``a%5Cb.png`` sanitize alike: one is kept as ``~2``; render draws each box with its own."""
+    from stages import artifacts as art
+    from stages.base import AssetInput
+    from stages.geometry import cameras
+    from stages.render import load_pieces
+    from stages.render.renderer import Renderer
+
+    s = world.src
+    png(s / "a%5Cb.png", (20, 220, 20))  # green: material m, the left box
+    png(s / "a\\b.png", (220, 20, 20))  # red: material n, the right box
+    (s / "two.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd a%5Cb.png\nnewmtl n\nKd 1 1 1\nmap_Kd a\\b.png\n")
+    (s / "two.obj").write_text(_two_boxes("two.mtl"))
+    item = scanned(s)["two.obj"]
+    outcome, out = ingest_in_worker(item, tmp_path)
+    assert outcome.status == "ok" and outcome.columns["has_texture"], outcome
+    assert any("sanitized name was taken" in w for w in outcome.warnings)
+    names = art.read_json(out / art.SOURCE_NAMES)
+    assert sorted(names) == ["a%5Cb.png", "a\\b.png", "two.mtl", "two.obj"]
+    assert len(set(names.values())) == 4 and any("~2" in v for v in names.values()), names
+    inp = AssetInput(item.asset_id, rows={"ingest": {**item.columns, **outcome.columns}}, artifact_dirs={"ingest": out})
+    pieces = load_pieces(inp)
+    assert [p[2]["kind"] for p in pieces] == ["image", "image"]
+    light = dict(azimuth=[], elevation=[], intensity=[], ambient=1.0, diffuse=0.0, specular=0.0, specular_power=1.0)
+    w, h, fov = 160, 120, 40.0
+    r = Renderer(pieces, light, w, h)
+    try:
+        pos, focal = np.array([1.5, -6.0, 0.5]), np.array([1.5, 0.5, 0.5])
+        c2w = cameras.look_at(pos, focal, np.array([0.0, 0.0, 1.0]))
+        cam = dict(position=pos, focal=focal, c2w=c2w, fov_deg=fov, distance=6.5, shift=(0, 0))
+        rgb, mask, _ = r.render(cam, extent=4.0)
+    finally:
+        r.close()
+    K = cameras.intrinsics(w, h, fov)
+    for centre, (own, other) in (((0.5, 0.0, 0.5), (1, 0)), ((2.5, 0.0, 0.5), (0, 1))):  # front faces (y = 0)
+        p = c2w[:3, :3].T @ (np.asarray(centre) - pos)
+        u, v = (K @ p)[:2] / p[2]
+        px = rgb[int(round(v)), int(round(u))].astype(int)
+        assert mask[int(round(v)), int(round(u))], centre
+        assert px[own] - px[other] > COLOUR_MARGIN, (centre, px.tolist())
+
+
+def test_a_converted_file_swapped_for_a_link_after_the_scan_is_source_changed(world, tmp_path):
+    """The converter reads only the staging copy the checked reader made, never the source path."""
+    import shutil
+
+    from stages import convert
+
+    found = convert.converter_for(".dae")
+    if found is None or shutil.which("assimp") is None:
+        pytest.skip(f"no Collada converter here: {convert.CONVERTERS[0].install}")
+    s = world.src
+    (s / "box.obj").write_text(obj(tag="converted"))
+    for name, where in (("box.dae", s), ("outside.dae", world.secret)):
+        subprocess.run(["assimp", "export", str(s / "box.obj"), str(where / name)], check=True, capture_output=True)
+    (s / "box.obj").unlink()
+    (s / "kept.dae").write_bytes((s / "box.dae").read_bytes())
+    items = scanned(s)
+    outcome, _ = ingest_in_worker(items["kept.dae"], tmp_path)
+    assert (outcome.status, outcome.columns["converter"].split()[0]) == ("ok", found[0].name), outcome
+    (s / "box.dae").unlink()
+    (s / "box.dae").symlink_to(world.secret / "outside.dae")
+    outcome, out = ingest_in_worker(items["box.dae"], tmp_path)
+    assert (outcome.status, outcome.reason) == ("failed", "source_changed"), outcome
+    assert not out.exists() or not any(p.is_file() for p in out.rglob("*"))
+
+
+def test_adopted_photos_are_read_from_the_checked_copy(world, tmp_path):
+    """A photo scene's photos, masks and cameras become views from ingest's copy, checked against its hashes."""
+    import trimesh
+    from PIL import Image
+
+    from stages import artifacts as art
+    from stages.base import AssetInput, StageFailure
+    from stages.geometry import cameras
+    from stages.render import RenderConfig, adopt_photos
+
+    scene = world.src / "pasta"
+    (scene / "images").mkdir(parents=True)
+    (scene / "masks").mkdir()
+    trimesh.creation.box().export(scene / "mesh.obj")
+    cams = {}
+    for i in range(3):
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[12:36, 16:48] = (200, 120, 60)
+        Image.fromarray(img).save(scene / "images" / f"p{i}.png")
+        Image.fromarray((img[..., 0] > 0).astype(np.uint8) * 255).save(scene / "masks" / f"p{i}.png")
+        pos = 3.0 * cameras.direction(120.0 * i, 20.0)
+        c2w = cameras.look_at(pos, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        cams[f"p{i}.png"] = {"K": cameras.intrinsics(64, 48, 30.0).ravel().tolist(), "c2w": c2w.ravel().tolist()}
+    (scene / "cameras.json").write_text(json.dumps(cams))
+    item = scanned(world.src)["pasta"]
+    outcome, out = ingest_in_worker(item, tmp_path)
+    assert (outcome.status, outcome.columns["photos"]) == ("ok", 3), outcome
+    rows = {"ingest": {**item.columns, **outcome.columns}, "normalize": {"center": [0.0, 0.0, 0.0], "scale": 1.0}}
+    inp = AssetInput(item.asset_id, rows=rows, artifact_dirs={"ingest": out})
+    assert len(adopt_photos(inp, RenderConfig()).tables["views"]) == 3
+    copy = out / art.SOURCE_DIR / "images" / "p1.png"
+    Image.fromarray(np.full((48, 64, 3), 255, np.uint8)).save(copy)  # the copy edited after ingest
+    with pytest.raises(StageFailure, match=r"images/p1\.png was changed after ingest") as err:
+        adopt_photos(inp, RenderConfig())
+    assert err.value.reason == "source_copy_changed"

@@ -99,6 +99,7 @@ def test_shared_meshes_one_row_per_file(shared_meshes, tmp_path):
         "source/texture_map.png",
         "source/textured_simple_reoriented.mtl",
         "source/textured_simple_reoriented.obj",
+        "source_names.json",
         "source_sha256.json",
     ]
     assert banana["file_bytes"] > 4_000_000

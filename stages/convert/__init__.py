@@ -220,11 +220,16 @@ def _child_setup(memory_mb: int) -> Callable[[], None]:
     return setup
 
 
-def convert(root: Path, files: list[str], converter: Converter, timeout_s: float, memory_mb: int) -> tuple[bytes, dict]:
+def convert(
+    root: Path, files: list[str], converter: Converter, timeout_s: float, memory_mb: int, read=None
+) -> tuple[bytes, dict]:
     """Convert ``files[0]`` (relative to ``root``; ``files[1:]`` its allowed sidecars) to GLB bytes.
 
-    The files are copied into a fresh staging folder with their relative layout, so the converter
-    can resolve the names the file holds against them and against nothing else.
+    The files are written into a fresh staging folder with their relative layout, so the converter
+    can resolve the names the file holds against them and against nothing else. Their bytes come from
+    ``read(rel) -> bytes | None`` (ingest passes its checked reader: a file changed or swapped for a
+    link since the scan raises ``source_changed`` before the converter starts; None leaves a file out,
+    a texture over the pixel budget); default: plain reads, for files made by hand.
 
     Returns
     -------
@@ -243,9 +248,12 @@ def convert(root: Path, files: list[str], converter: Converter, timeout_s: float
         base = os.path.commonpath([os.path.dirname(f) or "." for f in files]) if len(files) > 1 else ""
         base = "" if base == "." else base
         for rel in files:
+            data = (root / rel).read_bytes() if read is None else read(rel)
+            if data is None:
+                continue
             dst = stage / os.path.relpath(rel, base or ".")
             dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(root / rel, dst, follow_symlinks=True)  # the scan resolved it inside the root
+            dst.write_bytes(data)  # not an artifact: the converter's private copy, in a temporary folder
         src = stage / os.path.relpath(files[0], base or ".")
         out = Path(tmp) / "out.glb"
         cmd = converter.command(str(src), str(out), str(stage))

@@ -33,8 +33,9 @@ import numpy as np
 import pyarrow as pa
 
 from stages import artifacts as art
-from stages.base import ConfigValueError, Rejected, Stage, StageFailure, StageResult, check_config, option
+from stages.base import ConfigValueError, Rejected, Stage, StageResult, check_config, option
 from stages.geometry import cameras
+from stages.photos import check_copy
 from stages.render import exposure as expo
 from stages.render.adopt import FRAME_MESH, FRAME_SFM, adopt_photos
 from stages.render.renderer import (
@@ -318,15 +319,12 @@ def load_pieces(inp) -> list:
     ing = inp.rows["ingest"]
     src_dir = inp.path("ingest", art.SOURCE_DIR)
     if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
-        digests = inp.path("ingest", art.SOURCE_DIGESTS)
-        if digests.exists():  # datasets ingested before the digests were recorded have none
-            try:
-                art.check_source_copy(src_dir, digests)
-            except art.CopyChanged as exc:
-                raise StageFailure("source_copy_changed", str(exc)) from exc
+        check_copy(inp)  # source_copy_changed when a kept file is not the one ingest wrote
         main = src_dir / (ing.get("source_file") or Path(ing["source_path"]).name)
+        names = inp.path("ingest", art.SOURCE_NAMES)  # references resolved through it (renamed copies)
+        names = art.read_json(names) if names.is_file() else None  # ingested before it was recorded: by name
         R = up_rotation(ing)  # the source file is in its own frame; ingest measured it +z up
-        return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in pieces_from_source(main, src_dir)]
+        return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in pieces_from_source(main, src_dir, names)]
     import trimesh
 
     v, f = art.read_mesh(inp.artifact("ingest", art.MESH_ARTIFACT))

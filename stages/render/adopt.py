@@ -8,7 +8,7 @@ import numpy as np
 from stages import artifacts as art
 from stages.base import Rejected, StageResult
 from stages.geometry import cameras
-from stages.photos import adopt_view, has_cameras, scene_dir, view_masks
+from stages.photos import adopt_view, check_copy, has_cameras, view_masks
 from stages.render.renderer import up_rotation
 from stages.render.views import mask_qa, view_flags
 
@@ -23,8 +23,9 @@ def adopt_photos(inp, cfg) -> StageResult:
     ``cameras.json`` are moved into the ground-truth mesh's normalized frame
     (position (p - center) * scale; K unchanged); cameras the sfm stage
     recovered are already in the scene's views frame (``stages.sfm``).
-    Images without a camera (not registered by SfM) are left out."""
-    src = scene_dir(inp)
+    Images without a camera (not registered by SfM) are left out. The photos, masks and cameras are
+    read from ingest's copy of the scene, checked first against its hashes (``source_copy_changed``)."""
+    src = check_copy(inp)
     norm = inp.rows["normalize"]
     c, s = np.asarray(norm["center"], float), float(norm["scale"])
     R = up_rotation(inp.rows["ingest"])

@@ -10,6 +10,7 @@ background) and depth is the distance along the optical axis (0 = background).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -26,16 +27,37 @@ INSTALL_HINT = (
 NEUTRAL_COLOR = (0.7, 0.7, 0.7)
 
 
-def pieces_from_source(path: Path, folder: Path | None = None):
+def _load_renamed(path: Path, folder: Path, names: dict):
+    """``load_contained`` of the copy ``path`` in ``folder`` with every reference resolved through ``names``
+    (source name -> kept name, ingest's ``source_names.json``): the parser sees the files under the names
+    the source gave them, each read from the file kept for it, never looked up by the raw name."""
+    folder = os.path.abspath(folder)
+    kept = {os.path.normpath(os.path.join(folder, k)): os.path.join(folder, v) for k, v in names.items()}
+    main = os.path.abspath(path)
+    as_named = {v: k for k, v in kept.items()}.get(main, main)  # a converted GLB is kept under its own name
+    kept.setdefault(as_named, main)
+
+    def read(p) -> bytes:
+        with open(kept[os.path.normpath(os.path.abspath(p))], "rb") as fh:
+            return fh.read()
+
+    return load_contained(Path(as_named), list(kept), reader=read)
+
+
+def pieces_from_source(path: Path, folder: Path | None = None, names: dict | None = None):
     """(vertices, faces, material dict) per textured geometry of a source file.
 
     The parser reads only files inside ``folder`` (the asset's copy of its
-    source; default: the file's own folder).
+    source; default: the file's own folder). ``names`` (source name -> name in ``folder``, ingest's
+    ``source_names.json``) resolves every reference the files hold; without it, by the names in ``folder``.
     """
     folder = Path(path).parent if folder is None else Path(folder)
     import trimesh
 
-    scene, _ = load_contained(path, [p for p in folder.rglob("*") if p.is_file() and not p.is_symlink()])
+    if names is None:
+        scene, _ = load_contained(path, [p for p in folder.rglob("*") if p.is_file() and not p.is_symlink()])
+    else:
+        scene, _ = _load_renamed(Path(path), folder, names)
     out = []
     for g in scene.dump(concatenate=False):
         if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
