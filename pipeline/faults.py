@@ -12,13 +12,14 @@
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import signal
 import threading
 from pathlib import Path
 
 from pipeline.errors import OutputUnwritable
-from pipeline.executors.base import OUTPUT_FULL, OUTPUT_READ_ONLY
+from pipeline.executors.base import OUTPUT_DENIED, OUTPUT_FULL, OUTPUT_READ_ONLY
 
 
 class Terminated(KeyboardInterrupt):
@@ -32,21 +33,40 @@ class Terminated(KeyboardInterrupt):
 SIGTERM_STATE: dict = {"filing": False}
 #: errno of a write that fails because the output is full or read-only (the run stops; no asset is charged).
 OUTPUT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
-#: Outcome reasons of a worker's write that hit a full or read-only output, and their errno.
-OUTPUT_REASONS = {OUTPUT_FULL: errno.ENOSPC, OUTPUT_READ_ONLY: errno.EROFS}
+#: errno of a write the output's permissions refuse (EACCES, EPERM): an output fault only for a file inside
+#: the output folder (the same errno on a source file is that asset's own failure).
+DENIED_ERRNOS = {errno.EACCES, errno.EPERM}
+#: Outcome reasons of a worker's write that hit a full, read-only or unwritable output, and their errno.
+OUTPUT_REASONS = {OUTPUT_FULL: errno.ENOSPC, OUTPUT_READ_ONLY: errno.EROFS, OUTPUT_DENIED: errno.EACCES}
 #: Spaces after the JSON of a run record, so it can be closed in place when the disk has no block left.
 RUN_RECORD_RESERVE = 4096
 
 
-def output_fault(exc: BaseException, folder: Path, hint: str = "") -> OutputUnwritable | None:
-    """The plain error of a write that failed for lack of space or a read-only output, or None."""
-    if not isinstance(exc, OSError) or exc.errno not in OUTPUT_ERRNOS:
+def is_output_fault(exc: BaseException, root: Path) -> bool:
+    """Whether ``exc`` is a write the output refused: full, read-only, or denied on a file inside ``root``."""
+    if not isinstance(exc, OSError):
+        return False
+    if exc.errno in DENIED_ERRNOS:
+        name = exc.filename if isinstance(exc.filename, str) else None
+        return name is not None and os.path.abspath(name).startswith(os.path.abspath(root) + os.sep)
+    return exc.errno in OUTPUT_ERRNOS
+
+
+def output_fault(exc: BaseException, folder: Path, hint: str = "", root: Path | None = None) -> OutputUnwritable | None:
+    """The plain error of a write that failed for lack of space, a read-only output or the output's
+    permissions (a file inside ``root``, default ``folder``), or None."""
+    if not is_output_fault(exc, folder if root is None else root):
         return None
     free = ""
     try:
         free = f"; {shutil.disk_usage(folder).free / 1e6:.1f} MB free there"
     except OSError:
         pass
+    if exc.errno in DENIED_ERRNOS:
+        return OutputUnwritable(
+            f"cannot write {folder}: permission denied ({exc.filename}). Make it writable by this user (or "
+            "pass --out a folder you can write) and rerun: what is done is kept and no asset was charged an attempt"
+        )
     if exc.errno == errno.EROFS:
         return OutputUnwritable(
             f"cannot write {folder}: the file system is read-only. Make it writable (or pass --out a writable "

@@ -115,7 +115,11 @@ class RunRecord:
                 continue
             info.update(status="failed", closed_by=self.run_id, closed_because=ORPHAN_NOTE)
             data = (json.dumps(info, indent=2, sort_keys=True, default=str) + "\n").encode()
-            mio.atomic_write_bytes(path, data + b" " * RUN_RECORD_RESERVE)
+            try:
+                mio.atomic_write_bytes(path, data + b" " * RUN_RECORD_RESERVE)
+            except OSError as exc:  # a full disk: this run goes on, a later one closes it
+                log.warning("run record %s was left at running and cannot be closed now: %s", path.stem, exc)
+                continue
             log.warning("run record %s was left at running; closed as failed", path.stem)
 
     def _write_run_info(self, status: str) -> None:

@@ -35,6 +35,7 @@ from pipeline.faults import (  # noqa: F401  (Terminated: re-exported for the CL
     SIGTERM_STATE,
     Terminated,
     catch_sigterm,
+    is_output_fault,
     output_fault,
 )
 from pipeline.plan import FailFast, Plan, RunOptions, StageCounts, expected_cost
@@ -204,13 +205,14 @@ class Runner(RunRecord, RowWriter, Dataset):
                 item, tmp = plan.todo[outcome.task_id], plan.tmps[outcome.task_id]
                 if outcome.reason in OUTPUT_REASONS:  # the worker could not write: stop, charge nothing
                     shutil.rmtree(tmp, ignore_errors=True)
-                    raise self._full(stage, OSError(OUTPUT_REASONS[outcome.reason], outcome.error), plan, res)
+                    exc = OSError(OUTPUT_REASONS[outcome.reason], outcome.error, str(tmp))
+                    raise self._full(stage, exc, plan, res)
                 SIGTERM_STATE["filing"] = True  # a SIGTERM now waits until the placed asset's row is buffered
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
                     shutil.rmtree(tmp, ignore_errors=True)
-                    if exc.errno in OUTPUT_ERRNOS:
+                    if is_output_fault(exc, self.root):
                         raise self._full(stage, exc, plan, res) from None
                     outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
                 finally:
@@ -265,7 +267,7 @@ class Runner(RunRecord, RowWriter, Dataset):
             else ""
         )
         log.error("stage %s stopped: %s", stage, exc)
-        return output_fault(exc, self.artifact_root(stage), hint) or OutputUnwritable(str(exc))
+        return output_fault(exc, self.artifact_root(stage), hint, self.root) or OutputUnwritable(str(exc))
 
     def _safe_flush(self, stage: str, rows: list[dict], extra: dict, plan: Plan, res: StageCounts) -> None:
         """:meth:`_flush`, a full or read-only disk raised as :class:`OutputUnwritable` (the rows not
@@ -273,7 +275,7 @@ class Runner(RunRecord, RowWriter, Dataset):
         try:
             self._flush(stage, rows, extra)
         except OSError as exc:
-            if exc.errno not in OUTPUT_ERRNOS:
+            if not is_output_fault(exc, self.root):
                 raise
             rows.clear()
             raise self._full(stage, exc, plan, res) from None

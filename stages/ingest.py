@@ -233,7 +233,10 @@ class _Reader:
         return data
 
     def staged(self, rel: str) -> bytes | None:
-        """The checked bytes of ``rel`` for a converter's staging folder; None for a texture left out."""
+        """The checked bytes of ``rel`` for a converter's staging folder; None for a texture left out.
+        (Not kept in memory: the kept copy is a second checked read of the same file.)"""
+        if os.path.splitext(rel)[1].lower() not in self.images:
+            return self.raw(rel)
         try:
             return self(self.root / rel)
         except FileNotFoundError:

@@ -185,6 +185,65 @@ def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tm
     assert second["status"] == "finished"
 
 
+#: The user the permission test runs the CLI as (nobody), whom chmod stops as it does not stop root.
+OTHER_UID = 65534
+
+
+def test_output_made_unwritable_mid_run_closes_the_record_failed(tmp_path):
+    """chmod takes the write permission away once the first asset is placed (EACCES, as a user other
+    than root sees it): the run stops with a plain message, its record is closed ``failed`` and no asset
+    is charged; the rerun, writable again, gives a clean run's rows."""
+    import shutil
+    import tempfile
+
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        pytest.skip("needs root and setpriv (to run the CLI as a user whom chmod stops; root ignores it)")
+    src = meshes(tmp_path / "src", 8)
+    clean = tmp_path / "clean"
+    assert ingest(src, clean).returncode == 0
+    base = Path(tempfile.mkdtemp(prefix="volsurf-denied-", dir="/tmp"))  # pytest's tmp_path is root's alone
+    try:
+        base.chmod(0o755)
+        shutil.copytree(src, base / "src")
+        out = base / "out"
+        out.mkdir()
+        os.chown(out, OTHER_UID, OTHER_UID)
+        env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(out), "PYTHONDONTWRITEBYTECODE": "1"}
+        cmd = [
+            *("setpriv", f"--reuid={OTHER_UID}", f"--regid={OTHER_UID}", "--clear-groups"),
+            *(sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "generic", "--workers", "1", "--quiet"),
+            *("--source", str(base / "src"), "--out", str(out)),
+        ]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        art = out / "generic" / "artifacts" / "ingest"
+        try:
+            placed = lambda: art.is_dir() and any(not p.name.startswith(".") for p in art.iterdir())  # noqa: E731
+            _wait_for(lambda: proc.poll() is not None or placed(), 240, "a first placed asset")
+            assert proc.poll() is None, proc.communicate()
+            art.chmod(0o555)
+            stdout, stderr = proc.communicate(timeout=STOP_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            art.chmod(0o755)
+        terminal = stdout + stderr
+        assert proc.returncode == 2, terminal
+        assert "Traceback" not in terminal, terminal
+        assert "permission denied" in terminal and str(art) in terminal and "no asset was charged" in terminal
+        got = rows(out)
+        assert 0 < len(got) < len(rows(clean)), got  # stopped mid-run
+        assert set(got.items()) <= set(rows(clean).items())  # only finished assets, no failed row
+        (record,) = run_records(out)
+        assert record["status"] == "failed" and record["ended_at"], record
+        rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert rerun.returncode == 0, rerun.stderr
+        assert rows(out) == rows(clean)
+        parts = sorted((out / "generic" / "manifests" / "ingest").glob("part-*.parquet"))
+        assert {r["attempts"] for p in parts for r in pq.read_table(p).to_pylist()} == {1}  # none charged
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
 def _wait_for(cond, timeout: float, what: str):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:

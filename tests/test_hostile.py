@@ -182,11 +182,17 @@ def test_sidecar_references_escaping_the_root_are_dropped(world):
         row = rows[name]
         assert row["status"] == "ok" and row["has_texture"] is False, row
         assert any("outside the source root" in w for w in row["warnings"]), row["warnings"]
-    assert artifact_names(world, rows["deep/er/up.obj"]) == ["mesh.npz", "source/up.obj", "source_sha256.json"]
+    assert artifact_names(world, rows["deep/er/up.obj"]) == [
+        "mesh.npz",
+        "source/up.obj",
+        "source_names.json",
+        "source_sha256.json",
+    ]
     assert artifact_names(world, rows["tex_up.obj"]) == [
         "mesh.npz",
         "source/inside.mtl",
         "source/tex_up.obj",
+        "source_names.json",
         "source_sha256.json",
     ]
     assert not (world.tmp / "victim").exists()
@@ -213,6 +219,7 @@ def test_absolute_references(world):
         "source/abs_in.obj",
         "source/good.mtl",
         "source/good.png",
+        "source_names.json",
         "source_sha256.json",
     ]
 
@@ -820,3 +827,21 @@ def test_adopted_photos_are_read_from_the_checked_copy(world, tmp_path):
     with pytest.raises(StageFailure, match=r"images/p1\.png was changed after ingest") as err:
         adopt_photos(inp, RenderConfig())
     assert err.value.reason == "source_copy_changed"
+
+
+def test_a_device_node_is_a_counted_skip(world):
+    import stat
+
+    from stages.sources import scan_folder
+    from stages.sources.census import Census
+
+    s = world.src
+    (s / "box.obj").write_text(obj(tag="beside a device"))
+    try:
+        os.mknod(s / "null.obj", stat.S_IFCHR | 0o600, os.makedev(1, 3))  # /dev/null's numbers, named like a mesh
+    except PermissionError as exc:
+        pytest.skip(f"cannot make a device node here (needs root, as in CI): {exc}")
+    census = Census()
+    items = scan_folder(s, census=census)
+    assert [i.columns["source_path"] for i in items] == ["box.obj"]
+    assert census.counts["skipped:device"] == 1, census.to_dict()

@@ -80,8 +80,11 @@ def _peak_rss_mb() -> float | None:
 
 #: Reasons of a task that could not write because the output is full or read-only: the runner stops the
 #: run on them and records no row (the asset is not charged an attempt).
-OUTPUT_FULL, OUTPUT_READ_ONLY = "output_full", "output_read_only"
+OUTPUT_FULL, OUTPUT_READ_ONLY, OUTPUT_DENIED = "output_full", "output_read_only", "output_denied"
 _OUTPUT_ERRNOS = {errno.ENOSPC: OUTPUT_FULL, errno.EDQUOT: OUTPUT_FULL, errno.EROFS: OUTPUT_READ_ONLY}
+#: errno of a write refused by permissions: the output's fault only while artifacts are written (a stage
+#: reading an unreadable source file gets the same errno, and that is the asset's own failed row).
+_DENIED_ERRNOS = {errno.EACCES: OUTPUT_DENIED, errno.EPERM: OUTPUT_DENIED}
 
 
 def execute(task: Task) -> Outcome:
@@ -94,10 +97,11 @@ def execute(task: Task) -> Outcome:
     caught = warnings.catch_warnings(record=True)
     seen = caught.__enter__()
     warnings.simplefilter("always")
+    writing = False
     try:
         stage = resolve_ref(task.stage_ref)
         result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
-        out_dir = Path(task.out_dir)
+        out_dir, writing = Path(task.out_dir), True
         with artifacts.batch_sync():  # durable before the runner renames the folder into place
             for name, writer in sorted(result.artifacts.items()):
                 path = artifact_path(out_dir, name)
@@ -105,6 +109,7 @@ def execute(task: Task) -> Outcome:
                 writer(path)
                 if not path.exists():
                     raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
+        writing = False
         out.columns = dict(result.columns)
         out.artifacts = sorted(result.artifacts)
         out.tables = dict(result.tables)
@@ -115,12 +120,13 @@ def execute(task: Task) -> Outcome:
     except MemoryError as exc:
         out.status, out.reason, out.error = "failed", "out_of_memory", f"MemoryError: {exc}"
     except OSError as exc:
-        if exc.errno not in _OUTPUT_ERRNOS:
+        faults = {**_OUTPUT_ERRNOS, **(_DENIED_ERRNOS if writing else {})}
+        if exc.errno not in faults:
             tb = traceback.format_exc(limit=6)
             out.status, out.reason = "failed", "exception"
             out.error = f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
         else:
-            out.status, out.reason, out.error = "failed", _OUTPUT_ERRNOS[exc.errno], str(exc)
+            out.status, out.reason, out.error = "failed", faults[exc.errno], str(exc)
     except Exception as exc:  # noqa: BLE001 - any other bug or tool error becomes a failed row
         tb = traceback.format_exc(limit=6)
         out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
