@@ -66,11 +66,12 @@ def remount(mnt: Path, opts: str) -> None:
     subprocess.run(["mount", "-o", f"remount,{opts}", str(mnt)], check=True)
 
 
-def meshes(src: Path, n: int = 6) -> Path:
-    """``n`` distinct meshes of about 300 kB each (OBJ), so a 1 MB disk fills after two."""
+def meshes(src: Path, n: int = 6, level: int = 4) -> Path:
+    """``n`` distinct meshes of about 300 kB each (OBJ), so a 1 MB disk fills after two (``level`` 5: 700 kB,
+    about 0.2 s of ingest each, time to change the output under a run)."""
     src.mkdir()
     for i in range(n):
-        m = trimesh.creation.icosphere(4)
+        m = trimesh.creation.icosphere(level)
         m.apply_translation([i, 0, 0])
         m.export(src / f"ball{i}.obj")
     return src
@@ -139,7 +140,7 @@ def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tm
     """The output becomes read-only once the first asset is placed: the worker's next write (or the
     runner's rename or flush) gets EROFS; the run stops with the plain message, no asset gets a row for
     it, and the record it could not close is closed ``failed`` by the rerun, whose rows are a clean run's."""
-    src = meshes(tmp_path / "src", 8)
+    src = meshes(tmp_path / "src", 10, level=5)
     clean = tmp_path / "clean"
     assert ingest(src, clean).returncode == 0
     remount(tmpfs, "size=64m")
@@ -169,9 +170,9 @@ def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tm
     assert proc.returncode == 2, terminal
     assert "Traceback" not in terminal, terminal
     assert "read-only" in terminal and str(tmpfs) in terminal and "no asset was charged" in terminal, terminal
-    got = rows(tmpfs)
-    assert 0 < len(got) < len(rows(clean)), got  # stopped mid-run
-    assert set(got.items()) <= set(rows(clean).items())  # only finished assets, no failed row
+    got = rows(tmpfs)  # none: the rows of the assets placed before the fault could not be flushed either
+    assert set(got.items()) <= set(rows(clean).items()) and len(got) < len(rows(clean)), got  # no failed row
+    assert any(not p.name.startswith(".") for p in art.iterdir())  # stopped mid-run, an asset placed
     log = next((tmpfs / "generic" / "runs").glob("*.log")).read_text()
     assert "stopped" in log and "Read-only file system" in log, log
     (stuck,) = run_records(tmpfs)
@@ -198,7 +199,7 @@ def test_output_made_unwritable_mid_run_closes_the_record_failed(tmp_path):
 
     if os.geteuid() != 0 or shutil.which("setpriv") is None:
         pytest.skip("needs root and setpriv (to run the CLI as a user whom chmod stops; root ignores it)")
-    src = meshes(tmp_path / "src", 8)
+    src = meshes(tmp_path / "src", 10, level=5)
     clean = tmp_path / "clean"
     assert ingest(src, clean).returncode == 0
     base = Path(tempfile.mkdtemp(prefix="volsurf-denied-", dir="/tmp"))  # pytest's tmp_path is root's alone
@@ -211,7 +212,9 @@ def test_output_made_unwritable_mid_run_closes_the_record_failed(tmp_path):
         env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(out), "PYTHONDONTWRITEBYTECODE": "1"}
         cmd = [
             *("setpriv", f"--reuid={OTHER_UID}", f"--regid={OTHER_UID}", "--clear-groups"),
-            *(sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "generic", "--workers", "1", "--quiet"),
+            # in-process (--workers 0: the same write path): a pool's resource tracker dies at start under
+            # setpriv here, before any task
+            *(sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "generic", "--workers", "0", "--quiet"),
             *("--source", str(base / "src"), "--out", str(out)),
         ]
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -778,17 +778,19 @@ def test_a_converted_file_swapped_for_a_link_after_the_scan_is_source_changed(wo
         pytest.skip(f"no Collada converter here: {convert.CONVERTERS[0].install}")
     s = world.src
     (s / "box.obj").write_text(obj(tag="converted"))
-    for name, where in (("box.dae", s), ("outside.dae", world.secret)):
-        subprocess.run(["assimp", "export", str(s / "box.obj"), str(where / name)], check=True, capture_output=True)
+    (world.secret / "big.obj").write_text(obj(tag="outside").replace("v 1", "v 5"))  # another shape
+    for made, obj_file in ((s / "box.dae", s / "box.obj"), (world.secret / "outside.dae", world.secret / "big.obj")):
+        subprocess.run(["assimp", "export", str(obj_file), str(made)], check=True, capture_output=True)
     (s / "box.obj").unlink()
-    (s / "kept.dae").write_bytes((s / "box.dae").read_bytes())
-    items = scanned(s)
-    outcome, _ = ingest_in_worker(items["kept.dae"], tmp_path)
+    item = scanned(s)["box.dae"]
+    outcome, _ = ingest_in_worker(item, tmp_path / "before")
     assert (outcome.status, outcome.columns["converter"].split()[0]) == ("ok", found[0].name), outcome
     (s / "box.dae").unlink()
     (s / "box.dae").symlink_to(world.secret / "outside.dae")
-    outcome, out = ingest_in_worker(items["box.dae"], tmp_path)
+    outcome, out = ingest_in_worker(item, tmp_path)
     assert (outcome.status, outcome.reason) == ("failed", "source_changed"), outcome
+    # before the converter ran: a converter that opened the path itself converted the outside file, and
+    # only the kept copy's checked read failed, after its GLB and mesh.npz were written
     assert not out.exists() or not any(p.is_file() for p in out.rglob("*"))
 
 
