@@ -190,6 +190,7 @@ def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tm
 OTHER_UID = 65534
 
 
+@pytest.mark.long  # 25 s: three CLI runs; the read-only test above covers the same stop in the default suite
 def test_output_made_unwritable_mid_run_closes_the_record_failed(tmp_path):
     """chmod takes the write permission away once the first asset is placed (EACCES, as a user other
     than root sees it): the run stops with a plain message, its record is closed ``failed`` and no asset
