@@ -66,11 +66,12 @@ def remount(mnt: Path, opts: str) -> None:
     subprocess.run(["mount", "-o", f"remount,{opts}", str(mnt)], check=True)
 
 
-def meshes(src: Path, n: int = 6) -> Path:
-    """``n`` distinct meshes of about 300 kB each (OBJ), so a 1 MB disk fills after two."""
+def meshes(src: Path, n: int = 6, level: int = 4) -> Path:
+    """``n`` distinct meshes of about 300 kB each (OBJ), so a 1 MB disk fills after two (``level`` 5: 700 kB,
+    about 0.2 s of ingest each, time to change the output under a run)."""
     src.mkdir()
     for i in range(n):
-        m = trimesh.creation.icosphere(4)
+        m = trimesh.creation.icosphere(level)
         m.apply_translation([i, 0, 0])
         m.export(src / f"ball{i}.obj")
     return src
@@ -133,6 +134,118 @@ def test_read_only_output_is_a_plain_message_and_a_rerun_is_clean(tmpfs, tmp_pat
     assert run_records(tmpfs) == records  # nothing written, nothing left at "running"
     assert ingest(src, tmpfs).returncode == 0
     assert rows(tmpfs) == before
+
+
+def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tmpfs, tmp_path):
+    """The output becomes read-only once the first asset is placed: the worker's next write (or the
+    runner's rename or flush) gets EROFS; the run stops with the plain message, no asset gets a row for
+    it, and the record it could not close is closed ``failed`` by the rerun, whose rows are a clean run's."""
+    src = meshes(tmp_path / "src", 10, level=5)
+    clean = tmp_path / "clean"
+    assert ingest(src, clean).returncode == 0
+    remount(tmpfs, "size=64m")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = ["ingest", "--domain", "generic", "--source", str(src), "--out", str(tmpfs), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *cmd], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    art = tmpfs / "generic" / "artifacts" / "ingest"
+    stacked = False
+    try:
+        placed = lambda: art.is_dir() and any(not p.name.startswith(".") for p in art.iterdir())  # noqa: E731
+        _wait_for(lambda: proc.poll() is not None or placed(), 240, "a first placed asset")
+        assert proc.poll() is None, proc.communicate()
+        # a read-only mount over the output: every write from now on gets EROFS (a plain remount,ro is
+        # refused while the run holds its log open, so the same tree is mounted again, read-only, on top)
+        subprocess.run(["mount", "--bind", str(tmpfs), str(tmpfs)], check=True)
+        stacked = True
+        subprocess.run(["mount", "-o", "remount,bind,ro", str(tmpfs)], check=True)
+        stdout, stderr = proc.communicate(timeout=STOP_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if stacked:
+            subprocess.run(["umount", str(tmpfs)], check=True)  # the top mount: writable again
+    terminal = stdout + stderr
+    assert proc.returncode == 2, terminal
+    assert "Traceback" not in terminal, terminal
+    assert "read-only" in terminal and str(tmpfs) in terminal and "no asset was charged" in terminal, terminal
+    got = rows(tmpfs)  # none: the rows of the assets placed before the fault could not be flushed either
+    assert set(got.items()) <= set(rows(clean).items()) and len(got) < len(rows(clean)), got  # no failed row
+    assert any(not p.name.startswith(".") for p in art.iterdir())  # stopped mid-run, an asset placed
+    log = next((tmpfs / "generic" / "runs").glob("*.log")).read_text()
+    assert "stopped" in log and "Read-only file system" in log, log
+    (stuck,) = run_records(tmpfs)
+    assert stuck["status"] == "running"  # nothing could close it on a read-only output
+    assert ingest(src, tmpfs).returncode == 0
+    assert rows(tmpfs) == rows(clean)
+    parts = sorted((tmpfs / "generic" / "manifests" / "ingest").glob("part-*.parquet"))
+    assert {r["attempts"] for p in parts for r in pq.read_table(p).to_pylist()} == {1}  # no attempt charged
+    first, second = run_records(tmpfs)
+    assert (first["run_id"], first["status"], first["closed_by"]) == (stuck["run_id"], "failed", second["run_id"])
+    assert second["status"] == "finished"
+
+
+#: The user the permission test runs the CLI as (nobody), whom chmod stops as it does not stop root.
+OTHER_UID = 65534
+
+
+@pytest.mark.long  # 25 s: three CLI runs; the read-only test above covers the same stop in the default suite
+def test_output_made_unwritable_mid_run_closes_the_record_failed(tmp_path):
+    """chmod takes the write permission away once the first asset is placed (EACCES, as a user other
+    than root sees it): the run stops with a plain message, its record is closed ``failed`` and no asset
+    is charged; the rerun, writable again, gives a clean run's rows."""
+    import shutil
+    import tempfile
+
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        pytest.skip("needs root and setpriv (to run the CLI as a user whom chmod stops; root ignores it)")
+    src = meshes(tmp_path / "src", 10, level=5)
+    clean = tmp_path / "clean"
+    assert ingest(src, clean).returncode == 0
+    base = Path(tempfile.mkdtemp(prefix="volsurf-denied-", dir="/tmp"))  # pytest's tmp_path is root's alone
+    try:
+        base.chmod(0o755)
+        shutil.copytree(src, base / "src")
+        out = base / "out"
+        out.mkdir()
+        os.chown(out, OTHER_UID, OTHER_UID)
+        env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(out), "PYTHONDONTWRITEBYTECODE": "1"}
+        cmd = [
+            *("setpriv", f"--reuid={OTHER_UID}", f"--regid={OTHER_UID}", "--clear-groups"),
+            # in-process (--workers 0: the same write path): a pool's resource tracker dies at start under
+            # setpriv here, before any task
+            *(sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "generic", "--workers", "0", "--quiet"),
+            *("--source", str(base / "src"), "--out", str(out)),
+        ]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        art = out / "generic" / "artifacts" / "ingest"
+        try:
+            placed = lambda: art.is_dir() and any(not p.name.startswith(".") for p in art.iterdir())  # noqa: E731
+            _wait_for(lambda: proc.poll() is not None or placed(), 240, "a first placed asset")
+            assert proc.poll() is None, proc.communicate()
+            art.chmod(0o555)
+            stdout, stderr = proc.communicate(timeout=STOP_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            art.chmod(0o755)
+        terminal = stdout + stderr
+        assert proc.returncode == 2, terminal
+        assert "Traceback" not in terminal, terminal
+        assert "permission denied" in terminal and str(art) in terminal and "no asset was charged" in terminal
+        got = rows(out)
+        assert 0 < len(got) < len(rows(clean)), got  # stopped mid-run
+        assert set(got.items()) <= set(rows(clean).items())  # only finished assets, no failed row
+        (record,) = run_records(out)
+        assert record["status"] == "failed" and record["ended_at"], record
+        rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert rerun.returncode == 0, rerun.stderr
+        assert rows(out) == rows(clean)
+        parts = sorted((out / "generic" / "manifests" / "ingest").glob("part-*.parquet"))
+        assert {r["attempts"] for p in parts for r in pq.read_table(p).to_pylist()} == {1}  # none charged
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
 
 
 def _wait_for(cond, timeout: float, what: str):
