@@ -50,6 +50,7 @@ from stages.photos import (
     CAMERAS_FILE,
     PROMPT_FILE,
     SEGMENTS,
+    check_copy,
     is_photo,
     photo_domain,
     read_photo,
@@ -240,7 +241,7 @@ def segment_image(models, image: np.ndarray, text: str, threshold: float) -> dic
 def run(inp, cfg: SegmentConfig, rng) -> StageResult:
     if not is_photo(inp):
         return StageResult(columns={"mask_source": "render"})
-    scene = scene_dir(inp)
+    scene = check_copy(inp)  # ingest's copy, checked against its hashes (source_copy_changed)
     pairs = scene_images(scene)
     todo = [img for img, m in pairs if m is None]
     cols = {"masks_user": len(pairs) - len(todo), "masks_predicted": len(todo)}

@@ -71,7 +71,7 @@ from stages.geometry.colmap import (  # noqa: F401  (the COLMAP helpers: re-expo
     colmap,
     colmap_name,
 )
-from stages.photos import has_cameras, is_photo, photo_domain, scene_dir, view_masks
+from stages.photos import check_copy, has_cameras, is_photo, photo_domain, scene_dir, view_masks
 
 ARTIFACT = art.CAMERAS_FILE
 #: A sparse point is on the object when it falls inside the mask in this share of the views that see it.
@@ -246,7 +246,7 @@ def run(inp, cfg: SfmConfig, rng) -> StageResult:
 
     if not is_photo(inp):
         return StageResult(columns={"camera_source": "render"})
-    if has_cameras(scene_dir(inp)):
+    if has_cameras(check_copy(inp)):  # ingest's copy, checked against its hashes (source_copy_changed)
         return StageResult(columns={"camera_source": "user"})
     from stages.photos import orientation, read_photo_mask
 

@@ -829,6 +829,13 @@ def test_adopted_photos_are_read_from_the_checked_copy(world, tmp_path):
     with pytest.raises(StageFailure, match=r"images/p1\.png was changed after ingest") as err:
         adopt_photos(inp, RenderConfig())
     assert err.value.reason == "source_copy_changed"
+    # segment and sfm read the same copy through the same check, before any model or COLMAP
+    from stages import segment, sfm
+
+    for stage, cfg in ((segment, segment.SegmentConfig()), (sfm, sfm.SfmConfig())):
+        with pytest.raises(StageFailure, match=r"images/p1\.png was changed after ingest") as err:
+            stage.run(inp, cfg, np.random.default_rng(0))
+        assert err.value.reason == "source_copy_changed", stage
 
 
 def test_a_device_node_is_a_counted_skip(world):
