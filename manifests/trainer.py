@@ -3,7 +3,9 @@
 The contract with a trainer, without torch: :func:`read_rows` reads the
 table (optionally one split), :func:`load_sample` turns a row into numpy
 arrays. :mod:`manifests.torch_dataset` wraps both for PyTorch; the ``hf``
-and ``webdataset`` exports are written from the same arrays.
+and ``webdataset`` exports are written from the same arrays. The paths in a
+row read in either artifact layout (``artifacts.layout``): a file, or the
+member of the asset's pack (:mod:`manifests.store`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+
+from manifests import store
 
 TABLE_FILE = "dataset.parquet"
 #: The regression targets in the table (normalized frame, diameter 1).
@@ -32,6 +36,21 @@ def cameras(row: dict) -> tuple[np.ndarray, np.ndarray]:
     return K, c2w
 
 
+def load_array(path: Path) -> np.ndarray:
+    """A ``.npy`` artifact: a file, or the member of its asset's pack (:mod:`manifests.store`)."""
+    with store.open_bytes(path) as fh:
+        return np.load(fh)
+
+
+def array_shape(path: Path) -> tuple:
+    """The shape of a ``.npy`` artifact, from its header alone."""
+    with store.open_bytes(path) as fh:
+        fmt = np.lib.format
+        version = fmt.read_magic(fh)
+        header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        return header(fh)[0]
+
+
 def load_sample(root: Path, row: dict, images: bool = False, masks: bool = False) -> dict:
     """One sample's arrays.
 
@@ -48,10 +67,10 @@ def load_sample(root: Path, row: dict, images: bool = False, masks: bool = False
     from PIL import Image
 
     root = Path(root)
-    points = np.load(root / row["points"]).astype(np.float32)
+    points = load_array(root / row["points"]).astype(np.float32)
     feats = None
     if row.get("features"):
-        allf = np.load(root / row["features"])
+        allf = load_array(root / row["features"])
         feats = allf[np.asarray(row["features_rows"], np.int64)].astype(np.float32)
     K, c2w = cameras(row)
     out = {
@@ -65,7 +84,9 @@ def load_sample(root: Path, row: dict, images: bool = False, masks: bool = False
         "target": np.array([row[t] for t in TARGETS], np.float32),
     }
     if images:
-        out["images"] = np.stack([np.asarray(Image.open(root / v["image"]).convert("RGB")) for v in row["views"]])
+        out["images"] = np.stack(
+            [np.asarray(Image.open(store.open_bytes(root / v["image"])).convert("RGB")) for v in row["views"]]
+        )
     if masks:
-        out["masks"] = np.stack([np.asarray(Image.open(root / v["mask"])) > 0 for v in row["views"]])
+        out["masks"] = np.stack([np.asarray(Image.open(store.open_bytes(root / v["mask"]))) > 0 for v in row["views"]])
     return out

@@ -18,6 +18,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from manifests.store import LAYOUTS
 from pipeline import splits
 from pipeline.errors import ConfigError, SplitError
 from pipeline.executors import EXECUTORS
@@ -131,6 +132,22 @@ class ExportConfig:
             raise ConfigValueError(str(exc)) from exc
 
 
+@dataclass(frozen=True)
+class ArtifactsConfig:
+    """How a stage's per-asset artifacts are stored (``[artifacts]``); none of it changes a result or a key."""
+
+    layout: str = option(
+        "files",
+        "files: a folder of files per asset and stage; packed: one uncompressed zip per asset and stage "
+        "(docs/storage.md). Readers read both; a run writes what it runs in this layout.",
+        significant=False,
+        choices=LAYOUTS,
+    )
+
+    def __post_init__(self):
+        check_config(self, "artifacts")
+
+
 @dataclass
 class DomainConfig:
     """A resolved domain: where assets come from and every stage's settings.
@@ -157,6 +174,7 @@ class DomainConfig:
     stages: dict = field(default_factory=dict)
     preset: str = ""
     export: object = None
+    artifacts: ArtifactsConfig = field(default_factory=ArtifactsConfig)
 
     def to_dict(self) -> dict:
         return {
@@ -166,6 +184,7 @@ class DomainConfig:
             "preset": self.preset,
             "runner": dataclasses.asdict(self.runner),
             "export": dataclasses.asdict(self.export) if self.export is not None else None,
+            "artifacts": dataclasses.asdict(self.artifacts),
             "stages": {k: dataclasses.asdict(v) for k, v in self.stages.items()},
         }
 
@@ -332,8 +351,8 @@ def load_domain(domain: str, stages: list, overrides: tuple[str, ...] = (), sour
 
 
 def empty_tables(by_name: dict) -> dict[str, dict]:
-    """One empty table per section a preset may hold: runner, export and each stage."""
-    return {"runner": {}, "export": {}, **{n: {} for n in by_name}}
+    """One empty table per section a preset may hold: runner, export, artifacts and each stage."""
+    return {"runner": {}, "export": {}, "artifacts": {}, **{n: {} for n in by_name}}
 
 
 def read_preset(path: Path, by_name: dict) -> tuple[dict, dict]:
@@ -352,8 +371,8 @@ def read_preset(path: Path, by_name: dict) -> tuple[dict, dict]:
             tables[key] = dict(value)
         else:
             raise ConfigError(
-                f"{path}: unknown key {key!r}; expected name, source, seed, [runner], [export] or a stage table "
-                f"({', '.join(by_name)})"
+                f"{path}: unknown key {key!r}; expected name, source, seed, [runner], [export], [artifacts] or a "
+                f"stage table ({', '.join(by_name)})"
             )
     return top, tables
 
@@ -371,7 +390,7 @@ def apply_overrides(top: dict, tables: dict, overrides, by_name: dict) -> None:
         else:
             raise ConfigError(
                 f"--set {text!r}: unknown key; use seed=, source=, runner.<field>=, runner.ray.<field>=, "
-                f"export.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}"
+                f"export.<field>=, artifacts.<field>= or <stage>.<field>= with a stage of {', '.join(by_name)}"
             )
 
 
@@ -396,6 +415,7 @@ def resolve_domain(top: dict, tables: dict, path, by_name: dict) -> DomainConfig
 
     runner = build_config(RunnerConfig, tables.pop("runner"), f"{path} [runner]")
     export = build_config(ExportConfig, tables.pop("export"), f"{path} [export]")
+    artifacts = build_config(ArtifactsConfig, tables.pop("artifacts"), f"{path} [artifacts]")
     if runner.workers < 0:
         raise ConfigError(f"{path} [runner]: workers must be >= 0")
     if runner.max_attempts < 1:
@@ -409,4 +429,5 @@ def resolve_domain(top: dict, tables: dict, path, by_name: dict) -> DomainConfig
         stages=cfgs,
         preset=str(path),
         export=export,
+        artifacts=artifacts,
     )

@@ -7,13 +7,14 @@ Layout of a domain folder (``<out>/<domain>/``)::
     census.json                      what the latest ingest made of every entry under the source
     manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
     manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
-    artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key``
+    artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key`` (artifacts.layout = files)
+    artifacts/<stage>/<asset_id>.zip the same as the members of one pack (packed; manifests.store)
     runs/<run_id>.json, .log         what ran, with versions and counts
     locks/run-<run_id>.json          runs working on the folder now (manifests.io.register_run)
 
 A row is done when its key is the expected one, its status is ``ok`` or
-``rejected``, and its artifact folder exists holding every listed file and
-a ``.key`` file with that key.
+``rejected``, and its artifact folder (or pack) exists holding every listed
+file and a ``.key`` with that key.
 
 :class:`Dataset` only reads: the read-only commands (``status``,
 ``validate``, ``export``, ``card``, ``failures``, ``view``) use it alone,
@@ -31,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from manifests import io as mio
+from manifests import store
 from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline.config import DomainConfig
 from pipeline.errors import ConfigError
@@ -176,12 +178,12 @@ class Dataset:
         if not arts:
             return True
         folder = self.asset_dir(stage, row["asset_id"])
-        try:
-            if (folder / KEY_FILE).read_text().strip() != key:
-                return False
-        except OSError:
+        if store.read_key(folder) != key:  # the folder's .key, or the pack's (None: absent, or a cut pack)
             return False
-        return all((self.root / a).exists() for a in arts)
+        prefix = f"artifacts/{stage}/{row['asset_id']}/"
+        if all(a.startswith(prefix) for a in arts):
+            return store.has_all(folder, [a[len(prefix) :] for a in arts])
+        return all(store.exists(self.root / a) for a in arts)
 
     def applies_to(self, stage: str, asset_id: str, rows: dict[str, dict]) -> bool:
         """Whether ``stage`` applies to an asset (``Stage.applies_to``), judged on the asset's
@@ -321,7 +323,7 @@ def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
         total, n = 0, 0
         for asset_id, row in ds.current_rows(st.name).items():
             if row["status"] == STATUS_OK and row.get("artifacts"):
-                total += folder_bytes(ds.asset_dir(st.name, asset_id))
+                total += store.asset_bytes(ds.asset_dir(st.name, asset_id))
                 n += 1
         out[st.name] = (total, n)
     return out

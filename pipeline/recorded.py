@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.config import (
+    ArtifactsConfig,
     ConfigError,
     DomainConfig,
     RunnerConfig,
@@ -131,8 +132,18 @@ def recorded_tables(data: dict, by_name: dict, export_type: type) -> tuple[dict,
     top = {k: data[k] for k in ("name", "source", "seed") if k in data}
     tables = empty_tables(by_name)
     ignored: list[str] = []
-    known = {"runner": RunnerConfig, "export": export_type, **{n: st.config for n, st in by_name.items()}}
-    given = {"runner": data.get("runner"), "export": data.get("export"), **data["stages"]}
+    known = {
+        "runner": RunnerConfig,
+        "export": export_type,
+        "artifacts": ArtifactsConfig,
+        **{n: st.config for n, st in by_name.items()},
+    }
+    given = {
+        "runner": data.get("runner"),
+        "export": data.get("export"),
+        "artifacts": data.get("artifacts"),
+        **data["stages"],
+    }
     for section, values in given.items():
         if section not in known:
             ignored.append(section)
@@ -202,6 +213,7 @@ def flat(cfg: DomainConfig) -> dict[str, object]:
     out.update({f"runner.ray.{k}": v for k, v in runner.pop("ray", {}).items()})
     out.update({f"runner.{k}": v for k, v in runner.items()})
     out.update({f"export.{k}": v for k, v in (d["export"] or {}).items()})
+    out.update({f"artifacts.{k}": v for k, v in (d.get("artifacts") or {}).items()})
     for name, values in d["stages"].items():
         out.update({f"{name}.{k}": v for k, v in values.items()})
     return out

@@ -9,8 +9,9 @@ from dataclasses import dataclass, field
 import pyarrow as pa
 
 from manifests import io as mio
+from manifests import store
 from manifests.schemas import COMMON_NAMES, DONE_STATUSES, REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
-from pipeline.dataset import KEY_FILE, Dataset
+from pipeline.dataset import Dataset
 from pipeline.errors import ConfigError
 from stages.sources import SourceError
 
@@ -221,14 +222,14 @@ def validate(ds: Dataset) -> list[str]:
                     problems.append(
                         f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}"
                     )
-                elif not (ds.root / a).exists():
+                elif not store.exists(ds.root / a):
                     problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
             if arts and r["status"] in DONE_STATUSES:
-                keyf = ds.asset_dir(st.name, r["asset_id"]) / KEY_FILE
-                try:
-                    k = keyf.read_text().strip()
-                except OSError:
-                    k = None
+                folder = ds.asset_dir(st.name, r["asset_id"])
+                broken = store.check_pack(folder)
+                if broken:
+                    problems.append(f"{st.name}: asset {r['asset_id']}: {broken}")
+                k = store.read_key(folder)
                 if k != r["key"]:
                     problems.append(
                         f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's "
@@ -285,6 +286,6 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
         )
     for r in rows:
         for c in cols[2 + len(natural) :]:
-            if r[c] and current.get(r["asset_id"]) == r["key"] and not (ds.root / r[c]).exists():
+            if r[c] and current.get(r["asset_id"]) == r["key"] and not store.exists(ds.root / r[c]):
                 problems.append(f"table {name}: asset {r['asset_id']}: {c} missing: {r[c]}")
     return problems

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 from pathlib import Path
 
 import pyarrow as pa
 
 from manifests import io as mio
+from manifests import store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.dataset import KEY_FILE, Item
 from pipeline.executors import Outcome
@@ -25,22 +25,28 @@ class RowWriter:
     """Rows of finished assets (reads the runner's dataset layout and options)."""
 
     def _place(self, stage: str, item: Item, tmp: Path, outcome: Outcome) -> None:
-        """Move a finished asset's artifacts into place (or clear stale ones)."""
+        """Move a finished asset's artifacts into place (or clear stale ones): its folder, or its pack
+        (``tmp`` a pack when the task wrote one). The asset's old artifacts, in either layout, are moved
+        aside before the new ones are renamed in, so one layout is there at a time."""
         final = self.asset_dir(stage, item.asset_id)
+        pack = store.pack_path(final)
         if outcome.status == STATUS_OK and outcome.artifacts:
-            art.write_bytes(tmp / KEY_FILE, (item.key + "\n").encode())
-            old = None
-            if final.exists():
-                old = final.parent / mio.tmp_name(f"old-{item.asset_id}")
-                os.replace(final, old)
-            os.replace(tmp, final)
+            packed = tmp.is_file()
+            if not packed:
+                art.write_bytes(tmp / KEY_FILE, (item.key + "\n").encode())
+            olds = []
+            for existing in (final, pack):
+                if os.path.lexists(existing):
+                    olds.append(final.parent / mio.tmp_name(f"old-{existing.name}"))
+                    os.replace(existing, olds[-1])
+            os.replace(tmp, pack if packed else final)
             mio.fsync_dir(final.parent)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
+            for old in olds:
+                store.remove(old)
         else:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if final.exists():
-                shutil.rmtree(final, ignore_errors=True)
+            store.remove(tmp)
+            store.remove(final)
+            store.remove(pack)
 
     def _attempts(self, stage: str, item: Item, outcome: Outcome) -> int:
         """Tries under this key: one more than the previous row's when that row failed with the same key."""

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import shutil
 import signal
 import sys
 import time
@@ -23,6 +22,7 @@ import uuid
 from pathlib import Path
 
 from manifests import io as mio
+from manifests import store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, folder_bytes, in_shard  # noqa: F401  (in_shard: re-exported)
@@ -118,9 +118,11 @@ class Runner(RunRecord, RowWriter, Dataset):
         ]
         todo.sort(key=expected_cost, reverse=True)  # longest first: the stage's last asset ends soonest
         ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
-        tmps = [art_root / mio.tmp_name(item.asset_id) for item in todo]
+        layout = self.domain.artifacts.layout
+        suffix = store.PACK_SUFFIX if layout == "packed" else ""
+        tmps = [art_root / mio.tmp_name(item.asset_id + suffix) for item in todo]
         tasks = [
-            Task(n, ref, item.inp, cfg, item.seed, str(tmp))
+            Task(n, ref, item.inp, cfg, item.seed, str(tmp), layout, item.key)
             for n, (item, tmp) in enumerate(zip(todo, tmps, strict=False))
         ]
         log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
@@ -203,13 +205,13 @@ class Runner(RunRecord, RowWriter, Dataset):
             for outcome in executor.run(plan.tasks):
                 item, tmp = plan.todo[outcome.task_id], plan.tmps[outcome.task_id]
                 if outcome.reason in OUTPUT_REASONS:  # the worker could not write: stop, charge nothing
-                    shutil.rmtree(tmp, ignore_errors=True)
+                    store.remove(tmp)
                     raise self._full(stage, OSError(OUTPUT_REASONS[outcome.reason], outcome.error), plan, res)
                 SIGTERM_STATE["filing"] = True  # a SIGTERM now waits until the placed asset's row is buffered
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
-                    shutil.rmtree(tmp, ignore_errors=True)
+                    store.remove(tmp)
                     if exc.errno in OUTPUT_ERRNOS:
                         raise self._full(stage, exc, plan, res) from None
                     outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
@@ -223,7 +225,7 @@ class Runner(RunRecord, RowWriter, Dataset):
                 if SIGTERM_STATE.pop("pending", False):
                     raise Terminated("terminated by SIGTERM")
                 if row["status"] == STATUS_OK and row["artifacts"]:
-                    res.bytes += folder_bytes(self.asset_dir(stage, item.asset_id))
+                    res.bytes += store.asset_bytes(self.asset_dir(stage, item.asset_id))
                 res.counts[row["status"]] += 1
                 if row["reason"]:
                     res.reasons[row["reason"]] += 1
@@ -249,8 +251,7 @@ class Runner(RunRecord, RowWriter, Dataset):
                 self._safe_flush(stage, buffer, extra, plan, res)
             finally:
                 for tmp in plan.tmps:
-                    if tmp.exists():
-                        shutil.rmtree(tmp, ignore_errors=True)
+                    store.remove(tmp)
             if bar is not None:
                 progress.stop(bar)
 

@@ -9,6 +9,9 @@ flushed and fsynced, renamed into place, the folder entry fsynced. Inside
 are made in one pass when the block ends, which lets the kernel write the
 files back together: measured here, 40 views' images, masks and depth take
 0.1-0.3 s to make durable that way against 0.9-1.6 s one file at a time.
+Inside :func:`packing` (``artifacts.layout = packed``) the same writes become
+the members of one pack per asset and stage (:mod:`manifests.store`), and
+every reader here reads a path in either layout: a file, or its pack's member.
 
 Formats:
 
@@ -44,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from manifests import store
 from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 
 # ---------------------------------------------------------------- names
@@ -85,7 +89,7 @@ DEPTH_CHUNK = "volsurf-depth"
 _Q_MAX = 65535
 
 
-_batch = threading.local()  # .paths: files written inside batch_sync, not yet fsynced
+_batch = threading.local()  # .paths: files written inside batch_sync, not yet fsynced; .pack: see packing()
 
 
 @contextmanager
@@ -113,6 +117,39 @@ def _sync(paths: list[Path]) -> None:
         fsync_dir(folder)
 
 
+@contextmanager
+def packing(pack_tmp: Path, base: Path):
+    """Write this block's artifacts (this thread's, under the folder ``base``) as members of one pack at
+    ``pack_tmp`` instead of files (:class:`manifests.store.PackWriter`; ``artifacts.layout = packed``).
+
+    Yields the writer (its ``names``: the members so far). The pack is closed and fsynced when the block
+    ends; when it raises, the pack is removed."""
+    pw = store.PackWriter(pack_tmp)
+    outer = getattr(_batch, "pack", None)
+    _batch.pack = (pw, Path(base))
+    try:
+        yield pw
+        pw.close()
+    except BaseException:
+        pw.abort()
+        raise
+    finally:
+        _batch.pack = outer
+
+
+def _member(path: Path) -> tuple[store.PackWriter, str] | None:
+    """(pack writer, member name) when a pack is being written and ``path`` lies under its folder."""
+    active = getattr(_batch, "pack", None)
+    if active is None:
+        return None
+    pw, base = active
+    try:
+        rel = Path(path).relative_to(base)
+    except ValueError:
+        return None
+    return pw, rel.as_posix()
+
+
 def _batched(path: Path) -> bool:
     paths = getattr(_batch, "paths", None)
     if paths is None:
@@ -123,8 +160,13 @@ def _batched(path: Path) -> bool:
 
 # ------------------------------------------------------------------ writing
 def write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically and durably (temp file, fsync, rename, fsync of the folder)."""
+    """Write ``data`` to ``path`` atomically and durably (temp file, fsync, rename, fsync of the folder);
+    inside :func:`packing`, as the pack's member of that name."""
     path = Path(path)
+    member = _member(path)
+    if member is not None:
+        member[0].add(member[1], data)
+        return
     if getattr(_batch, "paths", None) is None:
         atomic_write_bytes(path, data)
         return
@@ -295,6 +337,10 @@ def write_link(path: Path, src: Path, root: str | None = None) -> None:
     """
     real = os.path.realpath(src)
     path = Path(path)
+    member = _member(path)
+    if member is not None:
+        member[0].add_file(member[1], real)  # a pack holds a copy (no reflink into a zip)
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     if os.path.lexists(path):
         raise FileExistsError(f"{path} exists; an artifact copy never overwrites")
@@ -342,11 +388,38 @@ def check_source_copy(folder: Path, digests: Path) -> None:
 
 
 # ------------------------------------------------------------------ reading
+# Every reader takes the artifact's path in either layout: a file, or a member of the asset's pack
+# (manifests.store), and user files too (a photo, a source mesh).
+def _src(path):
+    """``path`` when it is a file, else a file object of its pack member's bytes (checked)."""
+    return path if os.path.isfile(path) else io.BytesIO(store.read_bytes(path))
+
+
+def exists(path: Path) -> bool:
+    """Whether an artifact (file, folder, or pack member) is there, in either layout."""
+    return store.exists(path)
+
+
+def is_file(path: Path) -> bool:
+    """Whether ``path`` is an artifact file or a pack member (not a folder)."""
+    return os.path.isfile(path) or (store.exists(path) and not store.is_dir(path))
+
+
+def read_artifact_bytes(path: Path) -> bytes:
+    """The stored bytes of an artifact (a PNG as written, say), in either layout."""
+    return store.read_bytes(path)
+
+
+#: A folder on disk holding an artifact folder's files (``source/``, a photo scene), in either layout
+#: (:func:`manifests.store.local_folder`); :func:`task_scratch` removes what it unpacked.
+local_folder, task_scratch = store.local_folder, store.task_scratch
+
+
 def read_image(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB of any image file Pillow reads."""
     from PIL import Image
 
-    with Image.open(path) as im:
+    with Image.open(_src(path)) as im:
         return np.asarray(im.convert("RGB"))
 
 
@@ -354,7 +427,7 @@ def read_mask(path: Path) -> np.ndarray:
     """(H, W) bool: pixels above 0 in a (grey-converted) mask image."""
     from PIL import Image
 
-    with Image.open(path) as im:
+    with Image.open(_src(path)) as im:
         a = np.asarray(im if im.mode in ("L", "1", "I", "I;16") else im.convert("L"))
     return a > 0
 
@@ -364,8 +437,8 @@ def read_depth(path: Path) -> np.ndarray:
     from PIL import Image
 
     if Path(path).suffix == ".npy":  # datasets written before depth was compressed
-        return np.load(path)
-    with Image.open(path) as im:
+        return np.load(_src(path))
+    with Image.open(_src(path)) as im:
         return _decode_depth(im)
 
 
@@ -384,25 +457,25 @@ def _decode_depth(im) -> np.ndarray:
 
 
 def read_npy(path: Path) -> np.ndarray:
-    return np.load(path)
+    return np.load(_src(path))
 
 
 def read_npz(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path) as data:
+    with np.load(_src(path)) as data:
         return {k: data[k] for k in data.files}
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a mesh written by :func:`write_mesh`."""
-    with np.load(path) as data:
+    with np.load(_src(path)) as data:
         return data["vertices"], data["faces"]
 
 
 def read_mesh_colors(path: Path) -> np.ndarray | None:
     """The per-vertex colours of a mesh file, or None."""
-    with np.load(path) as data:
+    with np.load(_src(path)) as data:
         return data["colors"] if "colors" in data else None
 
 
 def read_json(path: Path):
-    return json.loads(Path(path).read_text())
+    return json.loads(store.read_bytes(path).decode("utf-8"))

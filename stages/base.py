@@ -265,9 +265,12 @@ class AssetInput:
         return Path(self.artifact_dirs[stage]) / rel if rel else Path(self.artifact_dirs[stage])
 
     def artifact(self, stage: str, name: str) -> Path:
-        """Path of an upstream artifact; raises FileNotFoundError if absent."""
+        """Path of an upstream artifact (a file, or a member of the asset's pack: read it with
+        :mod:`stages.artifacts`); raises FileNotFoundError if absent."""
+        from manifests import store
+
         path = self.path(stage, name)
-        if not path.exists():
+        if not store.exists(path):
             raise FileNotFoundError(f"artifact {name!r} of stage {stage!r} missing: {path}")
         return path
 

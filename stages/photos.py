@@ -32,8 +32,8 @@ def is_photo(inp) -> bool:
 
 
 def scene_dir(inp) -> Path:
-    """The ingest stage's copy of the photo scene."""
-    return inp.path("ingest", SOURCE_DIR)
+    """The ingest stage's copy of the photo scene (a folder on disk; extracted from a pack)."""
+    return art.local_folder(inp.path("ingest", SOURCE_DIR))
 
 
 def _stems(folder: Path) -> dict[str, Path]:
@@ -54,7 +54,7 @@ def has_cameras(scene: Path) -> bool:
 
 def segments(inp) -> dict:
     """The segment stage's per-image record ({} when it predicted nothing)."""
-    if "segment" not in inp.artifact_dirs or not inp.path("segment", SEGMENTS).is_file():
+    if "segment" not in inp.artifact_dirs or not art.is_file(inp.path("segment", SEGMENTS)):
         return {}
 
     return art.read_json(inp.path("segment", SEGMENTS))
@@ -67,7 +67,7 @@ def view_masks(inp) -> list[tuple[Path, Path | None, str | None, dict]]:
     stage's), or None when neither exists.
     """
     segs = segments(inp)
-    seg_dir = inp.path("segment") if "segment" in inp.artifact_dirs else None
+    seg_dir = art.local_folder(inp.path("segment")) if "segment" in inp.artifact_dirs else None
     out = []
     for img, user in scene_images(scene_dir(inp)):
         if user is not None:

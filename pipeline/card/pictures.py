@@ -150,7 +150,7 @@ class Pictures:
             return None
 
         mesh = self.ds.asset_dir("ingest", asset_id) / art.MESH_ARTIFACT
-        if not mesh.exists():
+        if not art.exists(mesh):
             return None
         rel = f"gallery/{asset_id}.png"
         if not self._fresh("gallery", asset_id, ingest_row["key"], rel):

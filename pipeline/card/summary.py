@@ -11,6 +11,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from manifests import io as mio
+from manifests.trainer import load_array
 from pipeline.dataset import Dataset
 from stages import artifacts as art
 
@@ -71,7 +72,7 @@ def _confidences(ds: Dataset, samples: list[dict]) -> np.ndarray:
     out = []
     for x in samples[:CONF_HIST_SAMPLES]:
         try:
-            c = np.load(ds.root / x["points"], mmap_mode="r")[:, 3]
+            c = load_array(ds.root / x["points"])[:, 3]
         except (OSError, ValueError):
             continue
         out.append(np.asarray(c[:: max(1, len(c) // CONF_HIST_POINTS)], float))

@@ -37,6 +37,10 @@ class Task:
     cfg: object
     seed: int
     out_dir: str
+    #: ``artifacts.layout``: ``files`` (``out_dir`` a folder) or ``packed`` (``out_dir`` the pack's
+    #: temporary name; ``key`` its ``.key`` member)
+    layout: str = "files"
+    key: str = ""
 
 
 @dataclass
@@ -96,15 +100,19 @@ def execute(task: Task) -> Outcome:
     warnings.simplefilter("always")
     try:
         stage = resolve_ref(task.stage_ref)
-        result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
-        out_dir = Path(task.out_dir)
-        with artifacts.batch_sync():  # durable before the runner renames the folder into place
-            for name, writer in sorted(result.artifacts.items()):
-                path = artifact_path(out_dir, name)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                writer(path)
-                if not path.exists():
-                    raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
+        with artifacts.task_scratch():  # upstream folders unpacked for this task, removed after it
+            result = stage.run(task.inp, task.cfg, np.random.default_rng(task.seed))
+            if task.layout == "packed" and result.artifacts:
+                write_pack(Path(task.out_dir), result.artifacts, task.key)
+            else:
+                out_dir = Path(task.out_dir)
+                with artifacts.batch_sync():  # durable before the runner renames the folder into place
+                    for name, writer in sorted(result.artifacts.items()):
+                        path = artifact_path(out_dir, name)
+                        path.parent.mkdir(parents=True, exist_ok=True)
+                        writer(path)
+                        if not path.exists():
+                            raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
         out.columns = dict(result.columns)
         out.artifacts = sorted(result.artifacts)
         out.tables = dict(result.tables)
@@ -132,6 +140,28 @@ def execute(task: Task) -> Outcome:
     out.duration_s = time.perf_counter() - t0
     out.peak_rss_mb = _peak_rss_mb()
     return out
+
+
+def write_pack(pack: Path, writers: dict, key: str) -> None:
+    """Write an asset's artifacts as the members of one pack at ``pack`` (a temporary name), in name
+    order, then its ``.key``; fsynced. A writer that writes a file itself (not through
+    :mod:`stages.artifacts`) has its file taken into the pack."""
+    from manifests import store
+
+    base = pack.with_name(pack.name + ".d")  # where such a writer's file lands first
+    try:
+        with artifacts.packing(pack, base) as pw:
+            for name, writer in sorted(writers.items()):
+                path = artifact_path(base, name)
+                path.parent.mkdir(parents=True, exist_ok=True)  # for a writer that writes a file itself
+                writer(path)
+                if name not in pw.names:
+                    if not path.is_file():
+                        raise RuntimeError(f"artifact writer for {name!r} wrote nothing")
+                    pw.add_file(name, path)
+            pw.add(store.KEY_NAME, (key + "\n").encode())
+    finally:
+        store.remove(base)
 
 
 #: Environment variables that size native thread pools (libigl's parallel_for reads its own once).

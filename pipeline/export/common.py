@@ -6,10 +6,10 @@ import os
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
 from manifests import io as mio
+from manifests import store, trainer
 from manifests.trainer import load_sample
 
 #: The folder under the domain folder that holds every non-parquet export (``export/<format>/``).
@@ -45,8 +45,8 @@ def scalar_fields(schema: pa.Schema) -> list[pa.Field]:
 def payload(root: Path, row: dict) -> dict:
     """One sample: arrays from the table row plus the views' PNG bytes as stored."""
     s = load_sample(root, row)
-    s["image_png"] = [(Path(root) / v["image"]).read_bytes() for v in row["views"]]
-    s["mask_png"] = [(Path(root) / v["mask"]).read_bytes() for v in row["views"]]
+    s["image_png"] = [store.read_bytes(Path(root) / v["image"]) for v in row["views"]]
+    s["mask_png"] = [store.read_bytes(Path(root) / v["mask"]) for v in row["views"]]
     return s
 
 
@@ -71,5 +71,5 @@ def feature_dim(root: Path, rows: list[dict]) -> int | None:
     """D of the features, from the first row that has them; None when none has."""
     for r in rows:
         if r.get("features"):
-            return int(np.load(Path(root) / r["features"], mmap_mode="r").shape[1])
+            return int(trainer.array_shape(Path(root) / r["features"])[1])
     return None

@@ -317,9 +317,10 @@ def load_pieces(inp) -> list:
     """The asset's renderable pieces: the textured source, else the ingest mesh."""
     ing = inp.rows["ingest"]
     src_dir = inp.path("ingest", art.SOURCE_DIR)
-    if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
+    if art.exists(src_dir) and ing.get("source_path") and ing.get("format") != "generated":
+        src_dir = art.local_folder(src_dir)  # a loader opens textures by name: files on disk
         digests = inp.path("ingest", art.SOURCE_DIGESTS)
-        if digests.exists():  # datasets ingested before the digests were recorded have none
+        if art.exists(digests):  # datasets ingested before the digests were recorded have none
             try:
                 art.check_source_copy(src_dir, digests)
             except art.CopyChanged as exc:

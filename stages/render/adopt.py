@@ -30,7 +30,7 @@ def adopt_photos(inp, cfg) -> StageResult:
     R = up_rotation(inp.rows["ingest"])
     if has_cameras(src):
         cams, frame, camera_source = art.read_json(src / art.CAMERAS_FILE), FRAME_MESH, "user"
-    elif "sfm" in inp.artifact_dirs and inp.path("sfm", art.CAMERAS_FILE).is_file():
+    elif "sfm" in inp.artifact_dirs and art.is_file(inp.path("sfm", art.CAMERAS_FILE)):
         cams, frame, camera_source = art.read_json(inp.path("sfm", art.CAMERAS_FILE)), FRAME_SFM, "sfm"
     else:
         cams, frame, camera_source = {}, None, None
