@@ -8,6 +8,7 @@ catch these without importing the module that happens to detect them. Library co
 from __future__ import annotations
 
 from manifests.io import ManifestError, RunConflict
+from manifests.store import PackError
 from stages.base import ConfigValueError, Unavailable
 from stages.sources.items import SourceError
 
@@ -50,6 +51,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (
     ConfigValueError,
     SourceError,
     ManifestError,
+    PackError,
     RunConflict,
     Unavailable,
 )
