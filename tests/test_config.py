@@ -68,10 +68,10 @@ def test_parse_override_values():
 
 
 def test_every_config_field_has_a_doc():
-    from pipeline.config import RayConfig, RunnerConfig
+    from pipeline.config import ArtifactsConfig, ExportConfig, RayConfig, RunnerConfig
     from stages.base import config_fields
 
-    for cls in [RunnerConfig, RayConfig] + [s.config for s in STAGES]:
+    for cls in [RunnerConfig, RayConfig, ExportConfig, ArtifactsConfig] + [s.config for s in STAGES]:
         for f in config_fields(cls):
             assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
 
@@ -93,6 +93,7 @@ BAD_VALUES = [
     ("runner.flush_rows=0", "runner.flush_rows"),
     ("export.shares={train = 1.5, val = -0.5}", "export.shares"),
     ("export.shard_mb=0", "export.shard_mb"),
+    ("artifacts.layout=tar", "artifacts.layout"),
 ]
 
 

@@ -152,6 +152,8 @@ def test_torch_dataset_view_and_card_read_packs(pair, tmp_path):
         thumbs = sorted((card / "thumbs").glob("*")) if (card / "thumbs").is_dir() else []
         sheets.append([p.read_bytes() for p in thumbs])
     assert np.array_equal(sheets[0], sheets[2]) and sheets[1] == sheets[3]
+    page = next((packed / "generic" / "card" / "data" / "asset").glob("*.js")).read_text()
+    assert "data:image/jpeg;base64," in page  # a page cannot open a pack: its views come inline
 
     pytest.importorskip("rerun", reason="needs the Rerun SDK: pip install 'volsurf[view]'")
     a = min(x for x, r in reader(packed, src).current_rows("reconstruct").items() if r["status"] == "ok")

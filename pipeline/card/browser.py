@@ -17,7 +17,8 @@ loaded on demand by inserting a ``<script>`` tag:
     card/gallery/<id>.png           the source mesh, for assets the render stage never drew
 
 Views and masks are not copied: the asset page links ``../artifacts/...``,
-so the card folder must stay inside its domain folder. Pictures are made
+so the card folder must stay inside its domain folder (a packed render, which
+a page cannot open, carries some of its views inline: ``pictures.inline_views``). Pictures are made
 once per stage key (``.cache.json``), so a second ``volsurf card`` on a
 large dataset redraws only what changed.
 """
@@ -32,8 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from manifests import io as mio
+from manifests import store
 from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED
-from pipeline.card.pictures import Pictures, _png
+from pipeline.card.pictures import Pictures, _png, inline_views
 
 ASSETS_SRC = Path(__file__).resolve().parent / "browser_assets"
 #: Rows per data chunk; the first chunk alone draws the first grid page.
@@ -287,7 +289,10 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
             pictures["gallery"] = g["thumb"]
         if rc is not None and rc["status"] == STATUS_OK:
             pictures["points"] = pics.points(a, rc)
-        write_data(folder, f"asset/{a}.js", "asset", a, asset_detail(a, g["label"], per, views.get(a, []), pictures))
+        detail = asset_detail(a, g["label"], per, views.get(a, []), pictures)
+        if store.pack_path(ds.asset_dir("render", a)).is_file():
+            inline_views(ds.root, detail["views"])
+        write_data(folder, f"asset/{a}.js", "asset", a, detail)
     pics.save()
     thumbs = {g["id"]: g["thumb"] for g in grid}
     chunks = write_rows(folder, grid)

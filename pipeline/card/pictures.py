@@ -34,6 +34,34 @@ def _png(img, fmt="PNG", **kw) -> bytes:
     return buf.getvalue()
 
 
+#: Packed renders (``artifacts.layout = packed``): a page cannot open a pack's members, so the asset page
+#: carries this many of its views (evenly spaced) inline, as JPEGs this wide, with their stored masks.
+PACKED_VIEWS = 8
+PACKED_VIEW_WIDTH = 384
+
+
+def inline_views(root: Path, views: list[dict]) -> None:
+    """Replace the views' ``../artifacts/...`` links of a packed asset by ``data:`` URIs (in place):
+    :data:`PACKED_VIEWS` of them inline, the others' pictures None (their cameras stay)."""
+    import base64
+
+    from PIL import Image
+
+    step = max(1, -(-len(views) // PACKED_VIEWS))
+    keep = set(range(0, len(views), step))
+    for i, v in enumerate(views):
+        image, mask = v.get("image"), v.get("mask")
+        v["image"] = v["mask"] = None
+        if i not in keep or not image:
+            continue
+        img = Image.fromarray(art.read_image(root / image[3:]))
+        img.thumbnail((PACKED_VIEW_WIDTH, PACKED_VIEW_WIDTH), Image.BILINEAR)
+        jpeg = base64.b64encode(_png(img, "JPEG", quality=THUMB_QUALITY)).decode()
+        v["image"] = "data:image/jpeg;base64," + jpeg
+        if mask:
+            v["mask"] = "data:image/png;base64," + base64.b64encode(art.read_artifact_bytes(root / mask[3:])).decode()
+
+
 # ------------------------------------------------------------------ pictures
 def outline(mask: np.ndarray, width: int = OUTLINE_PX) -> np.ndarray:
     """Boundary pixels of a bool mask (H, W): inside, with a neighbour outside."""
@@ -52,7 +80,7 @@ def thumbnail(image_path: Path, mask_path: Path | None, size=THUMB_SIZE) -> byte
     img = Image.fromarray(art.read_image(image_path))
     img.thumbnail(size, Image.BILINEAR)
     arr = np.asarray(img).copy()
-    if mask_path is not None and Path(mask_path).exists():
+    if mask_path is not None and art.exists(mask_path):
         m = Image.fromarray(art.mask_array(art.read_mask(mask_path))).resize(img.size, Image.NEAREST)
         arr[outline(np.asarray(m) > 127)] = OUTLINE_RGB
     return _png(Image.fromarray(arr), "JPEG", quality=THUMB_QUALITY)

@@ -429,7 +429,9 @@ function viewCard(v) {
     el(
       "div",
       { class: "frame" },
-      el("img", { class: "image", src: v.image, alt: "view " + v.view, loading: "lazy" }),
+      v.image
+        ? el("img", { class: "image", src: v.image, alt: "view " + v.view, loading: "lazy" })
+        : el("p", { class: "muted", text: "in the asset's pack, not in the card" }),
       v.mask ? el("img", { class: "overlay", src: v.mask, alt: "", loading: "lazy" }) : null,
     ),
     el(
