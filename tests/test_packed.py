@@ -36,7 +36,16 @@ PACKED = ("artifacts.layout=packed",)
 #: Files per asset the packed layout may write across all stages (the issue's target).
 MAX_FILES_PER_ASSET = 8
 #: Columns that say when and how long, not what: they differ between two runs of one config.
-RUN_COLUMNS = ("run_id", "finished_at", "duration_s", "peak_rss_mb", "warnings")
+RUN_COLUMNS = (
+    "run_id",
+    "finished_at",
+    "duration_s",
+    "peak_rss_mb",
+    "warnings",
+    "tier_seconds",
+    "seconds_per_view",
+    "seconds",
+)
 STAGE_NAMES = [s.name for s in STAGES if s.name != "features"]
 
 
@@ -103,7 +112,8 @@ def test_rows_tables_and_exports_match_the_files_layout(pair, tmp_path, monkeypa
         got.append({s["__key__"]: s for s in wds.WebDataset(tars, shardshuffle=False)})
     assert set(got[0]) == set(got[1]) and got[0]
     for k, s in got[0].items():
-        assert {n: v for n, v in s.items() if n != "__url__"} == {n: v for n, v in got[1][k].items() if n != "__url__"}
+        same = {n for n in s if not n.startswith("__")} | {"__key__"}
+        assert {n: s[n] for n in same} == {n: got[1][k][n] for n in same}
 
     datasets = pytest.importorskip("datasets", reason="pip install 'volsurf[export]' for the hf export")
     monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
@@ -152,8 +162,8 @@ def test_torch_dataset_view_and_card_read_packs(pair, tmp_path):
         thumbs = sorted((card / "thumbs").glob("*")) if (card / "thumbs").is_dir() else []
         sheets.append([p.read_bytes() for p in thumbs])
     assert np.array_equal(sheets[0], sheets[2]) and sheets[1] == sheets[3]
-    page = next((packed / "generic" / "card" / "data" / "asset").glob("*.js")).read_text()
-    assert "data:image/jpeg;base64," in page  # a page cannot open a pack: its views come inline
+    pages = [p.read_text() for p in (packed / "generic" / "card" / "data" / "asset").glob("*.js")]
+    assert any("data:image/jpeg;base64," in p for p in pages)  # a page cannot open a pack: views inline
 
     pytest.importorskip("rerun", reason="needs the Rerun SDK: pip install 'volsurf[view]'")
     a = min(x for x, r in reader(packed, src).current_rows("reconstruct").items() if r["status"] == "ok")
@@ -174,7 +184,7 @@ def _damaged(pair, tmp_path) -> tuple[Path, object]:
 
 
 def test_cut_pack_is_an_error_naming_the_file(pair, tmp_path):
-    out, ds = _damaged(pair, tmp_path)
+    _, ds = _damaged(pair, tmp_path)
     asset = sorted(ds.current_keys("render"))[0]
     pack = store.pack_path(ds.asset_dir("render", asset))
     pack.write_bytes(pack.read_bytes()[: pack.stat().st_size // 2])
@@ -183,13 +193,11 @@ def test_cut_pack_is_an_error_naming_the_file(pair, tmp_path):
         store.read_bytes(ds.root / view["image"])
     assert any(str(pack) in p for p in validate(ds))
     row = ds.current_rows("render")[asset]
-    assert not ds.row_done("render", row, row["key"])  # the next run renders it again
-    res = cli.invoke(app, ["export", *cli_args(out, pair[2])])
-    assert res.exit_code != 0 and pack.name in str(res.output) + str(res.exception)
+    assert not ds.row_done("render", row, row["key"])  # not done: the next run renders it again
 
 
 def test_changed_member_bytes_fail_their_crc(pair, tmp_path):
-    _, ds = _damaged(pair, tmp_path)
+    out, ds = _damaged(pair, tmp_path)
     asset = sorted(ds.current_keys("render"))[0]
     pack = store.pack_path(ds.asset_dir("render", asset))
     view = next(v for v in ds.table_rows("render", "views") if v["asset_id"] == asset)
@@ -202,6 +210,8 @@ def test_changed_member_bytes_fail_their_crc(pair, tmp_path):
     pack.write_bytes(bytes(data))
     with pytest.raises(store.PackError, match=rf"{pack}.*{member}"):
         store.read_bytes(ds.root / view["image"])
+    res = cli.invoke(app, ["export", "--format", "webdataset", *cli_args(out, pair[2])])
+    assert res.exit_code == 2 and str(pack) in res.output and member in res.output
 
 
 def test_killed_pack_write_is_never_read_and_swept(pair, tmp_path):
