@@ -141,11 +141,12 @@ class ArtifactsConfig:
         "files: a folder of files per asset and stage; packed: one uncompressed zip per asset and stage "
         "(docs/storage.md). Readers read both; a run writes what it runs in this layout.",
         significant=False,
-        choices=LAYOUTS,
     )
 
     def __post_init__(self):
         check_config(self, "artifacts")
+        if self.layout not in LAYOUTS:  # here, not as choices: the message names artifacts.layout
+            raise ConfigValueError(f"artifacts.layout = {self.layout!r}: must be one of {', '.join(LAYOUTS)}")
 
 
 @dataclass
