@@ -34,8 +34,8 @@ def is_photo(inp) -> bool:
 
 
 def scene_dir(inp) -> Path:
-    """The ingest stage's copy of the photo scene."""
-    return inp.path("ingest", SOURCE_DIR)
+    """The ingest stage's copy of the photo scene (a folder on disk; extracted from a pack)."""
+    return art.local_folder(inp.path("ingest", SOURCE_DIR))
 
 
 def check_copy(inp) -> Path:
@@ -50,7 +50,7 @@ def check_copy(inp) -> Path:
     from stages.base import StageFailure
 
     folder, digests = scene_dir(inp), inp.path("ingest", art.SOURCE_DIGESTS)
-    if digests.exists():
+    if art.exists(digests):
         try:
             art.check_source_copy(folder, digests)
         except art.CopyChanged as exc:
@@ -76,7 +76,7 @@ def has_cameras(scene: Path) -> bool:
 
 def segments(inp) -> dict:
     """The segment stage's per-image record ({} when it predicted nothing)."""
-    if "segment" not in inp.artifact_dirs or not inp.path("segment", SEGMENTS).is_file():
+    if "segment" not in inp.artifact_dirs or not art.is_file(inp.path("segment", SEGMENTS)):
         return {}
 
     return art.read_json(inp.path("segment", SEGMENTS))
@@ -89,7 +89,7 @@ def view_masks(inp) -> list[tuple[Path, Path | None, str | None, dict]]:
     stage's), or None when neither exists.
     """
     segs = segments(inp)
-    seg_dir = inp.path("segment") if "segment" in inp.artifact_dirs else None
+    seg_dir = art.local_folder(inp.path("segment")) if "segment" in inp.artifact_dirs else None
     out = []
     for img, user in scene_images(scene_dir(inp)):
         if user is not None:

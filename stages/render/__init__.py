@@ -318,11 +318,13 @@ def load_pieces(inp) -> list:
     """The asset's renderable pieces: the textured source, else the ingest mesh."""
     ing = inp.rows["ingest"]
     src_dir = inp.path("ingest", art.SOURCE_DIR)
-    if src_dir.is_dir() and ing.get("source_path") and ing.get("format") != "generated":
-        check_copy(inp)  # source_copy_changed when a kept file is not the one ingest wrote
+    if art.exists(src_dir) and ing.get("source_path") and ing.get("format") != "generated":
+        # the copy on disk (a pack's members extracted: a loader opens textures by name), checked against
+        # ingest's digests: source_copy_changed when a kept file is not the one ingest wrote
+        src_dir = check_copy(inp)
         main = src_dir / (ing.get("source_file") or Path(ing["source_path"]).name)
         names = inp.path("ingest", art.SOURCE_NAMES)  # references resolved through it (renamed copies)
-        names = art.read_json(names) if names.is_file() else None  # ingested before it was recorded: by name
+        names = art.read_json(names) if art.exists(names) else None  # ingested before it was recorded: by name
         R = up_rotation(ing)  # the source file is in its own frame; ingest measured it +z up
         return [(v @ R.T, f, mat, n @ R.T) for v, f, mat, n in pieces_from_source(main, src_dir, names)]
     import trimesh
