@@ -105,13 +105,7 @@ def test_caps_close_the_soup(name):
 def test_winding_grid_matches_direct_evaluation():
     """Signed ray counts minus the caps' winding number give the same inside as libigl
     at every grid point, on open, overlapping and coplanar parts and a sheet."""
-    box = _open_box()
-    other = trimesh.creation.box([1.0, 1.0, 1.0])
-    other.apply_translation([0.5, 0.0, 0.0])  # overlaps, shares coplanar faces
-    other.update_faces(other.face_normals[:, 1] > -0.5)  # open toward -y
-    other.remove_unreferenced_vertices()
-    sheet = trimesh.Trimesh([[-1, -1, 0.8], [1.5, -1, 0.8], [1.5, 1, 0.9]], [[0, 1, 2]])
-    soup = trimesh.util.concatenate([box, other, sheet])
+    soup = _coplanar_soup()
     h = 0.05
     lo = soup.bounds[0] - (3 + np.array(winding.LATTICE_JITTER)) * h
     n = np.ceil((soup.bounds[1] + 3 * h - lo) / h).astype(int) + 1
@@ -122,6 +116,60 @@ def test_winding_grid_matches_direct_evaluation():
     clear = np.abs(wd - winding.INSIDE) > winding.FWN_ERROR  # fast winding numbers are approximate
     assert stats["cones"] >= 2
     assert (inside != (wd > winding.INSIDE))[clear].sum() == 0
+
+
+def _coplanar_soup():
+    box = _open_box()
+    other = trimesh.creation.box([1.0, 1.0, 1.0])
+    other.apply_translation([0.5, 0.0, 0.0])  # overlaps, shares coplanar faces
+    other.update_faces(other.face_normals[:, 1] > -0.5)  # open toward -y
+    other.remove_unreferenced_vertices()
+    sheet = trimesh.Trimesh([[-1, -1, 0.8], [1.5, -1, 0.8], [1.5, 1, 0.9]], [[0, 1, 2]])
+    return trimesh.util.concatenate([box, other, sheet])
+
+
+def test_ray_count_indicator_matches_libigl():
+    """The definition check's indicator (one signed ray count per point, the cap identity) gives
+    libigl's inside at every sampled point of an open, overlapping, coplanar soup with a sheet, and
+    of a closed mesh; points on coplanar-overlap rays are counted from their clean side."""
+    from stages.geometry import winding_mc
+
+    soup = _coplanar_soup()
+    q = np.random.default_rng(5).uniform(soup.bounds[0] - 0.1, soup.bounds[1] + 0.1, size=(20_000, 3))
+    # points on lines through the shared faces (y and z as one of the box's grid of coplanar faces)
+    q[:2000, 1] = np.random.default_rng(6).uniform(-0.45, 0.45, 2000)
+    wd = winding.gwn(soup.vertices, soup.faces, q)
+    clear = np.abs(wd - winding.INSIDE) > winding.FWN_ERROR
+    got = winding_mc.solid_inside(soup.vertices, soup.faces, q)
+    assert (got != (wd > winding.INSIDE))[clear].sum() == 0
+    closed = trimesh.creation.icosphere(subdivisions=3)
+    inside = winding_mc.closed_inside(closed, q)
+    assert (inside == (winding.gwn(closed.vertices, closed.faces, q) > winding.INSIDE)).all()
+    # the same estimator as the libigl one, on the same points
+    v_rays, _ = winding_mc.monte_carlo_volume(soup.vertices, soup.faces, 50_000, np.random.default_rng(1))
+    v_igl, _ = winding.monte_carlo_volume(soup.vertices, soup.faces, 50_000, np.random.default_rng(1))
+    assert abs(v_rays - v_igl) <= 1e-3 * v_igl
+
+
+def test_line_counts_use_the_clean_side():
+    """Two closed boxes sharing a face (coplanar, opposite normals): a ray along x through both
+    passes the flagged shared faces; the points before them count from the start, the points after
+    from the end, and none is left without a count."""
+    a = trimesh.creation.box([1.0, 1.0, 1.0])
+    b = a.copy()
+    b.apply_translation([1.0, 0.0, 0.0])
+    m = trimesh.util.concatenate([a, b])
+    labels = np.repeat([0, 1], len(a.faces))
+    flagged = winding_grid.coplanar_overlaps(m, labels)
+    assert flagged.any()
+    from stages.geometry.raycast import intersector
+
+    ray, _ = intersector(m)
+    xs = np.array([-1.0, -0.2, 0.3, 0.7, 1.2, 2.0])
+    origins = np.array([[-3.0, 0.1234, 0.2345]])
+    w, ok = winding_grid.line_counts(m, ray, origins, np.array([1.0, 0, 0]), 10.0, np.zeros(6, int), xs + 3.0, flagged)
+    assert ok.all()
+    assert w.tolist() == [0, 1, 1, 1, 1, 0]
 
 
 @pytest.mark.parametrize("name", ["box_open_top", "cup_open_top", "sphere_holes_1pct", "sphere_cap_removed", "torus"])

@@ -192,10 +192,41 @@ def coplanar_overlaps(mesh: trimesh.Trimesh, labels: np.ndarray) -> np.ndarray:
     return flagged
 
 
-def _signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str, unreliable: np.ndarray | None = None):
-    """Integer winding number of a closed cycle at every grid point, per axis.
+def line_counts(mesh: trimesh.Trimesh, ray, origins, d, span, q_line, q_t, unreliable=None):
+    """Signed crossing counts of a closed cycle before positions ``q_t`` on lines ``origins + t d``.
 
-    ``unreliable`` flags faces whose hits make a ray invalid. Returns
+    ``q_line`` (ascending) names each query's line. Returns (W int array, valid bool array): W is the
+    number of entries minus exits before the position (the winding number there), counted from the
+    side of the position whose crossings include no ``unreliable`` face, on lines whose crossings
+    sum to zero or whose imbalance a flagged face explains (the engine reports one of two coincident
+    faces: a lost crossing).
+    """
+    t, r, s, tri = sorted_hits(mesh, ray, origins, d, span, return_faces=True)
+    nr = len(origins)
+    per = np.bincount(r, minlength=nr)
+    total = np.bincount(r, weights=s, minlength=nr)
+    bad = unreliable[tri].astype(np.float64) if unreliable is not None and len(tri) else np.zeros(len(t))
+    nbad = np.bincount(r, weights=bad, minlength=nr)
+    pos = np.searchsorted(r * span + t, q_line * span + q_t)
+    csum = np.concatenate([[0.0], np.cumsum(s)])
+    bsum = np.concatenate([[0.0], np.cumsum(bad)])
+    first = np.concatenate([[0], np.cumsum(per)[:-1]])[q_line]
+    last = first + per[q_line]
+    line_ok = ((np.abs(total) < 0.5) | (nbad > 0))[q_line]
+    ok_before = line_ok & (bsum[pos] - bsum[first] < 0.5)
+    ok_after = line_ok & (bsum[last] - bsum[pos] < 0.5)
+    W = np.rint(np.where(ok_before, csum[pos] - csum[first], csum[pos] - csum[last])).astype(np.int64)
+    return W, ok_before | ok_after
+
+
+#: Grid points per ``line_counts`` call (bounds the memory of a 256^3 grid).
+COUNT_CHUNK = 1 << 21
+
+
+def _signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str, unreliable: np.ndarray | None = None):
+    """Integer winding number of a closed cycle at every grid point, per axis (``line_counts``).
+
+    ``unreliable`` flags faces whose hits a count must not pass. Returns
     (W (3, *shape) int16, valid (3, *shape) bool).
     """
     ray, _ = intersector(closed, backend)
@@ -211,24 +242,20 @@ def _signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str
         d = np.zeros(3)
         d[k] = 1.0
         span = float(axes[k][-1] - lo[k]) + 2.0
-        t, r, s, tri = sorted_hits(closed, ray, origins, d, span, return_faces=True)
-        nr = len(origins)
-        final = np.bincount(r, weights=s, minlength=nr)
-        ok = np.abs(final) < 0.5
-        if unreliable is not None and unreliable.any():
-            ok[np.unique(r[unreliable[tri]])] = False
-        # signed count of crossings before each grid coordinate
-        keys = r * span + t
-        q = (np.arange(nr)[:, None] * span + (axes[k][None, :] - lo[k])).ravel()
-        pos = np.searchsorted(keys, q)
-        csum = np.concatenate([[0.0], np.cumsum(s)])
-        first = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=nr))[:-1]])
-        before = csum[pos] - np.repeat(csum[first], len(axes[k]))
-        cnt = before.reshape(len(axes[i]), len(axes[j]), len(axes[k]))
-        good = np.repeat(ok, len(axes[k])).reshape(cnt.shape)
+        nk = len(axes[k])
+        cnt = np.zeros(A.size * nk, np.int16)
+        good = np.zeros(A.size * nk, bool)
+        step = max(1, COUNT_CHUNK // nk)
+        for a in range(0, A.size, step):
+            m = min(step, A.size - a)
+            q_line = np.repeat(np.arange(m), nk)
+            q_t = np.tile(axes[k] - lo[k], m)
+            w, ok = line_counts(closed, ray, origins[a : a + m], d, span, q_line, q_t, unreliable)
+            cnt[a * nk : (a + m) * nk] = w
+            good[a * nk : (a + m) * nk] = ok
         perm = np.argsort([i, j, k])
-        W[k] = np.transpose(np.rint(cnt).astype(np.int16), perm)
-        valid[k] = np.transpose(good, perm)
+        W[k] = np.transpose(cnt.reshape(len(axes[i]), len(axes[j]), nk), perm)
+        valid[k] = np.transpose(good.reshape(len(axes[i]), len(axes[j]), nk), perm)
     return W, valid
 
 
