@@ -6,11 +6,8 @@ metrics once, with the rejections that a threshold decides *measured but not
 applied* (the thresholds are set wide open), so every threshold can then be
 swept offline on the recorded rows. Each ok label is compared with the
 definition's own Monte-Carlo estimate: 2M uniform points over the bounding
-box, the winding-number indicator of the ingest mesh, oriented and less its
-sheets (``winding.oriented_source``), with its standard error. The indicator
-is ``winding_mc.solid_inside`` (signed ray counts and the cap identity, exact),
-checked point by point against libigl's winding number on the first
-``LIBIGL_CHECK_POINTS`` points of every asset.
+box, libigl's winding number of the ingest mesh, oriented and less its
+sheets (``winding.oriented_source``), with its standard error.
 
 Leave-one-kit-out: for each kit, a threshold is chosen on the *other* kits
 (the most permissive value whose ok labels all lie within 1% of the
@@ -36,10 +33,11 @@ import trimesh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.steps import timed  # noqa: E402
 from stages import artifacts as art  # noqa: E402
 from stages import metrics, normalize, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
-from stages.geometry import winding, winding_mc  # noqa: E402
+from stages.geometry import winding  # noqa: E402
 from stages.ingest import MESH_ARTIFACT  # noqa: E402
 
 #: The shared meshes: ../shared/meshes beside the repository, or $VOLSURF_SHARED_MESHES.
@@ -49,8 +47,6 @@ SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
 #: Monte-Carlo points of the reference (the issue's 2M), in chunks.
 MC_POINTS = 2_000_000
 MC_CHUNK = 250_000
-#: Points of the reference's first chunk also evaluated by libigl's winding number (the indicator's check).
-LIBIGL_CHECK_POINTS = 20_000
 #: Points of the control-variate reference computed for every ok asset (fast; the 2M plain one is --mc2m).
 CV_POINTS = 50_000
 #: A label that moves by more than this when the sheets stay in the winding field rests on how they are
@@ -63,7 +59,7 @@ LABEL_TOL = 0.01
 CACHE = ROOT / "out" / "bench_kits.json"
 #: The references, keyed by the asset's bytes and REFERENCE_VERSION (bump it when
 #: ``winding.oriented_source`` or the sheet classification changes).
-REFERENCE_VERSION = 2
+REFERENCE_VERSION = 1
 REF_CACHE = ROOT / "out" / "bench_kits_reference.json"
 
 
@@ -118,7 +114,16 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
     art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows: dict = {"ingest": {"bodies": None}}
     cfgs = cfgs or (watertight.WatertightConfig(), normalize.NormalizeConfig(), metrics.MetricsConfig())
-    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}}
+    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}, "steps": {}}
+    with timed(out["steps"]):  # the reference below is not the stages' time
+        _chain_stages(cfgs, rng, d, tmp, rows, out)
+    if out["outcome"] == "ok":
+        v, f = art.read_mesh(d["watertight"] / watertight.ARTIFACT)
+        out.update(reference_cv(mesh, trimesh.Trimesh(v, f, process=False)))
+    return out
+
+
+def _chain_stages(cfgs, rng, d: dict, tmp: Path, rows: dict, out: dict) -> None:
     for name, mod, cfg in (
         ("watertight", watertight, cfgs[0]),
         ("normalize", normalize, cfgs[1]),
@@ -133,7 +138,7 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
             out["reason"] = exc.reason
             out["message"] = exc.message
             out[name] = _plain(exc.columns)
-            return out
+            return
         out["seconds"][name] = time.perf_counter() - t0
         d[name] = tmp / name
         d[name].mkdir(exist_ok=True)
@@ -141,9 +146,6 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
             writer(d[name] / fname)
         rows[name] = res.columns
         out[name] = _plain(res.columns)
-    v, f = art.read_mesh(d["watertight"] / watertight.ARTIFACT)
-    out.update(reference_cv(mesh, trimesh.Trimesh(v, f, process=False)))
-    return out
 
 
 def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS, seed: int = 3) -> dict:
@@ -158,11 +160,11 @@ def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS
     hi = np.maximum(full.bounds[1], out.bounds[1])
     box = float(np.prod(hi - lo))
     q = np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
-    w_out = winding_mc.closed_inside(out, q)
-    x = winding_mc.solid_inside(osrc.vertices, osrc.faces, q).astype(float) - w_out
+    w_out = winding.gwn(out.vertices, out.faces, q) > winding.INSIDE
+    x = (winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).astype(float) - w_out
     res = {"cv_volume": float(out.volume) + box * float(x.mean()), "cv_stderr": box * float(x.std(ddof=1)) / np.sqrt(n)}
     if len(full.faces) != len(osrc.faces):
-        y = winding_mc.solid_inside(full.vertices, full.faces, q).astype(float) - w_out
+        y = (winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).astype(float) - w_out
         res["cv_volume_with_sheets"] = float(out.volume) + box * float(y.mean())
     else:
         res["cv_volume_with_sheets"] = res["cv_volume"]
@@ -193,18 +195,11 @@ def reference(mesh: trimesh.Trimesh, n: int = MC_POINTS, seed: int = 2) -> dict:
     rng = np.random.default_rng(seed)
     k_def = k_all = 0
     t0 = time.perf_counter()
-    disagree = checked = 0
     for a in range(0, n, MC_CHUNK):
         q = rng.uniform(lo, hi, size=(min(MC_CHUNK, n - a), 3))
-        inside = winding_mc.solid_inside(osrc.vertices, osrc.faces, q)
-        k_def += int(inside.sum())
-        if a == 0:
-            # the ray-count indicator against libigl's own winding number on the first points
-            m = min(LIBIGL_CHECK_POINTS, len(q))
-            disagree = int(((winding.gwn(osrc.vertices, osrc.faces, q[:m]) > winding.INSIDE) != inside[:m]).sum())
-            checked = m
+        k_def += int((winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).sum())
         if len(osrc.faces) != len(full.faces):
-            k_all += int(winding_mc.solid_inside(full.vertices, full.faces, q).sum())
+            k_all += int((winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).sum())
     if len(osrc.faces) == len(full.faces):
         k_all = k_def
     p, pa_ = k_def / n, k_all / n
@@ -213,8 +208,6 @@ def reference(mesh: trimesh.Trimesh, n: int = MC_POINTS, seed: int = 2) -> dict:
         "mc_stderr": box * float(np.sqrt(max(p * (1 - p), 1.0 / n) / n)),
         "mc_volume_with_sheets": box * pa_,
         "mc_seconds": time.perf_counter() - t0,
-        "mc_libigl_checked": checked,
-        "mc_libigl_disagree": disagree,
     }
 
 

@@ -139,16 +139,11 @@ def kit_root() -> Path:
     return root
 
 
-def test_kit_labels_within_one_percent_of_the_definition(kit_root, tmp_path):
-    """Every ok label of the checked assets of every kit lies within 1% of a plain Monte-Carlo
-    estimate of the definition (plus its standard errors), and within its stated uncertainty on
-    CALIBRATION_SHARE of them per kit. By default KIT_SAMPLE assets per kit; VOLSURF_ALL_KITS=1 checks
-    all (minutes; bench/geometry.py --kits prints the same with 2M points)."""
+def _check_kits(assets, tmp_path, reference) -> dict[str, list[bool]]:
+    """Every ok label within LABEL_TOL of ``reference(mesh, i)`` (volume, standard error) plus MC_SIGMAS
+    standard errors, and within its stated uncertainty on CALIBRATION_SHARE of each kit's labels."""
     from bench.kits import load
 
-    assets = _kit_assets(kit_root)
-    if not assets:
-        pytest.skip("no kits under ../shared/meshes")
     per_kit: dict[str, list[bool]] = {}
     wrong = []
     for i, (kit, p) in enumerate(assets):
@@ -157,7 +152,7 @@ def test_kit_labels_within_one_percent_of_the_definition(kit_root, tmp_path):
             m = run_chain(mesh, tmp_path / str(i))["metrics"]
         except Rejected:
             continue
-        ref, se = _plain_mc(mesh, MC_POINTS, i)
+        ref, se = reference(mesh, i)
         err = abs(m["volume_raw"] - ref)
         if err > LABEL_TOL * ref + MC_SIGMAS * se:
             wrong.append(f"{kit}/{p.name}: {m['volume_raw']:.6g} vs {ref:.6g} +- {se:.2g}")
@@ -168,6 +163,37 @@ def test_kit_labels_within_one_percent_of_the_definition(kit_root, tmp_path):
             assert np.mean(within) >= CALIBRATION_SHARE, (kit, within)
         else:
             assert sum(not w for w in within) <= 1, (kit, within)
+    return per_kit
+
+
+def test_kit_labels_within_one_percent_of_the_definition(kit_root, tmp_path):
+    """Every ok label of the checked assets of every kit lies within 1% of a plain Monte-Carlo
+    estimate of the definition (libigl's winding number, plus its standard errors), and within its
+    stated uncertainty on CALIBRATION_SHARE of them per kit. By default KIT_SAMPLE assets per kit;
+    VOLSURF_ALL_KITS=1 checks all; the long test below checks all against 2M points."""
+    assets = _kit_assets(kit_root)
+    if not assets:
+        pytest.skip("no kits under ../shared/meshes")
+    _check_kits(assets, tmp_path, lambda mesh, i: _plain_mc(mesh, MC_POINTS, i))
+
+
+#: The issue's reference: plain Monte Carlo with this many points (libigl), on every shared kit asset.
+MC2M_POINTS = 2_000_000
+
+
+@pytest.mark.long
+def test_every_kit_asset_within_one_percent_of_the_2m_point_reference(kit_root, tmp_path):
+    """The acceptance check on every asset of every kit: no ok label more than 1% (plus 3 standard
+    errors) from a 2M-point plain Monte Carlo of the definition (libigl's winding number of the
+    oriented source, sheets aside), and calibration per kit."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from bench.kits import kits
+
+    assets = [(k, p) for k, ps in kits(kit_root).items() for p in ps]
+    if not assets:
+        pytest.skip("no kits under ../shared/meshes")
+    per_kit = _check_kits(assets, tmp_path, lambda mesh, i: _plain_mc(mesh, MC2M_POINTS, 1000 + i))
+    assert len(per_kit) >= 6
 
 
 def test_export_keeps_and_filters_the_uncertainty():

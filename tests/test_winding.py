@@ -128,29 +128,6 @@ def _coplanar_soup():
     return trimesh.util.concatenate([box, other, sheet])
 
 
-def test_ray_count_indicator_matches_libigl():
-    """The definition check's indicator (one signed ray count per point, the cap identity) gives
-    libigl's inside at every sampled point of an open, overlapping, coplanar soup with a sheet, and
-    of a closed mesh; points on coplanar-overlap rays are counted from their clean side."""
-    from stages.geometry import winding_mc
-
-    soup = _coplanar_soup()
-    q = np.random.default_rng(5).uniform(soup.bounds[0] - 0.1, soup.bounds[1] + 0.1, size=(20_000, 3))
-    # points on lines through the shared faces (y and z as one of the box's grid of coplanar faces)
-    q[:2000, 1] = np.random.default_rng(6).uniform(-0.45, 0.45, 2000)
-    wd = winding.gwn(soup.vertices, soup.faces, q)
-    clear = np.abs(wd - winding.INSIDE) > winding.FWN_ERROR
-    got = winding_mc.solid_inside(soup.vertices, soup.faces, q)
-    assert (got != (wd > winding.INSIDE))[clear].sum() == 0
-    closed = trimesh.creation.icosphere(subdivisions=3)
-    inside = winding_mc.closed_inside(closed, q)
-    assert (inside == (winding.gwn(closed.vertices, closed.faces, q) > winding.INSIDE)).all()
-    # the same estimator as the libigl one, on the same points
-    v_rays, _ = winding_mc.monte_carlo_volume(soup.vertices, soup.faces, 50_000, np.random.default_rng(1))
-    v_igl, _ = winding.monte_carlo_volume(soup.vertices, soup.faces, 50_000, np.random.default_rng(1))
-    assert abs(v_rays - v_igl) <= 1e-3 * v_igl
-
-
 def test_line_counts_use_the_clean_side():
     """Two closed boxes sharing a face (coplanar, opposite normals): a ray along x through both
     passes the flagged shared faces; the points before them count from the start, the points after
@@ -159,8 +136,7 @@ def test_line_counts_use_the_clean_side():
     b = a.copy()
     b.apply_translation([1.0, 0.0, 0.0])
     m = trimesh.util.concatenate([a, b])
-    labels = np.repeat([0, 1], len(a.faces))
-    flagged = winding_grid.coplanar_overlaps(m, labels)
+    flagged = winding_grid.coplanar_overlaps(m)
     assert flagged.any()
     from stages.geometry.raycast import intersector
 

@@ -93,6 +93,8 @@ LEVEL_CELLS = 1.0
 CAP_CELLS = 3.0
 #: Multiplier of the plane hash in ``coplanar_overlaps`` (an odd 64-bit constant, FNV-1a's prime).
 PLANE_HASH = 0x100000001B3
+#: Face normals are one plane's when they agree to 1 / this (coarse: the in-plane test then decides).
+PLANE_NORMAL_QUANT = 1e4
 
 
 #: Recent libigl fast-winding-number hierarchies kept for reuse (keyed by the mesh's content).

@@ -25,6 +25,7 @@ from stages.geometry.winding import (
     MAX_GRID_POINTS,
     PAD_VOXELS,
     PLANE_HASH,
+    PLANE_NORMAL_QUANT,
     THICKNESS_MIN_REL,
     THICKNESS_SAMPLES,
     THICKNESS_STEPS,
@@ -144,51 +145,70 @@ def _cells_any(nodes: np.ndarray) -> np.ndarray:
     return c
 
 
-def coplanar_overlaps(mesh: trimesh.Trimesh, labels: np.ndarray) -> np.ndarray:
-    """Faces that may overlap a coplanar face of another part (conservative).
+def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Faces that overlap another coplanar face with positive area.
 
     A ray meets such a pair at one distance and the ray engine reports one
-    of them, so a signed count through them can be off by one: rays that hit
-    a flagged face do not count. Faces are grouped by their plane; within a
-    group, faces of different parts whose bounding boxes overlap are flagged
-    (a group too large to pair is flagged whole).
+    of them, so a signed count through them can be off by one: a count does
+    not pass a flagged face (``line_counts``). The pairs occur between parts
+    and inside one part (two boxes of one mesh touching face to face). Faces
+    are grouped by their plane; within a group, pairs whose bounding boxes
+    overlap are tested exactly in the plane by separating axes (the six edge
+    normals): triangles that only share an edge or a vertex are separated.
+    A group too large to pair is flagged whole.
     """
     n = mesh.face_normals
-    flip = np.sign(n[np.arange(len(n)), np.argmax(np.abs(n), axis=1)])
+    dom = np.argmax(np.abs(n), axis=1)
+    flip = np.sign(n[np.arange(len(n)), dom])
     n = n * flip[:, None]
     d = np.einsum("ij,ij->i", n, mesh.triangles[:, 0])
     scale = max(float(mesh.scale), 1e-300)
-    key = np.concatenate([np.round(n * 1e6), np.round(d[:, None] / scale * 1e6)], axis=1).astype(np.int64)
-    # one 64-bit hash per plane (a collision only puts two planes in one group: more checks, still conservative)
+    key = np.round(n * PLANE_NORMAL_QUANT).astype(np.int64)
+    # one 64-bit hash per normal (a collision only puts two normals in one group: more checks, still conservative)
     h = np.zeros(len(key), np.uint64)
     with np.errstate(over="ignore"):
         for k in range(key.shape[1]):
             h = (h ^ key[:, k].astype(np.uint64)) * np.uint64(PLANE_HASH)
-    _, grp, cnt = np.unique(h, return_inverse=True, return_counts=True)
-    grp = grp.reshape(-1)
+    # planes: faces of one normal, chained along their offset while the gaps stay within ptol (no rounding
+    # boundary splits two faces 1e-8 apart)
+    tol, ptol = 1e-9 * scale, 1e-6 * scale
+    order = np.lexsort((d, h))
+    new_plane = np.r_[True, (np.diff(h[order]) != 0) | (np.diff(d[order]) > ptol)]
+    grp = np.empty(len(n), np.int64)
+    grp[order] = np.cumsum(new_plane) - 1
+    cnt = np.bincount(grp)
     flagged = np.zeros(len(n), bool)
     multi = cnt[grp] > 1
     if not multi.any():
         return flagged
-    tol = 1e-9 * scale
     cand = np.flatnonzero(multi)
     cand = cand[np.argsort(grp[cand], kind="stable")]
     starts = np.flatnonzero(np.r_[True, np.diff(grp[cand]) != 0])
-    lab = labels[cand]
-    mixed = np.minimum.reduceat(lab, starts) != np.maximum.reduceat(lab, starts)  # planes shared by two parts
     ends = np.r_[starts[1:], len(cand)]
-    if not mixed.any():
-        return flagged
     tb = mesh.triangles
     bmin, bmax = tb.min(axis=1), tb.max(axis=1)
-    for a, b in zip(starts[mixed], ends[mixed], strict=False):
+    for a, b in zip(starts, ends, strict=False):
         fs = cand[a:b]
         if len(fs) > 2000:
             flagged[fs] = True
             continue
-        ov = np.all((bmin[fs][:, None] < bmax[fs][None] - tol) & (bmin[fs][None] < bmax[fs][:, None] - tol), axis=2)
-        ov &= labels[fs][:, None] != labels[fs][None]
-        flagged[fs[ov.any(axis=1)]] = True
+        # overlapping boxes (within the plane's tolerance: the faces of one group need not lie exactly in one plane)
+        ov = np.all((bmin[fs][:, None] < bmax[fs][None] + ptol) & (bmin[fs][None] < bmax[fs][:, None] + ptol), axis=2)
+        i, j = np.nonzero(np.triu(ov, 1))
+        if not len(i):
+            continue
+        keep = [x for x in range(3) if x != dom[fs[0]]]
+        P, Q = tb[fs[i]][:, :, keep], tb[fs[j]][:, :, keep]  # (pairs, 3, 2) in the plane
+        sep = np.zeros(len(i), bool)
+        for T in (P, Q):
+            for e in range(3):
+                ed = T[:, (e + 1) % 3] - T[:, e]
+                ax = np.stack([-ed[:, 1], ed[:, 0]], axis=1)
+                pp, pq = np.einsum("pkd,pd->pk", P, ax), np.einsum("pkd,pd->pk", Q, ax)
+                t_ax = tol * np.linalg.norm(ax, axis=1)
+                sep |= (pp.max(axis=1) <= pq.min(axis=1) + t_ax) | (pq.max(axis=1) <= pp.min(axis=1) + t_ax)
+        flagged[fs[i[~sep]]] = True
+        flagged[fs[j[~sep]]] = True
     return flagged
 
 
@@ -266,10 +286,7 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
     """
     cv, cf, cones = caps(soup.vertices, soup.faces)
     closed = trimesh.Trimesh(cv, np.concatenate([soup.faces, cf]), process=False)
-    labels = np.concatenate(
-        [trimesh.graph.connected_component_labels(soup.face_adjacency, len(soup.faces)), -1 - np.arange(len(cf))]
-    )
-    W, valid = _signed_counts(closed, axes, backend, coplanar_overlaps(closed, labels))
+    W, valid = _signed_counts(closed, axes, backend, coplanar_overlaps(closed))
     # per point: the count of any valid axis (the median of three when all agree in number)
     nvalid = valid.sum(axis=0)
     Wm = np.where(valid, W, 0).astype(np.int32)
