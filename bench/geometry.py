@@ -209,6 +209,17 @@ def kits_main() -> None:
     print(f"rows in {time.perf_counter() - t0:.0f} s (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     K.report(rs, defaults)
     K.rejected(rs, defaults)
+    figs = Figures("bench/geometry.py --kits", "Geometry per kit: yield, label error, seconds")
+    figs.note(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the end")
+    steps_table(rs, figs)
+    for kit in found:
+        xs = [r for r in rs if r.get("kit") == kit]
+        secs = [sum(r["seconds"].values()) for r in xs if r.get("seconds")]
+        ok = sum(K.decide(r, defaults) == "ok" for r in xs)
+        figs.add(f"{kit}: yield", f"{ok}/{len(xs)}")
+        if secs:
+            figs.add(f"{kit}: median s per asset (watertight + normalize + metrics)", float(np.median(secs)), "s")
+            figs.add(f"{kit}: max s per asset", float(np.max(secs)), "s")
     if "--peers" in sys.argv:
         # --peers-sample N: the first N assets of each kit (by name) for a bounded run
         n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
@@ -216,6 +227,29 @@ def kits_main() -> None:
         print(f"\npeers on {sum(len(v) for v in sample.values())} assets")
         prs = K.peer_rows(sample)
         K.peer_table(prs, rs, defaults)
+    figs.write(json_path())
+
+
+def steps_table(rs: list[dict], figs) -> None:
+    """Seconds per step (``bench/steps.py``, inclusive) summed over the assets, and the slowest assets' steps."""
+    tot: dict[str, float] = {}
+    for r in rs:
+        for k, v in (r.get("steps") or {}).items():
+            tot[k] = tot.get(k, 0.0) + v
+    if not tot:
+        return
+    allsec = sum(sum(r["seconds"].values()) for r in rs if r.get("seconds"))
+    print(f"\nseconds per step over all assets (inclusive; total watertight + normalize + metrics {allsec:.0f} s)")
+    for k, v in sorted(tot.items(), key=lambda x: -x[1]):
+        print(f"  {k:28s} {v:8.1f} s")
+        figs.add(f"step {k}: seconds over all assets", v, "s")
+    print("slowest assets, their largest steps")
+    for r in sorted(rs, key=lambda r: -sum((r.get("seconds") or {}).values()))[:6]:
+        top = sorted((r.get("steps") or {}).items(), key=lambda x: -x[1])[:4]
+        print(
+            f"  {r.get('kit', '')}/{r.get('asset', '')}: {sum(r['seconds'].values()):.1f} s; "
+            + ", ".join(f"{k} {v:.1f}" for k, v in top)
+        )
 
 
 def main() -> None:

@@ -37,7 +37,7 @@ from bench.steps import timed  # noqa: E402
 from stages import artifacts as art  # noqa: E402
 from stages import metrics, normalize, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
-from stages.geometry import winding, winding_mc  # noqa: E402
+from stages.geometry import winding  # noqa: E402
 from stages.ingest import MESH_ARTIFACT  # noqa: E402
 
 #: The shared meshes: ../shared/meshes beside the repository, or $VOLSURF_SHARED_MESHES.
@@ -160,7 +160,7 @@ def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS
     hi = np.maximum(full.bounds[1], out.bounds[1])
     box = float(np.prod(hi - lo))
     q = np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
-    w_out = winding_mc.closed_inside(out, q)  # the stages' own evaluation of a closed output
+    w_out = winding.gwn(out.vertices, out.faces, q) > winding.INSIDE
     x = (winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).astype(float) - w_out
     res = {"cv_volume": float(out.volume) + box * float(x.mean()), "cv_stderr": box * float(x.std(ddof=1)) / np.sqrt(n)}
     if len(full.faces) != len(osrc.faces):

@@ -24,7 +24,6 @@ STEPS = (
     ("libigl gwn (grid)", "stages.geometry.winding_grid", "gwn"),
     ("libigl gwn exact (caps)", "stages.geometry.winding_grid", "gwn_exact"),
     ("definition check", "stages.watertight", "definition_check"),
-    ("closed inside (rays)", "stages.geometry.winding_mc", "closed_inside"),
     ("surface distance", "stages.watertight", "surface_distance"),
     ("verify", "stages.watertight", "verify"),
     ("metrics rays", "stages.metrics", "ray_volume"),

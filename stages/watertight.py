@@ -48,7 +48,7 @@ import trimesh
 
 from stages import artifacts as art
 from stages.base import ConfigValueError, Rejected, Stage, StageFailure, StageResult, check_config, option
-from stages.geometry import repair, winding, winding_mc
+from stages.geometry import repair, winding
 from stages.geometry.tiers import (  # noqa: F401  (tiers and their constants: re-exported for tests and bench)
     DISTANCE_SAMPLES,
     FLAT_REL,
@@ -253,7 +253,7 @@ def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int)
         defs[key] = winding.oriented_source(v, f, sheets=key[0], orient=key[1])[0]
     osrc = defs[key]
     gen = np.random.default_rng(DEFINITION_SEED)
-    return winding_mc.monte_carlo_volume(osrc.vertices, osrc.faces, n, gen, reference=out)
+    return winding.monte_carlo_volume(osrc.vertices, osrc.faces, n, gen, reference=out)
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:

@@ -128,30 +128,6 @@ def _coplanar_soup():
     return trimesh.util.concatenate([box, other, sheet])
 
 
-def test_closed_inside_by_rays_matches_libigl():
-    """The control variate's inside (one signed ray count per point) is libigl's on a closed sphere
-    and a union of boxes (axis-aligned faces: rays along their planes), also just off the surface;
-    the Monte-Carlo volume is the libigl one's on the same points."""
-    from stages.geometry import winding_mc
-
-    sphere = trimesh.creation.icosphere(subdivisions=3)
-    b2 = trimesh.creation.box([1.0, 1.0, 1.0])
-    b2.apply_translation([0.5, 0.5, 0.5])
-    boxes = trimesh.boolean.union([trimesh.creation.box([1.0, 1.0, 1.0]), b2], engine="manifold")
-    rng = np.random.default_rng(5)
-    for m in (sphere, boxes):
-        q = rng.uniform(m.bounds[0] - 0.1, m.bounds[1] + 0.1, size=(20_000, 3))
-        near, fid = trimesh.sample.sample_surface(m, 2000, seed=3)
-        q[:2000] = near + rng.normal(scale=1e-3, size=(2000, 1)) * m.face_normals[fid]
-        w = winding.gwn(m.vertices, m.faces, q)
-        clear = np.abs(w - winding.INSIDE) > winding.FWN_ERROR
-        assert (winding_mc.closed_inside(m, q) == (w > winding.INSIDE))[clear].all()
-    cut = CASES["sphere_cap_removed"]["mesh"]
-    a = winding_mc.monte_carlo_volume(cut.vertices, cut.faces, 20_000, np.random.default_rng(1), reference=sphere)
-    b = winding.monte_carlo_volume(cut.vertices, cut.faces, 20_000, np.random.default_rng(1), reference=sphere)
-    assert a[0] == pytest.approx(b[0], rel=1e-3) and a[1] == pytest.approx(b[1], rel=1e-2)
-
-
 def test_line_counts_use_the_clean_side():
     """Two closed boxes sharing a face (coplanar, opposite normals): a ray along x through both
     passes the flagged shared faces; the points before them count from the start, the points after

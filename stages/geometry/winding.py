@@ -18,9 +18,12 @@ signed ray crossings along the grid lines (Embree), and
 ``w_C`` is evaluated only where it can matter: ``|w_C(x)|`` is at most
 ``A_k / (4 pi d_k(x)^2)`` summed over the cones (area ``A_k``, distance
 ``d_k`` to the cone's bounding ball), and where that bound is under 1/2 the
-integer ``W`` alone decides ``w > 1/2``. Rays whose crossings do not sum to
-zero (an edge hit, coplanar faces) are replaced by another axis's count, and
-points with no valid count get ``w`` directly.
+integer ``W`` alone decides ``w > 1/2``. A grid point's count is taken from
+the side of it whose crossings pass no face that overlaps a coplanar face
+(the ray engine reports one of the two: ``winding_grid.coplanar_overlaps``),
+on lines whose crossings sum to zero or whose imbalance such a face explains;
+other points take another axis's count, and points with no valid count get
+``w`` directly.
 
 The solid is clipped to the input's bounding box: ``w`` can exceed 1/2 past
 it (before the mouth of nested open boxes), and the Monte-Carlo references
