@@ -33,6 +33,7 @@ import trimesh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.steps import timed  # noqa: E402
 from stages import artifacts as art  # noqa: E402
 from stages import metrics, normalize, watertight  # noqa: E402
 from stages.base import AssetInput, Rejected  # noqa: E402
@@ -113,7 +114,16 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
     art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows: dict = {"ingest": {"bodies": None}}
     cfgs = cfgs or (watertight.WatertightConfig(), normalize.NormalizeConfig(), metrics.MetricsConfig())
-    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}}
+    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}, "steps": {}}
+    with timed(out["steps"]):  # the reference below is not the stages' time
+        _chain_stages(cfgs, rng, d, tmp, rows, out)
+    if out["outcome"] == "ok":
+        v, f = art.read_mesh(d["watertight"] / watertight.ARTIFACT)
+        out.update(reference_cv(mesh, trimesh.Trimesh(v, f, process=False)))
+    return out
+
+
+def _chain_stages(cfgs, rng, d: dict, tmp: Path, rows: dict, out: dict) -> None:
     for name, mod, cfg in (
         ("watertight", watertight, cfgs[0]),
         ("normalize", normalize, cfgs[1]),
@@ -128,7 +138,7 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
             out["reason"] = exc.reason
             out["message"] = exc.message
             out[name] = _plain(exc.columns)
-            return out
+            return
         out["seconds"][name] = time.perf_counter() - t0
         d[name] = tmp / name
         d[name].mkdir(exist_ok=True)
@@ -136,9 +146,6 @@ def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
             writer(d[name] / fname)
         rows[name] = res.columns
         out[name] = _plain(res.columns)
-    v, f = art.read_mesh(d["watertight"] / watertight.ARTIFACT)
-    out.update(reference_cv(mesh, trimesh.Trimesh(v, f, process=False)))
-    return out
 
 
 def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS, seed: int = 3) -> dict:

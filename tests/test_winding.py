@@ -105,13 +105,7 @@ def test_caps_close_the_soup(name):
 def test_winding_grid_matches_direct_evaluation():
     """Signed ray counts minus the caps' winding number give the same inside as libigl
     at every grid point, on open, overlapping and coplanar parts and a sheet."""
-    box = _open_box()
-    other = trimesh.creation.box([1.0, 1.0, 1.0])
-    other.apply_translation([0.5, 0.0, 0.0])  # overlaps, shares coplanar faces
-    other.update_faces(other.face_normals[:, 1] > -0.5)  # open toward -y
-    other.remove_unreferenced_vertices()
-    sheet = trimesh.Trimesh([[-1, -1, 0.8], [1.5, -1, 0.8], [1.5, 1, 0.9]], [[0, 1, 2]])
-    soup = trimesh.util.concatenate([box, other, sheet])
+    soup = _coplanar_soup()
     h = 0.05
     lo = soup.bounds[0] - (3 + np.array(winding.LATTICE_JITTER)) * h
     n = np.ceil((soup.bounds[1] + 3 * h - lo) / h).astype(int) + 1
@@ -122,6 +116,36 @@ def test_winding_grid_matches_direct_evaluation():
     clear = np.abs(wd - winding.INSIDE) > winding.FWN_ERROR  # fast winding numbers are approximate
     assert stats["cones"] >= 2
     assert (inside != (wd > winding.INSIDE))[clear].sum() == 0
+
+
+def _coplanar_soup():
+    box = _open_box()
+    other = trimesh.creation.box([1.0, 1.0, 1.0])
+    other.apply_translation([0.5, 0.0, 0.0])  # overlaps, shares coplanar faces
+    other.update_faces(other.face_normals[:, 1] > -0.5)  # open toward -y
+    other.remove_unreferenced_vertices()
+    sheet = trimesh.Trimesh([[-1, -1, 0.8], [1.5, -1, 0.8], [1.5, 1, 0.9]], [[0, 1, 2]])
+    return trimesh.util.concatenate([box, other, sheet])
+
+
+def test_line_counts_use_the_clean_side():
+    """Two closed boxes sharing a face (coplanar, opposite normals): a ray along x through both
+    passes the flagged shared faces; the points before them count from the start, the points after
+    from the end, and none is left without a count."""
+    a = trimesh.creation.box([1.0, 1.0, 1.0])
+    b = a.copy()
+    b.apply_translation([1.0, 0.0, 0.0])
+    m = trimesh.util.concatenate([a, b])
+    flagged = winding_grid.coplanar_overlaps(m)
+    assert flagged.any()
+    from stages.geometry.raycast import intersector
+
+    ray, _ = intersector(m)
+    xs = np.array([-1.0, -0.2, 0.3, 0.7, 1.2, 2.0])
+    origins = np.array([[-3.0, 0.1234, 0.2345]])
+    w, ok = winding_grid.line_counts(m, ray, origins, np.array([1.0, 0, 0]), 10.0, np.zeros(6, int), xs + 3.0, flagged)
+    assert ok.all()
+    assert w.tolist() == [0, 1, 1, 1, 1, 0]
 
 
 @pytest.mark.parametrize("name", ["box_open_top", "cup_open_top", "sphere_holes_1pct", "sphere_cap_removed", "torus"])
