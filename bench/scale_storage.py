@@ -153,14 +153,16 @@ def synthesize(seed: Path, out: Path, n: int, sample: int) -> dict:
     sds = reader(DOMAIN, seed.parent, None, None)
     stages = [s for s in ds.stages if sds.current_rows(s.name)]
     last = stages[-1].name
-    templ = {s.name: [r for _, r in sorted(sds.current_rows(s.name).items())] for s in stages}
-    tids = [r["asset_id"] for r in templ[stages[0].name]]
+    templ = {s.name: sds.current_rows(s.name) for s in stages}  # an asset rejected upstream has no later rows
+    tids = sorted(templ[stages[0].name])
     # the key chain gives the seed's own keys and parents: the replicated rows are what a run would write
     parent_stage: dict[str, str | None] = {}
     for tid in tids:
         chainkeys = sds.key_chain(tid, last)
         for s in stages:
-            row = sds.current_rows(s.name)[tid]
+            row = templ[s.name].get(tid)
+            if row is None:
+                continue
             assert row["key"] == chainkeys[s.name][0], f"{s.name} {tid}: key chain does not give the row's key"
             ps = next((u for u, (k, _) in chainkeys.items() if k == row["parent_key"]), None)
             assert ps is not None or row["parent_key"] == tid, f"{s.name} {tid}: parent key not in the chain"
@@ -185,7 +187,9 @@ def synthesize(seed: Path, out: Path, n: int, sample: int) -> dict:
             now = utcnow()
             rows, extra = [], {name: [] for name in tables}
             for j in range(lo, min(n, lo + flush)):
-                aid, t = items[j].asset_id, templ[s.name][j % len(tids)]
+                aid, t = items[j].asset_id, templ[s.name].get(tids[j % len(tids)])
+                if t is None:
+                    continue
                 key = chains[j][s.name][0]
                 ps = parent_stage[s.name]
                 tp, np_ = f"artifacts/{s.name}/{t['asset_id']}/", f"artifacts/{s.name}/{aid}/"
@@ -215,8 +219,8 @@ def synthesize(seed: Path, out: Path, n: int, sample: int) -> dict:
     tmp = out / ".templates"
     tmp.mkdir()
     for s in stages:
-        seeds = {tid: store_pack(sds, s.name, tid) for tid in tids}
-        if not any(p.is_file() for p in seeds.values()):
+        seeds = {tid: p for tid in tids if (p := store_pack(sds, s.name, tid)).is_file()}
+        if not seeds:
             continue
         full = {tid: PackTemplate(p, tmp / f"{s.name}-{tid}-full.zip", False) for tid, p in seeds.items()}
         thin = {tid: PackTemplate(p, tmp / f"{s.name}-{tid}-thin.zip", True) for tid, p in seeds.items()}
@@ -225,6 +229,8 @@ def synthesize(seed: Path, out: Path, n: int, sample: int) -> dict:
         every = max(1, n // sample) if sample else n + 1
         for j, it in enumerate(items):
             tid = tids[j % len(tids)]
+            if tid not in seeds:
+                continue
             tpl = full[tid] if j % every == 0 else thin[tid]
             (folder / f"{it.asset_id}.zip").write_bytes(tpl.render(chains[j][s.name][0]))
     shutil.rmtree(tmp)
