@@ -187,7 +187,7 @@ def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
         assert np.array_equal(got["process"][a], got["ray"][a])
 
 
-@pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
+@pytest.mark.parametrize("actor", [False, pytest.param(True, marks=pytest.mark.long)], ids=["tasks", "actors"])
 def test_rows_carry_the_task_warnings_and_stderr(cluster, probe_preset, tmp_path, actor):
     preset = probe_preset(
         count=3,

@@ -303,6 +303,7 @@ def exposure_target() -> float:
     return exposure.AUTO_P99_TARGET
 
 
+@pytest.mark.long
 def test_headless_render_rows_carry_no_display_noise(tmp_path, monkeypatch):
     # without a display VTK would try X first and print "bad X server connection" into every row's warnings
     monkeypatch.delenv("DISPLAY", raising=False)
