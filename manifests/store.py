@@ -152,20 +152,22 @@ def open_bytes(path):
     return io.BytesIO(read_bytes(path))
 
 
+def _in_pack(path: Path) -> tuple[dict, str] | None:
+    """(the pack's members by name, ``path``'s member name) when ``path`` lies inside an asset's pack."""
+    try:
+        found = _member(path)
+    except PackError:
+        return None
+    return None if found is None else (found[0].NameToInfo, found[2])
+
+
 def exists(path) -> bool:
     """Whether ``path`` is an artifact file, a folder, or a member (or a folder of members) of a pack."""
     path = Path(path)
     if path.exists() or pack_path(path).is_file():
         return True
-    try:
-        found = _member(path)
-    except PackError:
-        return False
-    if found is None:
-        return False
-    zf, _, name = found
-    names = zf.NameToInfo
-    return name in names or any(n.startswith(name + "/") for n in names)
+    entry = _in_pack(path)
+    return entry is not None and (entry[1] in entry[0] or any(n.startswith(entry[1] + "/") for n in entry[0]))
 
 
 def is_dir(path) -> bool:
@@ -173,11 +175,8 @@ def is_dir(path) -> bool:
     path = Path(path)
     if path.is_dir() or pack_path(path).is_file():
         return True
-    try:
-        found = _member(path)
-    except PackError:
-        return False
-    return found is not None and any(n.startswith(found[2] + "/") for n in found[0].NameToInfo)
+    entry = _in_pack(path)
+    return entry is not None and any(n.startswith(entry[1] + "/") for n in entry[0])
 
 
 def names(folder) -> list[str]:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -327,15 +326,3 @@ def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
                 n += 1
         out[st.name] = (total, n)
     return out
-
-
-def folder_bytes(folder) -> int:
-    """Bytes of the files under ``folder`` (0 when absent)."""
-    total = 0
-    for dirpath, _, files in os.walk(folder):
-        for f in files:
-            try:
-                total += os.path.getsize(os.path.join(dirpath, f))
-            except OSError:
-                pass
-    return total

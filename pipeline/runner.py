@@ -25,7 +25,7 @@ from manifests import io as mio
 from manifests import store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.config import DomainConfig
-from pipeline.dataset import KEY_FILE, Dataset, Item, folder_bytes, in_shard  # noqa: F401  (in_shard: re-exported)
+from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
 from pipeline.errors import ConfigError, OutputUnwritable
 from pipeline.executors import EXECUTORS, Outcome, Task, make_executor
 from pipeline.faults import (  # noqa: F401  (Terminated: re-exported for the CLI)
