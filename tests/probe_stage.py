@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from pipeline.executors.base import blas_threads
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, option
 from stages.ingest import MESH_ARTIFACT
@@ -34,8 +35,8 @@ class ProbeConfig:
     views: int = option(3, "Rows of the probe_views table per asset.")
     report: bool = option(
         False,
-        "Warn what the worker started with: $VOLSURF_PROBE_ENV, its working directory, its parent's pid and "
-        "whether trimesh was imported before the asset (tests/test_pool_start.py).",
+        "Warn what the worker started with: $VOLSURF_PROBE_ENV, its working directory, its parent's pid, "
+        "whether trimesh was imported before the asset and its OpenBLAS threads (tests/test_pool_start.py).",
         significant=False,
     )
     actor: bool = option(False, "Declare the stage accelerated: a Ray run serves it from actors.", significant=False)
@@ -50,7 +51,8 @@ def run(inp, cfg: ProbeConfig, rng) -> StageResult:
     if cfg.report:
         loaded = type(sys.modules.get("trimesh")).__name__ == "module"
         warnings.warn(
-            f"env={os.environ.get('VOLSURF_PROBE_ENV')}|cwd={os.getcwd()}|ppid={os.getppid()}|trimesh={loaded}",
+            f"env={os.environ.get('VOLSURF_PROBE_ENV')}|cwd={os.getcwd()}|ppid={os.getppid()}|trimesh={loaded}"
+            f"|blas={','.join(map(str, blas_threads()))}",
             stacklevel=1,
         )
     if cfg.sleep_s:

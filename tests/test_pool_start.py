@@ -8,9 +8,11 @@ import os
 import subprocess
 import sys
 
+import pytest
 from helpers import runner
 
 from pipeline.executors import local
+from pipeline.executors.base import THREAD_VARS
 
 
 def test_the_cli_imports_no_geometry_library_until_a_stage_runs():
@@ -43,3 +45,17 @@ def test_pool_workers_fork_preloaded_with_the_drivers_environment(probe_preset, 
         assert fields["cwd"] == str(tmp_path), text
         assert int(fields["ppid"]) not in (os.getpid(), 1), text  # a child of the fork server, not of the driver
     assert server.get_start_method() == "forkserver"
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 CPUs: one worker a CPU")
+def test_pool_workers_run_blas_on_their_share_of_the_cpus(probe_preset, tmp_path, monkeypatch):
+    """The fork server loaded numpy's OpenBLAS sized for every core; a worker of a full pool (one a CPU)
+    runs it on one thread, or two workers on two cores ran four BLAS threads."""
+    for var in (*THREAD_VARS, "OPENBLAS_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    cpus = os.cpu_count()
+    r = runner(probe_preset(count=cpus, probe="report = true\nviews = 0"), tmp_path / "out", workers=cpus)
+    r.run(["ingest", "probe"])
+    for row in r.current_rows("probe").values():
+        fields = dict(kv.split("=", 1) for kv in row["warnings"][0].removeprefix("UserWarning: ").split("|"))
+        assert fields["blas"] and set(fields["blas"].split(",")) == {"1"}, fields

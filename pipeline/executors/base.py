@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import os
 import re
@@ -201,9 +202,56 @@ def preload() -> None:
 def share_threads(threads: int) -> None:
     """Size this worker's native thread pools to its share of the CPUs, unless the user set them:
     N workers on N cores each running libigl on every core would spend CPU switching (measured:
-    libigl's winding number runs on 2 threads of a 2-core machine by default)."""
+    libigl's winding number runs on 2 threads of a 2-core machine by default).
+
+    OpenBLAS sizes its pool from the environment once, when numpy or scipy loads it: in a worker forked
+    from the pool's fork server (or a Ray worker warmed up before its first task) that was before this
+    ran, so each loaded OpenBLAS is resized in place too (two workers on two cores each ran numpy's BLAS
+    on two threads before, ``bench/scale.py``)."""
     for var in THREAD_VARS:
         os.environ.setdefault(var, str(max(1, int(threads))))
+    wanted = os.environ.get("OPENBLAS_NUM_THREADS") or os.environ["OMP_NUM_THREADS"]
+    if wanted.strip().isdigit() and int(wanted) > 0:
+        for setter in _blas_functions("set"):
+            setter(int(wanted))
+
+
+#: Where an OpenBLAS build keeps its thread-pool size: numpy's and scipy's wheels each ship their own,
+#: under a ``scipy_`` prefix, and the 64-bit-integer builds add a suffix (the names threadpoolctl tries).
+BLAS_THREAD_FUNCTIONS = tuple(
+    f"{prefix}openblas_{{verb}}_num_threads{suffix}" for prefix in ("", "scipy_") for suffix in ("", "64_", "_64")
+)
+
+
+def _blas_functions(verb: str) -> list:
+    """The ``openblas_<verb>_num_threads`` function of each OpenBLAS loaded in this process (Linux)."""
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({p for p in (line.split(maxsplit=5)[-1].strip() for line in fh) if _is_openblas(p)})
+    except OSError:
+        return []
+    found = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in BLAS_THREAD_FUNCTIONS:
+            fn = getattr(lib, name.format(verb=verb), None)
+            if fn is not None:
+                found.append(fn)
+                break
+    return found
+
+
+def _is_openblas(path: str) -> bool:
+    name = os.path.basename(path).lower()
+    return path.startswith("/") and "openblas" in name and ".so" in name
+
+
+def blas_threads() -> list[int]:
+    """The thread-pool size of each OpenBLAS loaded in this process ([] when none is)."""
+    return [int(fn()) for fn in _blas_functions("get")]
 
 
 class Executor(Protocol):
