@@ -8,6 +8,7 @@ configuration or input).
 
 from __future__ import annotations
 
+import inspect
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -50,7 +51,8 @@ WorkersOpt = Annotated[
     typer.Option(
         "--workers",
         "-w",
-        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers (CPU count). "
+        help="Worker processes; 0 runs in this process (debugging). Default: the preset's runner.workers "
+        "(usable CPUs). "
         "On Ray: at most N tasks at a time (a local instance gets N CPUs); default there: the cluster's slots.",
     ),
 ]
@@ -94,6 +96,14 @@ PresetOpt = Annotated[
 OnlyOpt = Annotated[
     list[str] | None,
     typer.Option("--only", help="Run only this asset id (repeatable); retries it even when it gave up."),
+]
+ToOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--to",
+        help="Stop after this stage: one command and one executor start for the leading stages "
+        "(e.g. --to metrics: the labels without renders).",
+    ),
 ]
 
 
@@ -185,8 +195,17 @@ def _execute(stage_names: list[str], **kw) -> None:
     print_summary(console, runner, kw)
 
 
-def _run_command(stage_names: list[str]):
-    """A command running ``stage_names`` with the shared options."""
+def stages_to(stage_names: list[str], to: str | None) -> list[str]:
+    """``stage_names`` up to and including ``to`` (all of them when None)."""
+    if to is None:
+        return stage_names
+    if to not in stage_names:
+        raise ConfigError(f"--to {to!r} is not a stage; the stages are {', '.join(stage_names)}")
+    return stage_names[: stage_names.index(to) + 1]
+
+
+def _run_command(stage_names: list[str], upto: bool = False):
+    """A command running ``stage_names`` with the shared options; ``upto`` adds ``--to STAGE``."""
 
     def command(
         domain: DomainOpt = DEFAULT_DOMAIN,
@@ -203,9 +222,14 @@ def _run_command(stage_names: list[str]):
         ray_address: RayAddressOpt = None,
         retry_failed: RetryOpt = False,
         only: OnlyOpt = None,
+        to: ToOpt = None,
     ):
+        try:
+            names = stages_to(stage_names, to)
+        except ConfigError as exc:
+            _fail(str(exc), 2)
         _execute(
-            stage_names,
+            names,
             domain=domain,
             out=out,
             source=source,
@@ -222,6 +246,9 @@ def _run_command(stage_names: list[str]):
             only=only,
         )
 
+    if not upto:  # a one-stage command has nothing to stop after
+        sig = inspect.signature(command)
+        command.__signature__ = sig.replace(parameters=[p for p in sig.parameters.values() if p.name != "to"])
     return command
 
 
@@ -229,8 +256,8 @@ for _st in STAGES:
     app.command(name=_st.name, help=f"{_st.doc} (stage '{_st.name}', needs: {_st.needs or 'a source'})")(
         _run_command([_st.name])
     )
-app.command(name="run", help="Run every stage in order, each on what the one before it passed.")(
-    _run_command([s.name for s in STAGES])
+app.command(name="run", help="Run every stage in order (or up to --to), each on what the one before it passed.")(
+    _run_command([s.name for s in STAGES], upto=True)
 )
 
 

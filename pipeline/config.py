@@ -22,6 +22,7 @@ from manifests.store import LAYOUTS
 from pipeline import splits
 from pipeline.errors import ConfigError, SplitError
 from pipeline.executors import EXECUTORS
+from pipeline.executors.base import usable_cpus
 from stages.base import ConfigValueError, check_config, option
 
 DOMAINS_DIR = Path(__file__).with_name("domains")
@@ -30,7 +31,7 @@ PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,99}")
 
 
 def _default_workers() -> int:
-    return max(1, (os.cpu_count() or 1))
+    return usable_cpus()
 
 
 @dataclass(frozen=True)

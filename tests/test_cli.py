@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from pathlib import Path
@@ -102,6 +103,19 @@ def dataset(tmp_path):
     )
     assert res.exit_code == 0, res.output
     return out / "primitives"
+
+
+def test_run_to_stops_after_the_named_stage(tmp_path):
+    out = tmp_path / "data"
+    args = ["--domain", "primitives", "--out", str(out), "--set", "ingest.count=3", "--quiet", "--workers", "0"]
+    res = cli.invoke(app, ["run", "--to", "metrics", *args])
+    assert res.exit_code == 0, res.output
+    record = json.loads(next((out / "primitives" / "runs").glob("*.json")).read_text())
+    assert set(record["stages"]) == {"ingest", "watertight", "normalize", "metrics"}, record["stages"]
+    assert not (out / "primitives" / "render").exists()
+    res = cli.invoke(app, ["run", "--to", "metric", *args])
+    assert res.exit_code == 2 and "'metric' is not a stage" in res.output, res.output
+    assert cli.invoke(app, ["metrics", "--to", "metrics", *args]).exit_code == 2  # a one-stage command has no --to
 
 
 def test_validate_names_a_deleted_artifact(dataset, tmp_path):

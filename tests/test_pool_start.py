@@ -5,6 +5,7 @@ when they start (``pipeline.executors.local``). The speed itself is measured in 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -59,3 +60,12 @@ def test_pool_workers_run_blas_on_their_share_of_the_cpus(probe_preset, tmp_path
     for row in r.current_rows("probe").values():
         fields = dict(kv.split("=", 1) for kv in row["warnings"][0].removeprefix("UserWarning: ").split("|"))
         assert fields["blas"] and set(fields["blas"].split(",")) == {"1"}, fields
+
+
+@pytest.mark.skipif(not shutil.which("taskset") or (os.cpu_count() or 1) < 2, reason="needs taskset and 2 CPUs")
+def test_default_workers_follow_the_cpus_the_process_may_use():
+    """Under ``taskset -c 0`` (or a batch scheduler's cpuset) the pool defaults to one worker, not the
+    machine's CPU count."""
+    code = "from pipeline.config import _default_workers; print(_default_workers())"
+    out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1"], out

@@ -199,6 +199,15 @@ def preload() -> None:
         load(name)
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on: its affinity (``taskset``, a batch scheduler's cpuset), not the
+    machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity call on this platform
+        return max(1, (os.cpu_count() or 1))
+
+
 def share_threads(threads: int) -> None:
     """Size this worker's native thread pools to its share of the CPUs, unless the user set them:
     N workers on N cores each running libigl on every core would spend CPU switching (measured:

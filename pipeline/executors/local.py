@@ -26,6 +26,7 @@ from pipeline.executors.base import (
     execute,
     share_threads,
     stderr_warning,
+    usable_cpus,
 )
 
 #: How often the pool looks at its workers' clocks and memory (seconds).
@@ -202,7 +203,7 @@ class ProcessPool:
         self.slots, self.slots_limited_by = self.n, "workers"  # tasks at a time (the runner reports it)
 
     def _spawn(self) -> _Worker:
-        w = _Worker(self.ctx, self._spawned, self.memory_mb, self.log_dir, max(1, (os.cpu_count() or 1) // self.n))
+        w = _Worker(self.ctx, self._spawned, self.memory_mb, self.log_dir, max(1, usable_cpus() // self.n))
         self._spawned += 1
         return w
 
