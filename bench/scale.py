@@ -21,7 +21,10 @@ in two processes side by side (``ceiling = 2 x solo / pair``). On a shared
 configuration runs ``--reps`` times, interleaved, and the medians are
 compared.
 
-    python bench/scale.py [--count N (96)] [--reps R (2)] [--no-ceiling] [--json PATH]
+    python bench/scale.py [--count N (96)] [--reps R (2)] [--one-command] [--no-ceiling] [--json PATH]
+
+``--one-command`` runs the workload as one ``volsurf run --to metrics`` instead of a command a stage: one
+interpreter, one executor start, one Ray job (its workers warm once).
 """
 
 from __future__ import annotations
@@ -53,6 +56,11 @@ ENV = {
     "PYTHONPATH": os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])),
 }
 ENV.pop("RAY_ADDRESS", None)
+
+
+#: ``--one-command``: the workload as ``volsurf run --to metrics`` (one start) instead of a command a stage.
+ONE_COMMAND = "--one-command" in sys.argv
+HOW = f"one `volsurf run --to {WORKLOAD[-1]}`" if ONE_COMMAND else "one `volsurf` command a stage"
 
 
 def _arg(name: str, default: int) -> int:
@@ -184,7 +192,10 @@ def run_once(executor: str, cpus: int, count: int, out: Path, tmp: Path) -> tupl
         extra = ("--executor", "process", "--workers", str(cpus))
     out.mkdir(parents=True)
     try:
-        secs = sum(volsurf(stage, out, count, *extra) for stage in WORKLOAD)
+        if ONE_COMMAND:
+            secs = volsurf("run", out, count, "--to", WORKLOAD[-1], *extra)
+        else:
+            secs = sum(volsurf(stage, out, count, *extra) for stage in WORKLOAD)
     finally:
         if head is not None:
             head.stop()
@@ -246,7 +257,7 @@ def main() -> None:
     out = json_path()
     figs = Figures("bench/scale.py", "Scaling: process pool and Ray at 1 and 2 CPUs")
     figs.note(
-        f"{count} corals, {' -> '.join(WORKLOAD)}: one `volsurf` command a stage, default config but "
+        f"{count} corals, {' -> '.join(WORKLOAD)}: {HOW}, default config but "
         "`ingest.count`; Ray on a `ray start --head` cluster in its own processes (the memory the machine had "
         f"free), its address passed; the four commands' wall time, medians of {reps} interleaved runs"
     )
@@ -254,7 +265,7 @@ def main() -> None:
     times: dict = {c: [] for c in CONFIGS}
     ceilings = []
     print(
-        f"{count} corals, {' -> '.join(WORKLOAD)} through the CLI, default config; Ray on a `ray start --head` "
+        f"{count} corals, {' -> '.join(WORKLOAD)} through the CLI ({HOW}), default config; Ray on a `ray start --head` "
         f"cluster (RAY_worker_niceness=0) with the memory this machine has free; {reps} rep(s)",
         flush=True,
     )
@@ -281,14 +292,16 @@ def main() -> None:
     print(f"\nmedians of {reps} runs, {count} corals x {len(WORKLOAD)} stages (CLI wall time):")
     for (executor, cpus), secs in med.items():
         print(f"  {executor:8s} {cpus} CPU: {secs:6.1f} s")
-        figs.add(
-            f"{executor} {cpus} CPU: median of {reps} runs, {count} corals x {len(WORKLOAD)} CLI commands", secs, "s"
-        )
+        figs.add(f"{executor} {cpus} CPU: median of {reps} runs, {count} corals, {HOW}", secs, "s")
         figs.add(
             f"{executor} {cpus} CPU: slots a stage (last run)",
             ", ".join(f"{k} {v}" for k, v in slots_seen[(executor, cpus)].items()),
         )
     ray_x, pool_x = med[("ray", 1)] / med[("ray", 2)], med[("process", 1)] / med[("process", 2)]
+    for executor in ("ray", "process"):  # each rep's own ratio: the machine's speed drifts between reps
+        paired = [a / b for a, b in zip(times[(executor, 1)], times[(executor, 2)], strict=True)]
+        print(f"{executor} 1 -> 2 CPUs, rep by rep: " + ", ".join(f"x{x:.2f}" for x in paired))
+        figs.add(f"{executor} 2 CPUs / 1 CPU, rep by rep", ", ".join(f"{x:.2f}" for x in paired))
     print(f"ray 2 CPUs vs ray 1 CPU:        x{ray_x:.2f} (target >= 1.8)")
     print(f"process 2 vs process 1:         x{pool_x:.2f}")
     figs.add("ray 2 CPUs / ray 1 CPU (target >= 1.8)", ray_x, "x")
