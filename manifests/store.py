@@ -216,16 +216,23 @@ def check_pack(folder) -> str | None:
     return None
 
 
-def has_all(folder, names_: list[str]) -> bool:
-    """Whether an asset's folder or pack holds every name (relative to it)."""
+def missing(folder, names_: list[str]) -> list[str]:
+    """The names (relative to an asset's folder or pack) it does not hold: a stat per name in the files
+    layout, one look at the pack's index (its central directory) for all of them in the packed one.
+    Everything is missing when the asset has neither, or its pack is not whole."""
     folder = Path(folder)
     if folder.is_dir():
-        return all((folder / n).exists() for n in names_)
+        return [n for n in names_ if not (folder / n).exists()]
     try:
         have = _open_pack(pack_path(folder)).NameToInfo
     except (PackError, FileNotFoundError):
-        return False
-    return all(n in have for n in names_)
+        return list(names_)
+    return [n for n in names_ if n not in have]
+
+
+def has_all(folder, names_: list[str]) -> bool:
+    """Whether an asset's folder or pack holds every name (relative to it)."""
+    return not missing(folder, names_)
 
 
 def materialize(folder, dest: Path) -> Path:

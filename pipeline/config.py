@@ -137,8 +137,8 @@ class ArtifactsConfig:
     """How a stage's per-asset artifacts are stored (``[artifacts]``); none of it changes a result or a key."""
 
     layout: str = option(
-        "files",
-        "files: a folder of files per asset and stage; packed: one uncompressed zip per asset and stage "
+        "packed",
+        "packed: one uncompressed zip per asset and stage; files: a folder of files per asset and stage "
         "(docs/storage.md). Readers read both; a run writes what it runs in this layout.",
         significant=False,
     )

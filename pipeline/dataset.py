@@ -7,8 +7,9 @@ Layout of a domain folder (``<out>/<domain>/``)::
     census.json                      what the latest ingest made of every entry under the source
     manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
     manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
-    artifacts/<stage>/<asset_id>/…   files a stage wrote, plus ``.key`` (artifacts.layout = files)
-    artifacts/<stage>/<asset_id>.zip the same as the members of one pack (packed; manifests.store)
+    artifacts/<stage>/<asset_id>.zip the files a stage wrote, as the members of one pack, plus ``.key``
+                                     (artifacts.layout = packed, the default; manifests.store)
+    artifacts/<stage>/<asset_id>/…   the same as files in a folder (artifacts.layout = files)
     runs/<run_id>.json, .log         what ran, with versions and counts
     locks/run-<run_id>.json          runs working on the folder now (manifests.io.register_run)
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -120,6 +122,23 @@ class Dataset:
 
     def asset_dir(self, stage: str, asset_id: str) -> Path:
         return self.artifact_root(stage) / asset_id
+
+    def layouts(self, stage: str) -> dict[str, str]:
+        """Asset id -> the layout (``files``, ``packed``) its artifacts of ``stage`` are in, from one listing
+        of the stage's folder (no stat per asset); temporaries left out."""
+        out: dict[str, str] = {}
+        try:
+            entries = list(os.scandir(self.artifact_root(stage)))
+        except FileNotFoundError:
+            return out
+        for e in entries:
+            if e.name.startswith(mio.TMP_PREFIX):
+                continue
+            if e.name.endswith(store.PACK_SUFFIX) and e.is_file():
+                out[e.name[: -len(store.PACK_SUFFIX)]] = "packed"
+            elif e.is_dir():
+                out[e.name] = "files"
+        return out
 
     # ------------------------------------------------------------- identity
     def cfg(self, stage: str):

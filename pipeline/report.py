@@ -217,13 +217,16 @@ def validate(ds: Dataset) -> list[str]:
             if r["status"] not in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED):
                 problems.append(f"{st.name}: asset {r['asset_id']} has unknown status {r['status']!r}")
             arts = r["artifacts"] or []
+            relative = []
             for a in arts:
                 if a.startswith("/") or ".." in a.split("/"):
                     problems.append(
                         f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}"
                     )
-                elif not store.exists(ds.root / a):
-                    problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
+                else:
+                    relative.append(a)
+            for a in _missing(ds, st.name, r["asset_id"], relative):
+                problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
             if arts and r["status"] in DONE_STATUSES:
                 folder = ds.asset_dir(st.name, r["asset_id"])
                 broken = store.check_pack(folder)
@@ -242,6 +245,16 @@ def validate(ds: Dataset) -> list[str]:
     if not found_any:
         problems.append(f"{ds.root}: no manifests found (run 'volsurf run --domain {ds.domain.name}' first)")
     return problems
+
+
+def _missing(ds: Dataset, stage: str, asset_id: str, paths: list[str]) -> list[str]:
+    """The ``paths`` (relative to the domain folder) that are not there, in their order. Those inside the
+    asset's own folder or pack are looked up together (a pack's index answers all of them at once:
+    :func:`manifests.store.missing`); any other path by itself."""
+    prefix = f"{store.ARTIFACTS_DIR}/{stage}/{asset_id}/"
+    own = [p[len(prefix) :] for p in paths if p.startswith(prefix)]
+    gone = {prefix + n for n in store.missing(ds.asset_dir(stage, asset_id), own)} if own else set()
+    return [p for p in paths if p in gone or (not p.startswith(prefix) and not store.exists(ds.root / p))]
 
 
 def _current_ok(ds: Dataset, stage: str) -> dict[str, str]:
@@ -284,8 +297,12 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
             f"table {name}: asset {asset_id} has {n} stale rows (their key is not its current ok "
             f"{st.name} row's; rerun 'volsurf {st.name}' to compact)"
         )
+    paths = cols[2 + len(natural) :]
+    listed: dict[str, list[tuple[str, str]]] = {}  # asset -> (column, path) of its current rows, in row order
     for r in rows:
-        for c in cols[2 + len(natural) :]:
-            if r[c] and current.get(r["asset_id"]) == r["key"] and not store.exists(ds.root / r[c]):
-                problems.append(f"table {name}: asset {r['asset_id']}: {c} missing: {r[c]}")
+        if current.get(r["asset_id"]) == r["key"]:
+            listed.setdefault(r["asset_id"], []).extend((c, r[c]) for c in paths if r[c])
+    for asset_id, entries in listed.items():
+        gone = set(_missing(ds, st.name, asset_id, [p for _, p in entries]))
+        problems += [f"table {name}: asset {asset_id}: {c} missing: {p}" for c, p in entries if p in gone]
     return problems

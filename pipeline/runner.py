@@ -127,6 +127,7 @@ class Runner(RunRecord, RowWriter, Dataset):
             for n, (item, tmp) in enumerate(zip(todo, tmps, strict=False))
         ]
         log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
+        self._say_mixed(stage, todo)
         return Plan(stage, len(items), todo, tasks, tmps)
 
     def preflight(self, stage: str, plan: Plan) -> tuple[Plan, Unavailable | None]:
@@ -184,11 +185,31 @@ class Runner(RunRecord, RowWriter, Dataset):
         res.slots = getattr(executor, "slots", None)
         res.slots_limited_by = getattr(executor, "slots_limited_by", None)
         for key, text in getattr(executor, "notes", {}).items():
-            if key not in self._said:
-                self._said.add(key)
-                log.warning("%s", text)
-                self.extra_info.setdefault("notes", []).append(text)
-                print(f"note: {text}", file=sys.stderr, flush=True)
+            self._note(key, text)
+
+    def _note(self, key: str, text: str) -> None:
+        if key not in self._said:
+            self._said.add(key)
+            log.warning("%s", text)
+            self.extra_info.setdefault("notes", []).append(text)
+            print(f"note: {text}", file=sys.stderr, flush=True)
+
+    def _say_mixed(self, stage: str, todo: list[Item]) -> None:
+        """Say so when this run writes assets of ``stage`` in ``artifacts.layout`` while others it leaves
+        done stay in the other layout (a folder run before the default became packed): the folder then
+        holds both, which every reader reads (docs/storage.md), and the note names how to keep one."""
+        layout = self.domain.artifacts.layout
+        again = {i.asset_id for i in todo}
+        stay = [a for a, held in self.layouts(stage).items() if held != layout and a not in again]
+        if todo and stay:
+            other = "files" if layout == "packed" else "packed"
+            self._note(
+                f"layout-{stage}",
+                f"{stage}: {len(stay)} assets done earlier stay in the {other} layout while this run writes "
+                f"{len(todo)} in the {layout} layout (artifacts.layout); every reader reads both. For one "
+                f"layout: --force rewrites them all as {layout}, or --set artifacts.layout={other} keeps "
+                f"writing {other}.",
+            )
 
     def execute(self, plan: Plan, res: StageCounts, progress=None) -> None:
         """Run the plan's tasks, place each asset's artifacts and buffer its rows,

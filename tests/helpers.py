@@ -1,12 +1,16 @@
-"""Helpers for runner tests."""
+"""Helpers for runner tests, and artifact reads in either layout (through manifests/store.py)."""
 
 from __future__ import annotations
 
+import os
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import pyarrow.dataset as ds
 from probe_stage import STAGE as PROBE
 
+from manifests import store
 from pipeline.config import load_domain
 from pipeline.runner import Runner, RunOptions
 from stages.ingest import STAGE as INGEST
@@ -29,3 +33,77 @@ def glob_rows(folder: Path) -> list[dict]:
 def stable(rows: list[dict]) -> list[dict]:
     """Rows without timing columns, sorted by asset."""
     return sorted(({k: v for k, v in r.items() if k not in TIMING} for r in rows), key=lambda r: r["asset_id"])
+
+
+# ------------------------------------------------------------------ artifacts, either layout
+# A test reads a path a row names (``artifacts/<stage>/<asset_id>/<name>``) through these, never with
+# open()/np.load/Image.open on the path itself: in the packed layout (the default) it is a pack's member.
+
+
+def load_npy(path) -> np.ndarray:
+    """An ``.npy`` artifact (a file or a pack member)."""
+    with store.open_bytes(path) as fh:
+        return np.load(fh)
+
+
+def open_image(path):
+    """A PIL image of a PNG/JPEG artifact (a file or a pack member), loaded."""
+    from PIL import Image
+
+    with store.open_bytes(path) as fh:
+        im = Image.open(fh)
+        im.load()
+    return im
+
+
+def read_text(path) -> str:
+    return store.read_bytes(path).decode("utf-8")
+
+
+def layout_of(folder) -> str | None:
+    """``files`` or ``packed``: the layout an asset folder ``artifacts/<stage>/<asset_id>`` is in (None: absent)."""
+    folder = Path(folder)
+    if folder.is_dir():
+        return "files"
+    return "packed" if store.pack_path(folder).is_file() else None
+
+
+def asset_folders(stage_root) -> list[Path]:
+    """The asset folders ``artifacts/<stage>/<asset_id>`` of a stage, in either layout (temporaries left out)."""
+    root = Path(stage_root)
+    ids = {p.name[: -len(store.PACK_SUFFIX)] if p.is_file() else p.name for p in root.iterdir()}
+    return [root / a for a in sorted(ids) if not a.startswith(".tmp-") and layout_of(root / a)]
+
+
+def _rewrite_pack(pack: Path, change) -> None:
+    """Rewrite a pack with ``change(name, data)`` applied to each member (None drops it), as a writer would."""
+    with zipfile.ZipFile(pack) as zf:
+        members = [(i.filename, zf.read(i)) for i in zf.infolist()]
+    tmp = pack.with_name(pack.name + ".rewrite")
+    pw = store.PackWriter(tmp)
+    for name, data in members:
+        new = change(name, data)
+        if new is not None:
+            pw.add(name, new)
+    pw.close()
+    os.replace(tmp, pack)
+
+
+def remove_artifact(path) -> None:
+    """Delete one artifact: its file, or its member from the pack (the pack rewritten without it)."""
+    path = Path(path)
+    if path.is_file():
+        path.unlink()
+        return
+    pack, member = store.locate(path)
+    _rewrite_pack(pack, lambda name, data: None if name == member else data)
+
+
+def write_key(folder, key: str) -> None:
+    """Overwrite the ``.key`` an asset's artifacts carry: the folder's file, or the pack's member."""
+    folder = Path(folder)
+    if folder.is_dir():
+        (folder / store.KEY_NAME).write_text(key + "\n")
+    else:
+        new = (key + "\n").encode()
+        _rewrite_pack(store.pack_path(folder), lambda name, data: new if name == store.KEY_NAME else data)

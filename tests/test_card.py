@@ -89,7 +89,9 @@ def test_card_writes_page_data_and_pictures(tiny_dataset, tiny_card):
         assert by[a]["thumb"] == f"thumbs/{a}.jpg" and _nonblank(folder / by[a]["thumb"])
         assert by[a]["views"] == 3 and by[a]["xerr"] is not None
         _, _, detail = data_payload(folder / "data" / "asset" / f"{a}.js")
-        assert len(detail["views"]) == 3 and all((folder / v["image"]).exists() for v in detail["views"])
+        # a view's picture: a link into the files layout, or inline where the render is packed
+        pictures = [v["image"].startswith("data:image/") or (folder / v["image"]).exists() for v in detail["views"]]
+        assert len(detail["views"]) == 3 and all(pictures)
         assert detail["points"] and _nonblank(folder / detail["points"])
         assert set(detail["rows"]) == set(summary["stages"])
     flat = next(a for a, r in by.items() if r["reason"] == "flat")

@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers import asset_folders, remove_artifact
 from typer.testing import CliRunner
 
 from pipeline.cli import app
@@ -105,11 +106,11 @@ def dataset(tmp_path):
 
 
 def test_validate_names_a_deleted_artifact(dataset, tmp_path):
-    victim = next((dataset / "artifacts" / "ingest").glob("*/mesh.npz"))
-    victim.unlink()
+    victim = asset_folders(dataset / "artifacts" / "ingest")[0]
+    remove_artifact(victim / "mesh.npz")  # the file, or the pack's member
     res = cli.invoke(app, ["validate", "--domain", "primitives", "--out", str(dataset.parent)])
     assert res.exit_code == 1
-    assert "artifact missing" in res.output and victim.parent.name in res.output
+    assert "artifact missing" in res.output and f"{victim.name}/mesh.npz" in res.output
 
 
 def test_validate_names_a_truncated_part(dataset):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from PIL import Image
+from helpers import open_image
 
 from pipeline.config import ConfigError, load_domain
 from pipeline.registry import STAGES
@@ -69,15 +69,15 @@ def test_stored_views_and_the_one_loader(tmp_path):
     assert len(views) == 6
     for v in views:
         assert v["depth"].endswith(".png") and v["depth_step"] == art.DEPTH_STEP and v["depth_offset"] > 0
-        with Image.open(r.root / v["mask"]) as im:
+        with open_image(r.root / v["mask"]) as im:
             assert im.mode == "1"  # 1-bit
-        with Image.open(r.root / v["depth"]) as im:
+        with open_image(r.root / v["depth"]) as im:
             assert im.mode.startswith("I;16") and "volsurf-depth" in im.text
         d = art.read_depth(r.root / v["depth"])
         on = d > 0
         assert np.array_equal(on, art.read_mask(r.root / v["mask"]))
         # an outside reader decodes with the row's two numbers alone
-        q = np.asarray(Image.open(r.root / v["depth"])).astype(np.float64)
+        q = np.asarray(open_image(r.root / v["depth"])).astype(np.float64)
         assert np.allclose(d[on], v["depth_offset"] + (q[on] - 1) * v["depth_step"], atol=1e-6)
     res = r.results["render"]
     assert res.bytes > 0 and res.bytes_per_asset() == res.bytes / 2

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import load_npy, open_image
 
 from pipeline import splits
 from pipeline.config import load_domain
@@ -107,9 +108,9 @@ def test_hf_export_loads_in_one_call(built, tmp_path, monkeypatch):
 
     assert isinstance(ex["images"][0], Image.Image) and ex["images"][0].size == (160, 120)
     assert len(ex["images"]) == len(ex["masks"]) == VIEWS
-    stored = np.asarray(Image.open(r.root / row["views"][0]["image"]))
+    stored = np.asarray(open_image(r.root / row["views"][0]["image"]))
     assert np.array_equal(np.asarray(ex["images"][0]), stored)
-    assert np.array_equal(np.asarray(ex["points"], np.float32), np.load(r.root / row["points"]))
+    assert np.array_equal(np.asarray(ex["points"], np.float32), load_npy(r.root / row["points"]))
     assert np.asarray(ex["K"]).shape == (VIEWS, 3, 3) and ex["volume"] == row["volume"]
     assert "configs:" in (folder / "README.md").read_text()
 
@@ -130,7 +131,7 @@ def test_webdataset_shards_read_back_every_sample(built):
     for key, s in seen.items():
         row = rows[key]
         assert s["json"]["volume"] == row["volume"] and s["json"]["view"] == [v["view"] for v in row["views"]]
-        assert np.array_equal(s["points.npy"], np.load(r.root / row["points"]))
+        assert np.array_equal(s["points.npy"], load_npy(r.root / row["points"]))
         assert s["view000.png"].size == (160, 120) and f"mask{VIEWS - 1:03d}.png" in s
 
 

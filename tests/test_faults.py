@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 import pytest
 import trimesh
 from card_data import OVERRIDES, card_copy, cli_args, make_runner, write_sources
+from helpers import asset_folders
 
 REPO = Path(__file__).resolve().parent.parent
 #: Size of the tmpfs the full-disk test writes to (bytes): room for about two of its assets.
@@ -287,7 +288,7 @@ def test_sigterm_mid_render_keeps_finished_renders_and_closes_the_run(tmp_path):
             proc.kill()
     assert proc.returncode == 143, stderr
     assert "Traceback" not in stderr, stderr
-    placed = {p.name for p in art.iterdir() if not p.name.startswith(".")}
+    placed = {p.name for p in asset_folders(art)}  # folders or packs: either layout
     kept = rows(out, "render")
     # every render placed before the signal (it came the moment the first one was) has its row
     assert placed and placed == {a for a, r in kept.items() if r[1] == "ok"}, (placed, kept)

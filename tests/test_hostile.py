@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from helpers import layout_of
 
+from manifests import store
 from stages.sources import unescape_path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -116,6 +118,11 @@ class World:
                 st = a.stat()
                 assert (st.st_dev, st.st_ino) not in outside, f"{a} is a hard link to {outside[(st.st_dev, st.st_ino)]}"
                 assert digest(a) not in outside, f"{a} is a copy of {outside[digest(a)]}"
+                # a pack's members are artifacts too (the packed layout)
+                if a.suffix == store.PACK_SUFFIX and a.parent.parent.name == store.ARTIFACTS_DIR:
+                    for name in store.names(a.with_suffix("")):
+                        h = hashlib.sha256(store.read_bytes(a.with_suffix("") / name)).hexdigest()
+                        assert h not in outside, f"{a}: member {name} is a copy of {outside[h]}"
         rows = self.rows() if code == 0 else {}
         for row in rows.values():
             assert row["status"] in ("ok", "rejected", "failed")
@@ -250,7 +257,9 @@ def test_follow_symlinks_reads_links_but_copies(world):
     row = world.rows()["linked_mesh.obj"]
     assert row["status"] == "ok"
     copy = world.out / "generic" / row["artifacts"][[a.endswith(".obj") for a in row["artifacts"]].index(True)]
-    assert copy.stat().st_ino != (world.secret / "mesh.obj").stat().st_ino  # a copy, never a hard link
+    assert store.read_bytes(copy) == (world.secret / "mesh.obj").read_bytes()
+    if layout_of(copy.parent.parent) == "files":  # a pack's member is a copy by construction
+        assert copy.stat().st_ino != (world.secret / "mesh.obj").stat().st_ino  # a copy, never a hard link
     assert snapshot(world.tmp) == world.before
 
 
@@ -434,13 +443,14 @@ def test_kept_source_is_a_copy_an_edit_after_ingest_does_not_reach_it(world):
     s = world.src
     (s / "box.obj").write_text(obj(tag="kept"))
     world.check(world.run())
-    kept = [p for p in world.out.rglob("source/box.obj")]
+    kept = [world.out / "generic" / a for a in world.rows()["box.obj"]["artifacts"] if a.endswith("source/box.obj")]
     assert len(kept) == 1
-    before = kept[0].read_bytes()
-    assert kept[0].stat().st_nlink == 1 and kept[0].stat().st_ino != (s / "box.obj").stat().st_ino
+    before = store.read_bytes(kept[0])  # the file, or the pack's member
+    if layout_of(kept[0].parent.parent) == "files":  # a pack's member is a copy by construction
+        assert kept[0].stat().st_nlink == 1 and kept[0].stat().st_ino != (s / "box.obj").stat().st_ino
     with open(s / "box.obj", "r+b") as fh:  # in place: what a hard link would share
         fh.write(b"v 9 9 9\n")
-    assert kept[0].read_bytes() == before
+    assert store.read_bytes(kept[0]) == before
 
 
 def test_a_fifo_made_during_the_scan_never_blocks_it(world):
@@ -658,7 +668,7 @@ def test_texture_headers_are_checked_before_decoding(world):
         assert (row["status"], row["has_texture"]) == ("ok", False), row
         assert any(stem in w and why in w and "left out" in w for w in row["warnings"]), row["warnings"]
         assert row["peak_rss_mb"] < SCAN_RSS_BUDGET_MB, row["peak_rss_mb"]
-    kept = {p.name for p in world.out.rglob("source/*")}
+    kept = {a.rsplit("/", 1)[1] for r in rows.values() for a in r["artifacts"] if "/source/" in a}
     assert "bomb.png" not in kept and "fine.png" in kept  # render never sees a texture left out
 
 

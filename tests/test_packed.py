@@ -1,7 +1,11 @@
-"""``artifacts.layout = packed``: one zip per asset and stage, read by every reader as the files layout is.
+"""``artifacts.layout = packed`` (the default): one zip per asset and stage, read by every reader as the
+files layout is.
 
-The packed twin of the tiny generic dataset (card_data: textured sources kept under ingest's ``source/``,
-which render unpacks) is built with the same config; every reader gives the same values on both.
+The tiny generic dataset (card_data: textured sources kept under ingest's ``source/``, which render
+unpacks) is packed, the default; its files-layout twin is built here with the same config and
+``artifacts.layout = files`` pinned (these tests compare the two layouts); every reader gives the same
+values on both. A folder written in one layout and run again in the other holds both, read alike, and
+the run says so.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ REPO = Path(__file__).resolve().parent.parent
 HERE = Path(__file__).resolve().parent
 cli = CliRunner()
 PACKED = ("artifacts.layout=packed",)
+#: The files layout, pinned where a test is about it (packed is the default).
+FILES = ("artifacts.layout=files",)
 #: Files per asset the packed layout may write across all stages (the issue's target).
 MAX_FILES_PER_ASSET = 8
 #: Columns that say when and how long, not what: they differ between two runs of one config.
@@ -56,14 +62,23 @@ def _runner(out: Path, src: Path, *extra) -> Runner:
 
 @pytest.fixture(scope="module")
 def pair(tiny_dataset, tmp_path_factory):
-    """(files-layout copy, packed twin, source folder): the tiny dataset in both layouts."""
+    """(files-layout twin, packed copy, source folder): the tiny dataset in both layouts."""
     _, src, out = tiny_dataset
     base = tmp_path_factory.mktemp("packed")
-    files = base / "files"
-    shutil.copytree(out, files)
     packed = base / "packed"
-    _runner(packed, src, *PACKED).run(STAGE_NAMES)
+    shutil.copytree(out, packed)  # the default layout: packed
+    files = base / "files"
+    _runner(files, src, *FILES).run(STAGE_NAMES)
     return files, packed, src
+
+
+def test_packed_is_the_default_layout(pair):
+    files, packed, _ = pair
+    assert load_domain("generic", STAGES, ()).artifacts.layout == "packed"
+    for out, layout in ((packed, "packed"), (files, "files")):
+        ds = reader(out, pair[2])
+        held = {lay for st in ds.stages for lay in ds.layouts(st.name).values()}
+        assert held == {layout}, (out, held)
 
 
 def _stable(rows: list[dict]) -> list[dict]:
@@ -251,7 +266,7 @@ def test_layout_switch_replaces_folders_with_packs(pair, tmp_path):
     files, _, src = pair
     out = tmp_path / "data"
     shutil.copytree(files, out)
-    r = _runner(out, src, *PACKED)
+    r = _runner(out, src)  # the default layout: packed
     r.opts.force = True
     r.run(["watertight"])
     ds = reader(out, src)
@@ -261,3 +276,50 @@ def test_layout_switch_replaces_folders_with_packs(pair, tmp_path):
     b = json.dumps(_stable(glob_rows(reader(files, src).manifest_dir("watertight"))))
     assert a.count('"ok"') == b.count('"ok"')
     assert validate(ds) == []  # downstream rows still chain: same keys, either layout
+
+
+def test_a_files_folder_run_again_in_the_default_layout_holds_both_and_says_so(pair, tmp_path):
+    """A folder written in the files layout, run again with the default (packed) after a new source file
+    came: its done assets stay folders (not rerun), the new one is written as packs, the run's note says
+    so and names how to keep one layout, and every reader reads the mixed folder: validate is clean, the
+    old assets' exported rows are the files folder's, the new one's images and points read from its packs."""
+    files, _, src0 = pair
+    src, out = tmp_path / "src", tmp_path / "data"
+    shutil.copytree(src0, src)
+    shutil.copytree(files, out)
+    import trimesh
+
+    trimesh.creation.cylinder(0.5, 1.5).export(src / "can.stl")
+    r = _runner(out, src)  # no artifacts.layout: the default
+    r.run(STAGE_NAMES)
+    ds = reader(out, src)
+    new = next(a for a, row in ds.current_rows("ingest").items() if row["source_path"] == "can.stl")
+    before = reader(files, src)
+    for st in ("ingest", "render", "reconstruct"):
+        held = ds.layouts(st)
+        assert held[new] == "packed" and {held[a] for a in before.layouts(st)} == {"files"}, st
+    notes = [n for n in r.extra_info.get("notes", []) if "layout" in n]
+    assert any("render:" in n and "files layout" in n and "artifacts.layout=files" in n for n in notes), notes
+    record = json.loads((out / "generic" / "runs" / f"{r.run_id}.json").read_text())
+    assert record["notes"] == r.extra_info["notes"]
+    assert validate(ds) == []
+    for stage in STAGE_NAMES:
+        old = before.current_rows(stage)
+        assert _stable([v for a, v in ds.current_rows(stage).items() if a in old]) == _stable(list(old.values()))
+    ta, _ = export(before, before.domain.export)
+    tb, _ = export(ds, ds.domain.export)
+    drop = {"qa_file", "split"}  # a new asset may move the split of others
+
+    def by_sample(t):
+        return {(x["asset_id"], x["sample"]): {k: v for k, v in x.items() if k not in drop} for x in t.to_pylist()}
+
+    got = by_sample(tb)
+    assert {k: got[k] for k in by_sample(ta)} == by_sample(ta)
+    from manifests.trainer import load_sample
+
+    mine = next(x for x in tb.to_pylist() if x["asset_id"] == new)
+    sample = load_sample(out / "generic", mine, images=True, masks=True)
+    assert sample["images"].shape[0] == len(mine["views"]) and sample["points"].shape[0] > 0
+    r2 = _runner(out, src)
+    r2.run(STAGE_NAMES)  # nothing to do: nothing written, nothing said
+    assert not [n for n in r2.extra_info.get("notes", []) if "layout" in n]

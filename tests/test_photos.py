@@ -70,7 +70,7 @@ def test_photo_scene_becomes_views_and_a_point_cloud(tmp_path):
     assert (row["status"], row["backend"], row["views"]) == ("ok", "photos", VIEWS)
     views = r.table_rows("render", "views")
     assert len(views) == VIEWS and all(v["depth"] is None and v["K"] is not None for v in views)
-    assert all((r.root / v["image"]).exists() and (r.root / v["mask"]).exists() for v in views)
+    assert all(art.exists(r.root / v["image"]) and art.exists(r.root / v["mask"]) for v in views)
     rc = next(iter(r.current_rows("reconstruct").values()))
     assert rc["status"] == "ok", rc
     pts = art.read_npy(r.root / rc["artifacts"][0])
@@ -126,3 +126,56 @@ def test_without_pycolmap_scenes_lacking_cameras_stay_pending(tmp_path, monkeypa
     ids = {row["source_path"]: a for a, row in r.current_rows("ingest").items()}
     assert set(r.current_rows("sfm")) == {ids["with_cameras"]}  # the other has no row: pending
     assert r.current_rows("reconstruct")[ids["with_cameras"]]["status"] == "ok"
+
+
+#: Row columns that say what a stage decided and wrote (not when or how long): equal in both layouts.
+DECIDED = ("asset_id", "status", "reason", "key", "artifacts")
+
+
+def test_food_photo_stages_in_the_default_packed_layout_read_back_as_the_files_layout(tmp_path):
+    """The food domain run in the default layout (packed) and with ``artifacts.layout = files`` pinned, on
+    the same photo scene (user cameras and masks): the same rows; one pack per asset for every photo stage
+    that writes artifacts (ingest's scene copy, segment's masks, sfm's cameras, render's adopted views), none
+    in the files run; every artifact the rows and the views table name reads back (through the store) with
+    the files layout's bytes; validate is clean and a trainer's sample is the same."""
+    from helpers import layout_of
+
+    from manifests import store
+    from manifests.trainer import load_sample
+    from pipeline.export import build
+    from pipeline.report import validate
+
+    make_scene(tmp_path / "src" / "pasta")
+    files = run(tmp_path / "src", tmp_path / "files", "reconstruct.n_min=5000", "artifacts.layout=files")
+    packed = run(tmp_path / "src", tmp_path / "packed", "reconstruct.n_min=5000")  # the default
+    photo_stages = {"ingest", "segment", "sfm", "render"}
+    assert photo_stages <= {s.name for s in packed.stages}
+    wrote = set()
+    for st in packed.stages:
+        rf, rp = files.current_rows(st.name), packed.current_rows(st.name)
+        assert {a: tuple(map(str, (r[c] for c in DECIDED))) for a, r in rp.items()} == {
+            a: tuple(map(str, (r[c] for c in DECIDED))) for a, r in rf.items()
+        }, st.name
+        for a, row in rp.items():
+            if not row["artifacts"]:
+                continue
+            wrote.add(st.name)
+            assert layout_of(packed.asset_dir(st.name, a)) == "packed", st.name
+            assert layout_of(files.asset_dir(st.name, a)) == "files", st.name
+            for path in row["artifacts"]:
+                assert store.read_bytes(packed.root / path) == (files.root / path).read_bytes(), path
+    assert photo_stages <= wrote, wrote  # every photo stage wrote artifacts, so each was read back
+    views = packed.table_rows("render", "views")
+    assert len(views) == VIEWS
+    for v in views:
+        for col in ("image", "mask"):
+            assert store.read_bytes(packed.root / v[col]) == (files.root / v[col]).read_bytes()
+        assert art.read_mask(packed.root / v["mask"]).any()
+    assert validate(packed) == [] and validate(files) == []
+    tf, tp = (sorted(build(r, r.domain.export).to_pylist(), key=lambda x: x["sample"]) for r in (files, packed))
+    assert len(tf) == len(tp) > 0
+    for row_f, row_p in zip(tf, tp, strict=True):
+        sf = load_sample(files.root, row_f, images=True, masks=True)
+        sp = load_sample(packed.root, row_p, images=True, masks=True)
+        for k in ("points", "images", "masks", "K", "c2w"):
+            assert np.array_equal(sf[k], sp[k]), k

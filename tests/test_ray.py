@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import glob_rows, runner, stable
+from helpers import glob_rows, load_npy, runner, stable
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'volsurf[ray]' (CI installs it)")
 
@@ -174,7 +174,7 @@ def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
         r.run(["features"])
         rows = r.current_rows("features")
         assert rows and all(x["status"] == "ok" for x in rows.values())
-        got[executor] = {a: np.load(r.root / x["artifacts"][0]) for a, x in rows.items()}
+        got[executor] = {a: load_npy(r.root / x["artifacts"][0]) for a, x in rows.items()}
         if executor == "ray":
             info = r.extra_info["executor"]["features"]
             assert info["actors"] == 1 and len(rows) >= 2

@@ -202,7 +202,7 @@ def test_export_table_and_readme_example(rendered, tiny_dinov3, monkeypatch):
     for row in table.to_pylist():
         assert row["has_features"] and row["features_shape"] == [VIEWS, 48]
         for p in [row["points"], row["features"]] + [v[k] for v in row["views"] for k in ("image", "mask", "depth")]:
-            assert (r.root / p).exists(), p
+            assert art.exists(r.root / p), p
     # features of another config: rows stay, without features; --require drops them
     r2 = runner(rendered, "reconstruct.backend=depth")
     t2, _ = export(r2, r2.domain.export)

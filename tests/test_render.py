@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from helpers import open_image
 from PIL import Image, ImageDraw
 
 from pipeline.config import load_domain
@@ -162,7 +163,7 @@ def test_presets_set_resolution_and_views(tmp_path):
     )
     views = r.table_rows("render", "views")
     assert len(views) == 3 and {(v["width"], v["height"]) for v in views} == {(1024, 768)}
-    img = Image.open(r.root / views[0]["image"])
+    img = open_image(r.root / views[0]["image"])
     assert img.size == (1024, 768)
     assert any(v["shift_px"] != [0, 0] for v in views)
     check_cameras(r, tmp_path)  # the image shift is in K

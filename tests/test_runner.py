@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import glob_rows, runner, stable
+from helpers import glob_rows, runner, stable, write_key
 
 from pipeline.report import validate
 
@@ -183,12 +183,12 @@ def test_kill_9_then_rerun_matches_uninterrupted_run(probe_preset, tmp_path):
 
 
 def test_interrupted_artifact_swap_is_not_done(probe_preset, tmp_path):
-    """An artifact folder whose .key belongs to another run is not trusted."""
+    """An artifact folder (or pack) whose .key belongs to another run is not trusted."""
     preset = probe_preset(count=2)
     r = runner(preset, tmp_path / "out", workers=0)
     r.run(["ingest", "probe"])
     row = glob_rows(r.manifest_dir("probe"))[0]
-    (r.asset_dir("probe", row["asset_id"]) / ".key").write_text("someotherkey\n")
+    write_key(r.asset_dir("probe", row["asset_id"]), "someotherkey")  # the folder's .key, or the pack's
     assert any("does not match" in p for p in validate(r))
     r2 = runner(preset, tmp_path / "out", workers=0)
     r2.run(["ingest", "probe"])

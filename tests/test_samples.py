@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from helpers import load_npy
 
 from pipeline import dataset as dataset_mod
 from pipeline import keys
@@ -90,7 +91,7 @@ def test_clouds_from_1_5_30_views_are_recorded_with_counts(pair):
     assert [x["n_views"] for x in rows] == [30, 5, 5, 1, 1]
     for x in rows:
         assert x["status"] == "ok" and len(x["views"]) == x["n_views"]
-        pts = np.load(r.root / x["points"])
+        pts = load_npy(r.root / x["points"])
         assert len(pts) == x["num_points"] and x["num_points"] >= 200
         assert x["points_raw"] - x["dropped_low_conf"] - x["dropped_subsample"] - x["dropped_background"] - x[
             "dropped_invalid"
@@ -108,7 +109,7 @@ def test_cloud_frame_is_its_own_sphere(pair):
 
     r = pair[0]
     for x in _samples(r):
-        pts = np.load(r.root / x["points"])
+        pts = load_npy(r.root / x["points"])
         _, rad, _ = minimum_sphere(pts[:, :3].astype(np.float64))
         assert rad == pytest.approx(0.5, rel=1e-4)
         assert np.allclose(pts[:, :3].mean(axis=0), 0, atol=2e-3 * x["cloud_scale_factor"] + 1e-6)
@@ -119,7 +120,7 @@ def test_rescaled_source_gives_the_same_clouds_and_labels(pair):
     sa, sb = _samples(a), _samples(b)
     assert [x["views"] for x in sa] == [x["views"] for x in sb]
     for x, y in zip(sa, sb, strict=False):
-        pa_, pb_ = np.load(a.root / x["points"]), np.load(b.root / y["points"])
+        pa_, pb_ = load_npy(a.root / x["points"]), load_npy(b.root / y["points"])
         assert pa_.shape == pb_.shape and np.allclose(pa_, pb_, atol=RESCALE_ATOL)
     ta, _ = export(a, a.domain.export)
     tb, _ = export(b, b.domain.export)
@@ -155,13 +156,13 @@ def test_rescaled_source_gives_the_same_features(pair, tmp_path):
         )
         r2.run(["features"])
         row = next(iter(r2.current_rows("features").values()))
-        feats.append(np.load(r2.root / row["artifacts"][0]).astype(np.float32))
+        feats.append(load_npy(r2.root / row["artifacts"][0]).astype(np.float32))
     assert feats[0].shape == (VIEWS, 48) and np.allclose(feats[0], feats[1], atol=1e-3)
 
 
 def test_confidence_is_not_constant_on_a_concave_shape(pair, tmp_path):
     r = pair[0]
-    hull = np.load(r.root / _samples(r)[0]["points"])[:, 3]
+    hull = load_npy(r.root / _samples(r)[0]["points"])[:, 3]
     assert hull.std() > 0.05 and 0 < hull.min() and hull.max() <= 1
     d = Runner(
         load_domain("generic", STAGES, (*BASE, "reconstruct.backend=depth"), source=r.domain.source),
@@ -170,8 +171,8 @@ def test_confidence_is_not_constant_on_a_concave_shape(pair, tmp_path):
     )
     d.run(["reconstruct"])
     x = _samples(d)[0]
-    conf = np.load(d.root / x["points"])[:, 3]
+    conf = load_npy(d.root / x["points"])[:, 3]
     assert conf.std() > 0.01 and conf.min() >= 0.5  # the default filter dropped the contradicted ones
     assert x["dropped_low_conf"] > 0 and x["conf_threshold"] == 0.5
     one = next(s for s in _samples(d) if s["n_views"] == 1)
-    assert np.all(np.load(d.root / one["points"])[:, 3] == 1.0)  # nothing to check a single view against
+    assert np.all(load_npy(d.root / one["points"])[:, 3] == 1.0)  # nothing to check a single view against

@@ -13,11 +13,13 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from helpers import open_image
 from PIL import Image
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
 from pipeline.runner import Runner, RunOptions
+from stages import artifacts as art
 from stages import segment
 from stages.base import Unavailable
 
@@ -231,7 +233,7 @@ def test_tiny_models_through_the_pipeline(tmp_path, tiny_models):
     assert row["status"] == "ok", row
     assert (row["mask_source"], row["prompt"], row["prompt_source"]) == ("mixed", "pasta", "prompt.txt")
     assert (row["masks_user"], row["masks_predicted"]) == (VIEWS - VIEWS // 2, VIEWS // 2)
-    segs = json.loads((r.root / next(a for a in row["artifacts"] if a.endswith("segments.json"))).read_text())
+    segs = art.read_json(r.root / next(a for a in row["artifacts"] if a.endswith("segments.json")))
     assert len(segs) == VIEWS // 2 and all(0.0 <= s["box_score"] <= 1.0 for s in segs.values())
     # the same numbers as the adapter called by hand on the saved models
     models = segment.load(segment.SegmentConfig(model=str(tiny_models), device="cpu"))
@@ -239,7 +241,7 @@ def test_tiny_models_through_the_pipeline(tmp_path, tiny_models):
     img = np.asarray(Image.open(scene / "images" / f"{stem}.jpg").convert("RGB"))
     ref = segment.segment_image(models, img, "pasta.", 0.0)
     assert ref["box_score"] == pytest.approx(segs[stem]["box_score"], rel=1e-5)
-    mask = np.asarray(Image.open(r.root / f"artifacts/segment/{row['asset_id']}/masks/{stem}.png")) > 0
+    mask = np.asarray(open_image(r.root / f"artifacts/segment/{row['asset_id']}/masks/{stem}.png")) > 0
     assert mask.shape == img.shape[:2] and np.array_equal(mask, ref["mask"])
     # user masks win; predicted ones carry their box score and QA flag into the views rows
     views = r.table_rows("render", "views")

@@ -15,11 +15,13 @@ import shutil
 
 import numpy as np
 import pytest
+from helpers import load_npy, open_image
 from PIL import Image
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
 from pipeline.runner import Runner, RunOptions
+from stages import artifacts as art
 from stages import render, sfm
 from stages.geometry import cameras
 from stages.geometry.sphere import minimum_sphere
@@ -101,7 +103,7 @@ def carved_volume(views: list[dict], root) -> float:
     idx = np.stack(np.meshgrid(*[np.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
     centres = -0.55 + (idx + 0.5) * h
     vs = [
-        (np.reshape(v["K"], (3, 3)), np.reshape(v["c2w"], (4, 4)), np.asarray(Image.open(root / v["mask"])) > 0)
+        (np.reshape(v["K"], (3, 3)), np.reshape(v["c2w"], (4, 4)), np.asarray(open_image(root / v["mask"])) > 0)
         for v in views
     ]
     seen, inside = sfm._inside(centres, vs)
@@ -169,7 +171,7 @@ def test_photos_only_run_without_models(scenes, tmp_path_factory):
     assert (ren[ids["cow_cameras"]]["frame"], ren[ids["cow_cameras"]]["mask_source"]) == ("mesh_normalized", "user")
 
     # recovered camera centres = true ones up to a similarity, within 2% of the scene size
-    rec = json.loads((r.root / row["artifacts"][0]).read_text())
+    rec = art.read_json(r.root / row["artifacts"][0])
     names = sorted(n for n in rec if rec[n] is not None)
     est = np.array([np.reshape(rec[n]["c2w_sfm"], (4, 4))[:3, 3] for n in names])
     ref = np.array([np.reshape(true[n]["c2w"], (4, 4))[:3, 3] for n in names])
@@ -209,7 +211,7 @@ def test_photos_only_run_without_models(scenes, tmp_path_factory):
     s2, R2, t2 = similarity(a, b)
     dists = {}
     for name in ("cow_cameras", "cow_sfm"):
-        pts = np.load(r.root / rc[ids[name]]["artifacts"][0])
+        pts = load_npy(r.root / rc[ids[name]]["artifacts"][0])
         # back from the cloud frame (own sphere) to the backend frame: cloud = (points - centroid) * factor
         p = pts[:, :3] / rc[ids[name]]["cloud_scale_factor"] + np.asarray(rc[ids[name]]["centroid"])
         if name == "cow_sfm":

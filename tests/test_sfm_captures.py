@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 import sfm_scenes
+from helpers import open_image
 from PIL import Image
 
 from stages import photos, sfm
@@ -73,7 +74,7 @@ def test_user_cameras_with_distortion_become_pinhole_views(tmp_path):
     assert (row["status"], row["views"], row["views_undistorted"]) == ("ok", 8, 8), row
     for v in r.table_rows("render", "views"):
         name = f"IMG_{v['view']:03d}.png"
-        adopted = np.asarray(Image.open(r.root / v["mask"])) > 0
+        adopted = np.asarray(open_image(r.root / v["mask"])) > 0
         given = np.asarray(Image.open(scene / "masks" / name)) > 0
         assert iou(adopted, true[name]["pinhole_mask"]) >= MASK_IOU_MIN > iou(given, true[name]["pinhole_mask"])
         assert np.allclose(v["K"], true[name]["K"].ravel())
@@ -152,7 +153,7 @@ def test_mixed_orientations_and_exif_register_every_photo(tmp_path):
     for i, v in views.items():
         name = f"IMG_{i:03d}.jpg" if i in rotated else f"IMG_{i:03d}.png"
         assert (v["width"], v["height"]) == true[name]["size"]  # upright
-        adopted = np.asarray(Image.open(r.root / v["mask"])) > 0
+        adopted = np.asarray(open_image(r.root / v["mask"])) > 0
         assert iou(adopted, true[name]["pinhole_mask"]) >= MASK_IOU_MIN - 0.01, name
 
 

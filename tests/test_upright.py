@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from PIL import Image
+from helpers import open_image
 
 from pipeline.config import load_domain
 from pipeline.registry import STAGES
@@ -48,7 +48,7 @@ def _run(out, src, *sets) -> Runner:
 def _aspects(r: Runner) -> list[float]:
     out = []
     for v in r.table_rows("render", "views"):
-        rows, cols = np.nonzero(np.asarray(Image.open(r.root / v["mask"])) > 0)
+        rows, cols = np.nonzero(np.asarray(open_image(r.root / v["mask"])) > 0)
         out.append((rows.max() - rows.min() + 1) / (cols.max() - cols.min() + 1))
     return out
 

@@ -38,7 +38,8 @@ class Task:
     seed: int
     out_dir: str
     #: ``artifacts.layout``: ``files`` (``out_dir`` a folder) or ``packed`` (``out_dir`` the pack's
-    #: temporary name; ``key`` its ``.key`` member)
+    #: temporary name; ``key`` its ``.key`` member). The runner always passes the domain's (packed by
+    #: default); a task built by hand writes a folder.
     layout: str = "files"
     key: str = ""
 
