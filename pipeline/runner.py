@@ -76,6 +76,7 @@ class Runner(RunRecord, RowWriter, Dataset):
         self._lock: Path | None = None
         self._current: dict[str, dict] = {}  # each stage's rows as its plan saw them (attempt counts)
         self.surveys: dict = {}  # stage -> dataset.Survey its plan saw
+        self._wrote: dict[str, set] = {}  # stage -> assets this run placed artifacts of (in artifacts.layout)
 
     def inputs(self, stage: str) -> list[Item]:
         """The dataset's inputs of ``stage``, restricted by ``--only``, ``--shard`` and ``--limit``
@@ -127,7 +128,6 @@ class Runner(RunRecord, RowWriter, Dataset):
             for n, (item, tmp) in enumerate(zip(todo, tmps, strict=False))
         ]
         log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
-        self._say_mixed(stage, todo)
         return Plan(stage, len(items), todo, tasks, tmps)
 
     def preflight(self, stage: str, plan: Plan) -> tuple[Plan, Unavailable | None]:
@@ -194,19 +194,19 @@ class Runner(RunRecord, RowWriter, Dataset):
             self.extra_info.setdefault("notes", []).append(text)
             print(f"note: {text}", file=sys.stderr, flush=True)
 
-    def _say_mixed(self, stage: str, todo: list[Item]) -> None:
-        """Say so when this run writes assets of ``stage`` in ``artifacts.layout`` while others it leaves
-        done stay in the other layout (a folder run before the default became packed): the folder then
-        holds both, which every reader reads (docs/storage.md), and the note names how to keep one."""
+    def _say_mixed(self, stage: str) -> None:
+        """Say so when this run wrote assets of ``stage`` in ``artifacts.layout`` while others stay in the
+        other layout (a folder run before the default became packed): the folder then holds both, which
+        every reader reads (docs/storage.md), and the note names how to keep one."""
+        wrote = self._wrote.get(stage, set())
         layout = self.domain.artifacts.layout
-        again = {i.asset_id for i in todo}
-        stay = [a for a, held in self.layouts(stage).items() if held != layout and a not in again]
-        if todo and stay:
+        stay = [a for a, held in self.layouts(stage).items() if held != layout] if wrote else []
+        if stay:
             other = "files" if layout == "packed" else "packed"
             self._note(
                 f"layout-{stage}",
-                f"{stage}: {len(stay)} assets done earlier stay in the {other} layout while this run writes "
-                f"{len(todo)} in the {layout} layout (artifacts.layout); every reader reads both. For one "
+                f"{stage}: {len(stay)} assets done earlier stay in the {other} layout while this run wrote "
+                f"{len(wrote)} in the {layout} layout (artifacts.layout); every reader reads both. For one "
                 f"layout: --force rewrites them all as {layout}, or --set artifacts.layout={other} keeps "
                 f"writing {other}.",
             )
@@ -257,6 +257,7 @@ class Runner(RunRecord, RowWriter, Dataset):
                     raise Terminated("terminated by SIGTERM")
                 if row["status"] == STATUS_OK and row["artifacts"]:
                     res.bytes += store.asset_bytes(self.asset_dir(stage, item.asset_id))
+                    self._wrote.setdefault(stage, set()).add(item.asset_id)
                 res.counts[row["status"]] += 1
                 if row["reason"]:
                     res.reasons[row["reason"]] += 1
@@ -343,6 +344,7 @@ class Runner(RunRecord, RowWriter, Dataset):
         try:
             plan, missing = self.preflight(stage, plan)
             self.execute(plan, res, progress)
+            self._say_mixed(stage)
         finally:
             res.seconds = time.monotonic() - t0
         self.commit(stage)

@@ -303,8 +303,8 @@ def test_a_files_folder_run_again_in_the_default_layout_holds_both_and_says_so(p
     record = json.loads((out / "generic" / "runs" / f"{r.run_id}.json").read_text())
     assert record["notes"] == r.extra_info["notes"]
     assert validate(ds) == []
-    for stage in STAGE_NAMES:
-        old = before.current_rows(stage)
+    for stage in STAGE_NAMES:  # the done rows stay as they were (a failed asset is tried again)
+        old = {a: r for a, r in before.current_rows(stage).items() if r["status"] != "failed"}
         assert _stable([v for a, v in ds.current_rows(stage).items() if a in old]) == _stable(list(old.values()))
     ta, _ = export(before, before.domain.export)
     tb, _ = export(ds, ds.domain.export)

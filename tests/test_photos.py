@@ -130,14 +130,22 @@ def test_without_pycolmap_scenes_lacking_cameras_stay_pending(tmp_path, monkeypa
 
 #: Row columns that say what a stage decided and wrote (not when or how long): equal in both layouts.
 DECIDED = ("asset_id", "status", "reason", "key", "artifacts")
+#: The scene whose cameras COLMAP recovers: photos, and SIFT features per photo (400x300: a quarter of the
+#: default keeps matching fast, as in tests/test_sfm_captures.py).
+SFM_VIEWS = 20
+SFM_FEATURES = 2048
 
 
 def test_food_photo_stages_in_the_default_packed_layout_read_back_as_the_files_layout(tmp_path):
-    """The food domain run in the default layout (packed) and with ``artifacts.layout = files`` pinned, on
-    the same photo scene (user cameras and masks): the same rows; one pack per asset for every photo stage
-    that writes artifacts (ingest's scene copy, segment's masks, sfm's cameras, render's adopted views), none
-    in the files run; every artifact the rows and the views table name reads back (through the store) with
-    the files layout's bytes; validate is clean and a trainer's sample is the same."""
+    """The food domain run in the default layout (packed) and with ``artifacts.layout = files`` pinned, on the
+    same two photo scenes (one with user cameras, one whose cameras COLMAP recovers; both with user masks): the
+    same rows; one pack per asset for every stage that writes artifacts (ingest's scene copy, sfm's cameras,
+    render's adopted views, reconstruct's cloud), folders in the files run; every artifact the rows and the
+    views table name reads back (through the store) with the files layout's bytes; validate is clean and a
+    trainer's samples are the same. (Segment writes nothing for user masks: its model-made masks in packed
+    layout are read in tests/test_segment.py.)"""
+    pytest.importorskip("pycolmap")
+    import sfm_scenes
     from helpers import layout_of
 
     from manifests import store
@@ -146,10 +154,13 @@ def test_food_photo_stages_in_the_default_packed_layout_read_back_as_the_files_l
     from pipeline.report import validate
 
     make_scene(tmp_path / "src" / "pasta")
-    files = run(tmp_path / "src", tmp_path / "files", "reconstruct.n_min=5000", "artifacts.layout=files")
-    packed = run(tmp_path / "src", tmp_path / "packed", "reconstruct.n_min=5000")  # the default
-    photo_stages = {"ingest", "segment", "sfm", "render"}
-    assert photo_stages <= {s.name for s in packed.stages}
+    sfm_scenes.photograph(tmp_path / "src" / "phone", views=SFM_VIEWS, with_mesh=True)
+    # one COLMAP thread: the two runs then recover the same cameras to the bit (two threads do not)
+    sets = ("reconstruct.n_min=5000", f"sfm.max_features={SFM_FEATURES}", "sfm.threads=1")
+    files = run(tmp_path / "src", tmp_path / "files", *sets, "artifacts.layout=files")
+    packed = run(tmp_path / "src", tmp_path / "packed", *sets)  # the default
+    sfm_rows = packed.current_rows("sfm")
+    assert {(r["status"], r["camera_source"]) for r in sfm_rows.values()} == {("ok", "user"), ("ok", "sfm")}, sfm_rows
     wrote = set()
     for st in packed.stages:
         rf, rp = files.current_rows(st.name), packed.current_rows(st.name)
@@ -164,15 +175,17 @@ def test_food_photo_stages_in_the_default_packed_layout_read_back_as_the_files_l
             assert layout_of(files.asset_dir(st.name, a)) == "files", st.name
             for path in row["artifacts"]:
                 assert store.read_bytes(packed.root / path) == (files.root / path).read_bytes(), path
-    assert photo_stages <= wrote, wrote  # every photo stage wrote artifacts, so each was read back
+    assert {"ingest", "sfm", "render", "reconstruct"} <= wrote, wrote  # so each was read back
+    assert {r["mask_source"] for r in packed.current_rows("segment").values()} == {"user"}
     views = packed.table_rows("render", "views")
-    assert len(views) == VIEWS
+    assert len(views) == VIEWS + SFM_VIEWS
     for v in views:
         for col in ("image", "mask"):
             assert store.read_bytes(packed.root / v[col]) == (files.root / v[col]).read_bytes()
         assert art.read_mask(packed.root / v["mask"]).any()
     assert validate(packed) == [] and validate(files) == []
-    tf, tp = (sorted(build(r, r.domain.export).to_pylist(), key=lambda x: x["sample"]) for r in (files, packed))
+    key = lambda x: (x["asset_id"], x["sample"])  # noqa: E731
+    tf, tp = (sorted(build(r, r.domain.export).to_pylist(), key=key) for r in (files, packed))
     assert len(tf) == len(tp) > 0
     for row_f, row_p in zip(tf, tp, strict=True):
         sf = load_sample(files.root, row_f, images=True, masks=True)
