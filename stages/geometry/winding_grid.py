@@ -1,12 +1,14 @@
-"""The winding field on a grid: cap cones closing a soup's holes, the signed ray counts and winding numbers
-at the lattice nodes (coarse-to-fine), the remesh of the solid by marching cubes, local thickness. The
-definition and the per-point queries are :mod:`stages.geometry.winding`."""
+"""The winding field on a grid: cap cones closing a soup's holes, the winding numbers at the lattice nodes
+from the signed ray counts (:mod:`stages.geometry.grid_counts`) less the caps' (coarse-to-fine), the remesh
+of the solid by marching cubes, local thickness. The definition and the per-point queries are
+:mod:`stages.geometry.winding`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry.raycast import intersector, sorted_hits
+from stages.geometry.grid_counts import COUNT_CHUNK, coplanar_overlaps, line_counts  # noqa: F401 (re-exported)
+from stages.geometry.grid_counts import signed_counts as _signed_counts
 from stages.geometry.winding import (
     APEX_LIFT,
     BOUND_MARGIN,
@@ -20,8 +22,6 @@ from stages.geometry.winding import (
     LEVEL_CELLS,
     MAX_GRID_POINTS,
     PAD_VOXELS,
-    PLANE_HASH,
-    PLANE_NORMAL_QUANT,
     THICKNESS_MIN_REL,
     THICKNESS_SAMPLES,
     THICKNESS_STEPS,
@@ -145,140 +145,6 @@ def _cells_any(nodes: np.ndarray) -> np.ndarray:
             for d in (0, 1):
                 c |= nodes[a : a + c.shape[0], b : b + c.shape[1], d : d + c.shape[2]]
     return c
-
-
-def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Faces that overlap another coplanar face with positive area.
-
-    A ray meets such a pair at one distance and the ray engine reports one
-    of them, so a signed count through them can be off by one: a count does
-    not pass a flagged face (``line_counts``). The pairs occur between parts
-    and inside one part (two boxes of one mesh touching face to face). Faces
-    are grouped by their plane; within a group, pairs whose bounding boxes
-    overlap are tested exactly in the plane by separating axes (the six edge
-    normals): triangles that only share an edge or a vertex are separated.
-    A group too large to pair is flagged whole.
-    """
-    n = mesh.face_normals
-    dom = np.argmax(np.abs(n), axis=1)
-    flip = np.sign(n[np.arange(len(n)), dom])
-    n = n * flip[:, None]
-    d = np.einsum("ij,ij->i", n, mesh.triangles[:, 0])
-    scale = max(float(mesh.scale), 1e-300)
-    key = np.round(n * PLANE_NORMAL_QUANT).astype(np.int64)
-    # one 64-bit hash per normal (a collision only puts two normals in one group: more checks, still conservative)
-    h = np.zeros(len(key), np.uint64)
-    with np.errstate(over="ignore"):
-        for k in range(key.shape[1]):
-            h = (h ^ key[:, k].astype(np.uint64)) * np.uint64(PLANE_HASH)
-    # planes: faces of one normal, chained along their offset while the gaps stay within ptol (no rounding
-    # boundary splits two faces 1e-8 apart)
-    tol, ptol = 1e-9 * scale, 1e-6 * scale
-    order = np.lexsort((d, h))
-    new_plane = np.r_[True, (np.diff(h[order]) != 0) | (np.diff(d[order]) > ptol)]
-    grp = np.empty(len(n), np.int64)
-    grp[order] = np.cumsum(new_plane) - 1
-    cnt = np.bincount(grp)
-    flagged = np.zeros(len(n), bool)
-    multi = cnt[grp] > 1
-    if not multi.any():
-        return flagged
-    cand = np.flatnonzero(multi)
-    cand = cand[np.argsort(grp[cand], kind="stable")]
-    starts = np.flatnonzero(np.r_[True, np.diff(grp[cand]) != 0])
-    ends = np.r_[starts[1:], len(cand)]
-    tb = mesh.triangles
-    bmin, bmax = tb.min(axis=1), tb.max(axis=1)
-    for a, b in zip(starts, ends, strict=False):
-        fs = cand[a:b]
-        if len(fs) > 2000:
-            flagged[fs] = True
-            continue
-        # overlapping boxes (within the plane's tolerance: the faces of one group need not lie exactly in one plane)
-        ov = np.all((bmin[fs][:, None] < bmax[fs][None] + ptol) & (bmin[fs][None] < bmax[fs][:, None] + ptol), axis=2)
-        i, j = np.nonzero(np.triu(ov, 1))
-        if not len(i):
-            continue
-        keep = [x for x in range(3) if x != dom[fs[0]]]
-        P, Q = tb[fs[i]][:, :, keep], tb[fs[j]][:, :, keep]  # (pairs, 3, 2) in the plane
-        sep = np.zeros(len(i), bool)
-        for T in (P, Q):
-            for e in range(3):
-                ed = T[:, (e + 1) % 3] - T[:, e]
-                ax = np.stack([-ed[:, 1], ed[:, 0]], axis=1)
-                pp, pq = np.einsum("pkd,pd->pk", P, ax), np.einsum("pkd,pd->pk", Q, ax)
-                t_ax = tol * np.linalg.norm(ax, axis=1)
-                sep |= (pp.max(axis=1) <= pq.min(axis=1) + t_ax) | (pq.max(axis=1) <= pp.min(axis=1) + t_ax)
-        flagged[fs[i[~sep]]] = True
-        flagged[fs[j[~sep]]] = True
-    return flagged
-
-
-def line_counts(mesh: trimesh.Trimesh, ray, origins, d, span, q_line, q_t, unreliable=None):
-    """Signed crossing counts of a closed cycle before positions ``q_t`` on lines ``origins + t d``.
-
-    ``q_line`` (ascending) names each query's line. Returns (W int array, valid bool array): W is the
-    number of entries minus exits before the position (the winding number there), counted from the
-    side of the position whose crossings include no ``unreliable`` face, on lines whose crossings
-    sum to zero or whose imbalance a flagged face explains (the engine reports one of two coincident
-    faces: a lost crossing).
-    """
-    t, r, s, tri = sorted_hits(mesh, ray, origins, d, span, return_faces=True)
-    nr = len(origins)
-    per = np.bincount(r, minlength=nr)
-    total = np.bincount(r, weights=s, minlength=nr)
-    bad = unreliable[tri].astype(np.float64) if unreliable is not None and len(tri) else np.zeros(len(t))
-    nbad = np.bincount(r, weights=bad, minlength=nr)
-    pos = np.searchsorted(r * span + t, q_line * span + q_t)
-    csum = np.concatenate([[0.0], np.cumsum(s)])
-    bsum = np.concatenate([[0.0], np.cumsum(bad)])
-    first = np.concatenate([[0], np.cumsum(per)[:-1]])[q_line]
-    last = first + per[q_line]
-    line_ok = ((np.abs(total) < 0.5) | (nbad > 0))[q_line]
-    ok_before = line_ok & (bsum[pos] - bsum[first] < 0.5)
-    ok_after = line_ok & (bsum[last] - bsum[pos] < 0.5)
-    W = np.rint(np.where(ok_before, csum[pos] - csum[first], csum[pos] - csum[last])).astype(np.int64)
-    return W, ok_before | ok_after
-
-
-#: Grid points per ``line_counts`` call (bounds the memory of a 256^3 grid).
-COUNT_CHUNK = 1 << 21
-
-
-def _signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str, unreliable: np.ndarray | None = None):
-    """Integer winding number of a closed cycle at every grid point, per axis (``line_counts``).
-
-    ``unreliable`` flags faces whose hits a count must not pass. Returns
-    (W (3, *shape) int16, valid (3, *shape) bool).
-    """
-    ray, _ = intersector(closed, backend)
-    shape = tuple(len(a) for a in axes)
-    W = np.zeros((3, *shape), np.int16)
-    valid = np.zeros((3, *shape), bool)
-    lo = closed.bounds[0] - 1.0
-    for k in range(3):
-        i, j = [x for x in range(3) if x != k]
-        A, B = np.meshgrid(axes[i], axes[j], indexing="ij")
-        origins = np.zeros((A.size, 3))
-        origins[:, i], origins[:, j], origins[:, k] = A.ravel(), B.ravel(), lo[k]
-        d = np.zeros(3)
-        d[k] = 1.0
-        span = float(axes[k][-1] - lo[k]) + 2.0
-        nk = len(axes[k])
-        cnt = np.zeros(A.size * nk, np.int16)
-        good = np.zeros(A.size * nk, bool)
-        step = max(1, COUNT_CHUNK // nk)
-        for a in range(0, A.size, step):
-            m = min(step, A.size - a)
-            q_line = np.repeat(np.arange(m), nk)
-            q_t = np.tile(axes[k] - lo[k], m)
-            w, ok = line_counts(closed, ray, origins[a : a + m], d, span, q_line, q_t, unreliable)
-            cnt[a * nk : (a + m) * nk] = w
-            good[a * nk : (a + m) * nk] = ok
-        perm = np.argsort([i, j, k])
-        W[k] = np.transpose(cnt.reshape(len(axes[i]), len(axes[j]), nk), perm)
-        valid[k] = np.transpose(good.reshape(len(axes[i]), len(axes[j]), nk), perm)
-    return W, valid
 
 
 def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "auto"):
