@@ -118,6 +118,26 @@ def test_winding_grid_matches_direct_evaluation():
     assert (inside != (wd > winding.INSIDE))[clear].sum() == 0
 
 
+def test_winding_grid_interpolates_w_clear_of_the_soup():
+    """Next to the cap but clear of the soup, ``w`` itself is interpolated (the cap is no singularity
+    of ``w``): those points are decided as libigl decides them, their ``w`` is within INTERP_MARGIN of
+    libigl's, and ``exact`` gives them the value the cap's points get."""
+    soup = CASES["box_open_top"]["mesh"].copy()
+    soup.merge_vertices()
+    h = 0.02
+    lo = soup.bounds[0] - (3 + np.array(winding.LATTICE_JITTER)) * h
+    n = np.ceil((soup.bounds[1] + 3 * h - lo) / h).astype(int) + 1
+    axes = [lo[k] + np.arange(n[k]) * h for k in range(3)]
+    inside, w, stats, approx, exact = winding_grid.winding_field(soup, axes)
+    assert stats["soup_clear_interpolated"] > 1000 and approx.sum() == stats["soup_clear_interpolated"]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    wd = winding.gwn(soup.vertices, soup.faces, grid).reshape(inside.shape)
+    assert (inside != (wd > winding.INSIDE))[np.abs(wd - winding.INSIDE) > winding.FWN_ERROR].sum() == 0
+    ix = np.argwhere(approx)
+    assert np.abs(w[approx] - wd[approx]).max() < winding.INTERP_MARGIN
+    assert np.abs(exact(ix) - wd[approx]).max() < winding.FWN_ERROR
+
+
 def _coplanar_soup():
     box = _open_box()
     other = trimesh.creation.box([1.0, 1.0, 1.0])

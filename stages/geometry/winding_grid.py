@@ -147,10 +147,47 @@ def _cells_any(nodes: np.ndarray) -> np.ndarray:
     return c
 
 
+def _cells_all(nodes: np.ndarray) -> np.ndarray:
+    """Per coarse cell: all of its 8 corner nodes set."""
+    c = np.ones(tuple(max(1, n - 1) for n in nodes.shape), bool)
+    for a in (0, 1):
+        for b in (0, 1):
+            for d in (0, 1):
+                c &= nodes[a : a + c.shape[0], b : b + c.shape[1], d : d + c.shape[2]]
+    return c
+
+
+def _corners_any(cells: np.ndarray, shape: tuple) -> np.ndarray:
+    """Per coarse node (grid ``shape``): a corner of any set cell."""
+    out = np.zeros(shape, bool)
+    for a in (0, 1):
+        for b in (0, 1):
+            for d in (0, 1):
+                out[a : a + cells.shape[0], b : b + cells.shape[1], d : d + cells.shape[2]] |= cells
+    return out
+
+
 def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "auto"):
     """``w > 1/2`` at every grid point, and ``w`` where it was evaluated (NaN elsewhere).
 
     Returns (inside bool grid, w float32 grid, stats dict).
+    """
+    inside, w, stats, _, _ = winding_field(soup, axes, backend)
+    return inside, w, stats
+
+
+def winding_field(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "auto"):
+    """``winding_grid`` and what the remesh needs to make ``w`` exact where it was interpolated.
+
+    Returns (inside, w, stats, approx, exact): ``approx`` flags the points whose ``w`` was so
+    interpolated (None when none was, ``stats["soup_clear_interpolated"]``), and ``exact(idx)``
+    gives ``w`` at grid indices ``idx`` (n, 3) as the points next to the cap get it
+    (``_cap_winding``), the same value per point.
+
+    Cells near the cap take ``w_C`` exactly, except where they are clear of the soup: there
+    ``w = W - w_C`` itself is harmonic (the cap is no singularity of ``w``: ``W`` and ``w_C`` jump
+    by one across it together), so ``w`` is interpolated trilinearly from the coarse nodes and
+    decided unless within INTERP_MARGIN of 1/2, as in the cells clear of the cap.
     """
     cv, cf, cones = caps(soup.vertices, soup.faces)
     closed = trimesh.Trimesh(cv, np.concatenate([soup.faces, cf]), process=False)
@@ -163,7 +200,8 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
     need = nvalid == 0
     inside = Wsel >= 1
     w = np.full(shape, np.nan, np.float32)
-    n_cap = n_interp = 0
+    n_cap = n_interp = n_soup = 0
+    approx = None
     if cones:
         S = COARSE_STRIDE
         bound, ca = _coarse_bound(axes, cones, S)
@@ -179,12 +217,7 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
             dc = np.zeros(hot.shape)
             dc[nodes] = point_distance(npts, cv, cf)
             h = float(axes[0][1] - axes[0][0])
-            clear = np.ones(cells.shape, bool)  # cell far from the cap surface: w_C smooth there
-            for a in (0, 1):
-                for b in (0, 1):
-                    for d in (0, 1):
-                        sl = (slice(a, a + cells.shape[0]), slice(b, b + cells.shape[1]), slice(d, d + cells.shape[2]))
-                        clear &= nodes[sl] & (dc[sl] > CAP_CLEAR_CELLS * S * h)
+            clear = _cells_all(nodes & (dc > CAP_CLEAR_CELLS * S * h))  # far from the cap: w_C smooth there
             near = _upsample(cells, S, shape) & ~need
             smooth = _upsample(cells & clear, S, shape) & near
             # smooth cells: trilinear w_C; decided unless within INTERP_MARGIN of 1/2
@@ -198,6 +231,8 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
             n_interp = int(sure.sum())
             exact = near & ~smooth
             exact[tuple(si[~sure].T)] = True
+            approx = _soup_clear(soup, Wsel, need, cells & ~clear, nodes, wc, ca, S, h, exact, inside, w)
+            n_soup = 0 if approx is None else int(approx.sum())
             idx = np.argwhere(exact)
             n_cap = len(idx)
             if n_cap:
@@ -215,10 +250,58 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
         "cones": len(cones),
         "cap_evaluations": int(n_cap),
         "cap_interpolated": n_interp,
+        "soup_clear_interpolated": n_soup,
         "direct_evaluations": len(idx),
         "invalid_ray_share": float(1.0 - valid.mean()),
     }
-    return inside, w, stats
+
+    def exact_at(ix: np.ndarray) -> np.ndarray:
+        pts = np.stack([axes[k][ix[:, k]] for k in range(3)], axis=1)
+        wi = Wsel[tuple(ix.T)]
+        return (wi - _cap_winding(cv, cf, cones, pts, wi)).astype(np.float32)
+
+    return inside, w, stats, (approx if n_soup else None), exact_at
+
+
+def _soup_clear(soup, Wsel, need, cand, nodes, wc, ca, S, h, exact, inside, w) -> np.ndarray | None:
+    """Decide the points of ``exact`` in candidate coarse cells ``cand`` that are clear of the soup by the
+    trilinear ``w`` of their corners (see ``winding_field``); they leave ``exact``, and ``w`` there holds the
+    interpolated value, to be made exact where the remesh reads it. Returns the mask of the points so
+    decided (None when none was)."""
+    shape = Wsel.shape
+    # nodes on the fine grid (the last coarse node can lie past it: no ray count there)
+    inb = [np.arange(len(c)) * S <= n - 1 for c, n in zip(ca, shape, strict=True)]
+    ok = nodes & inb[0][:, None, None] & inb[1][None, :, None] & inb[2][None, None, :]
+    cc = _cells_all(ok) & cand
+    if not cc.any():
+        return None
+    # distance to the soup at the corners of the candidate cells only (libigl's AABB tree)
+    corner = _corners_any(cc, nodes.shape)
+    ni = np.argwhere(corner)
+    fi = ni * S
+    corner[tuple(ni[need[tuple(fi.T)]].T)] = False  # a node without a ray count has no exact W
+    ni = np.argwhere(corner)
+    fi = ni * S
+    dm = np.zeros(nodes.shape)
+    dm[corner] = point_distance(np.stack([ca[k][ni[:, k]] for k in range(3)], axis=1), soup.vertices, soup.faces)
+    # a corner farther than a coarse cell from the soup: no face reaches into the cell (its points lie
+    # within half a diagonal, 0.87 of a cell, of a corner), so w is harmonic across it
+    wclear = cc & _cells_all(corner & (dm > CAP_CLEAR_CELLS * S * h))
+    sel = _upsample(wclear, S, shape) & exact
+    if not sel.any():
+        return None
+    wn = np.zeros(nodes.shape)
+    wn[corner] = Wsel[tuple(fi.T)] - wc[corner]
+    si = np.argwhere(sel)
+    wv = ndimage.map_coordinates(wn, (si / S).T, order=1, mode="nearest")
+    sure = np.abs(wv - INSIDE) > INTERP_MARGIN
+    done = si[sure]
+    inside[tuple(done.T)] = wv[sure] > INSIDE
+    w[tuple(done.T)] = wv[sure]
+    exact[tuple(done.T)] = False
+    approx = np.zeros(shape, bool)
+    approx[tuple(done.T)] = True
+    return approx
 
 
 def local_thickness(soup: trimesh.Trimesh, faces_mask: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -291,7 +374,7 @@ def winding_remesh(
     lo = soup.bounds[0] - (PAD_VOXELS + np.array(LATTICE_JITTER)) * h
     n = np.ceil((soup.bounds[1] + PAD_VOXELS * h - lo) / h).astype(int) + 1
     axes = [lo[k] + np.arange(n[k]) * h for k in range(3)]
-    inside, w, stats = winding_grid(soup, axes, backend)
+    inside, w, stats, approx, exact_at = winding_field(soup, axes, backend)
     # the solid ends at the input's bounding box (w can exceed 1/2 past it, before the mouth of
     # nested open boxes; the Monte-Carlo references sample that box)
     blo, bhi = soup.bounds
@@ -317,6 +400,18 @@ def winding_remesh(
     if level.any():
         # (w - 1/2) / |grad w| from central differences where w is known
         li = idx[level]
+        if approx is not None:
+            # the level's w and its neighbours' as the cap's points get them, not interpolated
+            nb = [li]
+            for k in range(3):
+                for step in (1, -1):
+                    x = li.copy()
+                    x[:, k] = np.clip(x[:, k] + step, 0, n[k] - 1)
+                    nb.append(x)
+            nb = np.unique(np.concatenate(nb), axis=0)
+            nb = nb[approx[tuple(nb.T)]]
+            if len(nb):
+                w[tuple(nb.T)] = exact_at(nb)
         wv = w[tuple(li.T)].astype(np.float64)
         g2 = np.zeros(len(li))
         for k in range(3):
