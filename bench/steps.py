@@ -23,6 +23,8 @@ STEPS = (
     ("libigl gwn", "stages.geometry.winding", "gwn"),
     ("libigl gwn (grid)", "stages.geometry.winding_grid", "gwn"),
     ("libigl gwn exact (caps)", "stages.geometry.winding_grid", "gwn_exact"),
+    ("points inside (rays)", "stages.geometry.inside", "points_inside"),
+    ("libigl gwn (points inside)", "stages.geometry.inside", "gwn"),
     ("definition check", "stages.watertight", "definition_check"),
     ("surface distance", "stages.watertight", "surface_distance"),
     ("verify", "stages.watertight", "verify"),

@@ -49,7 +49,7 @@ import pyarrow as pa
 from manifests.schemas import vec3
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, check_config, option
-from stages.geometry import winding, winding_grid
+from stages.geometry import inside, winding, winding_grid
 from stages.geometry.raycast import ray_volume
 from stages.lazy import lazy
 
@@ -216,7 +216,9 @@ def run(inp, cfg: MetricsConfig, rng) -> StageResult:
             sheets=rep or bool(wt.get("sheet_area")),
             orient=rep or wt.get("parts_flipped") != 0,
         )
-        vg, se = winding.monte_carlo_volume(osrc.vertices, osrc.faces, cfg.gwn_points, rng, reference=ref)
+        vg, se = winding.monte_carlo_volume(
+            osrc.vertices, osrc.faces, cfg.gwn_points, rng, reference=ref, inside=inside.points_inside
+        )
         cols.update(volume_gwn=vg, volume_gwn_stderr=se)
         if wt.get("solid_method") == "winding" or vray is None or naxes < 2:
             cols.update(ray_method="gwn", volume_ray=vg)

@@ -47,7 +47,7 @@ import pyarrow as pa
 
 from stages import artifacts as art
 from stages.base import ConfigValueError, Rejected, Stage, StageFailure, StageResult, check_config, option
-from stages.geometry import repair, winding
+from stages.geometry import inside, repair, winding
 from stages.geometry.tiers import (  # noqa: F401  (tiers and their constants: re-exported for tests and bench)
     DISTANCE_SAMPLES,
     FLAT_REL,
@@ -242,7 +242,8 @@ def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int)
     The definition is the solid where the generalized winding number of the
     oriented source, sheets set aside, exceeds 1/2 (``winding.oriented_source``);
     ``n`` uniform points over the union of the two boxes, from a generator of
-    its own (``DEFINITION_SEED``: the stage's stream is not moved). The remesh
+    its own (``DEFINITION_SEED``: the stage's stream is not moved), decided by
+    ``inside.points_inside`` (libigl's decision, by ray counts where the caps allow). The remesh
     tier's row says whether any part was flipped or any face is a sheet; after
     the repair tier the whole definition is applied. ``defs`` caches the oriented
     source per such choice.
@@ -255,7 +256,7 @@ def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int)
         defs[key] = winding.oriented_source(v, f, sheets=key[0], orient=key[1])[0]
     osrc = defs[key]
     gen = np.random.default_rng(DEFINITION_SEED)
-    return winding.monte_carlo_volume(osrc.vertices, osrc.faces, n, gen, reference=out)
+    return winding.monte_carlo_volume(osrc.vertices, osrc.faces, n, gen, reference=out, inside=inside.points_inside)
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:

@@ -80,14 +80,15 @@ def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
     return flagged
 
 
-def line_counts(mesh: trimesh.Trimesh, ray, origins, d, span, q_line, q_t, unreliable=None):
+def line_counts(mesh: trimesh.Trimesh, ray, origins, d, span, q_line, q_t, unreliable=None, guard: float = 0.0):
     """Signed crossing counts of a closed cycle before positions ``q_t`` on lines ``origins + t d``.
 
     ``q_line`` (ascending) names each query's line. Returns (W int array, valid bool array): W is the
     number of entries minus exits before the position (the winding number there), counted from the
     side of the position whose crossings include no ``unreliable`` face, on lines whose crossings
     sum to zero or whose imbalance a flagged face explains (the engine reports one of two coincident
-    faces: a lost crossing).
+    faces: a lost crossing). With ``guard`` > 0, a position within ``guard`` of a crossing on its line
+    has no valid count (the engine can lose one of two crossings closer than its step past a hit).
     """
     t, r, s, tri = sorted_hits(mesh, ray, origins, d, span, return_faces=True)
     nr = len(origins)
@@ -104,7 +105,14 @@ def line_counts(mesh: trimesh.Trimesh, ray, origins, d, span, q_line, q_t, unrel
     ok_before = line_ok & (bsum[pos] - bsum[first] < 0.5)
     ok_after = line_ok & (bsum[last] - bsum[pos] < 0.5)
     W = np.rint(np.where(ok_before, csum[pos] - csum[first], csum[pos] - csum[last])).astype(np.int64)
-    return W, ok_before | ok_after
+    valid = ok_before | ok_after
+    if guard > 0:
+        # the nearest crossing on the position's own line, after it and before it
+        tt = np.concatenate([t, [np.inf]])
+        after = np.where(pos < last, np.abs(tt[pos] - q_t), np.inf)
+        before = np.where(pos > first, np.abs(q_t - tt[np.maximum(pos - 1, 0)]), np.inf)
+        valid &= np.minimum(before, after) > guard
+    return W, valid
 
 
 #: Grid points per ``line_counts`` call (bounds the memory of a 256^3 grid).

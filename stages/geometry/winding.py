@@ -255,13 +255,23 @@ def oriented_source(
     return out, flipped
 
 
-def monte_carlo_volume(vertices: np.ndarray, faces: np.ndarray, n: int, rng, reference: trimesh.Trimesh | None = None):
+def monte_carlo_volume(
+    vertices: np.ndarray, faces: np.ndarray, n: int, rng, reference: trimesh.Trimesh | None = None, inside=None
+):
     """Volume of ``{w > 1/2}`` by uniform sampling of the bounding box.
 
     With ``reference`` (a closed mesh meant to be that solid) the estimate is
     its volume plus the sampled difference of the two indicators, which has
-    far lower variance. Returns (volume, standard error).
+    far lower variance. ``inside(vertices, faces, points)`` makes the
+    decision ``w > 1/2`` (default ``gwn(...) > INSIDE``; the stages pass
+    ``stages.geometry.inside.points_inside``, the same decision by ray
+    counts). Returns (volume, standard error).
     """
+    if inside is None:
+
+        def inside(v, f, p):
+            return gwn(v, f, p) > INSIDE
+
     boxes = ([(vertices.min(axis=0), vertices.max(axis=0))] if len(faces) else []) + (
         [tuple(reference.bounds)] if reference is not None else []
     )
@@ -270,12 +280,11 @@ def monte_carlo_volume(vertices: np.ndarray, faces: np.ndarray, n: int, rng, ref
     lo, hi = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
     box = float(np.prod(hi - lo))
     q = rng.uniform(lo, hi, size=(n, 3))
-    x = (gwn(vertices, faces, q) > INSIDE).astype(np.float64)
+    x = inside(vertices, faces, q).astype(np.float64)
     base = 0.0
     if reference is not None:
         # the reference's inside by its own winding number: trimesh's ray-based
         # contains() misclassifies points near united parts
-        inside = gwn(reference.vertices, reference.faces, q) > INSIDE
-        x = x - inside.astype(np.float64)
+        x = x - inside(reference.vertices, reference.faces, q).astype(np.float64)
         base = float(reference.volume)
     return base + box * float(x.mean()), box * float(x.std(ddof=1)) / np.sqrt(n)
