@@ -118,3 +118,20 @@ def test_points_inside_on_real_layered_assets(asset, shared_meshes, monkeypatch)
     assert defined[:20_000].mean() > 0.99
     got = inside.points_inside(osrc.vertices, osrc.faces, q)
     assert np.array_equal(got[defined], ref[defined])
+
+
+@pytest.mark.parametrize(
+    "make, bound, value",
+    [(_touching_boxes_with_cavity, "RAY_MAX_FACES", 6000), (_open_sphere, "MAX_EXACT_FACES", 10)],
+)
+def test_work_bounds_send_every_point_to_gwn(make, bound, value, monkeypatch):
+    """Past RAY_MAX_FACES faces, or with caps of more than MAX_EXACT_FACES faces, no ray is cast: every
+    point takes libigl's gwn (the counts would cost more than they save)."""
+    m = make()
+    q = _points(m, 1000, 3)
+    monkeypatch.setattr(inside, bound, value)
+    seen = []
+    monkeypatch.setattr(inside, "gwn", lambda v, f, p: seen.append(len(p)) or winding.gwn(v, f, p))
+    monkeypatch.setattr(inside, "intersector", lambda *a: pytest.fail("a ray was cast"))
+    inside.points_inside(m.vertices, m.faces, q)
+    assert seen == [len(q)]

@@ -20,8 +20,8 @@ three axes and decided by the counts where at least ``MIN_AXES`` are valid
 and agree (a single valid count was wrong by one at a point 4e-6 of the
 scale from a kitchen stove's surface); the rest take libigl's ``gwn``. Without Embree every point takes ``gwn``.
 
-Meshes under ``RAY_MIN_FACES`` faces take ``gwn`` directly (it is as fast
-there); on the remesh tier's marching-cubes outputs the fast winding number
+Meshes under ``RAY_MIN_FACES`` or over ``RAY_MAX_FACES`` faces take ``gwn``
+directly (it is as fast there); on the remesh tier's marching-cubes outputs the fast winding number
 costs 30 to 60 us a point, the counts about 8: that output's inside is
 what the definition check spent most of its time on.
 """
@@ -50,6 +50,10 @@ MAX_CONES = 256
 #: 30 to 60 at 18k to 56k on the kits' remesh outputs), the counts' does not (about 8 us a point through
 #: trimesh's Embree loop, two or three axes). Either way the decision is the same.
 RAY_MIN_FACES = 5000
+#: ... and meshes with more: the flagging of coplanar overlaps and Embree's scene grow with the faces, while
+#: libigl's hierarchy is cheap on large smooth outputs (a 313k-face ellipsoid cut open: its definition check
+#: took 0.48 s by gwn, 2.47 s by the counts).
+RAY_MAX_FACES = 100_000
 #: Valid ray counts (of the three axes) a point needs, all equal, to be decided by them.
 MIN_AXES = 2
 
@@ -60,9 +64,14 @@ def points_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, b
     out = np.zeros(len(points), bool)
     if len(points) == 0 or len(faces) == 0:
         return out
-    if len(faces) < RAY_MIN_FACES or backend == "triangle" or not has_embree():
+    if not RAY_MIN_FACES <= len(faces) <= RAY_MAX_FACES or backend == "triangle" or not has_embree():
         return gwn(vertices, faces, points) > INSIDE
     cv, cf, cones = caps(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    if len(cf) > MAX_EXACT_FACES:
+        # no point next to a cap this large could take the exact route (MAX_EXACT_FACES), and its bound
+        # reaches 1/2 over most of the box: the counts would decide few points (a 313k-face ellipsoid cut
+        # open: 9.7 s with them, 7.5 s without)
+        return gwn(vertices, faces, points) > INSIDE
     closed = trimesh.Trimesh(cv, np.concatenate([np.asarray(faces, np.int64), cf]), process=False)
     ray, _ = intersector(closed, backend)
     lo, hi = closed.bounds
