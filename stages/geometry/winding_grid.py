@@ -1,12 +1,14 @@
-"""The winding field on a grid: cap cones closing a soup's holes, the signed ray counts and winding numbers
-at the lattice nodes (coarse-to-fine), the remesh of the solid by marching cubes, local thickness. The
-definition and the per-point queries are :mod:`stages.geometry.winding`."""
+"""The winding field on a grid: cap cones closing a soup's holes, the winding numbers at the lattice nodes
+from the signed ray counts (:mod:`stages.geometry.grid_counts`) less the caps' (coarse-to-fine), the remesh
+of the solid by marching cubes, local thickness. The definition and the per-point queries are
+:mod:`stages.geometry.winding`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry.raycast import intersector, sorted_hits
+from stages.geometry.grid_counts import COUNT_CHUNK, coplanar_overlaps, line_counts  # noqa: F401 (re-exported)
+from stages.geometry.grid_counts import signed_counts as _signed_counts
 from stages.geometry.winding import (
     APEX_LIFT,
     BOUND_MARGIN,
@@ -20,8 +22,6 @@ from stages.geometry.winding import (
     LEVEL_CELLS,
     MAX_GRID_POINTS,
     PAD_VOXELS,
-    PLANE_HASH,
-    PLANE_NORMAL_QUANT,
     THICKNESS_MIN_REL,
     THICKNESS_SAMPLES,
     THICKNESS_STEPS,
@@ -147,144 +147,47 @@ def _cells_any(nodes: np.ndarray) -> np.ndarray:
     return c
 
 
-def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Faces that overlap another coplanar face with positive area.
-
-    A ray meets such a pair at one distance and the ray engine reports one
-    of them, so a signed count through them can be off by one: a count does
-    not pass a flagged face (``line_counts``). The pairs occur between parts
-    and inside one part (two boxes of one mesh touching face to face). Faces
-    are grouped by their plane; within a group, pairs whose bounding boxes
-    overlap are tested exactly in the plane by separating axes (the six edge
-    normals): triangles that only share an edge or a vertex are separated.
-    A group too large to pair is flagged whole.
-    """
-    n = mesh.face_normals
-    dom = np.argmax(np.abs(n), axis=1)
-    flip = np.sign(n[np.arange(len(n)), dom])
-    n = n * flip[:, None]
-    d = np.einsum("ij,ij->i", n, mesh.triangles[:, 0])
-    scale = max(float(mesh.scale), 1e-300)
-    key = np.round(n * PLANE_NORMAL_QUANT).astype(np.int64)
-    # one 64-bit hash per normal (a collision only puts two normals in one group: more checks, still conservative)
-    h = np.zeros(len(key), np.uint64)
-    with np.errstate(over="ignore"):
-        for k in range(key.shape[1]):
-            h = (h ^ key[:, k].astype(np.uint64)) * np.uint64(PLANE_HASH)
-    # planes: faces of one normal, chained along their offset while the gaps stay within ptol (no rounding
-    # boundary splits two faces 1e-8 apart)
-    tol, ptol = 1e-9 * scale, 1e-6 * scale
-    order = np.lexsort((d, h))
-    new_plane = np.r_[True, (np.diff(h[order]) != 0) | (np.diff(d[order]) > ptol)]
-    grp = np.empty(len(n), np.int64)
-    grp[order] = np.cumsum(new_plane) - 1
-    cnt = np.bincount(grp)
-    flagged = np.zeros(len(n), bool)
-    multi = cnt[grp] > 1
-    if not multi.any():
-        return flagged
-    cand = np.flatnonzero(multi)
-    cand = cand[np.argsort(grp[cand], kind="stable")]
-    starts = np.flatnonzero(np.r_[True, np.diff(grp[cand]) != 0])
-    ends = np.r_[starts[1:], len(cand)]
-    tb = mesh.triangles
-    bmin, bmax = tb.min(axis=1), tb.max(axis=1)
-    for a, b in zip(starts, ends, strict=False):
-        fs = cand[a:b]
-        if len(fs) > 2000:
-            flagged[fs] = True
-            continue
-        # overlapping boxes (within the plane's tolerance: the faces of one group need not lie exactly in one plane)
-        ov = np.all((bmin[fs][:, None] < bmax[fs][None] + ptol) & (bmin[fs][None] < bmax[fs][:, None] + ptol), axis=2)
-        i, j = np.nonzero(np.triu(ov, 1))
-        if not len(i):
-            continue
-        keep = [x for x in range(3) if x != dom[fs[0]]]
-        P, Q = tb[fs[i]][:, :, keep], tb[fs[j]][:, :, keep]  # (pairs, 3, 2) in the plane
-        sep = np.zeros(len(i), bool)
-        for T in (P, Q):
-            for e in range(3):
-                ed = T[:, (e + 1) % 3] - T[:, e]
-                ax = np.stack([-ed[:, 1], ed[:, 0]], axis=1)
-                pp, pq = np.einsum("pkd,pd->pk", P, ax), np.einsum("pkd,pd->pk", Q, ax)
-                t_ax = tol * np.linalg.norm(ax, axis=1)
-                sep |= (pp.max(axis=1) <= pq.min(axis=1) + t_ax) | (pq.max(axis=1) <= pp.min(axis=1) + t_ax)
-        flagged[fs[i[~sep]]] = True
-        flagged[fs[j[~sep]]] = True
-    return flagged
+def _cells_all(nodes: np.ndarray) -> np.ndarray:
+    """Per coarse cell: all of its 8 corner nodes set."""
+    c = np.ones(tuple(max(1, n - 1) for n in nodes.shape), bool)
+    for a in (0, 1):
+        for b in (0, 1):
+            for d in (0, 1):
+                c &= nodes[a : a + c.shape[0], b : b + c.shape[1], d : d + c.shape[2]]
+    return c
 
 
-def line_counts(mesh: trimesh.Trimesh, ray, origins, d, span, q_line, q_t, unreliable=None):
-    """Signed crossing counts of a closed cycle before positions ``q_t`` on lines ``origins + t d``.
-
-    ``q_line`` (ascending) names each query's line. Returns (W int array, valid bool array): W is the
-    number of entries minus exits before the position (the winding number there), counted from the
-    side of the position whose crossings include no ``unreliable`` face, on lines whose crossings
-    sum to zero or whose imbalance a flagged face explains (the engine reports one of two coincident
-    faces: a lost crossing).
-    """
-    t, r, s, tri = sorted_hits(mesh, ray, origins, d, span, return_faces=True)
-    nr = len(origins)
-    per = np.bincount(r, minlength=nr)
-    total = np.bincount(r, weights=s, minlength=nr)
-    bad = unreliable[tri].astype(np.float64) if unreliable is not None and len(tri) else np.zeros(len(t))
-    nbad = np.bincount(r, weights=bad, minlength=nr)
-    pos = np.searchsorted(r * span + t, q_line * span + q_t)
-    csum = np.concatenate([[0.0], np.cumsum(s)])
-    bsum = np.concatenate([[0.0], np.cumsum(bad)])
-    first = np.concatenate([[0], np.cumsum(per)[:-1]])[q_line]
-    last = first + per[q_line]
-    line_ok = ((np.abs(total) < 0.5) | (nbad > 0))[q_line]
-    ok_before = line_ok & (bsum[pos] - bsum[first] < 0.5)
-    ok_after = line_ok & (bsum[last] - bsum[pos] < 0.5)
-    W = np.rint(np.where(ok_before, csum[pos] - csum[first], csum[pos] - csum[last])).astype(np.int64)
-    return W, ok_before | ok_after
-
-
-#: Grid points per ``line_counts`` call (bounds the memory of a 256^3 grid).
-COUNT_CHUNK = 1 << 21
-
-
-def _signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str, unreliable: np.ndarray | None = None):
-    """Integer winding number of a closed cycle at every grid point, per axis (``line_counts``).
-
-    ``unreliable`` flags faces whose hits a count must not pass. Returns
-    (W (3, *shape) int16, valid (3, *shape) bool).
-    """
-    ray, _ = intersector(closed, backend)
-    shape = tuple(len(a) for a in axes)
-    W = np.zeros((3, *shape), np.int16)
-    valid = np.zeros((3, *shape), bool)
-    lo = closed.bounds[0] - 1.0
-    for k in range(3):
-        i, j = [x for x in range(3) if x != k]
-        A, B = np.meshgrid(axes[i], axes[j], indexing="ij")
-        origins = np.zeros((A.size, 3))
-        origins[:, i], origins[:, j], origins[:, k] = A.ravel(), B.ravel(), lo[k]
-        d = np.zeros(3)
-        d[k] = 1.0
-        span = float(axes[k][-1] - lo[k]) + 2.0
-        nk = len(axes[k])
-        cnt = np.zeros(A.size * nk, np.int16)
-        good = np.zeros(A.size * nk, bool)
-        step = max(1, COUNT_CHUNK // nk)
-        for a in range(0, A.size, step):
-            m = min(step, A.size - a)
-            q_line = np.repeat(np.arange(m), nk)
-            q_t = np.tile(axes[k] - lo[k], m)
-            w, ok = line_counts(closed, ray, origins[a : a + m], d, span, q_line, q_t, unreliable)
-            cnt[a * nk : (a + m) * nk] = w
-            good[a * nk : (a + m) * nk] = ok
-        perm = np.argsort([i, j, k])
-        W[k] = np.transpose(cnt.reshape(len(axes[i]), len(axes[j]), nk), perm)
-        valid[k] = np.transpose(good.reshape(len(axes[i]), len(axes[j]), nk), perm)
-    return W, valid
+def _corners_any(cells: np.ndarray, shape: tuple) -> np.ndarray:
+    """Per coarse node (grid ``shape``): a corner of any set cell."""
+    out = np.zeros(shape, bool)
+    for a in (0, 1):
+        for b in (0, 1):
+            for d in (0, 1):
+                out[a : a + cells.shape[0], b : b + cells.shape[1], d : d + cells.shape[2]] |= cells
+    return out
 
 
 def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "auto"):
     """``w > 1/2`` at every grid point, and ``w`` where it was evaluated (NaN elsewhere).
 
     Returns (inside bool grid, w float32 grid, stats dict).
+    """
+    inside, w, stats, _, _ = winding_field(soup, axes, backend)
+    return inside, w, stats
+
+
+def winding_field(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "auto"):
+    """``winding_grid`` and what the remesh needs to make ``w`` exact where it was interpolated.
+
+    Returns (inside, w, stats, approx, exact): ``approx`` flags the points whose ``w`` was so
+    interpolated (None when none was, ``stats["soup_clear_interpolated"]``), and ``exact(idx)``
+    gives ``w`` at grid indices ``idx`` (n, 3) as the points next to the cap get it
+    (``_cap_winding``), the same value per point.
+
+    Cells near the cap take ``w_C`` exactly, except where they are clear of the soup: there
+    ``w = W - w_C`` itself is harmonic (the cap is no singularity of ``w``: ``W`` and ``w_C`` jump
+    by one across it together), so ``w`` is interpolated trilinearly from the coarse nodes and
+    decided unless within INTERP_MARGIN of 1/2, as in the cells clear of the cap.
     """
     cv, cf, cones = caps(soup.vertices, soup.faces)
     closed = trimesh.Trimesh(cv, np.concatenate([soup.faces, cf]), process=False)
@@ -297,7 +200,8 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
     need = nvalid == 0
     inside = Wsel >= 1
     w = np.full(shape, np.nan, np.float32)
-    n_cap = n_interp = 0
+    n_cap = n_interp = n_soup = 0
+    approx = None
     if cones:
         S = COARSE_STRIDE
         bound, ca = _coarse_bound(axes, cones, S)
@@ -313,12 +217,7 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
             dc = np.zeros(hot.shape)
             dc[nodes] = point_distance(npts, cv, cf)
             h = float(axes[0][1] - axes[0][0])
-            clear = np.ones(cells.shape, bool)  # cell far from the cap surface: w_C smooth there
-            for a in (0, 1):
-                for b in (0, 1):
-                    for d in (0, 1):
-                        sl = (slice(a, a + cells.shape[0]), slice(b, b + cells.shape[1]), slice(d, d + cells.shape[2]))
-                        clear &= nodes[sl] & (dc[sl] > CAP_CLEAR_CELLS * S * h)
+            clear = _cells_all(nodes & (dc > CAP_CLEAR_CELLS * S * h))  # far from the cap: w_C smooth there
             near = _upsample(cells, S, shape) & ~need
             smooth = _upsample(cells & clear, S, shape) & near
             # smooth cells: trilinear w_C; decided unless within INTERP_MARGIN of 1/2
@@ -332,6 +231,8 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
             n_interp = int(sure.sum())
             exact = near & ~smooth
             exact[tuple(si[~sure].T)] = True
+            approx = _soup_clear(soup, Wsel, need, cells & ~clear, nodes, wc, ca, S, h, exact, inside, w)
+            n_soup = 0 if approx is None else int(approx.sum())
             idx = np.argwhere(exact)
             n_cap = len(idx)
             if n_cap:
@@ -349,10 +250,58 @@ def winding_grid(soup: trimesh.Trimesh, axes: list[np.ndarray], backend: str = "
         "cones": len(cones),
         "cap_evaluations": int(n_cap),
         "cap_interpolated": n_interp,
+        "soup_clear_interpolated": n_soup,
         "direct_evaluations": len(idx),
         "invalid_ray_share": float(1.0 - valid.mean()),
     }
-    return inside, w, stats
+
+    def exact_at(ix: np.ndarray) -> np.ndarray:
+        pts = np.stack([axes[k][ix[:, k]] for k in range(3)], axis=1)
+        wi = Wsel[tuple(ix.T)]
+        return (wi - _cap_winding(cv, cf, cones, pts, wi)).astype(np.float32)
+
+    return inside, w, stats, (approx if n_soup else None), exact_at
+
+
+def _soup_clear(soup, Wsel, need, cand, nodes, wc, ca, S, h, exact, inside, w) -> np.ndarray | None:
+    """Decide the points of ``exact`` in candidate coarse cells ``cand`` that are clear of the soup by the
+    trilinear ``w`` of their corners (see ``winding_field``); they leave ``exact``, and ``w`` there holds the
+    interpolated value, to be made exact where the remesh reads it. Returns the mask of the points so
+    decided (None when none was)."""
+    shape = Wsel.shape
+    # nodes on the fine grid (the last coarse node can lie past it: no ray count there)
+    inb = [np.arange(len(c)) * S <= n - 1 for c, n in zip(ca, shape, strict=True)]
+    ok = nodes & inb[0][:, None, None] & inb[1][None, :, None] & inb[2][None, None, :]
+    cc = _cells_all(ok) & cand
+    if not cc.any():
+        return None
+    # distance to the soup at the corners of the candidate cells only (libigl's AABB tree)
+    corner = _corners_any(cc, nodes.shape)
+    ni = np.argwhere(corner)
+    fi = ni * S
+    corner[tuple(ni[need[tuple(fi.T)]].T)] = False  # a node without a ray count has no exact W
+    ni = np.argwhere(corner)
+    fi = ni * S
+    dm = np.zeros(nodes.shape)
+    dm[corner] = point_distance(np.stack([ca[k][ni[:, k]] for k in range(3)], axis=1), soup.vertices, soup.faces)
+    # a corner farther than a coarse cell from the soup: no face reaches into the cell (its points lie
+    # within half a diagonal, 0.87 of a cell, of a corner), so w is harmonic across it
+    wclear = cc & _cells_all(corner & (dm > CAP_CLEAR_CELLS * S * h))
+    sel = _upsample(wclear, S, shape) & exact
+    if not sel.any():
+        return None
+    wn = np.zeros(nodes.shape)
+    wn[corner] = Wsel[tuple(fi.T)] - wc[corner]
+    si = np.argwhere(sel)
+    wv = ndimage.map_coordinates(wn, (si / S).T, order=1, mode="nearest")
+    sure = np.abs(wv - INSIDE) > INTERP_MARGIN
+    done = si[sure]
+    inside[tuple(done.T)] = wv[sure] > INSIDE
+    w[tuple(done.T)] = wv[sure]
+    exact[tuple(done.T)] = False
+    approx = np.zeros(shape, bool)
+    approx[tuple(done.T)] = True
+    return approx
 
 
 def local_thickness(soup: trimesh.Trimesh, faces_mask: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -425,7 +374,7 @@ def winding_remesh(
     lo = soup.bounds[0] - (PAD_VOXELS + np.array(LATTICE_JITTER)) * h
     n = np.ceil((soup.bounds[1] + PAD_VOXELS * h - lo) / h).astype(int) + 1
     axes = [lo[k] + np.arange(n[k]) * h for k in range(3)]
-    inside, w, stats = winding_grid(soup, axes, backend)
+    inside, w, stats, approx, exact_at = winding_field(soup, axes, backend)
     # the solid ends at the input's bounding box (w can exceed 1/2 past it, before the mouth of
     # nested open boxes; the Monte-Carlo references sample that box)
     blo, bhi = soup.bounds
@@ -451,6 +400,18 @@ def winding_remesh(
     if level.any():
         # (w - 1/2) / |grad w| from central differences where w is known
         li = idx[level]
+        if approx is not None:
+            # the level's w and its neighbours' as the cap's points get them, not interpolated
+            nb = [li]
+            for k in range(3):
+                for step in (1, -1):
+                    x = li.copy()
+                    x[:, k] = np.clip(x[:, k] + step, 0, n[k] - 1)
+                    nb.append(x)
+            nb = np.unique(np.concatenate(nb), axis=0)
+            nb = nb[approx[tuple(nb.T)]]
+            if len(nb):
+                w[tuple(nb.T)] = exact_at(nb)
         wv = w[tuple(li.T)].astype(np.float64)
         g2 = np.zeros(len(li))
         for k in range(3):
