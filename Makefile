@@ -18,7 +18,7 @@ $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet -e '.[test,features,browser,view,segment,photos,ray,export,draco]'
+	$(BIN)/python -m pip install --quiet -e '.[test,features,browser,view,segment,photos,ray,export,draco,s3]'
 	# the formats extra (bpy, 370 MB) without its numpy<2 pin; skipped where no wheel fits this Python
 	-$(BIN)/python -m pip install --quiet --no-deps 'bpy>=4.2,<5'
 	touch $@

@@ -32,18 +32,27 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
 import time
-import uuid
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from manifests import remote
+from manifests.atomic import (  # noqa: F401  (the atomic write lives there; its names are read from here too)
+    TMP_PREFIX,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    fsync_dir,
+    sweep_orphans,
+    tmp_name,
+)
+from manifests.remote import as_path
+
 PART_GLOB = "part-*.parquet"
-TMP_PREFIX = ".tmp-"
 LOCK_NAME = ".compact.lock"
 #: A compaction lock older than this is taken to be left by a crash.
 LOCK_STALE_S = 3600.0
@@ -60,93 +69,9 @@ class ManifestError(Exception):
     """A manifest part cannot be read or does not match its schema."""
 
 
-def tmp_name(name: str) -> str:
-    """Hidden temporary name for ``name``, owned by this host and process.
-
-    The owner is encoded so :func:`sweep_orphans` can tell a crashed
-    writer's leftovers from a live writer's work in progress.
-    """
-    return f"{TMP_PREFIX}{socket.gethostname()}~{os.getpid()}~{uuid.uuid4().hex[:8]}~{name}"
-
-
-def _owner_dead(name: str) -> bool:
-    parts = name[len(TMP_PREFIX) :].split("~")
-    if len(parts) < 4 or parts[0] != socket.gethostname():
-        return False
-    try:
-        os.kill(int(parts[1]), 0)
-    except ProcessLookupError:
-        return True
-    except (PermissionError, ValueError):
-        return False
-    return False
-
-
-def sweep_orphans(folder: Path) -> list[Path]:
-    """Delete temporaries in ``folder`` whose writing process has died.
-
-    Returns the removed paths. Temporaries of live processes (another shard
-    on this host) and of other hosts are left alone.
-    """
-    removed = []
-    folder = Path(folder)
-    if not folder.is_dir():
-        return removed
-    for entry in folder.iterdir():
-        if entry.name.startswith(TMP_PREFIX) and _owner_dead(entry.name):
-            if entry.is_dir():
-                shutil.rmtree(entry, ignore_errors=True)
-            else:
-                entry.unlink(missing_ok=True)
-            removed.append(entry)
-    return removed
-
-
-def fsync_dir(path: Path) -> None:
-    """Flush a directory entry (a rename) to disk, where the OS allows it."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a fsynced temporary file and a rename (the one atomic write;
-    :mod:`stages.artifacts` writes through it)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / tmp_name(path.name)
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    """Write ``obj`` as indented JSON to ``path`` atomically."""
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
-
-
 def part_paths(stage_dir: Path) -> list[Path]:
     """Committed part files of a manifest folder, in name order."""
-    stage_dir = Path(stage_dir)
+    stage_dir = as_path(stage_dir)
     if not stage_dir.is_dir():
         return []
     return sorted(stage_dir.glob(PART_GLOB))
@@ -169,9 +94,11 @@ def write_part(stage_dir: Path, table: pa.Table, tag: str) -> Path:
     path : Path
       The committed part.
     """
-    stage_dir = Path(stage_dir)
+    stage_dir = as_path(stage_dir)
     stage_dir.mkdir(parents=True, exist_ok=True)
     final = stage_dir / f"part-{tag}.parquet"
+    if remote.is_remote(final):  # one exclusive PUT: seen whole or not at all, never over another part
+        return _put_part(final, table)
     tmp = stage_dir / tmp_name(final.name)
     pq.write_table(table, tmp)
     with open(tmp, "rb+") as fh:
@@ -195,7 +122,7 @@ def conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
 def read_part(path: Path) -> pa.Table:
     """Read one part, turning any Parquet or I/O error into ManifestError."""
     try:
-        return pq.read_table(path)
+        return pq.read_table(remote.readable(path))
     except (OSError, pa.ArrowException) as exc:
         raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
 
@@ -312,8 +239,9 @@ def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
     """Take the lock file ``lock``, waiting up to ``wait_s`` (default ``LOCK_WAIT_S``) for its holder."""
     deadline = time.monotonic() + (LOCK_WAIT_S if wait_s is None else wait_s)
     while True:
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()}
         try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            remote.write_new(lock, json.dumps(info).encode())  # O_EXCL here, If-None-Match on a bucket
         except FileExistsError:
             if _lock_is_stale(lock):
                 lock.unlink(missing_ok=True)
@@ -322,8 +250,6 @@ def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
                 return False
             time.sleep(LOCK_POLL_S)
             continue
-        with os.fdopen(fd, "w") as fh:
-            json.dump({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()}, fh)
         return True
 
 
@@ -336,7 +262,7 @@ def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
     Returns False when the lock is held, there is nothing to read, or
     ``select`` returns None (nothing to change).
     """
-    folder = Path(folder)
+    folder = as_path(folder)
     if not part_paths(folder):
         return False
     lock = folder / LOCK_NAME
@@ -430,7 +356,7 @@ def live_runs(root: Path, exclude: str | None = None) -> dict[str, dict]:
 
     Lock files of dead runs on this host are removed.
     """
-    folder = Path(root) / RUN_LOCKS
+    folder = as_path(root) / RUN_LOCKS
     out = {}
     if not folder.is_dir():
         return out
@@ -462,7 +388,7 @@ def register_run(root: Path, run_id: str, shard) -> Path:
     path : Path
       The run's lock file; :func:`touch_run` keeps it fresh, :func:`release_run` removes it.
     """
-    folder = Path(root) / RUN_LOCKS
+    folder = as_path(root) / RUN_LOCKS
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"run-{run_id}.json"
     info = {
@@ -489,11 +415,19 @@ def touch_run(path: Path | None) -> None:
     """Mark a registered run alive (its lock's mtime), for readers on other hosts."""
     if path is not None:
         try:
-            os.utime(path)
+            remote.touch(path)  # its mtime; on a bucket, the lock written again
         except OSError:
             pass
 
 
 def release_run(path: Path | None) -> None:
     if path is not None:
-        Path(path).unlink(missing_ok=True)
+        as_path(path).unlink(missing_ok=True)
+
+
+def _put_part(final, table: pa.Table):
+    """Write ``table`` as the object ``final`` with one exclusive PUT (a bucket's part commit)."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    remote.write_new(final, sink.getvalue().to_pybytes())
+    return final

@@ -38,6 +38,9 @@ import zipfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from manifests import remote
+from manifests.remote import as_path
+
 #: The layouts of a stage's per-asset artifacts (``artifacts.layout``).
 LAYOUTS = ("files", "packed")
 #: File name suffix of a pack (``artifacts/<stage>/<asset_id>.zip``).
@@ -58,7 +61,7 @@ class PackError(OSError):
 
 def pack_path(folder) -> Path:
     """The pack of an asset folder ``artifacts/<stage>/<asset_id>``: ``<asset_id>.zip`` beside it."""
-    folder = Path(folder)
+    folder = as_path(folder)
     return folder.parent / (folder.name + PACK_SUFFIX)
 
 
@@ -71,17 +74,17 @@ def _open_pack(pack: Path) -> zipfile.ZipFile:
     """The pack's parsed ZipFile, cached per process by (path, inode, size, mtime): a rewritten pack is
     parsed again; a forked process (a DataLoader worker) opens its own handle (no shared file offset)."""
     try:
-        st = os.stat(pack)
+        st = pack.stat() if remote.is_remote(pack) else os.stat(pack)
     except OSError as exc:
-        raise FileNotFoundError(f"{pack}: {exc.strerror}") from None
-    key = (os.getpid(), str(pack), st.st_ino, st.st_size, st.st_mtime_ns)
+        raise FileNotFoundError(f"{pack}: {exc.strerror or exc}") from None
+    key = (os.getpid(), str(pack), getattr(st, "etag", st.st_ino), st.st_size, st.st_mtime_ns)
     with _cache_lock:
         zf = _cache.get(key)
         if zf is not None:
             _cache.move_to_end(key)
             return zf
     try:
-        zf = zipfile.ZipFile(pack)
+        zf = zipfile.ZipFile(remote.open_pack(pack) if remote.is_remote(pack) else pack)
     except (zipfile.BadZipFile, EOFError, ValueError) as exc:
         raise PackError(f"{pack}: not a whole pack ({exc}); rerun the stage with --force on this asset") from None
     with _cache_lock:
@@ -95,7 +98,7 @@ def _open_pack(pack: Path) -> zipfile.ZipFile:
 def locate(path) -> tuple[Path, str] | None:
     """(pack, member) holding ``path`` when it names something inside an asset folder
     ``.../artifacts/<stage>/<asset_id>/`` that is a pack; else None."""
-    path = Path(path)
+    path = as_path(path)
     parts: list[str] = []
     anc = path
     while anc != anc.parent:  # no stat but at the asset folder's level
@@ -126,8 +129,8 @@ def read_bytes(path) -> bytes:
     PackError
       The pack is cut short or the member's bytes changed.
     """
-    path = Path(path)
-    if not os.path.isdir(path):
+    path = as_path(path)
+    if not remote.is_remote(path) and not os.path.isdir(path):  # on a bucket, artifacts are pack members only
         try:
             return path.read_bytes()
         except FileNotFoundError:
@@ -146,8 +149,8 @@ def read_bytes(path) -> bytes:
 
 def open_bytes(path):
     """A binary file object of an artifact (a real file, or its member's bytes, checked)."""
-    path = Path(path)
-    if path.is_file():
+    path = as_path(path)
+    if not remote.is_remote(path) and path.is_file():
         return open(path, "rb")
     return io.BytesIO(read_bytes(path))
 
@@ -163,8 +166,8 @@ def _in_pack(path: Path) -> tuple[dict, str] | None:
 
 def exists(path) -> bool:
     """Whether ``path`` is an artifact file, a folder, or a member (or a folder of members) of a pack."""
-    path = Path(path)
-    if path.exists() or pack_path(path).is_file():
+    path = as_path(path)
+    if (not remote.is_remote(path) and path.exists()) or pack_path(path).is_file():
         return True
     entry = _in_pack(path)
     return entry is not None and (entry[1] in entry[0] or any(n.startswith(entry[1] + "/") for n in entry[0]))
@@ -172,8 +175,8 @@ def exists(path) -> bool:
 
 def is_dir(path) -> bool:
     """Whether ``path`` is a folder, an asset's pack, or a folder inside a pack."""
-    path = Path(path)
-    if path.is_dir() or pack_path(path).is_file():
+    path = as_path(path)
+    if _local_dir(path) or pack_path(path).is_file():
         return True
     entry = _in_pack(path)
     return entry is not None and any(n.startswith(entry[1] + "/") for n in entry[0])
@@ -181,8 +184,8 @@ def is_dir(path) -> bool:
 
 def names(folder) -> list[str]:
     """The artifact names (relative, ``/``) of an asset folder or its pack, ``.key`` left out."""
-    folder = Path(folder)
-    if folder.is_dir():
+    folder = as_path(folder)
+    if _local_dir(folder):
         out = []
         for dirpath, _, files in os.walk(folder):
             rel = os.path.relpath(dirpath, folder)
@@ -194,9 +197,9 @@ def names(folder) -> list[str]:
 def read_key(folder) -> str | None:
     """The key recorded with an asset's artifacts (folder ``.key`` or pack member), or None when absent
     or unreadable (a cut pack)."""
-    folder = Path(folder)
+    folder = as_path(folder)
     try:
-        if folder.is_dir():
+        if _local_dir(folder):
             return (folder / KEY_NAME).read_text().strip()
         return read_bytes(folder / KEY_NAME).decode().strip()
     except (OSError, UnicodeDecodeError):
@@ -218,8 +221,8 @@ def check_pack(folder) -> str | None:
 
 def has_all(folder, names_: list[str]) -> bool:
     """Whether an asset's folder or pack holds every name (relative to it)."""
-    folder = Path(folder)
-    if folder.is_dir():
+    folder = as_path(folder)
+    if _local_dir(folder):
         return all((folder / n).exists() for n in names_)
     try:
         have = _open_pack(pack_path(folder)).NameToInfo
@@ -232,8 +235,8 @@ def materialize(folder, dest: Path) -> Path:
     """A real folder holding what ``folder`` holds (an artifact folder, or a folder inside a pack): the folder
     itself when it is one, else the members under it extracted into ``dest`` (for readers that need files on
     disk: a textured source whose images a loader opens by name, a photo scene)."""
-    folder = Path(folder)
-    if folder.is_dir():
+    folder = as_path(folder)
+    if _local_dir(folder):
         return folder
     found = _member(folder / "_")
     if found is None:
@@ -264,8 +267,8 @@ def local_folder(folder) -> Path:
     """A folder on disk holding an artifact folder's files (``source/``, a photo scene): the folder itself
     in the files layout, its members extracted into this task's scratch folder (once per task) in the packed
     one (a loader that opens a texture by name needs files)."""
-    folder = Path(folder)
-    if folder.is_dir() or not exists(folder):
+    folder = as_path(folder)
+    if _local_dir(folder) or not exists(folder):
         return folder
     scratch()
     done = _task.unpacked
@@ -297,10 +300,12 @@ def scratch() -> Path:
 
 def asset_bytes(folder) -> int:
     """Bytes on disk of an asset's artifacts: its folder's files, or its pack."""
-    folder = Path(folder)
+    folder = as_path(folder)
     pack = pack_path(folder)
     if pack.is_file():
         return pack.stat().st_size
+    if remote.is_remote(folder):
+        return 0
     total = 0
     for dirpath, _, files in os.walk(folder):
         for f in files:
@@ -361,8 +366,22 @@ class PackWriter:
 
 def remove(path) -> None:
     """Remove an asset's temporary or old artifacts: a folder or a pack (absent: nothing)."""
-    path = Path(path)
-    if path.is_dir():
+    path = as_path(path)
+    if _local_dir(path):
         shutil.rmtree(path, ignore_errors=True)
     else:
         path.unlink(missing_ok=True)
+
+
+def _local_dir(path) -> bool:
+    """Whether ``path`` is a local folder (on a bucket an asset is its pack: no folder is asked for)."""
+    return not remote.is_remote(path) and path.is_dir()
+
+
+def upload(tmp: Path, pack) -> None:
+    """Publish a finished pack written locally (``tmp``) at ``pack`` on a bucket: one object, replaced
+    whole (a reader sees the old pack or the new one), then ``tmp`` removed."""
+    try:
+        remote.upload(tmp, pack)
+    finally:
+        remove(tmp)

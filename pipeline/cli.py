@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from manifests import remote
 from pipeline.config import check_out, load_domain
 from pipeline.dataset import Dataset
 from pipeline.errors import USER_ERRORS, ConfigError
@@ -41,7 +42,16 @@ DEFAULT_DOMAIN = "corals"
 DomainOpt = Annotated[
     str, typer.Option("--domain", "-d", help="Domain preset name (see pipeline/domains/) or a path to a .toml preset.")
 ]
-OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Dataset root; the domain writes to OUT/<domain>/.")]
+OutOpt = Annotated[
+    Path,
+    typer.Option(
+        "--out",
+        "-o",
+        parser=remote.as_root,
+        help="Dataset root; the domain writes to OUT/<domain>/. A folder, file://PATH, or s3://BUCKET/PREFIX "
+        "(gs:// too; packed layout; docs/storage.md).",
+    ),
+]
 SourceOpt = Annotated[
     str | None, typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")
 ]

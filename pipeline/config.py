@@ -18,6 +18,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from manifests import remote
 from manifests.store import LAYOUTS
 from pipeline import splits
 from pipeline.errors import ConfigError, SplitError
@@ -268,6 +269,19 @@ def build_config(config_type: type, values: dict, where: str):
         raise ConfigError(f"{where}: {exc} (fix it in the preset or with --set {key}=VALUE)") from None
 
 
+def _check_bucket(root) -> None:
+    """Prove the prefix ``root`` on a bucket writable: one probe object written and removed."""
+    probe = root / f".write-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink(missing_ok=True)
+    except Exception as exc:  # noqa: BLE001 - a missing credential is botocore's own error, not an OSError
+        raise ConfigError(
+            f"--out: cannot write {root} ({type(exc).__name__}: {exc}); check the bucket exists and the credentials "
+            "(AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL_S3 for an S3-compatible server) can write it"
+        ) from None
+
+
 def check_out(root: Path) -> None:
     """Make the domain folder ``root`` (``OUT/<domain>``) and prove it writable.
 
@@ -277,6 +291,9 @@ def check_out(root: Path) -> None:
       ``--out`` (or a folder on the way) is a file, or the folder cannot be
       created or written.
     """
+    if remote.is_remote(root):  # a prefix on a bucket: written to once, then removed
+        _check_bucket(root)
+        return
     root = Path(root)
     for p in [root.parent, *root.parent.parents]:
         if p.exists() and not p.is_dir():

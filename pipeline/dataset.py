@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from manifests import io as mio
-from manifests import store
+from manifests import remote, store
 from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline.config import DomainConfig
 from pipeline.errors import ConfigError
@@ -105,7 +105,7 @@ class Dataset:
         self.domain = domain
         self.stages = domain_stages(list(stages or STAGES), domain)
         self.by_name = {s.name: s for s in self.stages}
-        self.root = Path(out) / domain.name
+        self.root = remote.as_root(out) / domain.name  # a local folder, or a prefix on a bucket (s3://)
         self.census = None  # the census of the latest scan of the source (stages.sources.census)
 
     # ----------------------------------------------------------------- paths
@@ -238,7 +238,7 @@ class Dataset:
 
         census = Census()
         # the dataset (this domain's folder and --out) is never read back as source when it lies inside it
-        exclude = (self.root, self.root.parent)
+        exclude = () if remote.is_remote(self.root) else (self.root, self.root.parent)
         items = enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census, exclude)
         self.census = census if not self.domain.source.startswith("generator:") else None
         return items

@@ -8,6 +8,7 @@ catch these without importing the module that happens to detect them. Library co
 from __future__ import annotations
 
 from manifests.io import ManifestError, RunConflict
+from manifests.remote import StorageError
 from manifests.store import PackError
 from stages.base import ConfigValueError, Unavailable
 from stages.sources.items import SourceError
@@ -53,5 +54,6 @@ USER_ERRORS: tuple[type[Exception], ...] = (
     ManifestError,
     PackError,
     RunConflict,
+    StorageError,
     Unavailable,
 )

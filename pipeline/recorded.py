@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from manifests import remote
 from pipeline.config import (
     ArtifactsConfig,
     ConfigError,
@@ -85,7 +86,7 @@ def basis(domain: str, out, stages: list, overrides=(), source: str | None = Non
       ``--preset``: a domain preset whose keys go on top of the recorded config.
     """
     named = load_domain(domain, stages)  # names the folder; the base when nothing is recorded
-    path = Path(out) / named.name / CONFIG_FILE
+    path = remote.as_root(out) / named.name / CONFIG_FILE
     data = read_recorded(path) if path.is_file() else named.to_dict()
     by_name = {s.name: s for s in stages}
     export_type = type(named.export)
@@ -297,7 +298,7 @@ def record(path: Path, config: dict, stage_names) -> dict:
     --set render.views=6`` a plain ``volsurf segment`` does not make the folder read as
     rendered with 40 views. Each stage's section is the config of the latest run of it."""
     try:
-        before = json.loads(Path(path).read_text())
+        before = json.loads(remote.as_path(path).read_text())
     except (OSError, ValueError):
         return config
     kept = before.get("stages") if isinstance(before, dict) else None

@@ -10,7 +10,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests import io as mio
-from manifests import store
+from manifests import remote, store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.dataset import KEY_FILE, Item
 from pipeline.executors import Outcome
@@ -30,6 +30,13 @@ class RowWriter:
         aside before the new ones are renamed in, so one layout is there at a time."""
         final = self.asset_dir(stage, item.asset_id)
         pack = store.pack_path(final)
+        if remote.is_remote(final):  # a bucket: the pack replaced whole by one upload (packed layout only)
+            if outcome.status == STATUS_OK and outcome.artifacts:
+                store.upload(tmp, pack)
+            else:
+                store.remove(tmp)
+                store.remove(pack)
+            return
         if outcome.status == STATUS_OK and outcome.artifacts:
             packed = tmp.is_file()
             if not packed:

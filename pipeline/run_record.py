@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from manifests import io as mio
+from manifests import remote, store
 from pipeline import __version__
 from pipeline.faults import (
     RUN_RECORD_RESERVE,
@@ -92,13 +93,22 @@ class RunRecord:
         names = [s.name for s in self.stages] if stage_names is None else stage_names
         mio.atomic_write_json(path, record(path, self.domain.to_dict(), names))
         if self._log_handler is None:
-            h = logging.FileHandler(self.root / "runs" / f"{self.run_id}.log")
+            h = logging.FileHandler(self._log_path())
             h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
             log.addHandler(h)
             log.setLevel(logging.INFO)
             self._log_handler = h
         self._write_run_info("running")
         self._close_orphans()
+
+    def _log_path(self) -> Path:
+        """The run log's file: ``runs/<run_id>.log``; for a bucket a local file, uploaded there when the run
+        closes (an object is written whole, not appended to)."""
+        path = self.root / "runs" / f"{self.run_id}.log"
+        if not remote.is_remote(path):
+            return path
+        self.staging("runs").mkdir(parents=True, exist_ok=True)
+        return self.staging("runs") / path.name
 
     def _close_orphans(self) -> None:
         """Close as ``failed`` the records left at ``running`` by runs that are gone (no live lock): a run
@@ -121,6 +131,10 @@ class RunRecord:
                 log.warning("run record %s was left at running and cannot be closed now: %s", path.stem, exc)
                 continue
             log.warning("run record %s was left at running; closed as failed", path.stem)
+            if remote.is_remote(self.root):  # its log, if it ran here, never reached the bucket
+                orphan = self.staging("runs") / f"{path.stem}.log"
+                if orphan.is_file():
+                    self._upload_log(orphan)
 
     def _write_run_info(self, status: str) -> None:
         info = {
@@ -174,3 +188,13 @@ class RunRecord:
                 log.removeHandler(self._log_handler)
                 self._log_handler.close()
                 self._log_handler = None
+                if remote.is_remote(self.root):
+                    self._upload_log()
+
+    def _upload_log(self, local: Path | None = None) -> None:
+        """Put a run log written locally (this run's by default) in ``runs/`` on the bucket; the local file goes."""
+        local = self._log_path() if local is None else local
+        try:
+            store.upload(local, self.root / "runs" / local.name)
+        except OSError as exc:  # the run's rows and record are written; only its log is lost
+            log.warning("run log %s could not be uploaded: %s", local, exc)

@@ -14,15 +14,17 @@ flight. The folder layout and what "done" means are the dataset's.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import signal
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
 
 from manifests import io as mio
-from manifests import store
+from manifests import remote, store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
@@ -76,6 +78,25 @@ class Runner(RunRecord, RowWriter, Dataset):
         self._lock: Path | None = None
         self._current: dict[str, dict] = {}  # each stage's rows as its plan saw them (attempt counts)
         self.surveys: dict = {}  # stage -> dataset.Survey its plan saw
+        if remote.is_remote(self.root) and self.domain.artifacts.layout != "packed":
+            raise ConfigError(
+                f"--out {self.root}: on object storage an asset's artifacts are one pack per stage (a bucket has "
+                "no rename to publish a folder of files with): --set artifacts.layout=packed"
+            )
+        if remote.is_remote(self.root) and getattr(EXECUTORS.get(self.domain.runner.executor), "checks_nodes", False):
+            raise ConfigError(  # the driver uploads each pack from its own disk: a cluster's workers write elsewhere
+                f"--out {self.root}: runner.executor={self.domain.runner.executor} cannot write to object storage "
+                "yet (issue 26 item 3): run with --set runner.executor=process, or --out a shared folder"
+            )
+
+    def staging(self, stage: str) -> Path:
+        """Where a stage's workers write an asset's pack before it is placed: beside the artifacts on a local
+        output (placed by rename), in this machine's temp folder for a bucket (placed by one upload); one
+        folder per output and stage, so the next run sweeps a killed writer's temporaries."""
+        if not remote.is_remote(self.root):
+            return self.artifact_root(stage)
+        tag = hashlib.sha256(str(self.root).encode()).hexdigest()[:16]
+        return Path(tempfile.gettempdir()) / "volsurf-staging" / tag / stage
 
     def inputs(self, stage: str) -> list[Item]:
         """The dataset's inputs of ``stage``, restricted by ``--only``, ``--shard`` and ``--limit``
@@ -96,7 +117,7 @@ class Runner(RunRecord, RowWriter, Dataset):
     # -------------------------------------------------------------- stages
     def plan(self, stage: str) -> Plan:
         """Sweep what a crashed run left behind and pick the inputs that are not done."""
-        art_root = self.artifact_root(stage)
+        art_root = self.staging(stage)
         art_root.mkdir(parents=True, exist_ok=True)
         folders = [art_root, self.manifest_dir(stage)] + [self.table_dir(t) for t in self.by_name[stage].tables or {}]
         for folder in folders:  # a killed run may leave a part in any of the stage's manifests

@@ -49,6 +49,7 @@ import numpy as np
 
 from manifests import store
 from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
+from manifests.remote import as_path, is_remote
 
 # ---------------------------------------------------------------- names
 # Every artifact and scene file name a stage writes or another reads, defined once here, so a stage never
@@ -142,7 +143,7 @@ def packing(pack_tmp: Path, base: Path):
 def _member(path: Path) -> tuple[store.PackWriter, str] | None:
     """(pack writer, member name) when a pack is being written and ``path`` lies under its folder."""
     active = getattr(_batch, "pack", None)
-    if active is None:
+    if active is None or is_remote(path):
         return None
     pw, base = active
     try:
@@ -164,12 +165,12 @@ def _batched(path: Path) -> bool:
 def write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically and durably (temp file, fsync, rename, fsync of the folder);
     inside :func:`packing`, as the pack's member of that name."""
-    path = Path(path)
+    path = as_path(path)
     member = _member(path)
     if member is not None:
         member[0].add(member[1], data)
         return
-    if getattr(_batch, "paths", None) is None:
+    if getattr(_batch, "paths", None) is None or is_remote(path):  # a bucket: one PUT, durable when it returns
         atomic_write_bytes(path, data)
         return
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -394,7 +395,7 @@ def check_source_copy(folder: Path, digests: Path) -> None:
 # (manifests.store), and user files too (a photo, a source mesh).
 def _src(path):
     """``path`` when it is a file, else a file object of its pack member's bytes (checked)."""
-    return path if os.path.isfile(path) else io.BytesIO(store.read_bytes(path))
+    return path if not is_remote(path) and os.path.isfile(path) else io.BytesIO(store.read_bytes(path))
 
 
 def exists(path: Path) -> bool:
@@ -404,7 +405,7 @@ def exists(path: Path) -> bool:
 
 def is_file(path: Path) -> bool:
     """Whether ``path`` is an artifact file or a pack member (not a folder)."""
-    return os.path.isfile(path) or (store.exists(path) and not store.is_dir(path))
+    return (not is_remote(path) and os.path.isfile(path)) or (store.exists(path) and not store.is_dir(path))
 
 
 def read_artifact_bytes(path: Path) -> bytes:
@@ -438,7 +439,7 @@ def read_depth(path: Path) -> np.ndarray:
     """(H, W) float32 depth in normalized units (0 off the object) written by :func:`write_depth`."""
     from PIL import Image
 
-    if Path(path).suffix == ".npy":  # datasets written before depth was compressed
+    if as_path(path).suffix == ".npy":  # datasets written before depth was compressed
         return np.load(_src(path))
     with Image.open(_src(path)) as im:
         return _decode_depth(im)

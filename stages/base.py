@@ -29,6 +29,7 @@ from typing import Any
 
 import pyarrow as pa
 
+from manifests.remote import as_path
 from manifests.schemas import stage_schema
 
 
@@ -262,7 +263,8 @@ class AssetInput:
         """Path of ``rel`` inside an upstream stage's artifact folder for this asset (may not exist)."""
         if stage not in self.artifact_dirs:
             raise KeyError(f"stage {stage!r} is not upstream of this one; upstream: {', '.join(self.artifact_dirs)}")
-        return Path(self.artifact_dirs[stage]) / rel if rel else Path(self.artifact_dirs[stage])
+        folder = as_path(self.artifact_dirs[stage])  # a local folder, or one on a bucket (manifests.remote)
+        return folder / rel if rel else folder
 
     def artifact(self, stage: str, name: str) -> Path:
         """Path of an upstream artifact (a file, or a member of the asset's pack: read it with

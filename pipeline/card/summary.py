@@ -11,8 +11,10 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from manifests import io as mio
+from manifests import remote
 from manifests.trainer import load_array
 from pipeline.dataset import Dataset
+from pipeline.errors import ConfigError
 from stages import artifacts as art
 
 
@@ -148,6 +150,8 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     """
     from pipeline.card import swap
 
+    if remote.is_remote(ds.root):  # the card is swapped in by renaming its folder: a bucket has no rename
+        raise ConfigError(f"volsurf card on object storage ({ds.root}) is not built yet (issue 26): --out a folder")
     final = ds.root / "card"
     work = swap.start(final)
     try:

@@ -21,7 +21,8 @@ import importlib
 
 import pyarrow as pa
 
-from pipeline.config import ExportConfig
+from manifests import remote
+from pipeline.config import ConfigError, ExportConfig
 from pipeline.dataset import Dataset
 from pipeline.export.table import EXPORT_FILE, QA_METADATA_KEY, SCHEMA, apply_qa, build, export
 
@@ -59,4 +60,9 @@ def export_as(ds: Dataset, table: pa.Table, fmt: str, cfg: ExportConfig) -> str 
         raise ValueError(f"unknown export format {fmt!r}; known: {', '.join(FORMATS)}")
     if FORMATS[fmt] is None:
         return None
+    if remote.is_remote(ds.root):  # a folder swapped in by rename (common.replace_dir): a bucket has none
+        raise ConfigError(
+            f"export --format {fmt} to object storage ({ds.root}) is not built yet (issue 26): export --format "
+            "parquet there, or --out a folder"
+        )
     return str(importlib.import_module(FORMATS[fmt]).write(ds, table, cfg))
