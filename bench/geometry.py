@@ -26,8 +26,11 @@ still-rejected assets with the measured property behind each reason
 (``bench/kits.py``). ``--mc2m`` adds the plain 2M-point reference per ok
 asset (slow: minutes per kit); ``--cached`` re-reports the last run's rows
 whatever the code; ``--peers`` runs point-cloud-utils' Manifold, mesh2sdf +
-marching cubes and pymeshfix on the same assets (bench-only extras: ``pip
-install point-cloud-utils mesh2sdf pymeshfix``).
+marching cubes and pymeshfix on every asset of every kit (``--peers-sample N``:
+the first N of each), each in a child process with a per-asset time bound,
+scored per kit and pooled against the same winding-number reference
+(``bench/peers.py``; bench-only extras: ``pip install -e '.[bench]'``; a
+peer whose package is missing is named and left out).
 
 ``--acceptance``: each game asset labelled ok against the issue's plain
 Monte-Carlo estimate (2M uniform points over the bounding box, libigl's
@@ -221,13 +224,37 @@ def kits_main() -> None:
             figs.add(f"{kit}: median s per asset (watertight + normalize + metrics)", float(np.median(secs)), "s")
             figs.add(f"{kit}: max s per asset", float(np.max(secs)), "s")
     if "--peers" in sys.argv:
-        # --peers-sample N: the first N assets of each kit (by name) for a bounded run
-        n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
-        sample = {k: v[:n] for k, v in found.items()} if n else found
-        print(f"\npeers on {sum(len(v) for v in sample.values())} assets")
-        prs = K.peer_rows(sample)
-        K.peer_table(prs, rs, defaults)
+        figs = peers_main(found, rs, defaults, figs)
     figs.write(json_path())
+
+
+def peers_main(found: dict, rs: list[dict], defaults: dict, figs):
+    """``--peers [--peers-sample N]``: the peers on every asset of every kit (the first N by name with
+    ``--peers-sample``), beside volsurf's rows ``rs``; the figures go to ``--json`` with the kits'."""
+    from bench import peers as P
+
+    n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
+    sample = {k: v[:n] for k, v in found.items()} if n else found
+    gone = P.missing()
+    for name, pkg in gone.items():
+        print(f"peer {name!r} left out: its package {pkg} is not installed ({P.INSTALL}, or pip install {pkg})")
+    names = [m for m in P.PEERS if m not in gone]
+    out = Figures("bench/geometry.py", "Geometry per kit, peers side by side (watertight, normalize, metrics)")
+    out.figures, out.notes = figs.figures, figs.notes
+    if gone:
+        out.note("peers left out (not installed): " + ", ".join(gone))
+    print(f"\npeers ({', '.join(names) or 'none installed'}) on {sum(len(v) for v in sample.values())} assets")
+    t0 = time.perf_counter()
+    prs = P.peer_rows(sample, names)
+    print(f"peers in {time.perf_counter() - t0:.0f} s (load average {os.getloadavg()[0]:.1f})")
+    P.peer_table(prs, rs, defaults, names, out)
+    out.note(
+        f"peers: right = within {P.PEER_RIGHT:.0%} of the winding-number reference, wrong = an output more than "
+        f"{P.PEER_WRONG:.0%} off (silent), no output = raised, timed out (over {P.PEER_TIMEOUT:g} s) or empty; "
+        "volsurf's no output = rejected with a reason; seconds: a peer's own call, volsurf's watertight + "
+        f"normalize + metrics; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the end"
+    )
+    return out
 
 
 def steps_table(rs: list[dict], figs) -> None:

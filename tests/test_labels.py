@@ -145,6 +145,7 @@ def _check_kits(assets, tmp_path, reference) -> dict[str, list[bool]]:
     from bench.kits import load
 
     per_kit: dict[str, list[bool]] = {}
+    errors: dict[str, list[float]] = {}
     wrong = []
     for i, (kit, p) in enumerate(assets):
         mesh = load(p)
@@ -154,9 +155,15 @@ def _check_kits(assets, tmp_path, reference) -> dict[str, list[bool]]:
             continue
         ref, se = reference(mesh, i)
         err = abs(m["volume_raw"] - ref)
+        errors.setdefault(kit, []).append(err / ref)
         if err > LABEL_TOL * ref + MC_SIGMAS * se:
-            wrong.append(f"{kit}/{p.name}: {m['volume_raw']:.6g} vs {ref:.6g} +- {se:.2g}")
+            wrong.append(f"{kit}/{p.name}: {m['volume_raw']:.6g} vs {ref:.6g} +- {se:.2g} ({err / ref:.2%} off)")
         per_kit.setdefault(kit, []).append(err <= m["volume_uncertainty"] * m["volume_raw"] + MC_SIGMAS * se)
+    for kit, within in per_kit.items():  # the figures (pytest -s shows them; a failure shows them anyway)
+        print(
+            f"{kit}: {len(within)} ok labels checked, max |V/V_ref - 1| {max(errors[kit]):.3%}, "
+            f"within their stated uncertainty {sum(within)}/{len(within)} ({np.mean(within):.0%})"
+        )
     assert not wrong, wrong
     for kit, within in per_kit.items():
         if len(within) >= 1 / (1 - CALIBRATION_SHARE):  # the share means something only on enough labels
