@@ -16,7 +16,7 @@ Baselines run in the same command:
   $MANIFOLDPLUS) on the same meshes, with its volume error, when present.
 
     python bench/geometry.py [--quick] [--acceptance] [--json PATH]
-    python bench/geometry.py --kits [--mc2m] [--cached] [--peers [--peers-sample N]]
+    python bench/geometry.py --kits [--mc2m] [--cached] [--peers [--peers-sample N] [--peers-timeout S]]
 
 ``--kits`` (issue 20): per kit (``gameassets/`` and each folder of
 ``objaverse_like/``) the yield, reasons, label error against the
@@ -27,7 +27,8 @@ still-rejected assets with the measured property behind each reason
 asset (slow: minutes per kit); ``--cached`` re-reports the last run's rows
 whatever the code; ``--peers`` runs point-cloud-utils' Manifold, mesh2sdf +
 marching cubes and pymeshfix on every asset of every kit (``--peers-sample N``:
-the first N of each), each in a child process with a per-asset time bound,
+the first N of each), each in a child process with a per-asset time bound
+(``--peers-timeout S``, default ``peers.PEER_TIMEOUT``),
 scored per kit and pooled against the same winding-number reference
 (``bench/peers.py``; bench-only extras: ``pip install -e '.[bench]'``; a
 peer whose package is missing is named and left out).
@@ -234,6 +235,8 @@ def peers_main(found: dict, rs: list[dict], defaults: dict, figs):
     from bench import peers as P
 
     n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
+    if "--peers-timeout" in sys.argv:  # seconds one peer may take on one asset
+        P.PEER_TIMEOUT = float(sys.argv[sys.argv.index("--peers-timeout") + 1])
     sample = {k: v[:n] for k, v in found.items()} if n else found
     gone = P.missing()
     for name, pkg in gone.items():

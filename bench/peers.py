@@ -18,8 +18,10 @@ the table (the others still run). Used by ``bench/geometry.py --kits --peers``.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
+import json
 import multiprocessing as mp
 import time
 from pathlib import Path
@@ -40,6 +42,8 @@ PCU_RESOLUTION = 20_000
 MESH2SDF_SIZE = 128
 MESH2SDF_SCALE = 0.8
 INSTALL = "pip install -e '.[bench]'"
+#: The peers' cells, kept as they are made (``_cell_key``).
+CACHE = Path(__file__).resolve().parent.parent / "out" / "bench_peers.json"
 
 
 def _pcu(v, f):
@@ -112,8 +116,8 @@ class Bounded:
     """One child process (spawned: no threads forked mid-flight) that runs peers with a time bound; a
     peer that overruns or crashes the child is stopped and a fresh child serves the next call."""
 
-    def __init__(self, timeout: float = PEER_TIMEOUT):
-        self.timeout = timeout
+    def __init__(self, timeout: float | None = None):
+        self.timeout = PEER_TIMEOUT if timeout is None else timeout
         self._ctx = mp.get_context("spawn")
         self._proc = None
 
@@ -178,23 +182,51 @@ def score(mesh: trimesh.Trimesh, vv: np.ndarray, ff: np.ndarray) -> dict:
     }
 
 
+def _cell_key(path: Path, name: str) -> str:
+    """A peer's cell is kept (``CACHE``) under the asset's bytes, the peer, its package version, the recipe
+    constants and the time bound."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version(PEERS[name][2])
+    except PackageNotFoundError:
+        ver = "?"
+    h = hashlib.blake2b(path.read_bytes(), digest_size=8)
+    h.update(f"{name} {ver} {PCU_RESOLUTION} {MESH2SDF_SIZE} {MESH2SDF_SCALE} {PEER_TIMEOUT}".encode())
+    return h.hexdigest()
+
+
 def peer_rows(kit_paths: dict[str, list[Path]], names: list[str], log=print) -> list[dict]:
-    """Each peer of ``names`` on each asset: its score against the definition and its seconds."""
+    """Each peer of ``names`` on each asset: its score against the definition and its seconds. Cells are
+    kept in ``CACHE`` as they are made, so a stopped run goes on where it stopped."""
     from bench.kits import load
 
+    cache = json.loads(CACHE.read_text()) if CACHE.exists() else {}
     out = []
     runner = Bounded()
     try:
         for kit, paths in kit_paths.items():
             for p in paths:
-                mesh = load(p)
-                if mesh is None:
-                    continue
+                keys = {name: _cell_key(p, name) for name in names}
+                mesh = None
                 row = {"kit": kit, "asset": p.name}
-                v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
                 for name in names:
+                    if keys[name] in cache:
+                        row[name] = cache[keys[name]]
+                        continue
+                    mesh = load(p) if mesh is None else mesh
+                    if mesh is None:
+                        break
+                    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
                     ok, payload, dt = runner.call(PEERS[name][0], v, f)
-                    row[name] = {"seconds": dt, **(score(mesh, *payload) if ok else {"error": payload})}
+                    row[name] = cache[keys[name]] = {
+                        "seconds": dt,
+                        **(score(mesh, *payload) if ok else {"error": payload}),
+                    }
+                    CACHE.parent.mkdir(exist_ok=True)
+                    CACHE.write_text(json.dumps(cache))
+                if any(name not in row for name in names):  # no triangles: not an asset for anyone
+                    continue
                 out.append(row)
                 log(
                     f"  {kit + '/' + p.name:60s} "
