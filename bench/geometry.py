@@ -237,7 +237,7 @@ def peers_main(found: dict, rs: list[dict], defaults: dict, figs):
     n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
     if "--peers-timeout" in sys.argv:  # seconds one peer may take on one asset
         P.PEER_TIMEOUT = float(sys.argv[sys.argv.index("--peers-timeout") + 1])
-    sample = {k: v[:n] for k, v in found.items()} if n else found
+    sample = {k: v[:n] for k, v in found.items()} if n is not None else found
     gone = P.missing()
     for name, pkg in gone.items():
         print(f"peer {name!r} left out: its package {pkg} is not installed ({P.INSTALL}, or pip install {pkg})")
