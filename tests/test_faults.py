@@ -258,6 +258,7 @@ def _wait_for(cond, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+@pytest.mark.long  # a long acceptance run (13-32 s here): VOLSURF_LONG=1 runs it
 def test_sigterm_mid_render_keeps_finished_renders_and_closes_the_run(tmp_path):
     src = write_sources(tmp_path / "src")
     out = tmp_path / "data"
@@ -304,6 +305,7 @@ def _card_state(card: Path) -> dict[str, int]:
     return {os.path.relpath(p, card): p.stat().st_ino for p in card.rglob("*") if p.is_file()}
 
 
+@pytest.mark.long  # a long acceptance run (13-32 s here): VOLSURF_LONG=1 runs it
 def test_kill_during_card_leaves_the_old_card_or_the_new(tiny_dataset, tmp_path):
     ds = card_copy(tiny_dataset, tmp_path)
     _, src, _ = tiny_dataset

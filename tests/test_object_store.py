@@ -44,7 +44,16 @@ PRIMITIVES = (
     "reconstruct.n_max=2000",
 )
 #: Columns that say when and how long, not what: they differ between two runs of one config.
-RUN_COLUMNS = ("run_id", "finished_at", "duration_s", "peak_rss_mb", "warnings", "tier_seconds", "seconds_per_view")
+RUN_COLUMNS = (
+    "run_id",
+    "finished_at",
+    "duration_s",
+    "peak_rss_mb",
+    "warnings",
+    "tier_seconds",
+    "seconds_per_view",
+    "seconds",
+)
 #: Seconds a subprocess run of the probe domain may take.
 RUN_TIMEOUT_S = 300
 
@@ -66,6 +75,16 @@ def _rows_of(folder) -> list[dict]:
 
 def _stable(rows: list[dict]) -> list[dict]:
     return sorted(({k: v for k, v in r.items() if k not in RUN_COLUMNS} for r in rows), key=lambda r: str(r))
+
+
+def _differing(a: list[dict], b: list[dict]) -> dict:
+    """The columns whose values differ between two row lists, with the first differing pair."""
+    out = {}
+    for x, y in zip(a, b, strict=False):
+        for k in sorted(set(x) | set(y)):
+            if x.get(k) != y.get(k):
+                out.setdefault(k, (x.get(k), y.get(k)))
+    return out if len(a) == len(b) else {**out, "rows": (len(a), len(b))}
 
 
 def _said(res) -> str:
@@ -103,7 +122,7 @@ def test_primitives_on_a_bucket_match_a_local_run(bucket, tmp_path):  # noqa: F8
     assert manifests == sorted(p.name for p in (local / "primitives" / "manifests").iterdir())
     for m in manifests:
         a, b = _rows_of(local / "primitives" / "manifests" / m), _rows_of(remote_root / "manifests" / m)
-        assert a and _stable(a) == _stable(b), m
+        assert a and _stable(a) == _stable(b), (m, _differing(_stable(a), _stable(b)))
     a = pads.dataset(str(local / "primitives" / "dataset.parquet")).to_table()
     b = pads.dataset(remote_root.path + "/dataset.parquet", filesystem=remote_root.fs).to_table()
     assert a.num_rows == 3 and _stable(a.to_pylist()) == _stable(b.to_pylist())

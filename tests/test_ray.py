@@ -124,7 +124,9 @@ def _by_index(r):
     return {ingest[row["asset_id"]]: row for row in glob_rows(r.manifest_dir("probe"))}
 
 
-@pytest.mark.parametrize("actor", [False, True], ids=["tasks", "actors"])
+@pytest.mark.parametrize(
+    "actor", [False, pytest.param(True, marks=pytest.mark.long)], ids=["tasks", "actors"]
+)  # actors: 19 s, long
 def test_bad_assets_give_the_process_pool_reasons(cluster, probe_preset, tmp_path, actor):
     preset = probe_preset(
         count=8,

@@ -135,6 +135,7 @@ def scenes(tmp_path_factory):
     return src, true
 
 
+@pytest.mark.long  # a long acceptance run (13-32 s here): VOLSURF_LONG=1 runs it
 def test_photos_only_run_without_models(scenes, tmp_path_factory):
     """`volsurf run --domain food` on photos without cameras, with and without masks, no model installed."""
     from typer.testing import CliRunner

@@ -97,6 +97,7 @@ PP_SHIFT = (12, -9)
 PP_TOL_PX = 1.5
 
 
+@pytest.mark.long  # a long acceptance run (13-32 s here): VOLSURF_LONG=1 runs it
 def test_distorted_scene_recovers_focal_and_reprojects_below_0_7_px(tmp_path):
     """24 photos through a k1 = -0.15 lens with an off-centre principal point: the lens model chosen by
     measurement (SIMPLE_RADIAL, principal point refined, OPENCV tried and not kept: the lens has one coefficient)
