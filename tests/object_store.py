@@ -1,5 +1,5 @@
 """A real S3-compatible server on localhost for the object-storage tests: moto's standalone server
-(``moto[server]``, the S3 protocol over HTTP, as s3fs's own tests use it), started on 127.0.0.1 at a
+(``moto[s3]`` with flask, the S3 protocol over HTTP, as s3fs's own tests use it), started on 127.0.0.1 at a
 free port for the test session and stopped at its end. Nothing leaves the machine.
 
 The server is reached the way a user reaches any S3-compatible store: the standard AWS variables
@@ -18,7 +18,7 @@ import pytest
 
 #: The fake credentials and region the server accepts (moto checks none of them).
 S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
-INSTALL = "pip install -e '.[s3,test]' (s3fs and moto[server])"
+INSTALL = "pip install -e '.[s3,test]' (s3fs, moto[s3] and flask)"
 
 
 def free_port() -> int:
@@ -30,7 +30,7 @@ def free_port() -> int:
 @pytest.fixture(scope="session")
 def s3_server():
     """The endpoint URL of a moto S3 server on 127.0.0.1, with this process's AWS variables pointing at it."""
-    server_mod = pytest.importorskip("moto.server", reason=f"the S3 server needs moto[server]: {INSTALL}")
+    server_mod = pytest.importorskip("moto.server", reason=f"the S3 server needs moto and flask: {INSTALL}")
     pytest.importorskip("s3fs", reason=f"--out s3:// needs s3fs: {INSTALL}")
     logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
     port = free_port()
