@@ -24,7 +24,7 @@ from pipeline.dataset import Dataset
 from pipeline.errors import USER_ERRORS, ConfigError
 from pipeline.progress import StageProgress
 from pipeline.recorded import Basis, account, as_overrides, basis
-from pipeline.registry import STAGES
+from pipeline.registry import STAGES, stages_to
 from pipeline.run_summary import print_summary
 from pipeline.runner import FailFast, Runner, RunOptions, Terminated
 
@@ -203,15 +203,6 @@ def _execute(stage_names: list[str], **kw) -> None:
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
     print_summary(console, runner, kw)
-
-
-def stages_to(stage_names: list[str], to: str | None) -> list[str]:
-    """``stage_names`` up to and including ``to`` (all of them when None)."""
-    if to is None:
-        return stage_names
-    if to not in stage_names:
-        raise ConfigError(f"--to {to!r} is not a stage; the stages are {', '.join(stage_names)}")
-    return stage_names[: stage_names.index(to) + 1]
 
 
 def _run_command(stage_names: list[str], upto: bool = False):

@@ -6,6 +6,7 @@ worker process by that module path.
 
 from __future__ import annotations
 
+from pipeline.errors import ConfigError
 from stages import features, ingest, metrics, normalize, reconstruct, render, segment, sfm, watertight
 
 STAGES = [
@@ -57,3 +58,12 @@ def chain(stages: list, name: str) -> list:
 def domain_stages(stages: list, domain) -> list:
     """The stages that are part of ``domain``'s pipeline (``Stage.applies``)."""
     return [s for s in stages if s.applies is None or s.applies(domain)]
+
+
+def stages_to(stage_names: list[str], to: str | None) -> list[str]:
+    """``stage_names`` up to and including ``to`` (all of them when None)."""
+    if to is None:
+        return stage_names
+    if to not in stage_names:
+        raise ConfigError(f"--to {to!r} is not a stage; the stages are {', '.join(stage_names)}")
+    return stage_names[: stage_names.index(to) + 1]
