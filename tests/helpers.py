@@ -107,3 +107,16 @@ def write_key(folder, key: str) -> None:
     else:
         new = (key + "\n").encode()
         _rewrite_pack(store.pack_path(folder), lambda name, data: new if name == store.KEY_NAME else data)
+
+
+#: Columns that say when and how long, not what: they differ between two runs of one config.
+RUN_COLUMNS = (
+    "run_id",
+    "finished_at",
+    "duration_s",
+    "peak_rss_mb",
+    "warnings",
+    "tier_seconds",
+    "seconds_per_view",
+    "seconds",
+)

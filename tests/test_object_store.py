@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pyarrow.dataset as pads
 import pytest
-from helpers import STAGES, stable
+from helpers import RUN_COLUMNS, STAGES, stable
 from object_store import bucket, objects, s3_server  # noqa: F401  (fixtures)
 from typer.testing import CliRunner
 
@@ -42,17 +42,6 @@ PRIMITIVES = (
     "reconstruct.backend=depth",
     "reconstruct.n_min=500",
     "reconstruct.n_max=2000",
-)
-#: Columns that say when and how long, not what: they differ between two runs of one config.
-RUN_COLUMNS = (
-    "run_id",
-    "finished_at",
-    "duration_s",
-    "peak_rss_mb",
-    "warnings",
-    "tier_seconds",
-    "seconds_per_view",
-    "seconds",
 )
 #: Seconds a subprocess run of the probe domain may take.
 RUN_TIMEOUT_S = 300

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from card_data import OVERRIDES, cli_args, reader
-from helpers import glob_rows
+from helpers import RUN_COLUMNS, glob_rows
 from typer.testing import CliRunner
 
 from manifests import store
@@ -41,17 +41,6 @@ PACKED = ("artifacts.layout=packed",)
 FILES = ("artifacts.layout=files",)
 #: Files per asset the packed layout may write across all stages (the issue's target).
 MAX_FILES_PER_ASSET = 8
-#: Columns that say when and how long, not what: they differ between two runs of one config.
-RUN_COLUMNS = (
-    "run_id",
-    "finished_at",
-    "duration_s",
-    "peak_rss_mb",
-    "warnings",
-    "tier_seconds",
-    "seconds_per_view",
-    "seconds",
-)
 STAGE_NAMES = [s.name for s in STAGES if s.name != "features"]
 
 
