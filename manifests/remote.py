@@ -42,14 +42,16 @@ class StorageError(ValueError):
     """An output root that cannot be used: an unsupported scheme, or the store's package missing."""
 
 
-def _protocol(url: str) -> str | None:
+def url_protocol(url: str) -> str | None:
+    """The scheme of ``url`` (``s3``, ``gs``, ``file``), or None for a plain path."""
     head, sep, _ = url.partition("://")
     return head.lower() if sep and head.isalnum() and len(head) > 1 else None
 
 
-def filesystem(protocol: str):
+def filesystem(protocol: str, what: str = "output", flag: str = "--out"):
     """The fsspec file system of ``protocol`` for this process (listings never cached: another process
-    or host writes parts and locks while this one reads).
+    or host writes parts and locks while this one reads). ``what`` and ``flag`` name the setting in
+    errors (``source``, ``--source``).
 
     Raises
     ------
@@ -62,7 +64,7 @@ def filesystem(protocol: str):
         return fs
     if protocol not in SCHEMES:
         raise StorageError(
-            f"{protocol}:// is not a supported output: use a local folder, file://, "
+            f"{protocol}:// is not a supported {what}: use a local folder, file://, "
             + ", ".join(f"{s}://" for s in SCHEMES)
         )
     module, install = SCHEMES[protocol]
@@ -71,7 +73,7 @@ def filesystem(protocol: str):
 
         __import__(module)
     except ImportError:
-        raise StorageError(f"--out {protocol}://... needs {module}: {install}") from None
+        raise StorageError(f"{flag} {protocol}://... needs {module}: {install}") from None
     try:
         extra = json.loads(os.environ.get(OPTIONS_ENV) or "{}").get(protocol, {})
     except (ValueError, AttributeError):
@@ -91,7 +93,7 @@ class ObjectPath:
     __slots__ = ("url",)
 
     def __init__(self, url: str):
-        proto = _protocol(str(url))
+        proto = url_protocol(str(url))
         if proto is None:
             raise StorageError(f"{url!r} is not a URL (<scheme>://<bucket>/<prefix>)")
         bucket_and_key = str(url)[len(proto) + 3 :].strip("/")
@@ -249,7 +251,7 @@ def as_root(out):
     if isinstance(out, (ObjectPath, Path)):
         return out
     text = str(out)
-    proto = _protocol(text)
+    proto = url_protocol(text)
     if proto is None:
         return Path(text)
     if proto == "file":

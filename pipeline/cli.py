@@ -54,7 +54,12 @@ OutOpt = Annotated[
     ),
 ]
 SourceOpt = Annotated[
-    str | None, typer.Option("--source", help="Folder of meshes to ingest (replaces the preset's source).")
+    str | None,
+    typer.Option(
+        "--source",
+        help="Folder of meshes to ingest, or s3://BUCKET/PREFIX (gs:// too; docs/storage.md) (replaces the "
+        "preset's source).",
+    ),
 ]
 WorkersOpt = Annotated[
     int | None,

@@ -259,7 +259,7 @@ class Dataset:
 
         census = Census()
         # the dataset (this domain's folder and --out) is never read back as source when it lies inside it
-        exclude = () if remote.is_remote(self.root) else (self.root, self.root.parent)
+        exclude = (self.root, self.root.parent)  # a folder's scan skips a bucket's prefixes, and the reverse
         items = enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census, exclude)
         self.census = census if not self.domain.source.startswith("generator:") else None
         return items

@@ -2,17 +2,24 @@
 
 Shared by the model stages (reconstruct's model backends, features, segment).
 A model is a local folder (the released layout, e.g. ``config.json`` +
-``model.safetensors``) or a hub id already in the local hub cache; nothing is
-downloaded at run time, and a miss is :class:`Unavailable` naming the fix at once
-(never a network time-out).
+``model.safetensors``), a hub id already in the local hub cache, or a folder on a
+bucket (``s3://bucket/models/dinov3``, ``gs://``): that one is downloaded once per
+host into the model cache (:func:`bucket_checkpoint`), under a name made of its
+listing's keys, sizes and ETags, so a changed model is a new folder and an unchanged
+one is never fetched again. Nothing is downloaded from a hub at run time, and a miss
+is :class:`Unavailable` naming the fix at once (never a network time-out).
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import re
+import shutil
+import tempfile
 from pathlib import Path
 
+from manifests import remote
 from stages.base import Unavailable
 
 #: Files whose bytes make a checkpoint's revision (when it is not a hub snapshot).
@@ -23,10 +30,78 @@ HASH_CHUNK = 1 << 24
 REVISION_DIGITS = 16
 
 
+#: Folder model folders on a bucket are downloaded into (default: ``$TMPDIR/volsurf-models``).
+MODEL_CACHE_ENV = "VOLSURF_MODEL_CACHE"
+_downloaded: dict = {}  # (pid, url) -> its folder in the cache: one listing per process and model
+
+
+def model_cache() -> Path:
+    """The folder bucket checkpoints are downloaded into (:data:`MODEL_CACHE_ENV`)."""
+    return Path(os.environ.get(MODEL_CACHE_ENV) or Path(tempfile.gettempdir()) / "volsurf-models")
+
+
+def bucket_checkpoint(url: str, field: str) -> Path:
+    """The model folder at ``url`` (``s3://``, ``gs://``), downloaded once into :func:`model_cache`.
+
+    The copy is named by the sha256 of the URL and every object's relative key, size and ETag, and put
+    in place by one rename: workers of one host share it, a second call lists and finds it, a model
+    changed on the bucket lists to a new name. Only objects under the prefix are fetched, each checked
+    against the listing (a model replaced while it is downloaded is an error, never a mix).
+
+    Raises
+    ------
+    Unavailable
+      No object under ``url``, a key no folder can hold, the store's package missing, or an object that
+      changed while it was downloaded.
+    """
+    from stages.sources.bucket import download, listing, object_identity, source_root, unsafe_key
+    from stages.sources.items import SourceError
+
+    key = (os.getpid(), url)
+    if key in _downloaded:
+        return _downloaded[key]
+    try:
+        root = source_root(url)
+        objects = listing(root)
+    except SourceError as exc:
+        raise Unavailable(f"{field}={url!r}: {exc}") from None
+    if not objects:
+        raise Unavailable(f"{field}={url!r} holds no object: give the prefix of the checkpoint folder")
+    bad = sorted(rel for rel in objects if unsafe_key(rel))
+    if bad:
+        raise Unavailable(f"{field}={url!r}: keys no folder can hold ({bad[:3]}); rename them")
+    want = {rel: object_identity(info)[:2] for rel, info in sorted(objects.items())}
+    digest = hashlib.sha256(repr((root.url, sorted(want.items()))).encode()).hexdigest()[:32]
+    dest = model_cache() / digest
+    if not dest.is_dir():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{digest}-", dir=dest.parent))
+        try:
+            for rel, ident in want.items():
+                got = download(root.fs, f"{root.path}/{rel}", tmp / rel)
+                if got[:2] != ident:
+                    raise Unavailable(f"{field}={url!r}: {rel} changed while it was downloaded; run again")
+            try:
+                os.rename(tmp, dest)
+            except OSError:  # another worker put the same copy in place first
+                if not dest.is_dir():
+                    raise
+        except OSError as exc:
+            raise Unavailable(f"{field}={url!r} could not be downloaded: {type(exc).__name__}: {exc}") from exc
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    _downloaded[key] = dest
+    return dest
+
+
 def offline_checkpoint(model: str, field: str) -> Path:
-    """The checkpoint folder ``model`` names (config ``field``): a local folder, or a
-    hub id found in the local hub cache (``local_files_only``: never the network)."""
-    path = Path(model).expanduser()
+    """The checkpoint folder ``model`` names (config ``field``): a local folder (or ``file://`` one), a
+    folder on a bucket (:func:`bucket_checkpoint`), or a hub id found in the local hub cache
+    (``local_files_only``: never the network)."""
+    proto = remote.url_protocol(model)
+    if proto not in (None, "file"):
+        return bucket_checkpoint(model, field)
+    path = Path(model[len("file://") :] if proto == "file" else model).expanduser()
     if path.exists():
         if not path.is_dir():
             raise Unavailable(

@@ -56,6 +56,7 @@ from stages.sources import (  # noqa: F401  (PLACEHOLDER_TEXTURE_SIZE, texture_i
     scan_folder,
     texture_image,
 )
+from stages.sources.bucket import local_copy, scan_source
 from stages.sources.checked import CheckedFiles
 from stages.sources.sidecars import shown_name
 from stages.sources.textures import texture_problem
@@ -176,14 +177,13 @@ def resolve_up(spec: dict, cfg: IngestConfig) -> str:
 def enumerate_source(source: str, cfg: IngestConfig, seed: int, census=None, exclude=()):
     """Source items for a domain's ``source`` setting.
 
-    ``generator:<name>`` makes ``cfg.count`` generated assets; anything
-    else is a folder of meshes (every entry counted in ``census``, a
-    :class:`stages.sources.census.Census`, when given; never looking into the
-    folders in ``exclude``: the dataset's own, when it lies in the source).
+    ``generator:<name>`` makes ``cfg.count`` generated assets; anything else is a folder of meshes or a
+    bucket prefix (``s3://``, ``gs://``; :mod:`stages.sources.bucket`), every entry counted in ``census``
+    when given, never looking into ``exclude`` (the dataset's own folders, when they lie in the source).
     """
     if source.startswith("generator:"):
         return generator_items(source.split(":", 1)[1], cfg.count, seed, dict(cfg.families))
-    return scan_folder(Path(source), cfg.follow_symlinks, census, exclude)
+    return scan_source(source, cfg.follow_symlinks, census, exclude)
 
 
 def _image_suffixes() -> set[str]:
@@ -366,8 +366,6 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
         if mesh.visual.kind == "vertex":
             colors = np.asarray(mesh.visual.vertex_colors, np.uint8)
     else:
-        root = Path(spec["root"])
-        path = root / spec["path"]
         warnings = list(spec.get("warnings") or [])
         cols["warnings"] = warnings
         if spec.get("refused"):
@@ -385,7 +383,8 @@ def run(inp, cfg: IngestConfig, rng) -> StageResult:
                 raise Rejected(
                     "no_ground_truth_mesh", "a photo scene needs its ground truth as mesh.<obj|ply|stl|off|glb>", cols
                 )
-        refused: list[str] = []
+        root, spec = local_copy(spec, cols)  # a bucket's objects downloaded into the task's scratch, checked
+        path, refused = root / spec["path"], []
         reader = _Reader(root, spec, cfg, warnings)
         allowed, glb, tmp, parse_with = [root / p for p in spec["sidecars"]], None, None, reader
         if spec.get("convert"):  # parse the GLB the converter made, with no sidecar (its images are inside)

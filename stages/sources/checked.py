@@ -80,6 +80,11 @@ def stat_path(path: str) -> list[int]:
     return identity(st)
 
 
+def changed(rel: str, why: str) -> StageFailure:
+    """The ``source_changed`` failure of the source file ``rel``."""
+    return StageFailure(SOURCE_CHANGED, f"{escape_path(rel)} {why} since the scan; rerun to pick up the change")
+
+
 class CheckedFiles:
     """A worker's reads of an item's source files, each re-validated against the scan.
 
@@ -97,7 +102,7 @@ class CheckedFiles:
         self.root, self.scanned, self.follow = root, dict(scanned), follow_symlinks
 
     def _changed(self, rel: str, why: str) -> StageFailure:
-        return StageFailure(SOURCE_CHANGED, f"{escape_path(rel)} {why} since the scan; rerun to pick up the change")
+        return changed(rel, why)
 
     def read(self, rel: str) -> bytes:
         """The bytes of ``rel``, read from the file the scan saw.

@@ -23,6 +23,11 @@ MAX_DEPTH = 2048
 PATH_MAX = 4095
 #: Reason code of a mesh file or folder whose path is too long to open.
 PATH_TOO_LONG = "path_too_long"
+#: Longest name of one path part (bytes) a local file system holds.
+NAME_MAX = 255
+#: Reason code of an object whose key has an empty, ``.`` or ``..`` part (a bucket holds such keys; no
+#: folder can, and a download by that name would land outside its folder).
+UNSAFE_KEY = "unsafe_key"
 
 
 def _too_long(rel: str) -> tuple[str, str]:
@@ -175,7 +180,7 @@ def scan_folder(
             f"source folder not found: {escape_path(str(root))} (pass --source PATH to a folder of meshes)"
         )
     real_root = os.path.realpath(root)
-    skip = {os.path.realpath(x) for x in exclude}
+    skip = {os.path.realpath(x) for x in exclude if isinstance(x, (str, os.PathLike))}  # not a bucket's
     skip = {x for x in skip if x != real_root and not inside(real_root, x)}  # never the whole source
     items: dict[str, SourceItem] = {}
     scenes = photo_scenes(Path(real_root), skip)
@@ -183,15 +188,37 @@ def scan_folder(
         item = photo_item(Path(real_root), scene, follow_symlinks)
         items.setdefault(item.asset_id, item)
     scene_rels = [s.relative_to(real_root).as_posix() + "/" for s in scenes]
+    found = _walk(real_root, follow_symlinks, census, skip)
+    return collect(
+        found,
+        census,
+        lambda rel: _file_item(real_root, rel, Refs(real_root, follow_symlinks)),
+        real_root,
+        items,
+        scene_rels,
+        lambda rel: os.path.realpath(os.path.join(real_root, rel)),
+    )
+
+
+def collect(found, census: Census, make, root: str, items=None, scene_rels=(), same=None) -> list[SourceItem]:
+    """The items of the sorted ``(relative path, refusal or None)`` entries of a source (a folder's walk,
+    a bucket's listing), every entry counted in ``census``.
+
+    ``make(rel)`` builds the item of a mesh or converted file; ``root`` is what each item's spec records
+    as its root; entries under ``scene_rels`` (``"folder/"`` prefixes) are part of a photo scene's item;
+    ``same(rel)`` names a file the way sidecar names are compared (a folder: its real path).
+    """
+    items = {} if items is None else items
+    same = same or (lambda rel: rel)
     rest = []
-    for rel, refusal in _walk(real_root, follow_symlinks, census, skip):
+    for rel, refusal in found:
         if any(rel.startswith(s) for s in scene_rels):
             census.add("photo_scene", rel)
             continue
         suffix = os.path.splitext(rel)[1].lower()
         fmt = suffix.lstrip(".")
-        too_long = refusal is not None and refusal[0] == PATH_TOO_LONG  # a row whatever the file is
-        if not too_long and suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
+        always = refusal is not None and refusal[0] in (PATH_TOO_LONG, UNSAFE_KEY)  # a row whatever the file is
+        if not always and suffix not in MESH_SUFFIXES and suffix not in convert.CONVERTED_SUFFIXES:
             rest.append((rel, refusal))
             continue
         category = "read" if suffix in MESH_SUFFIXES else "converted"
@@ -202,7 +229,7 @@ def scan_folder(
             item, category = _unsupported_item(rel, suffix), "unsupported"
         else:
             try:
-                item = _file_item(real_root, rel, Refs(real_root, follow_symlinks))
+                item = make(rel)
             except Exception as exc:  # noqa: BLE001 - one file's problem is that file's row
                 item, category = failed_item(rel, {"error": f"{type(exc).__name__}: {exc}"}, fmt), "refused"
         if item.asset_id in items:
@@ -210,13 +237,11 @@ def scan_folder(
             census.add("duplicate", rel)
             continue
         census.add(category, rel)
-        item.spec["root"] = real_root
+        item.spec["root"] = root
         items[item.asset_id] = item
-    used = {
-        os.path.realpath(os.path.join(real_root, p)) for it in items.values() for p in it.spec.get("sidecars") or ()
-    }
+    used = {same(p) for it in items.values() for p in it.spec.get("sidecars") or ()}
     for rel, _refusal in rest:
-        if os.path.realpath(os.path.join(real_root, rel)) in used:
+        if same(rel) in used:
             census.add("sidecar", rel)
             continue
         rule = ignored_rule(os.path.basename(rel))
@@ -225,7 +250,7 @@ def scan_folder(
             continue
         item = _unsupported_item(rel, os.path.splitext(rel)[1].lower())
         census.add("unsupported", rel)
-        item.spec["root"] = real_root
+        item.spec["root"] = root
         items.setdefault(item.asset_id, item)
     for item in items.values():
         item.columns["duplicate_paths"] = list(item.duplicates)

@@ -72,6 +72,10 @@ class Refs:
             self._seen[key] = self._resolve(base, name, what)
         return self._seen[key]
 
+    def prepare(self, lexical: str) -> None:
+        """Called with a name that lies inside the root, before it is looked at: nothing here (a bucket's
+        scan fetches the object it names into its mirror: :class:`stages.sources.bucket.BucketRefs`)."""
+
     def _resolve(self, base: Path, name: str, what: str) -> Path | None:
         shown = shown_name(name)
         if "\0" in name or name.startswith("\\") or re.match(r"^[A-Za-z]:[\\/]", name):
@@ -90,6 +94,7 @@ class Refs:
                     "(set ingest.follow_symlinks = true to allow)"
                 )
                 return None
+        self.prepare(lexical)
         if not os.path.exists(real):
             self.warn(f"{what} {shown}: not found")
             return None
