@@ -54,12 +54,7 @@ OutOpt = Annotated[
     ),
 ]
 SourceOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--source",
-        help="Folder of meshes to ingest, or s3://BUCKET/PREFIX (gs:// too; docs/storage.md) (replaces the "
-        "preset's source).",
-    ),
+    str | None, typer.Option("--source", help="Folder of meshes or s3://BUCKET/PREFIX (replaces the preset's).")
 ]
 WorkersOpt = Annotated[
     int | None,
