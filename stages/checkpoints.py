@@ -30,14 +30,25 @@ HASH_CHUNK = 1 << 24
 REVISION_DIGITS = 16
 
 
-#: Folder model folders on a bucket are downloaded into (default: ``$TMPDIR/volsurf-models``).
+#: Folder model folders on a bucket are downloaded into (default: ``$TMPDIR/volsurf-models-<uid>``).
 MODEL_CACHE_ENV = "VOLSURF_MODEL_CACHE"
 _downloaded: dict = {}  # (pid, url) -> its folder in the cache: one listing per process and model
 
 
-def model_cache() -> Path:
-    """The folder bucket checkpoints are downloaded into (:data:`MODEL_CACHE_ENV`)."""
-    return Path(os.environ.get(MODEL_CACHE_ENV) or Path(tempfile.gettempdir()) / "volsurf-models")
+def model_cache(field: str = "model") -> Path:
+    """The folder bucket checkpoints are downloaded into (:data:`MODEL_CACHE_ENV`), made private to this
+    user: weights found in a folder another user can write to would be theirs, not the bucket's.
+
+    Raises
+    ------
+    Unavailable
+      The folder belongs to another user.
+    """
+    path = Path(os.environ.get(MODEL_CACHE_ENV) or Path(tempfile.gettempdir()) / f"volsurf-models-{os.getuid()}")
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if path.stat().st_uid != os.getuid():
+        raise Unavailable(f"{field}: the model cache {path} belongs to another user; set ${MODEL_CACHE_ENV}")
+    return path
 
 
 def bucket_checkpoint(url: str, field: str) -> Path:
@@ -58,7 +69,7 @@ def bucket_checkpoint(url: str, field: str) -> Path:
     from stages.sources.items import SourceError
 
     key = (os.getpid(), url)
-    if key in _downloaded:
+    if key in _downloaded and _downloaded[key].is_dir():
         return _downloaded[key]
     try:
         root = source_root(url)
@@ -72,9 +83,8 @@ def bucket_checkpoint(url: str, field: str) -> Path:
         raise Unavailable(f"{field}={url!r}: keys no folder can hold ({bad[:3]}); rename them")
     want = {rel: object_identity(info)[:2] for rel, info in sorted(objects.items())}
     digest = hashlib.sha256(repr((root.url, sorted(want.items()))).encode()).hexdigest()[:32]
-    dest = model_cache() / digest
+    dest = model_cache(field) / digest
     if not dest.is_dir():
-        dest.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{digest}-", dir=dest.parent))
         try:
             for rel, ident in want.items():

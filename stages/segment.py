@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from manifests.remote import url_protocol
 from stages import artifacts as art
 from stages.base import Rejected, Stage, StageResult, Unavailable, option
 from stages.checkpoints import checkpoint_revision, offline_checkpoint
@@ -127,8 +128,11 @@ def detector_text(prompt: str) -> str:
 
 # ------------------------------------------------------------------ models
 def model_paths(cfg: SegmentConfig) -> tuple[str, str]:
-    det = cfg.detector or (str(Path(cfg.model) / "grounding-dino") if cfg.model else "")
-    sam = cfg.sam or (str(Path(cfg.model) / "sam2") if cfg.model else "")
+    def under(name: str) -> str:  # a folder, or a prefix on a bucket (Path would fold s3:// to s3:/)
+        return f"{cfg.model.rstrip('/')}/{name}" if url_protocol(cfg.model) else str(Path(cfg.model) / name)
+
+    det = cfg.detector or (under("grounding-dino") if cfg.model else "")
+    sam = cfg.sam or (under("sam2") if cfg.model else "")
     return det, sam
 
 

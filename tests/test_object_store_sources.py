@@ -213,20 +213,24 @@ def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path): 
 
 def test_unsafe_keys_and_photo_scenes_are_rows(bucket, tmp_path):  # noqa: F811
     """Keys no folder can hold (``a//b``, ``..``) and a photo scene on a bucket each get a row with a
-    reason, never a silent skip or a download outside the scratch folder."""
+    reason, never a silent skip or a download outside the scratch folder; an output prefix inside the
+    source is counted, never read."""
     fs, base = remote.filesystem("s3"), f"{bucket[5:]}/src"
     fs.pipe_file(f"{base}/ok.obj", obj(tag="ok").encode())
     fs.pipe_file(f"{base}/a//b.obj", obj(tag="empty part").encode())
     fs.pipe_file(f"{base}/a/../../up.obj", obj(tag="dot dot").encode())
     fs.pipe_file(f"{base}/scene/images/0.png", b"png")
     fs.pipe_file(f"{base}/scene/prompt.txt", b"a pear")
+    fs.pipe_file(f"{base}/out/generic/artifacts/ingest/x.obj", obj(tag="an output").encode())
     census = Census()
-    items = {i.columns["source_path"]: i for i in sb.scan_bucket(f"{bucket}/src", census)}
+    out = remote.ObjectPath(f"{bucket}/src/out")  # --out inside the source: never listed as source
+    items = {i.columns["source_path"]: i for i in sb.scan_bucket(f"{bucket}/src", census, (out / "generic", out))}
     assert set(items) == {"ok.obj", "a//b.obj", "a/../../up.obj", "scene"}
     for path in ("a//b.obj", "a/../../up.obj"):
         assert items[path].spec["refused_reason"] == "unsafe_key", items[path].spec
     assert items["scene"].spec["refused_reason"] == sb.REMOTE_PHOTO_SCENE
     assert census.counts["photo_scene"] == 2 and census.counts["refused"] == 2 and census.counts["read"] == 1
+    assert census.counts["skipped:output_folder"] == 1 and census.examples["skipped:output_folder"] == ["out"]
     outcome, _ = _worker(items["a/../../up.obj"], tmp_path)
     assert (outcome.status, outcome.reason) == ("rejected", "unsafe_key")
 

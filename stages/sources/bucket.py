@@ -195,11 +195,11 @@ def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[S
     objects = listing(root)
     if not objects:
         raise SourceError(f"source {root} holds no object (pass --source s3://bucket/prefix of meshes)")
-    skip = [
+    skip = sorted(  # the outermost first: the folder the walk of a local tree would meet first
         x.path[len(root.path) + 1 :]
         for x in exclude
         if isinstance(x, remote.ObjectPath) and x.protocol == root.protocol and x.path.startswith(root.path + "/")
-    ]
+    )
     found, names, counted = [], set(), set()
     for rel in sorted(objects, key=lambda r: r.split("/")):
         out = next((s for s in skip if rel.startswith(s + "/")), None)
