@@ -19,6 +19,7 @@ ETag it opened (s3fs ``If-Match``): an object replaced while it is read fails th
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -28,7 +29,7 @@ from manifests import remote
 from stages.base import StageFailure
 from stages.sources.census import Census
 from stages.sources.checked import changed, stat_path
-from stages.sources.folder import NAME_MAX, UNSAFE_KEY, _file_item, collect, scan_folder
+from stages.sources.folder import NAME_MAX, PATH_TOO_LONG, UNSAFE_KEY, _file_item, collect, scan_folder
 from stages.sources.items import MESH_SUFFIXES, SourceError, SourceItem, escape_path, failed_item, inside
 from stages.sources.scenes import CAMERAS_FILE, PHOTO_SUFFIXES, PROMPT_FILE
 from stages.sources.sidecars import Refs
@@ -100,11 +101,12 @@ def listing(root: remote.ObjectPath) -> dict:
 
 
 def unsafe_key(rel: str) -> tuple[str, str] | None:
+    """Why the relative key ``rel`` cannot be a local file name, as ``(reason, message)``, or None."""
     parts = rel.split("/")
     if any(p in ("", ".", "..") for p in parts):
         return UNSAFE_KEY, "an object key with an empty, '.' or '..' part, which no folder can hold; rename it"
     if any(len(p.encode("utf-8", "surrogateescape")) > NAME_MAX for p in parts):
-        return "path_too_long", f"a key part longer than {NAME_MAX} bytes, which no file system holds; rename it"
+        return PATH_TOO_LONG, f"a key part longer than {NAME_MAX} bytes, which no file system holds; rename it"
     return None
 
 
@@ -146,10 +148,9 @@ class BucketRefs(Refs):
     inside the mirror (the prefix) is fetched from the bucket when the listing holds it, before the
     folder's own checks look at it. ``identities`` maps each fetched key (relative) to its identity."""
 
-    def __init__(self, mirror: str, fs, root: remote.ObjectPath, objects: dict):
+    def __init__(self, mirror: str, fs, root: remote.ObjectPath, objects: dict, folders: set):
         super().__init__(mirror, False)
-        self.fs, self.prefix, self.objects = fs, root.path, objects
-        self.folders = {rel[:i] for rel in objects for i in range(len(rel)) if rel[i] == "/"}
+        self.fs, self.prefix, self.objects, self.folders = fs, root.path, objects, folders
         self.identities: dict[str, list] = {}
 
     def fetch(self, rel: str) -> None:
@@ -159,8 +160,9 @@ class BucketRefs(Refs):
         if rel in self.objects:
             try:
                 self.identities[rel] = download(self.fs, f"{self.prefix}/{rel}", target)
-            except OSError:
-                target.unlink(missing_ok=True)  # gone or changed meanwhile: "not found", as in a folder
+            except OSError:  # gone or changed meanwhile, or a key that is also a folder: "not found"
+                with contextlib.suppress(OSError):
+                    target.unlink()
         elif rel in self.folders:
             target.mkdir(parents=True, exist_ok=True)  # a prefix is a folder: "not a regular file"
 
@@ -169,11 +171,11 @@ class BucketRefs(Refs):
             self.fetch(os.path.relpath(lexical, self.root))
 
 
-def _item(fs, root: remote.ObjectPath, objects: dict, rel: str) -> SourceItem:
+def _item(fs, root: remote.ObjectPath, objects: dict, folders: set, rel: str) -> SourceItem:
     """The item of the mesh object ``rel``: hashed from a mirror of it and what it names (then removed)."""
     mirror = os.path.realpath(tempfile.mkdtemp(prefix="volsurf-source-scan-"))
     try:
-        refs = BucketRefs(mirror, fs, root, objects)
+        refs = BucketRefs(mirror, fs, root, objects, folders)
         refs.fetch(rel)
         if rel not in refs.identities:
             raise OSError(f"{escape_path(rel)} could not be downloaded")
@@ -213,6 +215,7 @@ def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[S
         if refusal is None:
             names.add(rel)
     usable = {rel: objects[rel] for rel in names}
+    folders = {rel[:i] for rel in names for i, ch in enumerate(rel) if ch == "/"}  # every prefix that is a folder
     items: dict[str, SourceItem] = {}
     scenes = _scenes(names)
     for scene in scenes:
@@ -220,7 +223,7 @@ def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[S
         item = failed_item(scene.rstrip("/") or ".", {"refused": why, "refused_reason": REMOTE_PHOTO_SCENE}, "photos")
         item.spec["root"] = str(root)
         items.setdefault(item.asset_id, item)
-    return collect(found, census, lambda rel: _item(fs, root, usable, rel), str(root), items, scenes)
+    return collect(found, census, lambda rel: _item(fs, root, usable, folders, rel), str(root), items, scenes)
 
 
 def local_copy(spec: dict, columns: dict | None = None) -> tuple[Path, dict]:
