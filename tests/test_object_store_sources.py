@@ -153,6 +153,17 @@ def test_a_bucket_source_ingests_like_the_same_local_folder(bucket, tmp_path):  
     decoys = {hashlib.sha256(d).hexdigest() for d in (SECRET, BUFFER)}
     assert not decoys & _hashes(tmp_path / "remote"), "a decoy outside the prefix reached the dataset"
 
+    from pipeline.config import load_domain
+    from pipeline.registry import STAGES
+    from pipeline.runner import Runner, RunOptions
+
+    again = Runner(load_domain("generic", STAGES, (), source=url), tmp_path / "remote", options=RunOptions(quiet=True))
+    again.run(["ingest"])  # the same listing, the same ids: every asset is done but the failed (retried)
+    failed = [r for r in b.values() if r["status"] == "failed"]
+    assert again.results["ingest"].skipped == len(b) - len(failed) and again.results["ingest"].counts == {
+        "failed": len(failed)
+    }
+
 
 def test_nothing_outside_the_prefix_is_ever_asked_for(bucket, tmp_path, monkeypatch):  # noqa: F811
     """Every object the scan and the worker download lies under the source prefix; the decoys (beside
