@@ -43,6 +43,16 @@ def _gltf_with_buffers() -> dict[str, bytes]:
     return {f"box/{k}": v for k, v in files.items()}
 
 
+def _png(color) -> bytes:
+    from io import BytesIO
+
+    from PIL import Image
+
+    out = BytesIO()
+    Image.new("RGB", (16, 16), color).save(out, format="PNG")
+    return out.getvalue()
+
+
 def _tree(other_bucket: str) -> dict[str, bytes]:
     """The source's files by relative name: real meshes, sidecars, ignored files and hostile ones."""
     from io import BytesIO
@@ -59,6 +69,12 @@ def _tree(other_bucket: str) -> dict[str, bytes]:
         "plain.obj": obj(tag="plain").encode(),
         "copy/plain.obj": obj(tag="plain").encode(),  # a duplicate
         **_gltf_with_buffers(),
+        # a photo scene: photos, a mask, a prompt and its ground-truth mesh with a material beside it
+        "plate/images/0.png": tex.getvalue(),
+        "plate/images/1.png": _png((10, 200, 10)),
+        "plate/masks/0.png": _png((255, 255, 255)),
+        "plate/prompt.txt": b"a box\n",
+        "plate/mesh.obj": obj("mtllib ../textured/box.mtl", tag="ground truth").encode(),
         "README.md": b"a readme: ignored by design\n",
         "thumb.png": tex.getvalue()[:-1] + b"\0",  # an image no mesh names
         "notes.xyz": b"a format nothing reads\n",
@@ -134,7 +150,8 @@ def test_a_bucket_source_ingests_like_the_same_local_folder(bucket, tmp_path):  
         assert x == y, (path, {k: (x[k], y.get(k)) for k in x if x[k] != y.get(k)})
         assert a[path]["warnings"] == b[path]["warnings"], path  # run columns, but these name the same refusals
     ok = {p for p, r in b.items() if r["status"] == "ok"}
-    assert {"textured/box.obj", "copy/plain.obj", "box/model.gltf"} <= ok and "plain.obj" not in b
+    assert {"textured/box.obj", "copy/plain.obj", "box/model.gltf", "plate"} <= ok and "plain.obj" not in b
+    assert b["plate"]["photos"] == 2 and b["plate"]["has_texture"]  # the mesh's MTL and texture, from beside
     assert b["copy/plain.obj"]["duplicate_paths"] == ["plain.obj"] and b["textured/box.obj"]["has_texture"]
     for path in ("evil/up.obj", "evil/abs.obj", "evil/other.obj"):  # the material dropped, the box read
         assert b[path]["status"] == "ok" and not b[path]["has_texture"], b[path]
@@ -150,6 +167,7 @@ def test_a_bucket_source_ingests_like_the_same_local_folder(bucket, tmp_path):  
     assert census[0].pop("source") == str(local) and census[1].pop("source") == url
     assert census[0] == census[1]
     assert census[1]["counts"]["ignored:docs"] == 1 and census[1]["counts"]["sidecar"] == 4  # mtl, png, 2 .bin
+    assert census[1]["counts"]["photo_scene"] == 5
     decoys = {hashlib.sha256(d).hexdigest() for d in (SECRET, BUFFER)}
     assert not decoys & _hashes(tmp_path / "remote"), "a decoy outside the prefix reached the dataset"
 
@@ -197,7 +215,8 @@ def _worker(item, tmp: Path):
 
 
 def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path):  # noqa: F811
-    """A mesh rewritten, a texture replaced or a sidecar deleted between the scan and the worker's
+    """A mesh rewritten, a texture replaced, a sidecar deleted or a photo scene's prompt rewritten between
+    the scan and the worker's
     download fails that asset with ``source_changed`` (its ETag, size or presence differ from the scan's),
     as a local file edited after the scan does; an untouched object still ingests."""
     _, url, _ = _world(tmp_path, bucket)
@@ -212,7 +231,8 @@ def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path): 
     Image.new("RGB", (16, 16), (1, 2, 3)).save(tex, format="PNG")
     fs.pipe_file(f"{base}/textured/tex.png", tex.getvalue())  # a sidecar replaced
     fs.rm_file(f"{base}/box/gltf_buffer_1.bin")  # a sidecar gone
-    for path in ("copy/plain.obj", "textured/box.obj", "box/model.gltf"):
+    fs.pipe_file(f"{base}/plate/prompt.txt", b"a pear\n")  # a photo scene's prompt rewritten
+    for path in ("copy/plain.obj", "textured/box.obj", "box/model.gltf", "plate"):
         outcome, out = _worker(items[path], tmp_path)
         assert (outcome.status, outcome.reason) == ("failed", "source_changed"), (path, outcome)
         assert not out.exists() or not any(p.is_file() for p in out.rglob("*")), path
@@ -222,25 +242,21 @@ def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path): 
     assert outcome.status == "ok", outcome
 
 
-def test_unsafe_keys_and_photo_scenes_are_rows(bucket, tmp_path):  # noqa: F811
-    """Keys no folder can hold (``a//b``, ``..``) and a photo scene on a bucket each get a row with a
-    reason, never a silent skip or a download outside the scratch folder; an output prefix inside the
-    source is counted, never read."""
+def test_unsafe_keys_are_rows_and_outputs_are_not_sources(bucket, tmp_path):  # noqa: F811
+    """Keys no folder can hold (``a//b``, ``..``) each get a row with a reason, never a silent skip or a
+    download outside the scratch folder; an output prefix inside the source is counted, never read."""
     fs, base = remote.filesystem("s3"), f"{bucket[5:]}/src"
     fs.pipe_file(f"{base}/ok.obj", obj(tag="ok").encode())
     fs.pipe_file(f"{base}/a//b.obj", obj(tag="empty part").encode())
     fs.pipe_file(f"{base}/a/../../up.obj", obj(tag="dot dot").encode())
-    fs.pipe_file(f"{base}/scene/images/0.png", b"png")
-    fs.pipe_file(f"{base}/scene/prompt.txt", b"a pear")
     fs.pipe_file(f"{base}/out/generic/artifacts/ingest/x.obj", obj(tag="an output").encode())
     census = Census()
     out = remote.ObjectPath(f"{bucket}/src/out")  # --out inside the source: never listed as source
     items = {i.columns["source_path"]: i for i in sb.scan_bucket(f"{bucket}/src", census, (out / "generic", out))}
-    assert set(items) == {"ok.obj", "a//b.obj", "a/../../up.obj", "scene"}
+    assert set(items) == {"ok.obj", "a//b.obj", "a/../../up.obj"}
     for path in ("a//b.obj", "a/../../up.obj"):
         assert items[path].spec["refused_reason"] == "unsafe_key", items[path].spec
-    assert items["scene"].spec["refused_reason"] == sb.REMOTE_PHOTO_SCENE
-    assert census.counts["photo_scene"] == 2 and census.counts["refused"] == 2 and census.counts["read"] == 1
+    assert census.counts["refused"] == 2 and census.counts["read"] == 1
     assert census.counts["skipped:output_folder"] == 1 and census.examples["skipped:output_folder"] == ["out"]
     outcome, _ = _worker(items["a/../../up.obj"], tmp_path)
     assert (outcome.status, outcome.reason) == ("rejected", "unsafe_key")

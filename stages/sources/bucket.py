@@ -30,12 +30,10 @@ from stages.base import StageFailure
 from stages.sources.census import Census
 from stages.sources.checked import changed, stat_path
 from stages.sources.folder import NAME_MAX, PATH_TOO_LONG, UNSAFE_KEY, _file_item, collect, scan_folder
-from stages.sources.items import MESH_SUFFIXES, SourceError, SourceItem, escape_path, failed_item, inside
-from stages.sources.scenes import CAMERAS_FILE, PHOTO_SUFFIXES, PROMPT_FILE
+from stages.sources.items import MESH_SUFFIXES, SourceError, SourceItem, escape_path, inside
+from stages.sources.scenes import CAMERAS_FILE, PHOTO_SUFFIXES, PROMPT_FILE, photo_item
 from stages.sources.sidecars import Refs
 
-#: Reason code of a photo scene on a bucket (photo scenes are read from a local folder only, for now).
-REMOTE_PHOTO_SCENE = "remote_photo_scene"
 #: Bytes copied at a time from an object to its local file.
 COPY_CHUNK = 1 << 20
 
@@ -187,6 +185,27 @@ def _item(fs, root: remote.ObjectPath, objects: dict, folders: set, rel: str) ->
         shutil.rmtree(mirror, ignore_errors=True)
 
 
+def _scene_item(fs, root: remote.ObjectPath, objects: dict, folders: set, scene: str) -> SourceItem:
+    """The item of the photo scene under the prefix ``scene`` (``"folder/"``): its own files (beside
+    ``images/`` and in ``images/`` and ``masks/``) mirrored, then :func:`stages.sources.scenes.photo_item`
+    on the mirror; the mesh's sidecars are fetched as any mesh's are."""
+    mirror = os.path.realpath(tempfile.mkdtemp(prefix="volsurf-source-scan-"))
+    try:
+        refs = BucketRefs(mirror, fs, root, objects, folders)
+        own = {scene.rstrip("/"), f"{scene}images", f"{scene}masks"}
+        for rel in objects:
+            if rel.startswith(scene) and rel.rpartition("/")[0] in own:
+                refs.fetch(rel)
+        local = os.path.join(mirror, scene) if scene else mirror
+        item = photo_item(Path(mirror), Path(local.rstrip("/")), False, refs)
+        if "scanned" in item.spec:
+            item.spec["scanned"] = {r: refs.identities[r] for r in item.spec["scanned"]}
+        item.spec["root"] = str(root)
+        return item
+    finally:
+        shutil.rmtree(mirror, ignore_errors=True)
+
+
 def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[SourceItem]:
     """Every object under the prefix ``source`` that is a row: one item per content, as
     :func:`stages.sources.folder.scan_folder` makes of a folder (``exclude``: output prefixes never listed
@@ -219,9 +238,7 @@ def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[S
     items: dict[str, SourceItem] = {}
     scenes = _scenes(names)
     for scene in scenes:
-        why = "a photo scene on a bucket (photo scenes are read from a local folder only; copy it to one)"
-        item = failed_item(scene.rstrip("/") or ".", {"refused": why, "refused_reason": REMOTE_PHOTO_SCENE}, "photos")
-        item.spec["root"] = str(root)
+        item = _scene_item(fs, root, usable, folders, scene)
         items.setdefault(item.asset_id, item)
     return collect(found, census, lambda rel: _item(fs, root, usable, folders, rel), str(root), items, scenes)
 

@@ -60,7 +60,7 @@ def _scene_files(folder: Path, root: str, follow: bool) -> list[Path]:
     return out
 
 
-def photo_item(root: Path, scene: Path, follow_symlinks: bool = False) -> SourceItem:
+def photo_item(root: Path, scene: Path, follow_symlinks: bool = False, refs: Refs | None = None) -> SourceItem:
     """One asset of real multi-view photos (the food domain).
 
     A scene folder holds ``images/*``, optionally ``masks/*`` (same file
@@ -70,10 +70,10 @@ def photo_item(root: Path, scene: Path, follow_symlinks: bool = False) -> Source
     it the ``sfm`` stage recovers the cameras), optionally ``prompt.txt``
     (the object's class, the segmenter's text prompt) and the ground truth as
     ``mesh.<obj|ply|stl|off|glb|gltf>``. Files that resolve outside the source
-    root are left out.
+    root are left out. ``refs`` resolves the mesh's sidecars (default: in the folder ``root``).
     """
     real_root = os.path.realpath(root)
-    refs = Refs(real_root, follow_symlinks)
+    refs = refs if refs is not None else Refs(real_root, follow_symlinks)
     rel = scene.relative_to(root).as_posix()
     try:
         images = _scene_files(scene / "images", real_root, follow_symlinks)
