@@ -69,3 +69,41 @@ def test_default_workers_follow_the_cpus_the_process_may_use():
     code = "from pipeline.config import _default_workers; print(_default_workers())"
     out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["1"], out
+
+
+def test_a_worker_that_dies_between_tasks_costs_no_asset(probe_preset, tmp_path, monkeypatch):
+    """A worker gone before the driver hands it its next task (killed from outside, or a library's own
+    thread crashing after the result was sent) gives the task back unstarted: it runs on a new worker,
+    with no ``worker_crashed`` row and no attempt charged. Before, the broken pipe ended the whole run
+    with exit code 1 and no message (click swallows EPIPE)."""
+    spawn, killed = local.ProcessPool._spawn, []
+
+    def spawn_one_dead(self):
+        w = spawn(self)
+        if not killed:  # the first worker dies before its first task, as if right after a result
+            w.proc.kill()
+            w.proc.join(10)
+            killed.append(w.proc.exitcode)
+        return w
+
+    monkeypatch.setattr(local.ProcessPool, "_spawn", spawn_one_dead)
+    r = runner(probe_preset(count=4, probe="views = 0"), tmp_path / "out", workers=2)
+    r.run(["ingest", "probe"])
+    assert killed == [-9]
+    for stage in ("ingest", "probe"):
+        rows = list(r.current_rows(stage).values())
+        assert len(rows) == 4 and all(row["status"] == "ok" and row["attempts"] == 1 for row in rows), rows
+
+
+def test_workers_that_always_die_before_a_task_stop_the_run_with_a_message(probe_preset, tmp_path, monkeypatch):
+    spawn = local.ProcessPool._spawn
+
+    def spawn_dead(self):
+        w = spawn(self)
+        w.proc.kill()
+        w.proc.join(10)
+        return w
+
+    monkeypatch.setattr(local.ProcessPool, "_spawn", spawn_dead)
+    with pytest.raises(RuntimeError, match="died before taking a task"):
+        runner(probe_preset(count=2), tmp_path / "out", workers=1).run(["ingest"])

@@ -156,6 +156,8 @@ class _Worker:
         self.conn.close()
 
 
+#: Workers a slot may lose in a row before they take a task, before the pool gives up (``ProcessPool._give``).
+LOST_HANDOFFS = 3
 #: Prefix of a pool's folder of worker stderr logs in the temp folder (then the owner's pid).
 WORKER_DIR_PREFIX = "volsurf-workers-"
 
@@ -200,6 +202,7 @@ class ProcessPool:
         self.log_dir = Path(tempfile.mkdtemp(prefix=f"{WORKER_DIR_PREFIX}{os.getpid()}-"))
         self.workers: list[_Worker] = []
         self._spawned = 0
+        self._lost = 0  # workers in a row that died before taking a task (``_give``)
         self.slots, self.slots_limited_by = self.n, "workers"  # tasks at a time (the runner reports it)
 
     def _spawn(self) -> _Worker:
@@ -221,6 +224,29 @@ class ProcessPool:
             warnings=add_warnings(None, stderr_warning(tail)),
         )
 
+    def _give(self, w: _Worker, pending: list) -> None:
+        """Send ``w`` the next pending task. A worker that died after its last result (a crash in a
+        library's own thread, an outside kill) cannot take it: the task goes back unstarted and uncharged,
+        and the worker is replaced (a broken pipe here would otherwise end the run, silently, in click)."""
+        task = pending.pop()
+        try:
+            if not w.proc.is_alive():  # dead before it could read the task: it never started it
+                raise BrokenPipeError(f"worker {w.proc.pid} exited ({w.proc.exitcode}) before its next task")
+            w.assign(task)
+            self._lost = 0
+        except (BrokenPipeError, ConnectionError, EOFError, OSError) as exc:
+            w.task = None
+            pending.append(task)
+            w.kill()
+            self.workers.remove(w)
+            self._lost += 1
+            if self._lost > LOST_HANDOFFS * self.n:  # every new worker dies at once: say so, do not spin
+                tail = _tail(w.stderr, 0)
+                raise RuntimeError(
+                    f"{self._lost} pool workers in a row died before taking a task ({exc})"
+                    + (f"; last stderr:\n{tail}" if tail else "")
+                ) from exc
+
     def run(self, tasks):
         pending = list(tasks)[::-1]
         self.slots = min(self.n, max(1, len(pending)))
@@ -230,9 +256,8 @@ class ProcessPool:
             while pending or any(w.task is not None for w in self.workers):
                 while len(self.workers) < min(self.n, len(pending) + sum(w.task is not None for w in self.workers)):
                     self.workers.append(self._spawn())
-                for w in self.workers:
-                    if w.task is None and pending:
-                        w.assign(pending.pop())
+                for w in [w for w in self.workers if w.task is None and pending]:
+                    self._give(w, pending)
                 busy = [w for w in self.workers if w.task is not None]
                 ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=POLL_S)
                 now = time.monotonic()
@@ -272,7 +297,7 @@ class ProcessPool:
                         w.kill()
                         self.workers.remove(w)
                     elif outcome is not None and pending:
-                        w.assign(pending.pop())  # the worker starts its next asset while the driver files this one
+                        self._give(w, pending)  # the worker starts its next asset while the driver files this one
                     if outcome is not None:
                         yield outcome
         finally:
