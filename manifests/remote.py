@@ -20,9 +20,12 @@ options as JSON.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import tempfile
 import types
+import uuid
 from pathlib import Path
 
 #: URL schemes an output root may have: fsspec protocol -> (the module it needs, the install line).
@@ -34,6 +37,13 @@ SCHEMES = {
 OPTIONS_ENV = "VOLSURF_STORAGE_OPTIONS"
 #: Bytes an artifact pack is read in from a bucket (one request per block; a member is one range).
 READ_BLOCK = 1 << 20
+#: The folder, in a machine's temp folder, where packs bound for a bucket are written before their upload.
+STAGING_DIR = "volsurf-staging"
+#: What to check when a process cannot write a bucket: the store's own credential and endpoint settings.
+CREDENTIALS_FIX = (
+    "check the bucket exists and the credentials (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL_S3 "
+    "for an S3-compatible server; GOOGLE_APPLICATION_CREDENTIALS for gs://) can write it"
+)
 
 _filesystems: dict = {}  # (pid, protocol) -> fsspec file system
 
@@ -232,6 +242,12 @@ class ObjectPath:
                 raise
 
 
+def is_url(text: str) -> bool:
+    """Whether ``text`` names an object-store location (``s3://...``, ``gs://...``), not a local path."""
+    proto = _protocol(str(text))
+    return proto is not None and proto != "file"
+
+
 def is_remote(path) -> bool:
     """Whether ``path`` lies on an object store."""
     return isinstance(path, ObjectPath)
@@ -299,6 +315,34 @@ def upload(local: Path, dest: ObjectPath) -> None:
     """Copy the local file ``local`` to the object ``dest`` (one object, seen whole or not at all: S3's
     multipart upload is visible only once completed)."""
     dest.fs.put_file(str(local), dest.path)
+
+
+def staging(root, stage: str) -> Path:
+    """This machine's folder for the packs of ``stage`` on their way to the bucket output ``root`` (a
+    domain root): ``$TMPDIR/volsurf-staging/<hash of root>/<stage>``, one per output and stage, so the
+    temporaries a killed writer left there are swept by the next writer on this machine."""
+    tag = hashlib.sha256(str(root).encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / STAGING_DIR / tag / stage
+
+
+def probe(root) -> None:
+    """Prove the prefix ``root`` writable, readable and clean-able from this process: one probe object
+    (a unique name) written, read back and deleted with this process's credentials and endpoint.
+
+    Raises
+    ------
+    Exception
+      Whatever the store raised (a missing credential is botocore's own error, not an ``OSError``), or
+      ``OSError`` when the object read back is not what was written.
+    """
+    name = root / f".probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    token = uuid.uuid4().hex.encode()
+    name.write_bytes(token)
+    try:
+        if name.read_bytes() != token:
+            raise OSError(f"{name}: the probe object read back differs from what was written")
+    finally:
+        name.unlink(missing_ok=True)
 
 
 def open_pack(path: ObjectPath):

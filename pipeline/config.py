@@ -271,15 +271,12 @@ def build_config(config_type: type, values: dict, where: str):
 
 
 def _check_bucket(root) -> None:
-    """Prove the prefix ``root`` on a bucket writable: one probe object written and removed."""
-    probe = root / f".write-probe-{os.getpid()}"
+    """Prove the prefix ``root`` on a bucket writable: one probe object written, read and removed."""
     try:
-        probe.write_bytes(b"")
-        probe.unlink(missing_ok=True)
+        remote.probe(root)
     except Exception as exc:  # noqa: BLE001 - a missing credential is botocore's own error, not an OSError
         raise ConfigError(
-            f"--out: cannot write {root} ({type(exc).__name__}: {exc}); check the bucket exists and the credentials "
-            "(AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL_S3 for an S3-compatible server) can write it"
+            f"--out: cannot write {root} ({type(exc).__name__}: {exc}); {remote.CREDENTIALS_FIX}"
         ) from None
 
 

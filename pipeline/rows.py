@@ -24,17 +24,20 @@ log = logging.getLogger("volsurf")
 class RowWriter:
     """Rows of finished assets (reads the runner's dataset layout and options)."""
 
-    def _place(self, stage: str, item: Item, tmp: Path, outcome: Outcome) -> None:
+    def _place(self, stage: str, item: Item, tmp: Path | None, outcome: Outcome) -> None:
         """Move a finished asset's artifacts into place (or clear stale ones): its folder, or its pack
         (``tmp`` a pack when the task wrote one). The asset's old artifacts, in either layout, are moved
-        aside before the new ones are renamed in, so one layout is there at a time."""
+        aside before the new ones are renamed in, so one layout is there at a time. ``tmp`` None: the worker
+        uploaded its pack to the bucket itself (``Task.dest``), and an ok pack has nothing to place."""
         final = self.asset_dir(stage, item.asset_id)
         pack = store.pack_path(final)
         if remote.is_remote(final):  # a bucket: the pack replaced whole by one upload (packed layout only)
             if outcome.status == STATUS_OK and outcome.artifacts:
-                store.upload(tmp, pack)
+                if tmp is not None:
+                    store.upload(tmp, pack)
             else:
-                store.remove(tmp)
+                if tmp is not None:
+                    store.remove(tmp)
                 store.remove(pack)
             return
         if outcome.status == STATUS_OK and outcome.artifacts:

@@ -14,11 +14,9 @@ flight. The folder layout and what "done" means are the dataset's.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import signal
 import sys
-import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -84,11 +82,6 @@ class Runner(RunRecord, RowWriter, Dataset):
                 f"--out {self.root}: on object storage an asset's artifacts are one pack per stage (a bucket has "
                 "no rename to publish a folder of files with): --set artifacts.layout=packed"
             )
-        if remote.is_remote(self.root) and getattr(EXECUTORS.get(self.domain.runner.executor), "checks_nodes", False):
-            raise ConfigError(  # the driver uploads each pack from its own disk: a cluster's workers write elsewhere
-                f"--out {self.root}: runner.executor={self.domain.runner.executor} cannot write to object storage "
-                "yet (issue 26 item 3): run with --set runner.executor=process, or --out a shared folder"
-            )
 
     def staging(self, stage: str) -> Path:
         """Where a stage's workers write an asset's pack before it is placed: beside the artifacts on a local
@@ -96,8 +89,14 @@ class Runner(RunRecord, RowWriter, Dataset):
         folder per output and stage, so the next run sweeps a killed writer's temporaries."""
         if not remote.is_remote(self.root):
             return self.artifact_root(stage)
-        tag = hashlib.sha256(str(self.root).encode()).hexdigest()[:16]
-        return Path(tempfile.gettempdir()) / "volsurf-staging" / tag / stage
+        return remote.staging(self.root, stage)
+
+    def workers_upload(self) -> bool:
+        """Whether this run's workers upload their packs to the bucket themselves (a bucket output on an
+        executor whose workers run elsewhere: Ray), so the driver's staging folder holds no pack."""
+        workers = self.domain.runner.workers if self.opts.workers is None else self.opts.workers
+        factory = EXECUTORS.get(self.domain.runner.executor)
+        return remote.is_remote(self.root) and workers != 0 and getattr(factory, "uploads", False)
 
     def inputs(self, stage: str) -> list[Item]:
         """The dataset's inputs of ``stage``, restricted by ``--only``, ``--shard`` and ``--limit``
@@ -118,9 +117,14 @@ class Runner(RunRecord, RowWriter, Dataset):
     # -------------------------------------------------------------- stages
     def plan(self, stage: str) -> Plan:
         """Sweep what a crashed run left behind and pick the inputs that are not done."""
-        art_root = self.staging(stage)
-        art_root.mkdir(parents=True, exist_ok=True)
-        folders = [art_root, self.manifest_dir(stage)] + [self.table_dir(t) for t in self.by_name[stage].tables or {}]
+        art_root, uploads = self.staging(stage), self.workers_upload()
+        if not uploads:  # else each worker writes in its own node's staging folder and sweeps it (ray_worker)
+            art_root.mkdir(parents=True, exist_ok=True)
+        folders = (
+            ([] if uploads else [art_root])
+            + [self.manifest_dir(stage)]
+            + [self.table_dir(t) for t in self.by_name[stage].tables or {}]
+        )
         for folder in folders:  # a killed run may leave a part in any of the stage's manifests
             for removed in mio.sweep_orphans(folder):
                 log.info("removed leftover of a crashed run: %s", removed)
@@ -143,13 +147,18 @@ class Runner(RunRecord, RowWriter, Dataset):
         ref, cfg = stage_ref(self.by_name[stage]), self.cfg(stage)
         layout = self.domain.artifacts.layout
         suffix = store.PACK_SUFFIX if layout == "packed" else ""
-        tmps = [art_root / mio.tmp_name(item.asset_id + suffix) for item in todo]
+        # workers that upload themselves write where they run (Task.dest): the driver names no temporary
+        tmps = [None if uploads else art_root / mio.tmp_name(item.asset_id + suffix) for item in todo]
         tasks = [
-            Task(n, ref, item.inp, cfg, item.seed, str(tmp), layout, item.key)
+            Task(n, ref, item.inp, cfg, item.seed, str(tmp or ""), layout, item.key, self._dest(stage, item, uploads))
             for n, (item, tmp) in enumerate(zip(todo, tmps, strict=False))
         ]
         log.info("stage %s: %d inputs, %d done, %d to run", stage, len(items), len(items) - len(todo), len(todo))
         return Plan(stage, len(items), todo, tasks, tmps)
+
+    def _dest(self, stage: str, item: Item, uploads: bool) -> str:
+        """The object a worker that uploads its pack itself writes it to ('' when the driver places it)."""
+        return str(store.pack_path(self.asset_dir(stage, item.asset_id))) if uploads else ""
 
     def preflight(self, stage: str, plan: Plan) -> tuple[Plan, Unavailable | None]:
         """Check the environment once, before any asset (only when an asset to do
@@ -256,14 +265,14 @@ class Runner(RunRecord, RowWriter, Dataset):
             for outcome in executor.run(plan.tasks):
                 item, tmp = plan.todo[outcome.task_id], plan.tmps[outcome.task_id]
                 if outcome.reason in OUTPUT_REASONS:  # the worker could not write: stop, charge nothing
-                    store.remove(tmp)
+                    _remove(tmp)
                     exc = OSError(OUTPUT_REASONS[outcome.reason], outcome.error, str(tmp))
                     raise self._full(stage, exc, plan, res)
                 SIGTERM_STATE["filing"] = True  # a SIGTERM now waits until the placed asset's row is buffered
                 try:
                     self._place(stage, item, tmp, outcome)
                 except OSError as exc:
-                    store.remove(tmp)
+                    _remove(tmp)
                     if is_output_fault(exc, self.root):
                         raise self._full(stage, exc, plan, res) from None
                     outcome = Outcome(outcome.task_id, STATUS_FAILED, "artifact_write", f"{type(exc).__name__}: {exc}")
@@ -304,7 +313,7 @@ class Runner(RunRecord, RowWriter, Dataset):
                 self._safe_flush(stage, buffer, extra, plan, res)
             finally:
                 for tmp in plan.tmps:
-                    store.remove(tmp)
+                    _remove(tmp)
             if bar is not None:
                 progress.stop(bar)
 
@@ -435,3 +444,9 @@ class Runner(RunRecord, RowWriter, Dataset):
                 if previous is not None:
                     signal.signal(signal.SIGTERM, previous)
         return self.results
+
+
+def _remove(tmp) -> None:
+    """Remove a task's temporary artifacts (None: the worker wrote them on its own machine and removed them)."""
+    if tmp is not None:
+        store.remove(tmp)

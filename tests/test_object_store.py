@@ -239,10 +239,6 @@ def test_out_errors_name_the_fix(bucket, tmp_path):  # noqa: F811
     for cmd in (["card"], ["export", "--format", "hf"]):  # not built yet: said, never a traceback
         res = cli.invoke(app, [*cmd, "--domain", "primitives", "--out", bucket])
         assert res.exit_code == 2 and "not built yet" in _said(res), cmd
-    res = cli.invoke(
-        app, ["ingest", "--domain", "primitives", "--out", bucket, "--executor", "ray", *_sets(PRIMITIVES[1:2])]
-    )
-    assert res.exit_code == 2 and "runner.executor=process" in _said(res)  # item 3 is not built yet
     res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", "s3://no-such-bucket-here/x"])
     assert res.exit_code == 2 and "no-such-bucket-here" in _said(res)
     try:

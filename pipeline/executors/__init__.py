@@ -97,4 +97,5 @@ def _ray(workers: int | None, runner_cfg):
 
 
 _ray.checks_nodes = True  # runs each stage's preflight on every node, not in the driver
+_ray.uploads = True  # on a bucket output its workers upload their packs themselves (Task.dest)
 register_executor("ray", _ray)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import errno
 import os
 import re
@@ -43,6 +44,11 @@ class Task:
     #: default); a task built by hand writes a folder.
     layout: str = "files"
     key: str = ""
+    #: The object (``s3://...``) the worker uploads its finished pack to itself, then removes ``out_dir``:
+    #: set by the runner on a bucket output when the executor's workers run on other machines (Ray,
+    #: ``uploads``), so no pack passes through the driver's disk; ``out_dir`` is then empty and the
+    #: worker picks its own (:func:`on_node`). Empty: the runner places ``out_dir``.
+    dest: str = ""
 
 
 @dataclass
@@ -93,10 +99,35 @@ _OUTPUT_ERRNOS = {errno.ENOSPC: OUTPUT_FULL, errno.EDQUOT: OUTPUT_FULL, errno.ER
 _DENIED_ERRNOS = {errno.EACCES: OUTPUT_DENIED, errno.EPERM: OUTPUT_DENIED}
 
 
+#: Staging folders this worker process has swept of killed writers' temporaries (once a process each).
+_SWEPT: set = set()
+
+
+def on_node(task: Task) -> Task:
+    """``task`` writing into this machine's own staging folder when it uploads its pack itself and has no
+    ``out_dir`` (``task.dest``, a bucket output on Ray): ``$TMPDIR/volsurf-staging/<hash of the output>/
+    <stage>/`` of this worker (:func:`manifests.remote.staging`), under a temporary name this process
+    owns, so what a killed worker left there is swept by the next worker on the machine (the folder is
+    swept once per process). Other tasks unchanged."""
+    if not task.dest or task.out_dir:
+        return task
+    from manifests import io as mio
+    from manifests import remote
+
+    dest = remote.ObjectPath(task.dest)  # <domain root>/artifacts/<stage>/<asset_id>.zip
+    folder = remote.staging(dest.parent.parent.parent, dest.parent.name)
+    folder.mkdir(parents=True, exist_ok=True)
+    if folder not in _SWEPT:
+        mio.sweep_orphans(folder)
+        _SWEPT.add(folder)
+    return dataclasses.replace(task, out_dir=str(folder / mio.tmp_name(dest.name)))
+
+
 def execute(task: Task) -> Outcome:
     """Run one task here and now; never raises for a stage's own error."""
     from pipeline.registry import resolve_ref
 
+    task = on_node(task)
     _reset_peak_rss()
     t0 = time.perf_counter()
     out = Outcome(task_id=task.task_id, status="ok")
@@ -143,12 +174,32 @@ def execute(task: Task) -> Outcome:
         out.status, out.reason, out.error = "failed", "exception", f"{type(exc).__name__}: {exc}\n{tb[-STDERR_TAIL:]}"
     finally:
         caught.__exit__(None, None, None)
+    if task.dest:
+        _upload_pack(task, out)
     # a stage's own ``warnings`` column (ingest's) joins the common column, with what it warned
     own = out.columns.pop("warnings", None) or []
     out.warnings = add_warnings(list(own), [f"{w.category.__name__}: {w.message}" for w in seen])
     out.duration_s = time.perf_counter() - t0
     out.peak_rss_mb = _peak_rss_mb()
     return out
+
+
+def _upload_pack(task: Task, out: Outcome) -> None:
+    """Publish an ok task's pack at ``task.dest`` (one upload: the old pack replaced whole, as the driver
+    does for the process pool), then remove the local pack whatever happened. The row the driver writes
+    afterwards is the commit (docs/storage.md, "Object storage"). A failed upload fails the asset
+    (``artifact_write``), as it does when the driver uploads."""
+    from manifests import remote, store
+
+    local = Path(task.out_dir)
+    try:
+        if out.status == "ok" and out.artifacts:
+            remote.upload(local, remote.ObjectPath(task.dest))
+    except Exception as exc:  # noqa: BLE001 - the store's own errors (botocore's) are not all OSErrors
+        out.status, out.reason, out.columns, out.artifacts, out.tables = "failed", "artifact_write", {}, [], {}
+        out.error = f"upload to {task.dest} failed ({type(exc).__name__}: {exc}); {remote.CREDENTIALS_FIX}"
+    finally:
+        store.remove(local)
 
 
 def write_pack(pack: Path, writers: dict, key: str) -> None:
@@ -270,7 +321,10 @@ class Executor(Protocol):
     ``run`` yields one :class:`Outcome` per task in completion order and never raises for a stage's own
     error; ``close`` stops everything it started. An engine that runs work on other machines also sets
     ``checks_nodes = True`` on its factory and implements ``preflight(stage, cfg, folder) -> dict`` (the
-    runner then leaves the dependency and preflight checks to it: each node runs them).
+    runner then leaves the dependency and preflight checks to it: each node runs them). One whose workers
+    cannot write where the driver reads sets ``uploads = True``: on a bucket output the runner then gives
+    each task its pack's object (``Task.dest``), and the worker writes the pack on its own disk and uploads
+    it (``execute`` does, from wherever ``out_dir`` points).
     """
 
     def run(self, tasks: Iterable[Task]) -> Iterator[Outcome]: ...

@@ -20,9 +20,13 @@ runs are the runner's (``runner.max_attempts``).
 
 The driver stays the only writer of manifests and the only judge of what
 is done: workers write artifacts into the temporary folder the runner
-names, on the shared output folder, and return rows. Before a stage runs,
+names, on the shared output folder, and return rows. On a bucket output
+(``--out s3://...``) there is no shared folder: each worker writes its
+pack in its own node's temp folder and uploads it itself (``Task.dest``),
+the driver then writes the row, which commits it. Before a stage runs,
 every node runs the stage's preflight and checks that it sees the output
-folder at the same path (:class:`ClusterError`, exit code 2, otherwise).
+folder at the same path, or on a bucket that it can write, read and
+delete a probe object there (:class:`ClusterError`, exit code 2, otherwise).
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from pipeline.executors.ray_slots import RaySlots
 from pipeline.executors.ray_worker import (
     _WARMED,
     ACTOR_START_S,
+    BUCKET_FIX,
     POLL_S,
     QUEUED_PER_SLOT,
     SHARED_FIX,
@@ -126,25 +131,33 @@ class RayExecutor(RaySlots):
         self.stage_ref, self.stage_cfg, self.stage_name = stage_ref(stage), cfg, stage.name
         self.accelerated = bool(stage.accelerated and stage.accelerated(cfg))
         self._check_fits(self.accelerated)
-        folder = Path(folder).resolve()
-        folder.mkdir(parents=True, exist_ok=True)
-        from manifests.io import tmp_name
+        from manifests import remote
 
-        token_path = folder / tmp_name("shared-check")
-        token = uuid.uuid4().hex
-        token_path.write_text(token)
-        self.token = (str(token_path), token)
+        if remote.is_remote(folder):  # no shared folder: every node proves it can write the bucket itself
+            self.token = (str(folder), "")
+        else:
+            folder = Path(folder).resolve()
+            folder.mkdir(parents=True, exist_ok=True)
+            from manifests.io import tmp_name
+
+            token_path = folder / tmp_name("shared-check")
+            token = uuid.uuid4().hex
+            token_path.write_text(token)
+            self.token = (str(token_path), token)
         try:
             if self.accelerated:
                 facts = self._start_actors()
             else:
                 facts = self._check_nodes(stage)
         except BaseException:
-            _drop(str(token_path))
+            self._drop_token()
             raise
         bad = [f for f in facts if not f.get("shared")]
+        if bad and remote.is_remote(folder):
+            nodes = "; ".join(f"{_node_name(f)}: {f.get('bucket_error', '?')}" for f in bad)
+            raise ClusterError(f"Ray node(s) cannot write the bucket prefix {folder} ({nodes}): {BUCKET_FIX}")
         if bad:
-            hosts = ", ".join(sorted({f.get("host", "?") for f in bad}))
+            hosts = ", ".join(sorted({_node_name(f) for f in bad}))
             raise ClusterError(f"Ray node(s) {hosts} cannot see the output folder {folder}: {SHARED_FIX}")
         missing = [f for f in facts if f.get("unavailable")]
         if missing:
@@ -238,13 +251,13 @@ class RayExecutor(RaySlots):
         elif isinstance(exc, ex.RayTaskError):
             reason, error = "exception", str(exc)[-STDERR_TAIL:]
         else:  # WorkerCrashedError, ActorDiedError, NodeDiedError, ObjectLostError...
-            fatal = _fatal(_tail(task.out_dir + ".stderr"))
+            fatal = _fatal(_tail(_stderr_of(task)))
             why = fatal or f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
             reason, error = "worker_crashed", f"Ray worker process died ({why})"
         return self._failed(task, reason, error, started)
 
     def _failed(self, task: Task, reason: str, error: str, started: float) -> Outcome:
-        tail = _tail(task.out_dir + ".stderr")
+        tail = _tail(_stderr_of(task))
         if tail:
             error = f"{error}\nstderr tail:\n{tail}"
         return Outcome(
@@ -256,7 +269,7 @@ class RayExecutor(RaySlots):
             out = self.ray.get(ref)
         except self.ray.exceptions.RayError as exc:
             out = self._failure(task, exc, started)
-        _drop(task.out_dir + ".stderr")
+        _drop(_stderr_of(task))
         return out
 
     # --------------------------------------------------------------- running
@@ -308,7 +321,7 @@ class RayExecutor(RaySlots):
                     ray.cancel(ref, force=True)
                     del inflight[ref]
                     out = self._failed(t, "timeout", f"no result after runner.timeout_s={self.timeout_s:g} s", started)
-                    _drop(t.out_dir + ".stderr")
+                    _drop(_stderr_of(t))
                     yield out
         if self._memory_limit is not None:
             self._say_memory()
@@ -376,7 +389,7 @@ class RayExecutor(RaySlots):
                     out = self._failure(t, exc, started)
                     if isinstance(exc, ray.exceptions.RayActorError):
                         self._replace(a, pending, head_done=True)
-                _drop(t.out_dir + ".stderr")
+                _drop(_stderr_of(t))
                 yield out
             now = time.monotonic()
             for a in list(self.actors):
@@ -384,7 +397,7 @@ class RayExecutor(RaySlots):
                     t, _ = a.queue[0]
                     why = f"no result after runner.timeout_s={self.timeout_s:g} s"
                     out = self._failed(t, "timeout", why, a.started)
-                    _drop(t.out_dir + ".stderr")
+                    _drop(_stderr_of(t))
                     self._replace(a, pending, head_done=False)
                     yield out
 
@@ -423,6 +436,23 @@ class RayExecutor(RaySlots):
                 except Exception:  # noqa: BLE001
                     pass
             self.actors = []
-        if self.token is not None:
+        self._drop_token()
+
+    def _drop_token(self) -> None:
+        """Remove the shared-folder token file (a bucket check writes none: each node removes its probe)."""
+        if self.token is not None and self.token[1]:
             _drop(self.token[0])
-            self.token = None
+        self.token = None
+
+
+def _stderr_of(task: Task) -> str:
+    """Where a task's worker sends its stderr, for the driver to read the tail of a crash: beside its
+    artifacts on the shared folder; '' for a task that uploads its pack (``Task.dest``), whose stderr
+    file lies on its own node (its tail is in the row's warnings; a crash's stays in Ray's worker log)."""
+    return "" if task.dest else task.out_dir + ".stderr"
+
+
+def _node_name(facts: dict) -> str:
+    """A node as the errors name it: its host and the head of Ray's node id (one host may run several)."""
+    node = str(facts.get("node_id") or "")[:12]
+    return f"{facts.get('host', '?')} (node {node})" if node else str(facts.get("host", "?"))

@@ -21,6 +21,7 @@ from pipeline.executors.base import (
     Task,
     add_warnings,
     execute,
+    on_node,
     preload,
     share_threads,
     stderr_warning,
@@ -39,6 +40,13 @@ INSTALL_HINT = "pip install 'volsurf[ray]' (or pip install ray)"
 SHARED_FIX = (
     "every Ray node must see the output folder at the same path: put OUT on a shared filesystem (NFS, Lustre, "
     "CephFS...) mounted at the same mount point on every node, or run on one machine"
+)
+#: How a node gets the bucket's credentials and endpoint: its own environment (or ~/.aws), not the driver's.
+BUCKET_FIX = (
+    "each Ray node writes its packs to the bucket with its own credentials and endpoint: set them in every "
+    "node's environment before `ray start` (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_DEFAULT_REGION, "
+    "AWS_ENDPOINT_URL_S3 for an S3-compatible server; GOOGLE_APPLICATION_CREDENTIALS for gs://), or in the "
+    "job's runtime_env env_vars, or ~/.aws on that node; and the node must reach the endpoint"
 )
 
 
@@ -149,9 +157,11 @@ def _vm_data_bytes() -> int:
 
 
 def run_one(task: Task, memory_mb: int) -> Outcome:
-    """Run one task in this (reused) worker: stderr to ``<out_dir>.stderr`` on
-    the shared folder, a soft data limit ``memory_mb`` above what the worker
-    already holds, both undone afterwards."""
+    """Run one task in this (reused) worker: stderr to ``<out_dir>.stderr`` (on
+    the shared folder; on this node's staging folder for a task that uploads
+    its pack, :func:`on_node`), a soft data limit ``memory_mb`` above what the
+    worker already holds, both undone afterwards."""
+    task = on_node(task)
     stderr_path = task.out_dir + ".stderr"
     saved = os.dup(2)
     fd = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
@@ -177,18 +187,31 @@ def run_one(task: Task, memory_mb: int) -> Outcome:
         os.close(saved)
     # what the task wrote to stderr lands in the row's warnings for every status, as on the process pool
     out.warnings = add_warnings(out.warnings, stderr_warning(_tail(stderr_path)))
+    if task.dest:  # the driver cannot read this node's disk: the tail is in the row already
+        _drop(stderr_path)
     return out
 
 
 def node_check(stage_ref: str, cfg, token_path: str, token: str, run_preflight: bool) -> dict:
-    """On one node: the GPU mapping, the shared-folder check and the stage's preflight."""
+    """On one node: the GPU mapping, the output check and the stage's preflight. The output check reads
+    the token file the driver wrote at ``token_path`` on the shared folder; when ``token_path`` is a bucket
+    prefix (``s3://...``) this node writes, reads and deletes a probe object there with its own
+    credentials instead (``bucket_error`` says why it could not)."""
+    from manifests import remote
     from pipeline.registry import resolve_ref
 
     facts = _map_gpu()
-    try:
-        facts["shared"] = Path(token_path).read_text() == token
-    except OSError:
-        facts["shared"] = False
+    if remote.is_url(token_path):
+        try:
+            remote.probe(remote.ObjectPath(token_path))
+            facts["shared"] = True
+        except Exception as exc:  # noqa: BLE001 - the store's own errors, reported to the driver
+            facts["shared"], facts["bucket_error"] = False, f"{type(exc).__name__}: {exc}"[:STDERR_TAIL]
+    else:
+        try:
+            facts["shared"] = Path(token_path).read_text() == token
+        except OSError:
+            facts["shared"] = False
     stage = resolve_ref(stage_ref)
     if run_preflight and facts["shared"]:
         from stages.base import require
@@ -246,7 +269,9 @@ _WARMED: dict[tuple[str, str], int] = {}
 
 
 def _tail(path: str) -> str:
-    """The end of a task's stderr, without faulthandler's list of extension modules."""
+    """The end of a task's stderr, without faulthandler's list of extension modules ('' for no path)."""
+    if not path:
+        return ""
     try:
         with open(path, "rb") as fh:
             text = fh.read().decode("utf-8", "replace")
@@ -273,6 +298,8 @@ def _fatal(tail: str) -> str | None:
 
 
 def _drop(path: str) -> None:
+    if not path:
+        return
     try:
         os.unlink(path)
     except OSError:
