@@ -10,6 +10,8 @@ driver's temp folder fails the run; the rows and packs are those of a local proc
 from __future__ import annotations
 
 import os
+import socket
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from manifests import io as mio  # noqa: E402
 from manifests import remote  # noqa: E402
 from pipeline.config import load_domain  # noqa: E402
 from pipeline.errors import ClusterError  # noqa: E402
+from pipeline.executors import base  # noqa: E402
 from pipeline.registry import STAGES  # noqa: E402
 from pipeline.runner import Runner, RunOptions  # noqa: E402
 
@@ -127,3 +130,23 @@ def test_a_node_that_cannot_reach_the_bucket_fails_the_preflight(cluster, bucket
     assert f"{bucket}/unreachable/primitives/artifacts/ingest" in said and "127.0.0.1" in said
     assert "AWS_ENDPOINT_URL_S3" in said and "ray start" in said and "runtime_env" in said
     assert not [n for n in objects(f"{bucket}/unreachable") if "/manifests/" in n or "/artifacts/" in n]
+
+
+def test_a_killed_workers_leftover_on_its_node_is_swept_by_the_next_worker(tmp_path, monkeypatch):
+    """A task that uploads its pack writes under this node's staging folder, and the first such task of a
+    worker process sweeps the temporaries of writers that died there (not a live one's)."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # this "node's" TMPDIR
+    root = remote.ObjectPath("s3://bkt/out/primitives")
+    folder = remote.staging(root, "ingest")
+    folder.mkdir(parents=True)
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    left = folder / f"{mio.TMP_PREFIX}{socket.gethostname()}~{gone.pid}~0badc0de~a1.zip"
+    left.write_bytes(b"half a pack")
+    live = folder / mio.tmp_name("a2.zip")  # this process's own: alive
+    live.write_bytes(b"in progress")
+    task = base.Task(0, "stages.ingest:STAGE", None, None, 0, "", "packed", "k", str(root / "artifacts/ingest/a1.zip"))
+    placed = base.on_node(task)
+    assert Path(placed.out_dir).parent == folder and Path(placed.out_dir).name.startswith(mio.TMP_PREFIX)
+    assert placed.out_dir.endswith("~a1.zip") and not left.exists() and live.exists()
+    assert base.on_node(base.Task(0, "x", None, None, 0, "/here", "packed")).out_dir == "/here"  # no dest: as is
