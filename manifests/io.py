@@ -253,6 +253,10 @@ def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
         return True
 
 
+#: The exclusive-create lock, for any writer that must be alone on one object (manifests.publish).
+take_lock = _take_lock
+
+
 def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
     """Under the folder's lock, replace all parts by ``select(merged table)``.
 

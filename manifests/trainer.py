@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from manifests import store
+from manifests import remote, store
 
 TABLE_FILE = "dataset.parquet"
 #: The regression targets in the table (normalized frame, diameter 1).
@@ -66,7 +66,7 @@ def load_sample(root: Path, row: dict, images: bool = False, masks: bool = False
     """
     from PIL import Image
 
-    root = Path(root)
+    root = remote.as_path(root)  # a folder, or a prefix on a bucket
     points = load_array(root / row["points"]).astype(np.float32)
     feats = None
     if row.get("features"):

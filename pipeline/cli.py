@@ -373,12 +373,13 @@ def view_cmd(
         path = rrd or ds.root / "rerun" / f"{full}.rrd"
         info = write_recording(ds, full, path)
         if spawn:
-            spawn_viewer(path)
+            spawn_viewer(Path(info["local"]))
     except USER_ERRORS as exc:
         _fail(str(exc), 2)
+    copy = f"; a copy in {info['local']}" if info["local"] != str(path) else ""
     console.print(
-        f"wrote {path}: {'mesh, ' if info['mesh'] else ''}{info['cameras']} cameras, {info['images']} images, "
-        f"{info['points']} points" + ("" if spawn else f" (open it: rerun {path})"),
+        f"wrote {path}{copy}: {'mesh, ' if info['mesh'] else ''}{info['cameras']} cameras, {info['images']} images, "
+        f"{info['points']} points" + ("" if spawn else f" (open it: rerun {info['local']})"),
         highlight=False,
     )
 

@@ -64,22 +64,30 @@ def _ok(rows: dict, asset_id: str) -> dict | None:
     return r if r is not None and r["status"] == STATUS_OK else None
 
 
-def write_recording(ds, asset_id: str, path: Path) -> dict:
-    """Write the recording of one asset to ``path``; returns what it holds.
+def write_recording(ds, asset_id: str, path) -> dict:
+    """Write the recording of one asset to ``path`` (a file, or an object on a bucket); returns what it holds.
+
+    The dataset is read through its store (packs on a bucket too). An object on a bucket is written to this
+    machine's temp folder first (:func:`manifests.publish.staging`), then uploaded as one object (seen whole
+    or not at all); that local copy is kept (``local``: Rerun's viewer opens files and URLs, not ``s3://``).
 
     Returns
     -------
     info : dict
-      ``asset_id``, ``path``, ``mesh`` (bool), ``cameras``, ``images``, ``points`` (counts).
+      ``asset_id``, ``path``, ``local`` (the local file: ``path`` itself, or the copy of an object),
+      ``mesh`` (bool), ``cameras``, ``images``, ``points`` (counts).
     """
     rr = require_rerun()
+    from manifests import publish, remote
     from stages import artifacts as art
 
     asset_id = resolve_asset(ds, asset_id)
     root = ds.root
     rows = {st.name: ds.current_rows(st.name) for st in ds.stages}
-    info = {"asset_id": asset_id, "path": str(path), "mesh": False, "cameras": 0, "images": 0, "points": 0}
-    path = Path(path)
+    dest = remote.as_path(path)
+    path = publish.staging(root, "rerun") / dest.name if remote.is_remote(dest) else dest
+    info = {"asset_id": asset_id, "path": str(dest), "local": str(path), "mesh": False, "cameras": 0}
+    info.update(images=0, points=0)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=asset_id)
     rec.save(str(path))
@@ -148,6 +156,8 @@ def write_recording(ds, asset_id: str, path: Path) -> dict:
         info["points"] = len(pts)
     rec.flush()
     rec.disconnect()
+    if remote.is_remote(dest):
+        remote.upload(path, dest)
     return info
 
 

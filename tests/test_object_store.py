@@ -236,9 +236,6 @@ def test_out_errors_name_the_fix(bucket, tmp_path):  # noqa: F811
     assert res.exit_code == 2 and "ftp:// is not a supported output" in _said(res) and "s3://" in _said(res)
     res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", bucket, "--set", "artifacts.layout=files"])
     assert res.exit_code == 2 and "artifacts.layout=packed" in _said(res)
-    for cmd in (["card"], ["export", "--format", "hf"]):  # not built yet: said, never a traceback
-        res = cli.invoke(app, [*cmd, "--domain", "primitives", "--out", bucket])
-        assert res.exit_code == 2 and "not built yet" in _said(res), cmd
     res = cli.invoke(
         app, ["ingest", "--domain", "primitives", "--out", bucket, "--executor", "ray", *_sets(PRIMITIVES[1:2])]
     )

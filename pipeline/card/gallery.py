@@ -48,13 +48,14 @@ def _pieces(mesh_path: Path):
     return [(vn, f, mat, normals)]
 
 
-def render_one(mesh_path: Path, out: Path) -> None:
+def render_one(mesh_path, out: Path) -> None:
     """Draw one mesh to a PNG at ``out`` (the render stage's renderer, fixed camera)."""
+    from manifests import remote
     from stages import artifacts as art
     from stages.geometry import cameras
     from stages.render.renderer import Renderer
 
-    pieces = _pieces(Path(mesh_path))
+    pieces = _pieces(remote.as_root(str(mesh_path)))  # a local path, or a pack member on a bucket (s3://…)
     if not pieces:
         return
     w, h = GALLERY_SIZE
@@ -119,7 +120,7 @@ def main(argv=None) -> int:
     jobs = json.loads(Path(argv[0]).read_text())
     for job in jobs:
         try:
-            render_one(Path(job["mesh"]), Path(job["out"]))
+            render_one(job["mesh"], Path(job["out"]))
         except Exception as exc:  # noqa: BLE001 - a mesh that cannot be drawn has no thumbnail; the card says so
             print(f"gallery: {job['mesh']}: {type(exc).__name__}: {exc}", file=sys.stderr)
         print(DONE, flush=True)

@@ -14,7 +14,6 @@ from manifests import io as mio
 from manifests import remote
 from manifests.trainer import load_array
 from pipeline.dataset import Dataset
-from pipeline.errors import ConfigError
 from stages import artifacts as art
 
 
@@ -147,11 +146,13 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
     """Write the card of a dataset's domain folder; returns its folder.
 
     The card is replaced as one unit (:mod:`pipeline.card.swap`): a kill leaves the old card or the new.
+    On a bucket the folder returned is the new version's prefix, which ``card/CURRENT`` names
+    (:func:`_publish_card`).
     """
     from pipeline.card import swap
 
-    if remote.is_remote(ds.root):  # the card is swapped in by renaming its folder: a bucket has no rename
-        raise ConfigError(f"volsurf card on object storage ({ds.root}) is not built yet (issue 26): --out a folder")
+    if remote.is_remote(ds.root):  # a bucket has no rename: the card is published as a version
+        return _publish_card(ds, status_rows, max_assets)
     final = ds.root / "card"
     work = swap.start(final)
     try:
@@ -161,6 +162,27 @@ def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
         raise
     swap.finish(work, final)
     return final
+
+
+def _publish_card(ds: Dataset, status_rows, max_assets: int):
+    """The card of a dataset on a bucket: built in this machine's temp folder from the current version's
+    files (its pictures and QA marks kept, as :func:`pipeline.card.swap.start` keeps them; a ``qa.json``
+    uploaded to ``card/qa.json`` replaces the version's), then published as a new version
+    (:func:`manifests.publish.publish`: ``card/CURRENT`` is the commit, written last)."""
+    from manifests import publish
+    from pipeline.card.qa import QA_FILE
+
+    dest = ds.root / "card"
+    work = publish.staging(ds.root, "card") / mio.tmp_name("card")
+    work.mkdir()
+    try:
+        publish.download(dest, work)
+        if (dest / QA_FILE).is_file():
+            mio.atomic_write_bytes(work / QA_FILE, (dest / QA_FILE).read_bytes())
+        _write_into(ds, work, dest, status_rows, max_assets)
+        return publish.publish(work, dest)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets: int) -> None:

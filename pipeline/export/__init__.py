@@ -8,7 +8,9 @@
   (:mod:`pipeline.export.wds`).
 
 Every format writes ``dataset.parquet`` first; the others are built from it
-and written into a temporary folder that replaces the old one by rename.
+and written into a temporary folder that replaces the old one by rename, or on a bucket
+(``--out s3://…``) is published as a new version that ``export/<format>/CURRENT`` names
+(:mod:`manifests.publish`).
 
 Formats are a registry like the executors' (:data:`FORMATS`, name -> the module that writes it, imported only
 when used): a new format is a module with ``write(ds, table, cfg) -> folder`` and one
@@ -21,8 +23,7 @@ import importlib
 
 import pyarrow as pa
 
-from manifests import remote
-from pipeline.config import ConfigError, ExportConfig
+from pipeline.config import ExportConfig
 from pipeline.dataset import Dataset
 from pipeline.export.table import EXPORT_FILE, QA_METADATA_KEY, SCHEMA, apply_qa, build, export
 
@@ -60,9 +61,4 @@ def export_as(ds: Dataset, table: pa.Table, fmt: str, cfg: ExportConfig) -> str 
         raise ValueError(f"unknown export format {fmt!r}; known: {', '.join(FORMATS)}")
     if FORMATS[fmt] is None:
         return None
-    if remote.is_remote(ds.root):  # a folder swapped in by rename (common.replace_dir): a bucket has none
-        raise ConfigError(
-            f"export --format {fmt} to object storage ({ds.root}) is not built yet (issue 26): export --format "
-            "parquet there, or --out a folder"
-        )
     return str(importlib.import_module(FORMATS[fmt]).write(ds, table, cfg))

@@ -1,4 +1,5 @@
-"""What the export formats share: where they write, the folder swap, which columns, and one sample's payload."""
+"""What the export formats share: where they write, the folder swap (a rename here, a publication on a
+bucket), which columns, and one sample's payload."""
 
 from __future__ import annotations
 
@@ -9,11 +10,41 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests import io as mio
-from manifests import store, trainer
+from manifests import publish, remote, store, trainer
 from manifests.trainer import load_sample
 
 #: The folder under the domain folder that holds every non-parquet export (``export/<format>/``).
 EXPORT_DIR = "export"
+
+
+def start(ds, name: str) -> tuple[Path, object]:
+    """A new local folder to write the export ``name`` into, and where it goes: ``<domain>/export/<name>``.
+
+    On a local output the folder is a temporary one beside it (put in place by :func:`replace_dir`); on a
+    bucket it is in this machine's temp folder (:func:`manifests.publish.staging`), published by
+    :func:`finish`.
+    """
+    final = ds.root / EXPORT_DIR / name
+    if remote.is_remote(final):
+        parent = publish.staging(ds.root, EXPORT_DIR)
+    else:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        parent = final.parent
+    tmp = parent / mio.tmp_name(name)
+    tmp.mkdir(parents=True)
+    return tmp, final
+
+
+def finish(tmp: Path, final):
+    """Put the finished folder ``tmp`` (from :func:`start`) at ``final``; returns where a reader finds it:
+    ``final`` on a local output, the published version's prefix on a bucket (``final/CURRENT`` names it)."""
+    if not remote.is_remote(final):
+        replace_dir(tmp, final)
+        return final
+    try:
+        return publish.publish(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def replace_dir(tmp: Path, final: Path) -> None:
@@ -44,9 +75,10 @@ def scalar_fields(schema: pa.Schema) -> list[pa.Field]:
 
 def payload(root: Path, row: dict) -> dict:
     """One sample: arrays from the table row plus the views' PNG bytes as stored."""
+    root = remote.as_path(root)
     s = load_sample(root, row)
-    s["image_png"] = [store.read_bytes(Path(root) / v["image"]) for v in row["views"]]
-    s["mask_png"] = [store.read_bytes(Path(root) / v["mask"]) for v in row["views"]]
+    s["image_png"] = [store.read_bytes(root / v["image"]) for v in row["views"]]
+    s["mask_png"] = [store.read_bytes(root / v["mask"]) for v in row["views"]]
     return s
 
 
@@ -71,5 +103,5 @@ def feature_dim(root: Path, rows: list[dict]) -> int | None:
     """D of the features, from the first row that has them; None when none has."""
     for r in rows:
         if r.get("features"):
-            return int(trainer.array_shape(Path(root) / r["features"])[1])
+            return int(trainer.array_shape(remote.as_path(root) / r["features"])[1])
     return None

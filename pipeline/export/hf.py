@@ -20,16 +20,15 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from manifests import io as mio
 from pipeline.export.common import (
-    EXPORT_DIR,
     feature_dim,
+    finish,
     payload,
     payload_bytes,
-    replace_dir,
     scalar_fields,
     shard_bytes,
     split_rows,
+    start,
 )
 from stages.base import Unavailable
 
@@ -118,8 +117,9 @@ ds["train"][0]["images"][0]                # PIL image
     )
 
 
-def write(ds, table: pa.Table, cfg) -> Path:
-    """Write ``<domain>/export/hf`` of a :class:`pipeline.dataset.Dataset`; returns the folder."""
+def write(ds, table: pa.Table, cfg):
+    """Write ``<domain>/export/hf`` of a :class:`pipeline.dataset.Dataset`; returns the folder (on a bucket,
+    the published version's prefix: :func:`pipeline.export.common.finish`)."""
     hf = _datasets()
     hf.disable_progress_bars()
     root = ds.root
@@ -127,10 +127,8 @@ def write(ds, table: pa.Table, cfg) -> Path:
     dim = feature_dim(root, [r for rows in by_split.values() for r in rows])
     features = features_of(table.schema, dim)
     names = [f.name for f in scalar_fields(table.schema)]
-    final = root / EXPORT_DIR / FOLDER
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / mio.tmp_name(FOLDER)
-    (tmp / "data").mkdir(parents=True)
+    tmp, final = start(ds, FOLDER)
+    (tmp / "data").mkdir()
     limit = shard_bytes(cfg.shard_mb)
     files: dict[str, list[str]] = {}
     counts: dict[str, int] = {}
@@ -153,5 +151,4 @@ def write(ds, table: pa.Table, cfg) -> Path:
         counts[split] = len(rows)
     nbytes = {s: sum((tmp / f).stat().st_size for f in fs) for s, fs in files.items()}
     (tmp / "README.md").write_text(_card(ds.domain.name, features, counts, files, nbytes))
-    replace_dir(tmp, final)
-    return final
+    return finish(tmp, final)

@@ -28,8 +28,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from manifests import io as mio
-from pipeline.export.common import EXPORT_DIR, payload, replace_dir, scalar_fields, shard_bytes, split_rows
+from pipeline.export.common import finish, payload, scalar_fields, shard_bytes, split_rows, start
 
 FOLDER = "webdataset"
 
@@ -66,14 +65,11 @@ def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
     tar.addfile(info, io.BytesIO(data))
 
 
-def write(ds, table: pa.Table, cfg) -> Path:
-    """Write ``<domain>/export/webdataset``; returns the folder."""
+def write(ds, table: pa.Table, cfg):
+    """Write ``<domain>/export/webdataset``; returns the folder (on a bucket, the published version's prefix)."""
     root = ds.root
     names = [f.name for f in scalar_fields(table.schema)]
-    final = root / EXPORT_DIR / FOLDER
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / mio.tmp_name(FOLDER)
-    tmp.mkdir(parents=True)
+    tmp, final = start(ds, FOLDER)
     limit = shard_bytes(cfg.shard_mb)
     index: dict = {"splits": {}, "shard_mb": cfg.shard_mb}
     for split, rows in split_rows(table).items():
@@ -96,5 +92,4 @@ def write(ds, table: pa.Table, cfg) -> Path:
             tar.close()
         index["splits"][split] = {"samples": len(rows), "shards": shards}
     (tmp / "index.json").write_text(json.dumps(index, indent=1) + "\n")
-    replace_dir(tmp, final)
-    return final
+    return finish(tmp, final)
