@@ -52,9 +52,7 @@ def pair(s3_server, tmp_path_factory):  # noqa: F811
 
 def _command(cmd: list[str], root) -> str:
     out = str(root.parent)
-    t0 = time.monotonic()
     res = cli.invoke(app, [*cmd, "--domain", "primitives", "--out", out])
-    print("TIMING", cmd, out[:5], time.monotonic() - t0)
     assert res.exit_code == 0, (cmd, res.output)
     return res.output
 
@@ -157,6 +155,7 @@ def _card_content(name: str, data: bytes):
     return kind, key, payload
 
 
+@pytest.mark.long  # 25-36 s here (two cards of the bucket, one local; reading the bucket is 600 requests)
 def test_card_on_a_bucket_is_the_local_card(pair):
     """``volsurf card`` on the bucket publishes a version holding the local card's files: the same bytes,
     but for what names the folder and the time (:func:`_card_content`). A second card keeps
@@ -188,11 +187,14 @@ def test_card_on_a_bucket_is_the_local_card(pair):
 
 
 def _entities(path: str) -> dict[str, list]:
-    """{entity path: its chunks' component columns as Python values}, by Rerun's own reader."""
+    """{entity path: its chunks' component columns as Python values}, by Rerun's own reader (the
+    recording's own properties left out: its start time)."""
     from rerun.chunk import RrdReader
 
     out: dict[str, list] = {}
     for ch in RrdReader(path).store().stream():
+        if ch.entity_path.startswith("/__properties"):  # the recording's start time
+            continue
         rb = ch.to_record_batch()
         cols = {n: rb.column(n).to_pylist() for n in rb.schema.names if ":" in n and "RowId" not in n}
         if cols:
