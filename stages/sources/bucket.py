@@ -38,11 +38,6 @@ from stages.sources.sidecars import Refs
 COPY_CHUNK = 1 << 20
 
 
-def is_url(source: str) -> bool:
-    """Whether a ``source`` setting names a URL (``s3://``, ``gs://``, ``file://``)."""
-    return remote.url_protocol(str(source)) is not None
-
-
 def source_root(source: str) -> remote.ObjectPath:
     """The prefix a ``s3://`` / ``gs://`` source names, its file system checked (the install line if missing).
 
@@ -258,7 +253,7 @@ def local_copy(spec: dict, columns: dict | None = None) -> tuple[Path, dict]:
       while it was downloaded.
     """
     root = str(spec.get("root") or "")
-    if not is_url(root) or not spec.get("scanned"):
+    if not remote.is_url(root) or not spec.get("scanned"):
         return Path(root), spec
     try:
         return _download_item(spec, root)
