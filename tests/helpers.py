@@ -120,3 +120,24 @@ RUN_COLUMNS = (
     "seconds_per_view",
     "seconds",
 )
+
+
+def save_tiny_dinov3(folder: Path) -> Path:
+    """A tiny random DINOv3 (2 layers, 48 wide, 64 px) saved with ``save_pretrained`` into ``folder``: the
+    real backend's classes, built here because no weights can be downloaded. Seeded, so reproducible."""
+    import pytest
+
+    torch = pytest.importorskip("torch")
+    transformers = pytest.importorskip("transformers")
+    torch.manual_seed(0)
+    cfg = transformers.DINOv3ViTConfig(
+        hidden_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=96,
+        patch_size=16,
+        image_size=64,
+        num_register_tokens=2,
+    )
+    transformers.DINOv3ViTModel(cfg).save_pretrained(folder)
+    return folder

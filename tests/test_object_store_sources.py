@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pyarrow.dataset as pads
 import pytest
-from helpers import RUN_COLUMNS
+from helpers import RUN_COLUMNS, save_tiny_dinov3
 from object_store import bucket, s3_server  # noqa: F401  (fixtures)
 from test_hostile import obj
 from typer.testing import CliRunner
@@ -183,10 +183,9 @@ def test_a_bucket_source_ingests_like_the_same_local_folder(bucket, tmp_path):  
     }
 
 
-def test_nothing_outside_the_prefix_is_ever_asked_for(bucket, tmp_path, monkeypatch):  # noqa: F811
-    """Every object the scan and the worker download lies under the source prefix; the decoys (beside
-    the prefix, in another bucket) are never requested."""
-    _, url, _ = _world(tmp_path, bucket)
+@pytest.fixture
+def downloads(monkeypatch) -> list[str]:
+    """The keys every bucket download of this test asks for, in order (a spy on ``bucket.download``)."""
     asked = []
     real = sb.download
 
@@ -195,6 +194,14 @@ def test_nothing_outside_the_prefix_is_ever_asked_for(bucket, tmp_path, monkeypa
         return real(fs, key, dest)
 
     monkeypatch.setattr(sb, "download", spy)
+    return asked
+
+
+def test_nothing_outside_the_prefix_is_ever_asked_for(bucket, tmp_path, downloads):  # noqa: F811
+    """Every object the scan and the worker download lies under the source prefix; the decoys (beside
+    the prefix, in another bucket) are never requested."""
+    _, url, _ = _world(tmp_path, bucket)
+    asked = downloads
     items = sb.scan_bucket(url, Census())
     with store.task_scratch():
         for item in items:
@@ -293,20 +300,7 @@ def test_file_url_sources_are_local_folders(tmp_path):
 @pytest.fixture
 def tiny_dinov3_on_the_bucket(bucket, tmp_path):  # noqa: F811
     """A tiny DINOv3 saved with save_pretrained (as test_reconstruct builds it), locally and on the bucket."""
-    torch = pytest.importorskip("torch")
-    transformers = pytest.importorskip("transformers")
-    torch.manual_seed(0)
-    cfg = transformers.DINOv3ViTConfig(
-        hidden_size=48,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=96,
-        patch_size=16,
-        image_size=64,
-        num_register_tokens=2,
-    )
-    local = tmp_path / "dino"
-    transformers.DINOv3ViTModel(cfg).save_pretrained(local)
+    local = save_tiny_dinov3(tmp_path / "dino")
     url = f"{bucket}/models/dino"
     for p in local.iterdir():
         remote.upload(p, remote.ObjectPath(url) / p.name)
@@ -314,7 +308,7 @@ def tiny_dinov3_on_the_bucket(bucket, tmp_path):  # noqa: F811
 
 
 def test_a_model_folder_on_a_bucket_is_downloaded_once_and_loads_as_the_local_one(
-    tiny_dinov3_on_the_bucket, tmp_path, monkeypatch
+    tiny_dinov3_on_the_bucket, tmp_path, monkeypatch, downloads
 ):
     import torch
 
@@ -322,14 +316,7 @@ def test_a_model_folder_on_a_bucket_is_downloaded_once_and_loads_as_the_local_on
 
     local, url = tiny_dinov3_on_the_bucket
     monkeypatch.setenv(checkpoints.MODEL_CACHE_ENV, str(tmp_path / "cache"))
-    asked = []
-    real = sb.download
-
-    def spy(fs, key, dest):
-        asked.append(key)
-        return real(fs, key, dest)
-
-    monkeypatch.setattr(sb, "download", spy)
+    asked = downloads
     m_local, _ = features.load(str(local), "cpu")
     m_remote, _ = features.load(url, "cpu")
     assert m_remote.volsurf_revision == m_local.volsurf_revision == checkpoints.checkpoint_revision(local)

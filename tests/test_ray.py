@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import glob_rows, load_npy, runner, stable
+from helpers import glob_rows, load_npy, runner, save_tiny_dinov3, stable
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'volsurf[ray]' (CI installs it)")
 
@@ -154,20 +154,9 @@ def test_bad_assets_give_the_process_pool_reasons(cluster, probe_preset, tmp_pat
 
 
 def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
-    transformers = pytest.importorskip("transformers")
-    torch = pytest.importorskip("torch")
-    torch.manual_seed(0)
-    cfg = transformers.DINOv3ViTConfig(
-        hidden_size=48,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=96,
-        patch_size=16,
-        image_size=64,
-        num_register_tokens=2,
-    )
-    model = tmp_path_factory.mktemp("tiny-dinov3")
-    transformers.DINOv3ViTModel(cfg).save_pretrained(model)
+    pytest.importorskip("transformers")
+    pytest.importorskip("torch")
+    model = save_tiny_dinov3(tmp_path_factory.mktemp("tiny-dinov3"))
     args = (f"features.model={model}", "features.image_size=64", "runner.ray.actors=1", "features.device=cpu")
     got = {}
     for executor, base in (("process", both["process"][0]), ("ray", both["ray"][0])):

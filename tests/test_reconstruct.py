@@ -9,6 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
+from helpers import save_tiny_dinov3
 
 from pipeline.config import load_domain
 from pipeline.export import SCHEMA
@@ -110,21 +111,7 @@ def test_model_backends_say_how_to_install(backend, tmp_path):
 # ---------------------------------------------------------------- features
 @pytest.fixture(scope="module")
 def tiny_dinov3(tmp_path_factory):
-    from transformers import DINOv3ViTConfig, DINOv3ViTModel
-
-    torch.manual_seed(0)
-    cfg = DINOv3ViTConfig(
-        hidden_size=48,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=96,
-        patch_size=16,
-        image_size=64,
-        num_register_tokens=2,
-    )
-    path = tmp_path_factory.mktemp("tiny-dinov3")
-    DINOv3ViTModel(cfg).save_pretrained(path)
-    return path
+    return save_tiny_dinov3(tmp_path_factory.mktemp("tiny-dinov3"))
 
 
 def test_features_with_a_tiny_dinov3(rendered, tiny_dinov3):

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from helpers import load_npy
+from helpers import load_npy, save_tiny_dinov3
 
 from pipeline import dataset as dataset_mod
 from pipeline import keys
@@ -131,21 +131,9 @@ def test_rescaled_source_gives_the_same_clouds_and_labels(pair):
 
 
 def test_rescaled_source_gives_the_same_features(pair, tmp_path):
-    torch = pytest.importorskip("torch")
+    pytest.importorskip("torch")
     pytest.importorskip("transformers")
-    from transformers import DINOv3ViTConfig, DINOv3ViTModel
-
-    torch.manual_seed(0)
-    cfg = DINOv3ViTConfig(
-        hidden_size=48,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=96,
-        patch_size=16,
-        image_size=64,
-        num_register_tokens=2,
-    )
-    DINOv3ViTModel(cfg).save_pretrained(tmp_path / "dino")
+    save_tiny_dinov3(tmp_path / "dino")
     feats = []
     for r in pair:
         sets = (*BASE, f"features.model={tmp_path / 'dino'}", "features.image_size=64")
