@@ -1,29 +1,36 @@
-"""A scale model of a domain folder, checked by a synthetic run: manifests and packs of N assets, locally.
+"""A scale model of a domain folder, checked by a synthetic run: N assets' manifests and packs, on local
+disk and on a local S3 server, the same commands timed on both in one command.
 
-A seed folder is built by the real pipeline (the corals preset, ``artifacts.layout = packed``,
-``--seed-count`` corals: every stage the preset runs here), or taken from ``--seed-dir`` (a domain
-folder so built). Its rows are then replicated to ``N`` assets whose ids are the corals generator's
-own first ``N`` (so ``status`` enumerates the same source), each row with the keys the real key chain
-gives that id (checked against the seed's own rows first), its artifacts' paths, its extra-table rows
-(``views``, ``samples``), written as the runner writes them: parts of ``runner.flush_rows`` rows through
-``manifests.io.write_part``, then folded by ``manifests.io.compact`` / ``compact_table`` as
-``Runner.commit`` does (timed). Every asset gets a pack per stage that writes artifacts, with every
-member the seed's pack has and its own ``.key``: ``--sample`` assets get the seed's full-size members
-(realistic bytes), the others thin ones (each PNG shrunk 32x per side, each array cut to its first
-rows), so readers that decode members still decode them. Packs are the bytes ``manifests.store.PackWriter``
-writes for the seed's members, with the ``.key`` member and its CRC-32 patched per asset.
+The folder is :mod:`scale_synth`'s: the rows of a real packed corals run (the seed: built here with
+``--seed-count`` corals, or ``--seed-dir``) replicated to N assets with the real key chain's keys, as the
+runner writes them, a pack per asset and stage (``--sample`` of them at full size, the rest thin).
 
-Then it times the real commands a user runs, each in a child process with a timeout, and reports
-seconds, the child's peak memory (``ru_maxrss`` from ``wait4``: its VmHWM) and what is on disk:
-``volsurf status``, ``volsurf validate``, ``volsurf export --format parquet`` (and hf / webdataset
-with ``--formats``), ``volsurf card``. Object storage (``--out s3://``) is not built yet: local disk only.
+Then it times the real commands a user runs, each in a child process with a timeout and a memory cap,
+and reports seconds, the child's peak memory (``ru_maxrss`` from ``wait4``: its VmHWM) and what is
+stored: compaction (``manifests.io.compact`` as ``Runner.commit`` does it), ``volsurf status``,
+``volsurf validate``, ``volsurf export --format parquet`` (more formats with ``--formats``), reading
+every artifact of ``--read`` full-size assets through ``manifests.store.read_bytes``, and ``volsurf card``.
 
-    python bench/scale_storage.py [--assets 100000] [--sizes 10000,100000] [--sample 50]
-        [--seed-count 4] [--seed-dir PATH] [--timeout 900] [--formats parquet] [--keep DIR] [--json PATH]
+``--target s3`` (or ``both``) does the same on ``s3://<bucket>/scale`` against moto's S3 server, started
+here on 127.0.0.1 (``manifests.s3_server.LocalS3``), and counts the requests of each kind (LIST, HEAD,
+GET, PUT, POST, DELETE) the server served during each step. **moto is an in-memory Python server on
+localhost: its seconds are not S3's.** The request counts are what carries over to a real store, so the
+1M extrapolation of the bucket is given in requests (and in seconds at an assumed
+:data:`ASSUMED_S3_REQUEST_S` per request made one after another, which is what the code does today).
+The card and ``export --format hf|webdataset`` are measured on local disk only: on a bucket they are not
+built yet (another branch).
+
+    python bench/scale_storage.py [--target local|s3|both] [--sizes 10000,100000] [--s3-sizes 10000,30000]
+        [--sample 50] [--read 5] [--seed-count 4] [--seed-dir PATH] [--timeout 900] [--max-rss-mb 8000]
+        [--formats parquet] [--steps compaction,status,...] [--keep DIR] [--json PATH]
+
+The last table extrapolates each figure to 1M assets along the straight line through the two largest
+sizes measured on that target (a slope per asset, not a measurement).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -33,276 +40,118 @@ import sys
 import tempfile
 import threading
 import time
-import zlib
+import uuid
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path[:0] = [str(HERE), str(ROOT)]
 
-from report import Figures, json_path  # noqa: E402
+import scale_synth  # noqa: E402
+from report import Figures  # noqa: E402
+from scale_synth import DOMAIN  # noqa: E402
 
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
-DOMAIN = "corals"
-#: Thin members: PNGs shrunk this many times per side, arrays cut to this many rows.
-THIN_SHRINK = 32
-THIN_ROWS = 64
-KEY_NAME = ".key"
-
-
-def _arg(name: str, default: str) -> str:
-    return sys.argv[sys.argv.index(name) + 1] if name in sys.argv else default
-
-
-# ------------------------------------------------------------------ the seed
-def build_seed(out: Path, count: int) -> Path:
-    """A real corals run in packed layout, ``count`` corals; returns its domain folder."""
-    from pipeline.config import load_domain
-    from pipeline.registry import STAGES
-    from pipeline.runner import Runner, RunOptions
-
-    cfg = load_domain(DOMAIN, STAGES, (f"ingest.count={count}", "artifacts.layout=packed"))
-    r = Runner(cfg, out, options=RunOptions(workers=1, quiet=True))
-    r.run([s.name for s in r.stages])
-    return out / DOMAIN
+#: Seconds one request takes on a real S3 endpoint, assumed (an in-region small-object GET or HEAD is
+#: tens of milliseconds), for the bucket's 1M figure: requests x this, made one after another.
+ASSUMED_S3_REQUEST_S = 0.02
+#: The size a figure is extrapolated to.
+TARGET_N = 1_000_000
+#: How often a child's resident memory is checked against ``--max-rss-mb`` (s).
+RSS_POLL_S = 0.5
+REQUEST_KINDS = ("LIST", "HEAD", "GET", "PUT", "POST", "DELETE")
+#: The steps measured after the folder is written, in order (``--steps``).
+STEPS = ("compaction", "status", "validate", "export", "read", "card")
 
 
-def _thin(name: str, data: bytes) -> bytes:
-    import io
-
-    import numpy as np
-    from PIL import Image
-
-    if name.endswith(".png"):
-        img = Image.open(io.BytesIO(data))
-        img = img.resize((max(1, img.width // THIN_SHRINK), max(1, img.height // THIN_SHRINK)), Image.NEAREST)
-        buf = io.BytesIO()
-        img.save(buf, format="PNG")
-        return buf.getvalue()
-    if name.endswith(".npy"):
-        a = np.load(io.BytesIO(data), allow_pickle=False)
-        buf = io.BytesIO()
-        np.save(buf, a[:THIN_ROWS] if a.ndim else a)
-        return buf.getvalue()
-    if name.endswith(".npz"):
-        z = np.load(io.BytesIO(data), allow_pickle=False)
-        buf = io.BytesIO()
-        np.savez(buf, **{k: (z[k][:THIN_ROWS] if z[k].ndim else z[k]) for k in z.files})
-        return buf.getvalue()
-    return data
+def _env() -> dict:
+    """The children's environment: this one (with the S3 server's variables once it runs), ROOT first."""
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return {**os.environ, "PYTHONPATH": path}
 
 
-class PackTemplate:
-    """The bytes ``PackWriter`` writes for a seed pack's members with a placeholder ``.key``; ``render(key)``
-    patches the key member and its CRC-32 (in the local header and the central directory)."""
-
-    def __init__(self, pack: Path, tmp: Path, thin: bool):
-        import io
-        import zipfile
-
-        from manifests import store
-
-        with zipfile.ZipFile(pack) as z:
-            members = [(i.filename, z.read(i.filename)) for i in z.infolist() if i.filename != KEY_NAME]
-            self.key_len = len(z.read(KEY_NAME))
-        w = store.PackWriter(tmp)
-        for name, data in members:
-            w.add(name, _thin(name, data) if thin else data)
-        w.add(KEY_NAME, b"0" * self.key_len)
-        w.close()
-        self.data = tmp.read_bytes()
-        tmp.unlink()
-        with zipfile.ZipFile(io.BytesIO(self.data)) as z:
-            info = z.getinfo(KEY_NAME)
-        self.local_crc = info.header_offset + 14
-        name_len = int.from_bytes(self.data[info.header_offset + 26 : info.header_offset + 28], "little")
-        extra_len = int.from_bytes(self.data[info.header_offset + 28 : info.header_offset + 30], "little")
-        self.key_at = info.header_offset + 30 + name_len + extra_len
-        self.central_crc = self.data.rfind(b"PK\x01\x02") + 16  # .key is the last member, its entry the last
-        assert self.data[self.key_at : self.key_at + self.key_len] == b"0" * self.key_len
-
-    def render(self, key: str) -> bytes:
-        k = (key + "\n").encode()
-        if len(k) != self.key_len:
-            raise ValueError(f"key of {len(k)} bytes, the template holds {self.key_len}")
-        crc = zlib.crc32(k).to_bytes(4, "little")
-        b = bytearray(self.data)
-        b[self.key_at : self.key_at + len(k)] = k
-        b[self.local_crc : self.local_crc + 4] = crc
-        b[self.central_crc : self.central_crc + 4] = crc
-        return bytes(b)
+def _rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
 
 
-# ------------------------------------------------------------------ the synthetic folder
-def synthesize(seed: Path, out: Path, n: int, sample: int) -> dict:
-    """Write ``out/corals`` with ``n`` assets replicated from ``seed``; returns seconds per step."""
-    import pyarrow as pa
-
-    from manifests import io as mio
-    from manifests.schemas import table_schema
-    from pipeline.cli import reader
-    from pipeline.run_record import utcnow
-    from stages.sources.items import generator_items
-
+def timed(cmd: list[str], timeout: float, max_rss_mb: float = 0) -> dict:
+    """Run ``cmd``; its seconds, peak RSS (MB, the child's VmHWM), exit code and output's tail; killed
+    after ``timeout`` s, or as soon as its resident memory passes ``max_rss_mb`` (0: no cap)."""
     t0 = time.perf_counter()
-    root = out / DOMAIN
-    root.mkdir(parents=True)
-    cfg = json.loads((seed / "config.json").read_text())
-    cfg["stages"]["ingest"]["count"] = n
-    (root / "config.json").write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
-    ds = reader(DOMAIN, out, None, None)
-    sds = reader(DOMAIN, seed.parent, None, None)
-    stages = [s for s in ds.stages if sds.current_rows(s.name)]
-    last = stages[-1].name
-    templ = {s.name: sds.current_rows(s.name) for s in stages}  # an asset rejected upstream has no later rows
-    tids = sorted(templ[stages[0].name])
-    # the key chain gives the seed's own keys and parents: the replicated rows are what a run would write
-    parent_stage: dict[str, str | None] = {}
-    for tid in tids:
-        chainkeys = sds.key_chain(tid, last)
-        for s in stages:
-            row = templ[s.name].get(tid)
-            if row is None:
-                continue
-            assert row["key"] == chainkeys[s.name][0], f"{s.name} {tid}: key chain does not give the row's key"
-            ps = next((u for u, (k, _) in chainkeys.items() if k == row["parent_key"]), None)
-            assert ps is not None or row["parent_key"] == tid, f"{s.name} {tid}: parent key not in the chain"
-            parent_stage[s.name] = ps
-    items = generator_items("corals", n, ds.domain.seed, dict(ds.cfg("ingest").families))
-    times = {"ids": time.perf_counter() - t0}
-    t0 = time.perf_counter()
-    run_id = "20261216T000000Z-scale0"
-    flush = ds.domain.runner.flush_rows
-    seq = 0
-    chains = [ds.key_chain(it.asset_id, last) for it in items]
-    times["keys"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for s in stages:
-        st = ds.by_name[s.name]
-        tables = {name: sds.table_rows(s.name, name) for name in st.tables}
-        by_t = {name: {} for name in tables}
-        for name, rows in tables.items():
-            for r in rows:
-                by_t[name].setdefault(r["asset_id"], []).append(r)
-        for lo in range(0, n, flush):
-            now = utcnow()
-            rows, extra = [], {name: [] for name in tables}
-            for j in range(lo, min(n, lo + flush)):
-                aid, t = items[j].asset_id, templ[s.name].get(tids[j % len(tids)])
-                if t is None:
-                    continue
-                key = chains[j][s.name][0]
-                ps = parent_stage[s.name]
-                tp, np_ = f"artifacts/{s.name}/{t['asset_id']}/", f"artifacts/{s.name}/{aid}/"
-                row = {**t, "asset_id": aid, "key": key, "run_id": run_id, "finished_at": now}
-                row["parent_key"] = chains[j][ps][0] if ps else aid
-                row["seed"] = chains[j][s.name][1]
-                row["artifacts"] = [np_ + a[len(tp) :] for a in t["artifacts"] or []]
-                if s.name == "ingest":
-                    row.update(items[j].columns)
-                rows.append(row)
-                for name in tables:
-                    for r in by_t[name].get(t["asset_id"], []):
-                        r = {**r, "asset_id": aid, "key": key, "run_id": run_id, "finished_at": now}
-                        for c in st.path_columns:
-                            if isinstance(r.get(c), str):
-                                r[c] = r[c].replace(tp, np_, 1)
-                        extra[name].append(r)
-            for name, trows in extra.items():  # extra tables first, as RowWriter._flush
-                seq += 1
-                schema = table_schema(st.tables[name])
-                trows = [{f.name: r.get(f.name) for f in schema} for r in trows]
-                mio.write_part(ds.table_dir(name), pa.Table.from_pylist(trows, schema=schema), f"{run_id}-{seq:05d}")
-            seq += 1
-            mio.write_part(ds.manifest_dir(s.name), pa.Table.from_pylist(rows, schema=st.schema), f"{run_id}-{seq:05d}")
-    times["parts"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    tmp = out / ".templates"
-    tmp.mkdir()
-    for s in stages:
-        seeds = {tid: p for tid in tids if (p := store_pack(sds, s.name, tid)).is_file()}
-        if not seeds:
-            continue
-        full = {tid: PackTemplate(p, tmp / f"{s.name}-{tid}-full.zip", False) for tid, p in seeds.items()}
-        thin = {tid: PackTemplate(p, tmp / f"{s.name}-{tid}-thin.zip", True) for tid, p in seeds.items()}
-        folder = ds.artifact_root(s.name)
-        folder.mkdir(parents=True, exist_ok=True)
-        every = max(1, n // sample) if sample else n + 1
-        for j, it in enumerate(items):
-            tid = tids[j % len(tids)]
-            if tid not in seeds:
-                continue
-            tpl = full[tid] if j % every == 0 else thin[tid]
-            (folder / f"{it.asset_id}.zip").write_bytes(tpl.render(chains[j][s.name][0]))
-    shutil.rmtree(tmp)
-    times["packs"] = time.perf_counter() - t0
-    return times
+    p = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    why: list[str] = []
+    done = threading.Event()
 
+    def watch():
+        deadline = time.monotonic() + timeout
+        while not done.wait(RSS_POLL_S):
+            over = max_rss_mb and _rss_mb(p.pid) > max_rss_mb
+            if over or time.monotonic() > deadline:
+                why.append(f"over {max_rss_mb:.0f} MB" if over else "timed out")
+                os.killpg(p.pid, signal.SIGKILL)
+                return
 
-def store_pack(ds, stage: str, asset_id: str) -> Path:
-    from manifests import store
-
-    return store.pack_path(ds.asset_dir(stage, asset_id))
-
-
-def compact_all(out: Path) -> None:
-    """Fold every manifest and extra table of ``out/corals`` as ``Runner.commit`` does."""
-    from manifests import io as mio
-    from manifests.schemas import table_schema
-    from pipeline.cli import reader
-
-    ds = reader(DOMAIN, out, None, None)
-    for st in ds.stages:
-        if not mio.part_paths(ds.manifest_dir(st.name)):
-            continue
-        mio.compact(ds.manifest_dir(st.name), st.schema, f"20261216T000001Z-scale1-{st.name}c")
-        for name, fields in st.tables.items():
-            mio.compact_table(
-                ds.table_dir(name),
-                table_schema(fields),
-                lambda st=st: ds.current_keys(st.name),
-                f"20261216T000001Z-scale1-{name}c",
-                st.table_key(name),
-                {},
-            )
-
-
-# ------------------------------------------------------------------ measuring
-def timed(cmd: list[str], timeout: float) -> dict:
-    """Run ``cmd``; its seconds, peak RSS (MB, the child's VmHWM), exit code; killed after ``timeout``."""
-    t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-    killed = []
-
-    def kill():
-        killed.append(True)
-        os.killpg(p.pid, signal.SIGKILL)
-
-    timer = threading.Timer(timeout, kill)
-    timer.start()
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
     out = p.stdout.read()
     _, status, ru = os.wait4(p.pid, 0)
-    timer.cancel()
-    p.returncode = os.waitstatus_to_exitcode(status)
+    done.set()
+    watcher.join()
+    rc = os.waitstatus_to_exitcode(status)
     return {
         "s": time.perf_counter() - t0,
         "mb": ru.ru_maxrss / 1024,
-        "rc": p.returncode,
-        "timed_out": bool(killed),
+        "rc": rc,
+        "state": why[0] if why else ("ok" if rc == 0 else f"exit {rc}"),
         "tail": out.decode(errors="replace")[-600:],
     }
 
 
-def tally(folder: Path) -> dict[str, tuple[int, int]]:
-    """Files and bytes under each top-level entry of a domain folder."""
-    out = {}
-    for top in sorted(folder.iterdir()):
-        n = size = 0
+def tally(root) -> dict[str, tuple[int, int]]:
+    """Files (objects) and bytes under each top-level entry of a domain folder, local or on a bucket."""
+    from manifests import remote
+
+    out: dict[str, list[int]] = {}
+    if remote.is_remote(root):
+        for key, info in root.fs.find(root.path, detail=True).items():
+            top = key[len(root.path) + 1 :].split("/", 1)[0]
+            acc = out.setdefault(top, [0, 0])
+            acc[0], acc[1] = acc[0] + 1, acc[1] + int(info.get("size") or 0)
+        return {k: tuple(v) for k, v in sorted(out.items())}
+    for top in sorted(root.iterdir()):
+        acc = out.setdefault(top.name, [0, 0])
         if top.is_file():
-            n, size = 1, top.stat().st_size
+            acc[:] = [1, top.stat().st_size]
         for dirpath, _, files in os.walk(top):
             for f in files:
-                n, size = n + 1, size + os.stat(os.path.join(dirpath, f)).st_size
-        out[top.name] = (n, size)
+                acc[0], acc[1] = acc[0] + 1, acc[1] + os.stat(os.path.join(dirpath, f)).st_size
+    return {k: tuple(v) for k, v in out.items()}
+
+
+def row_counts(root) -> dict[str, int]:
+    """Rows in each manifest and extra table (every part, from the parquet footers) and in
+    ``dataset.parquet``, local or on a bucket."""
+    import pyarrow.parquet as pq
+
+    from manifests import remote
+
+    def rows(path) -> int:
+        if remote.is_remote(path):
+            with path.fs.open(path.path, "rb") as fh:
+                return pq.ParquetFile(fh).metadata.num_rows
+        return pq.ParquetFile(path).metadata.num_rows
+
+    out = {}
+    for folder in sorted((root / "manifests").iterdir()):
+        out[f"manifests/{folder.name}"] = sum(rows(p) for p in folder.glob("part-*.parquet"))
+    if (root / "dataset.parquet").is_file():
+        out["dataset.parquet"] = rows(root / "dataset.parquet")
     return out
 
 
@@ -310,79 +159,237 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "pipeline.cli", *args]
 
 
-def measure(out: Path, n: int, sample: int, timeout: float, formats: list[str], seed: Path, figs: Figures) -> None:
-    print(f"== {n} assets", flush=True)
-    t0 = time.perf_counter()
-    res = timed([sys.executable, __file__, "--_synth", str(seed), str(out), str(n), str(sample)], timeout)
-    if res["rc"] != 0:
-        raise SystemExit(f"synthesizing {n} assets failed ({res['rc']}): {res['tail']}")
-    steps = json.loads(res["tail"].strip().splitlines()[-1])
-    print(f"  synthesized in {time.perf_counter() - t0:.1f} s {steps}", flush=True)
-    root = out / DOMAIN
-    before = tally(root / "manifests")
-    figs.add(f"{n}: manifest part files before compaction", sum(v[0] for v in before.values()))
-    where = ["--domain", DOMAIN, "--out", str(out)]
-    runs = [
-        ("compaction (manifests.io.compact, every stage and table)", [sys.executable, __file__, "--_compact", str(out)])
-    ]
-    runs += [("volsurf status", cli("status", *where)), ("volsurf validate", cli("validate", *where))]
-    runs += [(f"volsurf export --format {f}", cli("export", *where, "--format", f)) for f in formats]
-    runs += [("volsurf card", cli("card", *where))]
-    for what, cmd in runs:
-        r = timed(cmd, timeout)
-        state = "timed out" if r["timed_out"] else ("ok" if r["rc"] == 0 else f"exit {r['rc']}")
-        print(f"  {what}: {r['s']:.1f} s, peak {r['mb']:.0f} MB, {state}", flush=True)
-        if r["rc"] != 0 and not r["timed_out"]:
+def child(*args: str) -> list[str]:
+    return [sys.executable, __file__, *args]
+
+
+def steps(out: str, n: int, args, local: bool) -> list[tuple[str, list[str]]]:
+    """The measured steps of ``args.steps`` (:data:`STEPS`), in that order: (name, command)."""
+    where = ["--domain", DOMAIN, "--out", out]
+    runs = []
+    for step in args.steps:
+        if step == "compaction":
+            runs += [("compaction", child("--_compact", out))]
+        elif step in ("status", "validate"):
+            runs += [(f"volsurf {step}", cli(step, *where))]
+        elif step == "export":
+            fmts = args.formats if local else [f for f in args.formats if f == "parquet"]  # hf, wds: not on a bucket
+            runs += [(f"volsurf export --format {f}", cli("export", *where, "--format", f)) for f in fmts]
+        elif step == "read" and args.read:
+            name = f"read {args.read} full-size assets' artifacts"
+            runs += [(name, child("--_read", out, str(n), str(args.sample), str(args.read)))]
+        elif step == "card" and local:  # card on a bucket: not built yet (another branch)
+            runs += [("volsurf card", cli("card", *where))]
+    return runs
+
+
+def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
+    """Synthesize ``n`` assets under ``out`` and run every step there; what each cost, and the tally."""
+    count = (lambda: server.requests.snapshot()) if server else dict
+    since = (lambda b: server.requests.since(b)) if server else (lambda b: {})
+    print(f"== {target}, {n} assets ({out})", flush=True)
+    res: dict = {"steps": {}}
+    before = count()
+    r = timed(child("--_synth", str(seed), out, str(n), str(args.sample)), args.timeout)
+    if r["rc"] != 0:
+        raise SystemExit(f"synthesizing {n} assets on {target} failed ({r['state']}): {r['tail']}")
+    res["synth"] = {**json.loads(r["tail"].strip().splitlines()[-1]), "s": r["s"], "req": since(before)}
+    print(f"  synthesized in {r['s']:.1f} s {res['synth']}", flush=True)
+    from manifests import remote
+
+    root = remote.as_root(out) / DOMAIN
+    res["parts_before"] = sum(v[0] for v in tally(root / "manifests").values())
+    for what, cmd in steps(out, n, args, target == "local"):
+        before = count()
+        r = timed(cmd, args.timeout, args.max_rss_mb)
+        r["req"] = since(before)
+        if what.startswith("read ") and r["rc"] == 0:
+            r["read"] = json.loads(r["tail"].strip().splitlines()[-1])
+        res["steps"][what] = r
+        req = " ".join(f"{k} {r['req'][k]}" for k in REQUEST_KINDS if r["req"].get(k))
+        print(
+            f"  {what}: {r['s']:.1f} s, peak {r['mb']:.0f} MB, {r['state']}" + (f"; {req}" if req else ""), flush=True
+        )
+        if r["state"] != "ok":
             print("    " + r["tail"].replace("\n", "\n    "), flush=True)
-        figs.add(f"{n}: {what}: seconds" + (" (timed out)" if r["timed_out"] else ""), r["s"], "s")
-        figs.add(f"{n}: {what}: peak memory", r["mb"], "MB")
-        if state != "ok":
-            figs.note(f"{n} assets, {what}: {state}")
-    for top, (files, size) in tally(root).items():
-        figs.add(f"{n}: {top}: files", files)
-        figs.add(f"{n}: {top}: MB", size / 1e6, "MB")
-        print(f"  {top}: {files} files, {size / 1e6:.1f} MB", flush=True)
+    res["tally"], res["rows"] = tally(root), row_counts(root)
+    print("  rows: " + ", ".join(f"{k} {v}" for k, v in res["rows"].items()), flush=True)
+    for top, (files, size) in res["tally"].items():
+        print(f"  {top}: {files} {'objects' if server else 'files'}, {size / 1e6:.1f} MB", flush=True)
+    return res
 
 
-def main() -> None:
-    n_max = int(_arg("--assets", "100000"))
-    sizes = [int(x) for x in _arg("--sizes", f"{min(10000, n_max)},{n_max}").split(",")]
-    sizes = sorted({s for s in sizes if s <= n_max})
-    sample, timeout = int(_arg("--sample", "50")), float(_arg("--timeout", "900"))
-    formats = _arg("--formats", "parquet").split(",")
-    figs = Figures("bench/scale_storage.py", "Storage at scale: 100k synthetic assets, status, validate, export, card")
-    tmp = Path(_arg("--keep", "") or tempfile.mkdtemp(prefix="volsurf-scale-"))
+# ------------------------------------------------------------------ reporting
+def _line(n1: int, v1: float, n2: int, v2: float, n: int = TARGET_N) -> tuple[float, float]:
+    """(per asset, value at ``n``) along the straight line through (n1, v1) and (n2, v2)."""
+    slope = (v2 - v1) / (n2 - n1) if n2 != n1 else v2 / n2
+    return slope, v2 + slope * (n - n2)
+
+
+def report(results: dict, figs: Figures) -> None:
+    """Print the side-by-side table and the 1M extrapolation; add every figure to ``figs``."""
+    cols = [(t, n) for t in ("local", "s3") for n in sorted(results.get(t, {}))]
+    names = list(dict.fromkeys(w for t, n in cols for w in results[t][n]["steps"]))
+    print("\n| step | " + " | ".join(f"{t} {n:,}" for t, n in cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for w in names:
+        cells = []
+        for t, n in cols:
+            r = results[t][n]["steps"].get(w)
+            if r is None:
+                cells.append("not on a bucket yet" if t == "s3" else "")
+                continue
+            cell = f"{r['s']:.1f} s, {r['mb']:,.0f} MB" + ("" if r["state"] == "ok" else f" ({r['state']})")
+            if t == "s3":
+                cell += f", {r['req']['requests']:,} req"
+            cells.append(cell)
+            tag = f"{t} {n}: {w}"
+            figs.add(f"{tag}: seconds" + ("" if r["state"] == "ok" else f" ({r['state']})"), r["s"], "s")
+            figs.add(f"{tag}: peak memory", r["mb"], "MB")
+            for k in ("requests", *REQUEST_KINDS) if t == "s3" else ():
+                if r["req"].get(k):
+                    figs.add(f"{tag}: " + ("requests" if k == "requests" else f"{k} requests"), r["req"][k])
+        print(f"| {w} | " + " | ".join(cells) + " |")
+    for t, n in cols:
+        tal = results[t][n]["tally"]
+        kind = "objects" if t == "s3" else "files"
+        figs.add(f"{t} {n}: manifest {kind} before compaction", results[t][n]["parts_before"])
+        for top, (files, size) in tal.items():
+            figs.add(f"{t} {n}: {top}: {kind}", files)
+            figs.add(f"{t} {n}: {top}: MB", size / 1e6, "MB")
+        syn = results[t][n]["synth"]
+        figs.add(f"{t} {n}: a full-size asset's packs, every stage", syn["full_pack_bytes_per_asset"] / 1e6, "MB")
+        if t == "s3":
+            figs.add(f"s3 {n}: writing the folder: PUT requests", syn["req"].get("PUT", 0))
+    print("\n| at 1M assets, linear from the two largest sizes | " + " | ".join(["local", "bucket (moto)"]) + " |")
+    print("|---|---|---|")
+    for w in names:
+        cells = []
+        for t in ("local", "s3"):
+            sizes = sorted(n for n in results.get(t, {}) if results[t][n]["steps"].get(w, {}).get("state") == "ok")
+            if len(sizes) < 2:
+                cells.append("")
+                continue
+            n1, n2 = sizes[-2:]
+            a, b = results[t][n1]["steps"][w], results[t][n2]["steps"][w]
+            _, s = _line(n1, a["s"], n2, b["s"])
+            _, mb = _line(n1, a["mb"], n2, b["mb"])
+            cell = f"{s / 3600:.2f} h, {mb / 1e3:,.0f} GB"
+            figs.add(f"{t} 1M (linear): {w}: seconds", s, "s")
+            figs.add(f"{t} 1M (linear): {w}: peak memory", mb / 1e3, "GB")
+            if t == "s3":
+                _, req = _line(n1, a["req"]["requests"], n2, b["req"]["requests"])
+                serial_h = req * ASSUMED_S3_REQUEST_S / 3600
+                cell += f"; {req / 1e6:,.2f} M requests = {serial_h:,.1f} h at {ASSUMED_S3_REQUEST_S * 1e3:.0f} ms each"
+                figs.add(f"s3 1M (linear): {w}: requests", round(req))
+            cells.append(cell)
+        print(f"| {w} | " + " | ".join(cells) + " |")
+    for t in ("local", "s3"):
+        sizes = sorted(results.get(t, {}))
+        if len(sizes) < 2:
+            continue
+        n1, n2 = sizes[-2:]
+        t1, t2 = results[t][n1]["tally"], results[t][n2]["tally"]
+        for top in t2:
+            _, files = _line(n1, t1.get(top, (0, 0))[0], n2, t2[top][0])
+            _, size = _line(n1, t1.get(top, (0, 0))[1], n2, t2[top][1])
+            figs.add(f"{t} 1M (linear): {top}: {'objects' if t == 's3' else 'files'}", round(files))
+            figs.add(f"{t} 1M (linear): {top}: GB (thin packs but --sample)", size / 1e9, "GB")
+            print(f"  {t} at 1M: {top}: {files:,.0f} {'objects' if t == 's3' else 'files'}, {size / 1e9:,.2f} GB")
+
+
+def main(argv: list[str] | None = None, server=None) -> dict:
+    """Run the bench with ``argv`` (default ``sys.argv[1:]``); returns the results by target and size.
+
+    ``server``: a running :class:`manifests.s3_server.LocalS3` to use (and leave running) instead of
+    starting one; with ``--keep``, the buckets stay on it (``results["s3"][n]["url"]``).
+    """
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--target", choices=("local", "s3", "both"), default="local", help="where the folder is written")
+    ap.add_argument("--s3", action="store_const", const="both", dest="target", help="the same as --target both")
+    ap.add_argument("--sizes", default="10000,100000", help="asset counts measured on local disk")
+    ap.add_argument("--s3-sizes", default="10000,30000", help="asset counts measured on the bucket")
+    ap.add_argument("--sample", type=int, default=50, help="assets per size with full-size packs")
+    ap.add_argument("--read", type=int, default=5, help="full-size assets whose every artifact is read (0: none)")
+    ap.add_argument("--seed-count", type=int, default=4, help="corals in the seed run built here")
+    ap.add_argument("--seed-set", action="append", default=[], help="a --set value for the seed run (repeatable)")
+    ap.add_argument("--seed-dir", type=Path, help="a packed corals domain folder to replicate instead")
+    ap.add_argument("--timeout", type=float, default=900, help="seconds a step may take")
+    ap.add_argument("--max-rss-mb", type=float, default=8000, help="a step is killed past this resident memory")
+    ap.add_argument("--formats", default="parquet", help="export formats, comma-separated (hf, wds: local only)")
+    ap.add_argument(
+        "--steps", default=",".join(STEPS), help="the steps to measure, comma-separated: " + ", ".join(STEPS)
+    )
+    ap.add_argument("--keep", type=Path, help="write the folders here and keep them")
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    args = ap.parse_args(argv)
+    args.formats, args.steps = args.formats.split(","), args.steps.split(",")
+    if set(args.steps) - set(STEPS):
+        ap.error(f"--steps: unknown {sorted(set(args.steps) - set(STEPS))}; the steps are {', '.join(STEPS)}")
+    sizes = {
+        "local": [int(x) for x in args.sizes.split(",")] if args.target in ("local", "both") else [],
+        "s3": [int(x) for x in args.s3_sizes.split(",")] if args.target in ("s3", "both") else [],
+    }
+    figs = Figures("bench/scale_storage.py", "Storage at scale: synthetic assets on local disk and a local S3 server")
+    tmp = args.keep or Path(tempfile.mkdtemp(prefix="volsurf-scale-"))
+    own = server is None
+    results: dict = {}
     try:
-        if "--seed-dir" in sys.argv:
-            seed = Path(_arg("--seed-dir", ""))
+        if args.seed_dir:
+            seed = args.seed_dir
         else:
             t0 = time.perf_counter()
-            seed = build_seed(tmp / "seed", int(_arg("--seed-count", "4")))
+            seed = scale_synth.build_seed(tmp / "seed", args.seed_count, tuple(args.seed_set))
             print(f"seed run: {time.perf_counter() - t0:.1f} s", flush=True)
         figs.note(
-            f"seed: {len(list((seed / 'artifacts' / 'render').glob('*.zip')))} real corals (packed); "
-            f"{sample} assets per size with full-size packs, the rest thin; local disk (S3 not built yet)"
+            f"seed: {len(list((seed / 'artifacts' / 'render').glob('*.zip')))} real corals (packed); {args.sample} "
+            "assets per size with full-size packs, the rest thin"
         )
-        for n in sizes:
-            out = tmp / f"n{n}"
-            measure(out, n, sample, timeout, formats, seed, figs)
-            shutil.rmtree(out, ignore_errors=True)
+        for n in sizes["local"]:
+            out = tmp / f"local-{n}"
+            results.setdefault("local", {})[n] = measure("local", str(out), n, seed, args, None)
+            if not args.keep:
+                shutil.rmtree(out, ignore_errors=True)
+        if sizes["s3"]:
+            from manifests import remote
+            from manifests.s3_server import LocalS3
+
+            if own:
+                server = LocalS3()
+                server.start()
+            figs.note(
+                "s3: moto's S3 server, in this process's memory on 127.0.0.1: its seconds are not S3's; the request "
+                f"counts carry over. 1M seconds on a real store assume {ASSUMED_S3_REQUEST_S * 1e3:.0f} ms a request, "
+                "one after another. card and export hf/webdataset: local only (not built on a bucket yet)"
+            )
+            for n in sizes["s3"]:
+                bucket = f"volsurf-scale-{uuid.uuid4().hex[:8]}"
+                remote.filesystem("s3").mkdir(bucket)
+                url = f"s3://{bucket}/scale"
+                results.setdefault("s3", {})[n] = {**measure("s3", url, n, seed, args, server), "url": url}
+                if not args.keep:
+                    remote.filesystem("s3").rm(bucket, recursive=True)  # moto holds it in memory
+        report(results, figs)
     finally:
-        if "--keep" not in sys.argv:
+        if own and server is not None:
+            server.stop()
+        if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
-    figs.write(json_path())
+    figs.write(args.json)
+    return results
 
 
 if __name__ == "__main__":
     if "--_synth" in sys.argv:
         i = sys.argv.index("--_synth")
         seed_dir, out_dir, count, samp = sys.argv[i + 1 : i + 5]
-        print(
-            json.dumps(
-                {k: round(v, 2) for k, v in synthesize(Path(seed_dir), Path(out_dir), int(count), int(samp)).items()}
-            )
-        )
+        took = scale_synth.synthesize(Path(seed_dir), out_dir, int(count), int(samp))
+        print(json.dumps({k: round(v, 2) for k, v in took.items()}))
     elif "--_compact" in sys.argv:
-        compact_all(Path(sys.argv[sys.argv.index("--_compact") + 1]))
+        scale_synth.compact_all(sys.argv[sys.argv.index("--_compact") + 1])
+    elif "--_read" in sys.argv:
+        i = sys.argv.index("--_read")
+        out_dir, count, samp, k = sys.argv[i + 1 : i + 5]
+        print(json.dumps(scale_synth.read_sample(out_dir, int(count), int(samp), int(k))))
     else:
         main()

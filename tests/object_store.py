@@ -4,51 +4,32 @@ free port for the test session and stopped at its end. Nothing leaves the machin
 
 The server is reached the way a user reaches any S3-compatible store: the standard AWS variables
 (``AWS_ENDPOINT_URL_S3``, credentials, region), set for this process and inherited by the CLI
-subprocesses the tests start.
+subprocesses the tests start. The server itself is :mod:`manifests.s3_server`.
 """
 
 from __future__ import annotations
 
-import logging
-import os
-import socket
 import uuid
 
 import pytest
 
-#: The fake credentials and region the server accepts (moto checks none of them).
-S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
-INSTALL = "pip install -e '.[s3,test]' (s3fs, moto[s3] and flask)"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from manifests.s3_server import INSTALL, LocalS3
 
 
 @pytest.fixture(scope="session")
-def s3_server():
-    """The endpoint URL of a moto S3 server on 127.0.0.1, with this process's AWS variables pointing at it."""
-    server_mod = pytest.importorskip("moto.server", reason=f"the S3 server needs moto and flask: {INSTALL}")
+def local_s3() -> LocalS3:
+    """A moto S3 server on 127.0.0.1, with this process's AWS variables pointing at it, and its request
+    count (:class:`manifests.s3_server.LocalS3`, which ``bench/scale_storage.py --target s3`` starts too)."""
+    pytest.importorskip("moto.server", reason=f"the S3 server needs moto and flask: {INSTALL}")
     pytest.importorskip("s3fs", reason=f"--out s3:// needs s3fs: {INSTALL}")
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
-    port = free_port()
-    server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    endpoint = f"http://127.0.0.1:{port}"
-    env = {**S3_ENV, "AWS_ENDPOINT_URL_S3": endpoint}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        yield endpoint
-    finally:
-        server.stop()
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    with LocalS3() as server:
+        yield server
+
+
+@pytest.fixture(scope="session")
+def s3_server(local_s3) -> str:
+    """The endpoint URL of the session's S3 server (:func:`local_s3`)."""
+    return local_s3.endpoint
 
 
 @pytest.fixture

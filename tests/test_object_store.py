@@ -19,7 +19,7 @@ from pathlib import Path
 import pyarrow.dataset as pads
 import pytest
 from helpers import RUN_COLUMNS, STAGES, stable
-from object_store import bucket, objects, s3_server  # noqa: F401  (fixtures)
+from object_store import bucket, local_s3, objects, s3_server  # noqa: F401  (fixtures)
 from typer.testing import CliRunner
 
 from manifests import io as mio
