@@ -207,6 +207,8 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
             r["read"] = json.loads(r["tail"].strip().splitlines()[-1])
         res["steps"][what] = r
         req = " ".join(f"{k} {r['req'][k]}" for k in REQUEST_KINDS if r["req"].get(k))
+        by_type = ", ".join(f"{k} {v}" for k, v in sorted(r["req"].items()) if " " in k and v)
+        req += f" ({by_type})" if by_type else ""
         print(
             f"  {what}: {r['s']:.1f} s, peak {r['mb']:.0f} MB, {r['state']}" + (f"; {req}" if req else ""), flush=True
         )
@@ -294,8 +296,15 @@ def report(results: dict, figs: Figures) -> None:
             _, files = _line(n1, t1.get(top, (0, 0))[0], n2, t2[top][0])
             _, size = _line(n1, t1.get(top, (0, 0))[1], n2, t2[top][1])
             figs.add(f"{t} 1M (linear): {top}: {'objects' if t == 's3' else 'files'}", round(files))
-            figs.add(f"{t} 1M (linear): {top}: GB (thin packs but --sample)", size / 1e9, "GB")
+            figs.add(
+                f"{t} 1M (linear): {top}: GB" + (" (packs thin but --sample)" if top == "artifacts" else ""),
+                size / 1e9,
+                "GB",
+            )
             print(f"  {t} at 1M: {top}: {files:,.0f} {'objects' if t == 's3' else 'files'}, {size / 1e9:,.2f} GB")
+        full = results[t][n2]["synth"]["full_pack_bytes_per_asset"] * TARGET_N
+        figs.add(f"{t} 1M: artifacts, every pack at full size", full / 1e12, "TB")
+        print(f"  {t} at 1M: artifacts at full size ({n2:,}'s full packs x 1M): {full / 1e12:,.2f} TB")
 
 
 def main(argv: list[str] | None = None, server=None) -> dict:

@@ -44,8 +44,17 @@ def request_kind(method: str, path: str, query: str) -> str:
     return method if method in KINDS else "POST"
 
 
+def object_type(path: str) -> str:
+    """The suffix of the key a path-style request names (``.zip``, ``.parquet``, ``.json``), ``""`` for
+    none or for the bucket itself."""
+    key = path.lstrip("/").partition("/")[2]
+    name = key.rsplit("/", 1)[-1]
+    return name[name.rfind(".") :] if "." in name[1:] else ""
+
+
 class RequestCount:
-    """Requests served, by kind, and the body bytes received and sent; safe across the server's threads."""
+    """Requests served, by kind (:data:`KINDS`) and by kind and object type (``"HEAD .zip"``), and the body
+    bytes received and sent; safe across the server's threads."""
 
     def __init__(self):
         self._lock = threading.Lock()
@@ -53,7 +62,7 @@ class RequestCount:
 
     def add(self, what: str, n: int = 1) -> None:
         with self._lock:
-            self._n[what] += n
+            self._n[what] = self._n.get(what, 0) + n
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:
@@ -74,9 +83,11 @@ class _Counting:
         self.app, self.count = app, count
 
     def __call__(self, environ, start_response):
-        self.count.add(
-            request_kind(environ["REQUEST_METHOD"], environ.get("PATH_INFO", ""), environ.get("QUERY_STRING", ""))
-        )
+        path = environ.get("PATH_INFO", "")
+        kind = request_kind(environ["REQUEST_METHOD"], path, environ.get("QUERY_STRING", ""))
+        self.count.add(kind)
+        if kind != "LIST":
+            self.count.add(f"{kind} {object_type(path) or '(no suffix)'}")
         self.count.add("bytes_in", int(environ.get("CONTENT_LENGTH") or 0))
         body = self.app(environ, start_response)
         try:
