@@ -6,7 +6,7 @@ The folder is :mod:`scale_synth`'s: the rows of a real packed corals run (the se
 runner writes them, a pack per asset and stage (``--sample`` of them at full size, the rest thin).
 
 Then it times the real commands a user runs, each in a child process with a timeout and a memory cap,
-and reports seconds, the child's peak memory (``ru_maxrss`` from ``wait4``: its VmHWM) and what is
+and reports seconds (wall and CPU), the child's peak memory (its VmHWM) and what is
 stored: compaction (``manifests.io.compact`` as ``Runner.commit`` does it), ``volsurf status``,
 ``volsurf validate``, ``volsurf export --format parquet`` (more formats with ``--formats``), reading
 every artifact of ``--read`` full-size assets through ``manifests.store.read_bytes``, and ``volsurf card``.
@@ -69,29 +69,36 @@ def _env() -> dict:
     return {**os.environ, "PYTHONPATH": path}
 
 
-def _rss_mb(pid: int) -> float:
+def _mem_mb(pid: int) -> tuple[float, float]:
+    """(VmRSS, VmHWM) of ``pid`` in MB; zeros once it is gone."""
+    got = {}
     try:
         with open(f"/proc/{pid}/status") as fh:
             for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
+                if line.startswith(("VmRSS:", "VmHWM:")):
+                    got[line[:5]] = int(line.split()[1]) / 1024
     except OSError:
         pass
-    return 0.0
+    return got.get("VmRSS", 0.0), got.get("VmHWM", 0.0)
 
 
 def timed(cmd: list[str], timeout: float, max_rss_mb: float = 0) -> dict:
-    """Run ``cmd``; its seconds, peak RSS (MB, the child's VmHWM), exit code and output's tail; killed
+    """Run ``cmd``; its seconds (wall, and CPU: user + system, with its waited-for children), peak RSS (MB, its
+    VmHWM, read every :data:`RSS_POLL_S`), exit code and output's tail; killed
     after ``timeout`` s, or as soon as its resident memory passes ``max_rss_mb`` (0: no cap)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     why: list[str] = []
     done = threading.Event()
+    # the peak is the child's own VmHWM, polled: wait4's ru_maxrss starts from this process's size at the fork
+    # (with --target s3, moto's objects), so it would report that for every step
+    hwm = [0.0]
 
     def watch():
         deadline = time.monotonic() + timeout
         while not done.wait(RSS_POLL_S):
-            over = max_rss_mb and _rss_mb(p.pid) > max_rss_mb
+            rss, hwm[0] = _mem_mb(p.pid)[0], max(hwm[0], _mem_mb(p.pid)[1])
+            over = max_rss_mb and rss > max_rss_mb
             if over or time.monotonic() > deadline:
                 why.append(f"over {max_rss_mb:.0f} MB" if over else "timed out")
                 os.killpg(p.pid, signal.SIGKILL)
@@ -106,7 +113,8 @@ def timed(cmd: list[str], timeout: float, max_rss_mb: float = 0) -> dict:
     rc = os.waitstatus_to_exitcode(status)
     return {
         "s": time.perf_counter() - t0,
-        "mb": ru.ru_maxrss / 1024,
+        "cpu": ru.ru_utime + ru.ru_stime,  # its own and its waited-for children's (a pool's workers)
+        "mb": hwm[0],
         "rc": rc,
         "state": why[0] if why else ("ok" if rc == 0 else f"exit {rc}"),
         "tail": out.decode(errors="replace")[-600:],
@@ -210,7 +218,9 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
         by_type = ", ".join(f"{k} {v}" for k, v in sorted(r["req"].items()) if " " in k and v)
         req += f" ({by_type})" if by_type else ""
         print(
-            f"  {what}: {r['s']:.1f} s, peak {r['mb']:.0f} MB, {r['state']}" + (f"; {req}" if req else ""), flush=True
+            f"  {what}: {r['s']:.1f} s ({r['cpu']:.1f} s CPU), peak {r['mb']:.0f} MB, {r['state']}"
+            + (f"; {req}" if req else ""),
+            flush=True,
         )
         if r["state"] != "ok":
             print("    " + r["tail"].replace("\n", "\n    "), flush=True)
@@ -241,12 +251,15 @@ def report(results: dict, figs: Figures) -> None:
             if r is None:
                 cells.append("not on a bucket yet" if t == "s3" else "")
                 continue
-            cell = f"{r['s']:.1f} s, {r['mb']:,.0f} MB" + ("" if r["state"] == "ok" else f" ({r['state']})")
+            cell = f"{r['s']:.1f} s ({r['cpu']:.1f} CPU), {r['mb']:,.0f} MB" + (
+                "" if r["state"] == "ok" else f" ({r['state']})"
+            )
             if t == "s3":
                 cell += f", {r['req']['requests']:,} req"
             cells.append(cell)
             tag = f"{t} {n}: {w}"
             figs.add(f"{tag}: seconds" + ("" if r["state"] == "ok" else f" ({r['state']})"), r["s"], "s")
+            figs.add(f"{tag}: CPU seconds", r["cpu"], "s")
             figs.add(f"{tag}: peak memory", r["mb"], "MB")
             for k in ("requests", *REQUEST_KINDS) if t == "s3" else ():
                 if r["req"].get(k):
@@ -276,7 +289,9 @@ def report(results: dict, figs: Figures) -> None:
             a, b = results[t][n1]["steps"][w], results[t][n2]["steps"][w]
             _, s = _line(n1, a["s"], n2, b["s"])
             _, mb = _line(n1, a["mb"], n2, b["mb"])
-            cell = f"{s / 3600:.2f} h, {mb / 1e3:,.0f} GB"
+            _, cpu = _line(n1, a["cpu"], n2, b["cpu"])
+            cell = f"{s / 3600:.2f} h ({cpu / 3600:.2f} h CPU), {mb / 1e3:,.0f} GB"
+            figs.add(f"{t} 1M (linear): {w}: CPU seconds", cpu, "s")
             figs.add(f"{t} 1M (linear): {w}: seconds", s, "s")
             figs.add(f"{t} 1M (linear): {w}: peak memory", mb / 1e3, "GB")
             if t == "s3":
@@ -354,11 +369,6 @@ def main(argv: list[str] | None = None, server=None) -> dict:
             f"seed: {len(list((seed / 'artifacts' / 'render').glob('*.zip')))} real corals (packed); {args.sample} "
             "assets per size with full-size packs, the rest thin"
         )
-        for n in sizes["local"]:
-            out = tmp / f"local-{n}"
-            results.setdefault("local", {})[n] = measure("local", str(out), n, seed, args, None)
-            if not args.keep:
-                shutil.rmtree(out, ignore_errors=True)
         if sizes["s3"]:
             from manifests import remote
             from manifests.s3_server import LocalS3
@@ -378,6 +388,14 @@ def main(argv: list[str] | None = None, server=None) -> dict:
                 results.setdefault("s3", {})[n] = {**measure("s3", url, n, seed, args, server), "url": url}
                 if not args.keep:
                     remote.filesystem("s3").rm(bucket, recursive=True)  # moto holds it in memory
+            if own:  # moto's memory back before the local sizes
+                server.stop()
+                server = None
+        for n in sizes["local"]:
+            out = tmp / f"local-{n}"
+            results.setdefault("local", {})[n] = measure("local", str(out), n, seed, args, None)
+            if not args.keep:
+                shutil.rmtree(out, ignore_errors=True)
         report(results, figs)
     finally:
         if own and server is not None:
