@@ -10,7 +10,7 @@ import pytest
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # probe_stage, for runner tests
 # the tiny dataset of the card, browser and viewer tests (session fixtures)
-pytest_plugins = ["card_data"]
+pytest_plugins = ["card_data", "object_store"]
 
 #: The real third-party meshes, when the shared folder is beside the repo.
 SHARED_MESHES = HERE.parent.parent / "shared" / "meshes"

@@ -1,4 +1,5 @@
-"""A real S3-compatible server on localhost for the object-storage tests: moto's standalone server
+"""A real S3-compatible server on localhost for the object-storage tests (a pytest plugin: ``conftest.py``'s
+``pytest_plugins``, so one server and one :func:`primitives_pair` serve the whole session): moto's standalone server
 (``moto[s3]`` with flask, the S3 protocol over HTTP, as s3fs's own tests use it), started on 127.0.0.1 at a
 free port for the test session and stopped at its end. Nothing leaves the machine.
 
@@ -9,11 +10,36 @@ subprocesses the tests start. The server itself is :mod:`manifests.s3_server`.
 
 from __future__ import annotations
 
+import socket
 import uuid
 
 import pytest
 
 from manifests.s3_server import INSTALL, LocalS3
+
+#: A small primitives pipeline: every stage but features (no model here), renders of 3 small views.
+PRIMITIVES = (
+    "ingest.count=3",
+    "artifacts.layout=packed",
+    "render.views=3",
+    "render.width=96",
+    "render.height=72",
+    "reconstruct.backend=depth",
+    "reconstruct.n_min=500",
+    "reconstruct.n_max=2000",
+)
+
+
+def sets(overrides) -> list[str]:
+    """``--set`` arguments for the CLI, one per override."""
+    return [x for o in overrides for x in ("--set", o)]
+
+
+def free_port() -> int:
+    """A TCP port nobody listens at on 127.0.0.1 (for an endpoint that must not answer)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="session")
@@ -48,3 +74,25 @@ def objects(url: str) -> list[str]:
 
     root = remote.ObjectPath(url)
     return sorted(p[len(root.path) + 1 :] for p in root.fs.find(root.path))
+
+
+@pytest.fixture(scope="session")
+def primitives_pair(s3_server, tmp_path_factory):
+    """(local domain folder, bucket domain prefix): :data:`PRIMITIVES` run once per session through the CLI
+    (``volsurf run --workers 2``) into a local folder and into a new bucket, for the tests that compare what
+    commands make of the two (rows, packs, exports, the card; Ray's bucket run against the local one). Each
+    test that writes into them (an export, the card) does the same to both."""
+    from typer.testing import CliRunner
+
+    from manifests import remote
+    from pipeline.cli import app
+
+    name = f"volsurf-{uuid.uuid4().hex[:12]}"
+    remote.filesystem("s3").mkdir(name)
+    local, url = tmp_path_factory.mktemp("pair-local"), f"s3://{name}/datasets"
+    for out in (str(local), url):
+        res = CliRunner().invoke(
+            app, ["run", "--domain", "primitives", "--out", out, "--workers", "2", *sets(PRIMITIVES)]
+        )
+        assert res.exit_code == 0, res.output
+    return local / "primitives", remote.ObjectPath(url) / "primitives"

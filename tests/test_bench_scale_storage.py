@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
-from object_store import local_s3, objects  # noqa: F401  (fixtures)
+from object_store import objects
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
 
@@ -31,7 +31,7 @@ SEED_SET += ("reconstruct.backend=depth", "reconstruct.n_min=200", "reconstruct.
 PACKED_STAGES = ("ingest", "watertight", "render", "reconstruct")
 
 
-def test_scale_storage_on_a_bucket_reports_what_it_wrote(local_s3, tmp_path):  # noqa: F811
+def test_scale_storage_on_a_bucket_reports_what_it_wrote(local_s3, tmp_path):
     argv = ["--target", "s3", "--s3-sizes", str(N), "--sample", "1", "--read", "1", "--seed-count", "1"]
     argv += [x for s in SEED_SET for x in ("--seed-set", s)]
     argv += ["--steps", "compaction,export,read", "--keep", str(tmp_path / "keep"), "--json", str(tmp_path / "f.json")]

@@ -316,7 +316,7 @@ def test_primitives_through_the_runner(tmp_path):
 
     cfg = load_domain("primitives", STAGES, ("ingest.count=7",))
     r = Runner(cfg, tmp_path, options=RunOptions(workers=0, quiet=True))
-    r.run([s.name for s in STAGES])
+    r.run(["ingest", "watertight", "normalize", "metrics"])  # the labels' chain (render is tested on its own)
     ing = {x["asset_id"]: x for x in glob_rows(r.manifest_dir("ingest"))}
     norm = {x["asset_id"]: x for x in glob_rows(r.manifest_dir("normalize"))}
     rows = glob_rows(r.manifest_dir("metrics"))

@@ -19,7 +19,8 @@ from pathlib import Path
 import pyarrow.dataset as pads
 import pytest
 from helpers import RUN_COLUMNS, STAGES, stable
-from object_store import bucket, local_s3, objects, s3_server  # noqa: F401  (fixtures)
+from object_store import PRIMITIVES, objects
+from object_store import sets as _sets
 from typer.testing import CliRunner
 
 from manifests import io as mio
@@ -32,23 +33,8 @@ from pipeline.runner import Runner, RunOptions
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 cli = CliRunner()
-#: A small primitives pipeline: every stage but features (no model here), renders of 3 small views.
-PRIMITIVES = (
-    "ingest.count=3",
-    "artifacts.layout=packed",
-    "render.views=3",
-    "render.width=96",
-    "render.height=72",
-    "reconstruct.backend=depth",
-    "reconstruct.n_min=500",
-    "reconstruct.n_max=2000",
-)
 #: Seconds a subprocess run of the probe domain may take.
 RUN_TIMEOUT_S = 300
-
-
-def _sets(overrides) -> list[str]:
-    return [x for o in overrides for x in ("--set", o)]
 
 
 def _rows_of(folder) -> list[dict]:
@@ -86,18 +72,16 @@ def _members(data: bytes) -> dict[str, bytes]:
         return {n: zf.read(n) for n in zf.namelist()}
 
 
-def test_primitives_on_a_bucket_match_a_local_run(bucket, tmp_path):  # noqa: F811
+def test_primitives_on_a_bucket_match_a_local_run(primitives_pair):
     """run, status, validate and export parquet on s3:// give the rows, packs and samples of a local run."""
-    local, url = tmp_path / "local", f"{bucket}/datasets"
-    for out in (str(local), url):
-        res = cli.invoke(app, ["run", "--domain", "primitives", "--out", out, "--workers", "2", *_sets(PRIMITIVES)])
-        assert res.exit_code == 0, res.output
+    local_root, remote_root = primitives_pair
+    local = local_root.parent
+    for out in (str(local), str(remote_root.parent)):
         for cmd in (["status"], ["validate"], ["export", "--format", "parquet"]):
             res = cli.invoke(app, [*cmd, "--domain", "primitives", "--out", out])
             assert res.exit_code == 0, (cmd, res.output)
         assert "valid" in cli.invoke(app, ["validate", "--domain", "primitives", "--out", out]).output
 
-    remote_root = remote.ObjectPath(url) / "primitives"
     names = objects(str(remote_root))
     assert not [n for n in names if n.rsplit("/", 1)[-1].startswith(".tmp-")]  # nothing half-written, ever
     assert not [n for n in names if n.startswith("locks/")]  # the run's lock released
@@ -119,7 +103,7 @@ def test_primitives_on_a_bucket_match_a_local_run(bucket, tmp_path):  # noqa: F8
     assert {n.rsplit(".", 1)[1] for n in runs} == {"json", "log"} and (remote_root / "config.json").is_file()
 
 
-def test_a_second_run_on_the_bucket_does_no_work(bucket):  # noqa: F811
+def test_a_second_run_on_the_bucket_does_no_work(bucket):
     """Done-ness is read from the packs on the bucket: each pack's .key and index."""
     res = cli.invoke(
         app, ["ingest", "--domain", "primitives", "--out", bucket, "--workers", "0", *_sets(PRIMITIVES[:2])]
@@ -171,7 +155,7 @@ def _same_rows(local: Path, url: str, count: int) -> None:
         assert a and stable(a) == stable(b), stage
 
 
-def test_kill_9_mid_stage_then_rerun_matches_a_local_run(bucket, tmp_path):  # noqa: F811
+def test_kill_9_mid_stage_then_rerun_matches_a_local_run(bucket, tmp_path):
     """A run on the bucket killed with SIGKILL mid-stage leaves no object half-written; its staging leftovers
     are swept by the rerun, whose rows equal an uninterrupted local run's."""
     preset = _probe_preset(tmp_path, 10, probe="sleep_s = 0.3\n", runner="flush_rows = 1\n")
@@ -200,7 +184,7 @@ def test_kill_9_mid_stage_then_rerun_matches_a_local_run(bucket, tmp_path):  # n
     assert not list(staging.parent.glob("runs/*.log"))
 
 
-def test_two_shards_at_once_on_one_bucket(bucket, tmp_path):  # noqa: F811
+def test_two_shards_at_once_on_one_bucket(bucket, tmp_path):
     """Shards 0/2 and 1/2 run at the same time into one prefix: unique part names, disjoint packs, one row
     per asset after both compactions, the rows of one local run."""
     preset = _probe_preset(tmp_path, 12, probe="sleep_s = 0.05\n", runner="flush_rows = 2\n")
@@ -212,7 +196,7 @@ def test_two_shards_at_once_on_one_bucket(bucket, tmp_path):  # noqa: F811
     assert not [n for n in objects(url) if "/locks/" in n or "/.tmp-" in n]
 
 
-def test_exclusive_writes_guard_locks_and_part_names(bucket):  # noqa: F811
+def test_exclusive_writes_guard_locks_and_part_names(bucket):
     """The compaction lock and a manifest part are conditional writes on the bucket (If-None-Match: *):
     a second writer of one name is refused, never silently replaces the first."""
     folder = remote.ObjectPath(bucket) / "m"
@@ -231,7 +215,7 @@ def test_exclusive_writes_guard_locks_and_part_names(bucket):  # noqa: F811
     assert mio.read_raw(folder).num_rows == 1
 
 
-def test_out_errors_name_the_fix(bucket, tmp_path):  # noqa: F811
+def test_out_errors_name_the_fix(bucket, tmp_path):
     res = cli.invoke(app, ["status", "--domain", "primitives", "--out", "ftp://host/x"])
     assert res.exit_code == 2 and "ftp:// is not a supported output" in _said(res) and "s3://" in _said(res)
     res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", bucket, "--set", "artifacts.layout=files"])

@@ -21,8 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import RUN_COLUMNS
-from object_store import objects, s3_server  # noqa: F401  (fixtures)
-from test_object_store import PRIMITIVES, _sets
+from object_store import objects
 from typer.testing import CliRunner
 
 from manifests import publish, remote
@@ -38,16 +37,10 @@ SUMMARY_DIFFERS = ("root", "generated_at")
 PUBLISH_START_S = 60
 
 
-@pytest.fixture(scope="module")
-def pair(s3_server, tmp_path_factory):  # noqa: F811
-    """(local domain folder, bucket domain prefix): one primitives config run into each."""
-    name = f"volsurf-{uuid.uuid4().hex[:12]}"
-    remote.filesystem("s3").mkdir(name)
-    local, url = tmp_path_factory.mktemp("local"), f"s3://{name}/datasets"
-    for out in (str(local), url):
-        res = cli.invoke(app, ["run", "--domain", "primitives", "--out", out, "--workers", "2", *_sets(PRIMITIVES)])
-        assert res.exit_code == 0, res.output
-    return local / "primitives", remote.ObjectPath(url) / "primitives"
+@pytest.fixture
+def pair(primitives_pair):
+    """(local domain folder, bucket domain prefix): the session's primitives run into each (``object_store``)."""
+    return primitives_pair
 
 
 def _command(cmd: list[str], root) -> str:
@@ -229,7 +222,7 @@ PUBLISH_SLOWLY = (
 )
 
 
-def test_a_publisher_killed_mid_upload_leaves_the_old_version_and_garbage_the_next_removes(s3_server, tmp_path):  # noqa: F811
+def test_a_publisher_killed_mid_upload_leaves_the_old_version_and_garbage_the_next_removes(s3_server, tmp_path):
     """kill -9 while a version is uploaded: CURRENT still names the old version, which reads whole; the
     next publish takes the dead publisher's lock over, commits, and deletes the half-uploaded version."""
     name = f"volsurf-{uuid.uuid4().hex[:12]}"

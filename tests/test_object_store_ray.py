@@ -16,8 +16,8 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from object_store import bucket, free_port, objects, s3_server  # noqa: F401  (fixtures)
-from test_object_store import PRIMITIVES, _differing, _members, _rows_of, _stable
+from object_store import PRIMITIVES, free_port, objects
+from test_object_store import _differing, _members, _rows_of, _stable
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'volsurf[ray]' (CI installs it)")
 
@@ -38,7 +38,7 @@ BLOCKER = "the driver's staging folder: a Ray worker on a bucket output must nev
 
 
 @pytest.fixture(scope="module")
-def cluster(s3_server, tmp_path_factory):  # noqa: F811
+def cluster(s3_server, tmp_path_factory):
     """A local Ray cluster of one 2-CPU node, joined by address, whose workers' temp folder is their own
     (``TMPDIR``), not the driver's; they import this checkout. Yields (cluster, the workers' TMPDIR)."""
     from ray.cluster_utils import Cluster
@@ -76,17 +76,17 @@ def _block(r: Runner, stages) -> list[Path]:
     return blocked
 
 
-def test_ray_workers_upload_their_packs_and_match_a_local_pool_run(cluster, bucket, tmp_path):  # noqa: F811
+def test_ray_workers_upload_their_packs_and_match_a_local_pool_run(cluster, bucket, primitives_pair):
     """The primitives pipeline on Ray into s3:// with the driver's staging folders blocked: every pack is
-    written in the Ray node's own temp folder and uploaded from there; rows and packs equal a local run's."""
+    written in the Ray node's own temp folder and uploaded from there; rows and packs equal a local run's
+    (the session's process-pool run of the same config, ``object_store.primitives_pair``)."""
     _, node_tmp = cluster
-    local = _runner(tmp_path / "local", "process")
-    local.run(PIPELINE)
+    local_root = primitives_pair[0]
     url = f"{bucket}/ray"
     r = _runner(url, "ray")
     blocked = _block(r, PIPELINE)
     r.run(PIPELINE)
-    assert sorted(r.results) == sorted(local.results) and len(r.results) >= 6, (r.results, r.skipped)
+    assert len(r.results) >= 6 and set(r.results) <= set(PIPELINE), (r.results, r.skipped)
     for stage, res in r.results.items():
         assert res.counts["ok"] == 3, (stage, res.to_dict())
     assert all(p.is_file() and p.read_text() == BLOCKER for p in blocked)  # never replaced, never a folder
@@ -101,7 +101,6 @@ def test_ray_workers_upload_their_packs_and_match_a_local_pool_run(cluster, buck
     names = objects(str(root))
     assert not [n for n in names if n.rsplit("/", 1)[-1].startswith((mio.TMP_PREFIX, ".probe-"))]
     packs = sorted(n for n in names if n.startswith("artifacts/"))
-    local_root = tmp_path / "local" / "primitives"
     assert packs == sorted(str(p.relative_to(local_root)) for p in local_root.rglob("*.zip"))
     assert len(packs) == 3 * 4  # ingest, watertight, render, reconstruct: one pack per asset and stage
     for n in packs:
@@ -113,7 +112,7 @@ def test_ray_workers_upload_their_packs_and_match_a_local_pool_run(cluster, buck
         assert a and a == b, (m, _differing(a, b))
 
 
-def test_a_node_that_cannot_reach_the_bucket_fails_the_preflight(cluster, bucket):  # noqa: F811
+def test_a_node_that_cannot_reach_the_bucket_fails_the_preflight(cluster, bucket):
     """A second node whose endpoint points nowhere: the preflight names it (and not the good node), says
     how to give a node its credentials and endpoint, and nothing is written."""
     c, _ = cluster

@@ -16,7 +16,6 @@ from pathlib import Path
 import pyarrow.dataset as pads
 import pytest
 from helpers import RUN_COLUMNS, save_tiny_dinov3
-from object_store import bucket, s3_server  # noqa: F401  (fixtures)
 from test_hostile import obj
 from typer.testing import CliRunner
 
@@ -92,7 +91,7 @@ def _tree(other_bucket: str) -> dict[str, bytes]:
     return files
 
 
-def _world(tmp_path: Path, bucket: str) -> tuple[Path, str, str]:  # noqa: F811
+def _world(tmp_path: Path, bucket: str) -> tuple[Path, str, str]:
     """(local source folder, bucket source URL, the other bucket's URL), both trees with their decoys."""
     fs = remote.filesystem("s3")
     other = f"{bucket}-other"
@@ -138,7 +137,7 @@ def _hashes(out: Path) -> set[str]:
     return found
 
 
-def test_a_bucket_source_ingests_like_the_same_local_folder(bucket, tmp_path):  # noqa: F811
+def test_a_bucket_source_ingests_like_the_same_local_folder(bucket, tmp_path):
     """`run --to ingest` on s3://…/src gives the local folder's rows, warnings and census, the hostile
     files the local rows and reasons, and no byte of a decoy anywhere in the dataset."""
     local, url, _ = _world(tmp_path, bucket)
@@ -197,7 +196,7 @@ def downloads(monkeypatch) -> list[str]:
     return asked
 
 
-def test_nothing_outside_the_prefix_is_ever_asked_for(bucket, tmp_path, downloads):  # noqa: F811
+def test_nothing_outside_the_prefix_is_ever_asked_for(bucket, tmp_path, downloads):
     """Every object the scan and the worker download lies under the source prefix; the decoys (beside
     the prefix, in another bucket) are never requested."""
     _, url, _ = _world(tmp_path, bucket)
@@ -221,7 +220,7 @@ def _worker(item, tmp: Path):
     return ingest_in_worker(item, tmp)
 
 
-def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path):  # noqa: F811
+def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path):
     """A mesh rewritten, a texture replaced, a sidecar deleted or a photo scene's prompt rewritten between
     the scan and the worker's
     download fails that asset with ``source_changed`` (its ETag, size or presence differ from the scan's),
@@ -249,7 +248,7 @@ def test_an_object_replaced_after_the_scan_is_source_changed(bucket, tmp_path): 
     assert outcome.status == "ok", outcome
 
 
-def test_unsafe_keys_are_rows_and_outputs_are_not_sources(bucket, tmp_path):  # noqa: F811
+def test_unsafe_keys_are_rows_and_outputs_are_not_sources(bucket, tmp_path):
     """Keys no folder can hold (``a//b``, ``..``) each get a row with a reason, never a silent skip or a
     download outside the scratch folder; an output prefix inside the source is counted, never read."""
     fs, base = remote.filesystem("s3"), f"{bucket[5:]}/src"
@@ -269,7 +268,7 @@ def test_unsafe_keys_are_rows_and_outputs_are_not_sources(bucket, tmp_path):  # 
     assert (outcome.status, outcome.reason) == ("rejected", "unsafe_key")
 
 
-def test_source_url_errors_name_the_fix(bucket, tmp_path):  # noqa: F811
+def test_source_url_errors_name_the_fix(bucket, tmp_path):
     def said(source):
         res = cli.invoke(app, ["ingest", "--domain", "generic", "--source", source, "--out", str(tmp_path / "o")])
         return res.exit_code, " ".join(res.output.replace("│", " ").split())
@@ -298,7 +297,7 @@ def test_file_url_sources_are_local_folders(tmp_path):
 
 # ---------------------------------------------------------------- model folders
 @pytest.fixture
-def tiny_dinov3_on_the_bucket(bucket, tmp_path):  # noqa: F811
+def tiny_dinov3_on_the_bucket(bucket, tmp_path):
     """A tiny DINOv3 saved with save_pretrained (as test_reconstruct builds it), locally and on the bucket."""
     local = save_tiny_dinov3(tmp_path / "dino")
     url = f"{bucket}/models/dino"
@@ -339,7 +338,7 @@ def test_a_model_folder_on_a_bucket_is_downloaded_once_and_loads_as_the_local_on
     shutil.rmtree(tmp_path / "cache")
 
 
-def test_a_model_url_that_holds_nothing_is_unavailable(bucket):  # noqa: F811
+def test_a_model_url_that_holds_nothing_is_unavailable(bucket):
     from stages.base import Unavailable
     from stages.checkpoints import offline_checkpoint
 
@@ -347,7 +346,7 @@ def test_a_model_url_that_holds_nothing_is_unavailable(bucket):  # noqa: F811
         offline_checkpoint(f"{bucket}/models/none", "features.model")
 
 
-def test_an_object_replaced_while_the_worker_downloads_it_is_source_changed(bucket, tmp_path, monkeypatch):  # noqa: F811
+def test_an_object_replaced_while_the_worker_downloads_it_is_source_changed(bucket, tmp_path, monkeypatch):
     """The worker reads an object in 1 MiB ranges, each pinned to the ETag it opened (If-Match): the
     object rewritten after the first range fails the asset, never a copy mixing two versions."""
     fs, base = remote.filesystem("s3"), f"{bucket[5:]}/src"
