@@ -15,7 +15,7 @@ import uuid
 import pyarrow.dataset as pads
 import pytest
 from helpers import save_tiny_dinov3
-from object_store import local_s3, objects, s3_server  # noqa: F401  (fixtures)
+from object_store import objects
 from test_object_store import _differing, _members, _rows_of, _sets, _stable
 from test_object_store_exports import _card_content, _entities, _local_files, _no_leftovers, _published
 from typer.testing import CliRunner
@@ -74,7 +74,7 @@ def _invoke(cmd: list[str], out: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def corals(s3_server, tmp_path_factory):  # noqa: F811
+def corals(s3_server, tmp_path_factory):
     """(local domain folder, bucket domain prefix, validate's output on each): one corals config run into
     each, then every command of :data:`AFTER`."""
     pytest.importorskip("torch", reason="features needs torch: pip install 'volsurf[features]'")
