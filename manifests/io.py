@@ -119,16 +119,28 @@ def conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=schema)
 
 
-def read_part(path: Path) -> pa.Table:
-    """Read one part, turning any Parquet or I/O error into ManifestError."""
+def project(schema: pa.Schema | None, columns=None) -> pa.Schema | None:
+    """``schema`` less the fields not in ``columns`` (all of them when ``columns`` is None)."""
+    if schema is None or columns is None:
+        return schema
+    return pa.schema([f for f in schema if f.name in set(columns)])
+
+
+def read_part(path: Path, columns=None) -> pa.Table:
+    """Read one part, turning any Parquet or I/O error into ManifestError. ``columns``: read only those
+    of them the part has (the others are not decoded; :func:`conform` adds them as nulls)."""
     try:
-        return pq.read_table(remote.readable(path))
+        if columns is None:
+            return pq.read_table(remote.readable(path))
+        with pq.ParquetFile(remote.readable(path)) as f:
+            return f.read(columns=[c for c in columns if c in f.schema_arrow.names])
     except (OSError, pa.ArrowException) as exc:
         raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
 
 
-def read_raw(stage_dir: Path, schema: pa.Schema | None = None) -> pa.Table | None:
-    """All rows of all parts, superseded ones included; None when empty.
+def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None) -> pa.Table | None:
+    """All rows of all parts, superseded ones included; None when empty. ``columns``: only those (and
+    ``schema``'s fields of them), the others never read.
 
     A part deleted between listing and reading (another process's compaction
     committed its merged part first, then removed the ones it read) makes
@@ -139,8 +151,8 @@ def read_raw(stage_dir: Path, schema: pa.Schema | None = None) -> pa.Table | Non
         tables = []
         try:
             for i, path in enumerate(paths):
-                t = read_part(path)
-                t = conform(t, schema) if schema is not None else t
+                t = read_part(path, columns)
+                t = conform(t, project(schema, columns)) if schema is not None else t
                 tables.append(t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())))
         except ManifestError:
             if attempt + 1 < READ_RETRIES and any(not p.exists() for p in paths):
@@ -207,12 +219,15 @@ def current_table(raw: pa.Table, keys: dict[str, str], natural_key: tuple = (), 
     return latest_per_key(raw.take(pa.array(keep, pa.int64())), ("asset_id", "key", *natural_key))
 
 
-def read_stage(stage_dir: Path, schema: pa.Schema | None = None) -> pa.Table | None:
+def read_stage(stage_dir: Path, schema: pa.Schema | None = None, columns=None) -> pa.Table | None:
     """The logical manifest: one row per asset (its latest), sorted by id.
 
-    Returns None when the stage has no parts yet.
+    Returns None when the stage has no parts yet. ``columns``: only those (``asset_id`` and
+    ``finished_at``, which pick the latest row, are read too).
     """
-    raw = read_raw(stage_dir, schema)
+    if columns is not None:
+        columns = list(dict.fromkeys(["asset_id", "finished_at", *columns]))
+    raw = read_raw(stage_dir, schema, columns)
     if raw is None:
         return None
     return latest_per_asset(raw).drop_columns(["_part"])

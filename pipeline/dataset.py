@@ -43,6 +43,13 @@ from stages.base import AssetInput
 
 #: File in each artifact folder holding the key of the row that made it.
 KEY_FILE = ".key"
+#: The columns that say what a row decided (:meth:`Dataset.outcomes`).
+OUTCOME_COLUMNS = ("asset_id", "key", "status", "reason")
+#: Those and the one that says whether it is done (:meth:`Dataset.row_done`): all that ``volsurf status``
+#: reads of a manifest whose rows no ``Stage.applies_to`` judges.
+DONE_COLUMNS = (*OUTCOME_COLUMNS, "artifacts")
+#: Rows turned into Python at a time by :meth:`Dataset.outcomes` (the artifact lists of a batch only).
+OUTCOME_BATCH = 1024
 
 
 @dataclass
@@ -156,12 +163,27 @@ class Dataset:
         return out
 
     # ----------------------------------------------------------------- reads
-    def current_rows(self, stage: str) -> dict[str, dict]:
-        """The latest manifest row of every asset of ``stage``."""
-        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema)
+    def current_rows(self, stage: str, columns=None) -> dict[str, dict]:
+        """The latest manifest row of every asset of ``stage`` (``columns``: only those, and the ones
+        that pick the latest row; the others are never read)."""
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, columns)
         if table is None:
             return {}
         return {r["asset_id"]: r for r in table.to_pylist()}
+
+    def outcomes(self, stage: str) -> tuple[dict[str, dict], dict[str, str]]:
+        """The latest row of every asset of ``stage`` in :data:`OUTCOME_COLUMNS`, and asset id -> key of
+        those that are done (:meth:`row_done` with their own key). The artifact lists are checked
+        :data:`OUTCOME_BATCH` rows at a time and not kept: memory a few hundred bytes an asset."""
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, DONE_COLUMNS)
+        rows: dict[str, dict] = {}
+        done: dict[str, str] = {}
+        for start in range(0, table.num_rows if table is not None else 0, OUTCOME_BATCH):
+            for r in table.slice(start, OUTCOME_BATCH).to_pylist():
+                if self.row_done(stage, r, r["key"]):
+                    done[r["asset_id"]] = r["key"]
+                rows[r["asset_id"]] = {c: r[c] for c in OUTCOME_COLUMNS}
+        return rows, done
 
     def table_rows(self, stage: str, table: str) -> list[dict]:
         """Rows of a stage's extra table that belong to each asset's current ok row
@@ -279,12 +301,26 @@ class Dataset:
         is current and ok (see :meth:`survey`)."""
         return self.survey(stage, shard, limit).items
 
-    def survey(self, stage: str, shard: tuple[int, int] | None = None, limit: int | None = None) -> Survey:
+    def survey(
+        self,
+        stage: str,
+        shard: tuple[int, int] | None = None,
+        limit: int | None = None,
+        counts_only: bool = False,
+        known: dict | None = None,
+    ) -> Survey:
         """The inputs of ``stage`` and, of the assets upstream holds, why the others are not
         inputs: waiting on an upstream stage (no current done row there), or passing
         ``stage`` by (it does not apply to them, ``Stage.applies_to``). An upstream stage
         that does not apply to an asset is stepped over for it. Assets an upstream stage
-        rejected or failed are neither: they are decided."""
+        rejected or failed are neither: they are decided.
+
+        ``counts_only`` (``volsurf status``): the same items, counts and keys, but their inputs hold
+        no extra tables and no artifact folders; an upstream manifest no ``applies_to`` judges is
+        taken from ``known`` (stage -> :meth:`outcomes`, read once by the caller; else read in
+        :data:`DONE_COLUMNS`), and every stage's done-ness in ``known`` is taken from there: memory
+        that does not grow with the views of an asset or the columns of a stage, and a pack checked
+        once per command. Not for running a stage."""
         st = self.by_name[stage]
         out = Survey(stage)
         if st.needs is None:
@@ -294,12 +330,20 @@ class Dataset:
                 out.items.append(Item(src.asset_id, key, seed, inp, dict(src.columns), src.asset_id))
         else:
             ups = [s.name for s in chain(self.stages, stage)[:-1]]
-            rows = {u: self.current_rows(u) for u in ups}
-            tables = {name: self.input_table(u, name) for u in ups for name in self.by_name[u].tables}
+            judged = self._judged(stage) if counts_only else set(ups)
+            known = {u: v for u, v in (known or {}).items() if u in ups}
+            rows = {
+                u: self.current_rows(u, None if u in judged else DONE_COLUMNS)
+                if u in judged or u not in known
+                else known[u][0]
+                for u in ups
+            }
+            done = {u: known[u][1] for u in known}  # a judged stage's rows are whole, its done-ness known
+            tables = {} if counts_only else {n: self.input_table(u, n) for u in ups for n in self.by_name[u].tables}
             out.empty = None if rows[ups[0]] else ups[0]
             for asset_id in sorted(rows[ups[0]]):
                 keys = self.key_chain(asset_id, stage)
-                upstream = self._upstream(asset_id, ups, rows, keys, out)
+                upstream = self._upstream(asset_id, ups, rows, keys, out, done)
                 if upstream is None:
                     continue
                 if st.applies_to is not None and not st.applies_to(AssetInput(asset_id=asset_id, rows=upstream)):
@@ -309,7 +353,7 @@ class Dataset:
                 inp = AssetInput(
                     asset_id=asset_id,
                     rows=upstream,
-                    artifact_dirs={u: self.asset_dir(u, asset_id) for u in upstream},
+                    artifact_dirs={} if counts_only else {u: self.asset_dir(u, asset_id) for u in upstream},
                     tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
                 )
                 out.items.append(Item(asset_id, key, seed, inp, {}, keys[ups[-1]][0]))
@@ -318,9 +362,26 @@ class Dataset:
             out.items = out.items[:limit]
         return out
 
-    def _upstream(self, asset_id: str, ups: list[str], rows: dict, keys: dict, survey: Survey) -> dict | None:
+    def _done(self, stage: str, row: dict, key: str, done: dict) -> bool:
+        """:meth:`row_done`, from ``done`` (stage -> asset id -> key of its done row) where it holds the stage."""
+        return done[stage].get(row["asset_id"]) == key if stage in done else self.row_done(stage, row, key)
+
+    def _judged(self, stage: str) -> set[str]:
+        """The stages before ``stage`` whose rows an ``applies_to`` of a stage after them (down to
+        ``stage``) judges: their rows are read whole."""
+        names = [s.name for s in chain(self.stages, stage)]
+        out: set[str] = set()
+        for i, s in enumerate(chain(self.stages, stage)):
+            if s.applies_to is not None:
+                out.update(names[:i])
+        return out
+
+    def _upstream(
+        self, asset_id: str, ups: list[str], rows: dict, keys: dict, survey: Survey, done: dict
+    ) -> dict | None:
         """The asset's upstream rows that apply to it, all current and ok; None (counted in
-        ``survey.waiting`` when not decided) at the first one that is not."""
+        ``survey.waiting`` when not decided) at the first one that is not. ``done``: stage -> asset id
+        -> key of its done row (:meth:`outcomes`), for the stages whose rows lack their artifacts."""
         upstream: dict[str, dict] = {}
         for u in ups:
             applies_to = self.by_name[u].applies_to
@@ -329,7 +390,7 @@ class Dataset:
             r = rows[u].get(asset_id)
             if r is not None and r["key"] == keys[u][0] and r["status"] in (STATUS_REJECTED, STATUS_FAILED):
                 return None  # decided upstream
-            if r is None or r["status"] != STATUS_OK or not self.row_done(u, r, keys[u][0]):
+            if r is None or r["status"] != STATUS_OK or not self._done(u, r, keys[u][0], done):
                 survey.waiting[u] += 1
                 return None
             upstream[u] = r

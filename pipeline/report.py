@@ -42,11 +42,12 @@ def status(ds: Dataset) -> list[StageStatus]:
     inputs (not done yet), stale rows (made under another config), top reasons.
     """
     out = []
+    known: dict[str, tuple[dict, dict]] = {}  # stage -> its outcomes, read once: each pack checked once
     for st in ds.stages:
         s = StageStatus(st.name)
-        rows = ds.current_rows(st.name)
+        rows, done = known[st.name] = ds.outcomes(st.name)
         try:
-            survey = ds.survey(st.name)
+            survey = ds.survey(st.name, counts_only=True, known=known)
             items, s.passing = survey.items, survey.passing
         except (ConfigError, SourceError) as exc:
             items, s.pending, s.note = None, None, str(exc)
@@ -57,7 +58,7 @@ def status(ds: Dataset) -> list[StageStatus]:
             if row["key"] != key:
                 s.stale += 1
                 continue
-            if row["status"] == STATUS_FAILED or ds.row_done(st.name, row, key):
+            if row["status"] == STATUS_FAILED or done.get(asset_id) == key:
                 setattr(s, row["status"], getattr(s, row["status"]) + 1)
                 if row["reason"]:
                     reasons[row["reason"]] += 1
@@ -65,12 +66,11 @@ def status(ds: Dataset) -> list[StageStatus]:
                 s.stale += 1
         if items is not None:
             s.pending = sum(
-                1
-                for i in items
-                if not (ds.row_done(st.name, rows.get(i.asset_id), i.key) or _gave_up(rows.get(i.asset_id), i.key))
+                1 for i in items if not (done.get(i.asset_id) == i.key or _gave_up(rows.get(i.asset_id), i.key))
             )
         s.reasons = reasons.most_common(3)
         out.append(s)
+        items = expected = survey = None  # not held while the next stage's manifests are read
     return out
 
 

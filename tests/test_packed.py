@@ -10,6 +10,7 @@ the run says so.
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import shutil
@@ -312,3 +313,25 @@ def test_a_files_folder_run_again_in_the_default_layout_holds_both_and_says_so(p
     r2 = _runner(out, src)
     r2.run(STAGE_NAMES)  # nothing to do: nothing written, nothing said
     assert not [n for n in r2.extra_info.get("notes", []) if "layout" in n]
+
+
+def test_status_checks_each_pack_once_and_reads_no_extra_table(pair, monkeypatch):
+    """``volsurf status`` decides done-ness once a pack per command (not again for every stage that
+    surveys it as upstream: 22 checks a pack on the corals chain, each a HEAD and a GET on a bucket), and
+    never turns an extra table (render's views: tens of rows an asset) into Python rows."""
+    from pipeline.dataset import Dataset
+    from pipeline.report import status
+
+    _, packed, src = pair
+    ds = reader(packed, src)
+    checks: collections.Counter = collections.Counter()
+    real_read_key = store.read_key
+    monkeypatch.setattr(store, "read_key", lambda folder: checks.update([str(folder)]) or real_read_key(folder))
+    monkeypatch.setattr(Dataset, "input_table", lambda *a: pytest.fail("status read an extra table"))
+    rows = {s.stage: s for s in status(ds)}
+    assert rows["render"].ok > 0 and rows["metrics"].ok > 0
+    packs = {
+        str(p.with_suffix("")) for st in STAGE_NAMES for p in (packed / "generic" / "artifacts" / st).glob("*.zip")
+    }
+    assert set(checks) <= packs and packs & set(checks)
+    assert max(checks.values()) == 1, checks.most_common(3)
