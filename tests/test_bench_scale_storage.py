@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import pytest
 from object_store import objects
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
@@ -31,6 +32,7 @@ SEED_SET += ("reconstruct.backend=depth", "reconstruct.n_min=200", "reconstruct.
 PACKED_STAGES = ("ingest", "watertight", "render", "reconstruct")
 
 
+@pytest.mark.long  # about 25 s: the bench's own check, run with the bench (VOLSURF_LONG=1)
 def test_scale_storage_on_a_bucket_reports_what_it_wrote(local_s3, tmp_path):
     argv = ["--target", "s3", "--s3-sizes", str(N), "--sample", "1", "--read", "1", "--seed-count", "1"]
     argv += [x for s in SEED_SET for x in ("--seed-set", s)]

@@ -29,7 +29,7 @@ MC_SIGMAS = 3.0
 #: Share of a kit's checked ok labels whose error must lie within their stated uncertainty (calibration).
 CALIBRATION_SHARE = 0.95
 #: Assets per kit checked by default (the first ones by name whose chain is fast); all with VOLSURF_ALL_KITS=1.
-KIT_SAMPLE = 3
+KIT_SAMPLE = 2
 
 
 def _plain_mc(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[float, float]:

@@ -136,6 +136,7 @@ SFM_VIEWS = 20
 SFM_FEATURES = 2048
 
 
+@pytest.mark.long  # about 20 s; the other photo tests run in the default (packed) layout
 def test_food_photo_stages_in_the_default_packed_layout_read_back_as_the_files_layout(tmp_path):
     """The food domain run in the default layout (packed) and with ``artifacts.layout = files`` pinned, on the
     same two photo scenes (one with user cameras, one whose cameras COLMAP recovers; both with user masks): the
