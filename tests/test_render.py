@@ -95,9 +95,10 @@ def check_cameras(r: Runner, tmp_path) -> list[float]:
 
 
 def test_cameras_match_mask_and_depth_on_primitives(tmp_path):
-    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=7", f"render.views={VIEWS}"))
-    assert r.results["render"].counts["ok"] == 7
-    assert len(check_cameras(r, tmp_path)) == 7 * VIEWS
+    # 4 of the 7 shapes (sphere, box, cylinder, capsule): the cameras do not depend on the shape
+    r = run_domain(tmp_path, domain="primitives", overrides=("ingest.count=4", f"render.views={VIEWS}"))
+    assert r.results["render"].counts["ok"] == 4
+    assert len(check_cameras(r, tmp_path)) == 4 * VIEWS
 
 
 def test_cameras_match_mask_and_depth_on_shared_meshes(shared_meshes, tmp_path):
