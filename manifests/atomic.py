@@ -87,18 +87,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     if remote.is_remote(path):  # one PUT: the old object or the new one, never a part of it
         path.write_bytes(data)
         return
+    replace_with(path, data, fsync=True)
+    fsync_dir(path.parent)
+
+
+def replace_with(path: Path, data: bytes, fsync: bool) -> None:
+    """Put ``data`` at the local ``path`` by a temporary file beside it and a rename (the file fsynced
+    first when ``fsync``; a batch of writes fsyncs its files later, ``stages.artifacts.batch_sync``)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / tmp_name(path.name)
     try:
         with open(tmp, "wb") as fh:
             fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    fsync_dir(path.parent)
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from manifests import store
+from manifests.atomic import replace_with
 from manifests.io import atomic_write_bytes, fsync_dir, tmp_name
 from manifests.remote import as_path, is_remote
 
@@ -173,15 +174,7 @@ def write_bytes(path: Path, data: bytes) -> None:
     if getattr(_batch, "paths", None) is None or is_remote(path):  # a bucket: one PUT, durable when it returns
         atomic_write_bytes(path, data)
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / tmp_name(path.name)
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    replace_with(path, data, fsync=False)  # fsynced with the batch
     _batched(path)
 
 
