@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry.raycast import intersector, sorted_hits
+from stages.geometry.raycast import grid_rays, intersector, sorted_hits
 from stages.geometry.winding import PLANE_HASH, PLANE_NORMAL_QUANT
 from stages.lazy import lazy
 
@@ -131,19 +131,14 @@ def signed_counts(closed: trimesh.Trimesh, axes: list[np.ndarray], backend: str,
     valid = np.zeros((3, *shape), bool)
     lo = closed.bounds[0] - 1.0
     for k in range(3):
-        i, j = [x for x in range(3) if x != k]
-        A, B = np.meshgrid(axes[i], axes[j], indexing="ij")
-        origins = np.zeros((A.size, 3))
-        origins[:, i], origins[:, j], origins[:, k] = A.ravel(), B.ravel(), lo[k]
-        d = np.zeros(3)
-        d[k] = 1.0
+        i, j, origins, d = grid_rays(axes, lo, k)
         span = float(axes[k][-1] - lo[k]) + 2.0
         nk = len(axes[k])
-        cnt = np.zeros(A.size * nk, np.int16)
-        good = np.zeros(A.size * nk, bool)
+        cnt = np.zeros(len(origins) * nk, np.int16)
+        good = np.zeros(len(origins) * nk, bool)
         step = max(1, COUNT_CHUNK // nk)
-        for a in range(0, A.size, step):
-            m = min(step, A.size - a)
+        for a in range(0, len(origins), step):
+            m = min(step, len(origins) - a)
             q_line = np.repeat(np.arange(m), nk)
             q_t = np.tile(axes[k] - lo[k], m)
             w, ok = line_counts(closed, ray, origins[a : a + m], d, span, q_line, q_t, unreliable)

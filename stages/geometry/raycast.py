@@ -126,6 +126,18 @@ def sorted_hits(
     return t[~dup], r[~dup], s[~dup]
 
 
+def grid_rays(axes, lo, k: int):
+    """The rays of axis family ``k`` through a grid: one per grid point of the other two axes, from
+    ``lo[k]`` along +k, in (axes[i], axes[j]) row-major order. Returns (i, j, origins (N, 3), direction)."""
+    i, j = [a for a in range(3) if a != k]
+    A, B = np.meshgrid(axes[i], axes[j], indexing="ij")
+    origins = np.zeros((A.size, 3))
+    origins[:, i], origins[:, j], origins[:, k] = A.ravel(), B.ravel(), lo[k]
+    d = np.zeros(3)
+    d[k] = 1.0
+    return i, j, origins, d
+
+
 def axis_volume(mesh: trimesh.Trimesh, ray, direction: np.ndarray, n: int) -> AxisResult:
     """Ray-cast volume of ``mesh`` along ``direction`` with an n x n grid."""
     d = np.asarray(direction, dtype=np.float64)

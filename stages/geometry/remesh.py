@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry.raycast import intersector, sorted_hits
+from stages.geometry.raycast import grid_rays, intersector, sorted_hits
 from stages.lazy import lazy
 
 trimesh = lazy("trimesh")
@@ -52,12 +52,7 @@ def _occupancy(mesh: trimesh.Trimesh, axes: list[np.ndarray], ray) -> np.ndarray
     invalid_share = []
     lo = mesh.bounds[0] - 1.0
     for k in range(3):
-        i, j = [a for a in range(3) if a != k]
-        A, B = np.meshgrid(axes[i], axes[j], indexing="ij")
-        origins = np.zeros((A.size, 3))
-        origins[:, i], origins[:, j], origins[:, k] = A.ravel(), B.ravel(), lo[k]
-        d = np.zeros(3)
-        d[k] = 1.0
+        i, j, origins, d = grid_rays(axes, lo, k)
         span = float(axes[k][-1] - lo[k])
         t, r, _ = sorted_hits(mesh, ray, origins, d, span)
         t = t + lo[k]  # coordinate along axis k
