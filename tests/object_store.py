@@ -1,21 +1,38 @@
 """A real S3-compatible server on localhost for the object-storage tests (a pytest plugin: ``conftest.py``'s
-``pytest_plugins``, so one server and one :func:`primitives_pair` serve the whole session): moto's standalone server
-(``moto[s3]`` with flask, the S3 protocol over HTTP, as s3fs's own tests use it), started on 127.0.0.1 at a
-free port for the test session and stopped at its end. Nothing leaves the machine.
+``pytest_plugins``, so one server and one :func:`primitives_pair` serve the whole session): moto's standalone
+server (``moto[s3]`` with flask, the S3 protocol over HTTP, as s3fs's own tests use it). Nothing leaves the
+machine.
 
-The server is reached the way a user reaches any S3-compatible store: the standard AWS variables
-(``AWS_ENDPOINT_URL_S3``, credentials, region), set for this process and inherited by the CLI
-subprocesses the tests start. The server itself is :mod:`manifests.s3_server`.
+Where the server comes from:
+
+- ``.ci/run`` starts ``python -m moto.server`` as a process of its own on a free port of 127.0.0.1 and
+  exports its URL as ``$VOLSURF_TEST_S3_ENDPOINT`` (:data:`ENDPOINT_ENV`); the session uses that server,
+  checked to answer first, and stops nothing (``.ci/run`` stops it at exit).
+- Without the variable (pytest run by hand) the session starts its own in this process
+  (:class:`manifests.s3_server.LocalS3`) and stops it at its end.
+
+Every bucket a test makes has a new random name, so a second session against the same server never
+meets the first one's objects. The server is reached the way a user reaches any S3-compatible store:
+the standard AWS variables (``AWS_ENDPOINT_URL_S3``, credentials, region), set for this process and
+inherited by the CLI subprocesses the tests start.
 """
 
 from __future__ import annotations
 
+import os
 import socket
+import urllib.error
+import urllib.request
 import uuid
 
 import pytest
 
-from manifests.s3_server import INSTALL, LocalS3
+from manifests.s3_server import INSTALL, S3_ENV, LocalS3
+
+#: The environment variable naming a running S3 server for the session (set by ``.ci/run``).
+ENDPOINT_ENV = "VOLSURF_TEST_S3_ENDPOINT"
+#: Seconds the session waits for that server's first answer.
+ENDPOINT_WAIT_S = 5.0
 
 #: A small primitives pipeline: every stage but features (no model here), renders of 3 small views.
 PRIMITIVES = (
@@ -42,20 +59,68 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def answers(endpoint: str, timeout: float = ENDPOINT_WAIT_S) -> bool:
+    """Whether an HTTP server answers at ``endpoint`` (any status: moto answers ``/`` with a listing)."""
+    direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # localhost: never a proxy
+    try:
+        direct.open(endpoint, timeout=timeout).close()
+    except urllib.error.HTTPError:
+        return True
+    except OSError:
+        return False
+    return True
+
+
+_SESSION: dict = {}  # "server": the session's in-process LocalS3, when it started one
+
+
 @pytest.fixture(scope="session")
-def local_s3() -> LocalS3:
-    """A moto S3 server on 127.0.0.1, with this process's AWS variables pointing at it, and its request
-    count (:class:`manifests.s3_server.LocalS3`, which ``bench/scale_storage.py --target s3`` starts too)."""
-    pytest.importorskip("moto.server", reason=f"the S3 server needs moto and flask: {INSTALL}")
+def s3_server() -> str:
+    """The endpoint URL of the session's S3 server, with this process's AWS variables pointing at it:
+    ``$VOLSURF_TEST_S3_ENDPOINT`` when set (a server ``.ci/run`` started), else one started here."""
     pytest.importorskip("s3fs", reason=f"--out s3:// needs s3fs: {INSTALL}")
+    endpoint = os.environ.get(ENDPOINT_ENV, "").strip()
+    if not endpoint:
+        pytest.importorskip("moto.server", reason=f"the S3 server needs moto and flask: {INSTALL}")
+        with LocalS3() as server:
+            _SESSION["server"] = server
+            try:
+                yield server.endpoint
+            finally:
+                _SESSION.pop("server", None)
+        return
+    if not answers(endpoint):
+        pytest.fail(f"${ENDPOINT_ENV}={endpoint}: no S3 server answers there (start one, or unset the variable)")
+    env = {**S3_ENV, "AWS_ENDPOINT_URL_S3": endpoint}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield endpoint
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture
+def local_s3(s3_server, monkeypatch) -> LocalS3:
+    """A moto S3 server in this process that counts the requests it serves
+    (:class:`manifests.s3_server.LocalS3`, which ``bench/scale_storage.py --target s3`` starts too): the
+    session's own when it started one; with ``$VOLSURF_TEST_S3_ENDPOINT`` (a server in another process,
+    whose requests nobody here counts) one for this test, the AWS variables and this process's file
+    systems pointed at it meanwhile."""
+    server = _SESSION.get("server")
+    if server is not None:
+        yield server
+        return
+    pytest.importorskip("moto.server", reason=f"the S3 server needs moto and flask: {INSTALL}")
+    from manifests import remote
+
+    monkeypatch.setattr(remote, "_filesystems", {})  # made for the session's endpoint: new ones, then back
     with LocalS3() as server:
         yield server
-
-
-@pytest.fixture(scope="session")
-def s3_server(local_s3) -> str:
-    """The endpoint URL of the session's S3 server (:func:`local_s3`)."""
-    return local_s3.endpoint
 
 
 @pytest.fixture
