@@ -280,7 +280,12 @@ def export_cmd(
     ] = None,
     qa: Annotated[
         Path | None,
-        typer.Option("--qa", help="QA marks saved from the card's page (qa.json): drop the assets marked exclude."),
+        typer.Option(
+            "--qa",
+            parser=remote.as_root,
+            help="QA marks saved from the card's page (qa.json; a file or s3://BUCKET/KEY): drop the assets "
+            "marked exclude.",
+        ),
     ] = None,
     fmt: Annotated[str, typer.Option("--format", "-f", help=FORMAT_HELP)] = "parquet",
 ):
@@ -353,7 +358,11 @@ def view_cmd(
     preset: PresetOpt = None,
     rrd: Annotated[
         Path | None,
-        typer.Option("--rrd", help="Where to write the recording (default OUT/<domain>/rerun/<asset_id>.rrd)."),
+        typer.Option(
+            "--rrd",
+            parser=remote.as_root,
+            help="Where to write the recording: a file or s3://BUCKET/KEY (default OUT/<domain>/rerun/<asset_id>.rrd).",
+        ),
     ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,
 ):

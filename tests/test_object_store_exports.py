@@ -213,6 +213,46 @@ def test_view_reads_a_bucket_dataset(pair, tmp_path):
     assert there == here
 
 
+def test_export_qa_and_view_rrd_take_urls(pair, tmp_path):
+    """``export --qa s3://…/qa.json`` reads the marks from the bucket and drops what the same marks in a
+    local file drop; ``view --rrd s3://…`` (of a local dataset) uploads the recording to that object,
+    holding what a local ``--rrd`` file holds; a --qa object that is not there is a one-line error."""
+    pytest.importorskip("rerun", reason="needs the Rerun SDK: pip install 'volsurf[view]'")
+    import pyarrow.parquet as pq
+
+    from pipeline.export import EXPORT_FILE, QA_METADATA_KEY
+
+    local, root = pair
+    asset = sorted(p.stem for p in (local / "artifacts" / "reconstruct").glob("*.zip"))[0]
+    marks = {"format": "volsurf-qa", "domain": "primitives", "marks": {asset: {"exclude": True, "note": "bent"}}}
+    qa_url = remote.ObjectPath(f"{root.parent.parent}/marks/qa.json")  # beside the dataset, not in it
+    qa_url.write_text(json.dumps(marks))
+    (tmp_path / "qa.json").write_text(json.dumps(marks))
+    _command(["export", "--qa", str(qa_url)], root)
+    _command(["export", "--qa", str(tmp_path / "qa.json")], local)
+    with (root / EXPORT_FILE).open("rb") as fh:
+        there = pq.read_table(fh)
+    here = pq.read_table(local / EXPORT_FILE)
+    assert asset not in there.column("asset_id").to_pylist() and there.num_rows == here.num_rows > 0
+
+    def rows(t):
+        return [{k: v for k, v in r.items() if k not in RUN_COLUMNS} for r in t.to_pylist()]
+
+    assert rows(there) == rows(here)
+    qa_there = json.loads(there.schema.metadata[QA_METADATA_KEY])
+    assert qa_there["qa_file"] == str(qa_url)
+    assert qa_there["qa_excluded"] == json.loads(here.schema.metadata[QA_METADATA_KEY])["qa_excluded"]
+    res = cli.invoke(app, ["export", "--domain", "primitives", "--out", str(root.parent), "--qa", f"{qa_url}.gone"])
+    assert res.exit_code == 2 and "cannot read it" in res.output, res.output
+
+    dest = remote.ObjectPath(f"{root.parent.parent}/recordings/{asset}.rrd")
+    _command(["view", asset[:10], "--rrd", str(dest)], local)
+    _command(["view", asset[:10], "--rrd", str(tmp_path / "local.rrd")], local)
+    fetched = tmp_path / "fetched.rrd"
+    fetched.write_bytes(dest.read_bytes())
+    assert _entities(str(fetched)) == _entities(str(tmp_path / "local.rrd"))
+
+
 #: Uploads one small file per object until killed: a publisher of many objects, for the kill test.
 PUBLISH_SLOWLY = (
     "import sys\n"

@@ -5,7 +5,7 @@ The browser (``card/index.html``) saves them as ``qa.json``::
     {"format": "volsurf-qa", "version": 1, "domain": "corals", "saved_at": "...",
      "marks": {"<asset_id>": {"exclude": true, "note": "mask misses the base"}}}
 
-``volsurf export --qa qa.json`` drops the assets marked ``exclude`` and
+``volsurf export --qa qa.json`` (a file, or an object: ``--qa s3://bucket/key``) drops the assets marked ``exclude`` and
 records them (with their notes) in the trainer table's metadata;
 ``volsurf card`` shows the marks when ``card/qa.json`` exists.
 """
@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
+from manifests import remote
 from pipeline.errors import QaError
 
 QA_FORMAT = "volsurf-qa"
@@ -41,15 +41,16 @@ class QaMarks:
         return {"format": QA_FORMAT, "version": QA_VERSION, "domain": self.domain, "marks": self.marks}
 
 
-def load_qa(path: Path, domain: str | None = None) -> QaMarks:
-    """Read and check a qa.json; ``domain``, when given, must match the file's.
+def load_qa(path, domain: str | None = None) -> QaMarks:
+    """Read and check a qa.json (a local file, or an object on a bucket: :class:`manifests.remote.ObjectPath`
+    or its URL); ``domain``, when given, must match the file's.
 
     Raises
     ------
     QaError
       The file is missing, is not JSON, is not a volsurf QA file or belongs to another domain.
     """
-    path = Path(path)
+    path = remote.as_root(path)  # a URL's file system checked: the install line when it is missing
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
