@@ -5,6 +5,8 @@ Layout of a domain folder (``<out>/<domain>/``)::
     config.json                      resolved config the folder was built with: each stage's
                                      section from the latest run of it (pipeline.recorded)
     census.json                      what the latest ingest made of every entry under the source
+    source_scan.parquet              a bucket source's items by object identity: what the next scan
+                                     takes instead of downloading (stages.sources.bucket_cache)
     manifests/<stage>/part-*.parquet one row per asset (see manifests/README.md)
     manifests/<table>/part-*.parquet a stage's extra tables (e.g. ``views``)
     artifacts/<stage>/<asset_id>.zip the files a stage wrote, as the members of one pack, plus ``.key``
@@ -116,6 +118,7 @@ class Dataset:
         self.by_name = {s.name: s for s in self.stages}
         self.root = remote.as_root(out) / domain.name  # a local folder, or a prefix on a bucket (s3://)
         self.census = None  # the census of the latest scan of the source (stages.sources.census)
+        self.scan_cache = None  # a bucket source's scan cache, as the latest scan left it (bucket_cache)
 
     # ----------------------------------------------------------------- paths
     def manifest_dir(self, stage: str) -> Path:
@@ -282,8 +285,16 @@ class Dataset:
         census = Census()
         # the dataset (this domain's folder and --out) is never read back as source when it lies inside it
         exclude = (self.root, self.root.parent)  # a folder's scan skips a bucket's prefixes, and the reverse
-        items = enumerate_source(self.domain.source, self.cfg(self.stages[0].name), self.domain.seed, census, exclude)
+        cache = None
+        if remote.is_url(self.domain.source):
+            from stages.sources.bucket_cache import SCAN_CACHE_FILE, ScanCache
+
+            # what the last scan of the bucket hashed: unchanged objects are not downloaded again
+            cache = ScanCache.read(self.root / SCAN_CACHE_FILE, self.domain.source)
+        cfg = self.cfg(self.stages[0].name)
+        items = enumerate_source(self.domain.source, cfg, self.domain.seed, census, exclude, cache)
         self.census = census if not self.domain.source.startswith("generator:") else None
+        self.scan_cache = cache
         return items
 
     def read_census(self) -> dict | None:

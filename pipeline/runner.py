@@ -133,6 +133,15 @@ class Runner(RunRecord, RowWriter, Dataset):
             from stages.sources.census import CENSUS_FILE
 
             mio.atomic_write_json(self.root / CENSUS_FILE, {"source": self.domain.source, **self.census.to_dict()})
+        if self.by_name[stage].needs is None and self.scan_cache is not None and self.scan_cache.changed:
+            from stages.sources.bucket_cache import SCAN_CACHE_FILE
+
+            mio.atomic_write_bytes(self.root / SCAN_CACHE_FILE, self.scan_cache.to_bytes())
+            log.info(
+                "source scan: %d items from the cache, %d hashed from downloads",
+                self.scan_cache.hits,
+                self.scan_cache.misses,
+            )
         current = self.current_rows(stage)
         self._current[stage] = current
         todo = [

@@ -174,16 +174,17 @@ def resolve_up(spec: dict, cfg: IngestConfig) -> str:
     return "y" if Path(spec["path"]).suffix.lower() in Y_UP_FORMATS else cfg.default_up
 
 
-def enumerate_source(source: str, cfg: IngestConfig, seed: int, census=None, exclude=()):
+def enumerate_source(source: str, cfg: IngestConfig, seed: int, census=None, exclude=(), cache=None):
     """Source items for a domain's ``source`` setting.
 
     ``generator:<name>`` makes ``cfg.count`` generated assets; anything else is a folder of meshes or a
-    bucket prefix (``s3://``, ``gs://``; :mod:`stages.sources.bucket`), every entry counted in ``census``
-    when given, never looking into ``exclude`` (the dataset's own folders, when they lie in the source).
+    bucket prefix (``s3://``, ``gs://``; :mod:`stages.sources.bucket`, through the scan ``cache`` when
+    given), every entry counted in ``census`` when given, never looking into ``exclude`` (the dataset's
+    own folders, when they lie in the source).
     """
     if source.startswith("generator:"):
         return generator_items(source.split(":", 1)[1], cfg.count, seed, dict(cfg.families))
-    return scan_source(source, cfg.follow_symlinks, census, exclude)
+    return scan_source(source, cfg.follow_symlinks, census, exclude, cache)
 
 
 def _image_suffixes() -> set[str]:

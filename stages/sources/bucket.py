@@ -15,6 +15,11 @@ scan recorded into the task's scratch folder, refuses one whose identity changed
 as a local file edited after the scan), and the ingest stage then reads that folder as any local source:
 contained resolution, checked reads, texture budgets. Every range of a download is pinned to the
 ETag it opened (s3fs ``If-Match``): an object replaced while it is read fails the read.
+
+A scan given a :class:`~stages.sources.bucket_cache.ScanCache` (the domain folder's
+``source_scan.parquet``) takes an item from it when every object the last scan of that item looked at
+is unchanged in the new listing, and downloads nothing for it: a rerun over an unchanged prefix only
+lists. A changed object (ETag, size, version) is downloaded and hashed again.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from pathlib import Path
 
 from manifests import remote
 from stages.base import StageFailure
+from stages.sources.bucket_cache import MESH, SCENE, ScanCache, listing_state
 from stages.sources.census import Census
 from stages.sources.checked import changed, stat_path
 from stages.sources.folder import NAME_MAX, PATH_TOO_LONG, UNSAFE_KEY, _file_item, collect, scan_folder
@@ -125,37 +131,47 @@ def _scenes(names: set[str]) -> list[str]:
     return out
 
 
-def scan_source(source: str, follow_symlinks: bool = False, census: Census | None = None, exclude=()):
+def scan_source(
+    source: str, follow_symlinks: bool = False, census: Census | None = None, exclude=(), cache: ScanCache | None = None
+):
     """The items of a ``source`` setting that is not a generator: a folder, ``file://PATH`` (the folder)
-    or a bucket prefix (:func:`scan_bucket`)."""
+    or a bucket prefix (:func:`scan_bucket`, with the scan ``cache`` when given)."""
     proto = remote.url_protocol(str(source))
     if proto is None:
         return scan_folder(Path(source), follow_symlinks, census, exclude)
     if proto == "file":
         return scan_folder(Path(str(source)[len("file://") :] or "/"), follow_symlinks, census, exclude)
-    return scan_bucket(source, census, exclude)
+    return scan_bucket(source, census, exclude, cache)
 
 
 class BucketRefs(Refs):
     """:class:`~stages.sources.sidecars.Refs` over a scan's mirror folder of one asset: a name that lies
     inside the mirror (the prefix) is fetched from the bucket when the listing holds it, before the
-    folder's own checks look at it. ``identities`` maps each fetched key (relative) to its identity."""
+    folder's own checks look at it. ``identities`` maps each fetched key (relative) to its identity;
+    ``probes`` each name asked for to what the listing held there (the scan cache's validity), and
+    ``cacheable`` is false once a download did not match its listing entry."""
 
     def __init__(self, mirror: str, fs, root: remote.ObjectPath, objects: dict, folders: set):
         super().__init__(mirror, False)
         self.fs, self.prefix, self.objects, self.folders = fs, root.path, objects, folders
         self.identities: dict[str, list] = {}
+        self.probes: dict[str, list | str | None] = {}
+        self.cacheable = True
 
     def fetch(self, rel: str) -> None:
         if rel in self.identities or unsafe_key(rel) is not None:
             return
+        self.probes[rel] = listing_state(rel, self.objects, self.folders, object_identity)
         target = Path(self.root) / rel
         if rel in self.objects:
             try:
                 self.identities[rel] = download(self.fs, f"{self.prefix}/{rel}", target)
             except OSError:  # gone or changed meanwhile, or a key that is also a folder: "not found"
+                self.cacheable = False
                 with contextlib.suppress(OSError):
                     target.unlink()
+            else:  # replaced between the listing and the download: these bytes are not the listed object's
+                self.cacheable &= self.identities[rel][:2] == self.probes[rel][:2]
         elif rel in self.folders:
             target.mkdir(parents=True, exist_ok=True)  # a prefix is a folder: "not a regular file"
 
@@ -164,8 +180,12 @@ class BucketRefs(Refs):
             self.fetch(os.path.relpath(lexical, self.root))
 
 
-def _item(fs, root: remote.ObjectPath, objects: dict, folders: set, rel: str) -> SourceItem:
-    """The item of the mesh object ``rel``: hashed from a mirror of it and what it names (then removed)."""
+def _item(fs, root: remote.ObjectPath, objects: dict, folders: set, rel: str, cache: ScanCache) -> SourceItem:
+    """The item of the mesh object ``rel``: from ``cache`` when nothing its last scan looked at changed,
+    else hashed from a mirror of it and what it names (then removed) and recorded in ``cache``."""
+    hit = cache.lookup(MESH, rel, objects, folders, object_identity)
+    if hit is not None:
+        return hit
     mirror = os.path.realpath(tempfile.mkdtemp(prefix="volsurf-source-scan-"))
     try:
         refs = BucketRefs(mirror, fs, root, objects, folders)
@@ -175,37 +195,50 @@ def _item(fs, root: remote.ObjectPath, objects: dict, folders: set, rel: str) ->
         item = _file_item(mirror, rel, refs)
         # what the worker checks each object against before it reads it (local_copy)
         item.spec["scanned"] = {r: refs.identities[r] for r in item.spec["scanned"]}
+        if refs.cacheable:
+            cache.record(MESH, rel, refs.probes, item)
         return item
     finally:
         shutil.rmtree(mirror, ignore_errors=True)
 
 
-def _scene_item(fs, root: remote.ObjectPath, objects: dict, folders: set, scene: str) -> SourceItem:
+def _scene_item(fs, root: remote.ObjectPath, objects: dict, folders: set, scene: str, cache: ScanCache) -> SourceItem:
     """The item of the photo scene under the prefix ``scene`` (``"folder/"``): its own files (beside
     ``images/`` and in ``images/`` and ``masks/``) mirrored, then :func:`stages.sources.scenes.photo_item`
-    on the mirror; the mesh's sidecars are fetched as any mesh's are."""
+    on the mirror; the mesh's sidecars are fetched as any mesh's are. From ``cache`` when its own files
+    are the same and nothing its last scan looked at changed."""
+    folder = {scene.rstrip("/"), f"{scene}images", f"{scene}masks"}
+    own = sorted(rel for rel in objects if rel.startswith(scene) and rel.rpartition("/")[0] in folder)
+    hit = cache.lookup(SCENE, scene, objects, folders, object_identity, own)
+    if hit is not None:
+        return hit
     mirror = os.path.realpath(tempfile.mkdtemp(prefix="volsurf-source-scan-"))
     try:
         refs = BucketRefs(mirror, fs, root, objects, folders)
-        own = {scene.rstrip("/"), f"{scene}images", f"{scene}masks"}
-        for rel in objects:
-            if rel.startswith(scene) and rel.rpartition("/")[0] in own:
-                refs.fetch(rel)
+        for rel in own:
+            refs.fetch(rel)
         local = os.path.join(mirror, scene) if scene else mirror
         item = photo_item(Path(mirror), Path(local.rstrip("/")), False, refs)
         if "scanned" in item.spec:
             item.spec["scanned"] = {r: refs.identities[r] for r in item.spec["scanned"]}
         item.spec["root"] = str(root)
+        if refs.cacheable:
+            cache.record(SCENE, scene, refs.probes, item, own)
         return item
     finally:
         shutil.rmtree(mirror, ignore_errors=True)
 
 
-def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[SourceItem]:
+def scan_bucket(
+    source: str, census: Census | None = None, exclude=(), cache: ScanCache | None = None
+) -> list[SourceItem]:
     """Every object under the prefix ``source`` that is a row: one item per content, as
     :func:`stages.sources.folder.scan_folder` makes of a folder (``exclude``: output prefixes never listed
-    as source). Symlinks do not exist on a bucket (``ingest.follow_symlinks`` changes nothing)."""
+    as source). Symlinks do not exist on a bucket (``ingest.follow_symlinks`` changes nothing). Items
+    whose objects are unchanged since the scan ``cache`` holds are taken from it (nothing downloaded);
+    the others are recorded in it."""
     census = census if census is not None else Census()
+    cache = cache if cache is not None else ScanCache(source)
     root = source_root(source)
     fs = root.fs
     objects = listing(root)
@@ -233,9 +266,9 @@ def scan_bucket(source: str, census: Census | None = None, exclude=()) -> list[S
     items: dict[str, SourceItem] = {}
     scenes = _scenes(names)
     for scene in scenes:
-        item = _scene_item(fs, root, usable, folders, scene)
+        item = _scene_item(fs, root, usable, folders, scene, cache)
         items.setdefault(item.asset_id, item)
-    return collect(found, census, lambda rel: _item(fs, root, usable, folders, rel), str(root), items, scenes)
+    return collect(found, census, lambda rel: _item(fs, root, usable, folders, rel, cache), str(root), items, scenes)
 
 
 def local_copy(spec: dict, columns: dict | None = None) -> tuple[Path, dict]:
