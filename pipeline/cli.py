@@ -267,6 +267,9 @@ FORMAT_HELP = (
     "(tar shards in export/webdataset); each writes dataset.parquet too."
 )
 
+QA_HELP = "QA marks saved from the card's page (qa.json, a file or s3://BUCKET/KEY): drop the assets marked exclude."
+RRD_HELP = "Where to write the recording, a file or s3://BUCKET/KEY (default OUT/<domain>/rerun/<asset_id>.rrd)."
+
 
 @app.command("export")
 def export_cmd(
@@ -278,15 +281,7 @@ def export_cmd(
     require: Annotated[
         list[str] | None, typer.Option("--require", help="Keep only complete rows: --require features.")
     ] = None,
-    qa: Annotated[
-        Path | None,
-        typer.Option(
-            "--qa",
-            parser=remote.as_root,
-            help="QA marks saved from the card's page (qa.json; a file or s3://BUCKET/KEY): drop the assets "
-            "marked exclude.",
-        ),
-    ] = None,
+    qa: Annotated[Path | None, typer.Option("--qa", parser=remote.as_root, help=QA_HELP)] = None,
     fmt: Annotated[str, typer.Option("--format", "-f", help=FORMAT_HELP)] = "parquet",
 ):
     """Write the trainer table dataset.parquet (one row per sample: ground truth, views, points, features,
@@ -356,14 +351,7 @@ def view_cmd(
     source: SourceOpt = None,
     set_: SetOpt = None,
     preset: PresetOpt = None,
-    rrd: Annotated[
-        Path | None,
-        typer.Option(
-            "--rrd",
-            parser=remote.as_root,
-            help="Where to write the recording: a file or s3://BUCKET/KEY (default OUT/<domain>/rerun/<asset_id>.rrd).",
-        ),
-    ] = None,
+    rrd: Annotated[Path | None, typer.Option("--rrd", parser=remote.as_root, help=RRD_HELP)] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer on the recording.")] = False,
 ):
     """Write a Rerun recording (.rrd) of one asset: GT mesh, cameras as pinholes, images, masks, depth, point cloud."""
