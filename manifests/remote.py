@@ -37,6 +37,10 @@ SCHEMES = {
 OPTIONS_ENV = "VOLSURF_STORAGE_OPTIONS"
 #: Bytes an artifact pack is read in from a bucket (one request per block; a member is one range).
 READ_BLOCK = 1 << 20
+#: Bytes read from a pack's end when it is opened on a bucket, in one ranged GET: the end record, the
+#: central directory (7.3 kB with `.key` for a corals render pack of 121 members) and ``.key`` (the last member) lie
+#: there, so a done-check is one request; a longer index is read on, by :data:`READ_BLOCK`.
+PACK_TAIL = 1 << 15
 #: The folder, in a machine's temp folder, where packs bound for a bucket are written before their upload.
 STAGING_DIR = "volsurf-staging"
 #: What to check when a process cannot write a bucket: the store's own credential and endpoint settings.
@@ -313,10 +317,61 @@ def readable(path):
     return path
 
 
-def upload(local: Path, dest: ObjectPath) -> None:
+def upload(local: Path, dest: ObjectPath, exclusive: bool = False) -> None:
     """Copy the local file ``local`` to the object ``dest`` (one object, seen whole or not at all: S3's
-    multipart upload is visible only once completed)."""
-    dest.fs.put_file(str(local), dest.path)
+    multipart upload is visible only once completed). ``exclusive``: only if nothing is at ``dest``
+    (``If-None-Match: *``, as :func:`write_new`; a pack's unique name), else ``FileExistsError``."""
+    if exclusive:
+        dest.fs.put_file(str(local), dest.path, mode="create")
+    else:
+        dest.fs.put_file(str(local), dest.path)
+
+
+def listing(folder: ObjectPath) -> dict[str, dict]:
+    """Name -> the store's entry (``size``, ``ETag``, ``LastModified``...) of every object directly under
+    ``folder``: one LIST request per 1,000 objects, in place of a HEAD per object."""
+    try:
+        entries = folder.fs.ls(folder.path, detail=True)
+    except FileNotFoundError:
+        return {}
+    return {e["name"].rstrip("/").rsplit("/", 1)[-1]: e for e in entries if e.get("type") != "directory"}
+
+
+def entry_time(entry: dict) -> float:
+    """The last-write time (seconds since the epoch) of a :func:`listing` entry."""
+    t = entry.get("LastModified") or entry.get("mtime") or entry.get("updated")
+    return t.timestamp() if hasattr(t, "timestamp") else float(t or 0)
+
+
+def abort_stale_uploads(root: ObjectPath, older_than_s: float, now: float | None = None) -> list[str]:
+    """Abort the incomplete multipart uploads under the prefix ``root`` idle for more than ``older_than_s``:
+    started and last given a part that long ago (a writer killed mid-upload leaves one: invisible to every
+    reader, but its parts are stored and billed until aborted). A younger one, or one still receiving
+    parts, may be a live writer's and is left alone. One LIST of the uploads per 1,000, and one of the
+    parts of each upload started longer ago than that. Returns the keys of the aborted uploads. S3 only
+    (GCS's resumable uploads expire by themselves after a week)."""
+    if root.protocol != "s3":
+        return []
+    import time
+
+    bucket, _, prefix = root.path.partition("/")
+    prefix = prefix.rstrip("/") + "/" if prefix else ""
+    now = time.time() if now is None else now
+    aborted, marker = [], {}
+    while True:
+        out = root.fs.call_s3("list_multipart_uploads", Bucket=bucket, Prefix=prefix, **marker)
+        for up in out.get("Uploads") or []:
+            which = {"Bucket": bucket, "Key": up["Key"], "UploadId": up["UploadId"]}
+            if now - entry_time({"LastModified": up["Initiated"]}) <= older_than_s:
+                continue
+            parts = root.fs.call_s3("list_parts", **which).get("Parts") or []  # its first 1,000 parts
+            if parts and now - max(entry_time(p) for p in parts) <= older_than_s:
+                continue  # a part came lately: a live writer
+            root.fs.call_s3("abort_multipart_upload", **which)
+            aborted.append(up["Key"])
+        if not out.get("IsTruncated"):
+            return aborted
+        marker = {"KeyMarker": out["NextKeyMarker"], "UploadIdMarker": out["NextUploadIdMarker"]}
 
 
 def staging(root, stage: str) -> Path:
@@ -347,8 +402,23 @@ def probe(root) -> None:
         name.unlink(missing_ok=True)
 
 
-def open_pack(path: ObjectPath):
+def open_pack(path: ObjectPath, entry: dict | None = None):
     """A seekable reader of the pack ``path`` on a bucket, fetched in :data:`READ_BLOCK` ranges: zipfile
     reads the end record and the central directory, then only the member asked for. s3fs pins every
-    range to the ETag it opened (``If-Match``): a pack replaced meanwhile fails to read, never mixes."""
-    return path.fs.open(path.path, "rb", block_size=READ_BLOCK, cache_type="readahead")
+    range to the ETag it opened (``If-Match``): a pack replaced meanwhile fails to read, never mixes.
+
+    ``entry``: the pack's :func:`listing` entry, which stands for the HEAD s3fs makes on opening (size
+    and ETag; the ranges pinned to that ETag all the same). The last :data:`PACK_TAIL` bytes are read
+    at once, in one ranged GET: the end record, the central directory and the last member (``.key``)
+    of a pack lie there, so opening a pack and reading its key and index is one request."""
+    if entry is not None and path.protocol == "s3" and entry.get("ETag"):
+        fh = path.fs.open(path.path, "rb", block_size=READ_BLOCK, cache_type="readahead", size=int(entry["size"]))
+        fh.details = {**entry, "name": path.path}
+        fh.read_kw = {**getattr(fh, "_request_payer_kw", {}), "IfMatch": entry["ETag"]}
+    else:
+        fh = path.fs.open(path.path, "rb", block_size=READ_BLOCK, cache_type="readahead")
+    if fh.size:
+        fh.seek(max(0, fh.size - PACK_TAIL))
+        fh.read(PACK_TAIL)  # the readahead cache keeps this range: zipfile's reads there cost nothing
+        fh.seek(0)
+    return fh

@@ -38,13 +38,13 @@ import zipfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from manifests import remote
+from manifests import packs, remote
 from manifests.remote import as_path
 
 #: The layouts of a stage's per-asset artifacts (``artifacts.layout``).
 LAYOUTS = ("files", "packed")
-#: File name suffix of a pack (``artifacts/<stage>/<asset_id>.zip``).
-PACK_SUFFIX = ".zip"
+#: File name suffix of a pack (``artifacts/<stage>/<asset_id>.zip``; on a bucket a unique name, :mod:`manifests.packs`).
+PACK_SUFFIX = packs.PACK_SUFFIX
 #: The member (or file) holding the key of the row that made the artifacts.
 KEY_NAME = ".key"
 #: Timestamp of every member: a pack's bytes depend on its contents only.
@@ -60,9 +60,17 @@ class PackError(OSError):
 
 
 def pack_path(folder) -> Path:
-    """The pack of an asset folder ``artifacts/<stage>/<asset_id>``: ``<asset_id>.zip`` beside it."""
+    """The pack of an asset folder ``artifacts/<stage>/<asset_id>``: ``<asset_id>.zip`` beside it; on a
+    bucket, the unique name its current row names (:func:`manifests.packs.resolve`)."""
     folder = as_path(folder)
+    if remote.is_remote(folder):
+        return packs.resolve(folder)
     return folder.parent / (folder.name + PACK_SUFFIX)
+
+
+def is_pack(pack) -> bool:
+    """Whether the pack ``pack`` is there (on a bucket: from its folder's listing when listed, else a HEAD)."""
+    return packs.exists(pack) if remote.is_remote(pack) else pack.is_file()
 
 
 # ------------------------------------------------------------------ reading
@@ -73,18 +81,23 @@ _cache_lock = threading.Lock()
 def _open_pack(pack: Path) -> zipfile.ZipFile:
     """The pack's parsed ZipFile, cached per process by (path, inode, size, mtime): a rewritten pack is
     parsed again; a forked process (a DataLoader worker) opens its own handle (no shared file offset)."""
+    listed = packs.entry(pack) if remote.is_remote(pack) else None
     try:
-        st = pack.stat() if remote.is_remote(pack) else os.stat(pack)
+        if listed is not None:  # the folder's listing stands for a HEAD
+            etag, size, mtime = str(listed.get("ETag")), int(listed["size"]), int(remote.entry_time(listed) * 1e9)
+        else:
+            st = pack.stat() if remote.is_remote(pack) else os.stat(pack)
+            etag, size, mtime = getattr(st, "etag", st.st_ino), st.st_size, st.st_mtime_ns
     except OSError as exc:
         raise FileNotFoundError(f"{pack}: {exc.strerror or exc}") from None
-    key = (os.getpid(), str(pack), getattr(st, "etag", st.st_ino), st.st_size, st.st_mtime_ns)
+    key = (os.getpid(), str(pack), etag, size, mtime)
     with _cache_lock:
         zf = _cache.get(key)
         if zf is not None:
             _cache.move_to_end(key)
             return zf
     try:
-        zf = zipfile.ZipFile(remote.open_pack(pack) if remote.is_remote(pack) else pack)
+        zf = zipfile.ZipFile(remote.open_pack(pack, listed) if remote.is_remote(pack) else pack)
     except (zipfile.BadZipFile, EOFError, ValueError) as exc:
         raise PackError(f"{pack}: not a whole pack ({exc}); rerun the stage with --force on this asset") from None
     with _cache_lock:
@@ -104,7 +117,7 @@ def locate(path) -> tuple[Path, str] | None:
     while anc != anc.parent:  # no stat but at the asset folder's level
         if parts and anc.parent.parent.name == ARTIFACTS_DIR:
             pack = pack_path(anc)
-            if pack.is_file():
+            if is_pack(pack):
                 return pack, "/".join(parts)
         parts.insert(0, anc.name)
         anc = anc.parent
@@ -167,7 +180,7 @@ def _in_pack(path: Path) -> tuple[dict, str] | None:
 def exists(path) -> bool:
     """Whether ``path`` is an artifact file, a folder, or a member (or a folder of members) of a pack."""
     path = as_path(path)
-    if (not remote.is_remote(path) and path.exists()) or pack_path(path).is_file():
+    if (not remote.is_remote(path) and path.exists()) or is_pack(pack_path(path)):
         return True
     entry = _in_pack(path)
     return entry is not None and (entry[1] in entry[0] or any(n.startswith(entry[1] + "/") for n in entry[0]))
@@ -176,7 +189,7 @@ def exists(path) -> bool:
 def is_dir(path) -> bool:
     """Whether ``path`` is a folder, an asset's pack, or a folder inside a pack."""
     path = as_path(path)
-    if _local_dir(path) or pack_path(path).is_file():
+    if _local_dir(path) or is_pack(pack_path(path)):
         return True
     entry = _in_pack(path)
     return entry is not None and any(n.startswith(entry[1] + "/") for n in entry[0])
@@ -210,7 +223,7 @@ def check_pack(folder) -> str | None:
     """What is wrong with an asset's pack (not a whole zip), naming the file; None when it is whole or the
     asset has none. Reads the end record and central directory only (members are checked when read)."""
     pack = pack_path(folder)
-    if not pack.is_file():
+    if not is_pack(pack):
         return None
     try:
         _open_pack(pack)
@@ -309,8 +322,9 @@ def asset_bytes(folder) -> int:
     """Bytes on disk of an asset's artifacts: its folder's files, or its pack."""
     folder = as_path(folder)
     pack = pack_path(folder)
-    if pack.is_file():
-        return pack.stat().st_size
+    if is_pack(pack):
+        listed = packs.entry(pack) if remote.is_remote(pack) else None
+        return int(listed["size"]) if listed is not None else pack.stat().st_size
     if remote.is_remote(folder):
         return 0
     total = 0
@@ -386,9 +400,17 @@ def _local_dir(path) -> bool:
 
 
 def upload(tmp: Path, pack) -> None:
-    """Publish a finished pack written locally (``tmp``) at ``pack`` on a bucket: one object, replaced
-    whole (a reader sees the old pack or the new one), then ``tmp`` removed."""
+    """Publish a finished pack written locally (``tmp``) at ``pack`` on a bucket: one object under its
+    unique name (:func:`manifests.packs.unique_pack`), created exclusively (never written over: a reader of
+    an older row keeps reading the pack it names), then ``tmp`` removed.
+
+    Raises
+    ------
+    FileExistsError
+      Something is at ``pack`` already (a name that was not unique).
+    """
     try:
-        remote.upload(tmp, pack)
+        remote.upload(tmp, pack, exclusive=True)
+        packs.forget(pack.parent)
     finally:
         remove(tmp)

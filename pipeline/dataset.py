@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from manifests import io as mio
-from manifests import remote, store
+from manifests import packs, remote, store
 from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline.config import DomainConfig
 from pipeline.errors import ConfigError
@@ -45,9 +45,10 @@ from stages.base import AssetInput
 KEY_FILE = ".key"
 #: The columns that say what a row decided (:meth:`Dataset.outcomes`).
 OUTCOME_COLUMNS = ("asset_id", "key", "status", "reason")
-#: Those and the one that says whether it is done (:meth:`Dataset.row_done`): all that ``volsurf status``
-#: reads of a manifest whose rows no ``Stage.applies_to`` judges.
-DONE_COLUMNS = (*OUTCOME_COLUMNS, "artifacts")
+#: Those and the ones that say whether it is done (:meth:`Dataset.row_done`: its artifacts, and the run
+#: that wrote it, which names its pack on a bucket): all that ``volsurf status`` reads of a manifest whose
+#: rows no ``Stage.applies_to`` judges.
+DONE_COLUMNS = (*OUTCOME_COLUMNS, "artifacts", "run_id")
 #: Rows turned into Python at a time by :meth:`Dataset.outcomes` (the artifact lists of a batch only).
 OUTCOME_BATCH = 1024
 
@@ -130,6 +131,20 @@ class Dataset:
     def asset_dir(self, stage: str, asset_id: str) -> Path:
         return self.artifact_root(stage) / asset_id
 
+    def row_dir(self, stage: str, row: dict) -> Path:
+        """The artifact folder of ``row``: :meth:`asset_dir`, or on a bucket the folder named after the
+        row's own pack (``<asset_id>~<key16>~<run_id>``, :func:`manifests.packs.row_folder`)."""
+        if not remote.is_remote(self.root):
+            return self.asset_dir(stage, row["asset_id"])
+        return packs.row_folder(self.artifact_root(stage), row["asset_id"], row["key"], row.get("run_id"))
+
+    def _bind(self, stage: str, table) -> None:
+        """On a bucket: list the stage's packs once, now that its rows are read, and resolve each asset's
+        paths to the pack its row names (:func:`manifests.packs.bind`)."""
+        if remote.is_remote(self.root) and table is not None and {"key", "run_id"} <= set(table.column_names):
+            cols = [table.column(c).to_pylist() for c in ("asset_id", "key", "run_id")]
+            packs.bind(self.artifact_root(stage), zip(*cols, strict=True))
+
     def layouts(self, stage: str) -> dict[str, str]:
         """Asset id -> the layout (``files``, ``packed``) its artifacts of ``stage`` are in, from one listing
         of the stage's folder (no stat per asset); temporaries left out."""
@@ -169,6 +184,7 @@ class Dataset:
         table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, columns)
         if table is None:
             return {}
+        self._bind(stage, table)
         return {r["asset_id"]: r for r in table.to_pylist()}
 
     def outcomes(self, stage: str) -> tuple[dict[str, dict], dict[str, str]]:
@@ -176,6 +192,7 @@ class Dataset:
         those that are done (:meth:`row_done` with their own key). The artifact lists are checked
         :data:`OUTCOME_BATCH` rows at a time and not kept: memory a few hundred bytes an asset."""
         table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, DONE_COLUMNS)
+        self._bind(stage, table)
         rows: dict[str, dict] = {}
         done: dict[str, str] = {}
         for start in range(0, table.num_rows if table is not None else 0, OUTCOME_BATCH):
@@ -219,7 +236,7 @@ class Dataset:
         arts = row.get("artifacts") or []
         if not arts:
             return True
-        folder = self.asset_dir(stage, row["asset_id"])
+        folder = self.row_dir(stage, row)
         if store.read_key(folder) != key:  # the folder's .key, or the pack's (None: absent, or a cut pack)
             return False
         prefix = f"artifacts/{stage}/{row['asset_id']}/"
@@ -353,7 +370,7 @@ class Dataset:
                 inp = AssetInput(
                     asset_id=asset_id,
                     rows=upstream,
-                    artifact_dirs={} if counts_only else {u: self.asset_dir(u, asset_id) for u in upstream},
+                    artifact_dirs={} if counts_only else {u: self.row_dir(u, r) for u, r in upstream.items()},
                     tables={name: grouped.get(asset_id, []) for name, grouped in tables.items()},
                 )
                 out.items.append(Item(asset_id, key, seed, inp, {}, keys[ups[-1]][0]))

@@ -203,7 +203,7 @@ def validate(ds: Dataset) -> list[str]:
             if missing:
                 problems.append(f"{path}: missing columns {missing}")
                 continue
-            tables.append(t.select(["asset_id", "status", "key", "artifacts"]))
+            tables.append(t.select(["asset_id", "status", "key", "artifacts", "run_id"]))  # run_id: its pack
         if not tables:
             continue
         rows = pa.concat_tables(tables).to_pylist()
@@ -225,10 +225,10 @@ def validate(ds: Dataset) -> list[str]:
                     )
                 else:
                     relative.append(a)
-            for a in _missing(ds, st.name, r["asset_id"], relative):
+            for a in _missing(ds, st.name, r, relative):
                 problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
             if arts and r["status"] in DONE_STATUSES:
-                folder = ds.asset_dir(st.name, r["asset_id"])
+                folder = ds.row_dir(st.name, r)  # on a bucket, the pack this row names
                 broken = store.check_pack(folder)
                 if broken:
                     problems.append(f"{st.name}: asset {r['asset_id']}: {broken}")
@@ -247,13 +247,15 @@ def validate(ds: Dataset) -> list[str]:
     return problems
 
 
-def _missing(ds: Dataset, stage: str, asset_id: str, paths: list[str]) -> list[str]:
+def _missing(ds: Dataset, stage: str, row: dict, paths: list[str]) -> list[str]:
     """The ``paths`` (relative to the domain folder) that are not there, in their order. Those inside the
-    asset's own folder or pack are looked up together (a pack's index answers all of them at once:
+    asset's own folder or pack (the one ``row`` names; with no ``run_id`` in it, the one its current row
+    names) are looked up together (a pack's index answers all of them at once:
     :func:`manifests.store.missing`); any other path by itself."""
-    prefix = f"{store.ARTIFACTS_DIR}/{stage}/{asset_id}/"
+    prefix = f"{store.ARTIFACTS_DIR}/{stage}/{row['asset_id']}/"
     own = [p[len(prefix) :] for p in paths if p.startswith(prefix)]
-    gone = {prefix + n for n in store.missing(ds.asset_dir(stage, asset_id), own)} if own else set()
+    folder = ds.row_dir(stage, row) if "run_id" in row else ds.asset_dir(stage, row["asset_id"])
+    gone = {prefix + n for n in store.missing(folder, own)} if own else set()
     return [p for p in paths if p in gone or (not p.startswith(prefix) and not store.exists(ds.root / p))]
 
 
@@ -303,6 +305,6 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
         if current.get(r["asset_id"]) == r["key"]:
             listed.setdefault(r["asset_id"], []).extend((c, r[c]) for c in paths if r[c])
     for asset_id, entries in listed.items():
-        gone = set(_missing(ds, st.name, asset_id, [p for _, p in entries]))
+        gone = set(_missing(ds, st.name, {"asset_id": asset_id}, [p for _, p in entries]))  # its current row's pack
         problems += [f"table {name}: asset {asset_id}: {c} missing: {p}" for c, p in entries if p in gone]
     return problems

@@ -27,19 +27,19 @@ class RowWriter:
     def _place(self, stage: str, item: Item, tmp: Path | None, outcome: Outcome) -> None:
         """Move a finished asset's artifacts into place (or clear stale ones): its folder, or its pack
         (``tmp`` a pack when the task wrote one). The asset's old artifacts, in either layout, are moved
-        aside before the new ones are renamed in, so one layout is there at a time. ``tmp`` None: the worker
-        uploaded its pack to the bucket itself (``Task.dest``), and an ok pack has nothing to place."""
+        aside before the new ones are renamed in, so one layout is there at a time (on a bucket the new
+        pack gets a name of its own and the old one is left to compaction's garbage collection). ``tmp``
+        None: the worker uploaded its pack to the bucket itself (``Task.dest``), and an ok pack has nothing
+        to place."""
         final = self.asset_dir(stage, item.asset_id)
-        pack = store.pack_path(final)
-        if remote.is_remote(final):  # a bucket: the pack replaced whole by one upload (packed layout only)
+        if remote.is_remote(final):  # a bucket: a new object under the pack's unique name (packed layout only)
             if outcome.status == STATUS_OK and outcome.artifacts:
                 if tmp is not None:
-                    store.upload(tmp, pack)
-            else:
-                if tmp is not None:
-                    store.remove(tmp)
-                store.remove(pack)
-            return
+                    store.upload(tmp, self.new_pack(stage, item))
+            elif tmp is not None:
+                store.remove(tmp)
+            return  # the old pack stays for its readers; compaction deletes it later (manifests.packs.collect)
+        pack = store.pack_path(final)
         if outcome.status == STATUS_OK and outcome.artifacts:
             packed = tmp.is_file()
             if not packed:

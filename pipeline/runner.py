@@ -22,7 +22,7 @@ import uuid
 from pathlib import Path
 
 from manifests import io as mio
-from manifests import remote, store
+from manifests import packs, remote, store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
@@ -158,7 +158,14 @@ class Runner(RunRecord, RowWriter, Dataset):
 
     def _dest(self, stage: str, item: Item, uploads: bool) -> str:
         """The object a worker that uploads its pack itself writes it to ('' when the driver places it)."""
-        return str(store.pack_path(self.asset_dir(stage, item.asset_id))) if uploads else ""
+        return str(self.new_pack(stage, item)) if uploads else ""
+
+    def new_pack(self, stage: str, item: Item):
+        """Where this run puts the asset's new pack: ``<asset_id>.zip`` locally (renamed in), on a bucket
+        its unique name (:func:`manifests.packs.unique_pack`: never written twice)."""
+        if remote.is_remote(self.root):
+            return packs.unique_pack(self.artifact_root(stage), item.asset_id, item.key, self.run_id)
+        return store.pack_path(self.asset_dir(stage, item.asset_id))
 
     def preflight(self, stage: str, plan: Plan) -> tuple[Plan, Unavailable | None]:
         """Check the environment once, before any asset (only when an asset to do
@@ -286,7 +293,8 @@ class Runner(RunRecord, RowWriter, Dataset):
                 if SIGTERM_STATE.pop("pending", False):
                     raise Terminated("terminated by SIGTERM")
                 if row["status"] == STATUS_OK and row["artifacts"]:
-                    res.bytes += store.asset_bytes(self.asset_dir(stage, item.asset_id))
+                    pack = self.new_pack(stage, item)
+                    res.bytes += store.asset_bytes(pack.parent / pack.name[: -len(store.PACK_SUFFIX)])
                     self._wrote.setdefault(stage, set()).add(item.asset_id)
                 res.counts[row["status"]] += 1
                 if row["reason"]:
@@ -342,10 +350,13 @@ class Runner(RunRecord, RowWriter, Dataset):
             raise self._full(stage, exc, plan, res) from None
 
     def commit(self, stage: str) -> None:
-        """Compact the stage's manifest and extra tables to one current row per asset."""
+        """Compact the stage's manifest and extra tables to one current row per asset; on a bucket, then
+        delete the packs no current row names and abort the multipart uploads killed writers left, both
+        once older than ``LOCK_STALE_S`` (:meth:`collect_garbage`)."""
         st = self.by_name[stage]
         mio.compact(self.manifest_dir(stage), st.schema, f"{self.run_id}-{self._seq + 1:05d}c")
         self._seq += 1
+        self.collect_garbage(stage)
         if st.tables:
             # keys are read under each table's lock; rows of other live runs (shards) stay, their main
             # rows may still be on the way
@@ -360,6 +371,20 @@ class Runner(RunRecord, RowWriter, Dataset):
                     st.table_key(name),
                     live,
                 )
+
+    def collect_garbage(self, stage: str) -> None:
+        """On a bucket: delete the stage's packs that no current row names (a rerun's predecessors, a
+        killed writer's), each once it is older than ``LOCK_STALE_S`` and its asset's current row too (a
+        live writer's pack has no row yet; a reader of the older rows keeps its pack that long), and abort
+        the incomplete multipart uploads under the domain older than that (docs/storage.md)."""
+        if not remote.is_remote(self.root):
+            return
+        rows = self.current_rows(stage, ["asset_id", "key", "run_id", "finished_at"])
+        when = {a: (r["key"], r["run_id"], _epoch(r["finished_at"])) for a, r in rows.items()}
+        for pack in packs.collect(self.artifact_root(stage), when, mio.LOCK_STALE_S):
+            log.info("removed a pack no current row names: %s", pack)
+        for key in remote.abort_stale_uploads(self.root, mio.LOCK_STALE_S):
+            log.info("aborted an abandoned multipart upload: %s", key)
 
     def run_stage(self, stage: str, progress=None) -> StageCounts:
         """Run ``stage`` on every input that is not done: plan, preflight, execute, commit."""
@@ -450,3 +475,10 @@ def _remove(tmp) -> None:
     """Remove a task's temporary artifacts (None: the worker wrote them on its own machine and removed them)."""
     if tmp is not None:
         store.remove(tmp)
+
+
+def _epoch(t) -> float | None:
+    """Seconds since the epoch of a row's timestamp (None when it has none)."""
+    if t is None:
+        return None
+    return t.timestamp() if hasattr(t, "timestamp") else float(t)

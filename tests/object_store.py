@@ -10,6 +10,7 @@ subprocesses the tests start. The server itself is :mod:`manifests.s3_server`.
 
 from __future__ import annotations
 
+import re
 import socket
 import uuid
 
@@ -74,6 +75,19 @@ def objects(url: str) -> list[str]:
 
     root = remote.ObjectPath(url)
     return sorted(p[len(root.path) + 1 :] for p in root.fs.find(root.path))
+
+
+#: A pack's name on a bucket: ``artifacts/<stage>/<asset_id>~<key16>~<run_id>.zip`` (manifests.packs).
+BUCKET_PACK = re.compile(r"(artifacts/[^/]+/[^/~]+)~[^/~]{16}~[^/~]+(\.zip)")
+
+
+def bucket_packs(names: list[str]) -> dict[str, str]:
+    """The packs among a bucket's object names, by the name the same pack has on a local disk
+    (``artifacts/<stage>/<asset_id>.zip``); each must have the unique form (:data:`BUCKET_PACK`)."""
+    packs = [n for n in names if n.startswith("artifacts/")]
+    bad = [n for n in packs if not BUCKET_PACK.fullmatch(n)]
+    assert not bad, f"packs on the bucket without a unique name: {bad}"
+    return {BUCKET_PACK.sub(r"\1\2", n): n for n in packs}
 
 
 @pytest.fixture(scope="session")

@@ -19,7 +19,7 @@ from pathlib import Path
 import pyarrow.dataset as pads
 import pytest
 from helpers import RUN_COLUMNS, STAGES, stable
-from object_store import PRIMITIVES, objects
+from object_store import PRIMITIVES, bucket_packs, objects
 from object_store import sets as _sets
 from typer.testing import CliRunner
 
@@ -85,11 +85,13 @@ def test_primitives_on_a_bucket_match_a_local_run(primitives_pair):
     names = objects(str(remote_root))
     assert not [n for n in names if n.rsplit("/", 1)[-1].startswith(".tmp-")]  # nothing half-written, ever
     assert not [n for n in names if n.startswith("locks/")]  # the run's lock released
-    packs = sorted(n for n in names if n.startswith("artifacts/"))
-    assert packs == sorted(str(p.relative_to(local / "primitives")) for p in (local / "primitives").rglob("*.zip"))
+    packs = bucket_packs(names)  # on the bucket a pack's name is its own: <asset_id>~<key16>~<run_id>.zip
+    assert sorted(packs) == sorted(
+        str(p.relative_to(local / "primitives")) for p in (local / "primitives").rglob("*.zip")
+    )
     assert len(packs) == 3 * 4  # ingest, watertight, render, reconstruct: one pack per asset and stage
-    for n in packs:  # the same members with the same bytes
-        assert _members((remote_root / n).read_bytes()) == _members((local / "primitives" / n).read_bytes()), n
+    for n, there in packs.items():  # the same members with the same bytes
+        assert _members((remote_root / there).read_bytes()) == _members((local / "primitives" / n).read_bytes()), n
 
     manifests = sorted({n.split("/")[1] for n in names if n.startswith("manifests/")})
     assert manifests == sorted(p.name for p in (local / "primitives" / "manifests").iterdir())

@@ -15,7 +15,7 @@ import uuid
 import pyarrow.dataset as pads
 import pytest
 from helpers import save_tiny_dinov3
-from object_store import objects
+from object_store import bucket_packs, objects
 from test_object_store import _differing, _members, _rows_of, _sets, _stable
 from test_object_store_exports import _card_content, _entities, _local_files, _no_leftovers, _published
 from typer.testing import CliRunner
@@ -98,11 +98,11 @@ def test_corals_on_a_bucket_match_a_local_run(corals):
     assert "valid" in valid_here and "valid" in valid_there and "invalid" not in valid_there
     names = objects(str(root))
     assert not [n for n in names if n.rsplit("/", 1)[-1].startswith(".tmp-") or n.startswith("locks/")]
-    packs = sorted(n for n in names if n.startswith("artifacts/"))
-    assert packs == sorted(str(p.relative_to(local)) for p in (local / "artifacts").rglob("*.zip"))
+    packs = bucket_packs(names)  # by their local names
+    assert sorted(packs) == sorted(str(p.relative_to(local)) for p in (local / "artifacts").rglob("*.zip"))
     assert sorted({n.split("/")[1] for n in packs}) == sorted(PACKED) and len(packs) == 2 * len(PACKED)
-    for n in packs:
-        assert _members((root / n).read_bytes()) == _members((local / n).read_bytes()), n
+    for n, there in packs.items():
+        assert _members((root / there).read_bytes()) == _members((local / n).read_bytes()), n
 
     manifests = sorted({n.split("/")[1] for n in names if n.startswith("manifests/")})
     assert manifests == sorted(p.name for p in (local / "manifests").iterdir())

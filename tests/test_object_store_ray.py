@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from object_store import PRIMITIVES, free_port, objects
+from object_store import PRIMITIVES, bucket_packs, free_port, objects
 from test_object_store import _differing, _members, _rows_of, _stable
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'volsurf[ray]' (CI installs it)")
@@ -100,11 +100,11 @@ def test_ray_workers_upload_their_packs_and_match_a_local_pool_run(cluster, buck
     root = remote.ObjectPath(url) / "primitives"
     names = objects(str(root))
     assert not [n for n in names if n.rsplit("/", 1)[-1].startswith((mio.TMP_PREFIX, ".probe-"))]
-    packs = sorted(n for n in names if n.startswith("artifacts/"))
-    assert packs == sorted(str(p.relative_to(local_root)) for p in local_root.rglob("*.zip"))
+    packs = bucket_packs(names)  # by their local names
+    assert sorted(packs) == sorted(str(p.relative_to(local_root)) for p in local_root.rglob("*.zip"))
     assert len(packs) == 3 * 4  # ingest, watertight, render, reconstruct: one pack per asset and stage
-    for n in packs:
-        assert _members((root / n).read_bytes()) == _members((local_root / n).read_bytes()), n
+    for n, there in packs.items():
+        assert _members((root / there).read_bytes()) == _members((local_root / n).read_bytes()), n
     manifests = sorted({n.split("/")[1] for n in names if n.startswith("manifests/")})
     assert manifests == sorted(p.name for p in (local_root / "manifests").iterdir())
     for m in manifests:

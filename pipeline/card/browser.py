@@ -290,7 +290,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
         if rc is not None and rc["status"] == STATUS_OK:
             pictures["points"] = pics.points(a, rc)
         detail = asset_detail(a, g["label"], per, views.get(a, []), pictures)
-        if store.pack_path(ds.asset_dir("render", a)).is_file():
+        if store.is_pack(store.pack_path(ds.asset_dir("render", a))):
             inline_views(ds.root, detail["views"])
         write_data(folder, f"asset/{a}.js", "asset", a, detail)
     pics.save()

@@ -114,7 +114,7 @@ def on_node(task: Task) -> Task:
     from manifests import io as mio
     from manifests import remote
 
-    dest = remote.ObjectPath(task.dest)  # <domain root>/artifacts/<stage>/<asset_id>.zip
+    dest = remote.ObjectPath(task.dest)  # <domain root>/artifacts/<stage>/<asset_id>~<key16>~<run_id>.zip
     folder = remote.staging(dest.parent.parent.parent, dest.parent.name)
     folder.mkdir(parents=True, exist_ok=True)
     if folder not in _SWEPT:
@@ -185,8 +185,8 @@ def execute(task: Task) -> Outcome:
 
 
 def _upload_pack(task: Task, out: Outcome) -> None:
-    """Publish an ok task's pack at ``task.dest`` (one upload: the old pack replaced whole, as the driver
-    does for the process pool), then remove the local pack whatever happened. The row the driver writes
+    """Publish an ok task's pack at ``task.dest`` (one exclusive upload to the pack's unique name, as the
+    driver does for the process pool), then remove the local pack whatever happened. The row the driver writes
     afterwards is the commit (docs/storage.md, "Object storage"). A failed upload fails the asset
     (``artifact_write``), as it does when the driver uploads."""
     from manifests import remote, store
@@ -194,7 +194,7 @@ def _upload_pack(task: Task, out: Outcome) -> None:
     local = Path(task.out_dir)
     try:
         if out.status == "ok" and out.artifacts:
-            remote.upload(local, remote.ObjectPath(task.dest))
+            remote.upload(local, remote.ObjectPath(task.dest), exclusive=True)
     except Exception as exc:  # noqa: BLE001 - the store's own errors (botocore's) are not all OSErrors
         out.status, out.reason, out.columns, out.artifacts, out.tables = "failed", "artifact_write", {}, [], {}
         out.error = f"upload to {task.dest} failed ({type(exc).__name__}: {exc}); {remote.CREDENTIALS_FIX}"

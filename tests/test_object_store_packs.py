@@ -1,0 +1,184 @@
+"""Packs on a bucket: unique names, what compaction deletes and when, abandoned multipart uploads, and the
+requests a read-only command makes (docs/storage.md, "The guarantees on a bucket").
+
+Against moto's S3 server on localhost (:mod:`object_store`), through s3fs.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from object_store import PRIMITIVES, objects
+from object_store import sets as _sets
+from typer.testing import CliRunner
+
+from manifests import io as mio
+from manifests import packs, remote, store
+from pipeline.cli import app
+from pipeline.config import load_domain
+from pipeline.dataset import Dataset
+from pipeline.registry import STAGES
+from pipeline.runner import Runner, RunOptions
+
+REPO = Path(__file__).resolve().parent.parent
+cli = CliRunner()
+#: Ingest only: 3 primitives in packs (a few seconds a run).
+INGEST = PRIMITIVES[:2]
+#: Seconds a CLI subprocess may take.
+RUN_TIMEOUT_S = 300
+
+
+def _ingest(out: str, *extra: str) -> None:
+    res = cli.invoke(app, ["ingest", "--domain", "primitives", "--out", out, "--workers", "0", *_sets(INGEST), *extra])
+    assert res.exit_code == 0, res.output
+
+
+def _ingest_elsewhere(out: str, *extra: str) -> None:
+    """The same, in another process (a writer that is not the reader here)."""
+    cmd = [sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out", out]
+    cmd += ["--workers", "0", *_sets(INGEST), *extra]
+    done = subprocess.run(
+        cmd, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=RUN_TIMEOUT_S
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def _forget() -> None:
+    """This process's open packs, listings and bindings dropped: the next read goes to the bucket."""
+    with store._cache_lock:
+        store._cache.clear()
+    packs._listed.clear()
+    packs._bound.clear()
+
+
+def _packs(url: str) -> list[str]:
+    return [n for n in objects(url) if n.startswith("primitives/artifacts/")]
+
+
+def test_a_force_rerun_leaves_the_old_pack_to_a_reader_that_listed_before(bucket):
+    """A reader that read the rows before a ``--force`` rerun reads the packs those rows name after it (no
+    object is written twice); a reader that reads the rows after gets the new packs."""
+    _ingest(bucket)
+    before = _packs(bucket)
+    assert len(before) == 3 and all(n.count(packs.SEP) == 2 for n in before)
+    ds = Dataset(load_domain("primitives", STAGES, INGEST), bucket)
+    rows = ds.current_rows("ingest")  # the reader lists here
+    asset = sorted(rows)[0]
+    mesh = ds.asset_dir("ingest", asset) / "mesh.npz"
+    first = store.read_bytes(mesh)
+    old_pack = store.locate(mesh)[0]
+
+    _ingest_elsewhere(bucket, "--force")
+    after = _packs(bucket)
+    assert set(before) < set(after) and len(after) == 6  # the old packs stay, new ones beside them
+    with store._cache_lock:
+        store._cache.clear()  # the reader opens the pack again, through what it listed
+    assert store.locate(mesh)[0] == old_pack and store.read_bytes(mesh) == first
+
+    fresh = Dataset(load_domain("primitives", STAGES, INGEST), bucket)
+    rows2 = fresh.current_rows("ingest")
+    new_pack = store.locate(mesh)[0]
+    assert new_pack != old_pack and new_pack.name.startswith(f"{asset}{packs.SEP}{rows2[asset]['key'][:16]}")
+    assert rows2[asset]["run_id"] in new_pack.name and rows2[asset]["run_id"] != rows[asset]["run_id"]
+    assert fresh.row_done("ingest", rows2[asset], rows2[asset]["key"])
+
+
+def _upload(root, name: str, data: bytes) -> remote.ObjectPath:
+    path = root / "artifacts" / "ingest" / name
+    remote.write_new(path, data)
+    return path
+
+
+def test_compaction_deletes_garbage_packs_and_stale_uploads_once_stale(bucket, monkeypatch):
+    """A superseded pack, a killed writer's pack and an abandoned multipart upload are deleted by the
+    commit once older than ``LOCK_STALE_S``; a live writer's pack (no row yet), a superseded pack whose
+    successor row is younger than that, and a multipart upload still receiving parts are not."""
+    url = f"{bucket}/gc"
+    _ingest(url)
+    root = remote.ObjectPath(url) / "primitives"
+    first = set(_packs(url))
+    data = (root.parent / sorted(first)[0]).read_bytes()
+    killed = _upload(root, f"deadbeef{packs.SEP}{'0' * 16}{packs.SEP}19990101T000000Z-dead01.zip", data)
+    fs, (bkt, _, key) = root.fs, root.path.partition("/")
+    stale_up = fs.call_s3("create_multipart_upload", Bucket=bkt, Key=f"{key}/artifacts/ingest/killed.zip")
+    fs.call_s3("upload_part", Bucket=bkt, Key=f"{key}/artifacts/ingest/killed.zip", UploadId=stale_up["UploadId"],
+               PartNumber=1, Body=b"x" * 100)  # fmt: skip
+    outside = fs.call_s3("create_multipart_upload", Bucket=bkt, Key="elsewhere/x.zip")
+
+    _ingest(url, "--force")  # supersedes the first packs; its commit deletes nothing: all younger than an hour
+    rerun = set(_packs(url))
+    assert first < rerun and len(rerun) == 7 and killed.is_file()
+    assert len(fs.call_s3("list_multipart_uploads", Bucket=bkt).get("Uploads") or []) == 2
+
+    time.sleep(1.2)  # S3 times are whole seconds: the live writer's objects below are younger than the rerun's rows
+    live = _upload(root, f"cafef00d{packs.SEP}{'1' * 16}{packs.SEP}20991231T000000Z-live01.zip", data)
+    live_up = fs.call_s3("create_multipart_upload", Bucket=bkt, Key=f"{key}/artifacts/ingest/live.zip")
+    fs.call_s3("upload_part", Bucket=bkt, Key=f"{key}/artifacts/ingest/live.zip", UploadId=live_up["UploadId"],
+               PartNumber=1, Body=b"y" * 100)  # fmt: skip
+    cfg = load_domain("primitives", STAGES, INGEST)
+    runner = Runner(cfg, url, options=RunOptions(quiet=True))
+    rows = runner.current_rows("ingest")
+    newest_row = max(r["finished_at"].timestamp() for r in rows.values())
+    t_live = remote.entry_time(packs.listing(runner.artifact_root("ingest"), fresh=True)[live.name])
+    assert t_live - newest_row > 0.1
+
+    # a window the superseded packs are older than, but not the rerun's rows: a reader may be reading them
+    monkeypatch.setattr(mio, "LOCK_STALE_S", time.time() - newest_row + 30)
+    runner.collect_garbage("ingest")
+    live_name = f"primitives/artifacts/ingest/{live.name}"
+    assert set(_packs(url)) == rerun | {live_name}  # kept: the rows that superseded them are younger
+    assert len(fs.call_s3("list_multipart_uploads", Bucket=bkt).get("Uploads") or []) == 3
+
+    # a window past the rerun's rows but short of the live writer's objects
+    monkeypatch.setattr(mio, "LOCK_STALE_S", time.time() - (newest_row + t_live) / 2)
+    runner.collect_garbage("ingest")
+    left = set(_packs(url))  # superseded and killed: gone; the current ones and the live writer's: kept
+    assert left == (rerun - first - {f"primitives/artifacts/ingest/{killed.name}"}) | {live_name}
+    assert len(left) == 4 and not killed.is_file()
+    uploads = {u["Key"] for u in fs.call_s3("list_multipart_uploads", Bucket=bkt).get("Uploads") or []}
+    assert uploads == {f"{key}/artifacts/ingest/live.zip", "elsewhere/x.zip"}  # outside the prefix: not ours
+    fs.call_s3("abort_multipart_upload", Bucket=bkt, Key="elsewhere/x.zip", UploadId=outside["UploadId"])
+    _forget()
+    again = Runner(cfg, url, options=RunOptions(quiet=True))
+    again.run(["ingest"])  # the current packs are the rerun's, and done
+    assert again.results["ingest"].skipped == 3 and sum(again.results["ingest"].counts.values()) == 0
+
+
+def test_abort_stale_uploads_leaves_a_fresh_one(bucket):
+    """An upload last given a part within the window stays; past it, it is aborted."""
+    root = remote.ObjectPath(bucket) / "p"
+    fs, bkt = root.fs, root.path.split("/")[0]
+    up = fs.call_s3("create_multipart_upload", Bucket=bkt, Key="p/a/pack.zip")
+    fs.call_s3("upload_part", Bucket=bkt, Key="p/a/pack.zip", UploadId=up["UploadId"], PartNumber=1, Body=b"z")
+    assert remote.abort_stale_uploads(root, 3600) == []
+    assert remote.abort_stale_uploads(root, 3600, now=time.time() + 3601) == ["p/a/pack.zip"]
+    assert not fs.call_s3("list_multipart_uploads", Bucket=bkt).get("Uploads")
+
+
+#: What a read-only command may cost on a bucket, per pack: no HEAD (sizes and ETags come from one LIST of
+#: each stage's folder) and one ranged GET (the last READ_BLOCK bytes: end record, index and ``.key``).
+GETS_PER_PACK = 1
+
+
+def test_read_only_commands_list_packs_and_read_each_index_once(bucket, local_s3):
+    """``status``, ``validate`` and ``export --format parquet`` on a bucket take every pack's size and ETag
+    from one LIST of its stage's folder (no HEAD of a pack) and read each pack's tail once per command."""
+    url = f"{bucket}/count"
+    res = cli.invoke(
+        app, ["run", "--to", "watertight", "--domain", "primitives", "--out", url, "--workers", "0", *_sets(INGEST)]
+    )
+    assert res.exit_code == 0, res.output
+    n_packs = len(_packs(url))
+    assert n_packs == 6  # ingest and watertight, 3 assets
+    for cmd in (["status"], ["validate"], ["export", "--format", "parquet"]):
+        _forget()
+        before = local_s3.requests.snapshot()
+        res = cli.invoke(app, [*cmd, "--domain", "primitives", "--out", url])
+        got = local_s3.requests.since(before)
+        assert res.exit_code == 0, res.output
+        assert got.get("HEAD .zip", 0) == 0, (cmd, got)
+        assert got.get("GET .zip", 0) <= GETS_PER_PACK * n_packs, (cmd, got)
