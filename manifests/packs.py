@@ -130,14 +130,37 @@ def bind(stage_root, rows) -> None:
 
 def resolve(folder):
     """The pack of an asset folder on a bucket: by its own name when pack-addressed, else the pack the
-    asset's bound row names (:func:`bind`), else ``<asset_id>.zip`` (the name before unique names)."""
+    asset's bound row names (:func:`bind`; a process that read no rows of the stage, a trainer reading
+    ``dataset.parquet``'s paths, reads the stage's manifest once for it: :func:`bind_from_manifest`),
+    else ``<asset_id>.zip`` (the name before unique names)."""
     _fresh()
     if SEP not in folder.name:
         with _lock:
-            stem = _bound.get(str(folder.parent), {}).get(folder.name)
+            bound = _bound.get(str(folder.parent))
+        if bound is None:
+            bound = bind_from_manifest(folder.parent)
+        stem = bound.get(folder.name)
         if stem is not None:
             return folder.parent / (stem + PACK_SUFFIX)
     return folder.parent / (folder.name + PACK_SUFFIX)
+
+
+def bind_from_manifest(stage_root) -> dict[str, str]:
+    """:func:`bind` from the stage's manifest (``<domain>/manifests/<stage>``, three columns), for a process
+    that reads paths without rows; returns the binding."""
+    from manifests import io as mio
+
+    try:
+        table = mio.read_stage(stage_root.parent.parent / "manifests" / stage_root.name, None, ["key", "run_id"])
+    except (OSError, ValueError, KeyError, mio.ManifestError):
+        table = None
+    if table is None or not {"key", "run_id"} <= set(table.column_names):
+        rows = []
+    else:
+        rows = zip(*(table.column(c).to_pylist() for c in ("asset_id", "key", "run_id")), strict=True)
+    bind(stage_root, rows)
+    with _lock:
+        return _bound[str(stage_root)]
 
 
 def collect(stage_root, rows: dict[str, tuple], stale_s: float, now: float | None = None) -> list:

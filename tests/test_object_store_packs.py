@@ -6,11 +6,7 @@ Against moto's S3 server on localhost (:mod:`object_store`), through s3fs.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 from object_store import PRIMITIVES, objects
 from object_store import sets as _sets
@@ -24,12 +20,9 @@ from pipeline.dataset import Dataset
 from pipeline.registry import STAGES
 from pipeline.runner import Runner, RunOptions
 
-REPO = Path(__file__).resolve().parent.parent
 cli = CliRunner()
 #: Ingest only: 3 primitives in packs (a few seconds a run).
 INGEST = PRIMITIVES[:2]
-#: Seconds a CLI subprocess may take.
-RUN_TIMEOUT_S = 300
 
 
 def _ingest(out: str, *extra: str) -> None:
@@ -37,14 +30,15 @@ def _ingest(out: str, *extra: str) -> None:
     assert res.exit_code == 0, res.output
 
 
-def _ingest_elsewhere(out: str, *extra: str) -> None:
-    """The same, in another process (a writer that is not the reader here)."""
-    cmd = [sys.executable, "-m", "pipeline.cli", "ingest", "--domain", "primitives", "--out", out]
-    cmd += ["--workers", "0", *_sets(INGEST), *extra]
-    done = subprocess.run(
-        cmd, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=RUN_TIMEOUT_S
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
+def _state(saved: tuple | None = None) -> tuple:
+    """This process's listings and bindings of packs (:mod:`manifests.packs`), put back to ``saved`` when
+    given: a reader's view kept across a writer's run in this process, as if they were two processes."""
+    now = ({k: dict(v) for k, v in packs._listed.items()}, {k: dict(v) for k, v in packs._bound.items()})
+    if saved is not None:
+        _forget()
+        packs._listed.update(saved[0])
+        packs._bound.update(saved[1])
+    return now
 
 
 def _forget() -> None:
@@ -72,7 +66,9 @@ def test_a_force_rerun_leaves_the_old_pack_to_a_reader_that_listed_before(bucket
     first = store.read_bytes(mesh)
     old_pack = store.locate(mesh)[0]
 
-    _ingest_elsewhere(bucket, "--force")
+    reader = _state()
+    _ingest(bucket, "--force")  # a writer; then this process is the reader again, with what it had listed
+    _state(reader)
     after = _packs(bucket)
     assert set(before) < set(after) and len(after) == 6  # the old packs stay, new ones beside them
     with store._cache_lock:
@@ -85,6 +81,8 @@ def test_a_force_rerun_leaves_the_old_pack_to_a_reader_that_listed_before(bucket
     assert new_pack != old_pack and new_pack.name.startswith(f"{asset}{packs.SEP}{rows2[asset]['key'][:16]}")
     assert rows2[asset]["run_id"] in new_pack.name and rows2[asset]["run_id"] != rows[asset]["run_id"]
     assert fresh.row_done("ingest", rows2[asset], rows2[asset]["key"])
+    _forget()  # a trainer reading dataset.parquet's paths, no rows read: the manifest names the pack
+    assert store.locate(mesh)[0] == new_pack and store.read_bytes(mesh) == first  # the same mesh, rewritten
 
 
 def _upload(root, name: str, data: bytes) -> remote.ObjectPath:
