@@ -37,6 +37,8 @@ from manifests import remote
 
 #: File name suffix of a pack.
 PACK_SUFFIX = ".zip"
+#: The folder of a domain holding ``<stage>/<pack>`` (a pack's grandparent).
+ARTIFACTS_DIR = "artifacts"
 #: Separates an asset id, its key's first characters and the run id in a pack's name on a bucket.
 SEP = "~"
 #: Characters of the key in a pack's name (64 bits: what a reader needs to tell two keys apart by eye;
@@ -97,8 +99,16 @@ def entry(pack) -> dict | None:
     return None if folder is None else folder.get(pack.name)
 
 
+def _in_stage(path) -> bool:
+    """Whether ``path`` lies directly in a stage's folder ``artifacts/<stage>/`` (where packs are)."""
+    return path.parent.parent.name == ARTIFACTS_DIR
+
+
 def exists(pack) -> bool:
-    """Whether the pack object is there: from the folder's listing when it holds it, else one HEAD."""
+    """Whether the pack object is there: from the folder's listing when it holds it, else one HEAD (none
+    for a name that is not in a stage's folder: no pack is anywhere else)."""
+    if not _in_stage(pack):
+        return False
     return entry(pack) is not None or pack.is_file()
 
 
@@ -134,7 +144,7 @@ def resolve(folder):
     ``dataset.parquet``'s paths, reads the stage's manifest once for it: :func:`bind_from_manifest`),
     else ``<asset_id>.zip`` (the name before unique names)."""
     _fresh()
-    if SEP not in folder.name:
+    if SEP not in folder.name and _in_stage(folder):
         with _lock:
             bound = _bound.get(str(folder.parent))
         if bound is None:

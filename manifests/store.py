@@ -52,7 +52,7 @@ MEMBER_TIME = (1980, 1, 1, 0, 0, 0)
 #: Open packs kept per process (their central directories parsed once: a sample's 30 views, one parse).
 OPEN_PACKS = 16
 #: The folder of a domain holding ``<stage>/<asset_id>`` (a pack's grandparent).
-ARTIFACTS_DIR = "artifacts"
+ARTIFACTS_DIR = packs.ARTIFACTS_DIR
 
 
 class PackError(OSError):
