@@ -372,18 +372,20 @@ class Runner(RunRecord, RowWriter, Dataset):
                     live,
                 )
 
-    def collect_garbage(self, stage: str) -> None:
+    def collect_garbage(self, stage: str, now: float | None = None) -> None:
         """On a bucket: delete the stage's packs that no current row names (a rerun's predecessors, a
         killed writer's), each once it is older than ``LOCK_STALE_S`` and its asset's current row too (a
         live writer's pack has no row yet; a reader of the older rows keeps its pack that long), and abort
-        the incomplete multipart uploads under the domain older than that (docs/storage.md)."""
+        the incomplete multipart uploads under the domain older than that (docs/storage.md). ``now``:
+        the time the ages are taken at (default: the clock when called)."""
         if not remote.is_remote(self.root):
             return
         rows = self.current_rows(stage, ["asset_id", "key", "run_id", "finished_at"])
         when = {a: (r["key"], r["run_id"], _epoch(r["finished_at"])) for a, r in rows.items()}
-        for pack in packs.collect(self.artifact_root(stage), when, mio.LOCK_STALE_S):
+        now = time.time() if now is None else now
+        for pack in packs.collect(self.artifact_root(stage), when, mio.LOCK_STALE_S, now):
             log.info("removed a pack no current row names: %s", pack)
-        for key in remote.abort_stale_uploads(self.root, mio.LOCK_STALE_S):
+        for key in remote.abort_stale_uploads(self.root, mio.LOCK_STALE_S, now):
             log.info("aborted an abandoned multipart upload: %s", key)
 
     def run_stage(self, stage: str, progress=None) -> StageCounts:

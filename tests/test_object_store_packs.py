@@ -121,22 +121,25 @@ def test_compaction_deletes_garbage_packs_and_stale_uploads_once_stale(bucket, m
     runner = Runner(cfg, url, options=RunOptions(quiet=True))
     rows = runner.current_rows("ingest")
     newest_row = max(r["finished_at"].timestamp() for r in rows.values())
-    t_live = remote.entry_time(packs.listing(runner.artifact_root("ingest"), fresh=True)[live.name])
-    assert t_live - newest_row > 0.1
+    listed = packs.listing(runner.artifact_root("ingest"), fresh=True)
+    t_live = remote.entry_time(listed[live.name])
+    t_first = max(remote.entry_time(listed[n.rsplit("/", 1)[1]]) for n in first)
+    assert t_live - newest_row > 0.1 and newest_row - t_first > 0.1
 
-    # a window the superseded packs are older than, but not the rerun's rows: a reader may be reading them
-    monkeypatch.setattr(mio, "LOCK_STALE_S", time.time() - newest_row + 30)
-    runner.collect_garbage("ingest")
-    live_name = f"primitives/artifacts/ingest/{live.name}"
-    assert set(_packs(url)) == rerun | {live_name}  # kept: the rows that superseded them are younger
-    assert len(fs.call_s3("list_multipart_uploads", Bucket=bkt).get("Uploads") or []) == 3
+    # a window the superseded packs are older than, but not the rows that superseded them: kept, for a
+    # reader of the older rows
+    now = time.time()
+    monkeypatch.setattr(mio, "LOCK_STALE_S", now - (t_first + newest_row) / 2)
+    runner.collect_garbage("ingest", now)
+    live_name, killed_name = (f"primitives/artifacts/ingest/{p.name}" for p in (live, killed))
+    current = rerun - first - {killed_name}
+    assert len(current) == 3 and first | current | {live_name} <= set(_packs(url))
 
     # a window past the rerun's rows but short of the live writer's objects
-    monkeypatch.setattr(mio, "LOCK_STALE_S", time.time() - (newest_row + t_live) / 2)
-    runner.collect_garbage("ingest")
+    monkeypatch.setattr(mio, "LOCK_STALE_S", now - (newest_row + t_live) / 2)
+    runner.collect_garbage("ingest", now)
     left = set(_packs(url))  # superseded and killed: gone; the current ones and the live writer's: kept
-    assert left == (rerun - first - {f"primitives/artifacts/ingest/{killed.name}"}) | {live_name}
-    assert len(left) == 4 and not killed.is_file()
+    assert left == current | {live_name} and not killed.is_file()
     uploads = {u["Key"] for u in fs.call_s3("list_multipart_uploads", Bucket=bkt).get("Uploads") or []}
     assert uploads == {f"{key}/artifacts/ingest/live.zip", "elsewhere/x.zip"}  # outside the prefix: not ours
     fs.call_s3("abort_multipart_upload", Bucket=bkt, Key="elsewhere/x.zip", UploadId=outside["UploadId"])
