@@ -32,6 +32,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from typing import NamedTuple
 
 from manifests import remote
 
@@ -46,7 +47,18 @@ SEP = "~"
 KEY_CHARS = 16
 
 _lock = threading.Lock()
-_listed: dict[str, dict[str, dict]] = {}  # stage folder URL -> name -> listing entry
+
+
+class Listed(NamedTuple):
+    """What a stage folder's listing says of one object (a tuple: about 200 bytes a pack, against s3fs's
+    1 kB entries)."""
+
+    size: int
+    etag: str
+    time: float  # its last write, seconds since the epoch
+
+
+_listed: dict[str, dict[str, Listed]] = {}  # stage folder URL -> name -> what the listing said
 _bound: dict[str, dict[str, str]] = {}  # stage folder URL -> asset id -> its current row's pack-addressed folder name
 _pid = os.getpid()
 
@@ -70,16 +82,18 @@ def unique_pack(stage_root, asset_id: str, key: str, run_id: str):
     return stage_root / (unique_stem(asset_id, key, run_id) + PACK_SUFFIX)
 
 
-def listing(stage_root, fresh: bool = False) -> dict[str, dict]:
-    """Name -> listing entry of the objects in a stage's folder on a bucket: one LIST (1,000 names a
+def listing(stage_root, fresh: bool = False) -> dict[str, Listed]:
+    """Name -> :class:`Listed` of the objects in a stage's folder on a bucket: one LIST (1,000 names a
     request) per process, again when ``fresh``."""
     _fresh()
     url = str(stage_root)
     with _lock:
         got = None if fresh else _listed.get(url)
-    if got is None:  # kept small: a few hundred bytes a pack (s3fs's entries are about 1 kB)
-        keep = ("size", "ETag", "LastModified")
-        got = {n: {k: e[k] for k in keep if k in e} for n, e in remote.listing(stage_root).items()}
+    if got is None:
+        got = {
+            n: Listed(int(e.get("size") or 0), str(e.get("ETag") or ""), remote.entry_time(e))
+            for n, e in remote.listing(stage_root).items()
+        }
         with _lock:
             _listed[url] = got
     return got
@@ -92,11 +106,13 @@ def forget(stage_root) -> None:
 
 
 def entry(pack) -> dict | None:
-    """The listing entry of ``pack`` when its folder was listed and holds it, else None (not listed)."""
+    """The listing's word on ``pack`` when its folder was listed and holds it, as the store's entry
+    (``size``, ``ETag``, ``LastModified``: what :func:`manifests.remote.open_pack` takes), else None."""
     _fresh()
     with _lock:
         folder = _listed.get(str(pack.parent))
-    return None if folder is None else folder.get(pack.name)
+    got = None if folder is None else folder.get(pack.name)
+    return None if got is None else {"size": got.size, "ETag": got.etag, "LastModified": got.time}
 
 
 def _in_stage(path) -> bool:
@@ -183,7 +199,7 @@ def collect(stage_root, rows: dict[str, tuple], stale_s: float, now: float | Non
     keep = {row_folder(stage_root, a, k, r).name + PACK_SUFFIX for a, (k, r, _) in rows.items()}
     gone = []
     for name, ent in sorted(names.items()):
-        if not name.endswith(PACK_SUFFIX) or name in keep or now - remote.entry_time(ent) <= stale_s:
+        if not name.endswith(PACK_SUFFIX) or name in keep or now - ent.time <= stale_s:
             continue
         asset_id = name[: -len(PACK_SUFFIX)].split(SEP, 1)[0]
         row_time = rows.get(asset_id, (None, None, None))[2]

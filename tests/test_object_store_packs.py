@@ -122,8 +122,8 @@ def test_compaction_deletes_garbage_packs_and_stale_uploads_once_stale(bucket, m
     rows = runner.current_rows("ingest")
     newest_row = max(r["finished_at"].timestamp() for r in rows.values())
     listed = packs.listing(runner.artifact_root("ingest"), fresh=True)
-    t_live = remote.entry_time(listed[live.name])
-    t_first = max(remote.entry_time(listed[n.rsplit("/", 1)[1]]) for n in first)
+    t_live = listed[live.name].time
+    t_first = max(listed[n.rsplit("/", 1)[1]].time for n in first)
     assert t_live - newest_row > 0.1 and newest_row - t_first > 0.1
 
     # a window the superseded packs are older than, but not the rows that superseded them: kept, for a
