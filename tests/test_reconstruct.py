@@ -52,7 +52,8 @@ def surface_distance(r: Runner, asset_id: str, points: np.ndarray, centroid, fac
     return d
 
 
-@pytest.mark.parametrize("backend,tol", [("depth", DEPTH_SURFACE_TOL), ("hull", HULL_SURFACE_TOL)])
+# hull first: depth's rows are then the current ones, and the features tests below reuse them (no rerun)
+@pytest.mark.parametrize("backend,tol", [("hull", HULL_SURFACE_TOL), ("depth", DEPTH_SURFACE_TOL)])
 def test_weight_free_backends_lie_on_the_surface(rendered, backend, tol):
     r = runner(rendered, f"reconstruct.backend={backend}")
     r.run(["reconstruct"])
@@ -76,24 +77,6 @@ def test_weight_free_backends_lie_on_the_surface(rendered, backend, tol):
             shapes[a],
             backend,
         )
-
-
-def test_too_few_points_and_percentile(rendered, tmp_path):
-    r = runner(rendered, "reconstruct.backend=depth", "reconstruct.n_min=10000000", "reconstruct.n_max=20000000")
-    r.run(["reconstruct"])
-    assert {x["reason"] for x in r.current_rows("reconstruct").values()} == {"too_few_points"}
-    pred = reconstruct.Prediction(
-        np.random.default_rng(0).normal(size=(1000, 3)),
-        np.linspace(1, 10, 1000),
-        np.ones(1000, bool),
-        np.zeros(1000, bool),
-        np.zeros(1000, int),
-    )
-    cfg = reconstruct.ReconstructConfig(conf_percentile=10, n_max=500, n_min=1)
-    pts, counts = reconstruct.aggregate(pred, cfg, np.random.default_rng(0))
-    assert counts["dropped_low_conf"] == 100 and len(pts) == 500 and counts["dropped_subsample"] == 400
-    again, _ = reconstruct.aggregate(pred, cfg, np.random.default_rng(0))
-    assert np.array_equal(pts, again)  # seeded
 
 
 # ---------------------------------------------------------------- model adapters
@@ -221,3 +204,22 @@ def test_hull_reads_only_masks_and_cameras(rendered, monkeypatch):
     inp = next(i for i in r.inputs("reconstruct")).inp
     res = reconstruct.run(inp, reconstruct.ReconstructConfig(backend="hull"), np.random.default_rng(0))
     assert res.artifacts
+
+
+# last: its n_min makes every current reconstruct row a failure, which the tests above would redo
+def test_too_few_points_and_percentile(rendered, tmp_path):
+    r = runner(rendered, "reconstruct.backend=depth", "reconstruct.n_min=10000000", "reconstruct.n_max=20000000")
+    r.run(["reconstruct"])
+    assert {x["reason"] for x in r.current_rows("reconstruct").values()} == {"too_few_points"}
+    pred = reconstruct.Prediction(
+        np.random.default_rng(0).normal(size=(1000, 3)),
+        np.linspace(1, 10, 1000),
+        np.ones(1000, bool),
+        np.zeros(1000, bool),
+        np.zeros(1000, int),
+    )
+    cfg = reconstruct.ReconstructConfig(conf_percentile=10, n_max=500, n_min=1)
+    pts, counts = reconstruct.aggregate(pred, cfg, np.random.default_rng(0))
+    assert counts["dropped_low_conf"] == 100 and len(pts) == 500 and counts["dropped_subsample"] == 400
+    again, _ = reconstruct.aggregate(pred, cfg, np.random.default_rng(0))
+    assert np.array_equal(pts, again)  # seeded
