@@ -16,7 +16,8 @@ Baselines run in the same command:
   $MANIFOLDPLUS) on the same meshes, with its volume error, when present.
 
     python bench/geometry.py [--quick] [--acceptance] [--json PATH]
-    python bench/geometry.py --kits [--mc2m] [--cached] [--peers [--peers-sample N] [--peers-timeout S]]
+    python bench/geometry.py --kits [--mc2m] [--cached]
+        [--peers [--peers-sample N] [--peers-timeout S] [--peers-jobs J]]
 
 ``--kits`` (issue 20): per kit (``gameassets/`` and each folder of
 ``objaverse_like/``) the yield, reasons, label error against the
@@ -27,9 +28,10 @@ still-rejected assets with the measured property behind each reason
 asset (slow: minutes per kit); ``--cached`` re-reports the last run's rows
 whatever the code; ``--peers`` runs point-cloud-utils' Manifold, mesh2sdf +
 marching cubes and pymeshfix on every asset of every kit (``--peers-sample N``:
-the first N of each), each in a child process with a per-asset time bound
-(``--peers-timeout S``, default ``peers.PEER_TIMEOUT``),
-scored per kit and pooled against the same winding-number reference
+the first N of each), each in a child process with a per-asset bound on its
+CPU seconds (``--peers-timeout S``, default ``peers.PEER_TIMEOUT``), on J child
+processes at once (``--peers-jobs J``, default 1; the CPU seconds do not
+depend on J), scored per kit and pooled against the same winding-number reference
 (``bench/peers.py``; bench-only extras: ``pip install -e '.[bench]'``; a
 peer whose package is missing is named and left out).
 
@@ -235,8 +237,9 @@ def peers_main(found: dict, rs: list[dict], defaults: dict, figs):
     from bench import peers as P
 
     n = int(sys.argv[sys.argv.index("--peers-sample") + 1]) if "--peers-sample" in sys.argv else None
-    if "--peers-timeout" in sys.argv:  # seconds one peer may take on one asset
+    if "--peers-timeout" in sys.argv:  # CPU seconds one peer may take on one asset
         P.PEER_TIMEOUT = float(sys.argv[sys.argv.index("--peers-timeout") + 1])
+    jobs = int(sys.argv[sys.argv.index("--peers-jobs") + 1]) if "--peers-jobs" in sys.argv else 1
     sample = {k: v[:n] for k, v in found.items()} if n is not None else found
     gone = P.missing()
     for name, pkg in gone.items():
@@ -248,14 +251,16 @@ def peers_main(found: dict, rs: list[dict], defaults: dict, figs):
         out.note("peers left out (not installed): " + ", ".join(gone))
     print(f"\npeers ({', '.join(names) or 'none installed'}) on {sum(len(v) for v in sample.values())} assets")
     t0 = time.perf_counter()
-    prs = P.peer_rows(sample, names)
-    print(f"peers in {time.perf_counter() - t0:.0f} s (load average {os.getloadavg()[0]:.1f})")
+    prs = P.peer_rows(sample, names, jobs=jobs)
+    print(f"peers in {time.perf_counter() - t0:.0f} s on {jobs} job(s) (load average {os.getloadavg()[0]:.1f})")
     P.peer_table(prs, rs, defaults, names, out)
     out.note(
         f"peers: right = within {P.PEER_RIGHT:.0%} of the winding-number reference, wrong = an output more than "
-        f"{P.PEER_WRONG:.0%} off (silent), no output = raised, timed out (over {P.PEER_TIMEOUT:g} s) or empty; "
-        "volsurf's no output = rejected with a reason; seconds: a peer's own call, volsurf's watertight + "
-        f"normalize + metrics; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the end"
+        f"{P.PEER_WRONG:.0%} off (silent), no output = raised, timed out (over {P.PEER_TIMEOUT:g} CPU s) or "
+        "empty; volsurf's no output = rejected with a reason; seconds: CPU seconds (all threads) and wall seconds "
+        "of a peer's own call (in a child with one OpenMP/BLAS thread), of volsurf's watertight + normalize + "
+        f"metrics (in the bench's process); {jobs} peer job(s); load average {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} cores at the end"
     )
     return out
 

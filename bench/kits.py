@@ -57,6 +57,8 @@ ROUNDOFF = 1e-9
 #: The label-error bound of the acceptance: an ok label more than this off the reference is wrong.
 LABEL_TOL = 0.01
 CACHE = ROOT / "out" / "bench_kits.json"
+#: The rows' own format, in their cache key (2: CPU seconds per stage beside the wall seconds).
+ROWS_VERSION = 2
 #: The references, keyed by the asset's bytes and REFERENCE_VERSION (bump it when
 #: ``winding.oriented_source`` or the sheet classification changes).
 REFERENCE_VERSION = 1
@@ -107,14 +109,15 @@ def _open_metrics() -> dict:
 
 
 def chain(mesh: trimesh.Trimesh, tmp: Path, cfgs=None, seed: int = 0) -> dict:
-    """watertight -> normalize -> metrics on ``mesh``: seconds per stage, outcome, the rows."""
+    """watertight -> normalize -> metrics on ``mesh``: seconds per stage (wall, and CPU: this process, all its
+    threads), outcome, the rows."""
     rng = np.random.default_rng(seed)
     d = {"ingest": tmp / "ingest"}
     d["ingest"].mkdir(parents=True, exist_ok=True)
     art.write_mesh(d["ingest"] / MESH_ARTIFACT, np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     rows: dict = {"ingest": {"bodies": None}}
     cfgs = cfgs or (watertight.WatertightConfig(), normalize.NormalizeConfig(), metrics.MetricsConfig())
-    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}, "steps": {}}
+    out: dict = {"faces": len(mesh.faces), "outcome": "ok", "seconds": {}, "cpu_seconds": {}, "steps": {}}
     with timed(out["steps"]):  # the reference below is not the stages' time
         _chain_stages(cfgs, rng, d, tmp, rows, out)
     if out["outcome"] == "ok":
@@ -129,17 +132,19 @@ def _chain_stages(cfgs, rng, d: dict, tmp: Path, rows: dict, out: dict) -> None:
         ("normalize", normalize, cfgs[1]),
         ("metrics", metrics, cfgs[2]),
     ):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             res = mod.run(AssetInput("b", dict(rows), dict(d)), cfg, rng)
         except Rejected as exc:
             out["seconds"][name] = time.perf_counter() - t0
+            out["cpu_seconds"][name] = time.process_time() - c0
             out["outcome"] = f"{name}: {exc.reason}"
             out["reason"] = exc.reason
             out["message"] = exc.message
             out[name] = _plain(exc.columns)
             return
         out["seconds"][name] = time.perf_counter() - t0
+        out["cpu_seconds"][name] = time.process_time() - c0
         d[name] = tmp / name
         d[name].mkdir(exist_ok=True)
         for fname, writer in res.artifacts.items():
@@ -215,7 +220,7 @@ def _code_key() -> str:
     h = hashlib.blake2b(digest_size=8)
     for p in sorted((ROOT / "stages").rglob("*.py")):
         h.update(p.read_bytes())
-    h.update(f"{CV_POINTS}".encode())
+    h.update(f"{CV_POINTS} {ROWS_VERSION}".encode())
     return h.hexdigest()
 
 
