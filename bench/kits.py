@@ -59,7 +59,7 @@ LABEL_TOL = 0.01
 CACHE = ROOT / "out" / "bench_kits.json"
 #: The references, keyed by the asset's bytes and REFERENCE_VERSION (bump it when
 #: ``winding.oriented_source`` or the sheet classification changes).
-REFERENCE_VERSION = 1
+REFERENCE_VERSION = 2  # 2: the definition ends at its own box (sheets aside), not the box with them
 REF_CACHE = ROOT / "out" / "bench_kits_reference.json"
 
 
@@ -161,14 +161,22 @@ def reference_cv(mesh: trimesh.Trimesh, out: trimesh.Trimesh, n: int = CV_POINTS
     box = float(np.prod(hi - lo))
     q = np.random.default_rng(seed).uniform(lo, hi, size=(n, 3))
     w_out = winding.gwn(out.vertices, out.faces, q) > winding.INSIDE
-    x = (winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).astype(float) - w_out
+    x = _solid(osrc, q).astype(float) - w_out
     res = {"cv_volume": float(out.volume) + box * float(x.mean()), "cv_stderr": box * float(x.std(ddof=1)) / np.sqrt(n)}
     if len(full.faces) != len(osrc.faces):
-        y = (winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).astype(float) - w_out
+        y = _solid(full, q).astype(float) - w_out
         res["cv_volume_with_sheets"] = float(out.volume) + box * float(y.mean())
     else:
         res["cv_volume_with_sheets"] = res["cv_volume"]
     return res
+
+
+def _solid(mesh: trimesh.Trimesh, q: np.ndarray) -> np.ndarray:
+    """w > 1/2 at ``q``, and inside the mesh's own bounding box: the definition ends there (the stage's
+    check and grid clip the same way; w can exceed 1/2 past the box, before the mouth of open parts)."""
+    return (winding.gwn(mesh.vertices, mesh.faces, q) > winding.INSIDE) & (
+        (q >= mesh.vertices.min(axis=0)) & (q <= mesh.vertices.max(axis=0))
+    ).all(axis=1)
 
 
 def _plain(cols: dict) -> dict:
@@ -197,9 +205,9 @@ def reference(mesh: trimesh.Trimesh, n: int = MC_POINTS, seed: int = 2) -> dict:
     t0 = time.perf_counter()
     for a in range(0, n, MC_CHUNK):
         q = rng.uniform(lo, hi, size=(min(MC_CHUNK, n - a), 3))
-        k_def += int((winding.gwn(osrc.vertices, osrc.faces, q) > winding.INSIDE).sum())
+        k_def += int(_solid(osrc, q).sum())
         if len(osrc.faces) != len(full.faces):
-            k_all += int((winding.gwn(full.vertices, full.faces, q) > winding.INSIDE).sum())
+            k_all += int(_solid(full, q).sum())
     if len(osrc.faces) == len(full.faces):
         k_all = k_def
     p, pa_ = k_def / n, k_all / n

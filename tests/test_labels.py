@@ -140,7 +140,7 @@ def kit_root() -> Path:
 
 
 def _check_kits(assets, tmp_path, reference) -> dict[str, list[bool]]:
-    """Every ok label within LABEL_TOL of ``reference(mesh, i)`` (volume, standard error) plus MC_SIGMAS
+    """Every ok label within LABEL_TOL of ``reference(mesh, path)`` (volume, standard error) plus MC_SIGMAS
     standard errors, and within its stated uncertainty on CALIBRATION_SHARE of each kit's labels."""
     from bench.kits import load
 
@@ -153,12 +153,15 @@ def _check_kits(assets, tmp_path, reference) -> dict[str, list[bool]]:
             m = run_chain(mesh, tmp_path / str(i))["metrics"]
         except Rejected:
             continue
-        ref, se = reference(mesh, i)
+        ref, se = reference(mesh, p)
         err = abs(m["volume_raw"] - ref)
         errors.setdefault(kit, []).append(err / ref)
         if err > LABEL_TOL * ref + MC_SIGMAS * se:
             wrong.append(f"{kit}/{p.name}: {m['volume_raw']:.6g} vs {ref:.6g} +- {se:.2g} ({err / ref:.2%} off)")
-        per_kit.setdefault(kit, []).append(err <= m["volume_uncertainty"] * m["volume_raw"] + MC_SIGMAS * se)
+        bound = m["volume_uncertainty"] * m["volume_raw"] + MC_SIGMAS * se
+        per_kit.setdefault(kit, []).append(err <= bound)
+        if err > bound:  # a miss, named (pytest -s shows it)
+            print(f"outside: {kit}/{p.name}: {err / ref:.3%} off, stated {bound / m['volume_raw']:.3%}")
     for kit, within in per_kit.items():  # the figures (pytest -s shows them; a failure shows them anyway)
         print(
             f"{kit}: {len(within)} ok labels checked, max |V/V_ref - 1| {max(errors[kit]):.3%}, "
@@ -181,11 +184,15 @@ def test_kit_labels_within_one_percent_of_the_definition(kit_root, tmp_path):
     assets = _kit_assets(kit_root)
     if not assets:
         pytest.skip("no kits under ../shared/meshes")
-    _check_kits(assets, tmp_path, lambda mesh, i: _plain_mc(mesh, MC_POINTS, i))
+    seeds = {p: i for i, (_, p) in enumerate(assets)}
+    _check_kits(assets, tmp_path, lambda mesh, p: _plain_mc(mesh, MC_POINTS, seeds[p]))
 
 
 #: The issue's reference: plain Monte Carlo with this many points (libigl), on every shared kit asset.
 MC2M_POINTS = 2_000_000
+#: Set to a comma-separated list of kits (``objaverse_like/kenney-furniture``) to run the 2M check on those
+#: only; the seeds stay each asset's own in the full list, so a kit's figures are the full run's.
+KITS_ENV = "VOLSURF_KITS"
 
 
 @pytest.mark.long
@@ -199,8 +206,14 @@ def test_every_kit_asset_within_one_percent_of_the_2m_point_reference(kit_root, 
     assets = [(k, p) for k, ps in kits(kit_root).items() for p in ps]
     if not assets:
         pytest.skip("no kits under ../shared/meshes")
-    per_kit = _check_kits(assets, tmp_path, lambda mesh, i: _plain_mc(mesh, MC2M_POINTS, 1000 + i))
-    assert len(per_kit) >= 6
+    seeds = {p: 1000 + i for i, (_, p) in enumerate(assets)}
+    only = [k for k in os.environ.get(KITS_ENV, "").split(",") if k]
+    unknown = sorted(set(only) - {k for k, _ in assets})
+    assert not unknown, f"{KITS_ENV}: no kit {unknown}; the kits are {sorted({k for k, _ in assets})}"
+    if only:
+        assets = [(k, p) for k, p in assets if k in only]
+    per_kit = _check_kits(assets, tmp_path, lambda mesh, p: _plain_mc(mesh, MC2M_POINTS, seeds[p]))
+    assert len(per_kit) >= (len(only) if only else 6)
 
 
 def test_export_keeps_and_filters_the_uncertainty():

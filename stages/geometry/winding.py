@@ -262,7 +262,11 @@ def monte_carlo_volume(
 
     With ``reference`` (a closed mesh meant to be that solid) the estimate is
     its volume plus the sampled difference of the two indicators, which has
-    far lower variance. ``inside(vertices, faces, points)`` makes the
+    far lower variance. The points cover the union of the two boxes, and the
+    solid ends at its own bounding box (``w`` can exceed 1/2 past it, before
+    the mouth of open parts; the remesh grid clips at its box too): a point past
+    it is outside, so the estimate is the same volume the plain estimate
+    samples, wherever the reference reaches. ``inside(vertices, faces, points)`` makes the
     decision ``w > 1/2`` (default ``gwn(...) > INSIDE``; the stages pass
     ``stages.geometry.inside.points_inside``, the same decision by ray
     counts). Returns (volume, standard error).
@@ -272,15 +276,19 @@ def monte_carlo_volume(
         def inside(v, f, p):
             return gwn(v, f, p) > INSIDE
 
-    boxes = ([(vertices.min(axis=0), vertices.max(axis=0))] if len(faces) else []) + (
-        [tuple(reference.bounds)] if reference is not None else []
-    )
+    own = (vertices.min(axis=0), vertices.max(axis=0)) if len(faces) else None
+    boxes = ([own] if own is not None else []) + ([tuple(reference.bounds)] if reference is not None else [])
     if not boxes:
         return 0.0, 0.0
     lo, hi = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
     box = float(np.prod(hi - lo))
     q = rng.uniform(lo, hi, size=(n, 3))
-    x = inside(vertices, faces, q).astype(np.float64)
+    x = inside(vertices, faces, q)
+    if own is not None:
+        # kitchenStoveElectric: 0.16% of the union box had w > 1/2 beneath the source's box, where its
+        # remesh reached a third of a cell; counted, the check's volume was 0.2% above the plain one's
+        x = x & ((q >= own[0]) & (q <= own[1])).all(axis=1)
+    x = x.astype(np.float64)
     base = 0.0
     if reference is not None:
         # the reference's inside by its own winding number: trimesh's ray-based
