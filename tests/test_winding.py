@@ -282,7 +282,7 @@ def test_open_quarter_shell_gets_its_winding_solid(tmp_path):
     assert out["watertight"]["volume_out"] == pytest.approx(v, rel=0.02, abs=4 * se)
 
 
-def _open_box(ext) -> trimesh.Trimesh:
+def _open_top_box(ext) -> trimesh.Trimesh:
     b = trimesh.creation.box(ext)
     b.apply_translation([0.0, 0.0, ext[2] / 2])
     b.update_faces(b.triangles_center[:, 2] < b.bounds[1, 2] - 1e-9)  # no top
@@ -294,7 +294,7 @@ def test_control_variate_estimate_ends_at_the_definitions_box():
     """Two nested open boxes: w > 1/2 reaches past their mouth (0.9 at 0.05 above it). A reference that
     reaches past the box too (a remesh a third of a cell beyond it) must not bring that region into the
     definition's volume: the control-variate estimate is the plain one's, which samples the box."""
-    nest = trimesh.util.concatenate([_open_box([1.0, 1.0, 1.0]), _open_box([0.8, 0.8, 1.0])])
+    nest = trimesh.util.concatenate([_open_top_box([1.0, 1.0, 1.0]), _open_top_box([0.8, 0.8, 1.0])])
     assert winding.gwn(nest.vertices, nest.faces, np.array([[0.0, 0.0, 1.05]]))[0] > 0.8
     ref = trimesh.creation.box([1.0, 1.0, 1.1])
     ref.apply_translation([0.0, 0.0, 0.55])
