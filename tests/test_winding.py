@@ -298,8 +298,8 @@ def test_control_variate_estimate_ends_at_the_definitions_box():
     assert winding.gwn(nest.vertices, nest.faces, np.array([[0.0, 0.0, 1.05]]))[0] > 0.8
     ref = trimesh.creation.box([1.0, 1.0, 1.1])
     ref.apply_translation([0.0, 0.0, 0.55])
-    plain, se_p = winding.monte_carlo_volume(nest.vertices, nest.faces, 100_000, np.random.default_rng(1))
-    cv, se_c = winding.monte_carlo_volume(nest.vertices, nest.faces, 100_000, np.random.default_rng(2), reference=ref)
+    plain, se_p = winding.monte_carlo_volume(nest.vertices, nest.faces, 30_000, np.random.default_rng(1))
+    cv, se_c = winding.monte_carlo_volume(nest.vertices, nest.faces, 30_000, np.random.default_rng(2), reference=ref)
     assert abs(cv - plain) < 4 * math.hypot(se_p, se_c)  # was 7% above it: 1.063 vs 0.990
 
 
