@@ -40,7 +40,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from manifests import remote
+from manifests import columns, remote
 from manifests.atomic import (  # noqa: F401  (the atomic write lives there; its names are read from here too)
     TMP_PREFIX,
     atomic_write_bytes,
@@ -126,21 +126,62 @@ def project(schema: pa.Schema | None, columns=None) -> pa.Schema | None:
     return pa.schema([f for f in schema if f.name in set(columns)])
 
 
-def read_part(path: Path, columns=None) -> pa.Table:
+def read_part(path: Path, columns=None, assets=None) -> pa.Table:
     """Read one part, turning any Parquet or I/O error into ManifestError. ``columns``: read only those
-    of them the part has (the others are not decoded; :func:`conform` adds them as nulls)."""
+    of them the part has (the others are not decoded; :func:`conform` adds them as nulls). ``assets``
+    (a pyarrow array of asset ids): only their rows, the part read :data:`SCAN_BATCH` rows at a time."""
     try:
-        if columns is None:
+        if columns is None and assets is None:
             return pq.read_table(remote.readable(path))
         with pq.ParquetFile(remote.readable(path)) as f:
-            return f.read(columns=[c for c in columns if c in f.schema_arrow.names])
+            names = f.schema_arrow.names if columns is None else [c for c in columns if c in f.schema_arrow.names]
+            if assets is None:
+                return f.read(columns=names)
+            cols = names if "asset_id" in names else [*names, "asset_id"]
+            kept = [
+                b.filter(pc.is_in(b.column("asset_id"), value_set=assets)).select(names)
+                for b in f.iter_batches(batch_size=SCAN_BATCH, columns=cols)
+            ]
+            schema = f.schema_arrow
+            return pa.Table.from_batches(kept, schema=pa.schema([schema.field(n) for n in names])).combine_chunks()
+    except (OSError, pa.ArrowException) as exc:
+        if columns is not None or assets is not None:
+            read_part(path)  # the message a whole read gives (the same for every reader of a damaged part)
+        raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
+
+
+#: Rows decoded at a time by :func:`verify_part` and :func:`part_batches`.
+SCAN_BATCH = 4096
+
+
+def verify_part(path: Path) -> list[str]:
+    """Decode every column of one part, :data:`SCAN_BATCH` rows at a time (memory: a batch, not the part),
+    and return its column names; a part :func:`read_part` cannot read raises its ManifestError (the same
+    message)."""
+    try:
+        with pq.ParquetFile(remote.readable(path)) as f:
+            for _ in f.iter_batches(batch_size=SCAN_BATCH):
+                pass
+            return list(f.schema_arrow.names)
+    except (OSError, pa.ArrowException) as exc:
+        read_part(path)  # its own message, as a whole read gives it
+        raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
+
+
+def part_batches(path: Path, columns: list[str], batch_size: int | None = None):
+    """The rows of one part in ``columns`` (all of which it must have), as record batches of
+    ``batch_size`` rows (default :data:`SCAN_BATCH`): a reader that keeps one batch at a time."""
+    try:
+        with pq.ParquetFile(remote.readable(path)) as f:
+            yield from f.iter_batches(batch_size=batch_size or SCAN_BATCH, columns=list(columns))
     except (OSError, pa.ArrowException) as exc:
         raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
 
 
-def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None) -> pa.Table | None:
+def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None, assets=None) -> pa.Table | None:
     """All rows of all parts, superseded ones included; None when empty. ``columns``: only those (and
-    ``schema``'s fields of them), the others never read.
+    ``schema``'s fields of them), the others never read; ``assets``: only those assets' rows
+    (:func:`read_part`).
 
     A part deleted between listing and reading (another process's compaction
     committed its merged part first, then removed the ones it read) makes
@@ -151,7 +192,7 @@ def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None) -> 
         tables = []
         try:
             for i, path in enumerate(paths):
-                t = read_part(path, columns)
+                t = read_part(path, columns, assets)
                 t = conform(t, project(schema, columns)) if schema is not None else t
                 tables.append(t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())))
         except ManifestError:
@@ -187,9 +228,7 @@ def latest_per_key(table: pa.Table, key: tuple = ("asset_id",)) -> pa.Table:
         sort_keys=[*((k, "ascending") for k in cols), ("t", "descending"), ("p", "descending"), ("i", "descending")],
     )
     table = table.take(order)
-    ids = list(zip(*(table.column(c).to_pylist() for c in key), strict=False))
-    keep = [i for i in range(len(ids)) if i == 0 or ids[i] != ids[i - 1]]
-    return table.take(pa.array(keep, pa.int64()))
+    return table.filter(columns.first_of_runs([table.column(c) for c in key]))
 
 
 def latest_per_asset(table: pa.Table) -> pa.Table:
@@ -213,21 +252,25 @@ def current_table(raw: pa.Table, keys: dict[str, str], natural_key: tuple = (), 
       Run ids whose rows are kept whatever their key (runs still writing:
       their main rows may not have landed yet).
     """
-    ids, ks, runs = (raw.column(c).to_pylist() for c in ("asset_id", "key", "run_id"))
-    keep_runs = set(keep_runs)
-    keep = [i for i, (a, k, r) in enumerate(zip(ids, ks, runs, strict=False)) if keys.get(a) == k or r in keep_runs]
-    return latest_per_key(raw.take(pa.array(keep, pa.int64())), ("asset_id", "key", *natural_key))
+    ids = pa.array(list(keys), pa.string())
+    wanted = pa.array(list(keys.values()), pa.string())
+    current = pc.take(wanted, pc.index_in(raw.column("asset_id"), value_set=ids))  # null: no current row
+    keep = pc.fill_null(pc.equal(current, raw.column("key")), False)
+    if keep_runs:
+        running = pc.is_in(raw.column("run_id"), value_set=pa.array(sorted(keep_runs), pa.string()))
+        keep = pc.or_(keep, pc.fill_null(running, False))
+    return latest_per_key(raw.filter(keep), ("asset_id", "key", *natural_key))
 
 
-def read_stage(stage_dir: Path, schema: pa.Schema | None = None, columns=None) -> pa.Table | None:
+def read_stage(stage_dir: Path, schema: pa.Schema | None = None, columns=None, assets=None) -> pa.Table | None:
     """The logical manifest: one row per asset (its latest), sorted by id.
 
     Returns None when the stage has no parts yet. ``columns``: only those (``asset_id`` and
-    ``finished_at``, which pick the latest row, are read too).
+    ``finished_at``, which pick the latest row, are read too); ``assets``: only those assets' rows.
     """
     if columns is not None:
         columns = list(dict.fromkeys(["asset_id", "finished_at", *columns]))
-    raw = read_raw(stage_dir, schema, columns)
+    raw = read_raw(stage_dir, schema, columns, assets)
     if raw is None:
         return None
     return latest_per_asset(raw).drop_columns(["_part"])

@@ -32,6 +32,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow.compute as pc
+
 from manifests import io as mio
 from manifests import remote, store
 from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
@@ -48,6 +50,8 @@ OUTCOME_COLUMNS = ("asset_id", "key", "status", "reason")
 #: Those and the one that says whether it is done (:meth:`Dataset.row_done`): all that ``volsurf status``
 #: reads of a manifest whose rows no ``Stage.applies_to`` judges.
 DONE_COLUMNS = (*OUTCOME_COLUMNS, "artifacts")
+#: What every row :meth:`Dataset.chained_rows` keeps holds.
+CHAIN_COLUMNS = ("asset_id", "key", "status", "parent_key")
 #: Rows turned into Python at a time by :meth:`Dataset.outcomes` (the artifact lists of a batch only).
 OUTCOME_BATCH = 1024
 
@@ -163,10 +167,10 @@ class Dataset:
         return out
 
     # ----------------------------------------------------------------- reads
-    def current_rows(self, stage: str, columns=None) -> dict[str, dict]:
+    def current_rows(self, stage: str, columns=None, assets=None) -> dict[str, dict]:
         """The latest manifest row of every asset of ``stage`` (``columns``: only those, and the ones
-        that pick the latest row; the others are never read)."""
-        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, columns)
+        that pick the latest row; the others are never read; ``assets``, a pyarrow array of ids: only theirs)."""
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, columns, assets)
         if table is None:
             return {}
         return {r["asset_id"]: r for r in table.to_pylist()}
@@ -185,19 +189,33 @@ class Dataset:
                 rows[r["asset_id"]] = {c: r[c] for c in OUTCOME_COLUMNS}
         return rows, done
 
-    def table_rows(self, stage: str, table: str) -> list[dict]:
+    def table_rows(self, stage: str, table: str, columns=None) -> list[dict]:
         """Rows of a stage's extra table that belong to each asset's current ok row
-        (paths relative to the domain folder)."""
+        (paths relative to the domain folder); ``columns``: only those (see :meth:`current_table`)."""
+        t = self.current_table(stage, table, columns)
+        return [] if t is None else t.to_pylist()
+
+    def current_table(self, stage: str, table: str, columns=None, assets=None, keys=None):
+        """:meth:`table_rows` as a pyarrow table, sorted by asset, key and natural key; None when the table has
+        no part. ``columns``: only those, with ``asset_id`` (the columns that pick the rows are read, then
+        dropped); ``assets`` (a pyarrow array of ids): only theirs; ``keys``: :meth:`current_keys`, if read."""
         st = self.by_name[stage]
-        t = mio.read_raw(self.table_dir(table), table_schema(st.tables[table]))
+        natural = st.table_key(table)
+        picks = None if columns is None else ["asset_id", "key", "run_id", "finished_at", *natural, *columns]
+        picks = None if picks is None else list(dict.fromkeys(picks))
+        t = mio.read_raw(self.table_dir(table), table_schema(st.tables[table]), picks, assets)
         if t is None:
-            return []
-        keys = self.current_keys(stage)
-        return mio.current_table(t, keys, st.table_key(table)).drop_columns(["_part"]).to_pylist()
+            return None
+        t = mio.current_table(t, self.current_keys(stage) if keys is None else keys, natural).drop_columns(["_part"])
+        return t if columns is None else t.select(list(dict.fromkeys(["asset_id", *columns])))
 
     def current_keys(self, stage: str) -> dict[str, str]:
         """Asset id to the key of its current ok row in ``stage``'s manifest."""
-        return {a: r["key"] for a, r in self.current_rows(stage).items() if r["status"] == STATUS_OK}
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, ("key", "status"))
+        if table is None:
+            return {}
+        ok = table.filter(pc.equal(table.column("status"), STATUS_OK))
+        return dict(zip(ok.column("asset_id").to_pylist(), ok.column("key").to_pylist(), strict=True))
 
     def input_table(self, stage: str, table: str) -> dict[str, list[dict]]:
         """A stage's extra-table rows by asset, as a downstream stage reads them:
@@ -240,20 +258,22 @@ class Dataset:
         except KeyError:  # the rows it judges by are not there: count the stage in
             return True
 
-    def chained_rows(self) -> dict[str, dict[str, dict]]:
+    def chained_rows(self, columns: dict[str, tuple] | None = None) -> dict[str, dict[str, dict]]:
         """Per stage, the ok rows with their artifacts in place that continue their asset's
         chain: a row's ``parent_key`` is the key of the asset's row so chained in the stage
         before, or, past a stage that does not apply to the asset, the key that stage would
         have. A chain made in one piece, whatever ``--set`` flags made it: a stage re-run
-        upstream without its downstream breaks it there."""
+        upstream without its downstream breaks it there.
+
+        ``columns`` (stage -> columns): each row holds only those, with ``asset_id``, ``key``, ``status`` and
+        ``parent_key`` (a stage not named: only those), its artifact list checked :data:`OUTCOME_BATCH` rows at
+        a time and dropped; the rows an ``applies_to`` judges are whole. Default: every row whole."""
+        judged = set().union(*(self._judged(s.name) for s in self.stages))
         cur: dict[str, dict] = {}
         head: dict[str, str] | None = None  # asset -> key of its chain so far
         for st in self.stages:
-            rows = {
-                a: r
-                for a, r in self.current_rows(st.name).items()
-                if r["status"] == STATUS_OK and self.row_done(st.name, r, r["key"])
-            }
+            keep = None if columns is None or st.name in judged else columns.get(st.name, ())
+            rows = self._chain_candidates(st.name, keep)
             if head is None:
                 cur[st.name], head = rows, {a: r["key"] for a, r in rows.items()}
                 continue
@@ -267,6 +287,24 @@ class Dataset:
                     del head[a]
             cur[st.name] = kept
         return cur
+
+    def _chain_candidates(self, stage: str, keep) -> dict[str, dict]:
+        """The latest ok rows of ``stage`` with their artifacts in place, by asset: whole (``keep`` None), or
+        in ``keep`` and :data:`CHAIN_COLUMNS` only, read in those and ``artifacts``, the batch by batch."""
+        if keep is None:
+            rows = self.current_rows(stage)
+            return {a: r for a, r in rows.items() if r["status"] == STATUS_OK and self.row_done(stage, r, r["key"])}
+        wanted = list(dict.fromkeys([*CHAIN_COLUMNS, *keep]))
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, [*wanted, "artifacts"])
+        out: dict[str, dict] = {}
+        if table is None:
+            return out
+        table = table.filter(pc.equal(table.column("status"), STATUS_OK))
+        for start in range(0, table.num_rows, OUTCOME_BATCH):
+            for r in table.slice(start, OUTCOME_BATCH).to_pylist():
+                if self.row_done(stage, r, r["key"]):
+                    out[r["asset_id"]] = {c: r[c] for c in wanted}
+        return out
 
     # ---------------------------------------------------------------- inputs
     def source_items(self):
@@ -398,12 +436,16 @@ class Dataset:
 
 
 def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
-    """Per stage: (bytes on disk of the current ok rows' artifact folders, number of those assets)."""
+    """Per stage: (bytes on disk of the current ok rows' artifact folders, number of those assets); the
+    manifests read in three columns, the artifact lists never turned into Python."""
     out = {}
     for st in ds.stages:
         total, n = 0, 0
-        for asset_id, row in ds.current_rows(st.name).items():
-            if row["status"] == STATUS_OK and row.get("artifacts"):
+        table = mio.read_stage(ds.manifest_dir(st.name), st.schema, ("status", "artifacts"))
+        if table is not None:
+            listed = pc.fill_null(pc.greater(pc.list_value_length(table.column("artifacts")), 0), False)
+            ok = pc.and_(pc.fill_null(pc.equal(table.column("status"), STATUS_OK), False), listed)
+            for asset_id in table.filter(ok).column("asset_id").to_pylist():
                 total += store.asset_bytes(ds.asset_dir(st.name, asset_id))
                 n += 1
         out[st.name] = (total, n)

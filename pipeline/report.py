@@ -7,6 +7,7 @@ import collections
 from dataclasses import dataclass, field
 
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from manifests import io as mio
 from manifests import store
@@ -190,60 +191,71 @@ def validate(ds: Dataset) -> list[str]:
     problems: list[str] = []
     found_any = False
     for st in ds.stages:
-        mdir = ds.manifest_dir(st.name)
-        tables = []
-        for path in mio.part_paths(mdir):
+        good = []  # the parts that read and carry the stage's columns, in order
+        for path in mio.part_paths(ds.manifest_dir(st.name)):
             found_any = True
             try:
-                t = mio.read_part(path)
+                names = mio.verify_part(path)
             except mio.ManifestError as exc:
                 problems.append(str(exc))
                 continue
-            missing = [n for n in list(COMMON_NAMES) + [f.name for f in st.fields] if n not in t.column_names]
+            missing = [n for n in list(COMMON_NAMES) + [f.name for f in st.fields] if n not in names]
             if missing:
                 problems.append(f"{path}: missing columns {missing}")
                 continue
-            tables.append(t.select(["asset_id", "status", "key", "artifacts"]))
-        if not tables:
+            good.append(path)
+        if not good:
             continue
-        rows = pa.concat_tables(tables).to_pylist()
-        seen = collections.Counter(r["asset_id"] for r in rows)
+        seen = collections.Counter()
+        for path in good:
+            seen.update(mio.read_part(path, ["asset_id"]).column("asset_id").to_pylist())
         for asset_id, n in sorted(seen.items()):
             if n > 1:
                 problems.append(
                     f"{st.name}: asset {asset_id} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)"
                 )
-        for r in rows:
-            if r["status"] not in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED):
-                problems.append(f"{st.name}: asset {r['asset_id']} has unknown status {r['status']!r}")
-            arts = r["artifacts"] or []
-            relative = []
-            for a in arts:
-                if a.startswith("/") or ".." in a.split("/"):
-                    problems.append(
-                        f"{st.name}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}"
-                    )
-                else:
-                    relative.append(a)
-            for a in _missing(ds, st.name, r["asset_id"], relative):
-                problems.append(f"{st.name}: asset {r['asset_id']}: artifact missing: {a}")
-            if arts and r["status"] in DONE_STATUSES:
-                folder = ds.asset_dir(st.name, r["asset_id"])
-                broken = store.check_pack(folder)
-                if broken:
-                    problems.append(f"{st.name}: asset {r['asset_id']}: {broken}")
-                k = store.read_key(folder)
-                if k != r["key"]:
-                    problems.append(
-                        f"{st.name}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's "
-                        f"{r['key']!r}"
-                    )
+        seen = None
+        for path in good:  # the rows a batch at a time: the artifact lists are never all held
+            for batch in mio.part_batches(path, VALIDATE_COLUMNS):
+                for r in batch.to_pylist():
+                    problems += _row_problems(ds, st.name, r)
         if st.tables:
             current = _current_ok(ds, st.name)
             for name in st.tables:
                 problems += _validate_table(ds, st, name, current)
     if not found_any:
         problems.append(f"{ds.root}: no manifests found (run 'volsurf run --domain {ds.domain.name}' first)")
+    return problems
+
+
+#: What ``validate`` reads of a manifest's rows (every column of a part is decoded once, to check it reads).
+VALIDATE_COLUMNS = ("asset_id", "status", "key", "artifacts")
+
+
+def _row_problems(ds: Dataset, stage: str, r: dict) -> list[str]:
+    """Problems of one manifest row: its status, its artifact paths, its pack and the key it holds."""
+    problems = []
+    if r["status"] not in (STATUS_OK, STATUS_REJECTED, STATUS_FAILED):
+        problems.append(f"{stage}: asset {r['asset_id']} has unknown status {r['status']!r}")
+    arts = r["artifacts"] or []
+    relative = []
+    for a in arts:
+        if a.startswith("/") or ".." in a.split("/"):
+            problems.append(f"{stage}: asset {r['asset_id']}: artifact path not relative to the domain folder: {a}")
+        else:
+            relative.append(a)
+    for a in _missing(ds, stage, r["asset_id"], relative):
+        problems.append(f"{stage}: asset {r['asset_id']}: artifact missing: {a}")
+    if arts and r["status"] in DONE_STATUSES:
+        folder = ds.asset_dir(stage, r["asset_id"])
+        broken = store.check_pack(folder)
+        if broken:
+            problems.append(f"{stage}: asset {r['asset_id']}: {broken}")
+        k = store.read_key(folder)
+        if k != r["key"]:
+            problems.append(
+                f"{stage}: asset {r['asset_id']}: artifact folder key {k!r} does not match the row's {r['key']!r}"
+            )
     return problems
 
 
@@ -265,44 +277,64 @@ def _current_ok(ds: Dataset, stage: str) -> dict[str, str]:
 
 
 def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list[str]:
-    """Problems of one extra table: unreadable parts, duplicates of a natural key, stale rows."""
+    """Problems of one extra table: unreadable parts, duplicates of a natural key, stale rows, missing
+    paths. Read in three passes over its parts, none holding the rows as Python at once: each part decoded
+    a batch at a time (does it read?), the natural key's columns counted by pyarrow (duplicates), then the
+    rows a batch at a time (stale rows, and the current rows' paths checked asset by asset)."""
     problems: list[str] = []
     natural = st.table_key(name)
     cols = ["asset_id", "key", *natural, *(c for c in st.path_columns if c in {f.name for f in st.tables[name]})]
-    tables = []
+    good = []
     for path in mio.part_paths(ds.table_dir(name)):
         try:
-            t = mio.read_part(path)
+            names = mio.verify_part(path)
         except mio.ManifestError as exc:
             problems.append(f"table {name}: {exc}")
             continue
-        missing = [c for c in cols if c not in t.column_names]
+        missing = [c for c in cols if c not in names]
         if missing:
             problems.append(f"table {name}: {path}: missing columns {missing}")
             continue
-        tables.append(t.select(cols))
-    if not tables:
+        good.append(path)
+    if not good:
         return problems
-    rows = pa.concat_tables(tables).to_pylist()
-    seen = collections.Counter((r["asset_id"], r["key"], *(r[c] for c in natural)) for r in rows)
-    for k, n in sorted(seen.items(), key=lambda kv: tuple(map(str, kv[0]))):
-        if n > 1:
-            what = ", ".join(f"{c} {v}" for c, v in zip(natural, k[2:], strict=False))
-            problems.append(
-                f"table {name}: asset {k[0]} {what} has {n} rows on disk (rerun 'volsurf {st.name}' to compact)"
-            )
-    stale = collections.Counter(r["asset_id"] for r in rows if current.get(r["asset_id"]) != r["key"])
+    ident = ["asset_id", "key", *natural]
+    counts = (
+        pa.concat_tables([mio.read_part(p, ident).select(ident) for p in good])
+        .group_by(ident, use_threads=False)
+        .aggregate([([], "count_all")])
+    )
+    dups = counts.filter(pc.greater(counts.column("count_all"), 1)).to_pylist()
+    counts = None
+    for d in sorted(dups, key=lambda d: tuple(str(d[c]) for c in ident)):
+        what = ", ".join(f"{c} {d[c]}" for c in natural)
+        problems.append(
+            f"table {name}: asset {d['asset_id']} {what} has {d['count_all']} rows on disk "
+            f"(rerun 'volsurf {st.name}' to compact)"
+        )
+    paths = cols[2 + len(natural) :]
+    stale = collections.Counter()
+    first: dict[str, int] = {}  # asset -> rank of its first current row: the order its problems are given in
+    found: dict[str, list[str]] = {}  # asset -> its missing-path problems, in row order
+    for path in good:
+        for batch in mio.part_batches(path, ["asset_id", "key", *paths]):
+            listed: dict[str, list[tuple[str, str]]] = {}  # asset -> (column, path) of its current rows here
+            for r in batch.to_pylist():
+                if current.get(r["asset_id"]) != r["key"]:
+                    stale[r["asset_id"]] += 1
+                    continue
+                first.setdefault(r["asset_id"], len(first))
+                listed.setdefault(r["asset_id"], []).extend((c, r[c]) for c in paths if r[c])
+            for asset_id, entries in listed.items():
+                gone = set(_missing(ds, st.name, asset_id, [p for _, p in entries]))
+                lost = [f"table {name}: asset {asset_id}: {c} missing: {p}" for c, p in entries if p in gone]
+                if lost:
+                    found.setdefault(asset_id, []).extend(lost)
     for asset_id, n in sorted(stale.items()):
         problems.append(
             f"table {name}: asset {asset_id} has {n} stale rows (their key is not its current ok "
             f"{st.name} row's; rerun 'volsurf {st.name}' to compact)"
         )
-    paths = cols[2 + len(natural) :]
-    listed: dict[str, list[tuple[str, str]]] = {}  # asset -> (column, path) of its current rows, in row order
-    for r in rows:
-        if current.get(r["asset_id"]) == r["key"]:
-            listed.setdefault(r["asset_id"], []).extend((c, r[c]) for c in paths if r[c])
-    for asset_id, entries in listed.items():
-        gone = set(_missing(ds, st.name, asset_id, [p for _, p in entries]))
-        problems += [f"table {name}: asset {asset_id}: {c} missing: {p}" for c, p in entries if p in gone]
+    for asset_id in sorted(found, key=first.__getitem__):
+        problems += found[asset_id]
     return problems

@@ -132,19 +132,35 @@ def _ok(row: dict | None) -> bool:
     return row is not None and row["status"] == STATUS_OK
 
 
-def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]]:
-    """(stage names, grid rows in id order, stage rows by asset, views by asset) of a domain folder.
+#: Each stage's columns the grid and the pictures read (with ``asset_id``, ``status``, ``reason`` and ``key``):
+#: the card holds only these of every asset at once; an asset's page reads its rows whole, a chunk at a time.
+GRID_STAGE_COLUMNS = {
+    "ingest": ("family", "shape", "source_path"),
+    "metrics": ("volume", "area", "volume_rel_diff", "watertight_tier"),
+    "watertight": ("tier", "sheet_area_share"),
+    "render": ("views_bad", "views_saturated"),
+    "reconstruct": ("artifacts",),
+}
+#: Assets whose stage rows and views are read whole, and their pages written, at a time.
+PAGE_CHUNK = 8192
 
-    Stages with no manifest at all (never run) are left out.
+
+def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict]:
+    """(stage names, grid rows in id order, stage rows by asset, the render keys) of a domain folder.
+
+    The stage rows hold :data:`GRID_STAGE_COLUMNS` only (the rows a ``Stage.applies_to`` judges: whole); the
+    grid's ``views`` (how many) and ``thumb`` are filled by :func:`write_browser`, a chunk of assets at a
+    time. Stages with no manifest at all (never run) are left out.
     """
-    rows = {st.name: ds.current_rows(st.name) for st in ds.stages}
+    judged = set().union(*(ds._judged(s.name) for s in ds.stages))
+    rows = {
+        st.name: ds.current_rows(
+            st.name,
+            None if st.name in judged else ("status", "reason", "key", *GRID_STAGE_COLUMNS.get(st.name, ())),
+        )
+        for st in ds.stages
+    }
     stages = [s for s in rows if rows[s]]
-    views: dict[str, list] = {}
-    if rows.get("render"):
-        for v in ds.table_rows("render", "views"):
-            views.setdefault(v["asset_id"], []).append(v)
-        for vs in views.values():
-            vs.sort(key=lambda v: v["view"])
     ids = sorted({a for s in stages for a in rows[s]})
     grid, by_asset = [], {}
     for a in ids:
@@ -166,7 +182,7 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]
                 "xerr": m.get("volume_rel_diff") if _ok(m) else None,
                 "tier": (w or {}).get("tier") or (m or {}).get("watertight_tier"),
                 "sheet": (w or {}).get("sheet_area_share"),
-                "views": len(views.get(a, [])) if _ok(r) else None,
+                "views": None,
                 "bad": r.get("views_bad") if _ok(r) else None,
                 "saturated": r.get("views_saturated") if _ok(r) else None,
                 "thumb": None,
@@ -176,7 +192,23 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict[str, list]
                 ],
             }
         )
-    return stages, grid, by_asset, views
+    keys = ds.current_keys("render") if rows.get("render") else {}
+    return stages, grid, by_asset, keys
+
+
+def views_by_asset(ds, assets: list[str], keys: dict, columns=None) -> dict[str, list[dict]]:
+    """The current ``views`` rows of ``assets`` (``columns``: only those), by asset, sorted by view."""
+    import pyarrow as pa
+
+    views: dict[str, list] = {}
+    if not keys or not assets:
+        return views
+    t = ds.current_table("render", "views", columns, pa.array(assets, pa.string()), keys)
+    for v in [] if t is None else t.to_pylist():
+        views.setdefault(v["asset_id"], []).append(v)
+    for vs in views.values():
+        vs.sort(key=lambda v: v["view"])
+    return views
 
 
 # ------------------------------------------------------------------ writing
@@ -264,35 +296,52 @@ def asset_detail(asset_id: str, label: str, per: dict, views: list[dict], pictur
 
 
 def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: dict | None = None) -> dict:
-    """Write ``index.html`` and its data into ``folder``; returns what it wrote (counts, gallery ids)."""
-    stages, grid, by_asset, views = collect(ds)
+    """Write ``index.html`` and its data into ``folder``; returns what it wrote (counts, gallery ids).
+
+    Memory: the grid and :data:`GRID_STAGE_COLUMNS` of every asset; the views and the whole stage rows
+    of :data:`PAGE_CHUNK` assets at a time (each chunk reads the manifests again, those assets' rows only).
+    """
+    import pyarrow as pa
+
+    stages, grid, by_asset, keys = collect(ds)
     pics = Pictures(ds, folder)
     gallery_ids = []
-    for g in grid:
-        a, per = g["id"], by_asset[g["id"]]
-        r = per.get("render")
-        if r is not None and r["status"] == STATUS_OK and views.get(a):
-            g["thumb"] = pics.thumb(a, r, views[a])
-        else:
-            g["thumb"] = pics.gallery(a, per.get("ingest"))
-        if g["status"] in (STATUS_REJECTED, STATUS_FAILED):
-            gallery_ids.append(a)
+    for lo in range(0, len(grid), PAGE_CHUNK):
+        chunk = grid[lo : lo + PAGE_CHUNK]
+        views = views_by_asset(ds, [g["id"] for g in chunk], keys, ("view", "image", "mask"))
+        for g in chunk:
+            a, per = g["id"], by_asset[g["id"]]
+            r = per.get("render")
+            g["views"] = len(views.get(a, [])) if _ok(r) else None
+            if r is not None and r["status"] == STATUS_OK and views.get(a):
+                g["thumb"] = pics.thumb(a, r, views[a])
+            else:
+                g["thumb"] = pics.gallery(a, per.get("ingest"))
+            if g["status"] in (STATUS_REJECTED, STATUS_FAILED):
+                gallery_ids.append(a)
     gal = pics.render_gallery()
     for g in grid:
         if g["thumb"] and not (folder / g["thumb"]).exists():
             g["thumb"] = None
-    for g in grid:
-        a, per = g["id"], by_asset[g["id"]]
-        rc = per.get("reconstruct")
-        pictures = {"thumb": g["thumb"], "gallery": None, "points": None}
-        if g["thumb"] and g["thumb"].startswith("gallery/"):
-            pictures["gallery"] = g["thumb"]
-        if rc is not None and rc["status"] == STATUS_OK:
-            pictures["points"] = pics.points(a, rc)
-        detail = asset_detail(a, g["label"], per, views.get(a, []), pictures)
-        if store.pack_path(ds.asset_dir("render", a)).is_file():
-            inline_views(ds.root, detail["views"])
-        write_data(folder, f"asset/{a}.js", "asset", a, detail)
+    for lo in range(0, len(grid), PAGE_CHUNK):
+        chunk = grid[lo : lo + PAGE_CHUNK]
+        ids = pa.array([g["id"] for g in chunk], pa.string())
+        whole = {s: ds.current_rows(s, assets=ids) for s in stages}
+        views = views_by_asset(ds, [g["id"] for g in chunk], keys)
+        for g in chunk:
+            a = g["id"]
+            per = {s: whole[s].get(a) for s in stages}
+            rc = per.get("reconstruct")
+            pictures = {"thumb": g["thumb"], "gallery": None, "points": None}
+            if g["thumb"] and g["thumb"].startswith("gallery/"):
+                pictures["gallery"] = g["thumb"]
+            if rc is not None and rc["status"] == STATUS_OK:
+                pictures["points"] = pics.points(a, rc)
+            detail = asset_detail(a, g["label"], per, views.get(a, []), pictures)
+            if store.pack_path(ds.asset_dir("render", a)).is_file():
+                inline_views(ds.root, detail["views"])
+            write_data(folder, f"asset/{a}.js", "asset", a, detail)
+        whole = views = None
     pics.save()
     thumbs = {g["id"]: g["thumb"] for g in grid}
     chunks = write_rows(folder, grid)

@@ -10,17 +10,18 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from manifests import columns, remote
 from manifests import io as mio
-from manifests import remote
 from manifests.trainer import load_array
 from pipeline.dataset import Dataset
 from stages import artifacts as art
 
 
 def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)) -> Image.Image:
-    views = collections.defaultdict(list)
-    for v in ds.table_rows("render", "views"):
-        views[v["asset_id"]].append(v)
+    from pipeline.card.browser import views_by_asset
+
+    keys = ds.current_keys("render") if "render" in ds.by_name and assets else {}
+    views = views_by_asset(ds, assets, keys, ("view", "image"))  # the picked assets' only
     rows = [a for a in assets if views.get(a)]
     sheet = Image.new("RGB", (thumb[0] * views_per, max(1, len(rows)) * thumb[1]), (0, 0, 0))
     d = ImageDraw.Draw(sheet)
@@ -63,10 +64,15 @@ def _rejected_sheet(folder: Path, grid: list[dict], gallery: list, cols: int = 6
 CONF_HIST_POINTS, CONF_HIST_SAMPLES = 2000, 500
 
 
+#: The ``samples`` columns the card reads.
+SAMPLE_COLUMNS = ("status", "points", "n_views", "dropped_low_conf", "points_raw", "surface_error_p90", "num_points")
+
+
 def _samples(ds: Dataset) -> list[dict]:
     if "reconstruct" not in ds.by_name or "samples" not in ds.by_name["reconstruct"].tables:
         return []
-    return [x for x in ds.table_rows("reconstruct", "samples") if x["status"] == "ok" and x["points"]]
+    rows = ds.table_rows("reconstruct", "samples", SAMPLE_COLUMNS)
+    return [x for x in rows if x["status"] == "ok" and x["points"]]
 
 
 def _confidences(ds: Dataset, samples: list[dict]) -> np.ndarray:
@@ -110,17 +116,15 @@ def _exposure_lines(ds: Dataset, ingest: dict) -> list[str]:
     """The card's table of saturated views per family/kit (``render.saturated_flag_share`` flags a view)."""
     if "render" not in ds.by_name:
         return []
-    rows = {a: r for a, r in ds.current_rows("render").items() if r["status"] == "ok" and r.get("views")}
+    rows = ds.current_rows("render", ("status", "views", "exposure", "exposure_scale"))
+    rows = {a: r for a, r in rows.items() if r["status"] == "ok" and r.get("views")}
     if not rows:
         return []
-    by = collections.defaultdict(list)
-    for v in ds.table_rows("render", "views"):
-        if v["asset_id"] in rows and v.get("saturated_share") is not None:
-            by[group_of(ingest.get(v["asset_id"], {}), ds.domain.name)].append(v)
+    by = _exposure_groups(ds, rows, ingest)
     if not by:
         return []
     total = sum(len(vs) for vs in by.values())
-    sat = sum(bool(v["saturated"]) for vs in by.values() for v in vs)
+    sat = sum(vs.saturated for vs in by.values())
     lines = [
         "",
         f"Saturated views (more than {ds.domain.stages['render'].saturated_flag_share:.0%} of the object's pixels "
@@ -130,16 +134,56 @@ def _exposure_lines(ds: Dataset, ingest: dict) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for g, vs in sorted(by.items()):
-        assets = sorted({v["asset_id"] for v in vs})
+        assets = sorted(vs.assets)
         modes = sorted({rows[a].get("exposure") or "paper" for a in assets})
         scales = [rows[a]["exposure_scale"] for a in assets if rows[a].get("exposure_scale") is not None]
         expo = "/".join(modes) + (f" (median scale {np.median(scales):.2f})" if "auto" in modes and scales else "")
-        n_sat = sum(bool(v["saturated"]) for v in vs)
+        n_sat = vs.saturated
         lines.append(
             f"| {g} | {len(assets)} | {len(vs)} | {n_sat} ({n_sat / len(vs):.1%}) | "
-            f"{np.median([v['saturated_share'] for v in vs]):.1%} | {sum(bool(v['black']) for v in vs)} | {expo} |"
+            f"{np.median(np.concatenate(vs.shares)):.1%} | {vs.black} | {expo} |"
         )
     return lines
+
+
+class _ViewGroup:
+    """The views of one family or kit that have a saturated share: their assets, shares and flag counts."""
+
+    def __init__(self):
+        self.assets: set[str] = set()
+        self.shares: list[np.ndarray] = []
+        self.saturated = self.black = self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def _exposure_groups(ds: Dataset, rows: dict, ingest: dict) -> dict[str, _ViewGroup]:
+    """The views of the ``rows`` assets that have a saturated share, by family/kit, read
+    :data:`pipeline.card.browser.PAGE_CHUNK` assets at a time in three columns (never all as Python)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from pipeline.card.browser import PAGE_CHUNK
+
+    keys = ds.current_keys("render")
+    ids = sorted(rows)
+    by: dict[str, _ViewGroup] = collections.defaultdict(_ViewGroup)
+    for lo in range(0, len(ids), PAGE_CHUNK):
+        cols = ("saturated_share", "saturated", "black")
+        t = ds.current_table("render", "views", cols, pa.array(ids[lo : lo + PAGE_CHUNK], pa.string()), keys)
+        if t is None:
+            continue
+        t = t.filter(pc.is_valid(t.column("saturated_share")))
+        for asset, a, n in columns.runs(t.column("asset_id")):
+            part = t.slice(a, n)
+            g = by[group_of(ingest.get(asset, {}), ds.domain.name)]
+            g.assets.add(asset)
+            g.n += n
+            g.shares.append(part.column("saturated_share").to_numpy())
+            g.saturated += sum(bool(x) for x in part.column("saturated").to_pylist())
+            g.black += sum(bool(x) for x in part.column("black").to_pylist())
+    return by
 
 
 def write_card(ds: Dataset, status_rows, max_assets: int = 10) -> Path:
@@ -185,6 +229,11 @@ def _publish_card(ds: Dataset, status_rows, max_assets: int):
         shutil.rmtree(work, ignore_errors=True)
 
 
+#: The metrics and ingest columns card.md and its figures read.
+METRICS_COLUMNS = ("status", "volume", "area", "volume_rel_diff")
+INGEST_COLUMNS = ("family", "shape", "source_path", "format")
+
+
 def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets: int) -> None:
     from pipeline.card import plots
     from pipeline.card.browser import write_browser
@@ -193,8 +242,12 @@ def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets:
     qa = load_qa(folder / QA_FILE, ds.domain.name) if (folder / QA_FILE).exists() else None
     page = write_browser(ds, folder, status_rows, qa, list(plots.PLOT_FILES))
     grid = page["grid"]
-    metrics = [r for r in ds.current_rows("metrics").values() if r["status"] == "ok"] if "metrics" in ds.by_name else []
-    ingest = ds.current_rows("ingest")
+    metrics = (
+        [r for r in ds.current_rows("metrics", METRICS_COLUMNS).values() if r["status"] == "ok"]
+        if "metrics" in ds.by_name
+        else []
+    )
+    ingest = ds.current_rows("ingest", INGEST_COLUMNS)
     label = {a: (r.get("family") or r.get("shape") or r.get("source_path") or a[:8]) for a, r in ingest.items()}
     fam = {g["id"]: g["family"] or ds.domain.name for g in grid}  # per family, else per domain
     plots.histograms([{**m, "family": fam.get(m["asset_id"])} for m in metrics], folder / "histograms.png")
@@ -205,14 +258,16 @@ def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets:
     plots.reasons([(s, r, n) for (s, r), n in reasons.items()], folder / "reasons.png")
     samples = _samples(ds)
     backends = (
-        sorted({r["backend"] for r in ds.current_rows("reconstruct").values() if r.get("backend")})
+        sorted({r["backend"] for r in ds.current_rows("reconstruct", ("backend",)).values() if r.get("backend")})
         if "reconstruct" in ds.by_name
         else []
     )
     plots.confidence(_confidences(ds, samples), ", ".join(backends) or "-", folder / "confidence.png")
     # one asset per label first (families), then the rest
     rendered = (
-        [a for a, r in ds.current_rows("render").items() if r["status"] == "ok"] if "render" in ds.by_name else []
+        [a for a, r in ds.current_rows("render", ("status",)).items() if r["status"] == "ok"]
+        if "render" in ds.by_name
+        else []
     )
     seen, first, rest = set(), [], []
     for a in sorted(rendered, key=lambda a: (label.get(a, ""), a)):
@@ -335,7 +390,7 @@ def warning_lines(ds: Dataset) -> list[str]:
     counts: collections.Counter = collections.Counter()
     quoted = []
     for st in ds.stages:
-        for a, r in sorted(ds.current_rows(st.name).items()):
+        for a, r in sorted(ds.current_rows(st.name, ("status", "warnings")).items()):
             if r.get("warnings"):
                 counts[(st.name, r["status"])] += 1
                 if len(quoted) < WARNINGS_QUOTED:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from manifests import columns
 from pipeline import splits
 from pipeline.config import ExportConfig
 from pipeline.dataset import Dataset
@@ -98,10 +99,7 @@ def _too_uncertain(metrics_row: dict, limit: float) -> bool:
 
 def assign_splits(rows: list[dict], cfg: ExportConfig) -> None:
     """Set every row's ``split`` (per asset, or per ``cfg.group_by`` value)."""
-    if cfg.group_by and cfg.group_by not in SCHEMA.names:
-        raise splits.SplitError(
-            f"export.group_by = {cfg.group_by!r} is not a trainer-table column: {', '.join(SCHEMA.names)}"
-        )
+    _check_group_by(cfg)
     groups: dict[str, str | None] = {}
     for r in rows:
         g = r.get(cfg.group_by) if cfg.group_by else None
@@ -111,22 +109,61 @@ def assign_splits(rows: list[dict], cfg: ExportConfig) -> None:
         r["split"] = split[r["asset_id"]]
 
 
+def _check_group_by(cfg: ExportConfig) -> None:
+    if cfg.group_by and cfg.group_by not in SCHEMA.names:
+        raise splits.SplitError(
+            f"export.group_by = {cfg.group_by!r} is not a trainer-table column: {', '.join(SCHEMA.names)}"
+        )
+
+
+def with_splits(table: pa.Table, cfg: ExportConfig) -> pa.Table:
+    """``table`` with its ``split`` column set as :func:`assign_splits` sets it on its rows, from the
+    ``asset_id`` and ``cfg.group_by`` columns alone (the rows are never turned into Python)."""
+    _check_group_by(cfg)
+    ids = table.column("asset_id").to_pylist()
+    values = table.column(cfg.group_by).to_pylist() if cfg.group_by else [None] * len(ids)
+    groups = {a: None if g is None else str(g) for a, g in zip(ids, values, strict=True)}
+    split = splits.assign(groups, cfg.shares, cfg.split_seed)
+    col = pa.array([split[a] for a in ids], SCHEMA.field("split").type)
+    return table.set_column(table.schema.get_field_index("split"), table.schema.field("split"), col)
+
+
+#: Each stage's columns the trainer table takes (:meth:`Dataset.chained_rows` keeps these alone).
+STAGE_COLUMNS = {
+    **{stage: tuple(c for s, c, _ in FROM_STAGES if s == stage) for stage, _, _ in FROM_STAGES},
+    "render": ("frame",),
+    "reconstruct": ("backend", "cloud_scale"),
+    "features": ("artifacts", "num_views", "dim", "pooling"),
+}
+#: The ``samples`` columns a trainer row takes.
+SAMPLE_COLUMNS = ("sample", "views", "points", "num_points", "cloud_scale_factor", "conf_threshold", "status")
+#: Assets whose rows are built as Python at a time (then a pyarrow table each).
+BUILD_BATCH = 512
+#: Assets whose ``views`` and ``samples`` rows are read at a time (each chunk reads those tables again).
+TABLE_CHUNK = 8192
+
+
 def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.Table:
-    """The trainer table from a dataset's current manifests."""
+    """The trainer table from a dataset's current manifests.
+
+    Memory: the stages' rows in :data:`STAGE_COLUMNS` only, the ``views`` and ``samples`` rows of
+    :data:`TABLE_CHUNK` assets at a time as pyarrow, and the trainer rows of :data:`BUILD_BATCH` assets at a
+    time as Python; then the table itself.
+    """
+    _check_group_by(cfg)
     # the latest ok row of each stage, artifacts in place, whose parent_key is
     # the key of the latest ok row upstream: a chain made in one piece, whatever
     # --set flags made it (a stage re-run upstream without its downstream breaks
     # the chain, and the asset is left out until the downstream is re-run)
-    cur = ds.chained_rows()
-    views: dict[str, list] = {}
-    for v in ds.table_rows("render", "views"):
-        views.setdefault(v["asset_id"], []).append({k: v[k] for k in VIEW_TYPE.names})
-    samples: dict[str, list] = {}
-    for x in ds.table_rows("reconstruct", "samples"):
-        if x["status"] == "ok":
-            samples.setdefault(x["asset_id"], []).append(x)
-    out = []
-    for asset_id in sorted(cur["reconstruct"]):
+    cur = ds.chained_rows(STAGE_COLUMNS)
+    keys = {s: ds.current_keys(s) for s in ("render", "reconstruct")}
+    chunks, out = [], []
+    order = sorted(cur["reconstruct"])
+    for k, asset_id in enumerate(order):
+        if k % TABLE_CHUNK == 0:  # the views and samples of the next TABLE_CHUNK assets
+            ids = pa.array(order[k : k + TABLE_CHUNK], pa.string())
+            views = _by_asset(ds.current_table("render", "views", VIEW_TYPE.names, ids, keys["render"]))
+            samples = _by_asset(ds.current_table("reconstruct", "samples", SAMPLE_COLUMNS, ids, keys["reconstruct"]))
         if not all(asset_id in cur[s] for s in ("metrics", "render")):
             continue
         i, m, n = cur["ingest"].get(asset_id, {}), cur["metrics"][asset_id], cur["normalize"][asset_id]
@@ -136,7 +173,7 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
             continue
         if _too_uncertain(m, cfg.max_label_uncertainty):
             continue
-        vs = sorted(views.get(asset_id, []), key=lambda x: x["view"])
+        vs = sorted(({k: v[k] for k in VIEW_TYPE.names} for v in views.rows(asset_id)), key=lambda x: x["view"])
         rows = {"ingest": i, "metrics": m, "normalize": n}
         rank = {v["view"]: k for k, v in enumerate(vs)}
         base = {
@@ -152,7 +189,8 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
             "features_pooling": f["pooling"] if f else None,
             "has_features": f is not None,
         }
-        for smp in sorted(samples.get(asset_id, []), key=lambda x: x["sample"]):
+        ok = [x for x in samples.rows(asset_id) if x["status"] == "ok"]
+        for smp in sorted(ok, key=lambda x: x["sample"]):
             sv = [vs[rank[v]] for v in smp["views"] if v in rank]
             out.append(
                 {
@@ -167,8 +205,28 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
                     "features_rows": [rank[v["view"]] for v in sv] if f else None,
                 }
             )
-    assign_splits(out, cfg)
-    return pa.Table.from_pylist(out, schema=SCHEMA)
+        if len(out) >= BUILD_BATCH:
+            chunks.append(pa.Table.from_pylist(out, schema=SCHEMA))
+            out = []
+    chunks.append(pa.Table.from_pylist(out, schema=SCHEMA))
+    views = samples = cur = out = keys = None
+    return with_splits(pa.concat_tables(chunks).combine_chunks(), cfg)
+
+
+class _by_asset:
+    """The rows of a current extra table (sorted by asset: :meth:`Dataset.current_table`) by asset, turned
+    into Python only when asked for, one asset at a time."""
+
+    def __init__(self, table: pa.Table | None):
+        self.table = table
+        runs = [] if table is None else columns.runs(table.column("asset_id"))
+        self.span = {asset: (start, start + n) for asset, start, n in runs}
+
+    def rows(self, asset_id: str) -> list[dict]:
+        if asset_id not in self.span:
+            return []
+        a, b = self.span[asset_id]
+        return self.table.slice(a, b - a).to_pylist()
 
 
 #: Key of the trainer table's Parquet metadata that records the QA exclusions.
@@ -203,9 +261,7 @@ def export(ds: Dataset, cfg: ExportConfig, require_features: bool = False, qa=No
     table = build(ds, cfg, require_features)
     if qa is not None:
         table = apply_qa(table, qa)
-        rows = table.to_pylist()
-        assign_splits(rows, cfg)  # exact counts over the assets QA kept
-        table = pa.Table.from_pylist(rows, schema=table.schema)
+        table = with_splits(table, cfg)  # exact counts over the assets QA kept
     path = ds.root / EXPORT_FILE
     buf = pa.BufferOutputStream()
     pq.write_table(table, buf)
