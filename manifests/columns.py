@@ -35,3 +35,22 @@ def runs(column) -> list[tuple[str, int, int]]:
     names = enc.dictionary.to_pylist()
     ends = [*starts[1:], len(codes)]
     return [(names[codes[a]], a, b - a) for a, b in zip(starts, ends, strict=True)]
+
+
+class ByAsset:
+    """The rows of a table sorted by ``asset_id`` (a current extra table), by asset, turned into Python
+    only when asked for, one asset at a time."""
+
+    def __init__(self, table: pa.Table | None):
+        self.table = table
+        found = [] if table is None else runs(table.column("asset_id"))
+        self.span = {asset: (start, n) for asset, start, n in found}
+
+    def count(self, asset_id: str) -> int:
+        return self.span.get(asset_id, (0, 0))[1]
+
+    def rows(self, asset_id: str) -> list[dict]:
+        if asset_id not in self.span:
+            return []
+        start, n = self.span[asset_id]
+        return self.table.slice(start, n).to_pylist()

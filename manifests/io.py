@@ -150,38 +150,17 @@ def read_part(path: Path, columns=None, assets=None) -> pa.Table:
         raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
 
 
-#: Rows decoded at a time by :func:`verify_part` and :func:`part_batches`.
+#: Rows decoded at a time by :func:`read_part` with ``assets`` and by :mod:`manifests.scan`.
 SCAN_BATCH = 4096
 
 
-def verify_part(path: Path) -> list[str]:
-    """Decode every column of one part, :data:`SCAN_BATCH` rows at a time (memory: a batch, not the part),
-    and return its column names; a part :func:`read_part` cannot read raises its ManifestError (the same
-    message)."""
-    try:
-        with pq.ParquetFile(remote.readable(path)) as f:
-            for _ in f.iter_batches(batch_size=SCAN_BATCH):
-                pass
-            return list(f.schema_arrow.names)
-    except (OSError, pa.ArrowException) as exc:
-        read_part(path)  # its own message, as a whole read gives it
-        raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
-
-
-def part_batches(path: Path, columns: list[str], batch_size: int | None = None):
-    """The rows of one part in ``columns`` (all of which it must have), as record batches of
-    ``batch_size`` rows (default :data:`SCAN_BATCH`): a reader that keeps one batch at a time."""
-    try:
-        with pq.ParquetFile(remote.readable(path)) as f:
-            yield from f.iter_batches(batch_size=batch_size or SCAN_BATCH, columns=list(columns))
-    except (OSError, pa.ArrowException) as exc:
-        raise ManifestError(f"{path}: unreadable manifest part ({exc})") from exc
-
-
-def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None, assets=None) -> pa.Table | None:
+def read_raw(
+    stage_dir: Path, schema: pa.Schema | None = None, columns=None, assets=None, paths_out: list | None = None
+) -> pa.Table | None:
     """All rows of all parts, superseded ones included; None when empty. ``columns``: only those (and
     ``schema``'s fields of them), the others never read; ``assets``: only those assets' rows
-    (:func:`read_part`).
+    (:func:`read_part`). ``paths_out``: given the parts read (``_part`` indexes it) and a ``_row`` column
+    (the row's number in its part), for a reader that reads more columns of the chosen rows part by part.
 
     A part deleted between listing and reading (another process's compaction
     committed its merged part first, then removed the ones it read) makes
@@ -194,7 +173,10 @@ def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None, ass
             for i, path in enumerate(paths):
                 t = read_part(path, columns, assets)
                 t = conform(t, project(schema, columns)) if schema is not None else t
-                tables.append(t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())))
+                t = t.append_column("_part", pa.array([i] * t.num_rows, pa.int32()))
+                if paths_out is not None:
+                    t = t.append_column("_row", pa.array(range(t.num_rows), pa.int32()))
+                tables.append(t)
         except ManifestError:
             if attempt + 1 < READ_RETRIES and any(not p.exists() for p in paths):
                 time.sleep(LOCK_POLL_S * attempt)
@@ -202,6 +184,8 @@ def read_raw(stage_dir: Path, schema: pa.Schema | None = None, columns=None, ass
             raise
         if not tables:
             return None
+        if paths_out is not None:
+            paths_out[:] = paths
         return pa.concat_tables(tables, promote_options="permissive")
     return None  # not reached: the last attempt returns or raises
 
@@ -262,18 +246,22 @@ def current_table(raw: pa.Table, keys: dict[str, str], natural_key: tuple = (), 
     return latest_per_key(raw.filter(keep), ("asset_id", "key", *natural_key))
 
 
-def read_stage(stage_dir: Path, schema: pa.Schema | None = None, columns=None, assets=None) -> pa.Table | None:
+def read_stage(
+    stage_dir: Path, schema: pa.Schema | None = None, columns=None, assets=None, paths_out: list | None = None
+) -> pa.Table | None:
     """The logical manifest: one row per asset (its latest), sorted by id.
 
     Returns None when the stage has no parts yet. ``columns``: only those (``asset_id`` and
-    ``finished_at``, which pick the latest row, are read too); ``assets``: only those assets' rows.
+    ``finished_at``, which pick the latest row, are read too); ``assets``: only those assets' rows;
+    ``paths_out``: :func:`read_raw`'s (the rows keep ``_part`` and ``_row``).
     """
     if columns is not None:
         columns = list(dict.fromkeys(["asset_id", "finished_at", *columns]))
-    raw = read_raw(stage_dir, schema, columns, assets)
+    raw = read_raw(stage_dir, schema, columns, assets, paths_out)
     if raw is None:
         return None
-    return latest_per_asset(raw).drop_columns(["_part"])
+    latest = latest_per_asset(raw)
+    return latest if paths_out is not None else latest.drop_columns(["_part"])
 
 
 def _lock_is_stale(lock: Path) -> bool:

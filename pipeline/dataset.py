@@ -35,7 +35,7 @@ from pathlib import Path
 import pyarrow.compute as pc
 
 from manifests import io as mio
-from manifests import remote, store
+from manifests import remote, scan, store
 from manifests.schemas import DONE_STATUSES, STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline.config import DomainConfig
 from pipeline.errors import ConfigError
@@ -179,15 +179,45 @@ class Dataset:
         """The latest row of every asset of ``stage`` in :data:`OUTCOME_COLUMNS`, and asset id -> key of
         those that are done (:meth:`row_done` with their own key). The artifact lists are checked
         :data:`OUTCOME_BATCH` rows at a time and not kept: memory a few hundred bytes an asset."""
-        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, DONE_COLUMNS)
         rows: dict[str, dict] = {}
         done: dict[str, str] = {}
-        for start in range(0, table.num_rows if table is not None else 0, OUTCOME_BATCH):
-            for r in table.slice(start, OUTCOME_BATCH).to_pylist():
-                if self.row_done(stage, r, r["key"]):
-                    done[r["asset_id"]] = r["key"]
-                rows[r["asset_id"]] = {c: r[c] for c in OUTCOME_COLUMNS}
-        return rows, done
+        for r in self._with_artifacts(stage, OUTCOME_COLUMNS):
+            if self.row_done(stage, r, r["key"]):
+                done[r["asset_id"]] = r["key"]
+            rows[r["asset_id"]] = {c: r[c] for c in OUTCOME_COLUMNS}
+        return {a: rows[a] for a in sorted(rows)}, {a: done[a] for a in sorted(done)}
+
+    def _with_artifacts(self, stage: str, columns, ok_only: bool = False):
+        """The latest row of every asset of ``stage`` (``ok_only``: of those ok) in ``columns`` and
+        ``artifacts``, part by part (not in asset order): the artifact lists are read
+        :data:`manifests.io.SCAN_BATCH` rows of a part at a time, and only the latest rows' turned into Python."""
+        import numpy as np
+        import pyarrow as pa
+
+        paths: list = []
+        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, columns, paths_out=paths)
+        if table is None:
+            return
+        if ok_only:
+            table = table.filter(pc.equal(table.column("status"), STATUS_OK))
+        parts, numbers = table.column("_part").to_numpy(), table.column("_row").to_numpy()
+        lean = table.drop_columns(["_part", "_row"])
+        for p in np.unique(parts):
+            at = np.flatnonzero(parts == p)
+            at = at[np.argsort(numbers[at], kind="stable")]
+            want, k, offset = numbers[at], 0, 0
+            for batch in scan.part_batches(paths[p], ["artifacts"]):
+                hi = int(np.searchsorted(want, offset + batch.num_rows))
+                if hi > k:
+                    rows = lean.take(pa.array(at[k:hi])).to_pylist()
+                    if batch.num_columns:
+                        arts = batch.column(0).take(pa.array(want[k:hi] - offset)).to_pylist()
+                    else:  # a part written before the column existed
+                        arts = [None] * len(rows)
+                    for r, a in zip(rows, arts, strict=True):
+                        r["artifacts"] = a
+                        yield r
+                k, offset = hi, offset + batch.num_rows
 
     def table_rows(self, stage: str, table: str, columns=None) -> list[dict]:
         """Rows of a stage's extra table that belong to each asset's current ok row
@@ -290,21 +320,16 @@ class Dataset:
 
     def _chain_candidates(self, stage: str, keep) -> dict[str, dict]:
         """The latest ok rows of ``stage`` with their artifacts in place, by asset: whole (``keep`` None), or
-        in ``keep`` and :data:`CHAIN_COLUMNS` only, read in those and ``artifacts``, the batch by batch."""
+        in ``keep`` and :data:`CHAIN_COLUMNS` only (:meth:`_with_artifacts`)."""
         if keep is None:
             rows = self.current_rows(stage)
             return {a: r for a, r in rows.items() if r["status"] == STATUS_OK and self.row_done(stage, r, r["key"])}
         wanted = list(dict.fromkeys([*CHAIN_COLUMNS, *keep]))
-        table = mio.read_stage(self.manifest_dir(stage), self.by_name[stage].schema, [*wanted, "artifacts"])
         out: dict[str, dict] = {}
-        if table is None:
-            return out
-        table = table.filter(pc.equal(table.column("status"), STATUS_OK))
-        for start in range(0, table.num_rows, OUTCOME_BATCH):
-            for r in table.slice(start, OUTCOME_BATCH).to_pylist():
-                if self.row_done(stage, r, r["key"]):
-                    out[r["asset_id"]] = {c: r[c] for c in wanted}
-        return out
+        for r in self._with_artifacts(stage, [c for c in wanted if c != "artifacts"], ok_only=True):
+            if self.row_done(stage, r, r["key"]):
+                out[r["asset_id"]] = {c: r[c] for c in wanted}
+        return {a: out[a] for a in sorted(out)}
 
     # ---------------------------------------------------------------- inputs
     def source_items(self):

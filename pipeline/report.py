@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from manifests import io as mio
-from manifests import store
+from manifests import scan, store
 from manifests.schemas import COMMON_NAMES, DONE_STATUSES, REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
 from pipeline.dataset import Dataset
 from pipeline.errors import ConfigError
@@ -195,7 +195,7 @@ def validate(ds: Dataset) -> list[str]:
         for path in mio.part_paths(ds.manifest_dir(st.name)):
             found_any = True
             try:
-                names = mio.verify_part(path)
+                names = scan.verify_part(path)
             except mio.ManifestError as exc:
                 problems.append(str(exc))
                 continue
@@ -216,7 +216,7 @@ def validate(ds: Dataset) -> list[str]:
                 )
         seen = None
         for path in good:  # the rows a batch at a time: the artifact lists are never all held
-            for batch in mio.part_batches(path, VALIDATE_COLUMNS):
+            for batch in scan.part_batches(path, VALIDATE_COLUMNS):
                 for r in batch.to_pylist():
                     problems += _row_problems(ds, st.name, r)
         if st.tables:
@@ -287,7 +287,7 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
     good = []
     for path in mio.part_paths(ds.table_dir(name)):
         try:
-            names = mio.verify_part(path)
+            names = scan.verify_part(path)
         except mio.ManifestError as exc:
             problems.append(f"table {name}: {exc}")
             continue
@@ -317,7 +317,7 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
     first: dict[str, int] = {}  # asset -> rank of its first current row: the order its problems are given in
     found: dict[str, list[str]] = {}  # asset -> its missing-path problems, in row order
     for path in good:
-        for batch in mio.part_batches(path, ["asset_id", "key", *paths]):
+        for batch in scan.part_batches(path, ["asset_id", "key", *paths]):
             listed: dict[str, list[tuple[str, str]]] = {}  # asset -> (column, path) of its current rows here
             for r in batch.to_pylist():
                 if current.get(r["asset_id"]) != r["key"]:

@@ -7,13 +7,14 @@ from __future__ import annotations
 import pytest
 
 from manifests import io as mio
+from manifests import scan
 from pipeline.dataset import Dataset
 
 
 def _no_whole_reads(monkeypatch, what: str) -> list[int]:
     """Make a whole-part read (every column) or a whole manifest as Python rows fail the test; returns the
-    sizes of the batches :func:`manifests.io.part_batches` yields."""
-    real_read_part, real_batches = mio.read_part, mio.part_batches
+    sizes of the batches :func:`manifests.scan.part_batches` yields."""
+    real_read_part, real_batches = mio.read_part, scan.part_batches
     sizes: list[int] = []
 
     def read_part(path, columns=None, assets=None):
@@ -27,7 +28,7 @@ def _no_whole_reads(monkeypatch, what: str) -> list[int]:
             yield b
 
     monkeypatch.setattr(mio, "read_part", read_part)
-    monkeypatch.setattr(mio, "part_batches", part_batches)
+    monkeypatch.setattr(scan, "part_batches", part_batches)
     monkeypatch.setattr(mio, "SCAN_BATCH", 2)
     monkeypatch.setattr(Dataset, "current_rows", lambda *a, **k: pytest.fail(f"{what} read a manifest whole"))
     return sizes

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from manifests import columns as colmod
 from manifests import io as mio
 from manifests import store
 from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED
@@ -141,8 +142,9 @@ GRID_STAGE_COLUMNS = {
     "render": ("views_bad", "views_saturated"),
     "reconstruct": ("artifacts",),
 }
-#: Assets whose stage rows and views are read whole, and their pages written, at a time.
-PAGE_CHUNK = 8192
+#: Assets whose stage rows and views are read whole (as pyarrow; an asset's as Python when its page is
+#: written), and their pages written, at a time: each chunk reads the manifests and views again.
+PAGE_CHUNK = 4096
 
 
 def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict]:
@@ -198,17 +200,21 @@ def collect(ds) -> tuple[list[str], list[dict], dict[str, dict], dict]:
 
 def views_by_asset(ds, assets: list[str], keys: dict, columns=None) -> dict[str, list[dict]]:
     """The current ``views`` rows of ``assets`` (``columns``: only those), by asset, sorted by view."""
+    views = _views(ds, assets, keys, columns)
+    return {a: vs for a in assets if (vs := _sorted_views(views, a))}
+
+
+def _views(ds, assets: list[str], keys: dict, columns=None) -> colmod.ByAsset:
+    """The current ``views`` rows of ``assets`` as pyarrow, by asset (turned into Python one asset at a time)."""
     import pyarrow as pa
 
-    views: dict[str, list] = {}
     if not keys or not assets:
-        return views
-    t = ds.current_table("render", "views", columns, pa.array(assets, pa.string()), keys)
-    for v in [] if t is None else t.to_pylist():
-        views.setdefault(v["asset_id"], []).append(v)
-    for vs in views.values():
-        vs.sort(key=lambda v: v["view"])
-    return views
+        return colmod.ByAsset(None)
+    return colmod.ByAsset(ds.current_table("render", "views", columns, pa.array(assets, pa.string()), keys))
+
+
+def _sorted_views(views: colmod.ByAsset, asset_id: str) -> list[dict]:
+    return sorted(views.rows(asset_id), key=lambda v: v["view"])
 
 
 # ------------------------------------------------------------------ writing
@@ -308,13 +314,13 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
     gallery_ids = []
     for lo in range(0, len(grid), PAGE_CHUNK):
         chunk = grid[lo : lo + PAGE_CHUNK]
-        views = views_by_asset(ds, [g["id"] for g in chunk], keys, ("view", "image", "mask"))
+        views = _views(ds, [g["id"] for g in chunk], keys, ("view", "image", "mask"))
         for g in chunk:
             a, per = g["id"], by_asset[g["id"]]
             r = per.get("render")
-            g["views"] = len(views.get(a, [])) if _ok(r) else None
-            if r is not None and r["status"] == STATUS_OK and views.get(a):
-                g["thumb"] = pics.thumb(a, r, views[a])
+            g["views"] = views.count(a) if _ok(r) else None
+            if r is not None and r["status"] == STATUS_OK and views.count(a):
+                g["thumb"] = pics.thumb(a, r, _sorted_views(views, a))
             else:
                 g["thumb"] = pics.gallery(a, per.get("ingest"))
             if g["status"] in (STATUS_REJECTED, STATUS_FAILED):
@@ -327,7 +333,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
         chunk = grid[lo : lo + PAGE_CHUNK]
         ids = pa.array([g["id"] for g in chunk], pa.string())
         whole = {s: ds.current_rows(s, assets=ids) for s in stages}
-        views = views_by_asset(ds, [g["id"] for g in chunk], keys)
+        views = _views(ds, [g["id"] for g in chunk], keys)
         for g in chunk:
             a = g["id"]
             per = {s: whole[s].get(a) for s in stages}
@@ -337,7 +343,7 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
                 pictures["gallery"] = g["thumb"]
             if rc is not None and rc["status"] == STATUS_OK:
                 pictures["points"] = pics.points(a, rc)
-            detail = asset_detail(a, g["label"], per, views.get(a, []), pictures)
+            detail = asset_detail(a, g["label"], per, _sorted_views(views, a), pictures)
             if store.pack_path(ds.asset_dir("render", a)).is_file():
                 inline_views(ds.root, detail["views"])
             write_data(folder, f"asset/{a}.js", "asset", a, detail)

@@ -90,11 +90,31 @@ def payload_bytes(p: dict) -> int:
     return n + p["K"].nbytes + p["c2w"].nbytes + 1024
 
 
-def split_rows(table: pa.Table) -> dict[str, list[dict]]:
+#: Trainer rows turned into Python at a time by :func:`split_rows`'s sequences.
+ROWS_BATCH = 256
+
+
+class SplitRows:
+    """The rows of one split, in table order: ``len()`` and iteration, :data:`ROWS_BATCH` rows turned into
+    Python at a time (never the whole table)."""
+
+    def __init__(self, table: pa.Table):
+        self.table = table
+
+    def __len__(self) -> int:
+        return self.table.num_rows
+
+    def __iter__(self):
+        for start in range(0, self.table.num_rows, ROWS_BATCH):
+            yield from self.table.slice(start, ROWS_BATCH).to_pylist()
+
+
+def split_rows(table: pa.Table) -> dict[str, SplitRows]:
     """Rows by split, splits in first-seen order of train, val, test, then others."""
-    out: dict[str, list[dict]] = {}
-    for r in table.to_pylist():
-        out.setdefault(r["split"], []).append(r)
+    import pyarrow.compute as pc
+
+    col = table.column("split")
+    out = {s: SplitRows(table.filter(pc.equal(col, s))) for s in pc.unique(col).to_pylist()}
     order = {k: i for i, k in enumerate(("train", "val", "test"))}
     return dict(sorted(out.items(), key=lambda kv: (order.get(kv[0], 99), kv[0])))
 

@@ -124,7 +124,7 @@ def write(ds, table: pa.Table, cfg):
     hf.disable_progress_bars()
     root = ds.root
     by_split = split_rows(table)
-    dim = feature_dim(root, [r for rows in by_split.values() for r in rows])
+    dim = feature_dim(root, (r for rows in by_split.values() for r in rows))
     features = features_of(table.schema, dim)
     names = [f.name for f in scalar_fields(table.schema)]
     tmp, final = start(ds, FOLDER)

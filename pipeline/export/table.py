@@ -162,8 +162,10 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
     for k, asset_id in enumerate(order):
         if k % TABLE_CHUNK == 0:  # the views and samples of the next TABLE_CHUNK assets
             ids = pa.array(order[k : k + TABLE_CHUNK], pa.string())
-            views = _by_asset(ds.current_table("render", "views", VIEW_TYPE.names, ids, keys["render"]))
-            samples = _by_asset(ds.current_table("reconstruct", "samples", SAMPLE_COLUMNS, ids, keys["reconstruct"]))
+            views = columns.ByAsset(ds.current_table("render", "views", VIEW_TYPE.names, ids, keys["render"]))
+            samples = columns.ByAsset(
+                ds.current_table("reconstruct", "samples", SAMPLE_COLUMNS, ids, keys["reconstruct"])
+            )
         if not all(asset_id in cur[s] for s in ("metrics", "render")):
             continue
         i, m, n = cur["ingest"].get(asset_id, {}), cur["metrics"][asset_id], cur["normalize"][asset_id]
@@ -211,22 +213,6 @@ def build(ds: Dataset, cfg: ExportConfig, require_features: bool = False) -> pa.
     chunks.append(pa.Table.from_pylist(out, schema=SCHEMA))
     views = samples = cur = out = keys = None
     return with_splits(pa.concat_tables(chunks).combine_chunks(), cfg)
-
-
-class _by_asset:
-    """The rows of a current extra table (sorted by asset: :meth:`Dataset.current_table`) by asset, turned
-    into Python only when asked for, one asset at a time."""
-
-    def __init__(self, table: pa.Table | None):
-        self.table = table
-        runs = [] if table is None else columns.runs(table.column("asset_id"))
-        self.span = {asset: (start, start + n) for asset, start, n in runs}
-
-    def rows(self, asset_id: str) -> list[dict]:
-        if asset_id not in self.span:
-            return []
-        a, b = self.span[asset_id]
-        return self.table.slice(a, b - a).to_pylist()
 
 
 #: Key of the trainer table's Parquet metadata that records the QA exclusions.
