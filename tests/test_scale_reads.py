@@ -84,7 +84,11 @@ def test_card_reads_whole_rows_a_chunk_of_assets_at_a_time(tiny_dataset, tiny_ca
     def current_rows(self, stage, columns=None, assets=None):
         if columns is None and assets is None:
             whole.append(stage)
-        return real_current_rows(self, stage, columns, assets)
+        return (
+            real_current_rows(self, stage, columns, assets)
+            if assets is not None
+            else real_current_rows(self, stage, columns)
+        )
 
     monkeypatch.setattr(Dataset, "current_rows", current_rows)
     real_table_rows = Dataset.table_rows
