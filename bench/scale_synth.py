@@ -283,8 +283,10 @@ def read_sample(out, n: int, sample: int, count: int) -> dict:
     assert sorted(order) == ids, "the folder holds other assets than the generator's first n"
     picked = order[::every][:count]
     members = size = 0
+    import pyarrow as pa
+
     for st in ds.stages:
-        rows = ds.current_rows(st.name)
+        rows = ds.current_rows(st.name, ("artifacts",), pa.array(picked, pa.string()))  # theirs, one column
         for aid in picked:
             for rel in (rows.get(aid) or {}).get("artifacts") or []:
                 size += len(store.read_bytes(ds.root / rel))
