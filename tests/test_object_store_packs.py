@@ -165,9 +165,11 @@ def test_abort_stale_uploads_leaves_a_fresh_one(bucket):
 GETS_PER_PACK = 1
 
 
-def test_read_only_commands_list_packs_and_read_each_index_once(bucket, local_s3):
+def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket):
     """``status``, ``validate`` and ``export --format parquet`` on a bucket take every pack's size and ETag
     from one LIST of its stage's folder (no HEAD of a pack) and read each pack's tail once per command."""
+    # local_s3 first: with .ci/run's server (VOLSURF_TEST_S3_ENDPOINT) it is a counting server of this test
+    # only, and the bucket must be made on it
     url = f"{bucket}/count"
     res = cli.invoke(
         app, ["run", "--to", "watertight", "--domain", "primitives", "--out", url, "--workers", "0", *_sets(INGEST)]
