@@ -490,20 +490,3 @@ class Dataset:
                 return None
             upstream[u] = r
         return upstream
-
-
-def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
-    """Per stage: (bytes on disk of the current ok rows' artifact folders, number of those assets); the
-    manifests read in three columns, the artifact lists never turned into Python."""
-    out = {}
-    for st in ds.stages:
-        total, n = 0, 0
-        table = mio.read_stage(ds.manifest_dir(st.name), st.schema, ("status", "artifacts"))
-        if table is not None:
-            listed = pc.fill_null(pc.greater(pc.list_value_length(table.column("artifacts")), 0), False)
-            ok = pc.and_(pc.fill_null(pc.equal(table.column("status"), STATUS_OK), False), listed)
-            for asset_id in table.filter(ok).column("asset_id").to_pylist():
-                total += store.asset_bytes(ds.asset_dir(st.name, asset_id))
-                n += 1
-        out[st.name] = (total, n)
-    return out

@@ -308,8 +308,6 @@ def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets:
     fams = collections.Counter(label[a] for a in rendered if a in label)
     if fams:
         lines += ["", "Rendered assets by family/shape: " + ", ".join(f"{k} {n}" for k, n in sorted(fams.items()))]
-    from pipeline.dataset import artifact_bytes
-
     sizes = {k: v for k, v in artifact_bytes(ds).items() if v[1]}
     if sizes:
         lines += [
@@ -410,3 +408,25 @@ def warning_lines(ds: Dataset) -> list[str]:
         *quoted,
         "",
     ]
+
+
+def artifact_bytes(ds: Dataset) -> dict[str, tuple[int, int]]:
+    """Per stage: (bytes on disk of the current ok rows' artifact folders, number of those assets); the
+    manifests read in three columns, the artifact lists never turned into Python."""
+    import pyarrow.compute as pc
+
+    from manifests import store
+    from manifests.schemas import STATUS_OK
+
+    out = {}
+    for st in ds.stages:
+        total, n = 0, 0
+        table = mio.read_stage(ds.manifest_dir(st.name), st.schema, ("status", "artifacts"))
+        if table is not None:
+            listed = pc.fill_null(pc.greater(pc.list_value_length(table.column("artifacts")), 0), False)
+            ok = pc.and_(pc.fill_null(pc.equal(table.column("status"), STATUS_OK), False), listed)
+            for asset_id in table.filter(ok).column("asset_id").to_pylist():
+                total += store.asset_bytes(ds.asset_dir(st.name, asset_id))
+                n += 1
+        out[st.name] = (total, n)
+    return out
