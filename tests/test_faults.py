@@ -137,6 +137,7 @@ def test_read_only_output_is_a_plain_message_and_a_rerun_is_clean(tmpfs, tmp_pat
     assert rows(tmpfs) == before
 
 
+@pytest.mark.long  # 16 s; a read-only output at the start stays in the default suite
 def test_output_turned_read_only_mid_run_charges_nothing_and_a_rerun_is_clean(tmpfs, tmp_path):
     """The output becomes read-only once the first asset is placed: the worker's next write (or the
     runner's rename or flush) gets EROFS; the run stops with the plain message, no asset gets a row for

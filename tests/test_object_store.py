@@ -157,6 +157,7 @@ def _same_rows(local: Path, url: str, count: int) -> None:
         assert a and stable(a) == stable(b), stage
 
 
+@pytest.mark.long  # 21 s; the local kill -9 test (test_runner) stays in the default suite
 def test_kill_9_mid_stage_then_rerun_matches_a_local_run(bucket, tmp_path):
     """A run on the bucket killed with SIGKILL mid-stage leaves no object half-written; its staging leftovers
     are swept by the rerun, whose rows equal an uninterrupted local run's."""
@@ -186,6 +187,7 @@ def test_kill_9_mid_stage_then_rerun_matches_a_local_run(bucket, tmp_path):
     assert not list(staging.parent.glob("runs/*.log"))
 
 
+@pytest.mark.long  # 14-20 s; local concurrent shards: test_tables
 def test_two_shards_at_once_on_one_bucket(bucket, tmp_path):
     """Shards 0/2 and 1/2 run at the same time into one prefix: unique part names, disjoint packs, one row
     per asset after both compactions, the rows of one local run."""

@@ -101,6 +101,7 @@ def test_cameras_match_mask_and_depth_on_primitives(tmp_path):
     assert len(check_cameras(r, tmp_path)) == 4 * VIEWS
 
 
+@pytest.mark.long  # 15 s; the same check on primitives stays in the default suite
 def test_cameras_match_mask_and_depth_on_shared_meshes(shared_meshes, tmp_path):
     src = tmp_path / "src"
     src.mkdir()
