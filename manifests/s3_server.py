@@ -99,6 +99,15 @@ class _Counting:
                 body.close()
 
 
+def restore_env(saved: dict[str, str | None]) -> None:
+    """Put the environment variables ``saved`` (name -> value before, None: unset) back as they were."""
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 class LocalS3:
     """moto's S3 server on 127.0.0.1 (a free port), its requests counted in :attr:`requests`.
 
@@ -145,11 +154,7 @@ class LocalS3:
             self._thread.join()
             self._server.server_close()
             self._server = None
-        for k, v in self._saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        restore_env(self._saved)
         self._saved = {}
 
     def __enter__(self) -> LocalS3:

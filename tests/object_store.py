@@ -28,7 +28,7 @@ import uuid
 
 import pytest
 
-from manifests.s3_server import INSTALL, S3_ENV, LocalS3
+from manifests.s3_server import INSTALL, S3_ENV, LocalS3, restore_env
 
 #: The environment variable naming a running S3 server for the session (set by ``.ci/run``).
 ENDPOINT_ENV = "VOLSURF_TEST_S3_ENDPOINT"
@@ -98,11 +98,7 @@ def s3_server() -> str:
     try:
         yield endpoint
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        restore_env(saved)
 
 
 @pytest.fixture
