@@ -151,8 +151,23 @@ def test_reversed_faces_negate_signed_volume():
     assert metrics.surface_area(m.vertices, m.faces) == pytest.approx(m.area, rel=1e-12)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("name", ["sphere", "torus", "box", "thin_plate", "two_bodies"])
+#: Closed cases whose numpy ``triangle`` backend run takes 5-25 s here (embree: under 1 s): long runs when
+#: embree is there to run them in the default suite; the box and the thin plate check ``triangle`` always.
+SLOW_ON_TRIANGLE = ("sphere", "torus", "two_bodies")
+
+
+@pytest.mark.parametrize(
+    "backend,name",
+    [
+        pytest.param(
+            b,
+            n,
+            marks=[pytest.mark.long] if b == "triangle" and n in SLOW_ON_TRIANGLE and len(BACKENDS) > 1 else [],
+        )
+        for b in BACKENDS
+        for n in ("box", "thin_plate", *SLOW_ON_TRIANGLE)
+    ],
+)
 def test_raycast_matches_signed_volume_on_closed_inputs(backend, name):
     m = CASES[name]["mesh"]
     axes, used = raycast.ray_volume(m, n=metrics.MetricsConfig().ray_grid, backend=backend)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -214,24 +211,26 @@ def test_clipped_views_are_flagged_and_rejected(tmp_path):
     assert flags["empty"] and flags["black"] and not flags["clipped"]
 
 
-def test_preflight_reports_a_missing_backend():
-    env = {**os.environ, "VTK_DEFAULT_OPENGL_WINDOW": "vtkXOpenGLRenderWindow"}
-    env.pop("DISPLAY", None)
-    code = (
-        "from stages.render import preflight, RenderConfig\n"
-        "from stages.base import Unavailable\n"
-        "try:\n    preflight(RenderConfig())\nexcept Unavailable as e:\n    print('UNAVAILABLE', e)\n"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-        cwd=Path(__file__).resolve().parent.parent,
-    )
-    assert "UNAVAILABLE" in out.stdout and "apt-get install" in out.stdout, out.stdout + out.stderr
+def test_preflight_reports_a_missing_backend_and_remembers_only_a_pass(monkeypatch):
+    from stages.base import Unavailable
+    from stages.render import renderer
+
+    children = []
+    real = renderer._selftest_in_child
+    monkeypatch.setattr(renderer, "_selftest_in_child", lambda: children.append(1) or real())
+    monkeypatch.setattr(renderer, "_passed", {})
     assert render.preflight(render.RenderConfig())["backend"].startswith("vtk")
+    assert render.preflight(render.RenderConfig())["backend"].startswith("vtk")
+    assert len(children) == 1  # a pass is remembered for this process and its GL environment
+    with monkeypatch.context() as m:  # a backend that cannot work here (no X display)
+        m.setenv("VTK_DEFAULT_OPENGL_WINDOW", "vtkXOpenGLRenderWindow")
+        m.delenv("DISPLAY", raising=False)
+        for tries in (2, 3):  # a failure is never remembered
+            with pytest.raises(Unavailable, match="apt-get install"):
+                render.preflight(render.RenderConfig())
+            assert len(children) == tries
+    assert render.preflight(render.RenderConfig())["backend"].startswith("vtk")
+    assert len(children) == 3
 
 
 #: Exposure: a halved light scale halves every unclipped pixel within this many 8-bit levels.

@@ -150,14 +150,16 @@ class Renderer:
             )
         self.pl.render()
         self.backend = type(self.pl.ren_win).__name__
-        import vtk
+        # the VTK modules themselves: ``import vtk`` loads every VTK library (about 1.3 CPU s a process)
+        from vtkmodules.vtkCommonCore import vtkFloatArray
+        from vtkmodules.vtkRenderingCore import vtkWindowToImageFilter
 
-        self._w2i = vtk.vtkWindowToImageFilter()
+        self._w2i = vtkWindowToImageFilter()
         self._w2i.SetInput(self.pl.ren_win)
         self._w2i.SetInputBufferTypeToRGB()
         self._w2i.ReadFrontBufferOff()
         self._w2i.ShouldRerenderOff()
-        self._z = vtk.vtkFloatArray()
+        self._z = vtkFloatArray()
 
     @property
     def material(self) -> str:
@@ -172,7 +174,7 @@ class Renderer:
         ``extent``: the scene fits in a ball of this diameter around the focal
         point (1 in the normalized frame); it sets the clipping range.
         """
-        from vtk.util.numpy_support import vtk_to_numpy
+        from vtkmodules.util.numpy_support import vtk_to_numpy
 
         c = self.pl.camera
         c.position = tuple(cam["position"])
@@ -218,7 +220,7 @@ def _selftest() -> dict:
 
     before_vtk()  # see Renderer
     import pyvista as pv
-    import vtk
+    from vtkmodules.vtkCommonCore import vtkVersion
 
     sphere = pv.Sphere(radius=0.5)
     r = Renderer(
@@ -256,16 +258,52 @@ def _selftest() -> dict:
     r.close()
     if not mask.any() or rgb.max() == 0:
         raise RuntimeError(f"the self-test scene rendered empty with {backend}")
-    return {"backend": backend, "vtk": vtk.vtkVersion.GetVTKVersion()}
+    return {"backend": backend, "vtk": vtkVersion.GetVTKVersion()}
 
 
 #: Seconds the start-up self-test may take.
 SELFTEST_TIMEOUT_S = 120
 
 
+#: The environment variables that pick or configure the OpenGL backend a child process gets: a self-test
+#: that passed is not repeated in this process while these (and the interpreter) are unchanged.
+GL_ENV_PREFIXES = (
+    "DISPLAY",
+    "WAYLAND_",
+    "VTK_",
+    "PYOPENGL_",
+    "EGL_",
+    "__EGL_",
+    "__GLX_",
+    "MESA_",
+    "LIBGL_",
+    "GALLIUM_",
+    "LD_LIBRARY_PATH",
+    "LD_PRELOAD",
+    "CUDA_VISIBLE_DEVICES",
+    "NVIDIA_",
+)
+_passed: dict[tuple, dict] = {}
+
+
 def preflight(cfg=None) -> dict:
     """Start-up self-test in a child process (a missing GL backend can crash
-    VTK outright); fails with what to install when no backend works."""
+    VTK outright); fails with what to install when no backend works.
+
+    A pass is remembered for this process and its GL environment (:data:`GL_ENV_PREFIXES`), so a
+    process that runs the render stage many times (a notebook, the test suite) tests its backend once;
+    a failure is never remembered.
+    """
+    import sys
+
+    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(GL_ENV_PREFIXES)))
+    key = (sys.executable, env)
+    if key not in _passed:
+        _passed[key] = _selftest_in_child()
+    return dict(_passed[key])
+
+
+def _selftest_in_child() -> dict:
     import subprocess
     import sys
 
