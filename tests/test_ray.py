@@ -88,12 +88,14 @@ def _domain_runner(domain, out, executor, *extra):
 
 @pytest.fixture(scope="module")
 def both(cluster, tmp_path_factory):
-    """Primitives and corals down to reconstruct, on the process pool and on Ray."""
+    """Corals (files from a source folder) down to reconstruct, on the process pool and on Ray. Primitives
+    (a generator) on Ray equal the pool's in ``test_object_store_ray`` (on a bucket), so they are not run
+    here too."""
     out = {}
     for executor in ("process", "ray"):
         root = tmp_path_factory.mktemp(executor)
         runs = []
-        for domain in SMALL:
+        for domain in ("corals",):
             r = _domain_runner(domain, root, executor)
             r.run([s.name for s in STAGES if s.name != "features"])
             runs.append(r)
@@ -160,7 +162,8 @@ def test_model_actor_loads_once_and_matches_in_process(both, tmp_path_factory):
     args = (f"features.model={model}", "features.image_size=64", "runner.ray.actors=1", "features.device=cpu")
     got = {}
     for executor, base in (("process", both["process"][0]), ("ray", both["ray"][0])):
-        cfg_d = load_domain("primitives", STAGES, SMALL["primitives"] + args + (f"runner.executor={executor}",))
+        name = base.domain.name  # the fixture's rendered domain
+        cfg_d = load_domain(name, STAGES, SMALL[name] + args + (f"runner.executor={executor}",))
         r = Runner(cfg_d, base.root.parent, options=RunOptions(workers=0 if executor == "process" else 2, quiet=True))
         r.run(["features"])
         rows = r.current_rows("features")
