@@ -138,6 +138,18 @@ def row_folder(stage_root, asset_id: str, key: str, run_id: str | None):
     return stage_root / asset_id
 
 
+def listed_own(folder, asset_id: str, key: str, run_id: str | None = None) -> bool:
+    """Whether the pack an asset folder resolves to (:func:`resolve`) is a uniquely named pack of this
+    asset and ``key`` (and ``run_id``, when given) that its stage's listing holds. Such a pack was
+    uploaded whole and exclusively, before the row naming it, and is never overwritten: its ``.key`` and
+    members are that row's, so a done-check needs no read of it."""
+    pack = resolve(folder)
+    parts = pack.name[: -len(PACK_SUFFIX)].split(SEP)
+    if len(parts) != 3 or parts[0] != asset_id or parts[1] != key[:KEY_CHARS]:
+        return False
+    return run_id in (None, parts[2]) and entry(pack) is not None
+
+
 def bind(stage_root, rows) -> None:
     """Remember, for the paths ``<stage_root>/<asset_id>/...`` this process reads, the pack each row names.
 

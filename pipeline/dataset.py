@@ -292,6 +292,8 @@ class Dataset:
         if not arts:
             return True
         folder = self.row_dir(stage, row)
+        if remote.is_remote(self.root) and packs.listed_own(folder, row["asset_id"], key, row.get("run_id")):
+            return True  # the row's own pack, listed: no request reads it (``validate`` still opens every pack)
         if store.read_key(folder) != key:  # the folder's .key, or the pack's (None: absent, or a cut pack)
             return False
         prefix = f"artifacts/{stage}/{row['asset_id']}/"

@@ -167,7 +167,8 @@ GETS_PER_PACK = 1
 
 def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket):
     """``status``, ``validate`` and ``export --format parquet`` on a bucket take every pack's size and ETag
-    from one LIST of its stage's folder (no HEAD of a pack) and read each pack's tail once per command."""
+    from one LIST of its stage's folder (no HEAD of a pack); ``validate`` reads each pack's tail once, the
+    others none."""
     # local_s3 first: with .ci/run's server (VOLSURF_TEST_S3_ENDPOINT) it is a counting server of this test
     # only, and the bucket must be made on it
     url = f"{bucket}/count"
@@ -184,4 +185,14 @@ def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket
         got = local_s3.requests.since(before)
         assert res.exit_code == 0, res.output
         assert got.get("HEAD .zip", 0) == 0, (cmd, got)
-        assert got.get("GET .zip", 0) <= GETS_PER_PACK * n_packs, (cmd, got)
+        # status and export judge a row done by its own pack's name in the listing: no pack is read; validate
+        # opens each pack (its end record, central directory and .key) once
+        reads = GETS_PER_PACK * n_packs if cmd == ["validate"] else 0
+        assert got.get("GET .zip", 0) <= reads, (cmd, got)
+    # a row whose pack is gone from the bucket is not done (the listing says so; no pack was read to know)
+    gone = sorted(n for n in _packs(url) if "/watertight/" in n)[0]
+    remote.filesystem("s3").rm(f"{url.split('://', 1)[1]}/{gone}")
+    _forget()
+    ds = Dataset(load_domain("primitives", STAGES, INGEST), url)
+    rows, done = ds.outcomes("watertight")
+    assert len(rows) == 3 and len(done) == 2 and gone.rsplit("/", 1)[1].split(packs.SEP)[0] not in done
