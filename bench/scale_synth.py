@@ -121,7 +121,7 @@ def synthesize(seed: Path, out, n: int, sample: int) -> dict:
     import pyarrow as pa
 
     from manifests import io as mio
-    from manifests import remote
+    from manifests import packs, remote
     from manifests.schemas import table_schema
     from pipeline.cli import reader
     from pipeline.run_record import utcnow
@@ -219,7 +219,14 @@ def synthesize(seed: Path, out, n: int, sample: int) -> dict:
             if tid not in seeds:
                 continue
             tpl = full[tid] if j % every == 0 else thin[tid]
-            dest, data = folder / f"{it.asset_id}.zip", tpl.render(chains[j][s.name][0])
+            key = chains[j][s.name][0]
+            # on a bucket the pack's own name, as the runner uploads it (manifests.packs); locally <asset_id>.zip
+            name = (
+                packs.unique_stem(it.asset_id, key, run_id) + packs.PACK_SUFFIX
+                if remote.is_remote(folder)
+                else f"{it.asset_id}.zip"
+            )
+            dest, data = folder / name, tpl.render(key)
             if not remote.is_remote(dest):
                 dest.write_bytes(data)
                 continue

@@ -102,9 +102,8 @@ def _open_pack(pack: Path) -> zipfile.ZipFile:
         raise PackError(f"{pack}: not a whole pack ({exc}); rerun the stage with --force on this asset") from None
     with _cache_lock:
         _cache[key] = zf
-        while len(_cache) > OPEN_PACKS:
-            _, old = _cache.popitem(last=False)
-            old.close()
+        while len(_cache) > OPEN_PACKS:  # not closed here: a thread may still read it (closed when dropped)
+            _cache.popitem(last=False)
     return zf
 
 

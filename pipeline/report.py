@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import collections
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from manifests import io as mio
-from manifests import scan, store
+from manifests import remote, scan, store
 from manifests.schemas import COMMON_NAMES, DONE_STATUSES, REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, STATUS_REJECTED
 from pipeline.dataset import Dataset
 from pipeline.errors import ConfigError
@@ -178,6 +179,20 @@ def held_back(results: dict, root, domain: str, out, source: str | None = None, 
     return lines
 
 
+#: Packs ``validate`` opens at once on a bucket, each open one ranged GET (one after another, the 4M packs
+#: of 1M assets take 22 h at 20 ms a request; 16 at once, under 1.5 h). A local folder: one at a time.
+BUCKET_REQUESTS = 16
+
+
+def _each(ds: Dataset, fn, items: list) -> list:
+    """``fn`` of each item, in order; on a bucket :data:`BUCKET_REQUESTS` at a time (threads that wait on
+    their requests; the problems come out in the order a serial check gives them)."""
+    if not remote.is_remote(ds.root) or BUCKET_REQUESTS < 2 or len(items) < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(min(BUCKET_REQUESTS, len(items)), thread_name_prefix="volsurf-validate") as pool:
+        return list(pool.map(fn, items))
+
+
 def validate(ds: Dataset) -> list[str]:
     """Problems in a domain folder; an empty list means it is valid.
 
@@ -217,8 +232,8 @@ def validate(ds: Dataset) -> list[str]:
         seen = None
         for path in good:  # the rows a batch at a time: the artifact lists are never all held
             for batch in scan.part_batches(path, VALIDATE_COLUMNS):
-                for r in batch.to_pylist():
-                    problems += _row_problems(ds, st.name, r)
+                for got in _each(ds, lambda r, stage=st.name: _row_problems(ds, stage, r), batch.to_pylist()):
+                    problems += got
         if st.tables:
             current = _current_ok(ds, st.name)
             for name in st.tables:
@@ -327,10 +342,11 @@ def _validate_table(ds: Dataset, st, name: str, current: dict[str, str]) -> list
                     continue
                 first.setdefault(r["asset_id"], len(first))
                 listed.setdefault(r["asset_id"], []).extend((c, r[c]) for c in paths if r[c])
-            for asset_id, entries in listed.items():
-                gone = set(
-                    _missing(ds, st.name, {"asset_id": asset_id}, [p for _, p in entries])
-                )  # its current row's pack
+            assets = list(listed.items())
+            gones = _each(  # each asset's missing paths, from its current row's pack
+                ds, lambda item: set(_missing(ds, st.name, {"asset_id": item[0]}, [p for _, p in item[1]])), assets
+            )
+            for (asset_id, entries), gone in zip(assets, gones, strict=True):
                 lost = [f"table {name}: asset {asset_id}: {c} missing: {p}" for c, p in entries if p in gone]
                 if lost:
                     found.setdefault(asset_id, []).extend(lost)

@@ -165,7 +165,7 @@ def test_abort_stale_uploads_leaves_a_fresh_one(bucket):
 GETS_PER_PACK = 1
 
 
-def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket):
+def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket, monkeypatch):
     """``status``, ``validate`` and ``export --format parquet`` on a bucket take every pack's size and ETag
     from one LIST of its stage's folder (no HEAD of a pack); ``validate`` reads each pack's tail once, the
     others none."""
@@ -190,9 +190,47 @@ def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket
         reads = GETS_PER_PACK * n_packs if cmd == ["validate"] else 0
         assert got.get("GET .zip", 0) <= reads, (cmd, got)
     # a row whose pack is gone from the bucket is not done (the listing says so; no pack was read to know)
-    gone = sorted(n for n in _packs(url) if "/watertight/" in n)[0]
-    remote.filesystem("s3").rm(f"{url.split('://', 1)[1]}/{gone}")
+    fs, prefix = remote.filesystem("s3"), url.split("://", 1)[1]
+    gone, cut = sorted(n for n in _packs(url) if "/watertight/" in n)[:2]
+    fs.rm(f"{prefix}/{gone}")
     _forget()
     ds = Dataset(load_domain("primitives", STAGES, INGEST), url)
     rows, done = ds.outcomes("watertight")
     assert len(rows) == 3 and len(done) == 2 and gone.rsplit("/", 1)[1].split(packs.SEP)[0] not in done
+    # validate opens the packs BUCKET_REQUESTS at a time, and says what opening them one by one says
+    fs.pipe(f"{prefix}/{cut}", fs.cat(f"{prefix}/{cut}")[:100])
+    got = _validate_at_once(url, monkeypatch, 3)  # ingest's 3 packs at once
+    assert len(got) >= 3 and any("not a whole pack" in p for p in got), got
+
+
+def _validate_at_once(url: str, monkeypatch, stage_packs: int) -> list[str]:
+    """``validate``'s problems on ``url``, the same with one open at a time and with BUCKET_REQUESTS; the
+    opens overlap up to the most packs of one stage, ``stage_packs`` (each real open held a moment so they
+    can)."""
+    import threading
+
+    from pipeline import report
+
+    real, lock, state = remote.open_pack, threading.Lock(), {"now": 0, "most": 0}
+
+    def open_pack(path, entry=None):
+        with lock:
+            state["now"] += 1
+            state["most"] = max(state["most"], state["now"])
+        try:
+            time.sleep(0.1)
+            return real(path, entry)
+        finally:
+            with lock:
+                state["now"] -= 1
+
+    monkeypatch.setattr(remote, "open_pack", open_pack)
+    got = {}
+    for n in (1, report.BUCKET_REQUESTS):
+        monkeypatch.setattr(report, "BUCKET_REQUESTS", n)
+        _forget()
+        state["most"] = 0
+        got[n] = report.validate(Dataset(load_domain("primitives", STAGES, INGEST), url))
+        assert state["most"] == min(n, stage_packs), (n, state)  # a stage's packs at once, stage by stage
+    assert got[1] == got[report.BUCKET_REQUESTS]
+    return got[1]
