@@ -47,6 +47,9 @@ SEP = "~"
 KEY_CHARS = 16
 
 _lock = threading.Lock()
+#: Held while a stage folder is listed or its manifest read for bindings: the threads of one command
+#: (validate's) make each of those requests once between them.
+_filling = threading.RLock()
 
 
 class Listed(NamedTuple):
@@ -89,13 +92,18 @@ def listing(stage_root, fresh: bool = False) -> dict[str, Listed]:
     url = str(stage_root)
     with _lock:
         got = None if fresh else _listed.get(url)
-    if got is None:
-        got = {
-            n: Listed(int(e.get("size") or 0), str(e.get("ETag") or ""), remote.entry_time(e))
-            for n, e in remote.listing(stage_root).items()
-        }
+    if got is not None:
+        return got
+    with _filling:
         with _lock:
-            _listed[url] = got
+            got = None if fresh else _listed.get(url)
+        if got is None:
+            got = {
+                n: Listed(int(e.get("size") or 0), str(e.get("ETag") or ""), remote.entry_time(e))
+                for n, e in remote.listing(stage_root).items()
+            }
+            with _lock:
+                _listed[url] = got
     return got
 
 
@@ -176,7 +184,11 @@ def resolve(folder):
         with _lock:
             bound = _bound.get(str(folder.parent))
         if bound is None:
-            bound = bind_from_manifest(folder.parent)
+            with _filling:
+                with _lock:
+                    bound = _bound.get(str(folder.parent))
+                if bound is None:
+                    bound = bind_from_manifest(folder.parent)
         stem = bound.get(folder.name)
         if stem is not None:
             return folder.parent / (stem + PACK_SUFFIX)

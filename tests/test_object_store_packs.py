@@ -199,14 +199,14 @@ def test_read_only_commands_list_packs_and_read_each_index_once(local_s3, bucket
     assert len(rows) == 3 and len(done) == 2 and gone.rsplit("/", 1)[1].split(packs.SEP)[0] not in done
     # validate opens the packs BUCKET_REQUESTS at a time, and says what opening them one by one says
     fs.pipe(f"{prefix}/{cut}", fs.cat(f"{prefix}/{cut}")[:100])
-    got = _validate_at_once(url, monkeypatch, 3)  # ingest's 3 packs at once
+    got = _validate_at_once(local_s3, url, monkeypatch, 3)  # ingest's 3 packs at once
     assert len(got) >= 3 and any("not a whole pack" in p for p in got), got
 
 
-def _validate_at_once(url: str, monkeypatch, stage_packs: int) -> list[str]:
+def _validate_at_once(local_s3, url: str, monkeypatch, stage_packs: int) -> list[str]:
     """``validate``'s problems on ``url``, the same with one open at a time and with BUCKET_REQUESTS; the
     opens overlap up to the most packs of one stage, ``stage_packs`` (each real open held a moment so they
-    can)."""
+    can), with no more requests of any kind than one at a time makes."""
     import threading
 
     from pipeline import report
@@ -225,12 +225,16 @@ def _validate_at_once(url: str, monkeypatch, stage_packs: int) -> list[str]:
                 state["now"] -= 1
 
     monkeypatch.setattr(remote, "open_pack", open_pack)
-    got = {}
+    got, made = {}, {}
     for n in (1, report.BUCKET_REQUESTS):
         monkeypatch.setattr(report, "BUCKET_REQUESTS", n)
         _forget()
         state["most"] = 0
+        before = local_s3.requests.snapshot()
         got[n] = report.validate(Dataset(load_domain("primitives", STAGES, INGEST), url))
+        made[n] = local_s3.requests.since(before)
         assert state["most"] == min(n, stage_packs), (n, state)  # a stage's packs at once, stage by stage
-    assert got[1] == got[report.BUCKET_REQUESTS]
+    many = report.BUCKET_REQUESTS
+    assert got[1] == got[many]
+    assert all(made[many].get(k, 0) <= v for k, v in made[1].items() if k != "requests"), made  # no race
     return got[1]
