@@ -179,8 +179,8 @@ def held_back(results: dict, root, domain: str, out, source: str | None = None, 
     return lines
 
 
-#: Packs ``validate`` opens at once on a bucket, each open one ranged GET (one after another, the 4M packs
-#: of 1M assets take 22 h at 20 ms a request; 16 at once, under 1.5 h). A local folder: one at a time.
+#: Packs ``validate`` opens at once on a bucket, each open one ranged GET (one after another, the 6.8 M
+#: requests of 1M assets take 38 h at 20 ms a request; 16 at once, about 2.4 h). A local folder: one at a time.
 BUCKET_REQUESTS = 16
 
 
