@@ -22,7 +22,7 @@ built yet (another branch).
 
     python bench/scale_storage.py [--target local|s3|both] [--sizes 10000,100000] [--s3-sizes 10000,30000]
         [--sample 50] [--read 5] [--seed-count 4] [--seed-dir PATH] [--timeout 900] [--max-rss-mb 8000]
-        [--formats parquet] [--steps compaction,status,...] [--keep DIR] [--json PATH]
+        [--formats parquet] [--steps compaction,status,...] [--keep DIR [--reuse]] [--json PATH]
 
 The last table extrapolates each figure to 1M assets along the straight line through the two largest
 sizes measured on that target (a slope per asset, not a measurement).
@@ -198,11 +198,18 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
     print(f"== {target}, {n} assets ({out})", flush=True)
     res: dict = {"steps": {}}
     before = count()
-    r = timed(child("--_synth", str(seed), out, str(n), str(args.sample)), args.timeout)
-    if r["rc"] != 0:
-        raise SystemExit(f"synthesizing {n} assets on {target} failed ({r['state']}): {r['tail']}")
-    res["synth"] = {**json.loads(r["tail"].strip().splitlines()[-1]), "s": r["s"], "req": since(before)}
-    print(f"  synthesized in {r['s']:.1f} s {res['synth']}", flush=True)
+    kept = Path(f"{out}.synth.json")  # what synthesizing a kept folder took, for a --reuse run
+    if args.reuse and not server and kept.is_file():
+        res["synth"] = json.loads(kept.read_text())
+        print(f"  reused the folder synthesized in {res['synth']['s']:.1f} s {res['synth']}", flush=True)
+    else:
+        r = timed(child("--_synth", str(seed), out, str(n), str(args.sample)), args.timeout)
+        if r["rc"] != 0:
+            raise SystemExit(f"synthesizing {n} assets on {target} failed ({r['state']}): {r['tail']}")
+        res["synth"] = {**json.loads(r["tail"].strip().splitlines()[-1]), "s": r["s"], "req": since(before)}
+        print(f"  synthesized in {r['s']:.1f} s {res['synth']}", flush=True)
+        if args.keep and not server:
+            kept.write_text(json.dumps(res["synth"]))
     from manifests import remote
 
     root = remote.as_root(out) / DOMAIN
@@ -346,6 +353,12 @@ def main(argv: list[str] | None = None, server=None) -> dict:
     )
     ap.add_argument("--keep", type=Path, help="write the folders here and keep them")
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="with --keep: measure the steps on the local folders a --keep run left instead of synthesizing them "
+        "again (the synthesis figures are that run's)",
+    )
     args = ap.parse_args(argv)
     args.formats, args.steps = args.formats.split(","), args.steps.split(",")
     if set(args.steps) - set(STEPS):

@@ -10,7 +10,8 @@ dataset discovery and by the ``part-*`` glob).
 The logical manifest holds **one row per asset**: the most recently finished
 one. Retries and re-runs append rows; :func:`compact` folds the parts back to
 one row per asset under a lock, writing the merged part before deleting the
-parts it replaces. A crash between those two steps leaves superseded rows on
+parts it replaces (:mod:`manifests.compaction`: a batch at a time, never the
+whole table). A crash between those two steps leaves superseded rows on
 disk, which :func:`read_stage` hides and the next compaction removes.
 
 An extra table (``views``…) holds one row per natural key (asset and, say,
@@ -303,41 +304,10 @@ def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
 take_lock = _take_lock
 
 
-def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
-    """Under the folder's lock, replace all parts by ``select(merged table)``.
-
-    The new part is committed before any part it replaces is deleted, so a
-    crash at any point leaves either the old parts or the new one (plus,
-    at worst, superseded parts that readers hide and the next run removes).
-    Returns False when the lock is held, there is nothing to read, or
-    ``select`` returns None (nothing to change).
-    """
-    folder = as_path(folder)
-    if not part_paths(folder):
-        return False
-    lock = folder / LOCK_NAME
-    if not _take_lock(lock):
-        return False
-    try:
-        # under the lock no part is deleted by anyone else, so this listing holds
-        parts = part_paths(folder)
-        if not parts:
-            return False
-        tables = [conform(read_part(p), schema) for p in parts]
-        merged = pa.concat_tables(
-            [t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())) for i, t in enumerate(tables)]
-        )
-        out = select(merged, len(parts))
-        if out is None:
-            return False
-        new = write_part(folder, out.drop_columns(["_part"]), tag)
-        for p in parts:
-            if p != new:
-                p.unlink(missing_ok=True)
-        fsync_dir(folder)
-        return True
-    finally:
-        lock.unlink(missing_ok=True)
+#: The columns compaction reads of every row to choose the ones kept (:mod:`manifests.compaction`): of a
+#: stage's manifest, and of an extra table (with its natural key's).
+SELECT_MAIN = ("asset_id", "finished_at")
+SELECT_TABLE = ("asset_id", "key", "run_id", "finished_at")
 
 
 def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
@@ -348,7 +318,9 @@ def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
     """
     if len(part_paths(stage_dir)) <= 1:
         return False
-    return _rewrite(stage_dir, schema, tag, lambda merged, nparts: latest_per_asset(merged))
+    from manifests import compaction
+
+    return compaction.rewrite(stage_dir, schema, tag, lambda sel, nparts: latest_per_asset(sel), SELECT_MAIN)
 
 
 def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (), keep_runs=()) -> bool:
@@ -362,15 +334,16 @@ def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_ke
     may still be on the way); of several rows with one (asset, key, natural
     key), the latest stays. Same crash safety and lock as :func:`compact`.
     """
+    from manifests import compaction
 
-    def select(merged, nparts):
+    def select(sel, nparts):
         current = keys() if callable(keys) else keys
-        out = current_table(merged, current, natural_key, keep_runs)
-        if nparts == 1 and out.num_rows == merged.num_rows:
+        out = current_table(sel, current, natural_key, keep_runs)
+        if nparts == 1 and out.num_rows == sel.num_rows:
             return None
         return out
 
-    return _rewrite(table_dir, schema, tag, select)
+    return compaction.rewrite(table_dir, schema, tag, select, [*SELECT_TABLE, *natural_key])
 
 
 # ------------------------------------------------------------------ run locks
