@@ -34,8 +34,8 @@ import numpy as np
 
 from manifests import columns as colmod
 from manifests import io as mio
-from manifests import store
-from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED
+from manifests import store, stream
+from manifests.schemas import STATUS_FAILED, STATUS_OK, STATUS_REJECTED, table_schema
 from pipeline.card.pictures import Pictures, _png, inline_views
 
 ASSETS_SRC = Path(__file__).resolve().parent / "browser_assets"
@@ -142,8 +142,8 @@ GRID_STAGE_COLUMNS = {
     "render": ("views_bad", "views_saturated"),
     "reconstruct": ("artifacts",),
 }
-#: Assets whose stage rows and views are read whole (as pyarrow; an asset's as Python when its page is
-#: written), and their pages written, at a time: each chunk reads the manifests and views again.
+#: Assets whose stage rows and views are held (as pyarrow; an asset's as Python when its page is written),
+#: and their pages written, at a time; each table is read once, in asset order (:mod:`manifests.stream`).
 PAGE_CHUNK = 4096
 
 
@@ -202,6 +202,20 @@ def views_by_asset(ds, assets: list[str], keys: dict, columns=None) -> dict[str,
     """The current ``views`` rows of ``assets`` (``columns``: only those), by asset, sorted by view."""
     views = _views(ds, assets, keys, columns)
     return {a: vs for a in assets if (vs := _sorted_views(views, a))}
+
+
+def view_rows(ds, keys: dict, columns=None) -> stream.AssetCursor | None:
+    """The current ``views`` rows (``columns``: only those, and ``asset_id``) in asset order, read in one pass
+    and handed out a run of assets at a time; None when no render row is ok."""
+    if not keys:
+        return None
+    st = ds.by_name["render"]
+    schema = table_schema(st.tables["views"])
+    return stream.table_rows(ds.table_dir("views"), schema, keys, st.table_key("views"), columns)
+
+
+def _by_asset(cursor: stream.AssetCursor | None, assets: list[str]) -> colmod.ByAsset:
+    return colmod.ByAsset(None if cursor is None else cursor.take(assets))
 
 
 def _views(ds, assets: list[str], keys: dict, columns=None) -> colmod.ByAsset:
@@ -301,20 +315,29 @@ def asset_detail(asset_id: str, label: str, per: dict, views: list[dict], pictur
     }
 
 
+def _stage_rows(ds, stage: str, cursor: stream.AssetCursor, assets: list[str]) -> dict[str, dict]:
+    """:meth:`pipeline.dataset.Dataset.current_rows` of ``assets`` (every column), from the stage's cursor."""
+    t = cursor.take(assets)
+    if t is None:
+        return {}
+    ds._bind(stage, t)
+    return {r["asset_id"]: r for r in t.to_pylist()}
+
+
 def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: dict | None = None) -> dict:
     """Write ``index.html`` and its data into ``folder``; returns what it wrote (counts, gallery ids).
 
     Memory: the grid and :data:`GRID_STAGE_COLUMNS` of every asset; the views and the whole stage rows
-    of :data:`PAGE_CHUNK` assets at a time (each chunk reads the manifests again, those assets' rows only).
+    of :data:`PAGE_CHUNK` assets at a time, each table read in one pass in asset order
+    (:mod:`manifests.stream`: its selection columns, then a batch and a window at a time).
     """
-    import pyarrow as pa
-
     stages, grid, by_asset, keys = collect(ds)
     pics = Pictures(ds, folder)
     gallery_ids = []
+    cursor = view_rows(ds, keys, ("view", "image", "mask"))
     for lo in range(0, len(grid), PAGE_CHUNK):
         chunk = grid[lo : lo + PAGE_CHUNK]
-        views = _views(ds, [g["id"] for g in chunk], keys, ("view", "image", "mask"))
+        views = _by_asset(cursor, [g["id"] for g in chunk])
         for g in chunk:
             a, per = g["id"], by_asset[g["id"]]
             r = per.get("render")
@@ -329,11 +352,13 @@ def write_browser(ds, folder: Path, status_rows, qa, plots: list[str], extra: di
     for g in grid:
         if g["thumb"] and not (folder / g["thumb"]).exists():
             g["thumb"] = None
+    cursor = view_rows(ds, keys)
+    rows = {s: stream.stage_rows(ds.manifest_dir(s), ds.by_name[s].schema) for s in stages}
     for lo in range(0, len(grid), PAGE_CHUNK):
         chunk = grid[lo : lo + PAGE_CHUNK]
-        ids = pa.array([g["id"] for g in chunk], pa.string())
-        whole = {s: ds.current_rows(s, assets=ids) for s in stages}
-        views = _views(ds, [g["id"] for g in chunk], keys)
+        ids = [g["id"] for g in chunk]
+        whole = {s: _stage_rows(ds, s, rows[s], ids) for s in stages}
+        views = _by_asset(cursor, ids)
         for g in chunk:
             a = g["id"]
             per = {s: whole[s].get(a) for s in stages}

@@ -17,22 +17,58 @@ from pipeline.dataset import Dataset
 from stages import artifacts as art
 
 
-def _contact_sheet(ds, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)) -> Image.Image:
+def _contact_sheet(
+    ds, assets: list[str], labels: dict, views_per: int = 4, thumb=(192, 144)
+) -> tuple[Image.Image, list[str]]:
+    """The sheet of ``assets``' views, and a problem line for each asset left out of it because a picture
+    of it cannot be read (its render pack deleted or cut: ``volsurf validate`` names the row)."""
     from pipeline.card.browser import views_by_asset
 
     keys = ds.current_keys("render") if "render" in ds.by_name and assets else {}
     views = views_by_asset(ds, assets, keys, ("view", "image"))  # the picked assets' only
-    rows = [a for a in assets if views.get(a)]
-    sheet = Image.new("RGB", (thumb[0] * views_per, max(1, len(rows)) * thumb[1]), (0, 0, 0))
-    d = ImageDraw.Draw(sheet)
-    for r, a in enumerate(rows):
-        vs = sorted(views[a], key=lambda v: v["view"])
+    pictures, problems = [], []
+    for a in assets:
+        vs = sorted(views.get(a) or [], key=lambda v: v["view"])
+        if not vs:
+            continue
         step = max(1, len(vs) // views_per)
-        for c, v in enumerate(vs[::step][:views_per]):
-            im = Image.fromarray(art.read_image(ds.root / v["image"])).resize(thumb)
-            sheet.paste(im, (c * thumb[0], r * thumb[1]))
+        try:
+            pictures.append(
+                (a, [Image.fromarray(art.read_image(ds.root / v["image"])) for v in vs[::step][:views_per]])
+            )
+        except (OSError, ValueError) as exc:
+            problems.append(f"{a}: not in the contact sheet ({exc})")
+    sheet = Image.new("RGB", (thumb[0] * views_per, max(1, len(pictures)) * thumb[1]), (0, 0, 0))
+    d = ImageDraw.Draw(sheet)
+    for r, (a, images) in enumerate(pictures):
+        for c, im in enumerate(images):
+            sheet.paste(im.resize(thumb), (c * thumb[0], r * thumb[1]))
         d.text((4, r * thumb[1] + 4), labels.get(a, a[:8]), fill=(255, 255, 255))
-    return sheet
+    return sheet, problems
+
+
+#: Pictures left out that card.md names one by one (the rest are counted).
+LEFT_OUT_LISTED = 10
+
+
+def left_out_lines(problems: list[str], domain: str) -> list[str]:
+    """card.md's section on the pictures that could not be drawn (``asset: what (why)`` lines), counted by
+    what was left out; none when every picture was drawn."""
+    if not problems:
+        return []
+    counts = collections.Counter(p.split(": ", 1)[1].split(" (", 1)[0] for p in problems)
+    return [
+        "## Pictures left out",
+        "",
+        f"{len(problems)} pictures could not be drawn: their artifacts are missing or unreadable "
+        f"(`volsurf validate --domain {domain}` lists the rows; rerunning their stage rebuilds them):",
+        "",
+        *(f"- {what}: {n}" for what, n in sorted(counts.items())),
+        "",
+        *(f"- `{p}`" for p in problems[:LEFT_OUT_LISTED]),
+        *([f"- and {len(problems) - LEFT_OUT_LISTED} more"] if len(problems) > LEFT_OUT_LISTED else []),
+        "",
+    ]
 
 
 #: Pictures in the rejected-assets sheet of card.md (the page shows them all).
@@ -159,19 +195,17 @@ class _ViewGroup:
 
 
 def _exposure_groups(ds: Dataset, rows: dict, ingest: dict) -> dict[str, _ViewGroup]:
-    """The views of the ``rows`` assets that have a saturated share, by family/kit, read
-    :data:`pipeline.card.browser.PAGE_CHUNK` assets at a time in three columns (never all as Python)."""
-    import pyarrow as pa
+    """The views of the ``rows`` assets that have a saturated share, by family/kit, read in one pass in
+    three columns and taken :data:`pipeline.card.browser.PAGE_CHUNK` assets at a time (never all as Python)."""
     import pyarrow.compute as pc
 
-    from pipeline.card.browser import PAGE_CHUNK
+    from pipeline.card.browser import PAGE_CHUNK, view_rows
 
-    keys = ds.current_keys("render")
+    cursor = view_rows(ds, ds.current_keys("render"), ("saturated_share", "saturated", "black"))
     ids = sorted(rows)
     by: dict[str, _ViewGroup] = collections.defaultdict(_ViewGroup)
-    for lo in range(0, len(ids), PAGE_CHUNK):
-        cols = ("saturated_share", "saturated", "black")
-        t = ds.current_table("render", "views", cols, pa.array(ids[lo : lo + PAGE_CHUNK], pa.string()), keys)
+    for lo in range(0, len(ids) if cursor is not None else 0, PAGE_CHUNK):
+        t = cursor.take(ids[lo : lo + PAGE_CHUNK])
         if t is None:
             continue
         t = t.filter(pc.is_valid(t.column("saturated_share")))
@@ -274,7 +308,8 @@ def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets:
         (rest if label.get(a) in seen else first).append(a)
         seen.add(label.get(a))
     picked = (first + rest)[:max_assets]
-    _save(_contact_sheet(ds, picked, label), folder / "contact_sheet.png")
+    sheet, left_out = _contact_sheet(ds, picked, label)
+    _save(sheet, folder / "contact_sheet.png")
     lines = [
         f"# Dataset card: {ds.domain.name}",
         "",
@@ -353,6 +388,7 @@ def _write_into(ds: Dataset, folder: Path, final: Path, status_rows, max_assets:
         ]
     else:
         (folder / "rejected.png").unlink(missing_ok=True)
+    lines += left_out_lines(page["problems"] + left_out, ds.domain.name)
     if qa is not None:
         ex = qa.excluded()
         lines += [
