@@ -212,8 +212,9 @@ def latest_per_key(table: pa.Table, key: tuple = ("asset_id",)) -> pa.Table:
         ),
         sort_keys=[*((k, "ascending") for k in cols), ("t", "descending"), ("p", "descending"), ("i", "descending")],
     )
-    table = table.take(order)
-    return table.filter(columns.first_of_runs([table.column(c) for c in key]))
+    # the key columns in that order pick the rows; the table is taken once, those rows only
+    first = columns.first_of_runs([pc.take(table.column(c), order) for c in key])
+    return table.take(pc.filter(order, first))
 
 
 def latest_per_asset(table: pa.Table) -> pa.Table:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -224,3 +225,27 @@ def test_card_states_the_saturated_share_per_family_or_kit(tiny_dataset, tiny_ca
     assert group_of({"family": "brain", "source_path": "corals:3", "format": "generated"}, "corals") == "brain"
     assert group_of({"source_path": "kenney-furniture/desk.glb", "format": "glb"}, "generic") == "kenney-furniture"
     assert group_of({"source_path": "box.obj", "format": "obj"}, "generic") == "generic"
+
+
+def test_card_leaves_out_the_pictures_of_a_deleted_render_pack(tiny_dataset, tmp_path):
+    """A folder whose render pack of one asset was deleted: the card is written (it crashed drawing the
+    contact sheet), that asset's thumbnail and contact-sheet row are left out and card.md counts them
+    (``volsurf validate`` names the row)."""
+    from manifests import store
+    from pipeline.card import write_card
+    from pipeline.report import status
+
+    ds = card_copy(tiny_dataset, tmp_path)
+    ok = sorted(a for a, r in ds.current_rows("render", ("status",)).items() if r["status"] == "ok")
+    gone = ok[0]
+    store.pack_path(ds.asset_dir("render", gone)).unlink()
+    shutil.rmtree(ds.root / "card", ignore_errors=True)  # no thumbnail drawn before the pack went
+    folder = write_card(ds, status(ds))
+    md = (folder / "card.md").read_text()
+    assert "## Pictures left out" in md
+    assert "- no thumbnail: 1" in md and "- not in the contact sheet: 1" in md
+    assert f"`{gone}: not in the contact sheet (artifact missing:" in md
+    _, _, detail = data_payload(folder / "data" / "asset" / f"{gone}.js")
+    assert detail["thumb"] is None
+    for other in ok[1:]:  # the others keep their pictures
+        assert data_payload(folder / "data" / "asset" / f"{other}.js")[2]["thumb"]
