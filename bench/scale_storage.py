@@ -213,8 +213,14 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
     from manifests import remote
 
     root = remote.as_root(out) / DOMAIN
-    res["parts_before"] = sum(v[0] for v in tally(root / "manifests").values())
+    saved = Path(f"{out}.steps.json")  # the steps measured on a kept folder so far, for a --reuse run
+    done = json.loads(saved.read_text()) if args.reuse and not server and saved.is_file() else {}
+    res["parts_before"] = done.get("parts_before") or sum(v[0] for v in tally(root / "manifests").values())
     for what, cmd in steps(out, n, args, target == "local"):
+        if what in done.get("steps", {}):
+            res["steps"][what] = r = done["steps"][what]
+            print(f"  {what}: measured before: {r['s']:.1f} s ({r['cpu']:.1f} s CPU), {r['mb']:.0f} MB", flush=True)
+            continue
         before = count()
         r = timed(cmd, args.timeout, args.max_rss_mb)
         r["req"] = since(before)
@@ -231,6 +237,9 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
         )
         if r["state"] != "ok":
             print("    " + r["tail"].replace("\n", "\n    "), flush=True)
+        if args.keep and not server:
+            done = {"parts_before": res["parts_before"], "steps": {**done.get("steps", {}), what: r}}
+            saved.write_text(json.dumps(done))
     res["tally"], res["rows"] = tally(root), row_counts(root)
     print("  rows: " + ", ".join(f"{k} {v}" for k, v in res["rows"].items()), flush=True)
     for top, (files, size) in res["tally"].items():
@@ -357,7 +366,7 @@ def main(argv: list[str] | None = None, server=None) -> dict:
         "--reuse",
         action="store_true",
         help="with --keep: measure the steps on the local folders a --keep run left instead of synthesizing them "
-        "again (the synthesis figures are that run's)",
+        "again, the steps it measured there not again (the synthesis and those steps' figures are that run's)",
     )
     args = ap.parse_args(argv)
     args.formats, args.steps = args.formats.split(","), args.steps.split(",")

@@ -10,11 +10,12 @@
 2. **Gather.** Each part that holds a surviving row is read again, every column, a batch of
    :data:`manifests.io.SCAN_BATCH` rows at a time; the surviving rows of a batch go to the window of the
    output they fall in (:data:`SPILL_ROWS` consecutive output rows), kept in memory when the output is one
-   window, else appended to that window's spill file (Arrow IPC, compressed) in a scratch folder.
+   window, else held until a window's worth is read and then appended to their windows' spill files
+   (Arrow IPC, compressed) in a scratch folder.
 3. **Write.** The windows in order, each sorted by output position, are appended to the new part by an
    incremental Parquet writer: the rows, columns and row order a whole-table compaction writes.
 
-Memory: the selection columns of every row, one batch, one window; never a whole table.
+Memory: the selection columns of every row, about two windows; never a whole table.
 
 Publication is :func:`manifests.io.write_part`'s: locally the part is written under a temporary name
 beside the others, fsynced and renamed into place; on a bucket it is written to a local temporary file
@@ -132,21 +133,31 @@ def _windows(parts: list, schema: pa.Schema, chosen: pa.Table, scratch: Path):
     spills: dict[int, pa.ipc.RecordBatchFileWriter] = {}
     with_rank = schema.append(pa.field(RANK, pa.int64()))
     options = pa.ipc.IpcWriteOptions(compression=SPILL_CODEC)
+
+    def spill():  # the rows held so far (about a window's), each to its window's file: few, large batches
+        ranks = np.concatenate([r for r, _ in held])
+        rows = pa.concat_tables([t for _, t in held]).append_column(RANK, pa.array(ranks))
+        held.clear()
+        win = ranks // size
+        order = np.argsort(win, kind="stable")
+        win, rows = win[order], rows.take(pa.array(order))
+        cuts = np.flatnonzero(np.diff(win)) + 1
+        for lo, hi in zip([0, *cuts], [*cuts, len(win)], strict=True):
+            w = int(win[lo])
+            if w not in spills:
+                spills[w] = pa.ipc.new_file(str(scratch / f"window-{w:06d}.arrow"), with_rank, options=options)
+            spills[w].write_table(rows.slice(lo, hi - lo))
+
     try:
+        kept = 0
         for ranks, rows in _gather(parts, schema, chosen):
-            if count == 1:
-                held.append((ranks, rows))
-                continue
-            win = ranks // size
-            order = np.argsort(win, kind="stable")
-            win, ranks, rows = win[order], ranks[order], rows.take(pa.array(order))
-            cuts = np.flatnonzero(np.diff(win)) + 1
-            for lo, hi in zip([0, *cuts], [*cuts, len(win)], strict=True):
-                w = int(win[lo])
-                if w not in spills:
-                    spills[w] = pa.ipc.new_file(str(scratch / f"window-{w:06d}.arrow"), with_rank, options=options)
-                piece = rows.slice(lo, hi - lo).append_column(RANK, pa.array(ranks[lo:hi]))
-                spills[w].write_table(piece)
+            held.append((ranks, rows))
+            kept += len(ranks)
+            if count > 1 and kept >= size:
+                spill()
+                kept = 0
+        if count > 1 and held:
+            spill()
     finally:
         for s in spills.values():
             s.close()
