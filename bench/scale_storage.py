@@ -7,7 +7,7 @@ runner writes them, a pack per asset and stage (``--sample`` of them at full siz
 
 Then it times the real commands a user runs, each in a child process with a timeout and a memory cap,
 and reports seconds (wall and CPU), the child's peak memory (its VmHWM) and what is
-stored: compaction (``manifests.io.compact`` as ``Runner.commit`` does it), ``volsurf status``,
+stored: compaction (``manifests.compaction.compact`` as ``Runner.commit`` does it), ``volsurf status``,
 ``volsurf validate``, ``volsurf export --format parquet`` (more formats with ``--formats``), reading
 every artifact of ``--read`` full-size assets through ``manifests.store.read_bytes``, and ``volsurf card``.
 

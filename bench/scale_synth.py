@@ -6,7 +6,7 @@ corals), or given. Its rows are replicated to ``N`` assets whose ids are the cor
 first ``N`` (so ``status`` enumerates the same source), each row with the keys the real key chain gives
 that id (checked against the seed's own rows first), its artifacts' paths, its extra-table rows
 (``views``, ``samples``), written as the runner writes them: parts of ``runner.flush_rows`` rows through
-``manifests.io.write_part`` (on a bucket, its exclusive PUT), then folded by ``manifests.io.compact`` /
+``manifests.io.write_part`` (on a bucket, its exclusive PUT), then folded by ``manifests.compaction.compact`` /
 ``compact_table`` as ``Runner.commit`` does (:func:`compact_all`). Every asset gets a pack per stage that
 writes artifacts, with every member the seed's pack has and its own ``.key``: ``sample`` assets get the
 seed's full-size members (realistic bytes), the others thin ones (each PNG shrunk 32x per side, each
@@ -248,6 +248,7 @@ def full_every(n: int, sample: int) -> int:
 
 def compact_all(out) -> None:
     """Fold every manifest and extra table of ``out/corals`` as ``Runner.commit`` does."""
+    from manifests import compaction
     from manifests import io as mio
     from manifests.schemas import table_schema
     from pipeline.cli import reader
@@ -256,9 +257,9 @@ def compact_all(out) -> None:
     for st in ds.stages:
         if not mio.part_paths(ds.manifest_dir(st.name)):
             continue
-        mio.compact(ds.manifest_dir(st.name), st.schema, f"20261216T000001Z-scale1-{st.name}c")
+        compaction.compact(ds.manifest_dir(st.name), st.schema, f"20261216T000001Z-scale1-{st.name}c")
         for name, fields in st.tables.items():
-            mio.compact_table(
+            compaction.compact_table(
                 ds.table_dir(name),
                 table_schema(fields),
                 lambda st=st: ds.current_keys(st.name),

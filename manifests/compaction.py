@@ -1,7 +1,7 @@
 """Compaction with bounded memory: fold a manifest folder's parts into one without holding its table.
 
-:func:`manifests.io.compact` and :func:`manifests.io.compact_table` (``Runner.commit``) go through
-:func:`rewrite`, under the folder's lock, in three passes:
+:func:`compact` and :func:`compact_table` (``Runner.commit``) go through :func:`rewrite`, under the
+folder's lock, in three passes:
 
 1. **Select.** Every part is read in the selection columns only (``asset_id``, ``finished_at`` and, for an
    extra table, ``key``, ``run_id`` and the natural key), each row tagged with its part and row number;
@@ -49,6 +49,45 @@ MAX_SPILLS = 256
 #: Compression of the spill files.
 SPILL_CODEC = "zstd"
 RANK = "_rank"
+
+
+#: The columns compaction reads of every row to choose the ones kept (:mod:`manifests.compaction`): of a
+#: stage's manifest, and of an extra table (with its natural key's).
+SELECT_MAIN = ("asset_id", "finished_at")
+SELECT_TABLE = ("asset_id", "key", "run_id", "finished_at")
+
+
+def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
+    """Fold all parts into one holding the latest row per asset.
+
+    Skipped (returns False) when another live process holds the lock past
+    ``manifests.io.LOCK_WAIT_S`` or there is nothing to fold.
+    """
+    if len(mio.part_paths(stage_dir)) <= 1:
+        return False
+    return rewrite(stage_dir, schema, tag, lambda sel, nparts: mio.latest_per_asset(sel), SELECT_MAIN)
+
+
+def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (), keep_runs=()) -> bool:
+    """Fold an extra table to one row per natural key for each asset's current key.
+
+    ``keys`` maps asset id to the key of its current ok row in the stage's
+    main manifest, or is a function returning that map (called under the
+    table's lock, so rows a concurrent writer committed before are seen).
+    Rows of other keys (superseded runs, a crash between the two writes) are
+    dropped unless their run is in ``keep_runs`` (live runs: their main rows
+    may still be on the way); of several rows with one (asset, key, natural
+    key), the latest stays. Same crash safety and lock as :func:`compact`.
+    """
+
+    def select(sel, nparts):
+        current = keys() if callable(keys) else keys
+        out = mio.current_table(sel, current, natural_key, keep_runs)
+        if nparts == 1 and out.num_rows == sel.num_rows:
+            return None
+        return out
+
+    return rewrite(table_dir, schema, tag, select, [*SELECT_TABLE, *natural_key])
 
 
 def rewrite(folder, schema: pa.Schema, tag: str, select, columns) -> bool:

@@ -8,16 +8,16 @@ sees a half-written part (names starting with ``.`` are skipped by pyarrow's
 dataset discovery and by the ``part-*`` glob).
 
 The logical manifest holds **one row per asset**: the most recently finished
-one. Retries and re-runs append rows; :func:`compact` folds the parts back to
+one. Retries and re-runs append rows; compaction folds the parts back to
 one row per asset under a lock, writing the merged part before deleting the
-parts it replaces (:mod:`manifests.compaction`: a batch at a time, never the
-whole table). A crash between those two steps leaves superseded rows on
+parts it replaces (:func:`manifests.compaction.compact`: a batch at a time,
+never the whole table). A crash between those two steps leaves superseded rows on
 disk, which :func:`read_stage` hides and the next compaction removes.
 
 An extra table (``views``…) holds one row per natural key (asset and, say,
 view) for the key of the asset's current row in its stage's manifest:
-:func:`current_table` is what readers see and :func:`compact_table` what is
-kept on disk, whatever reruns, ``--force``, kills between parts or
+:func:`current_table` is what readers see and
+:func:`manifests.compaction.compact_table` what is kept on disk, whatever reruns, ``--force``, kills between parts or
 concurrent writers appended.
 
 Concurrency: any number of processes may write parts to one folder at once
@@ -303,48 +303,6 @@ def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
 
 #: The exclusive-create lock, for any writer that must be alone on one object (manifests.publish).
 take_lock = _take_lock
-
-
-#: The columns compaction reads of every row to choose the ones kept (:mod:`manifests.compaction`): of a
-#: stage's manifest, and of an extra table (with its natural key's).
-SELECT_MAIN = ("asset_id", "finished_at")
-SELECT_TABLE = ("asset_id", "key", "run_id", "finished_at")
-
-
-def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
-    """Fold all parts into one holding the latest row per asset.
-
-    Skipped (returns False) when another live process holds the lock past
-    ``LOCK_WAIT_S`` or there is nothing to fold.
-    """
-    if len(part_paths(stage_dir)) <= 1:
-        return False
-    from manifests import compaction
-
-    return compaction.rewrite(stage_dir, schema, tag, lambda sel, nparts: latest_per_asset(sel), SELECT_MAIN)
-
-
-def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (), keep_runs=()) -> bool:
-    """Fold an extra table to one row per natural key for each asset's current key.
-
-    ``keys`` maps asset id to the key of its current ok row in the stage's
-    main manifest, or is a function returning that map (called under the
-    table's lock, so rows a concurrent writer committed before are seen).
-    Rows of other keys (superseded runs, a crash between the two writes) are
-    dropped unless their run is in ``keep_runs`` (live runs: their main rows
-    may still be on the way); of several rows with one (asset, key, natural
-    key), the latest stays. Same crash safety and lock as :func:`compact`.
-    """
-    from manifests import compaction
-
-    def select(sel, nparts):
-        current = keys() if callable(keys) else keys
-        out = current_table(sel, current, natural_key, keep_runs)
-        if nparts == 1 and out.num_rows == sel.num_rows:
-            return None
-        return out
-
-    return compaction.rewrite(table_dir, schema, tag, select, [*SELECT_TABLE, *natural_key])
 
 
 # ------------------------------------------------------------------ run locks

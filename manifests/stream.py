@@ -59,13 +59,15 @@ def stage_rows(stage_dir, schema: pa.Schema, columns=None) -> AssetCursor:
     """The logical manifest (:func:`manifests.io.read_stage`: one row per asset, its latest) in ``columns``
     (all when None), by asset."""
     read = schema if columns is None else mio.project(schema, ["asset_id", "finished_at", *columns])
-    return AssetCursor(windows(stage_dir, schema, lambda sel, n: mio.latest_per_asset(sel), mio.SELECT_MAIN, read))
+    return AssetCursor(
+        windows(stage_dir, schema, lambda sel, n: mio.latest_per_asset(sel), compaction.SELECT_MAIN, read)
+    )
 
 
 def table_rows(table_dir, schema: pa.Schema, keys: dict, natural: tuple, columns=None) -> AssetCursor:
     """An extra table's current rows (:meth:`pipeline.dataset.Dataset.current_table` with ``keys``) in
     ``columns`` and ``asset_id`` (all when None), by asset."""
-    sel = [*mio.SELECT_TABLE, *natural]
+    sel = [*compaction.SELECT_TABLE, *natural]
     read = schema if columns is None else mio.project(schema, [*sel, *columns])
     out = None if columns is None else list(dict.fromkeys(["asset_id", *columns]))
     rows = windows(table_dir, schema, lambda s, n: mio.current_table(s, keys, natural), sel, read)

@@ -21,8 +21,8 @@ import time
 import uuid
 from pathlib import Path
 
+from manifests import compaction, packs, remote, store
 from manifests import io as mio
-from manifests import packs, remote, store
 from manifests.schemas import REASON_GAVE_UP, STATUS_FAILED, STATUS_OK, table_schema
 from pipeline.config import DomainConfig
 from pipeline.dataset import KEY_FILE, Dataset, Item, in_shard  # noqa: F401  (in_shard: re-exported)
@@ -363,7 +363,7 @@ class Runner(RunRecord, RowWriter, Dataset):
         delete the packs no current row names and abort the multipart uploads killed writers left, both
         once older than ``LOCK_STALE_S`` (:meth:`collect_garbage`)."""
         st = self.by_name[stage]
-        mio.compact(self.manifest_dir(stage), st.schema, f"{self.run_id}-{self._seq + 1:05d}c")
+        compaction.compact(self.manifest_dir(stage), st.schema, f"{self.run_id}-{self._seq + 1:05d}c")
         self._seq += 1
         self.collect_garbage(stage)
         if st.tables:
@@ -372,7 +372,7 @@ class Runner(RunRecord, RowWriter, Dataset):
             live = mio.live_runs(self.root, exclude=self.run_id)
             for name, fields in st.tables.items():
                 self._seq += 1
-                mio.compact_table(
+                compaction.compact_table(
                     self.table_dir(name),
                     table_schema(fields),
                     lambda: self.current_keys(stage),

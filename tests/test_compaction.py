@@ -11,8 +11,8 @@ import random
 import pyarrow as pa
 import pytest
 
+from manifests import compaction, scan
 from manifests import io as mio
-from manifests import scan
 
 SCHEMA = pa.schema(
     [
@@ -67,7 +67,6 @@ def _whole_table_fold(folder, select):
 
 
 def _check_random_folders(monkeypatch, make_folder, trials: int) -> None:
-    from manifests import compaction
 
     rng = random.Random(26)
     for trial in range(trials):
@@ -82,10 +81,10 @@ def _check_random_folders(monkeypatch, make_folder, trials: int) -> None:
                 expected = _whole_table_fold(
                     folder, lambda m, n, keys=keys, keep=keep: mio.current_table(m, keys, NATURAL, keep)
                 )
-                folded = mio.compact_table(folder, SCHEMA, keys, "zz", NATURAL, keep)
+                folded = compaction.compact_table(folder, SCHEMA, keys, "zz", NATURAL, keep)
             else:
                 expected = _whole_table_fold(folder, lambda m, n: mio.latest_per_asset(m))
-                folded = mio.compact(folder, SCHEMA, "zz")
+                folded = compaction.compact(folder, SCHEMA, "zz")
             parts = mio.part_paths(folder)
             if not folded:  # one part: left as it is (a table's: when every row of it stays)
                 assert len(parts) == 1 and (not table or mio.read_part(parts[0]).num_rows == expected.num_rows)
@@ -152,8 +151,6 @@ def test_compaction_reads_selection_columns_then_a_batch_at_a_time(tmp_path, mon
     monkeypatch.setattr(scan, "part_batches", part_batches)
     monkeypatch.setattr(mio, "SCAN_BATCH", 3)
 
-    from manifests import compaction
-
     monkeypatch.setattr(compaction, "SPILL_ROWS", 4)
     real_windows = compaction._windows
     windows: list[int] = []
@@ -164,8 +161,8 @@ def test_compaction_reads_selection_columns_then_a_batch_at_a_time(tmp_path, mon
             yield w
 
     monkeypatch.setattr(compaction, "_windows", spy_windows)
-    assert mio.compact(tmp_path / "m", SCHEMA, "zz")
-    assert mio.compact_table(tmp_path / "t", SCHEMA, keys, "zz", NATURAL)
+    assert compaction.compact(tmp_path / "m", SCHEMA, "zz")
+    assert compaction.compact_table(tmp_path / "t", SCHEMA, keys, "zz", NATURAL)
     assert sizes and max(sizes) <= 3
     assert windows and max(windows) <= 4 and sum(windows) == expected_m.num_rows + expected_t.num_rows
     monkeypatch.setattr(mio, "read_part", real_read_part)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pyarrow as pa
 import pytest
 
+from manifests import compaction
 from manifests import io as mio
 from manifests.schemas import COMMON_NAMES
 from pipeline.registry import STAGES
@@ -71,7 +72,7 @@ def test_compaction_keeps_latest_row_per_asset(tmp_path):
     assert mio.read_raw(tmp_path, schema).num_rows == 4
     logical = mio.read_stage(tmp_path, schema).to_pylist()
     assert [(r["asset_id"], r["key"]) for r in logical] == [("a", "ka1"), ("b", "kb2"), ("c", "kc2")]
-    assert mio.compact(tmp_path, schema, "3")
+    assert compaction.compact(tmp_path, schema, "3")
     assert len(mio.part_paths(tmp_path)) == 1
     assert mio.read_stage(tmp_path, schema).to_pylist() == logical
 
@@ -89,12 +90,12 @@ def test_compaction_skips_when_locked(tmp_path, monkeypatch):
     (tmp_path / mio.LOCK_NAME).write_text(
         json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "time": time.time()})
     )
-    assert not mio.compact(tmp_path, schema, "3")
+    assert not compaction.compact(tmp_path, schema, "3")
     # a lock left by a dead process is broken
     (tmp_path / mio.LOCK_NAME).write_text(
         json.dumps({"pid": 2**22 + 12345, "host": socket.gethostname(), "time": time.time()})
     )
-    assert mio.compact(tmp_path, schema, "3")
+    assert compaction.compact(tmp_path, schema, "3")
 
 
 def test_orphans_of_dead_writers_are_swept(tmp_path):

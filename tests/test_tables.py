@@ -18,6 +18,7 @@ import pyarrow as pa
 import pytest
 from helpers import glob_rows, runner, stable
 
+from manifests import compaction
 from manifests import io as mio
 from manifests.schemas import table_schema
 from pipeline.report import validate
@@ -202,7 +203,7 @@ def _compact_loop(folder, schema, rounds):
     for i in range(rounds):
         rows = [{"asset_id": f"a{j}", "finished_at": i * 1.0} for j in range(4)]
         mio.write_part(folder, pa.Table.from_pylist(rows, schema=schema), f"w{i:05d}")
-        mio.compact(folder, schema, f"w{i:05d}c")
+        compaction.compact(folder, schema, f"w{i:05d}c")
 
 
 def test_readers_survive_parts_deleted_between_listing_and_reading(tmp_path):
