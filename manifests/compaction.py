@@ -87,7 +87,8 @@ def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_ke
             return None
         return out
 
-    return rewrite(table_dir, schema, tag, select, [*SELECT_TABLE, *natural_key])
+    picks = SELECT_TABLE if keep_runs else tuple(c for c in SELECT_TABLE if c != "run_id")  # run_id: for keep_runs only
+    return rewrite(table_dir, schema, tag, select, [*picks, *natural_key])
 
 
 def rewrite(folder, schema: pa.Schema, tag: str, select, columns) -> bool:
@@ -111,6 +112,7 @@ def rewrite(folder, schema: pa.Schema, tag: str, select, columns) -> bool:
         chosen = select(selection(parts, schema, columns), len(parts))
         if chosen is None:
             return False
+        chosen = chosen.select(["_part", "_row"])  # where each kept row is: all the rest needs of pass 1
         new = write_chosen(folder, parts, schema, chosen, tag)
         for p in parts:
             if p != new:

@@ -48,6 +48,7 @@ def windows(folder, schema: pa.Schema, select, columns, read: pa.Schema):
     if got is None:
         return
     parts, chosen = got
+    chosen = chosen.select(["_part", "_row"])
     scratch = Path(tempfile.mkdtemp(prefix="volsurf-stream-"))
     try:
         yield from compaction._windows(parts, read, chosen, scratch)
@@ -67,7 +68,7 @@ def stage_rows(stage_dir, schema: pa.Schema, columns=None) -> AssetCursor:
 def table_rows(table_dir, schema: pa.Schema, keys: dict, natural: tuple, columns=None) -> AssetCursor:
     """An extra table's current rows (:meth:`pipeline.dataset.Dataset.current_table` with ``keys``) in
     ``columns`` and ``asset_id`` (all when None), by asset."""
-    sel = [*compaction.SELECT_TABLE, *natural]
+    sel = [c for c in compaction.SELECT_TABLE if c != "run_id"] + list(natural)  # run_id picks nothing here
     read = schema if columns is None else mio.project(schema, [*sel, *columns])
     out = None if columns is None else list(dict.fromkeys(["asset_id", *columns]))
     rows = windows(table_dir, schema, lambda s, n: mio.current_table(s, keys, natural), sel, read)
