@@ -163,12 +163,13 @@ def write_chosen(folder, parts: list, schema: pa.Schema, chosen: pa.Table, tag: 
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _windows(parts: list, schema: pa.Schema, chosen: pa.Table, scratch: Path):
-    """The chosen rows, every column, as tables of consecutive output rows in output order (pass 2 and 3)."""
+def _windows(parts: list, schema: pa.Schema, chosen: pa.Table, scratch: Path, rows: int | None = None):
+    """The chosen rows, every column, as tables of consecutive output rows in output order (pass 2 and 3):
+    ``rows`` (default :data:`SPILL_ROWS`) a window, or more where that would take over :data:`MAX_SPILLS`."""
     n = chosen.num_rows
     if n == 0:
         return
-    size = max(SPILL_ROWS, math.ceil(n / MAX_SPILLS))
+    size = max(rows or SPILL_ROWS, math.ceil(n / MAX_SPILLS))
     count = math.ceil(n / size)
     held: list[tuple[np.ndarray, pa.Table]] = []
     spills: dict[int, pa.ipc.RecordBatchFileWriter] = {}

@@ -5,7 +5,7 @@ nor read it again for each run of assets.
 The rows are chosen as :func:`manifests.io.read_stage` and :meth:`pipeline.dataset.Dataset.current_table`
 choose them (:func:`manifests.io.latest_per_asset`, :func:`manifests.io.current_table`: the same rows, in
 the same order, sorted by asset), from the selection columns of every row; then gathered in the columns
-asked for, a batch of a part at a time, and handed out in windows of consecutive rows by
+asked for, a batch of a part at a time, and handed out in windows of :data:`WINDOW_ROWS` consecutive rows by
 :mod:`manifests.compaction`'s passes (no part is written). Memory: the selection columns, one batch, one
 window.
 """
@@ -22,6 +22,10 @@ import pyarrow.compute as pc
 
 from manifests import compaction
 from manifests import io as mio
+
+#: Rows of a table held at once by a reader (a window): it holds one of each table it reads side by side
+#: (the card: every stage's manifest and the views), so fewer than compaction's.
+WINDOW_ROWS = 8192
 
 
 def _chosen(folder, schema: pa.Schema, select, columns) -> tuple[list, pa.Table] | None:
@@ -51,7 +55,7 @@ def windows(folder, schema: pa.Schema, select, columns, read: pa.Schema):
     chosen = chosen.select(["_part", "_row"])
     scratch = Path(tempfile.mkdtemp(prefix="volsurf-stream-"))
     try:
-        yield from compaction._windows(parts, read, chosen, scratch)
+        yield from compaction._windows(parts, read, chosen, scratch, WINDOW_ROWS)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
