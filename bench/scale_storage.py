@@ -391,6 +391,11 @@ def main(argv: list[str] | None = None, server=None) -> dict:
             f"seed: {len(list((seed / 'artifacts' / 'render').glob('*.zip')))} real corals (packed); {args.sample} "
             "assets per size with full-size packs, the rest thin"
         )
+        if args.reuse:
+            figs.note(
+                "--reuse: the local folders and the steps measured on them were kept by earlier runs of this "
+                "command (<folder>.synth.json, <folder>.steps.json); each step was measured once, in one of them"
+            )
         if sizes["s3"]:
             from manifests import remote
             from manifests.s3_server import LocalS3

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -227,7 +226,7 @@ def test_card_states_the_saturated_share_per_family_or_kit(tiny_dataset, tiny_ca
     assert group_of({"source_path": "box.obj", "format": "obj"}, "generic") == "generic"
 
 
-def test_card_leaves_out_the_pictures_of_a_deleted_render_pack(tiny_dataset, tmp_path):
+def test_card_leaves_out_the_pictures_of_a_deleted_render_pack(tiny_dataset, tiny_card, tmp_path):
     """A folder whose render pack of one asset was deleted: the card is written (it crashed drawing the
     contact sheet), that asset's thumbnail and contact-sheet row are left out and card.md counts them
     (``volsurf validate`` names the row)."""
@@ -239,7 +238,7 @@ def test_card_leaves_out_the_pictures_of_a_deleted_render_pack(tiny_dataset, tmp
     ok = sorted(a for a, r in ds.current_rows("render", ("status",)).items() if r["status"] == "ok")
     gone = ok[0]
     store.pack_path(ds.asset_dir("render", gone)).unlink()
-    shutil.rmtree(ds.root / "card", ignore_errors=True)  # no thumbnail drawn before the pack went
+    (ds.root / "card" / "thumbs" / f"{gone}.jpg").unlink(missing_ok=True)  # none drawn before the pack went
     folder = write_card(ds, status(ds))
     md = (folder / "card.md").read_text()
     assert "## Pictures left out" in md
