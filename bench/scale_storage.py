@@ -7,7 +7,7 @@ runner writes them, a pack per asset and stage (``--sample`` of them at full siz
 
 Then it times the real commands a user runs, each in a child process with a timeout and a memory cap,
 and reports seconds (wall and CPU), the child's peak memory (its VmHWM) and what is
-stored: compaction (``manifests.io.compact`` as ``Runner.commit`` does it), ``volsurf status``,
+stored: compaction (``manifests.compaction.compact`` as ``Runner.commit`` does it), ``volsurf status``,
 ``volsurf validate``, ``volsurf export --format parquet`` (more formats with ``--formats``), reading
 every artifact of ``--read`` full-size assets through ``manifests.store.read_bytes``, and ``volsurf card``.
 
@@ -22,7 +22,7 @@ built yet (another branch).
 
     python bench/scale_storage.py [--target local|s3|both] [--sizes 10000,100000] [--s3-sizes 10000,30000]
         [--sample 50] [--read 5] [--seed-count 4] [--seed-dir PATH] [--timeout 900] [--max-rss-mb 8000]
-        [--formats parquet] [--steps compaction,status,...] [--keep DIR] [--json PATH]
+        [--formats parquet] [--steps compaction,status,...] [--keep DIR [--reuse]] [--json PATH]
 
 The last table extrapolates each figure to 1M assets along the straight line through the two largest
 sizes measured on that target (a slope per asset, not a measurement).
@@ -198,16 +198,29 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
     print(f"== {target}, {n} assets ({out})", flush=True)
     res: dict = {"steps": {}}
     before = count()
-    r = timed(child("--_synth", str(seed), out, str(n), str(args.sample)), args.timeout)
-    if r["rc"] != 0:
-        raise SystemExit(f"synthesizing {n} assets on {target} failed ({r['state']}): {r['tail']}")
-    res["synth"] = {**json.loads(r["tail"].strip().splitlines()[-1]), "s": r["s"], "req": since(before)}
-    print(f"  synthesized in {r['s']:.1f} s {res['synth']}", flush=True)
+    kept = Path(f"{out}.synth.json")  # what synthesizing a kept folder took, for a --reuse run
+    if args.reuse and not server and kept.is_file():
+        res["synth"] = json.loads(kept.read_text())
+        print(f"  reused the folder synthesized in {res['synth']['s']:.1f} s {res['synth']}", flush=True)
+    else:
+        r = timed(child("--_synth", str(seed), out, str(n), str(args.sample)), args.timeout)
+        if r["rc"] != 0:
+            raise SystemExit(f"synthesizing {n} assets on {target} failed ({r['state']}): {r['tail']}")
+        res["synth"] = {**json.loads(r["tail"].strip().splitlines()[-1]), "s": r["s"], "req": since(before)}
+        print(f"  synthesized in {r['s']:.1f} s {res['synth']}", flush=True)
+        if args.keep and not server:
+            kept.write_text(json.dumps(res["synth"]))
     from manifests import remote
 
     root = remote.as_root(out) / DOMAIN
-    res["parts_before"] = sum(v[0] for v in tally(root / "manifests").values())
+    saved = Path(f"{out}.steps.json")  # the steps measured on a kept folder so far, for a --reuse run
+    done = json.loads(saved.read_text()) if args.reuse and not server and saved.is_file() else {}
+    res["parts_before"] = done.get("parts_before") or sum(v[0] for v in tally(root / "manifests").values())
     for what, cmd in steps(out, n, args, target == "local"):
+        if what in done.get("steps", {}):
+            res["steps"][what] = r = done["steps"][what]
+            print(f"  {what}: measured before: {r['s']:.1f} s ({r['cpu']:.1f} s CPU), {r['mb']:.0f} MB", flush=True)
+            continue
         before = count()
         r = timed(cmd, args.timeout, args.max_rss_mb)
         r["req"] = since(before)
@@ -224,6 +237,9 @@ def measure(target: str, out: str, n: int, seed: Path, args, server) -> dict:
         )
         if r["state"] != "ok":
             print("    " + r["tail"].replace("\n", "\n    "), flush=True)
+        if args.keep and not server:
+            done = {"parts_before": res["parts_before"], "steps": {**done.get("steps", {}), what: r}}
+            saved.write_text(json.dumps(done))
     res["tally"], res["rows"] = tally(root), row_counts(root)
     print("  rows: " + ", ".join(f"{k} {v}" for k, v in res["rows"].items()), flush=True)
     for top, (files, size) in res["tally"].items():
@@ -346,6 +362,12 @@ def main(argv: list[str] | None = None, server=None) -> dict:
     )
     ap.add_argument("--keep", type=Path, help="write the folders here and keep them")
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="with --keep: measure the steps on the local folders a --keep run left instead of synthesizing them "
+        "again, the steps it measured there not again (the synthesis and those steps' figures are that run's)",
+    )
     args = ap.parse_args(argv)
     args.formats, args.steps = args.formats.split(","), args.steps.split(",")
     if set(args.steps) - set(STEPS):
@@ -369,6 +391,11 @@ def main(argv: list[str] | None = None, server=None) -> dict:
             f"seed: {len(list((seed / 'artifacts' / 'render').glob('*.zip')))} real corals (packed); {args.sample} "
             "assets per size with full-size packs, the rest thin"
         )
+        if args.reuse:
+            figs.note(
+                "--reuse: the local folders and the steps measured on them were kept by earlier runs of this "
+                "command (<folder>.synth.json, <folder>.steps.json); each step was measured once, in one of them"
+            )
         if sizes["s3"]:
             from manifests import remote
             from manifests.s3_server import LocalS3

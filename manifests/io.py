@@ -8,15 +8,16 @@ sees a half-written part (names starting with ``.`` are skipped by pyarrow's
 dataset discovery and by the ``part-*`` glob).
 
 The logical manifest holds **one row per asset**: the most recently finished
-one. Retries and re-runs append rows; :func:`compact` folds the parts back to
+one. Retries and re-runs append rows; compaction folds the parts back to
 one row per asset under a lock, writing the merged part before deleting the
-parts it replaces. A crash between those two steps leaves superseded rows on
+parts it replaces (:func:`manifests.compaction.compact`: a batch at a time,
+never the whole table). A crash between those two steps leaves superseded rows on
 disk, which :func:`read_stage` hides and the next compaction removes.
 
 An extra table (``views``…) holds one row per natural key (asset and, say,
 view) for the key of the asset's current row in its stage's manifest:
-:func:`current_table` is what readers see and :func:`compact_table` what is
-kept on disk, whatever reruns, ``--force``, kills between parts or
+:func:`current_table` is what readers see and
+:func:`manifests.compaction.compact_table` what is kept on disk, whatever reruns, ``--force``, kills between parts or
 concurrent writers appended.
 
 Concurrency: any number of processes may write parts to one folder at once
@@ -211,8 +212,9 @@ def latest_per_key(table: pa.Table, key: tuple = ("asset_id",)) -> pa.Table:
         ),
         sort_keys=[*((k, "ascending") for k in cols), ("t", "descending"), ("p", "descending"), ("i", "descending")],
     )
-    table = table.take(order)
-    return table.filter(columns.first_of_runs([table.column(c) for c in key]))
+    # the key columns in that order pick the rows; the table is taken once, those rows only
+    first = columns.first_of_runs([pc.take(table.column(c), order) for c in key])
+    return table.take(pc.filter(order, first))
 
 
 def latest_per_asset(table: pa.Table) -> pa.Table:
@@ -301,76 +303,6 @@ def _take_lock(lock: Path, wait_s: float | None = None) -> bool:
 
 #: The exclusive-create lock, for any writer that must be alone on one object (manifests.publish).
 take_lock = _take_lock
-
-
-def _rewrite(folder: Path, schema: pa.Schema, tag: str, select) -> bool:
-    """Under the folder's lock, replace all parts by ``select(merged table)``.
-
-    The new part is committed before any part it replaces is deleted, so a
-    crash at any point leaves either the old parts or the new one (plus,
-    at worst, superseded parts that readers hide and the next run removes).
-    Returns False when the lock is held, there is nothing to read, or
-    ``select`` returns None (nothing to change).
-    """
-    folder = as_path(folder)
-    if not part_paths(folder):
-        return False
-    lock = folder / LOCK_NAME
-    if not _take_lock(lock):
-        return False
-    try:
-        # under the lock no part is deleted by anyone else, so this listing holds
-        parts = part_paths(folder)
-        if not parts:
-            return False
-        tables = [conform(read_part(p), schema) for p in parts]
-        merged = pa.concat_tables(
-            [t.append_column("_part", pa.array([i] * t.num_rows, pa.int32())) for i, t in enumerate(tables)]
-        )
-        out = select(merged, len(parts))
-        if out is None:
-            return False
-        new = write_part(folder, out.drop_columns(["_part"]), tag)
-        for p in parts:
-            if p != new:
-                p.unlink(missing_ok=True)
-        fsync_dir(folder)
-        return True
-    finally:
-        lock.unlink(missing_ok=True)
-
-
-def compact(stage_dir: Path, schema: pa.Schema, tag: str) -> bool:
-    """Fold all parts into one holding the latest row per asset.
-
-    Skipped (returns False) when another live process holds the lock past
-    ``LOCK_WAIT_S`` or there is nothing to fold.
-    """
-    if len(part_paths(stage_dir)) <= 1:
-        return False
-    return _rewrite(stage_dir, schema, tag, lambda merged, nparts: latest_per_asset(merged))
-
-
-def compact_table(table_dir: Path, schema: pa.Schema, keys, tag: str, natural_key: tuple = (), keep_runs=()) -> bool:
-    """Fold an extra table to one row per natural key for each asset's current key.
-
-    ``keys`` maps asset id to the key of its current ok row in the stage's
-    main manifest, or is a function returning that map (called under the
-    table's lock, so rows a concurrent writer committed before are seen).
-    Rows of other keys (superseded runs, a crash between the two writes) are
-    dropped unless their run is in ``keep_runs`` (live runs: their main rows
-    may still be on the way); of several rows with one (asset, key, natural
-    key), the latest stays. Same crash safety and lock as :func:`compact`.
-    """
-
-    def select(merged, nparts):
-        current = keys() if callable(keys) else keys
-        out = current_table(merged, current, natural_key, keep_runs)
-        if nparts == 1 and out.num_rows == merged.num_rows:
-            return None
-        return out
-
-    return _rewrite(table_dir, schema, tag, select)
 
 
 # ------------------------------------------------------------------ run locks
