@@ -218,17 +218,52 @@ def kits_main() -> None:
     figs = Figures("bench/geometry.py --kits", "Geometry per kit: yield, label error, seconds")
     figs.note(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the end")
     steps_table(rs, figs)
-    for kit in found:
-        xs = [r for r in rs if r.get("kit") == kit]
+    for kit in [*found, None]:
+        xs = [r for r in rs if kit is None or r.get("kit") == kit]
+        label = kit or "all kits"
+        cpu = [K.cpu(r) for r in xs if r.get("seconds")]
         secs = [sum(r["seconds"].values()) for r in xs if r.get("seconds")]
         ok = sum(K.decide(r, defaults) == "ok" for r in xs)
-        figs.add(f"{kit}: yield", f"{ok}/{len(xs)}")
-        if secs:
-            figs.add(f"{kit}: median s per asset (watertight + normalize + metrics)", float(np.median(secs)), "s")
-            figs.add(f"{kit}: max s per asset", float(np.max(secs)), "s")
+        figs.add(f"{label}: yield", f"{ok}/{len(xs)}")
+        if cpu:
+            figs.add(f"{label}: median CPU s per asset (watertight + normalize + metrics)", float(np.median(cpu)), "s")
+            figs.add(f"{label}: max CPU s per asset", float(np.max(cpu)), "s")
+            figs.add(f"{label}: median wall s per asset (loaded machine)", float(np.median(secs)), "s")
+            figs.add(f"{label}: max wall s per asset (loaded machine)", float(np.max(secs)), "s")
+    open_mesh(figs)
     if "--peers" in sys.argv:
         figs = peers_main(found, rs, defaults, figs)
     figs.write(json_path())
+
+
+#: The 300k-face open mesh of the speed acceptance: the generated ellipsoid cut open along two planes
+#: (``synthetic()``; only the remesh tier closes it).
+OPEN_MESH = "ellipsoid_327k_cut (synthetic)"
+
+
+def open_mesh(figs) -> None:
+    """The issue's 300k-face open mesh through watertight + normalize + metrics at the shipped settings
+    (``kits.chain``): CPU seconds per stage, outcome, label, its stated uncertainty and the control-variate
+    reference."""
+    from bench import kits as K
+
+    mesh = synthetic()[OPEN_MESH]
+    with tempfile.TemporaryDirectory() as tmp:
+        r = K.chain(mesh, Path(tmp))
+    m = r.get("metrics") or {}
+    cpu = K.cpu(r)
+    err = abs(m["volume_raw"] / r["cv_volume"] - 1.0) if m.get("volume_raw") and r.get("cv_volume") else None
+    print(
+        f"\n300k-face open mesh ({OPEN_MESH}, {r['faces']:,} faces, open: {not mesh.is_watertight}): "
+        f"{r['outcome']}, {cpu:.2f} CPU s ({', '.join(f'{k} {v:.2f}' for k, v in r['cpu_seconds'].items())}; "
+        f"wall {sum(r['seconds'].values()):.2f} s)"
+        + ("" if err is None else f", V {m['volume_raw']:.6g}, u {m['volume_uncertainty']:.3%}, error {err:.3%}")
+    )
+    figs.add(f"300k-face open mesh ({OPEN_MESH}, {r['faces']} faces): outcome", r["outcome"])
+    figs.add(f"300k-face open mesh ({OPEN_MESH}): CPU s (watertight + normalize + metrics)", cpu, "s")
+    figs.add(f"300k-face open mesh ({OPEN_MESH}): wall s (loaded machine)", sum(r["seconds"].values()), "s")
+    if err is not None:
+        figs.add(f"300k-face open mesh ({OPEN_MESH}): |V / V_ref - 1| (50k control variate)", f"{err:.3%}")
 
 
 def peers_main(found: dict, rs: list[dict], defaults: dict, figs):
@@ -273,18 +308,18 @@ def steps_table(rs: list[dict], figs) -> None:
             tot[k] = tot.get(k, 0.0) + v
     if not tot:
         return
-    allsec = sum(sum(r["seconds"].values()) for r in rs if r.get("seconds"))
-    print(f"\nseconds per step over all assets (inclusive; total watertight + normalize + metrics {allsec:.0f} s)")
+    from bench.kits import cpu
+
+    allsec = sum(cpu(r) for r in rs if r.get("seconds"))
+    print(f"\nCPU seconds per step over all assets (inclusive; total watertight + normalize + metrics {allsec:.0f} s)")
     for k, v in sorted(tot.items(), key=lambda x: -x[1]):
         print(f"  {k:28s} {v:8.1f} s")
-        figs.add(f"step {k}: seconds over all assets", v, "s")
-    print("slowest assets, their largest steps")
-    for r in sorted(rs, key=lambda r: -sum((r.get("seconds") or {}).values()))[:6]:
+        figs.add(f"step {k}: CPU seconds over all assets", v, "s")
+    print("slowest assets, their largest steps (CPU s)")
+    for r in sorted(rs, key=lambda r: -cpu(r))[:8]:
         top = sorted((r.get("steps") or {}).items(), key=lambda x: -x[1])[:4]
-        print(
-            f"  {r.get('kit', '')}/{r.get('asset', '')}: {sum(r['seconds'].values()):.1f} s; "
-            + ", ".join(f"{k} {v:.1f}" for k, v in top)
-        )
+        steps = ", ".join(f"{k} {v:.1f}" for k, v in top)
+        print(f"  {r.get('kit', '')}/{r.get('asset', '')}: {cpu(r):.1f} s; {steps}")
 
 
 def main() -> None:

@@ -57,8 +57,8 @@ ROUNDOFF = 1e-9
 #: The label-error bound of the acceptance: an ok label more than this off the reference is wrong.
 LABEL_TOL = 0.01
 CACHE = ROOT / "out" / "bench_kits.json"
-#: The rows' own format, in their cache key (2: CPU seconds per stage beside the wall seconds).
-ROWS_VERSION = 2
+#: The rows' own format, in their cache key (2: CPU seconds per stage beside the wall seconds; 3: steps in CPU s).
+ROWS_VERSION = 3
 #: The references, keyed by the asset's bytes and REFERENCE_VERSION (bump it when
 #: ``winding.oriented_source`` or the sheet classification changes).
 REFERENCE_VERSION = 2  # 2: the definition ends at its own box (sheets aside), not the box with them
@@ -182,6 +182,12 @@ def _solid(mesh: trimesh.Trimesh, q: np.ndarray) -> np.ndarray:
     return (winding.gwn(mesh.vertices, mesh.faces, q) > winding.INSIDE) & (
         (q >= mesh.vertices.min(axis=0)) & (q <= mesh.vertices.max(axis=0))
     ).all(axis=1)
+
+
+def cpu(row: dict) -> float:
+    """CPU seconds of watertight + normalize + metrics (this process, all threads): the speed figure; the wall
+    seconds of rows cached before CPU seconds were recorded."""
+    return float(sum((row.get("cpu_seconds") or row.get("seconds") or {}).values()))
 
 
 def _plain(cols: dict) -> dict:
@@ -395,7 +401,7 @@ def report(rs: list[dict], defaults: dict, log=print) -> None:
     log(f"\nper kit at the shipped defaults {defaults} (label error: |V/V_MC - 1|, 2M-point reference)")
     log(
         f"  {'kit':32s} {'n':>3s} {'ok':>4s} {'yield':>6s} {'err med':>8s} {'err max':>8s} {'>1%':>4s}"
-        f" {'frag':>4s} {'cal':>5s} {'s med':>6s} {'s max':>6s}  reasons"
+        f" {'frag':>4s} {'cal':>5s} {'CPU s med':>9s} {'max':>6s}  reasons"
     )
     for k in sorted({r["kit"] for r in rs}):
         xs = [r for r in rs if r["kit"] == k]
@@ -404,14 +410,14 @@ def report(rs: list[dict], defaults: dict, log=print) -> None:
         errs = [e for e in (label_error(r) for r in ok) if e is not None]
         cal = [calibrated(r) for r in ok]
         cal = [c for c in cal if c is not None]
-        secs = [sum(r["seconds"].values()) for r in xs if r["seconds"]]
+        secs = [cpu(r) for r in xs if r["seconds"]]
         reasons = Counter(o for o in outs if o != "ok")
         log(
             f"  {k:32s} {len(xs):3d} {len(ok):4d} {len(ok) / len(xs):6.0%} "
             f"{np.median(errs) if errs else float('nan'):8.3%} {max(errs) if errs else float('nan'):8.3%} "
             f"{sum(e > LABEL_TOL for e in errs):4d} {sum(sheet_dependence(r) > FRAGILE_TOL for r in ok):4d} "
             f"{np.mean(cal) if cal else float('nan'):5.0%} "
-            f"{np.median(secs):6.2f} {max(secs):6.2f}  {dict(reasons)}"
+            f"{np.median(secs):9.2f} {max(secs):6.2f}  {dict(reasons)}"
         )
     table, th_all = loko(rs, defaults)
     log(

@@ -1,8 +1,9 @@
-"""Per-step seconds inside the geometry stages, for the benches (no stage code changes).
+"""Per-step CPU seconds inside the geometry stages, for the benches (no stage code changes).
 
 ``timed()`` wraps the named functions where the stages look them up (module attributes), adds
-the seconds of each call to a dict, and restores them on exit. Times are inclusive: a step that
-calls another (the definition check orients the source) counts the inner one too.
+the CPU seconds of each call (this process, all threads: on shared cores wall seconds measure the
+other users' load) to a dict, and restores them on exit. Times are inclusive: a step that calls
+another (the definition check orients the source) counts the inner one too.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ STEPS = (
 
 @contextlib.contextmanager
 def timed(acc: dict):
-    """Within the block, ``acc[label]`` accumulates the seconds spent in each step."""
+    """Within the block, ``acc[label]`` accumulates the CPU seconds spent in each step."""
     saved = []
     for label, modname, name in STEPS:
         try:
@@ -47,11 +48,11 @@ def timed(acc: dict):
             continue
 
         def wrap(*a, _fn=fn, _label=label, **k):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             try:
                 return _fn(*a, **k)
             finally:
-                acc[_label] = acc.get(_label, 0.0) + time.perf_counter() - t0
+                acc[_label] = acc.get(_label, 0.0) + time.process_time() - t0
 
         saved.append((mod, name, fn))
         setattr(mod, name, wrap)

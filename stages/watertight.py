@@ -80,6 +80,10 @@ DEFINITION_CHECKED = ("repair", "remesh")
 DEFINITION_SIGMAS = 3.0
 #: Seed of the check's own generator.
 DEFINITION_SEED = 20
+#: Points of the check's first stage (of ``watertight.definition_points``): an output these already place
+#: within the error bar, their DEFINITION_SIGMAS standard errors included, passes on them (the bound on
+#: the check's work where the answer is clear; 0.7 of the repair tier's 0.9 CPU s went to the 50k points).
+DEFINITION_FIRST_POINTS = 10_000
 
 
 @dataclass(frozen=True)
@@ -236,7 +240,9 @@ def _refined(cfg):
     )
 
 
-def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int) -> tuple[float, float]:
+def definition_check(
+    v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int, max_error: float | None = None, used: dict | None = None
+) -> tuple[float, float]:
     """The definition's volume with ``out`` as control variate, and its standard error (source units).
 
     The definition is the solid where the generalized winding number of the
@@ -247,6 +253,12 @@ def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int)
     tier's row says whether any part was flipped or any face is a sheet; after
     the repair tier the whole definition is applied. ``defs`` caches the oriented
     source per such choice.
+
+    Sequential (``max_error``, the relative error bar): the first
+    ``DEFINITION_FIRST_POINTS`` of the ``n`` points decide when their
+    difference plus DEFINITION_SIGMAS standard errors is within the bar; the
+    standard error returned is then theirs (``used["points"]``: how many). Any
+    other outcome, a failure included, comes from all ``n`` points.
     """
     if "sheet_area" in info:
         key = (bool(info.get("sheet_area")), info.get("parts_flipped") != 0)
@@ -256,7 +268,24 @@ def definition_check(v, f, out: trimesh.Trimesh, info: dict, defs: dict, n: int)
         defs[key] = winding.oriented_source(v, f, sheets=key[0], orient=key[1])[0]
     osrc = defs[key]
     gen = np.random.default_rng(DEFINITION_SEED)
-    return winding.monte_carlo_volume(osrc.vertices, osrc.faces, n, gen, reference=out, inside=inside.points_inside)
+    vo = float(out.volume)
+
+    def enough(dv: float, dse: float) -> bool:
+        # the first points already bound the difference inside the error bar, upper side included (a
+        # stricter test than the full sample's, which allows DEFINITION_SIGMAS standard errors past it)
+        return abs(dv - vo) + DEFINITION_SIGMAS * dse <= max_error * vo
+
+    return winding.monte_carlo_volume(
+        osrc.vertices,
+        osrc.faces,
+        n,
+        gen,
+        reference=out,
+        inside=inside.points_inside,
+        first=min(n, DEFINITION_FIRST_POINTS) if max_error is not None else None,
+        enough=enough,
+        used=used,
+    )
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:
@@ -302,7 +331,10 @@ def run(inp, cfg: WatertightConfig, rng) -> StageResult:
                 info["surface_lost_share"] = dist[2]
                 problem = ""
             if not problem and name in DEFINITION_CHECKED:
-                dv, dse = definition_check(v, f, out, info, defs, tcfg.definition_points)
+                used: dict = {}
+                dv, dse = definition_check(
+                    v, f, out, info, defs, tcfg.definition_points, cfg.max_definition_error, used
+                )
                 info["definition"] = (dv, dse)
                 gap = abs(dv - float(out.volume)) - DEFINITION_SIGMAS * dse
                 if gap > cfg.max_definition_error * float(out.volume) and "surface_lost_share" in info:

@@ -135,3 +135,95 @@ def test_work_bounds_send_every_point_to_gwn(make, bound, value, monkeypatch):
     monkeypatch.setattr(inside, "intersector", lambda *a: pytest.fail("a ray was cast"))
     inside.points_inside(m.vertices, m.faces, q)
     assert seen == [len(q)]
+
+
+def test_a_points_decision_does_not_depend_on_its_batch():
+    """With ``extent`` (the whole sample's box) the count lines are the same whichever batch a point comes
+    in, so a sample decided in two batches is decided as in one (the sequential definition check)."""
+    m = _open_sphere()
+    q = _points(m, 6000, 4)
+    extent = (q.min(axis=0), q.max(axis=0))
+    whole = inside.points_inside(m.vertices, m.faces, q)
+    parts = np.concatenate(
+        [
+            inside.points_inside(m.vertices, m.faces, q[:1000], extent=extent),
+            inside.points_inside(m.vertices, m.faces, q[1000:], extent=extent),
+        ]
+    )
+    assert np.array_equal(whole, parts)
+
+
+def test_sequential_estimate_uses_the_first_points_or_all_to_the_bit():
+    """``monte_carlo_volume`` with ``first`` and ``enough``: the first points alone when ``enough`` accepts
+    their estimate (a work count: ``first`` points per mesh, the standard error theirs), else every point and
+    the plain call's estimate, to the bit."""
+    m = _open_sphere()
+    ref = trimesh.creation.icosphere(subdivisions=5)
+    seen = []
+
+    def counted(v, f, p, extent=None):
+        seen.append(len(p))
+        return inside.points_inside(v, f, p, extent=extent)
+
+    plain = winding.monte_carlo_volume(
+        m.vertices, m.faces, 30_000, np.random.default_rng(5), reference=ref, inside=inside.points_inside
+    )
+    used: dict = {}
+    early = winding.monte_carlo_volume(
+        m.vertices,
+        m.faces,
+        30_000,
+        np.random.default_rng(5),
+        ref,
+        counted,
+        first=6000,
+        enough=lambda v, se: True,
+        used=used,
+    )
+    assert seen == [6000, 6000] and used["points"] == 6000
+    assert early != plain and early[1] > plain[1]  # fewer points: a larger standard error, stated as such
+    seen.clear()
+    late = winding.monte_carlo_volume(
+        m.vertices,
+        m.faces,
+        30_000,
+        np.random.default_rng(5),
+        ref,
+        counted,
+        first=6000,
+        enough=lambda v, se: False,
+        used=used,
+    )
+    assert seen == [6000, 6000, 24_000, 24_000] and used["points"] == 30_000
+    assert late == plain
+
+
+def test_definition_check_stops_early_only_within_the_error_bar(tmp_path, monkeypatch):
+    """The watertight stage's check on a repaired sphere (holes fan-filled): the first
+    DEFINITION_FIRST_POINTS points place it within the error bar, so no more are drawn (a work count); an
+    output whose difference the first points cannot place within the bar is checked on all the points."""
+    from cases import cases
+    from geom_helpers import run_chain
+
+    from stages import watertight
+
+    mesh = cases()["sphere_holes_1pct"]["mesh"]
+    seen = []
+    real = inside.points_inside
+
+    def counted(v, f, p, backend="auto", extent=None):
+        seen.append(len(p))
+        return real(v, f, p, backend, extent)
+
+    monkeypatch.setattr(inside, "points_inside", counted)
+    cols = run_chain(mesh, tmp_path / "a", upto="watertight")["watertight"]
+    assert cols["tier"] == "repair"
+    assert seen == [watertight.DEFINITION_FIRST_POINTS] * 2
+    # an output 1% larger than the source's solid: within a 5% bar on the first points, never within 0.1%
+    src = trimesh.creation.icosphere(subdivisions=4)
+    out = src.copy()
+    out.apply_scale(1.01 ** (1 / 3))
+    for bar, points in ((0.05, watertight.DEFINITION_FIRST_POINTS), (0.001, 50_000)):
+        used: dict = {}
+        watertight.definition_check(src.vertices, src.faces, out, {}, {}, 50_000, bar, used)
+        assert used["points"] == points

@@ -13,6 +13,12 @@ from stages.lazy import lazy
 trimesh = lazy("trimesh")
 
 
+#: A plane group with more faces than this is flagged whole, not paired (the bound on its pairs' work).
+MAX_PLANE_GROUP = 2000
+#: Face pairs tested in one vectorized batch (bounds the memory of a large mesh's candidate pairs).
+PAIR_CHUNK = 1 << 20
+
+
 def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
     """Faces that overlap another coplanar face with positive area.
 
@@ -23,7 +29,14 @@ def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
     are grouped by their plane; within a group, pairs whose bounding boxes
     overlap are tested exactly in the plane by separating axes (the six edge
     normals): triangles that only share an edge or a vertex are separated.
-    A group too large to pair is flagged whole.
+    A group of more than ``MAX_PLANE_GROUP`` faces is flagged whole.
+
+    The candidate pairs of every group come at once, by sweep and prune along
+    the in-plane axis of the group's largest spread (no loop over the groups:
+    a marching-cubes output has thousands of small planes, and the loop cost
+    2.6 s a call on a 38k-face chest); they are then filtered by the same box
+    test and the same separating axes, so the flags are those of a pairwise
+    test within each group.
     """
     n = mesh.face_normals
     dom = np.argmax(np.abs(n), axis=1)
@@ -45,38 +58,73 @@ def coplanar_overlaps(mesh: trimesh.Trimesh) -> np.ndarray:
     grp = np.empty(len(n), np.int64)
     grp[order] = np.cumsum(new_plane) - 1
     cnt = np.bincount(grp)
-    flagged = np.zeros(len(n), bool)
-    multi = cnt[grp] > 1
+    flagged = cnt[grp] > MAX_PLANE_GROUP
+    multi = (cnt[grp] > 1) & ~flagged
     if not multi.any():
         return flagged
-    cand = np.flatnonzero(multi)
-    cand = cand[np.argsort(grp[cand], kind="stable")]
-    starts = np.flatnonzero(np.r_[True, np.diff(grp[cand]) != 0])
-    ends = np.r_[starts[1:], len(cand)]
     tb = mesh.triangles
     bmin, bmax = tb.min(axis=1), tb.max(axis=1)
-    for a, b in zip(starts, ends, strict=False):
-        fs = cand[a:b]
-        if len(fs) > 2000:
-            flagged[fs] = True
+    cand = np.flatnonzero(multi)
+    g = grp[cand]
+    ng = int(grp.max()) + 1
+    # per group: the plane's drop axis (its first face's dominant axis) and the sweep axis (the larger
+    # in-plane spread of the face boxes)
+    first = np.full(ng, len(n), np.int64)
+    np.minimum.at(first, g, cand)
+    gdom = dom[np.minimum(first, len(n) - 1)]
+    lo = np.full((ng, 3), np.inf)
+    hi = np.full((ng, 3), -np.inf)
+    np.minimum.at(lo, g, bmin[cand])
+    np.maximum.at(hi, g, bmax[cand])
+    spread = hi - lo
+    spread[np.arange(ng), gdom] = -1.0
+    sweep = np.argmax(spread, axis=1)
+    ax = sweep[g]
+    s0, s1 = bmin[cand, ax], bmax[cand, ax]
+    # sort by (group, box start); j after i in its group overlaps i along the sweep axis while s0[j] < s1[i] + ptol
+    o = np.lexsort((s0, g))
+    cand, g, s0, s1 = cand[o], g[o], s0[o], s1[o]
+    # one ascending key over all groups: the group's rank times a stride past any coordinate, plus the start
+    # (the key's rounding is covered by a slack; the exact box test below decides)
+    base = np.minimum.reduceat(s0, np.flatnonzero(np.r_[True, np.diff(g) != 0]))
+    gstart = np.r_[True, np.diff(g) != 0]
+    gi = np.cumsum(gstart) - 1
+    off = s0 - base[gi]
+    stride = 1.5 * float(np.max(s1 - base[gi])) + 4.0 * ptol
+    keyv = gi * stride + off
+    slack = 4.0 * np.finfo(float).eps * (float(gi[-1]) + 1.0) * stride + ptol
+    end = np.searchsorted(keyv, gi * stride + (s1 - base[gi]) + slack, side="right")
+    gend = np.searchsorted(gi, gi, side="right")
+    end = np.minimum(end, gend)
+    reps = np.maximum(end - np.arange(len(cand)) - 1, 0)
+    total = int(reps.sum())
+    if total == 0:
+        return flagged
+    starts = np.cumsum(reps) - reps
+    for a in range(0, total, PAIR_CHUNK):
+        b = min(total, a + PAIR_CHUNK)
+        # the pairs a..b: owner position i, partner position j = i + 1 + rank within i's run
+        pos = np.arange(a, b)
+        i = np.searchsorted(starts, pos, side="right") - 1
+        j = i + 1 + (pos - starts[i])
+        fi, fj = cand[i], cand[j]
+        ov = np.all((bmin[fi] < bmax[fj] + ptol) & (bmin[fj] < bmax[fi] + ptol), axis=1)
+        fi, fj = fi[ov], fj[ov]
+        if not len(fi):
             continue
-        # overlapping boxes (within the plane's tolerance: the faces of one group need not lie exactly in one plane)
-        ov = np.all((bmin[fs][:, None] < bmax[fs][None] + ptol) & (bmin[fs][None] < bmax[fs][:, None] + ptol), axis=2)
-        i, j = np.nonzero(np.triu(ov, 1))
-        if not len(i):
-            continue
-        keep = [x for x in range(3) if x != dom[fs[0]]]
-        P, Q = tb[fs[i]][:, :, keep], tb[fs[j]][:, :, keep]  # (pairs, 3, 2) in the plane
-        sep = np.zeros(len(i), bool)
+        keep = np.array([[x for x in range(3) if x != k] for k in range(3)])[gdom[grp[fi]]]  # (pairs, 2)
+        P = np.take_along_axis(tb[fi], keep[:, None, :], axis=2)
+        Q = np.take_along_axis(tb[fj], keep[:, None, :], axis=2)
+        sep = np.zeros(len(fi), bool)
         for T in (P, Q):
             for e in range(3):
                 ed = T[:, (e + 1) % 3] - T[:, e]
-                ax = np.stack([-ed[:, 1], ed[:, 0]], axis=1)
-                pp, pq = np.einsum("pkd,pd->pk", P, ax), np.einsum("pkd,pd->pk", Q, ax)
-                t_ax = tol * np.linalg.norm(ax, axis=1)
+                axv = np.stack([-ed[:, 1], ed[:, 0]], axis=1)
+                pp, pq = np.einsum("pkd,pd->pk", P, axv), np.einsum("pkd,pd->pk", Q, axv)
+                t_ax = tol * np.linalg.norm(axv, axis=1)
                 sep |= (pp.max(axis=1) <= pq.min(axis=1) + t_ax) | (pq.max(axis=1) <= pp.min(axis=1) + t_ax)
-        flagged[fs[i[~sep]]] = True
-        flagged[fs[j[~sep]]] = True
+        flagged[fi[~sep]] = True
+        flagged[fj[~sep]] = True
     return flagged
 
 

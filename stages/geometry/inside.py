@@ -58,34 +58,40 @@ RAY_MAX_FACES = 100_000
 MIN_AXES = 2
 
 
-def points_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, backend: str = "auto") -> np.ndarray:
-    """``gwn(vertices, faces, points) > INSIDE`` as a bool (n,) array (see the module)."""
+def points_inside(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, backend: str = "auto", extent=None
+) -> np.ndarray:
+    """``gwn(vertices, faces, points) > INSIDE`` as a bool (n,) array (see the module).
+
+    ``extent`` ((3,) lo, (3,) hi), when given, is a box holding ``points`` (and any other batch of the same
+    sample): the count lines start and end by it, not by these points, so a point's decision does not depend
+    on the batch it comes in."""
     points = np.asarray(points, np.float64)
     out = np.zeros(len(points), bool)
     if len(points) == 0 or len(faces) == 0:
         return out
     if not RAY_MIN_FACES <= len(faces) <= RAY_MAX_FACES or backend == "triangle" or not has_embree():
         return gwn(vertices, faces, points) > INSIDE
-    cv, cf, cones = caps(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
-    if len(cf) > MAX_EXACT_FACES:
+    prep = _prepared(vertices, faces, backend)
+    if prep is None:
         # no point next to a cap this large could take the exact route (MAX_EXACT_FACES), and its bound
         # reaches 1/2 over most of the box: the counts would decide few points (a 313k-face ellipsoid cut
         # open: 9.7 s with them, 7.5 s without)
         return gwn(vertices, faces, points) > INSIDE
-    closed = trimesh.Trimesh(cv, np.concatenate([np.asarray(faces, np.int64), cf]), process=False)
-    ray, _ = intersector(closed, backend)
+    cv, cf, cones, closed, ray, unreliable = prep
     lo, hi = closed.bounds
     guard = POINT_GUARD_REL * max(float(closed.scale), 1e-300)
-    unreliable = coplanar_overlaps(closed)  # a ray meets two coincident faces once
     # a count along each axis; decided where two or three are valid and the valid ones agree (one valid axis
     # alone can be wrong next to the surface: a grazing ray, an edge the float32 engine slips through)
     n = len(points)
+    if extent is None:  # one box for the three axes' lines (the third axis's points are a subset)
+        extent = (points.min(axis=0), points.max(axis=0))
     Ws, oks = np.zeros((3, n), np.int64), np.zeros((3, n), bool)
     for k in range(2):
-        Ws[k], oks[k] = _point_counts(closed, ray, points, k, lo, hi, guard, unreliable)
+        Ws[k], oks[k] = _point_counts(closed, ray, points, k, lo, hi, guard, unreliable, extent)
     third = np.flatnonzero(~(oks[0] & oks[1] & (Ws[0] == Ws[1])))
     if len(third):
-        Ws[2, third], oks[2, third] = _point_counts(closed, ray, points[third], 2, lo, hi, guard, unreliable)
+        Ws[2, third], oks[2, third] = _point_counts(closed, ray, points[third], 2, lo, hi, guard, unreliable, extent)
     nok = oks.sum(axis=0)
     W = np.where(oks, Ws, 0).sum(axis=0) // np.maximum(nok, 1)
     counted = (nok >= MIN_AXES) & np.all(~oks | (Ws == W), axis=0)
@@ -104,6 +110,41 @@ def points_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, b
     if len(rest):
         out[rest] = gwn(vertices, faces, points[rest]) > INSIDE
     return out
+
+
+#: Meshes whose caps, closed cycle, ray scene and coplanar flags are kept for the next call (a sequential
+#: definition check asks twice of each mesh).
+PREPARED_CACHE_SIZE = 2
+_prepared_cache: dict = {}
+
+
+def _prepared(vertices, faces, backend: str):
+    """(cap vertices, cap faces, cones, closed cycle, ray engine, coplanar flags) of a mesh, kept for the
+    last PREPARED_CACHE_SIZE meshes (keyed by their content); None when the caps exceed MAX_EXACT_FACES."""
+    import hashlib
+
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int64)
+    key = (
+        backend,
+        v.shape,
+        f.shape,
+        hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
+        hashlib.blake2b(f.tobytes(), digest_size=16).digest(),
+    )
+    if key in _prepared_cache:
+        return _prepared_cache[key]
+    cv, cf, cones = caps(v, f)
+    if len(cf) > MAX_EXACT_FACES:
+        prep = None
+    else:
+        closed = trimesh.Trimesh(cv, np.concatenate([f, cf]), process=False)
+        ray, _ = intersector(closed, backend)
+        prep = (cv, cf, cones, closed, ray, coplanar_overlaps(closed))  # a ray meets two coincident faces once
+    while len(_prepared_cache) >= PREPARED_CACHE_SIZE:
+        _prepared_cache.pop(next(iter(_prepared_cache)))
+    _prepared_cache[key] = prep
+    return prep
 
 
 def _cone_bound(cone, points: np.ndarray) -> np.ndarray:
@@ -148,16 +189,16 @@ def _cap_winding(cv, cf, cones: list, points: np.ndarray, use: np.ndarray) -> tu
     return wc, far
 
 
-def _point_counts(closed: trimesh.Trimesh, ray, q: np.ndarray, k: int, lo, hi, guard: float, unreliable):
+def _point_counts(closed: trimesh.Trimesh, ray, q: np.ndarray, k: int, lo, hi, guard: float, unreliable, extent):
     """Signed crossings of the closed cycle before each point, on its own line along axis ``k``
     (``grid_counts.line_counts``). Returns (W int (n,), ok bool (n,))."""
     d = np.zeros(3)
     d[k] = 1.0
     # the lines start before the mesh and every point and are longer than both reach (a position past
-    # ``span`` would be read on the next line)
-    start = min(float(lo[k]), float(q[:, k].min())) - 1.0
+    # ``span`` would be read on the next line); by the sample's box ``extent``, not this batch's
+    start = min(float(lo[k]), float(extent[0][k])) - 1.0
     origins = q.copy()
     origins[:, k] = start
-    span = max(float(hi[k]), float(q[:, k].max())) - start + 1.0
+    span = max(float(hi[k]), float(extent[1][k])) - start + 1.0
     n = len(q)
     return line_counts(closed, ray, origins, d, span, np.arange(n), q[:, k] - origins[:, k], unreliable, guard)

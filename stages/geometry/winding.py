@@ -256,7 +256,15 @@ def oriented_source(
 
 
 def monte_carlo_volume(
-    vertices: np.ndarray, faces: np.ndarray, n: int, rng, reference: trimesh.Trimesh | None = None, inside=None
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    n: int,
+    rng,
+    reference: trimesh.Trimesh | None = None,
+    inside=None,
+    first: int | None = None,
+    enough=None,
+    used: dict | None = None,
 ):
     """Volume of ``{w > 1/2}`` by uniform sampling of the bounding box.
 
@@ -270,29 +278,60 @@ def monte_carlo_volume(
     decision ``w > 1/2`` (default ``gwn(...) > INSIDE``; the stages pass
     ``stages.geometry.inside.points_inside``, the same decision by ray
     counts). Returns (volume, standard error).
+
+    Sequential: with ``first`` and ``enough(volume, stderr) -> bool``, the
+    estimate of the first ``first`` of the ``n`` points (drawn all at once, so
+    the stream is the one a plain call draws) is returned when ``enough``
+    accepts it; otherwise the other points are evaluated too and the result
+    is the plain call's, to the bit (the decisions are made per point;
+    ``inside`` gets ``extent``, the box of all ``n`` points, so its lines do
+    not depend on the batch). The standard error is always that of the
+    points used; ``used["points"]`` receives their number.
     """
     if inside is None:
 
-        def inside(v, f, p):
+        def inside(v, f, p, extent=None):
             return gwn(v, f, p) > INSIDE
 
     own = (vertices.min(axis=0), vertices.max(axis=0)) if len(faces) else None
     boxes = ([own] if own is not None else []) + ([tuple(reference.bounds)] if reference is not None else [])
     if not boxes:
+        if used is not None:
+            used["points"] = 0
         return 0.0, 0.0
     lo, hi = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
     box = float(np.prod(hi - lo))
     q = rng.uniform(lo, hi, size=(n, 3))
-    x = inside(vertices, faces, q)
+    base = float(reference.volume) if reference is not None else 0.0
+    staged = first is not None and enough is not None and 0 < first < n
+    if not staged:
+        x = _indicator_difference(vertices, faces, q, own, reference, inside, None)
+    else:
+        extent = (q.min(axis=0), q.max(axis=0))
+        x1 = _indicator_difference(vertices, faces, q[:first], own, reference, inside, extent)
+        est = base + box * float(x1.mean()), box * float(x1.std(ddof=1)) / np.sqrt(first)
+        if enough(*est):
+            if used is not None:
+                used["points"] = first
+            return est
+        x = np.concatenate([x1, _indicator_difference(vertices, faces, q[first:], own, reference, inside, extent)])
+    if used is not None:
+        used["points"] = n
+    return base + box * float(x.mean()), box * float(x.std(ddof=1)) / np.sqrt(n)
+
+
+def _indicator_difference(vertices, faces, q, own, reference, inside, extent) -> np.ndarray:
+    """Per point of ``q``: the definition's indicator (``w > 1/2`` within its own box ``own``), less the
+    reference's when given (``monte_carlo_volume``)."""
+    kw = {} if extent is None else {"extent": extent}
+    x = inside(vertices, faces, q, **kw)
     if own is not None:
         # kitchenStoveElectric: 0.16% of the union box had w > 1/2 beneath the source's box, where its
         # remesh reached a third of a cell; counted, the check's volume was 0.2% above the plain one's
         x = x & ((q >= own[0]) & (q <= own[1])).all(axis=1)
     x = x.astype(np.float64)
-    base = 0.0
     if reference is not None:
         # the reference's inside by its own winding number: trimesh's ray-based
         # contains() misclassifies points near united parts
-        x = x - inside(reference.vertices, reference.faces, q).astype(np.float64)
-        base = float(reference.volume)
-    return base + box * float(x.mean()), box * float(x.std(ddof=1)) / np.sqrt(n)
+        x = x - inside(reference.vertices, reference.faces, q, **kw).astype(np.float64)
+    return x
