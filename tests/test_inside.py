@@ -231,7 +231,7 @@ def test_definition_check_stops_early_only_within_the_error_bar(tmp_path, monkey
     # is 0, which says nothing of a region too small for them to hit; the early stop states one point's share
     # of the box instead (and decides with it)
     used = {}
-    dv, dse = watertight.definition_check(src.vertices, src.faces, src.copy(), {}, {}, 50_000, 0.05, used)
+    _, dse = watertight.definition_check(src.vertices, src.faces, src.copy(), {}, {}, 50_000, 0.05, used)
     box = float(np.prod(src.bounds[1] - src.bounds[0]))
     assert used["points"] == watertight.DEFINITION_FIRST_POINTS
     assert dse == pytest.approx(box / watertight.DEFINITION_FIRST_POINTS, rel=1e-12)
