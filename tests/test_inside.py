@@ -169,31 +169,17 @@ def test_sequential_estimate_uses_the_first_points_or_all_to_the_bit():
         m.vertices, m.faces, 30_000, np.random.default_rng(5), reference=ref, inside=inside.points_inside
     )
     used: dict = {}
-    early = winding.monte_carlo_volume(
-        m.vertices,
-        m.faces,
-        30_000,
-        np.random.default_rng(5),
-        ref,
-        counted,
-        first=6000,
-        enough=lambda v, se: True,
-        used=used,
-    )
+
+    def staged(accept: bool):
+        seen.clear()
+        return winding.monte_carlo_volume(
+            m.vertices, m.faces, 30_000, np.random.default_rng(5), ref, counted, 6000, lambda v, se: accept, used
+        )
+
+    early = staged(True)
     assert seen == [6000, 6000] and used["points"] == 6000
     assert early != plain and early[1] > plain[1]  # fewer points: a larger standard error, stated as such
-    seen.clear()
-    late = winding.monte_carlo_volume(
-        m.vertices,
-        m.faces,
-        30_000,
-        np.random.default_rng(5),
-        ref,
-        counted,
-        first=6000,
-        enough=lambda v, se: False,
-        used=used,
-    )
+    late = staged(False)
     assert seen == [6000, 6000, 24_000, 24_000] and used["points"] == 30_000
     assert late == plain
 
