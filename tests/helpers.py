@@ -141,3 +141,31 @@ def save_tiny_dinov3(folder: Path) -> Path:
     )
     transformers.DINOv3ViTModel(cfg).save_pretrained(folder)
     return folder
+
+
+def spy_part_reads(monkeypatch, what: str, allowed, batch: int) -> list[int]:
+    """Make a manifest part read in columns ``allowed(columns)`` refuses (``columns`` None: every column)
+    fail the test, and set ``manifests.io.SCAN_BATCH`` to ``batch``; returns the sizes of the batches
+    :func:`manifests.scan.part_batches` yields (a list that fills as they are read)."""
+    import pytest
+
+    from manifests import io as mio
+    from manifests import scan
+
+    real_read_part, real_batches = mio.read_part, scan.part_batches
+    sizes: list[int] = []
+
+    def read_part(path, columns=None, assets=None):
+        if not allowed(columns):
+            pytest.fail(f"{what} read {path} in columns {columns or 'all'}, not a batch at a time")
+        return real_read_part(path, columns, assets)
+
+    def part_batches(path, columns, batch_size=None):
+        for b in real_batches(path, columns, batch_size):
+            sizes.append(b.num_rows)
+            yield b
+
+    monkeypatch.setattr(mio, "read_part", read_part)
+    monkeypatch.setattr(scan, "part_batches", part_batches)
+    monkeypatch.setattr(mio, "SCAN_BATCH", batch)
+    return sizes

@@ -9,9 +9,9 @@ import datetime as dt
 import random
 
 import pyarrow as pa
-import pytest
+from helpers import spy_part_reads
 
-from manifests import compaction, scan
+from manifests import compaction
 from manifests import io as mio
 
 SCHEMA = pa.schema(
@@ -133,23 +133,11 @@ def test_compaction_reads_selection_columns_then_a_batch_at_a_time(tmp_path, mon
     expected_m = _whole_table_fold(tmp_path / "m", lambda m, n: mio.latest_per_asset(m))
     expected_t = _whole_table_fold(tmp_path / "t", lambda m, n: mio.current_table(m, keys, NATURAL))
 
-    real_read_part, real_batches = mio.read_part, scan.part_batches
+    real_read_part = mio.read_part
     selection = {"asset_id", "key", "run_id", "finished_at", *NATURAL}  # what picks the rows that stay
-    sizes: list[int] = []
-
-    def read_part(path, columns=None, assets=None):
-        if columns is None or set(columns) - selection:
-            pytest.fail(f"compaction read {path} in columns {columns}, not a batch at a time")
-        return real_read_part(path, columns, assets)
-
-    def part_batches(path, columns, batch_size=None):
-        for b in real_batches(path, columns, batch_size):
-            sizes.append(b.num_rows)
-            yield b
-
-    monkeypatch.setattr(mio, "read_part", read_part)
-    monkeypatch.setattr(scan, "part_batches", part_batches)
-    monkeypatch.setattr(mio, "SCAN_BATCH", 3)
+    sizes = spy_part_reads(
+        monkeypatch, "compaction", lambda columns: columns is not None and set(columns) <= selection, 3
+    )
 
     monkeypatch.setattr(compaction, "SPILL_ROWS", 4)
     real_windows = compaction._windows

@@ -5,31 +5,15 @@ figures; docs/storage.md, "Measured at scale"). Each test spies on the readers, 
 from __future__ import annotations
 
 import pytest
+from helpers import spy_part_reads
 
-from manifests import io as mio
-from manifests import scan
 from pipeline.dataset import Dataset
 
 
 def _no_whole_reads(monkeypatch, what: str) -> list[int]:
     """Make a whole-part read (every column) or a whole manifest as Python rows fail the test; returns the
     sizes of the batches :func:`manifests.scan.part_batches` yields."""
-    real_read_part, real_batches = mio.read_part, scan.part_batches
-    sizes: list[int] = []
-
-    def read_part(path, columns=None, assets=None):
-        if columns is None:
-            pytest.fail(f"{what} read every column of {path} at once")
-        return real_read_part(path, columns, assets)
-
-    def part_batches(path, columns, batch_size=None):
-        for b in real_batches(path, columns, batch_size):
-            sizes.append(b.num_rows)
-            yield b
-
-    monkeypatch.setattr(mio, "read_part", read_part)
-    monkeypatch.setattr(scan, "part_batches", part_batches)
-    monkeypatch.setattr(mio, "SCAN_BATCH", 2)
+    sizes = spy_part_reads(monkeypatch, what, lambda columns: columns is not None, 2)
     monkeypatch.setattr(Dataset, "current_rows", lambda *a, **k: pytest.fail(f"{what} read a manifest whole"))
     return sizes
 
