@@ -270,20 +270,14 @@ def definition_check(
     gen = np.random.default_rng(DEFINITION_SEED)
     vo = float(out.volume)
     first = min(n, DEFINITION_FIRST_POINTS)
-    # one point's share of the sampled box: the first points' resolution. With no disagreement among them
-    # their standard error is 0, which says nothing of a region too small for them to hit; the early stop
-    # takes at least this as their error, and states it
-    lo = np.minimum(osrc.vertices.min(axis=0), out.bounds[0]) if len(osrc.faces) else out.bounds[0]
-    hi = np.maximum(osrc.vertices.max(axis=0), out.bounds[1]) if len(osrc.faces) else out.bounds[1]
-    point = float(np.prod(hi - lo)) / first
 
     def enough(dv: float, dse: float) -> bool:
         # the first points already bound the difference inside the error bar, upper side included (a
         # stricter test than the full sample's, which allows DEFINITION_SIGMAS standard errors past it)
-        return abs(dv - vo) + DEFINITION_SIGMAS * max(dse, point) <= max_error * vo
+        # (dse is at least one point's share of the box: monte_carlo_volume's floor for an early stop)
+        return abs(dv - vo) + DEFINITION_SIGMAS * dse <= max_error * vo
 
-    got = {} if used is None else used
-    dv, dse = winding.monte_carlo_volume(
+    return winding.monte_carlo_volume(
         osrc.vertices,
         osrc.faces,
         n,
@@ -292,11 +286,8 @@ def definition_check(
         inside=inside.points_inside,
         first=first if max_error is not None else None,
         enough=enough,
-        used=got,
+        used=used,
     )
-    if max_error is not None and got.get("points") == first < n:
-        dse = max(dse, point)
-    return dv, dse
 
 
 def run(inp, cfg: WatertightConfig, rng) -> StageResult:

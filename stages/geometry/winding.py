@@ -286,7 +286,8 @@ def monte_carlo_volume(
     is the plain call's, to the bit (the decisions are made per point;
     ``inside`` gets ``extent``, the box of all ``n`` points, so its lines do
     not depend on the batch). The standard error is always that of the
-    points used; ``used["points"]`` receives their number.
+    points used (after an early stop, at least one point's share of the box,
+    ``box / first``); ``used["points"]`` receives their number.
     """
     if inside is None:
 
@@ -309,7 +310,9 @@ def monte_carlo_volume(
     else:
         extent = (q.min(axis=0), q.max(axis=0))
         x1 = _indicator_difference(vertices, faces, q[:first], own, reference, inside, extent)
-        est = base + box * float(x1.mean()), box * float(x1.std(ddof=1)) / np.sqrt(first)
+        # at least one point's share of the box: no disagreement among the first points (a standard error
+        # of 0) says nothing of a region too small for them to hit
+        est = base + box * float(x1.mean()), max(box * float(x1.std(ddof=1)) / np.sqrt(first), box / first)
         if enough(*est):
             if used is not None:
                 used["points"] = first
