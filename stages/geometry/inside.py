@@ -127,6 +127,7 @@ def _prepared(vertices, faces, backend: str):
     f = np.ascontiguousarray(faces, np.int64)
     key = (
         backend,
+        MAX_EXACT_FACES,  # what decides whether the caps are kept at all
         v.shape,
         f.shape,
         hashlib.blake2b(v.tobytes(), digest_size=16).digest(),
